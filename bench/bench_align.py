@@ -1,0 +1,120 @@
+"""Timing helpers for the MTB bracket alignment (Ward 2003, "Fast, Robust Image
+Registration for Compositing High Dynamic Range Photographs from Hand-Held
+Exposures", J. Graphics Tools 8(2)).
+
+``time_align(frames)`` times, on the same input and in the same run:
+
+* ``ours``: :func:`merge_cl.align.align_mtb` (first call, which compiles the
+  program and allocates buffers, reported separately as ``ours_first_s``);
+* ``opencv``: ``cv2.cvtColor`` of every frame + ``AlignMTB.calculateShift`` of
+  every other frame against the same reference (what ``AlignMTB.process``
+  does), with OpenCV's default threading;
+* ``reference`` (optional, slow): ``tests/reference_mtb.py``.
+
+``synthetic_bracket(h, w)`` makes a textured, exposure-bracketed, shifted test
+input; ``python bench/bench_align.py`` prints a 12-megapixel 5-frame result.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from merge_cl.align import align_mtb
+
+
+def _best_of(fn, repeats: int) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: bool = False) -> dict:
+    """Seconds (best of ``repeats``) for ours vs OpenCV (vs reference) and their offsets."""
+    frames = [np.ascontiguousarray(f) for f in frames]
+    t0 = time.perf_counter()
+    first = align_mtb(frames)
+    ours_first = time.perf_counter() - t0
+    ref = first.reference
+    ours_s, res = _best_of(lambda: align_mtb(frames, reference=ref), repeats)
+
+    mtb = cv2.createAlignMTB()
+
+    def run_cv() -> list[tuple[int, int]]:
+        g = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) if f.ndim == 3 else f for f in frames]
+        return [(0, 0) if i == ref else tuple(int(v) for v in mtb.calculateShift(g[ref], gi))
+                for i, gi in enumerate(g)]
+
+    cv_s, cv_off = _best_of(run_cv, repeats)
+    out = {
+        "shape": list(frames[0].shape),
+        "frames": len(frames),
+        "reference": ref,
+        "ours_s": ours_s,
+        "ours_first_s": ours_first,
+        "opencv_s": cv_s,
+        "speedup_vs_opencv": cv_s / ours_s,
+        "ours_offsets": [list(o) for o in res.offsets],
+        "opencv_offsets": [list(o) for o in cv_off],
+        "ours_confidence": res.confidence,
+    }
+    if with_reference:
+        from tests import reference_mtb
+
+        rs, roff = _best_of(lambda: reference_mtb.align_mtb(frames, reference=ref), 1)
+        out["reference_s"] = rs
+        out["reference_offsets"] = [list(o) for o in roff]
+    return out
+
+
+def synthetic_bracket(h: int, w: int, n: int = 5, stops: float = 1.0, max_shift: int = 12,
+                      seed: int = 0) -> tuple[list[np.ndarray], list[tuple[int, int]]]:
+    """RGB frames cut from one log-textured radiance field at random shifts.
+
+    Returns the frames and the true (dx, dy) of each frame onto frame n // 2.
+    """
+    rng = np.random.default_rng(seed)
+    m = max_shift
+    hh, ww = h + 2 * m, w + 2 * m
+    small = rng.standard_normal((hh // 4 + 2, ww // 4 + 2)).astype(np.float32)
+    coarse = cv2.resize(cv2.GaussianBlur(small, (0, 0), 3), (ww, hh), interpolation=cv2.INTER_LINEAR)
+    fine = cv2.GaussianBlur(rng.standard_normal((hh, ww)).astype(np.float32), (0, 0), 1.5)
+    logE = 1.2 * coarse / coarse.std() + 0.6 * fine / fine.std()
+    shifts = [(int(a), int(b)) for a, b in rng.integers(-m, m + 1, size=(n, 2))]
+    frames = []
+    for i, (sx, sy) in enumerate(shifts):
+        crop = logE[m + sy: m + sy + h, m + sx: m + sx + w]
+        v = np.exp(crop + np.log(2.0) * stops * (i - n // 2)) * 0.18
+        y = 255.0 * np.clip(v, 0.0, 1.0) ** (1 / 2.2)
+        frames.append(np.repeat(np.rint(y).astype(np.uint8)[..., None], 3, axis=2))
+    r = shifts[n // 2]
+    return frames, [(sx - r[0], sy - r[1]) for sx, sy in shifts]
+
+
+if __name__ == "__main__":
+    fr, truth = synthetic_bracket(3000, 4000)
+    result = time_align(fr)
+    result["true_offsets"] = [list(t) for t in truth]
+    print(json.dumps(result, indent=1))
+
+
+def compare_chain(brackets: Sequence[tuple[Sequence[np.ndarray], Sequence[float], Sequence[tuple[int, int]]]]) -> dict:
+    """Exact-recovery counts of direct-to-reference vs chained alignment.
+
+    ``brackets``: (frames, times, true offsets onto the default reference) each.
+    """
+    out = {"offsets": 0, "direct_exact": 0, "chain_exact": 0}
+    for frames, times, truth in brackets:
+        d = align_mtb(frames, times=times)
+        c = align_mtb(frames, times=times, chain=True)
+        out["offsets"] += len(frames) - 1
+        out["direct_exact"] += sum(o == tuple(t) for i, (o, t) in enumerate(zip(d.offsets, truth)) if i != d.reference)
+        out["chain_exact"] += sum(o == tuple(t) for i, (o, t) in enumerate(zip(c.offsets, truth)) if i != c.reference)
+    return out

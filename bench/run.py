@@ -1,0 +1,169 @@
+"""``make bench``: merge and align of a 12-megapixel 5-frame 8-bit bracket, against OpenCV, same run, same input.
+
+The bracket comes from the simulated camera (window scene, filmic curve, hand
+shake up to ±8 px). Each figure is the best of ``--repeats`` runs after one
+warm-up (program build, buffer set-up); ratios are OpenCV time / our time.
+
+* merge: ``merge_cl.merge_debevec`` with alignment offsets applied in the kernel,
+  numpy arrays in → numpy array out (transfers included), kernel time from
+  OpenCL profiling reported separately; OpenCV: ``MergeDebevec.process`` with
+  the same response (BGR, float32 times, 256×1×3 curve). OpenCV cannot apply
+  offsets, so it is timed on the unshifted frames (a lower bound of its cost:
+  a real OpenCV pipeline also shifts copies of the frames).
+* memory floor: a plain ``np.copyto`` of the same bytes (inputs read once,
+  a float32 output written once) into already-touched buffers.
+* align: ``merge_cl.align_mtb`` vs ``cvtColor`` + ``AlignMTB.calculateShift`` of
+  every frame against the same reference (what ``AlignMTB.process`` does).
+
+Outputs are checked in the same run: our merge against OpenCV's is not
+expected to agree (different weights), so the merge is checked against the
+float64 reference on a crop, and the offsets against the camera's true shifts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
+from capture.sim.camera import SimCamera  # noqa: E402
+from merge_cl.align import align_mtb  # noqa: E402
+from merge_cl.context import runtime  # noqa: E402
+from merge_cl.merge import merge_debevec  # noqa: E402
+
+
+def best_of(fn, repeats: int) -> tuple[float, object]:
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def make_bracket(width: int, height: int, frames: int):
+    cam = SimCamera(scene="window", seed=11, curve="filmic", width=width, height=height, shake=8)
+    plan = plan_bracket(1 / 60, 2.0, frames, cam.supported_exposures_s())
+    br = capture_bracket(cam, plan)
+    return cam, br
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--width", type=int, default=4000)
+    ap.add_argument("--height", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    args = ap.parse_args()
+
+    rt = runtime()
+    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs; OpenCL: {rt.description}; OpenCV {cv2.__version__}")
+    t0 = time.perf_counter()
+    cam, br = make_bracket(args.width, args.height, args.frames)
+    frames = br.pixels
+    times = br.times_s
+    mp = args.width * args.height / 1e6
+    print(f"input: {args.frames} frames {args.width}×{args.height} ({mp:.1f} MP) 8-bit, "
+          f"simulated in {time.perf_counter() - t0:.1f} s")
+    inv = cam.truth.inverse_response
+
+    # --- align
+    res = align_mtb(frames, times=times)  # warm-up (build, buffers)
+    ref = res.reference
+    ours_align_s, res = best_of(lambda: align_mtb(frames, reference=ref, times=times), args.repeats)
+    mtb = cv2.createAlignMTB()
+
+    def cv_align():
+        grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+        return [(0, 0) if i == ref else tuple(mtb.calculateShift(grey[ref], g)) for i, g in enumerate(grey)]
+
+    cv_align_s, cv_offsets = best_of(cv_align, args.repeats)
+    truth = [cam.truth.expected_offset(f, br.frames[ref]) for f in br.frames]
+    align_exact = [tuple(o) == tuple(t) for o, t in zip(res.offsets, truth)]
+    cv_exact = [tuple(int(v) for v in o) == tuple(t) for o, t in zip(cv_offsets, truth)]
+
+    # --- merge
+    out = np.empty((args.height, args.width, 3), np.float32)
+    merge_debevec(frames, times, inv, res.offsets, out=out)  # warm-up
+    ours_merge_s, mres = best_of(lambda: merge_debevec(frames, times, inv, res.offsets, out=out), args.repeats)
+    kernel_s = mres.kernel_s
+    bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
+    cv_resp = np.ascontiguousarray(inv[::-1].T.reshape(256, 1, 3), dtype=np.float32)
+    cvm = cv2.createMergeDebevec()
+    cv_times = np.asarray(times, np.float32)
+    cv_merge_s, _ = best_of(lambda: cvm.process(bgr, cv_times, cv_resp), args.repeats)
+
+    # memory floor: read the inputs once, write the output once, into touched buffers
+    src = np.stack(frames)
+    dst_in = np.empty_like(src)
+    dst_out = np.empty_like(out)
+    np.copyto(dst_in, src)
+    np.copyto(dst_out, out)
+
+    def floor():
+        np.copyto(dst_in, src)
+        np.copyto(dst_out, out)
+
+    floor_s, _ = best_of(floor, args.repeats)
+
+    # check the fast path against the float64 reference on a crop
+    from reference_merge import merge_reference
+
+    crop = (slice(1000, 1256), slice(1500, 1756))
+    sub = [f[crop] for f in frames]
+    ref_rad, _ = merge_reference(sub, times, inv, res.offsets)
+    got = merge_debevec(sub, times, inv, res.offsets).radiance
+    max_rel = float(np.max(np.abs(got - ref_rad) / ref_rad))
+
+    rows = [
+        ("merge (numpy in → numpy out)", ours_merge_s, cv_merge_s),
+        ("merge kernel only", kernel_s, cv_merge_s),
+        ("align (MTB, 5 frames)", ours_align_s, cv_align_s),
+    ]
+    print()
+    print(f"| operation | hdrcap (ms) | OpenCV (ms) | OpenCV / hdrcap |")
+    print(f"|---|---:|---:|---:|")
+    for name, ours, theirs in rows:
+        print(f"| {name} | {ours * 1e3:.0f} | {theirs * 1e3:.0f} | {theirs / ours:.1f}× |")
+    print(f"| memory floor (copy of the merge's bytes) | {floor_s * 1e3:.0f} | | merge = {ours_merge_s / floor_s:.1f}× floor |")
+    print()
+    print(f"merge vs float64 reference (256×256 crop): max relative error {max_rel:.2e}")
+    print(f"align: hdrcap exact {sum(align_exact)}/{len(align_exact)} true shifts, "
+          f"OpenCV exact {sum(cv_exact)}/{len(cv_exact)}")
+    print(f"offsets hdrcap {res.offsets}")
+    print(f"offsets OpenCV {[tuple(int(v) for v in o) for o in cv_offsets]}")
+    print(f"true           {truth}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "megapixels": mp, "frames": args.frames, "merge_s": ours_merge_s, "merge_kernel_s": kernel_s,
+            "opencv_merge_s": cv_merge_s, "align_s": ours_align_s, "opencv_align_s": cv_align_s,
+            "floor_s": floor_s, "max_rel_error": max_rel,
+        }, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,254 @@
+"""Inverse camera response curves: the value type, validation and file I/O.
+
+An *inverse response* maps an 8-bit code ``z`` to the relative exposure
+``X = E * dt`` that produced it, i.e. ``exp(g(z))`` in the notation of
+Debevec & Malik 1997, "Recovering High Dynamic Range Radiance Maps from
+Photographs", SIGGRAPH.  The absolute scale of ``g`` is unknowable from a
+bracket alone (the paper fixes it with ``g(Z_mid) = 0``), so every curve in
+this package is normalised **per channel** so that ``inverse[c, 128] == 1.0``.
+Consequence: a neutral patch that reads code 128 in all channels maps to equal
+relative radiance in all channels; any white balance beyond that is the merge
+stage's business.
+
+Layout is always ``(3, 256)`` float64, channel-major, **RGB** order.
+
+Files
+-----
+* CSV with header ``code,r,g,b`` and 256 rows ``z, inv_r(z), inv_g(z),
+  inv_b(z)`` for ``z = 0..255`` (written with Python's shortest round-trip
+  ``repr``, so a save/load round trip is bit-exact).
+* ``.npy`` of shape ``(3, 256)`` (RGB, this package's layout) or
+  ``(256, 1, 3)`` (OpenCV's ``CalibrateDebevec`` output, **BGR** channel
+  order; converted to RGB on load).
+
+Loaded curves are re-normalised at code 128 (a no-op for curves this package
+wrote).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+N_CODES = 256
+N_CHANNELS = 3
+NORM_CODE = 128
+CSV_HEADER = ("code", "r", "g", "b")
+
+__all__ = [
+    "NORM_CODE",
+    "ResponseCurve",
+    "load_curve",
+    "normalise_inverse",
+    "save_curve",
+    "validate_inverse_response",
+]
+
+
+def validate_inverse_response(arr: Any) -> NDArray[np.float64]:
+    """Check an inverse response array and return it as a float64 copy.
+
+    Requirements: shape ``(3, 256)``, all finite, all ``> 0`` and
+    non-decreasing along the code axis in every channel (an inverse response
+    is monotone by construction: Debevec & Malik 1997, sec. 2.1).
+
+    Raises ``ValueError`` with a one-line message naming the first violation.
+    """
+    a = np.array(arr, dtype=np.float64, copy=True)
+    if a.shape != (N_CHANNELS, N_CODES):
+        raise ValueError(
+            f"inverse response must have shape (3, 256), got {a.shape}"
+        )
+    bad = ~np.isfinite(a)
+    if bad.any():
+        c, z = np.argwhere(bad)[0]
+        raise ValueError(
+            f"inverse response is not finite at channel {c}, code {z} ({a[c, z]})"
+        )
+    if (a <= 0).any():
+        c, z = np.argwhere(a <= 0)[0]
+        raise ValueError(
+            f"inverse response must be > 0, got {a[c, z]} at channel {c}, code {z}"
+        )
+    drops = np.diff(a, axis=1) < 0
+    if drops.any():
+        c, z = np.argwhere(drops)[0]
+        raise ValueError(
+            f"inverse response must be non-decreasing, channel {c} drops from "
+            f"{a[c, z]:.6g} at code {z} to {a[c, z + 1]:.6g} at code {z + 1}"
+        )
+    return a
+
+
+def normalise_inverse(arr: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Divide each channel by its value at code 128 (``inverse[c, 128] == 1``)."""
+    a = np.asarray(arr, dtype=np.float64)
+    return a / a[:, NORM_CODE : NORM_CODE + 1]
+
+
+@dataclass(frozen=True, eq=False)
+class ResponseCurve:
+    """A recovered (or loaded) inverse camera response.
+
+    Attributes
+    ----------
+    inverse:
+        ``(3, 256)`` float64, RGB, relative exposure per code, ``> 0``,
+        non-decreasing (strictly increasing when produced by
+        :func:`calib.debevec.calibrate_debevec`), ``inverse[c, 128] == 1``.
+    method:
+        How it was obtained, e.g. ``"debevec-malik-1997/grossberg-nayar"`` or
+        ``"file:csv"``.
+    residual:
+        RMS of the weighted data term of the fit, in natural-log units
+        (``nan`` for loaded curves).
+    unconstrained:
+        ``(3, 256)`` bool: True where no uncensored sample pinned the code
+        (its value came from smoothness interpolation or extrapolation).
+    summary:
+        Facts about the input: number of frames, exposure times, samples,
+        image size.
+    params:
+        Fit parameters (smoothness, weights floor, ...), or the source path.
+    """
+
+    inverse: NDArray[np.float64]
+    method: str
+    residual: float
+    unconstrained: NDArray[np.bool_]
+    summary: dict[str, Any] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        inv = validate_inverse_response(self.inverse)
+        mask = np.asarray(self.unconstrained, dtype=bool)
+        if mask.shape != (N_CHANNELS, N_CODES):
+            raise ValueError(
+                f"unconstrained mask must have shape (3, 256), got {mask.shape}"
+            )
+        inv.setflags(write=False)
+        mask = mask.copy()
+        mask.setflags(write=False)
+        object.__setattr__(self, "inverse", inv)
+        object.__setattr__(self, "unconstrained", mask)
+
+    @property
+    def log_inverse(self) -> NDArray[np.float64]:
+        """``g(z) = ln inverse(z)``, shape ``(3, 256)``, ``g[:, 128] == 0``."""
+        return np.log(self.inverse)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same directory + os.replace."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def save_curve(curve: ResponseCurve, path: str | os.PathLike[str]) -> None:
+    """Save ``curve.inverse`` as CSV ``code,r,g,b`` (256 rows), atomically.
+
+    Only the curve itself is stored; ``method``/``residual``/``summary`` are not.
+    """
+    p = Path(path)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_HEADER)
+    inv = curve.inverse
+    for z in range(N_CODES):
+        w.writerow([z] + [repr(float(inv[c, z])) for c in range(N_CHANNELS)])
+    _atomic_write_text(p, buf.getvalue())
+
+
+def _read_csv(p: Path) -> NDArray[np.float64]:
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{p}: cannot read curve file: {exc}") from exc
+    rows = [r for r in csv.reader(io.StringIO(text)) if r and any(x.strip() for x in r)]
+    if not rows:
+        raise ValueError(f"{p}: empty curve file, expected header 'code,r,g,b'")
+    header = tuple(x.strip().lower() for x in rows[0])
+    if header != CSV_HEADER:
+        raise ValueError(f"{p}: header must be 'code,r,g,b', got {','.join(rows[0])!r}")
+    body = rows[1:]
+    if len(body) != N_CODES:
+        raise ValueError(f"{p}: expected 256 data rows (codes 0..255), got {len(body)}")
+    out = np.empty((N_CHANNELS, N_CODES), dtype=np.float64)
+    for z, row in enumerate(body):
+        line = z + 2
+        if len(row) != 4:
+            raise ValueError(f"{p}: line {line}: expected 4 fields, got {len(row)}")
+        try:
+            code = int(row[0])
+            vals = [float(x) for x in row[1:]]
+        except ValueError as exc:
+            raise ValueError(f"{p}: line {line}: not a number ({exc})") from exc
+        if code != z:
+            raise ValueError(f"{p}: line {line}: expected code {z}, got {code}")
+        out[:, z] = vals
+    return out
+
+
+def _read_npy(p: Path) -> NDArray[np.float64]:
+    try:
+        a = np.load(p, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{p}: cannot read .npy curve: {exc}") from exc
+    if a.shape == (N_CHANNELS, N_CODES):
+        return np.asarray(a, dtype=np.float64)
+    if a.shape == (N_CODES, 1, N_CHANNELS):
+        # OpenCV CalibrateDebevec/Robertson layout: (256, 1, 3), BGR.
+        return np.asarray(a[:, 0, ::-1].T, dtype=np.float64)
+    raise ValueError(
+        f"{p}: .npy curve must have shape (3, 256) RGB or (256, 1, 3) OpenCV BGR, "
+        f"got {a.shape}"
+    )
+
+
+def load_curve(path: str | os.PathLike[str]) -> ResponseCurve:
+    """Load a curve from CSV (``code,r,g,b``) or ``.npy`` ((3,256) RGB or OpenCV (256,1,3) BGR).
+
+    The result is validated (:func:`validate_inverse_response`) and normalised
+    so that code 128 is 1.0 per channel.  ``method`` is ``"file:csv"`` or
+    ``"file:npy"``, ``residual`` is ``nan``, the unconstrained mask is all
+    False (the file carries no such information).  Errors name the file.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        raw = _read_csv(p)
+    elif suffix == ".npy":
+        raw = _read_npy(p)
+    else:
+        raise ValueError(f"{p}: unsupported curve file type {suffix!r} (use .csv or .npy)")
+    try:
+        inv = validate_inverse_response(raw)
+    except ValueError as exc:
+        raise ValueError(f"{p}: {exc}") from None
+    return ResponseCurve(
+        inverse=normalise_inverse(inv),
+        method=f"file:{suffix[1:]}",
+        residual=float("nan"),
+        unconstrained=np.zeros((N_CHANNELS, N_CODES), dtype=bool),
+        summary={"source": str(p)},
+        params={},
+    )

@@ -1,0 +1,290 @@
+"""Camera response recovery by weighted least squares, Debevec & Malik 1997.
+
+Debevec & Malik 1997, "Recovering High Dynamic Range Radiance Maps from
+Photographs", SIGGRAPH, sec. 2.1: for samples ``i`` seen in frames ``j`` with
+codes ``Z_ij`` and exposure times ``dt_j``, find ``g = ln f^{-1}`` (256 values)
+and the log irradiances ``ln E_i`` minimising
+
+    sum_ij [w(Z_ij) (g(Z_ij) - ln E_i - ln dt_j)]^2
+      + lambda^2 sum_{z=1}^{254} [w(z) (g(z-1) - 2 g(z) + g(z+1))]^2
+
+with ``g(128) = 0``.  Differences from the paper's Matlab listing, all
+deliberate:
+
+* **Samples** come from histogram inversion (Grossberg & Nayar 2003, see
+  :mod:`calib.sampling`) instead of hand-picked pixels, so the fit needs no
+  pixel correspondence and does not change with image size.
+* **Weights** are the paper's hat ``min(z, 255 - z)`` plus a floor (default
+  1), used for the data rows and the smoothness rows, so that the near-clipped
+  codes 1 and 254 and the prior next to the ends keep a non-negligible weight
+  instead of being left to the neighbouring codes.
+* **Censoring**: a clipped code (0 or 255) only says the exposure was below /
+  above some threshold, so its data rows get weight 0.  (Keeping them, even at
+  floor weight, drags ``g(0)``/``g(255)`` outwards and, through the
+  smoothness prior, biased codes 250..254 by 0.3..2.4 stops on the synthetic
+  bracket of ``tests/test_debevec.py``.)  Sample rows clipped in every frame
+  are already dropped by the sampler.
+* **lambda scaling**: ``smoothness`` is multiplied by ``sqrt(N * P / 256)``
+  (``N`` samples, ``P`` frames), the mean number of data rows per code, so the
+  balance between data and smoothness does not depend on ``n_samples`` or on
+  the number of frames.
+* **Sparse solve**: the ``(N P + 254) x (256 + N)`` system is sparse; the
+  constraint ``g(128) = 0`` is imposed by eliminating that unknown, and the
+  normal equations are solved with ``scipy.sparse.linalg.spsolve``.
+* **Censored ends and extrapolation**: clipped codes 0 and 255 only bound the
+  exposure, so they never count as constrained.  Codes below the first / above
+  the last code hit by an unclipped sample are replaced by a linear
+  extrapolation of ``g`` (i.e. a power law in exposure) whose slope is the
+  least-squares slope of the ``extrapolation_span`` nearest constrained codes
+  (at least ``min_slope``).  Interior codes that no sample hit keep the
+  smoothness-term interpolation.  All of these are flagged in
+  ``ResponseCurve.unconstrained``.
+* **Monotonicity**: ``g`` is projected onto non-decreasing sequences by
+  weighted isotonic regression (``scipy.optimize.isotonic_regression``, weights
+  ``1 + hits per code``) and then ``1e-9 * z`` is added, making it strictly
+  increasing while changing no value by more than ``3e-7`` ln units.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.optimize import isotonic_regression
+from scipy.sparse.linalg import spsolve
+
+from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .sampling import as_frame_list, sample_grossberg
+
+__all__ = ["calibrate_debevec", "hat_weights", "solve_debevec_channel"]
+
+METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
+_STRICT_EPS = 1e-9
+
+
+def hat_weights(floor: float = 1.0) -> NDArray[np.float64]:
+    """Debevec & Malik hat ``w(z) = min(z, 255 - z) + floor`` for ``z = 0..255``."""
+    z = np.arange(N_CODES, dtype=np.float64)
+    return np.minimum(z, 255.0 - z) + float(floor)
+
+
+def _validate_times(times_s: Sequence[float] | NDArray[np.floating], n_frames: int) -> NDArray[np.float64]:
+    try:
+        t = np.asarray(times_s, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"exposure times must be numbers, got {times_s!r}") from None
+    if t.ndim != 1:
+        raise ValueError(f"exposure times must be a 1-D sequence, got shape {t.shape}")
+    if t.size != n_frames:
+        raise ValueError(f"got {n_frames} frames but {t.size} exposure times")
+    if not np.isfinite(t).all():
+        raise ValueError(f"exposure times must be finite, got {t.tolist()}")
+    if (t <= 0).any():
+        raise ValueError(f"exposure times must be > 0 s, got {t.tolist()}")
+    if np.unique(t).size != t.size:
+        raise ValueError(f"exposure times must be distinct, got {t.tolist()}")
+    return t
+
+
+def solve_debevec_channel(
+    codes: NDArray[np.uint8],
+    log_times: NDArray[np.float64],
+    smoothness: float,
+    weights: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Solve the Debevec–Malik system for one channel.
+
+    ``codes`` is ``(N, P)``, ``log_times`` ``(P,)`` (natural log of seconds),
+    ``weights`` ``(256,)`` (data rows of clipped codes 0 and 255 get weight
+    0, they are censored; the smoothness rows use ``weights`` as is).  Returns ``(g, ln_E)`` with ``g`` of shape
+    ``(256,)``, ``g[128] == 0``, and ``ln_E`` of shape ``(N,)``.  The
+    sparse normal equations are solved directly (``spsolve``).
+    """
+    n, p = codes.shape
+    z = codes.astype(np.intp).ravel()
+    w = weights[z]
+    w[(z == 0) | (z == N_CODES - 1)] = 0.0  # censored: clipped codes only bound E
+    rows = np.arange(n * p)
+    sample = np.repeat(np.arange(n), p)
+    # Unknowns: g(0..255) at columns 0..255 (column 128 removed below),
+    # ln E_i at columns 256 + i.
+    data = sp.csr_matrix(
+        (
+            np.concatenate((w, -w)),
+            (np.concatenate((rows, rows)), np.concatenate((z, N_CODES + sample))),
+        ),
+        shape=(n * p, N_CODES + n),
+    )
+    b_data = w * np.tile(log_times, n)
+    lam = float(smoothness) * np.sqrt(n * p / N_CODES)
+    zc = np.arange(1, N_CODES - 1)
+    sw = lam * weights[zc]
+    srows = np.repeat(np.arange(zc.size), 3)
+    scols = (zc[:, None] + np.array([-1, 0, 1])[None, :]).ravel()
+    svals = (sw[:, None] * np.array([1.0, -2.0, 1.0])[None, :]).ravel()
+    smooth = sp.csr_matrix((svals, (srows, scols)), shape=(zc.size, N_CODES + n))
+    a = sp.vstack((data, smooth), format="csc")
+    b = np.concatenate((b_data, np.zeros(zc.size)))
+    keep = np.r_[0:NORM_CODE, NORM_CODE + 1 : N_CODES + n]
+    a = a[:, keep]
+    normal = (a.T @ a).tocsc()
+    x = spsolve(normal, a.T @ b)
+    g = np.empty(N_CODES)
+    g[:NORM_CODE] = x[:NORM_CODE]
+    g[NORM_CODE] = 0.0
+    g[NORM_CODE + 1 :] = x[NORM_CODE : N_CODES - 1]
+    return g, x[N_CODES - 1 :]
+
+
+def _extrapolate_ends(
+    g: NDArray[np.float64], constrained: NDArray[np.bool_], span: int, min_slope: float
+) -> NDArray[np.float64]:
+    """Replace ``g`` outside the constrained code range by linear extrapolation."""
+    out = g.copy()
+    idx = np.flatnonzero(constrained)
+    lo, hi = int(idx[0]), int(idx[-1])
+    for end, sign in ((lo, 1), (hi, -1)):
+        ref = idx[:span] if sign == 1 else idx[-span:]
+        if ref.size >= 2:
+            slope = float(np.polyfit(ref.astype(np.float64), g[ref], 1)[0])
+        else:
+            slope = min_slope
+        slope = max(slope, min_slope)
+        if sign == 1:
+            zz = np.arange(0, lo)
+            out[zz] = g[lo] - slope * (lo - zz)
+        else:
+            zz = np.arange(hi + 1, N_CODES)
+            out[zz] = g[hi] + slope * (zz - hi)
+    return out
+
+
+def _monotone(g: NDArray[np.float64], weight: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weighted isotonic projection, then strictly increasing via ``eps * z``."""
+    iso = isotonic_regression(g, weights=weight, increasing=True).x
+    strict = iso + _STRICT_EPS * np.arange(N_CODES)
+    return strict - strict[NORM_CODE]
+
+
+def calibrate_debevec(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    smoothness: float = 4.0,
+    n_samples: int = 512,
+    *,
+    weight_floor: float = 1.0,
+    extrapolation_span: int = 8,
+    min_slope: float = 1e-4,
+) -> ResponseCurve:
+    """Recover the inverse camera response of a bracket (Debevec & Malik 1997).
+
+    Parameters
+    ----------
+    frames:
+        ``P >= 2`` uint8 frames of one static scene, equal shapes, ``H x W x 3``
+        RGB or ``H x W`` grey (grey gives three identical rows).
+    times_s:
+        Exposure time of each frame in seconds: finite, ``> 0``, distinct.
+    smoothness:
+        ``lambda`` of the second-difference prior, relative to the per-code
+        data density (see module docstring).  Larger = smoother.
+    n_samples:
+        Maximum samples per channel from :func:`calib.sampling.sample_grossberg`.
+    weight_floor:
+        Added to the hat weight, ``> 0``.
+    extrapolation_span, min_slope:
+        Extrapolation of unconstrained end codes (module docstring).
+
+    Returns
+    -------
+    :class:`calib.curve.ResponseCurve` with ``inverse = exp(g)``, strictly
+    increasing, ``inverse[c, 128] == 1``.
+
+    Raises
+    ------
+    ValueError
+        Bad frames or times, or an under-determined system
+        ``N * (P - 1) < 255`` (too few distinct samples for the 255 free
+        values of ``g``).
+    """
+    flist = as_frame_list(frames)
+    times = _validate_times(times_s, len(flist))
+    if not (np.isfinite(smoothness) and smoothness > 0):
+        raise ValueError(f"smoothness must be finite and > 0, got {smoothness}")
+    if not (np.isfinite(weight_floor) and weight_floor > 0):
+        raise ValueError(f"weight_floor must be finite and > 0, got {weight_floor}")
+    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
+        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
+    if not (np.isfinite(min_slope) and min_slope > 0):
+        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+
+    n_frames = len(flist)
+    samples = sample_grossberg(flist, n_samples=n_samples)  # (C, N, P)
+    n = samples.shape[1]
+    if n * (n_frames - 1) < N_CODES - 1:
+        raise ValueError(
+            f"under-determined response fit: N={n} samples x (P-1)={n_frames - 1} "
+            f"= {n * (n_frames - 1)} < 255 (requested n_samples={n_samples}, "
+            f"P={n_frames} frames); use more samples, more frames or a more "
+            "varied scene"
+        )
+
+    log_t = np.log(times)
+    weights = hat_weights(weight_floor)
+    n_ch = samples.shape[0]
+    g_all = np.empty((n_ch, N_CODES))
+    unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
+    sq_res = 0.0
+    sq_w = 0.0
+    for c in range(n_ch):
+        codes = samples[c]
+        g, _ = solve_debevec_channel(codes, log_t, smoothness, weights)
+        hits = np.bincount(codes.ravel(), minlength=N_CODES).astype(np.float64)
+        constrained = hits > 0
+        constrained[0] = constrained[255] = False
+        if constrained.sum() < 2:
+            raise ValueError(
+                f"channel {c}: fewer than 2 unclipped codes in the samples; the "
+                "bracket carries no usable response information"
+            )
+        g = _extrapolate_ends(g, constrained, int(extrapolation_span), float(min_slope))
+        g = _monotone(g, 1.0 + hits)
+        g_all[c] = g
+        unconstrained[c] = ~constrained
+        # Residual of the returned curve, with ln E_i re-fitted to it.
+        wz = weights[codes] ** 2
+        wz[(codes == 0) | (codes == N_CODES - 1)] = 0.0
+        target = g[codes] - log_t[None, :]
+        ln_e = (wz * target).sum(axis=1) / wz.sum(axis=1)
+        r = target - ln_e[:, None]
+        sq_res += float((wz * r**2).sum())
+        sq_w += float(wz.sum())
+
+    if n_ch == 1:
+        g_all = np.repeat(g_all, 3, axis=0)
+        unconstrained = np.repeat(unconstrained, 3, axis=0)
+    shape = flist[0].shape
+    return ResponseCurve(
+        inverse=np.exp(g_all),
+        method=METHOD,
+        residual=float(np.sqrt(sq_res / sq_w)),
+        unconstrained=unconstrained,
+        summary={
+            "n_frames": n_frames,
+            "times_s": times.tolist(),
+            "n_samples": n,
+            "image_size": (int(shape[0]), int(shape[1])),
+            "channels": 1 if len(shape) == 2 else 3,
+        },
+        params={
+            "smoothness": float(smoothness),
+            "n_samples_requested": int(n_samples),
+            "weight_floor": float(weight_floor),
+            "extrapolation_span": int(extrapolation_span),
+            "min_slope": float(min_slope),
+            "sampling": "grossberg-nayar-2003-histogram",
+            "solver": "scipy.sparse.linalg.spsolve(normal equations)",
+        },
+    )

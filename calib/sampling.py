@@ -1,0 +1,142 @@
+"""Histogram-based sample selection for response recovery.
+
+Grossberg & Nayar 2003, "Determining the camera response from images: what is
+knowable?" (IEEE TPAMI 25(11)) show that, for a static scene, everything a
+bracket tells about the response is contained in the *brightness transfer
+functions* between exposures, and that those can be read off the image
+**histograms** alone: if ``F_j`` is the cumulative histogram of frame ``j``,
+the codes ``F_j^{-1}(q)`` for a fixed quantile ``q`` are (up to histogram
+noise) the codes one scene point produces in every frame.  No pixel
+correspondence is used, so the samples are insensitive to small misalignment,
+camera shake and moving objects, and their statistics do not depend on the
+image size.
+
+How the quantiles are chosen
+----------------------------
+Per channel, the CDF values ``F_j(z)`` of all frames and codes split ``[0, 1]``
+into *elementary intervals*; inside one interval every ``F_j^{-1}`` is
+constant, so each interval is exactly one distinct code tuple ``(Z_1..Z_P)``
+and the set of intervals is the complete histogram information (at most
+``P * 255 + 1`` tuples).  Each interval is sampled at its midpoint (never on a
+step of a CDF, so the inversion is unambiguous).  Tuples whose codes are all
+``0`` or ``255`` (clipped in every frame, no information) are dropped.  When
+more than ``n_samples`` tuples remain, ``n_samples`` are taken evenly spaced
+*in tuple index*, not in quantile: every tuple boundary is a code step in some
+frame, so this spreads the samples over the code range of every frame instead
+of over the pixel population (a large flat sky would otherwise take most of
+the samples).  Deterministic: no randomness anywhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["as_frame_list", "channel_histograms", "sample_grossberg"]
+
+_CHUNK_PIXELS = 1 << 20
+
+
+def as_frame_list(frames: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.uint8]]:
+    """Validate a bracket and return it as a list of arrays (no copies).
+
+    Every frame must be ``uint8``, either ``H x W`` (grey) or ``H x W x 3``
+    (RGB), all of the same shape; at least 2 frames.  Raises ``ValueError``.
+    """
+    if isinstance(frames, np.ndarray) and frames.ndim in (3, 4):
+        frames = list(frames)
+    try:
+        out = [np.asarray(f) for f in frames]
+    except TypeError:
+        raise ValueError("frames must be a sequence of uint8 images") from None
+    if len(out) < 2:
+        raise ValueError(f"need at least 2 frames, got {len(out)}")
+    shape0 = out[0].shape
+    for j, f in enumerate(out):
+        if f.dtype != np.uint8:
+            raise ValueError(f"frame {j} has dtype {f.dtype}, expected uint8")
+        if not (f.ndim == 2 or (f.ndim == 3 and f.shape[2] == 3)):
+            raise ValueError(f"frame {j} has shape {f.shape}, expected HxW or HxWx3")
+        if f.shape != shape0:
+            raise ValueError(
+                f"frame {j} has shape {f.shape}, frame 0 has {shape0}: all frames "
+                "must have the same shape"
+            )
+        if f.size == 0:
+            raise ValueError(f"frame {j} is empty (shape {f.shape})")
+    return out
+
+
+def channel_histograms(frame: NDArray[np.uint8]) -> NDArray[np.int64]:
+    """Per-channel 256-bin histograms of one frame, shape ``(C, 256)``.
+
+    ``C`` is 1 for a grey frame, 3 for RGB.  Counted in chunks of about a
+    million pixels so that memory stays bounded on large frames.
+    """
+    f = frame if frame.ndim == 3 else frame[:, :, None]
+    n_ch = f.shape[2]
+    flat = f.reshape(-1, n_ch)
+    hist = np.zeros((n_ch, 256), dtype=np.int64)
+    for start in range(0, flat.shape[0], _CHUNK_PIXELS):
+        chunk = flat[start : start + _CHUNK_PIXELS]
+        for c in range(n_ch):
+            hist[c] += np.bincount(chunk[:, c], minlength=256)
+    return hist
+
+
+def _channel_tuples(cdfs: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """All informative code tuples for one channel; ``cdfs`` is ``(P, 256)``.
+
+    Returns ``(T, P)`` uint8, ordered by increasing quantile.
+    """
+    steps = np.unique(np.concatenate(([0.0, 1.0], cdfs[:, :255].ravel())))
+    steps = steps[(steps >= 0.0) & (steps <= 1.0)]
+    q = 0.5 * (steps[:-1] + steps[1:])
+    # F_j^{-1}(q) = min{z : F_j(z) >= q}; q never equals a step, so side is moot.
+    codes = np.stack([np.searchsorted(c, q, side="left") for c in cdfs], axis=1)
+    codes = np.minimum(codes, 255).astype(np.uint8)
+    informative = ((codes > 0) & (codes < 255)).any(axis=1)
+    return codes[informative]
+
+
+def sample_grossberg(
+    frames: Sequence[NDArray[np.uint8]], n_samples: int = 512
+) -> NDArray[np.uint8]:
+    """Correspondence-free samples by histogram (CDF) inversion, Grossberg & Nayar 2003.
+
+    Parameters
+    ----------
+    frames:
+        ``P >= 2`` uint8 frames of equal shape, ``H x W`` or ``H x W x 3``.
+        Order does not matter (the samples keep the frame order).
+    n_samples:
+        Maximum number of sample rows per channel (``>= 1``).
+
+    Returns
+    -------
+    ``(C, N, P)`` uint8: for channel ``c`` and sample ``i``, ``Z[c, i, j]`` is
+    the code in frame ``j`` at one common quantile.  ``C`` is 1 for grey input,
+    3 for RGB.  ``N = min(n_samples, T_min)`` where ``T_min`` is the smallest
+    number of informative tuples over the channels (see the module docstring),
+    so the array is rectangular; rows whose codes are all 0 or 255 are never
+    returned.  ``N`` may be 0 for a bracket with no informative tuple.
+    """
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)):
+        raise ValueError(f"n_samples must be an integer, got {n_samples!r}")
+    if n_samples < 1:
+        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    flist = as_frame_list(frames)
+    hists = np.stack([channel_histograms(f) for f in flist], axis=1)  # (C, P, 256)
+    cdfs = np.cumsum(hists, axis=2) / hists.sum(axis=2, keepdims=True)
+    tuples = [_channel_tuples(cdfs[c]) for c in range(cdfs.shape[0])]
+    n = min(int(n_samples), min(t.shape[0] for t in tuples))
+    n_frames = len(flist)
+    if n == 0:
+        return np.zeros((len(tuples), 0, n_frames), dtype=np.uint8)
+    out = np.empty((len(tuples), n, n_frames), dtype=np.uint8)
+    for c, t in enumerate(tuples):
+        idx = np.round(np.linspace(0, t.shape[0] - 1, n)).astype(np.intp)
+        out[c] = t[idx]
+    return out

@@ -1,0 +1,162 @@
+"""Camera interface shared by every capture backend.
+
+A backend is anything that satisfies the :class:`Camera` protocol; it is
+opened from a URI by :func:`open_camera`, which dispatches on the URI scheme
+(``sim://…`` is the physically based simulator in :mod:`capture.sim`).
+
+Exposure times follow the photographic convention: cameras *report* marked
+("nominal") shutter speeds such as 1/60 s, while the shutter actually runs
+the power-of-two time behind the marking (1/64 s, see
+:func:`capture.bracket.true_time_for_nominal`).  :class:`FrameMeta` keeps
+both; radiometric code must use :attr:`FrameMeta.exposure_s`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Protocol, runtime_checkable
+from urllib.parse import urlsplit
+
+import numpy as np
+
+__all__ = [
+    "CameraError",
+    "CameraIdentity",
+    "FrameMeta",
+    "Frame",
+    "Camera",
+    "CameraBase",
+    "open_camera",
+    "SUPPORTED_SCHEMES",
+]
+
+SUPPORTED_SCHEMES: tuple[str, ...] = ("sim",)
+
+_SLUG_BAD = re.compile(r"[^A-Za-z0-9._-]+")
+_SLUG_DOTS = re.compile(r"\.{2,}")
+_SLUG_PART_MAX = 64
+
+
+class CameraError(Exception):
+    """A user-facing camera failure; the message is a single line."""
+
+
+def _slug_part(text: str) -> str:
+    """One filesystem-safe component: ``[A-Za-z0-9._-]``, no ``..``, no leading dot/dash."""
+    part = _SLUG_BAD.sub("-", text.strip())
+    part = _SLUG_DOTS.sub(".", part)
+    part = part.strip("._-")[:_SLUG_PART_MAX].strip("._-")
+    return part or "unknown"
+
+
+@dataclass(frozen=True)
+class CameraIdentity:
+    """Who took a frame: make, model and serial number as the camera reports them."""
+
+    make: str
+    model: str
+    serial: str
+
+    def slug(self) -> str:
+        """Filesystem-safe ``make_model_serial``.
+
+        Only ``[A-Za-z0-9._-]`` survives (other runs become ``-``), runs of dots
+        collapse to one, leading/trailing ``._-`` are stripped and empty parts
+        become ``unknown``, so the result is never empty, never contains a path
+        separator or ``..`` and never starts with a dot.
+        """
+        return "_".join(_slug_part(p) for p in (self.make, self.model, self.serial))
+
+
+@dataclass(frozen=True)
+class FrameMeta:
+    """Capture metadata of one frame."""
+
+    camera: CameraIdentity
+    nominal_exposure_s: float
+    true_exposure_s: float | None
+    iso: float | None
+    f_number: float | None
+    captured_at: datetime
+    sequence: int
+    bit_depth: int
+
+    @property
+    def exposure_s(self) -> float:
+        """The physical exposure time when known, else the nominal one."""
+        if self.true_exposure_s is not None:
+            return float(self.true_exposure_s)
+        return float(self.nominal_exposure_s)
+
+
+@dataclass
+class Frame:
+    """Pixels plus metadata.
+
+    ``pixels`` is H×W×3 RGB: ``uint8`` codes when ``meta.bit_depth == 8``,
+    otherwise linear ``uint16`` values in ``0 … 2**bit_depth - 1``.
+    """
+
+    pixels: np.ndarray
+    meta: FrameMeta
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """What every capture backend provides."""
+
+    uri: str
+    identity: CameraIdentity
+
+    def supported_exposures_s(self) -> list[float]:
+        """Nominal exposure times the camera offers, ascending."""
+        ...
+
+    def set_exposure(self, nominal_s: float) -> float:
+        """Select the supported time nearest (in log2) to ``nominal_s``; return it."""
+        ...
+
+    def capture(self) -> Frame:
+        """Take one frame at the current settings."""
+        ...
+
+    def close(self) -> None:
+        """Release the device; further captures raise :class:`CameraError`."""
+        ...
+
+
+class CameraBase:
+    """Context-manager behaviour for backends: ``with open_camera(uri) as cam: …``."""
+
+    def close(self) -> None:  # pragma: no cover - overridden by every backend
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+def open_camera(uri: str) -> Camera:
+    """Open the camera named by ``uri``, dispatching on its scheme.
+
+    Raises :class:`CameraError` (naming the URI) for an empty URI, an unknown
+    scheme, or options the backend rejects.
+    """
+    if not isinstance(uri, str) or not uri.strip():
+        raise CameraError(f"empty camera URI {uri!r}; expected e.g. 'sim://?scene=window'")
+    try:
+        scheme = urlsplit(uri.strip()).scheme.lower()
+    except ValueError as exc:
+        raise CameraError(f"malformed camera URI {uri!r}: {exc}") from None
+    if scheme == "sim":
+        from capture.sim.camera import SimCamera
+
+        return SimCamera.from_uri(uri.strip())
+    raise CameraError(
+        f"unsupported camera URI {uri!r}: unknown scheme {scheme or '(none)'!r} "
+        f"(supported: {', '.join(s + '://' for s in SUPPORTED_SCHEMES)})"
+    )

@@ -1,0 +1,157 @@
+"""Radiance map files: OpenEXR (OpenEXR package), Radiance RGBE and PFM (OpenCV).
+
+Every writer goes through a temporary file in the destination folder that is
+renamed into place (``os.replace``), so a crash or a full disk never leaves a
+partial file under the final name.
+
+* ``.exr``: scanline, lossless ZIP compression, half float by default
+  (``float32=True`` for full precision). Metadata goes into string attributes
+  prefixed ``hdrcap:`` plus OpenEXR's standard ``owner``/``comments``.
+* ``.hdr``: Radiance RGBE (Ward, "Real Pixels", Graphics Gems II 1991), run-length
+  encoded by OpenCV; RGBE keeps 8-bit mantissas, about 1 % relative precision.
+* ``.pfm``: Portable Float Map, 32-bit float, written by OpenCV.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import OpenEXR
+
+FORMATS = (".exr", ".hdr", ".pfm")
+_HALF_MAX = 65504.0
+
+
+class RadianceFileError(Exception):
+    """A radiance file cannot be written or read; the message names the file."""
+
+
+def atomic_temp(path: Path) -> tuple[int, str]:
+    """A temporary file beside ``path`` for an atomic write (fd, name)."""
+    # Keep the extension last: OpenCV chooses the codec from it.
+    return tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+
+
+def write_radiance(
+    path: str | os.PathLike[str],
+    radiance: np.ndarray,
+    metadata: Mapping[str, object] | None = None,
+    float32: bool = False,
+) -> Path:
+    """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+
+    Half-float EXR cannot hold values above 65504: such maps are written as
+    float32 automatically rather than clipped.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in FORMATS:
+        raise RadianceFileError(f"{path}: unsupported output format '{ext}' (use .exr, .hdr or .pfm)")
+    if radiance.ndim != 3 or radiance.shape[2] != 3:
+        raise RadianceFileError(f"{path}: radiance must be H×W×3, got {radiance.shape}")
+    if not path.parent.is_dir():
+        raise RadianceFileError(f"{path}: folder {path.parent} does not exist")
+    rgb = np.ascontiguousarray(radiance, dtype=np.float32)
+    fd, tmp = atomic_temp(path)
+    os.close(fd)
+    try:
+        if ext == ".exr":
+            use_half = not float32 and float(np.nanmax(rgb)) <= _HALF_MAX
+            header: dict[str, object] = {
+                "compression": OpenEXR.ZIP_COMPRESSION,
+                "type": OpenEXR.scanlineimage,
+            }
+            for key, value in (metadata or {}).items():
+                header[f"hdrcap:{key}"] = str(value)
+            pixels = rgb.astype(np.float16) if use_half else rgb
+            with OpenEXR.File(header, {"RGB": pixels}) as f:
+                f.write(tmp)
+        else:
+            bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+            if not cv2.imwrite(tmp, bgr):
+                raise RadianceFileError(f"{path}: OpenCV could not write the {ext} file")
+        os.replace(tmp, path)
+    except RadianceFileError:
+        unlink_quietly(tmp)
+        raise
+    except Exception as exc:  # codec or disk errors: report, leave nothing behind
+        unlink_quietly(tmp)
+        raise RadianceFileError(f"{path}: cannot write: {exc}") from exc
+    return path
+
+
+def read_radiance(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, str]]:
+    """Read an .exr/.hdr/.pfm radiance map as H×W×3 float32 RGB plus its hdrcap metadata."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if not path.is_file():
+        raise RadianceFileError(f"{path}: no such file")
+    if ext == ".exr":
+        try:
+            with OpenEXR.File(str(path)) as f:
+                header = f.header()
+                meta = {k[len("hdrcap:"):]: str(v) for k, v in header.items() if k.startswith("hdrcap:")}
+                channels = f.channels()
+                if "RGB" in channels:
+                    rgb = np.asarray(channels["RGB"].pixels, dtype=np.float32)
+                elif "RGBA" in channels:
+                    rgb = np.asarray(channels["RGBA"].pixels, dtype=np.float32)[..., :3]
+                elif all(c in channels for c in "RGB"):
+                    rgb = np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], axis=-1)
+                elif "Y" in channels:
+                    y = np.asarray(channels["Y"].pixels, dtype=np.float32)
+                    rgb = np.repeat(y[..., None], 3, axis=2)
+                else:
+                    raise RadianceFileError(f"{path}: no R, G, B or Y channels ({', '.join(channels)})")
+        except RadianceFileError:
+            raise
+        except Exception as exc:
+            raise RadianceFileError(f"{path}: not a readable OpenEXR file: {exc}") from exc
+        return np.ascontiguousarray(rgb), meta
+    if ext in (".hdr", ".pfm"):
+        img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR)
+        if img is None and ext == ".hdr":
+            img = _read_rgbe_with_leading_lines(path)
+        if img is None:
+            raise RadianceFileError(f"{path}: not a readable {ext} file")
+        return np.ascontiguousarray(cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)), {}
+    raise RadianceFileError(f"{path}: unsupported radiance format '{ext}' (use .exr, .hdr or .pfm)")
+
+
+def _read_rgbe_with_leading_lines(path: Path) -> np.ndarray | None:
+    """Radiance files whose header has lines (e.g. ``VIEW=``) before ``#?RADIANCE``.
+
+    The format's readers in practice accept them; OpenCV's does not. Move the
+    magic line to the front in a temporary copy and let OpenCV decode it.
+    """
+    data = path.read_bytes()
+    magic = None
+    for candidate in (b"#?RADIANCE\n", b"#?RGBE\n"):
+        if candidate in data[:4096]:
+            magic = candidate
+            break
+    if magic is None:
+        return None
+    head, _, rest = data.partition(magic)
+    if b"\n\n" not in rest and b"\n\n" not in head + rest:
+        return None
+    fixed = magic + head + rest
+    fd, tmp = tempfile.mkstemp(suffix=".hdr")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(fixed)
+        return cv2.imread(tmp, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR)
+    finally:
+        unlink_quietly(tmp)
+
+
+def unlink_quietly(p: str) -> None:
+    try:
+        os.unlink(p)
+    except FileNotFoundError:
+        pass

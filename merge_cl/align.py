@@ -1,0 +1,479 @@
+"""Exposure-bracket registration: median threshold bitmaps (MTB) in OpenCL.
+
+After G. Ward, "Fast, Robust Image Registration for Compositing High Dynamic
+Range Photographs from Hand-Held Exposures", J. Graphics Tools 8(2), 2003.
+Integer translations only.  ``tests/reference_mtb.py`` is a plain-numpy
+implementation of exactly this algorithm; the OpenCL path must give identical
+offsets.
+
+Algorithm
+---------
+1. **Grey**: ``g = (54 R + 183 G + 19 B) >> 8`` (H x W uint8 input is taken as
+   grey already).
+2. **Pyramid**: ``L = max_bits`` levels (``max_bits=6`` -> offsets up to +-63 px,
+   as OpenCV's ``AlignMTB``), fewer if the coarsest level would have a side
+   under :data:`MIN_COARSE_SIDE` pixels.  Level ``l+1`` is the 2 x 2 box average
+   of level ``l``, ``(a+b+c+d+2) >> 2`` (rounded half up), size
+   ``(h // 2, w // 2)`` (an odd last row/column is dropped).  Ward, and OpenCV,
+   decimate instead; averaging keeps fine texture from aliasing.
+3. **Shared percentile (fix 1)**: Ward thresholds each frame at its own median,
+   which is meaningless when the median is clipped in one frame (the far
+   exposures of a bracket).  For each pair (reference ``a``, moving frame
+   ``b``) we take, at level 0, ``lo_f = P(g <= CLIP_LO)`` and
+   ``hi_f = P(g >= CLIP_HI)`` per frame; the percentiles unclipped in both are
+   the interval ``(lo, hi) = (max(lo_a, lo_b), 1 - max(hi_a, hi_b))`` and we use
+   ``p = clamp(0.5, lo + (hi-lo)/4, hi - (hi-lo)/4)``, i.e. the median pulled
+   into the middle half of that interval.  If the interval is empty
+   (``hi <= lo``, pairs ~8+ stops apart) ``p = 0.5`` (Ward's plain median,
+   which measured better there than any point of the empty interval) and a
+   warning is logged.
+   **Per level**, each frame's threshold is the p-th percentile of *that
+   level's* grey histogram: the smallest ``t`` with ``#(g <= t) >= p * n``.
+4. **Bitmaps**: threshold bit ``g > t``; valid bit ``|g - t| > exclude_range``
+   (outside the exclusion band), packed 32 pixels per uint32 word along rows.
+5. **Search**: at the coarsest level start from (0, 0); at each level double
+   the estimate from the coarser level and test the 9 candidates
+   ``(dx+i, dy+j)``, ``i, j`` in ``{-1, 0, 1}``.
+6. **Score (fix 2)**: a raw XOR count favours large shifts (less overlap), so
+   ``score = disagreeing / valid`` where *valid* bits are inside the overlap
+   of both bitmaps and outside both exclusion bands.  A candidate is
+   admissible if its valid count is > 0 and at least half the largest valid
+   count among the 9.  Best = lowest score (compared exactly as fractions),
+   then smaller ``|dx| + |dy|``, then candidate order (``j`` then ``i``,
+   each -1, 0, 1).  No admissible candidate keeps the doubled estimate.
+7. **Report**: offset ``(dx, dy)`` to apply to the frame, OpenCV's shiftMat
+   convention ``shifted(x+dx, y+dy) = frame(x, y)``; the reference gets
+   (0, 0).  ``disagreement`` = disagreeing / valid bits at the chosen offset at
+   level 0 (evaluated against the reference also in chain mode);
+   ``confidence = 1 - disagreement``.  A warning on the ``hdrcap.align``
+   logger when disagreement > :data:`POOR_DISAGREEMENT` (0.25; unrelated
+   images give ~0.5, a true match of far exposures 0.02 - 0.15) or when the
+   valid bits are fewer than :data:`MIN_VALID_FRACTION` of the pixels.
+
+Reference frame: ``reference`` if given, else the middle (index ``n // 2``) of
+the frames sorted by exposure time when ``times`` are given, else by mean grey
+level (stable sort, ties by input index).
+
+Direct vs chained
+-----------------
+``chain=False`` (default) aligns every frame directly to the reference;
+``chain=True`` aligns each frame to its neighbour one step closer to the
+reference in the exposure order and sums the offsets (disagreement is still
+measured directly against the reference).  Measured with
+``bench/bench_align.py:compare_chain`` on the synthetic brackets of
+``tests/test_align.py`` (7 frames, 1:1e5 scene, shifts up to +-12 px,
+640 x 480, seeds 100-119, 120 offsets per row):
+
+=============  ==========  ==========
+stops apart    direct      chained
+=============  ==========  ==========
+2              120 / 120   120 / 120
+3              119 / 120   120 / 120
+=============  ==========  ==========
+
+Direct stays the default: it is as good at the 2-stop spacing the daemon
+uses, and a chained link error propagates into every frame beyond it;
+chaining helps only when the far pairs are ~9 stops from the reference.
+
+Timing (this 2-core VM, PoCL CPU device, shared with other jobs, best of 5,
+same input and run): 4000 x 3000 RGB, 5 frames, ``align_mtb`` 0.30 s
+(first call 0.46 s incl. buffers) vs OpenCV 4/5 ``AlignMTB`` (cvtColor +
+calculateShift per frame) 1.09 s: 3.6x.  Kernel time then: grey_pyr ~90 ms,
+pack ~95 ms, score9 ~55 ms, histogram ~45 ms, downsample ~8 ms.
+
+OpenCL layout
+-------------
+``align.cl``: ``grey_pyr`` (RGB -> grey + first 2x2 level in one pass),
+``downsample`` (further levels), ``histogram`` (private per-item 256-bin
+histograms, partial rows summed on the host), ``pack`` (threshold and valid
+words), ``score9`` (the 9 candidates of one level in one launch, per-row
+partial sums reduced on the host).  Frames are uploaded once as
+``USE_HOST_PTR`` buffers (zero-copy on PoCL's CPU device); only histograms
+and 18 counters per row come back.  Device buffers are cached per frame size
+across calls (the daemon aligns a bracket every few seconds).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Sequence
+
+import numpy as np
+import pyopencl as cl
+
+from merge_cl.context import program, runtime
+
+log = logging.getLogger("hdrcap.align")
+
+CLIP_LO = 8
+"""Grey levels ``<= CLIP_LO`` count as clipped to black for the percentile choice."""
+CLIP_HI = 247
+"""Grey levels ``>= CLIP_HI`` count as clipped to white for the percentile choice."""
+POOR_DISAGREEMENT = 0.25
+"""Warn when the share of valid bits that disagree at the chosen offset exceeds this."""
+MIN_VALID_FRACTION = 0.02
+"""Warn when fewer than this share of level-0 pixels are valid at the chosen offset."""
+MIN_COARSE_SIDE = 8
+"""Pyramid levels are dropped until the coarsest level is at least this many pixels a side."""
+MIN_SIDE = 8
+"""Smallest accepted frame side."""
+
+_HIST_CHUNK = 1 << 17  # pixels per histogram work-item
+_LOCAL = 4  # work-group size of the one-item-per-row kernels
+
+
+def _rows(h: int) -> tuple[int]:
+    return (-(-h // _LOCAL) * _LOCAL,)
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """Per-frame translations of a bracket, in input order."""
+
+    offsets: list[tuple[int, int]]
+    """(dx, dy) to apply to each frame (shifted(x+dx, y+dy) = frame(x, y)); reference (0, 0)."""
+    confidence: list[float]
+    """1 - disagreement; 1.0 for the reference."""
+    disagreement: list[float]
+    """Share of valid level-0 bits that disagree with the reference at the chosen offset."""
+    reference: int
+    """Index of the reference frame in the input list."""
+
+
+# ----------------------------------------------------------------------------- host-side rules
+def validate_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """C-contiguous uint8 copies/views of ``frames``; ValueError on bad input."""
+    if isinstance(frames, np.ndarray) and frames.ndim in (3, 4) and frames.dtype == np.uint8:
+        frames = list(frames)
+    frames = list(frames)
+    if len(frames) < 2:
+        raise ValueError(f"align needs at least two frames, got {len(frames)}")
+    out: list[np.ndarray] = []
+    for i, f in enumerate(frames):
+        f = np.asarray(f)
+        if f.dtype != np.uint8:
+            raise ValueError(f"frame {i}: dtype {f.dtype}, expected uint8")
+        if not (f.ndim == 2 or (f.ndim == 3 and f.shape[2] == 3)):
+            raise ValueError(f"frame {i}: shape {f.shape}, expected H x W x 3 (RGB) or H x W (grey)")
+        if min(f.shape[0], f.shape[1]) < MIN_SIDE:
+            raise ValueError(f"frame {i}: {f.shape[1]} x {f.shape[0]} px, sides must be >= {MIN_SIDE}")
+        out.append(np.ascontiguousarray(f))
+    s0 = out[0].shape
+    for i, f in enumerate(out[1:], 1):
+        if f.shape != s0:
+            raise ValueError(f"frame {i}: shape {f.shape} differs from frame 0's {s0}; "
+                             "all frames of a bracket must have the same size and channels")
+    return out
+
+
+def pyramid_dims(h: int, w: int, max_bits: int) -> list[tuple[int, int]]:
+    """(height, width) of each pyramid level, finest first."""
+    n = max_bits
+    while n > 1 and min(h, w) >> (n - 1) < MIN_COARSE_SIDE:
+        n -= 1
+    dims = [(h, w)]
+    for _ in range(n - 1):
+        ph, pw = dims[-1]
+        dims.append((ph // 2, pw // 2))
+    return dims
+
+
+def clip_fractions(hist0: np.ndarray) -> tuple[float, float]:
+    """(share at/below CLIP_LO, share at/above CLIP_HI) of a level-0 histogram."""
+    n = int(hist0.sum())
+    return int(hist0[: CLIP_LO + 1].sum()) / n, int(hist0[CLIP_HI:].sum()) / n
+
+
+def pair_percentile(fa: tuple[float, float], fb: tuple[float, float]) -> tuple[float, bool]:
+    """The shared threshold percentile of a pair and whether an unclipped range existed."""
+    lo = max(fa[0], fb[0])
+    hi = 1.0 - max(fa[1], fb[1])
+    if hi <= lo:
+        return 0.5, False
+    q = (hi - lo) / 4.0
+    return min(max(0.5, lo + q), hi - q), True
+
+
+def percentile_threshold(hist: np.ndarray, p: float) -> int:
+    """Smallest grey level t with #(g <= t) >= p * n."""
+    cum = np.cumsum(hist.astype(np.int64))
+    need = p * float(cum[-1])
+    return int(np.searchsorted(cum, need, side="left"))
+
+
+def choose_reference(n: int, means: Sequence[float], times: Sequence[float] | None) -> int:
+    """Middle (n // 2) of the frames sorted by exposure time, else by mean grey."""
+    keys = list(times) if times is not None else list(means)
+    order = sorted(range(n), key=lambda i: (keys[i], i))
+    return order[n // 2]
+
+
+def exposure_order(n: int, means: Sequence[float], times: Sequence[float] | None) -> list[int]:
+    keys = list(times) if times is not None else list(means)
+    return sorted(range(n), key=lambda i: (keys[i], i))
+
+
+def best_candidate(counts: np.ndarray, dx0: int, dy0: int) -> tuple[int, int, int, int]:
+    """Pick among 9 (diff, valid) pairs; returns (dx, dy, diff, valid).
+
+    ``counts`` is (9, 2), candidate k = (j+1)*3 + (i+1) for offset (dx0+i, dy0+j).
+    """
+    vmax = int(counts[:, 1].max())
+    best = None
+    for k in range(9):
+        d, v = int(counts[k, 0]), int(counts[k, 1])
+        if v == 0 or 2 * v < vmax:
+            continue
+        dx, dy = dx0 + k % 3 - 1, dy0 + k // 3 - 1
+        key = (Fraction(d, v), abs(dx) + abs(dy), k)
+        if best is None or key < best[0]:
+            best = (key, dx, dy, d, v)
+    if best is None:
+        c = counts[4]
+        return dx0, dy0, int(c[0]), int(c[1])
+    return best[1], best[2], best[3], best[4]
+
+
+# ----------------------------------------------------------------------------- OpenCL state
+class _Kernels:
+    def __init__(self) -> None:
+        prg = program("align.cl")
+        i32, u32 = np.int32, np.uint32
+        self.grey_pyr = cl.Kernel(prg, "grey_pyr")
+        self.grey_pyr.set_scalar_arg_dtypes([None, None, None, i32, i32])
+        self.downsample = cl.Kernel(prg, "downsample")
+        self.downsample.set_scalar_arg_dtypes([None, None, i32, i32, i32])
+        self.histogram = cl.Kernel(prg, "histogram")
+        self.histogram.set_scalar_arg_dtypes([None, None, u32, u32])
+        self.pack = cl.Kernel(prg, "pack")
+        self.pack.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
+        self.score9 = cl.Kernel(prg, "score9")
+        self.score9.set_scalar_arg_dtypes([None, None, None, None, None, i32, i32, i32, i32])
+
+
+class _Workspace:
+    """Device buffers for one frame size, reused across brackets."""
+
+    def __init__(self, dims: list[tuple[int, int]]) -> None:
+        self.dims = dims
+        self.ctx = runtime().context
+        self.pyr: list[list[cl.Buffer]] = []  # per frame slot: level buffers (level 0 may be unused)
+        self.hist_dev: list[list[cl.Buffer]] = []
+        self.hist_host: list[list[np.ndarray]] = []
+        self.nchunk = [max(1, -(-(h * w) // _HIST_CHUNK)) for h, w in dims]
+        self.wpr = [-(-w // 32) for _, w in dims]
+        self.bitmaps: dict[int, list[tuple[cl.Buffer, cl.Buffer]]] = {}
+        h0 = dims[0][0]
+        self.score_dev = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, h0 * 18 * 4)
+        self.score_host = np.empty(h0 * 18, np.uint32)
+
+    def ensure_slots(self, n: int) -> None:
+        mf = cl.mem_flags
+        while len(self.pyr) < n:
+            self.pyr.append([cl.Buffer(self.ctx, mf.READ_WRITE, h * w) for h, w in self.dims])
+            self.hist_dev.append([cl.Buffer(self.ctx, mf.READ_WRITE, c * 256 * 4) for c in self.nchunk])
+            self.hist_host.append([np.empty((c, 256), np.uint32) for c in self.nchunk])
+
+    def bitmap(self, level: int, slot: int) -> tuple[cl.Buffer, cl.Buffer]:
+        pool = self.bitmaps.setdefault(level, [])
+        while len(pool) <= slot:
+            nbytes = self.dims[level][0] * self.wpr[level] * 4
+            mf = cl.mem_flags
+            pool.append((cl.Buffer(self.ctx, mf.READ_WRITE, nbytes), cl.Buffer(self.ctx, mf.READ_WRITE, nbytes)))
+        return pool[slot]
+
+
+_lock = threading.Lock()
+_kernels: _Kernels | None = None
+_workspaces: dict[tuple[int, int, int], _Workspace] = {}
+_MAX_WORKSPACES = 4
+
+
+def _state(dims: list[tuple[int, int]]) -> tuple[_Kernels, _Workspace]:
+    global _kernels
+    if _kernels is None:
+        _kernels = _Kernels()
+    key = (dims[0][0], dims[0][1], len(dims))
+    ws = _workspaces.get(key)
+    if ws is None:
+        if len(_workspaces) >= _MAX_WORKSPACES:
+            _workspaces.pop(next(iter(_workspaces)))
+        ws = _workspaces[key] = _Workspace(dims)
+    return _kernels, ws
+
+
+class _Bracket:
+    """One bracket on the device: grey pyramids, histograms, bitmap cache."""
+
+    def __init__(self, frames: list[np.ndarray], dims: list[tuple[int, int]], exclude_range: int) -> None:
+        self.k, self.ws = _state(dims)
+        self.q = runtime().queue
+        self.dims = dims
+        self.excl = exclude_range
+        self.frames = frames  # keeps USE_HOST_PTR memory alive
+        n = len(frames)
+        self.ws.ensure_slots(n)
+        mf = cl.mem_flags
+        ctx = self.ws.ctx
+        h, w = dims[0]
+        self.levels: list[list[cl.Buffer]] = []
+        for i, f in enumerate(frames):
+            # zero-copy on PoCL's CPU device; read-only arrays (shared ground truth) get copied
+            host_flag = mf.USE_HOST_PTR if f.flags.writeable else mf.COPY_HOST_PTR
+            src = cl.Buffer(ctx, mf.READ_ONLY | host_flag, hostbuf=f)
+            bufs = self.ws.pyr[i]
+            if f.ndim == 3:
+                lv = [bufs[0]] + bufs[1:]
+                if len(dims) > 1:
+                    self.k.grey_pyr(self.q, ((w + 1) // 2, (h + 1) // 2), None, src, lv[0], lv[1], w, h)
+                else:  # single level: the kernel needs a level-1 target only for averaging
+                    tmp = cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
+                    self.k.grey_pyr(self.q, ((w + 1) // 2, (h + 1) // 2), None, src, lv[0], tmp, w, h)
+                start = 2
+            else:
+                lv = [src] + bufs[1:]
+                start = 1
+            for l in range(start, len(dims)):
+                (hs, ws_), (hd, wd) = dims[l - 1], dims[l]
+                self.k.downsample(self.q, (wd, hd), None, lv[l - 1], lv[l], ws_, wd, hd)
+            self.levels.append(lv)
+            for l, (hl, wl) in enumerate(dims):
+                c = self.ws.nchunk[l]
+                self.k.histogram(self.q, (c,), (1,), lv[l], self.ws.hist_dev[i][l], hl * wl, _HIST_CHUNK)
+        for i in range(n):
+            for l in range(len(dims)):
+                cl.enqueue_copy(self.q, self.ws.hist_host[i][l], self.ws.hist_dev[i][l], is_blocking=False)
+        self.q.finish()
+        self.hist = [[self.ws.hist_host[i][l].sum(axis=0, dtype=np.int64) for l in range(len(dims))]
+                     for i in range(n)]
+        self._bitmap_slots: dict[tuple[int, int, int], tuple[cl.Buffer, cl.Buffer]] = {}
+        self._next_slot = [0] * len(dims)
+
+    def mean_grey(self, i: int) -> float:
+        h = self.hist[i][0]
+        return float((h * np.arange(256)).sum()) / float(h.sum())
+
+    def bitmaps(self, i: int, level: int, t: int) -> tuple[cl.Buffer, cl.Buffer]:
+        key = (i, level, t)
+        bm = self._bitmap_slots.get(key)
+        if bm is None:
+            bm = self.ws.bitmap(level, self._next_slot[level])
+            self._next_slot[level] += 1
+            hl, wl = self.dims[level]
+            wpr = self.ws.wpr[level]
+            self.k.pack(self.q, _rows(hl), (_LOCAL,), self.levels[i][level], bm[0], bm[1], wl, hl, wpr, t, self.excl)
+            self._bitmap_slots[key] = bm
+        return bm
+
+    def score(self, a: int, b: int, level: int, ta: int, tb: int, dx0: int, dy0: int) -> np.ndarray:
+        """(9, 2) int64 (diff, valid) counts of the candidates around (dx0, dy0)."""
+        ra = self.bitmaps(a, level, ta)
+        fb = self.bitmaps(b, level, tb)
+        hl = self.dims[level][0]
+        self.k.score9(self.q, _rows(hl), (_LOCAL,), ra[0], ra[1], fb[0], fb[1], self.ws.score_dev,
+                      hl, self.ws.wpr[level], dx0, dy0)
+        host = self.ws.score_host[: hl * 18]
+        cl.enqueue_copy(self.q, host, self.ws.score_dev, is_blocking=True)
+        return host.reshape(hl, 9, 2).sum(axis=0, dtype=np.int64)
+
+
+def _pair_thresholds(br: _Bracket, a: int, b: int) -> tuple[list[int], list[int], bool]:
+    p, ok = pair_percentile(clip_fractions(br.hist[a][0]), clip_fractions(br.hist[b][0]))
+    ta = [percentile_threshold(br.hist[a][l], p) for l in range(len(br.dims))]
+    tb = [percentile_threshold(br.hist[b][l], p) for l in range(len(br.dims))]
+    return ta, tb, ok
+
+
+def _align_pair(br: _Bracket, a: int, b: int) -> tuple[int, int, int, int]:
+    """Offset of frame b onto frame a (pyramid search) and its level-0 (diff, valid)."""
+    ta, tb, ok = _pair_thresholds(br, a, b)
+    if not ok:
+        log.warning("frames %d and %d share no unclipped grey range; alignment is a guess", a, b)
+    dx = dy = d = v = 0
+    for level in range(len(br.dims) - 1, -1, -1):
+        counts = br.score(a, b, level, ta[level], tb[level], dx, dy)
+        dx, dy, d, v = best_candidate(counts, dx, dy)
+        if level:
+            dx, dy = 2 * dx, 2 * dy
+    return dx, dy, d, v
+
+
+def _evaluate(br: _Bracket, a: int, b: int, dx: int, dy: int) -> tuple[int, int]:
+    """(diff, valid) at level 0 for frame b at offset (dx, dy) against frame a."""
+    ta, tb, _ = _pair_thresholds(br, a, b)
+    c = br.score(a, b, 0, ta[0], tb[0], dx, dy)[4]
+    return int(c[0]), int(c[1])
+
+
+def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
+              times: Sequence[float] | None = None, max_bits: int = 6,
+              exclude_range: int = 4, chain: bool = False) -> AlignResult:
+    """Align a bracket with median threshold bitmaps (Ward 2003, with the fixes above).
+
+    ``frames``: H x W x 3 uint8 RGB (or H x W uint8 grey) arrays of one size.
+    ``reference``: index of the reference frame (default: middle exposure).
+    ``times``: exposure times, used only to choose the default reference.
+    ``max_bits``: pyramid levels; offsets up to +-(2**max_bits - 1) px.
+    ``exclude_range``: half-width of the exclusion band around the threshold.
+    ``chain``: align to the exposure neighbour and accumulate (see module doc).
+    """
+    fr = validate_frames(frames)
+    n = len(fr)
+    if not 1 <= int(max_bits) <= 15:
+        raise ValueError(f"max_bits must be in 1..15, got {max_bits}")
+    if not 0 <= int(exclude_range) < 128:
+        raise ValueError(f"exclude_range must be in 0..127, got {exclude_range}")
+    if times is not None:
+        times = [float(t) for t in times]
+        if len(times) != n:
+            raise ValueError(f"{len(times)} exposure times for {n} frames")
+    if reference is not None and not 0 <= int(reference) < n:
+        raise ValueError(f"reference index {reference} out of range for {n} frames")
+    dims = pyramid_dims(fr[0].shape[0], fr[0].shape[1], int(max_bits))
+    with _lock:
+        br = _Bracket(fr, dims, int(exclude_range))
+        means = [br.mean_grey(i) for i in range(n)]
+        ref = int(reference) if reference is not None else choose_reference(n, means, times)
+        offsets: list[tuple[int, int]] = [(0, 0)] * n
+        stats: dict[int, tuple[int, int]] = {}
+        if chain:
+            order = exposure_order(n, means, times)
+            pos = order.index(ref)
+            for step in (-1, 1):
+                j = pos + step
+                while 0 <= j < n:
+                    nb = order[j - step]
+                    ddx, ddy, _, _ = _align_pair(br, nb, order[j])
+                    offsets[order[j]] = (offsets[nb][0] + ddx, offsets[nb][1] + ddy)
+                    j += step
+        else:
+            for i in range(n):
+                if i != ref:
+                    dx, dy, d, v = _align_pair(br, ref, i)
+                    offsets[i] = (dx, dy)
+                    stats[i] = (d, v)
+        conf = [1.0] * n
+        dis = [0.0] * n
+        npix = dims[0][0] * dims[0][1]
+        for i in range(n):
+            if i == ref:
+                continue
+            d, v = stats[i] if i in stats else _evaluate(br, ref, i, *offsets[i])
+            dis[i] = d / v if v else 1.0
+            conf[i] = 1.0 - dis[i]
+            if v < MIN_VALID_FRACTION * npix:
+                log.warning("frame %d: only %d valid bits (%.2f%% of pixels) at offset %s against "
+                            "reference %d; alignment unreliable", i, v, 100.0 * v / npix, offsets[i], ref)
+            elif dis[i] > POOR_DISAGREEMENT:
+                log.warning("frame %d: %.1f%% of valid bits disagree with reference %d at offset %s; "
+                            "alignment unreliable", i, 100.0 * dis[i], ref, offsets[i])
+        br.frames = []
+    return AlignResult(offsets=offsets, confidence=conf, disagreement=dis, reference=ref)
+
+
+def align(frames: Sequence[np.ndarray], reference: int | None = None) -> list[tuple[int, int]]:
+    """Offsets (dx, dy) per frame (see :func:`align_mtb`)."""
+    return align_mtb(frames, reference=reference).offsets

@@ -1,0 +1,40 @@
+"""Shared fixtures: cached simulated brackets with ground truth.
+
+``sim_bracket(center_s=1/60, ev_step=2, count=7, **SimCamera options)``
+returns ``(camera, bracket)``; results are cached for the whole session per
+argument set, default frames are 480×360, and the cached pixel arrays are
+read-only (they are shared ground truth — copy before modifying, and do not
+capture more frames from a shared camera).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import pytest
+
+from capture.bracket import Bracket, capture_bracket, plan_bracket
+from capture.sim import SimCamera
+
+DEFAULT_SIZE = {"width": 480, "height": 360}
+
+SimBracketFactory = Callable[..., "tuple[SimCamera, Bracket]"]
+
+
+@pytest.fixture(scope="session")
+def sim_bracket() -> SimBracketFactory:
+    cache: dict[tuple, tuple[SimCamera, Bracket]] = {}
+
+    def make(center_s: float = 1 / 60, ev_step: float = 2.0, count: int = 7, **opts) -> tuple[SimCamera, Bracket]:
+        options = {**DEFAULT_SIZE, **opts}
+        key = (float(center_s), float(ev_step), int(count), tuple(sorted(options.items())))
+        if key not in cache:
+            camera = SimCamera(**options)
+            plan = plan_bracket(center_s, ev_step, count, camera.supported_exposures_s())
+            bracket = capture_bracket(camera, plan)
+            for frame in bracket.frames:
+                frame.pixels.setflags(write=False)
+            cache[key] = (camera, bracket)
+        return cache[key]
+
+    return make

@@ -1,0 +1,469 @@
+"""Tests for calib.debevec / calib.sampling / calib.curve.
+
+The synthetic bracket is self-contained: a textured radiance field that is
+log-uniform over 1:1e4, a known per-channel forward response with toe and
+shoulder (a Hill / log-logistic curve, i.e. an S-curve in log exposure, with a
+different exponent per channel), Poisson shot noise on a 30000 e- full well
+plus 2 e- read noise, saturation after the noise, 8-bit quantisation
+``round(255 f(x))``, and 7 exposures 2 stops apart.  The truth is
+``f^{-1}(z / 255)`` normalised at code 128, compared in stops (log2).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from calib.curve import (
+    ResponseCurve,
+    load_curve,
+    save_curve,
+    validate_inverse_response,
+)
+from calib.debevec import calibrate_debevec, hat_weights, solve_debevec_channel
+from calib.sampling import sample_grossberg
+
+# --------------------------------------------------------------------------
+# synthetic camera
+# --------------------------------------------------------------------------
+
+K = 0.35
+EXPONENTS = (0.8, 0.9, 1.0)  # R, G, B: different "gammas"
+FULL_WELL = 30000.0
+READ_NOISE_E = 2.0
+TIMES = 4.0 ** np.arange(7)  # 7 exposures, 2 stops apart
+TINT = np.array([1.0, 0.8, 0.6])
+H = 384
+MARGIN = 10
+LO, HI = 5, 250  # codes compared against the truth
+
+
+def forward(x: np.ndarray, n: float) -> np.ndarray:
+    """Hill curve: f(0)=0, f(1)=1, logistic in ln x (toe + shoulder)."""
+    xn = np.power(x, n)
+    return xn * (1.0 + K**n) / (xn + K**n)
+
+
+def inverse(y: np.ndarray, n: float) -> np.ndarray:
+    return K * np.power(y / (1.0 + K**n - y), 1.0 / n)
+
+
+def true_log2_inverse(exponents=EXPONENTS) -> np.ndarray:
+    y = np.arange(256) / 255.0
+    with np.errstate(divide="ignore"):
+        g = np.stack([np.log2(inverse(y, n)) for n in exponents])
+    return g - g[:, 128:129]
+
+
+def radiance(size: int, seed: int) -> np.ndarray:
+    """Textured field, log-uniform over 1:1e4 (rank-transformed noise), RGB tint."""
+    rng = np.random.default_rng(seed)
+    a = gaussian_filter(rng.standard_normal((size, size)), 1.5)
+    a += 0.5 * gaussian_filter(rng.standard_normal((size, size)), 6.0)
+    u = (np.argsort(np.argsort(a.ravel())) + 0.5) / a.size
+    e = 10.0 ** (-4.0 * u).reshape(size, size)
+    return e[..., None] * TINT
+
+
+def shoot(e: np.ndarray, seed: int, exponents=EXPONENTS) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    frames = []
+    for t in TIMES:
+        electrons = rng.poisson(np.minimum(e * t, 2.0) * FULL_WELL)
+        x = np.clip((electrons + rng.normal(0.0, READ_NOISE_E, e.shape)) / FULL_WELL, 0, 1)
+        chans = [np.round(255.0 * forward(x[..., c], exponents[c])) for c in range(e.shape[2])]
+        frames.append(np.stack(chans, axis=-1).astype(np.uint8))
+    return frames
+
+
+def stops_error(log2_curve: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    d = (log2_curve - ref)[:, LO : HI + 1]
+    return float(np.sqrt(np.mean(d**2))), float(np.abs(d).max())
+
+
+def opencv_log2(frames: list[np.ndarray]) -> np.ndarray:
+    cal = cv2.createCalibrateDebevec()
+    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], TIMES.astype(np.float32))
+    inv = crv[:, 0, ::-1].T.astype(np.float64)  # (256,1,3) BGR -> (3,256) RGB
+    return np.log2(inv / inv[:, 128:129])
+
+
+@pytest.fixture(scope="module")
+def scene() -> dict[str, object]:
+    big = radiance(H + 2 * MARGIN, seed=0)
+    centre = big[MARGIN : MARGIN + H, MARGIN : MARGIN + H]
+    frames = shoot(centre, seed=10)
+    # Misaligned bracket: every frame a different crop (content enters/leaves).
+    offsets = np.random.default_rng(0).integers(-MARGIN, MARGIN + 1, size=(len(TIMES), 2))
+    big_frames = shoot(big, seed=20)
+    shifted = [
+        big_frames[j][MARGIN + dy : MARGIN + dy + H, MARGIN + dx : MARGIN + dx + H].copy()
+        for j, (dy, dx) in enumerate(offsets)
+    ]
+    # Half-resolution sensor: radiance area-averaged 2x2, then shot.
+    half = centre.reshape(H // 2, 2, H // 2, 2, 3).mean(axis=(1, 3))
+    return {
+        "frames": frames,
+        "shifted": shifted,
+        "offsets": offsets,
+        "half": shoot(half, seed=30),
+        "curve": calibrate_debevec(frames, TIMES),
+    }
+
+
+# --------------------------------------------------------------------------
+# accuracy
+# --------------------------------------------------------------------------
+
+
+def test_recovers_known_per_channel_response(scene):
+    curve = scene["curve"]
+    truth = true_log2_inverse()
+    rms, mx = stops_error(np.log2(curve.inverse), truth)
+    assert rms <= 0.05, f"RMS error {rms:.4f} stops"
+    assert mx <= 0.15, f"max error {mx:.4f} stops"
+    # The three channels really differ and are told apart: each recovered
+    # channel is closer to its own truth than to any other channel's.
+    got = np.log2(curve.inverse)[:, LO : HI + 1]
+    ref = truth[:, LO : HI + 1]
+    dist = np.sqrt(((got[:, None, :] - ref[None, :, :]) ** 2).mean(axis=2))
+    assert (np.argmin(dist, axis=1) == np.arange(3)).all(), dist
+
+
+def test_curve_invariants(scene):
+    curve = scene["curve"]
+    inv = curve.inverse
+    assert inv.shape == (3, 256) and inv.dtype == np.float64
+    assert np.isfinite(inv).all() and (inv > 0).all()
+    assert (np.diff(inv, axis=1) > 0).all(), "not strictly increasing"
+    np.testing.assert_array_equal(inv[:, 128], 1.0)
+    # Clipped codes are censored, never constrained; the bulk is constrained.
+    assert curve.unconstrained[:, 0].all() and curve.unconstrained[:, 255].all()
+    assert not curve.unconstrained[:, 3:253].any()
+    assert 0.0 < curve.residual < 0.1
+    s = curve.summary
+    assert s["n_frames"] == 7 and s["image_size"] == (H, H)
+    assert s["times_s"] == TIMES.tolist() and s["n_samples"] == 512
+    assert curve.params["smoothness"] == 4.0
+    with pytest.raises(ValueError):
+        curve.inverse[0, 0] = 2.0  # read-only
+
+
+def test_robust_to_misalignment(scene):
+    assert np.abs(scene["offsets"]).max() >= 8  # the crops really differ
+    ref = np.log2(scene["curve"].inverse)
+    got = np.log2(calibrate_debevec(scene["shifted"], TIMES).inverse)
+    rms, mx = stops_error(got, ref)
+    assert rms <= 0.02, f"misaligned bracket changed the curve by {rms:.4f} stops RMS"
+    assert mx <= 0.06, f"misaligned bracket changed the curve by {mx:.4f} stops max"
+    # The same bracket ruins pixel-correspondence sampling (OpenCV): the
+    # scenario is a real test, not a no-op.
+    cv_rms, _ = stops_error(opencv_log2(scene["shifted"]), true_log2_inverse())
+    assert cv_rms > 10 * stops_error(got, true_log2_inverse())[0]
+
+
+def test_invariant_to_image_size(scene):
+    ref = np.log2(scene["curve"].inverse)
+    got = calibrate_debevec(scene["half"], TIMES)
+    assert got.summary["image_size"] == (H // 2, H // 2)
+    rms, mx = stops_error(np.log2(got.inverse), ref)
+    assert mx <= 0.03, f"half-size bracket changed the curve by {mx:.4f} stops max (rms {rms:.4f})"
+
+
+def test_opencv_comparison_report(scene, capsys):
+    """Same data through cv2.createCalibrateDebevec(); numbers printed with -s."""
+    truth = true_log2_inverse()
+    ours = np.log2(scene["curve"].inverse)
+    cv_full = opencv_log2(scene["frames"])
+    cv_half = opencv_log2(scene["half"])
+    ours_half = np.log2(calibrate_debevec(scene["half"], TIMES).inverse)
+    rows = {
+        "truth ours": stops_error(ours, truth),
+        "truth opencv": stops_error(cv_full, truth),
+        "half-vs-full ours": stops_error(ours_half, ours),
+        "half-vs-full opencv": stops_error(cv_half, cv_full),
+    }
+    with capsys.disabled():
+        for k, (rms, mx) in rows.items():
+            print(f"\n[debevec vs opencv] {k:22s} rms {rms:.4f} max {mx:.4f} stops", end="")
+        print()
+    assert rows["truth ours"][0] < rows["truth opencv"][0]
+
+
+def test_grey_frames_give_identical_rows():
+    e = radiance(256, seed=3)[..., 1:2] / TINT[1]
+    frames = [f[..., 0] for f in shoot(e, seed=4, exponents=(0.9,))]
+    assert frames[0].ndim == 2
+    curve = calibrate_debevec(frames, TIMES)
+    np.testing.assert_array_equal(curve.inverse[0], curve.inverse[1])
+    np.testing.assert_array_equal(curve.inverse[0], curve.inverse[2])
+    truth = np.repeat(true_log2_inverse((0.9,)), 3, axis=0)
+    rms, mx = stops_error(np.log2(curve.inverse), truth)
+    assert rms <= 0.05 and mx <= 0.15, (rms, mx)
+    assert curve.summary["channels"] == 1
+
+
+def test_monotonicity_is_enforced_when_the_raw_solve_is_not_monotone():
+    frames = shoot(radiance(32, seed=5), seed=6)[::3]
+    times = TIMES[::3]
+    samples = sample_grossberg(frames, 512)
+    raw, _ = solve_debevec_channel(samples[1], np.log(times), 0.05, hat_weights())
+    assert (np.diff(raw) < 0).sum() > 10  # precondition: the bare LSQ wiggles
+    curve = calibrate_debevec(frames, times, smoothness=0.05)
+    assert (np.diff(curve.inverse, axis=1) > 0).all()
+    np.testing.assert_array_equal(curve.inverse[:, 128], 1.0)
+
+
+def test_solver_matches_dense_least_squares():
+    """The sparse normal-equation solve equals a dense lstsq of the same system."""
+    rng = np.random.default_rng(2)
+    log_t = np.log([0.01, 0.04, 0.16])
+    ln_e = rng.uniform(-1.0, 3.0, 120)
+    codes = np.clip(np.round(255 * (1 - np.exp(-np.exp(ln_e[:, None] + log_t)))), 0, 255).astype(np.uint8)
+    w = hat_weights()
+    lam = 3.0
+    g, e = solve_debevec_channel(codes, log_t, lam, w)
+    n, p = codes.shape
+    a = np.zeros((n * p + 254 + 1, 256 + n))
+    b = np.zeros(a.shape[0])
+    k = 0
+    for i in range(n):
+        for j in range(p):
+            z = codes[i, j]
+            wij = 0.0 if z in (0, 255) else w[z]
+            a[k, z], a[k, 256 + i], b[k] = wij, -wij, wij * log_t[j]
+            k += 1
+    lam_eff = lam * np.sqrt(n * p / 256)
+    for z in range(1, 255):
+        a[k, z - 1 : z + 2] = lam_eff * w[z] * np.array([1.0, -2.0, 1.0])
+        k += 1
+    a[k, 128] = 1e6  # g(128) = 0
+    x = np.linalg.lstsq(a, b, rcond=None)[0]
+    np.testing.assert_allclose(g, x[:256] - x[128], atol=1e-6)
+    np.testing.assert_allclose(e, x[256:] - x[128], atol=1e-6)
+
+
+def test_frame_order_does_not_matter(scene):
+    order = [3, 0, 6, 1, 5, 2, 4]
+    frames = [scene["frames"][j] for j in order]
+    got = calibrate_debevec(frames, TIMES[order])
+    np.testing.assert_allclose(got.inverse, scene["curve"].inverse, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------
+# refusal and input validation
+# --------------------------------------------------------------------------
+
+
+def test_refuses_under_determined_system(scene):
+    frames = scene["frames"][:3]
+    with pytest.raises(ValueError, match=r"under-determined.*N=100.*\(P-1\)=2.*200 < 255"):
+        calibrate_debevec(frames, TIMES[:3], n_samples=100)
+    # Enough samples requested, but a flat scene has too few distinct tuples.
+    flat = [np.full((16, 16, 3), v, np.uint8) for v in (40, 90)]
+    flat[1][0, 0] = 91
+    with pytest.raises(ValueError, match="under-determined"):
+        calibrate_debevec(flat, [1.0, 2.0])
+
+
+def _ok_frames() -> list[np.ndarray]:
+    rng = np.random.default_rng(1)
+    return [rng.integers(0, 256, (8, 8, 3), dtype=np.uint8) for _ in range(3)]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "match"),
+    [
+        (lambda f, t: (f[:1], t[:1]), "at least 2 frames"),
+        (lambda f, t: ([f[0], f[1][:4]], t[:2]), "same shape"),
+        (lambda f, t: ([x.astype(np.float32) for x in f], t), "uint8"),
+        (lambda f, t: ([x.astype(np.uint16) for x in f], t), "uint8"),
+        (lambda f, t: ([np.zeros((8, 8, 4), np.uint8)] * 3, t), "HxW or HxWx3"),
+        (lambda f, t: (f, t[:2]), "3 frames but 2 exposure times"),
+        (lambda f, t: (f, [0.0, 1.0, 2.0]), "> 0"),
+        (lambda f, t: (f, [-1.0, 1.0, 2.0]), "> 0"),
+        (lambda f, t: (f, [np.nan, 1.0, 2.0]), "finite"),
+        (lambda f, t: (f, [np.inf, 1.0, 2.0]), "finite"),
+        (lambda f, t: (f, [1.0, 1.0, 2.0]), "distinct"),
+        (lambda f, t: (f, ["a", 1, 2]), "numbers"),
+    ],
+)
+def test_bad_inputs(mutate, match):
+    frames, times = mutate(_ok_frames(), [0.01, 0.04, 0.16])
+    with pytest.raises(ValueError, match=match):
+        calibrate_debevec(frames, times)
+
+
+@pytest.mark.parametrize("kw", [{"smoothness": 0.0}, {"smoothness": np.nan}, {"n_samples": 0}])
+def test_bad_parameters(kw):
+    with pytest.raises(ValueError):
+        calibrate_debevec(_ok_frames(), [0.01, 0.04, 0.16], **kw)
+
+
+# --------------------------------------------------------------------------
+# Grossberg-Nayar sampling
+# --------------------------------------------------------------------------
+
+
+def test_sampling_shape_and_content(scene):
+    frames = scene["frames"]
+    s = sample_grossberg(frames, n_samples=300)
+    assert s.shape == (3, 300, 7) and s.dtype == np.uint8
+    # No row is clipped in every frame.
+    assert (((s > 0) & (s < 255)).any(axis=2)).all()
+    # Common quantiles: every frame's codes are non-decreasing along the rows,
+    # and a longer exposure never reads darker.
+    assert (np.diff(s.astype(int), axis=1) >= 0).all()
+    assert (np.diff(s.astype(int), axis=2) >= 0).all()
+    # The code range is covered: in every channel almost all of 1..254 occur.
+    for c in range(3):
+        hit = np.zeros(256, bool)
+        hit[s[c].ravel()] = True
+        assert hit[1:255].mean() > 0.9
+    np.testing.assert_array_equal(s, sample_grossberg(frames, n_samples=300))
+
+
+def test_sampling_needs_no_correspondence(scene):
+    """Scrambling each frame's pixels independently changes nothing."""
+    rng = np.random.default_rng(7)
+    frames = scene["frames"]
+    scrambled = [rng.permutation(f.reshape(-1, 3)).reshape(f.shape) for f in frames]
+    np.testing.assert_array_equal(sample_grossberg(scrambled, 256), sample_grossberg(frames, 256))
+
+
+def test_sampling_caps_at_available_tuples():
+    # Rank-matched: frame a = 4 x 0, 12 x 100; frame b = 4 x 0, 4 x 200, 8 x 255.
+    a = np.full((4, 4), 100, np.uint8)
+    a[0] = 0
+    b = np.full((4, 4), 255, np.uint8)
+    b[0] = 0
+    b[1] = 200
+    s = sample_grossberg([a, b], n_samples=50)
+    assert s.shape == (1, 2, 2)
+    # The tuple (0, 0) is clipped everywhere and dropped.
+    assert s[0].tolist() == [[100, 200], [100, 255]]
+    assert sample_grossberg([a, b], n_samples=1).tolist() == [[[100, 200]]]
+
+
+# --------------------------------------------------------------------------
+# curve type and files
+# --------------------------------------------------------------------------
+
+
+def test_csv_round_trip_is_exact(scene, tmp_path: Path):
+    curve = scene["curve"]
+    path = tmp_path / "resp.csv"
+    save_curve(curve, path)
+    lines = path.read_text().splitlines()
+    assert lines[0] == "code,r,g,b" and len(lines) == 257
+    assert lines[1].startswith("0,") and lines[-1].startswith("255,")
+    loaded = load_curve(path)
+    np.testing.assert_array_equal(loaded.inverse, curve.inverse)
+    assert loaded.method == "file:csv" and np.isnan(loaded.residual)
+    assert os.listdir(tmp_path) == ["resp.csv"]  # no temp file left behind
+    # Overwrite in place works (os.replace).
+    save_curve(loaded, path)
+    np.testing.assert_array_equal(load_curve(path).inverse, curve.inverse)
+
+
+def test_opencv_layout_import(scene, tmp_path: Path):
+    cal = cv2.createCalibrateDebevec()
+    frames = scene["half"]
+    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], TIMES.astype(np.float32))
+    assert crv.shape == (256, 1, 3)
+    # OpenCV's curve is not always monotone; keep the test about the layout.
+    crv = np.maximum.accumulate(crv, axis=0)
+    path = tmp_path / "opencv.npy"
+    np.save(path, crv)
+    loaded = load_curve(path)
+    expected = crv[:, 0, ::-1].T.astype(np.float64)
+    expected /= expected[:, 128:129]
+    np.testing.assert_allclose(loaded.inverse, expected, rtol=1e-12)
+    # Channel order: our red row follows OpenCV's last (R of BGR) column.
+    np.testing.assert_allclose(loaded.inverse[0], crv[:, 0, 2] / crv[128, 0, 2], rtol=1e-6)
+    np.save(tmp_path / "rgb.npy", scene["curve"].inverse)
+    np.testing.assert_array_equal(load_curve(tmp_path / "rgb.npy").inverse, scene["curve"].inverse)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def _good_rows() -> list[str]:
+    return [f"{z},{1 + z},{1 + z},{1 + z}" for z in range(256)]
+
+
+@pytest.mark.parametrize(
+    ("body", "match"),
+    [
+        ("code,r,g\n" + "\n".join(_good_rows()), "header"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:200]), "256 data rows"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,1,2"] + _good_rows()[6:]), "line 7: expected 4 fields"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,x,2,3"] + _good_rows()[6:]), "line 7: not a number"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["9,6,6,6"] + _good_rows()[6:]), "expected code 5"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,1,6,6"] + _good_rows()[6:]), "non-decreasing"),
+        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,-1,6,6"] + _good_rows()[6:]), "> 0"),
+        ("", "empty"),
+    ],
+)
+def test_load_csv_errors_name_file(tmp_path: Path, body: str, match: str):
+    path = _write(tmp_path / "bad.csv", body)
+    with pytest.raises(ValueError, match=match) as exc:
+        load_curve(path)
+    assert "bad.csv" in str(exc.value)
+
+
+def test_load_other_errors(tmp_path: Path):
+    np.save(tmp_path / "wrong.npy", np.ones((256, 3)))
+    with pytest.raises(ValueError, match=r"wrong\.npy.*\(256, 1, 3\)"):
+        load_curve(tmp_path / "wrong.npy")
+    with pytest.raises(ValueError, match=r"curve\.txt.*unsupported"):
+        load_curve(_write(tmp_path / "curve.txt", "x"))
+    with pytest.raises(ValueError, match="missing.csv"):
+        load_curve(tmp_path / "missing.csv")
+
+
+def test_validate_inverse_response_messages():
+    good = np.tile(np.linspace(0.1, 2.0, 256), (3, 1))
+    np.testing.assert_array_equal(validate_inverse_response(good), good)
+    with pytest.raises(ValueError, match=r"shape \(3, 256\), got \(256, 3\)"):
+        validate_inverse_response(good.T)
+    bad = good.copy()
+    bad[1, 7] = np.nan
+    with pytest.raises(ValueError, match="not finite at channel 1, code 7"):
+        validate_inverse_response(bad)
+    bad = good.copy()
+    bad[2, 0] = 0.0
+    with pytest.raises(ValueError, match="> 0"):
+        validate_inverse_response(bad)
+    bad = good.copy()
+    bad[0, 100] = 0.5
+    with pytest.raises(ValueError, match="channel 0 drops .* code 99"):
+        validate_inverse_response(bad)
+    with pytest.raises(ValueError, match="unconstrained mask"):
+        ResponseCurve(good, "x", 0.0, np.zeros((3, 255), bool))
+
+
+# --------------------------------------------------------------------------
+# the project's simulated camera (shared fixture from tests/conftest.py)
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("curve_name", "shake"), [("filmic", 0), ("perchannel", 0), ("perchannel", 4)])
+def test_sim_camera_bracket(sim_bracket, curve_name, shake):
+    from capture.sim import inverse_response
+
+    _, bracket = sim_bracket(curve=curve_name, shake=shake)
+    curve = calibrate_debevec(bracket.pixels, bracket.times_s)
+    truth = np.log2(inverse_response(curve_name))
+    truth -= truth[:, 128:129]
+    d = (np.log2(curve.inverse) - truth)[:, 10:251]
+    rms, mx = float(np.sqrt(np.mean(d**2))), float(np.abs(d).max())
+    assert rms <= 0.05 and mx <= 0.1, (rms, mx)
+    assert (np.diff(curve.inverse, axis=1) > 0).all()

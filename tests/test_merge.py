@@ -1,0 +1,109 @@
+"""merge_cl.merge against the float64 numpy reference, and its clipping rules."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from merge_cl.merge import CLIPPED_HIGH, CLIPPED_LOW, merge, merge_debevec
+from reference_merge import merge_reference
+
+TIMES = [1 / 256, 1 / 64, 1 / 16, 1 / 4, 1.0]
+
+
+def _curve() -> np.ndarray:
+    g = np.tile(np.exp(np.linspace(-7.0, 0.3, 256)), (3, 1))
+    g[0] *= 0.9
+    g[2] **= 1.05
+    return g
+
+
+def _frames(rng, shape=(67, 91), n=5, dtype=np.uint8):
+    top = 256 if dtype == np.uint8 else 65536
+    frames = [rng.integers(0, top, (*shape, 3)).astype(dtype) for _ in range(n)]
+    for f in frames:  # a region clipped high in every frame, one clipped low
+        f[5:15, 5:25] = top - 1
+        f[40:50, 60:80] = 0
+    return frames
+
+
+@pytest.mark.parametrize("weighting", ["hat", "hat_dt"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_matches_float64_reference(weighting, dtype):
+    rng = np.random.default_rng(7)
+    frames = _frames(rng, dtype=dtype)
+    offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
+    got = merge_debevec(frames, TIMES, _curve(), offsets, weighting=weighting)
+    ref, flags = merge_reference(frames, TIMES, _curve(), offsets, weighting=weighting)
+    rel = np.abs(got.radiance.astype(np.float64) - ref) / ref
+    assert rel.max() <= 1e-5
+    np.testing.assert_array_equal(got.clipped, flags)
+
+
+def test_clipped_everywhere_takes_shortest_or_longest_and_is_flagged():
+    rng = np.random.default_rng(1)
+    frames = _frames(rng)
+    g = _curve()
+    r = merge_debevec(frames, TIMES, g)
+    high = r.radiance[5:15, 5:25]
+    low = r.radiance[40:50, 60:80]
+    np.testing.assert_allclose(high, np.broadcast_to(g[:, 255] / TIMES[0], high.shape), rtol=1e-6)
+    np.testing.assert_allclose(low, np.broadcast_to(g[:, 0] / TIMES[-1], low.shape), rtol=1e-6)
+    assert np.all(r.clipped[5:15, 5:25] == CLIPPED_HIGH)
+    assert np.all(r.clipped[40:50, 60:80] == CLIPPED_LOW)
+    assert np.all(np.isfinite(r.radiance)) and np.all(r.radiance > 0)
+
+
+def test_exact_radiance_for_noise_free_codes():
+    """With codes made by the curve itself, every unclipped sample gives the same E: the merge returns it."""
+    g = _curve()
+    rng = np.random.default_rng(3)
+    e = np.exp(rng.uniform(np.log(g[1, 20] / TIMES[0] * 1e-2), np.log(g[1, 230] / TIMES[-1] * 1e2), (40, 50)))
+    # inverse of the curve: code whose g is nearest to E·t (codes are exact where g(z) = E·t)
+    z = np.searchsorted(g[1], e[..., None] * np.array(TIMES)).clip(0, 255)
+    frames = [np.repeat(z[..., k : k + 1], 3, axis=2).astype(np.uint8) for k in range(len(TIMES))]
+    e_exact = np.exp(np.log(g[1][z]) - np.log(TIMES))  # per-frame estimates
+    r = merge(frames, TIMES, np.tile(g[1], (3, 1)))
+    # the merge is a weighted average of the per-frame estimates: within their range
+    lo = e_exact.min(axis=2) * (1 - 1e-5)
+    hi = e_exact.max(axis=2) * (1 + 1e-5)
+    assert np.all((r[..., 1] >= lo) & (r[..., 1] <= hi))
+
+
+def test_offsets_shift_the_sampling():
+    """A frame shifted by (dx, dy) and merged with that offset equals the unshifted merge."""
+    rng = np.random.default_rng(5)
+    base = _frames(rng, shape=(60, 80), n=3)
+    t = TIMES[:3]
+    dx, dy = 4, -3
+    shifted = [np.roll(np.roll(f, -dy, axis=0), -dx, axis=1) for f in base]
+    a = merge(base, t, _curve())
+    b = merge(shifted, t, _curve(), offsets=[(dx, dy)] * 3)
+    np.testing.assert_allclose(b[10:50, 10:70], a[10:50, 10:70], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"times_s": [1, 2]}, "exposure times"),
+        ({"times_s": [1, 0, 2, 3, 4]}, "positive"),
+        ({"inverse_response": np.ones((256, 3))}, "3×256"),
+        ({"inverse_response": np.zeros((3, 256))}, "positive"),
+        ({"offsets": [(0, 0)]}, "offsets"),
+        ({"weighting": "gauss"}, "weighting"),
+    ],
+)
+def test_bad_arguments_are_clear(kwargs, message):
+    rng = np.random.default_rng(0)
+    args = {"frames": _frames(rng, n=5), "times_s": TIMES, "inverse_response": _curve()}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        merge_debevec(**args)
+
+
+def test_mismatched_frames_rejected():
+    rng = np.random.default_rng(0)
+    frames = _frames(rng, n=2)
+    frames[1] = frames[1][:-1]
+    with pytest.raises(ValueError, match="frame 1"):
+        merge_debevec(frames, TIMES[:2], _curve())

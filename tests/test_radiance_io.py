@@ -1,0 +1,84 @@
+"""Radiance files: round trips, metadata, atomic writes, clear errors, real RGBE files."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture.radiance_io import RadianceFileError, read_radiance, write_radiance
+
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+
+
+def _map(seed=0, shape=(31, 47)):
+    rng = np.random.default_rng(seed)
+    return np.exp(rng.uniform(-9, 9, (*shape, 3))).astype(np.float32)
+
+
+@pytest.mark.parametrize("ext, rtol", [(".exr", 1e-3), (".hdr", 1 / 128), (".pfm", 0.0)])
+def test_round_trip(tmp_path, ext, rtol):
+    rad = _map()
+    path = write_radiance(tmp_path / f"m{ext}", rad, {"camera": "x"})
+    back, _ = read_radiance(path)
+    assert back.shape == rad.shape
+    # RGBE shares one exponent per pixel: its error is relative to the pixel's largest channel
+    scale = rad.max(axis=2, keepdims=True) if ext == ".hdr" else rad
+    assert np.all(np.abs(back - rad) <= rtol * scale)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"m{ext}"]  # no temporary left behind
+
+
+def test_exr_half_by_default_float32_on_request_and_metadata(tmp_path):
+    rad = _map()
+    write_radiance(tmp_path / "h.exr", rad, {"exposure_times_s": "0.25,1.0"})
+    write_radiance(tmp_path / "f.exr", rad, float32=True)
+    half, meta = read_radiance(tmp_path / "h.exr")
+    full, _ = read_radiance(tmp_path / "f.exr")
+    assert meta["exposure_times_s"] == "0.25,1.0"
+    np.testing.assert_array_equal(full, rad)
+    assert not np.array_equal(half, rad)  # half precision really was used
+    assert (tmp_path / "h.exr").stat().st_size < (tmp_path / "f.exr").stat().st_size
+
+
+def test_exr_values_beyond_half_range_are_not_clipped(tmp_path):
+    rad = _map()
+    rad[0, 0] = 1e6
+    write_radiance(tmp_path / "big.exr", rad)
+    back, _ = read_radiance(tmp_path / "big.exr")
+    assert back[0, 0, 0] == pytest.approx(1e6, rel=1e-6)
+
+
+def test_bad_extension_and_missing_folder(tmp_path):
+    with pytest.raises(RadianceFileError, match=r"x\.png.*unsupported"):
+        write_radiance(tmp_path / "x.png", _map())
+    with pytest.raises(RadianceFileError, match="does not exist"):
+        write_radiance(tmp_path / "nope" / "x.exr", _map())
+
+
+def test_failed_write_leaves_old_file_intact(tmp_path):
+    target = tmp_path / "m.exr"
+    write_radiance(target, _map(1))
+    before = target.read_bytes()
+    with pytest.raises(RadianceFileError):
+        write_radiance(target, np.zeros((4, 4, 2), np.float32))
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.exr"]
+
+
+def test_unreadable_file_named(tmp_path):
+    p = tmp_path / "junk.exr"
+    p.write_bytes(b"not an exr")
+    with pytest.raises(RadianceFileError, match="junk.exr"):
+        read_radiance(p)
+
+
+def test_reads_debevec_memorial_hdr_with_view_line_first():
+    path = DATA / "memorial" / "memorial.hdr"
+    if not path.is_file():
+        pytest.skip(f"real data not found at {path} (set HDRCAP_TEST_DATA)")
+    assert path.read_bytes()[:4] != b"#?RA"  # the header really starts with another line
+    rad, _ = read_radiance(path)
+    assert rad.shape == (768, 512, 3)
+    assert np.all(np.isfinite(rad)) and rad.max() > 100 * np.median(rad)
