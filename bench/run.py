@@ -108,8 +108,15 @@ def main() -> int:
     # --- merge
     out = np.empty((args.height, args.width, 3), np.float32)
     merge_debevec(frames, times, inv, res.offsets, out=out)  # warm-up
-    ours_merge_s, mres = best_of(lambda: merge_debevec(frames, times, inv, res.offsets, out=out), args.repeats)
-    kernel_s = mres.kernel_s
+    kernel_runs: list[float] = []
+
+    def ours_merge():
+        r = merge_debevec(frames, times, inv, res.offsets, out=out)
+        kernel_runs.append(r.kernel_s)
+        return r
+
+    ours_merge_s, _ = best_of(ours_merge, args.repeats)
+    kernel_s = min(kernel_runs)
     bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
     cv_resp = np.ascontiguousarray(inv[::-1].T.reshape(256, 1, 3), dtype=np.float32)
     cvm = cv2.createMergeDebevec()

@@ -98,11 +98,14 @@ def solve_debevec_channel(
 
     ``codes`` is ``(N, P)``, ``log_times`` ``(P,)`` (natural log of seconds),
     ``weights`` ``(256,)`` (data rows of clipped codes 0 and 255 get weight
-    0, they are censored; the smoothness rows use ``weights`` as is).  Returns ``(g, ln_E)`` with ``g`` of shape
-    ``(256,)``, ``g[128] == 0``, and ``ln_E`` of shape ``(N,)``.  The
-    sparse normal equations are solved directly (``spsolve``).
+    0, they are censored; the smoothness rows use ``weights`` as is).
+    Returns ``(g, ln_E)`` with ``g`` of shape ``(256,)``, ``g[128] == 0``, and
+    ``ln_E`` of shape ``(N,)``.  The sparse normal equations are solved
+    directly (``spsolve``).  Every sample row needs a code in 1..254.
     """
     n, p = codes.shape
+    if not ((codes > 0) & (codes < N_CODES - 1)).any(axis=1).all():
+        raise ValueError("every sample row needs at least one unclipped code (1..254)")
     z = codes.astype(np.intp).ravel()
     w = weights[z]
     w[(z == 0) | (z == N_CODES - 1)] = 0.0  # censored: clipped codes only bound E
