@@ -180,6 +180,7 @@ def calibrate_debevec(
     weight_floor: float = 1.0,
     extrapolation_span: int = 8,
     min_slope: float = 1e-4,
+    mask: NDArray[np.bool_] | None = None,
 ) -> ResponseCurve:
     """Recover the inverse camera response of a bracket (Debevec & Malik 1997).
 
@@ -199,6 +200,8 @@ def calibrate_debevec(
         Added to the hat weight, ``> 0``.
     extrapolation_span, min_slope:
         Extrapolation of unconstrained end codes (module docstring).
+    mask:
+        Optional H×W bool of the pixels to use (see :func:`calib.sampling.sample_grossberg`).
 
     Returns
     -------
@@ -224,7 +227,7 @@ def calibrate_debevec(
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
     n_frames = len(flist)
-    samples = sample_grossberg(flist, n_samples=n_samples)  # (C, N, P)
+    samples = sample_grossberg(flist, n_samples=n_samples, mask=mask)  # (C, N, P)
     n = samples.shape[1]
     if n * (n_frames - 1) < N_CODES - 1:
         raise ValueError(

@@ -69,15 +69,16 @@ def as_frame_list(frames: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.uint8]
     return out
 
 
-def channel_histograms(frame: NDArray[np.uint8]) -> NDArray[np.int64]:
+def channel_histograms(frame: NDArray[np.uint8], mask: NDArray[np.bool_] | None = None) -> NDArray[np.int64]:
     """Per-channel 256-bin histograms of one frame, shape ``(C, 256)``.
 
     ``C`` is 1 for a grey frame, 3 for RGB.  Counted in chunks of about a
-    million pixels so that memory stays bounded on large frames.
+    million pixels so that memory stays bounded on large frames.  ``mask``
+    (H×W bool) keeps only the pixels where it is True.
     """
     f = frame if frame.ndim == 3 else frame[:, :, None]
     n_ch = f.shape[2]
-    flat = f.reshape(-1, n_ch)
+    flat = f.reshape(-1, n_ch) if mask is None else f[mask]
     hist = np.zeros((n_ch, 256), dtype=np.int64)
     for start in range(0, flat.shape[0], _CHUNK_PIXELS):
         chunk = flat[start : start + _CHUNK_PIXELS]
@@ -102,7 +103,7 @@ def _channel_tuples(cdfs: NDArray[np.float64]) -> NDArray[np.uint8]:
 
 
 def sample_grossberg(
-    frames: Sequence[NDArray[np.uint8]], n_samples: int = 512
+    frames: Sequence[NDArray[np.uint8]], n_samples: int = 512, mask: NDArray[np.bool_] | None = None
 ) -> NDArray[np.uint8]:
     """Correspondence-free samples by histogram (CDF) inversion, Grossberg & Nayar 2003.
 
@@ -113,6 +114,10 @@ def sample_grossberg(
         Order does not matter (the samples keep the frame order).
     n_samples:
         Maximum number of sample rows per channel (``>= 1``).
+    mask:
+        Optional H×W bool: only these pixels count, in every frame (e.g. to
+        leave out registration borders or a known moving region). The same
+        pixel set in every frame keeps the histograms comparable.
 
     Returns
     -------
@@ -128,7 +133,13 @@ def sample_grossberg(
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     flist = as_frame_list(frames)
-    hists = np.stack([channel_histograms(f) for f in flist], axis=1)  # (C, P, 256)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != flist[0].shape[:2]:
+            raise ValueError(f"mask has shape {mask.shape}, frames are {flist[0].shape[:2]}")
+        if not mask.any():
+            raise ValueError("mask excludes every pixel")
+    hists = np.stack([channel_histograms(f, mask) for f in flist], axis=1)  # (C, P, 256)
     cdfs = np.cumsum(hists, axis=2) / hists.sum(axis=2, keepdims=True)
     tuples = [_channel_tuples(cdfs[c]) for c in range(cdfs.shape[0])]
     n = min(int(n_samples), min(t.shape[0] for t in tuples))

@@ -1,6 +1,6 @@
 """Where a bracket's products go and how they are written: dated folders, safe names, atomic files.
 
-Layout: ``OUT/YYYY-MM-DD/<camera slug>_<YYYYmmddTHHMMSS.fffZ>.exr`` (and ``.jpg`` for the
+Layout: ``OUT/YYYY-MM-DD/<camera slug>_<YYYYmmddTHHMMSSfffZ>.exr`` (and ``.jpg`` for the
 preview), dated by the capture time in UTC. The camera slug comes from
 :meth:`capture.camera.CameraIdentity.slug`, which keeps only ``[A-Za-z0-9._-]``,
 so camera-supplied strings can never form a path.
@@ -32,9 +32,15 @@ def bracket_paths(out_dir: Path, camera_slug: str, captured_at: datetime, fmt: s
     t = captured_at.astimezone(timezone.utc)
     folder = Path(out_dir) / t.strftime("%Y-%m-%d")
     folder.mkdir(parents=True, exist_ok=True)
-    stamp = t.strftime("%Y%m%dT%H%M%S.") + f"{t.microsecond // 1000:03d}Z"
-    base = folder / f"{camera_slug}_{stamp}"
-    return BracketPaths(base.with_suffix(fmt), base.with_suffix(".jpg"))
+    stamp = t.strftime("%Y%m%dT%H%M%S") + f"{t.microsecond // 1000:03d}Z"
+    base = f"{camera_slug}_{stamp}"
+    n = 0
+    while True:  # two brackets within one millisecond never overwrite each other
+        name = base if n == 0 else f"{base}-{n}"
+        paths = BracketPaths(folder / f"{name}{fmt}", folder / f"{name}.jpg")
+        if not paths.radiance.exists() and not paths.preview.exists():
+            return paths
+        n += 1
 
 
 def write_preview(path: str | os.PathLike[str], rgb8: np.ndarray, quality: int = 92) -> Path:

@@ -1,0 +1,102 @@
+"""Real photographed brackets from ``$HDRCAP_TEST_DATA`` (default ``../shared/data``).
+
+Ground truth is not available for real frames, so the checks are:
+* memorial (Debevec & Malik 1997): our calibrate + merge against Debevec's own
+  radiance map ``memorial.hdr``, after one scale per channel;
+* the split test from the data's README: calibrate on all frames, merge the odd
+  and the even frames separately with that curve, compare the two maps;
+* piccante_handheld: alignment must make the split maps agree far better.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.debevec import calibrate_debevec
+from capture.cli import main
+from capture.frames import read_frame
+from capture.radiance_io import read_radiance
+from merge_cl.align import align_mtb
+from merge_cl.merge import merge_debevec
+
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+
+
+def _load(name: str):
+    folder = DATA / name
+    listing = folder / "exposure_times.csv"
+    if not listing.is_file():
+        pytest.skip(f"real data '{name}' not found under {DATA} (set HDRCAP_TEST_DATA)")
+    rows = list(csv.DictReader(listing.open()))
+    frames = [read_frame(folder / r["filename"]) for r in rows]
+    times = np.array([float(r["exposure_time_s"]) for r in rows])
+    return folder, frames, times
+
+
+def _split_disagreement(px, times, g, offsets):
+    odd = list(range(0, len(px), 2))
+    even = list(range(1, len(px), 2))
+    sel = lambda idx, seq: [seq[i] for i in idx]  # noqa: E731
+    a = merge_debevec(sel(odd, px), times[odd], g, sel(odd, offsets)).radiance
+    b = merge_debevec(sel(even, px), times[even], g, sel(even, offsets)).radiance
+    return np.abs(np.log2(a / b))
+
+
+def test_memorial_matches_debevecs_radiance_map():
+    folder, frames, times = _load("memorial")
+    px = [f.pixels for f in frames]
+    marker = np.zeros(px[0].shape[:2], bool)  # pure blue marks registration borders (data README)
+    for p in px:
+        marker |= np.all(p == (0, 0, 255), axis=2)
+    g = calibrate_debevec(px, times, mask=~marker).inverse
+    ours = merge_debevec(px, times, g).radiance
+    theirs, _ = read_radiance(folder / "memorial.hdr")
+    valid = np.all(theirs > 0, axis=2) & ~marker
+    for c in range(3):
+        d = np.log2(ours[..., c][valid] / theirs[..., c][valid])
+        d -= np.median(d)
+        assert np.median(np.abs(d)) < 0.06, f"channel {c}"
+        assert np.sqrt(np.mean(d**2)) < 0.16, f"channel {c}"
+
+
+def test_memorial_markers_would_corrupt_the_curve():
+    """The mask matters: without it, blue marker pixels bias the blue histogram matching."""
+    folder, frames, times = _load("memorial")
+    px = [f.pixels for f in frames]
+    marker = np.zeros(px[0].shape[:2], bool)
+    for p in px:
+        marker |= np.all(p == (0, 0, 255), axis=2)
+    clean = np.log2(calibrate_debevec(px, times, mask=~marker).inverse[2, 20:240])
+    dirty = np.log2(calibrate_debevec(px, times).inverse[2, 20:240])
+    assert np.max(np.abs(clean - dirty)) > 0.3
+
+
+def test_piccante_room_cli_uses_exif_and_split_halves_agree(tmp_path):
+    folder, frames, times = _load("piccante_room")
+    assert [f.exif_exposure_s for f in frames] == pytest.approx(list(times))
+    out = tmp_path / "room.exr"
+    assert main(["merge", *(str(f.path) for f in frames), "-o", str(out)]) == 0
+    rad, meta = read_radiance(out)
+    assert rad.shape == frames[0].pixels.shape and np.all(np.isfinite(rad)) and np.all(rad > 0)
+    assert meta["exposure_times_s"].split(",")[0] == "2.0"
+    px = [f.pixels for f in frames]
+    g = calibrate_debevec(px, times).inverse
+    d = _split_disagreement(px, times, g, align_mtb(px, times=times).offsets)
+    assert np.median(d) < 0.15
+
+
+def test_piccante_handheld_alignment_makes_the_split_agree():
+    _, frames, times = _load("piccante_handheld")
+    px = [f.pixels for f in frames]
+    res = align_mtb(px, times=times)
+    assert min(res.confidence) > 0.9
+    assert max(abs(dx) + abs(dy) for dx, dy in res.offsets) > 10  # it really is hand-held
+    g = calibrate_debevec(px, times).inverse
+    aligned = _split_disagreement(px, times, g, res.offsets)
+    unaligned = _split_disagreement(px, times, g, [(0, 0)] * len(px))
+    assert np.median(aligned) < 0.5 * np.median(unaligned)
