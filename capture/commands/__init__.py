@@ -1,0 +1,1 @@
+"""One module per ``hdrcap`` subcommand; each has ``register(subparsers)`` and ``run(args)``."""
