@@ -34,7 +34,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["as_frame_list", "channel_histograms", "sample_grossberg"]
+__all__ = ["as_frame_list", "channel_histograms", "quantile_tuples", "sample_grossberg"]
 
 _CHUNK_PIXELS = 1 << 20
 
@@ -87,19 +87,61 @@ def channel_histograms(frame: NDArray[np.uint8], mask: NDArray[np.bool_] | None 
     return hist
 
 
+def _channel_tuples_weighted(cdfs: NDArray[np.float64]) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+    """All informative code tuples for one channel and their quantile widths.
+
+    ``cdfs`` is ``(P, 256)``.  Returns ``(T, P)`` uint8 codes ordered by
+    increasing quantile and ``(T,)`` float64 widths (the share of pixels each
+    tuple stands for).
+    """
+    steps = np.unique(np.concatenate(([0.0, 1.0], cdfs[:, :255].ravel())))
+    steps = steps[(steps >= 0.0) & (steps <= 1.0)]
+    q = 0.5 * (steps[:-1] + steps[1:])
+    widths = np.diff(steps)
+    # F_j^{-1}(q) = min{z : F_j(z) >= q}; q never equals a step, so side is moot.
+    codes = np.stack([np.searchsorted(c, q, side="left") for c in cdfs], axis=1)
+    codes = np.minimum(codes, 255).astype(np.uint8)
+    informative = ((codes > 0) & (codes < 255)).any(axis=1)
+    return codes[informative], widths[informative]
+
+
 def _channel_tuples(cdfs: NDArray[np.float64]) -> NDArray[np.uint8]:
     """All informative code tuples for one channel; ``cdfs`` is ``(P, 256)``.
 
     Returns ``(T, P)`` uint8, ordered by increasing quantile.
     """
-    steps = np.unique(np.concatenate(([0.0, 1.0], cdfs[:, :255].ravel())))
-    steps = steps[(steps >= 0.0) & (steps <= 1.0)]
-    q = 0.5 * (steps[:-1] + steps[1:])
-    # F_j^{-1}(q) = min{z : F_j(z) >= q}; q never equals a step, so side is moot.
-    codes = np.stack([np.searchsorted(c, q, side="left") for c in cdfs], axis=1)
-    codes = np.minimum(codes, 255).astype(np.uint8)
-    informative = ((codes > 0) & (codes < 255)).any(axis=1)
-    return codes[informative]
+    return _channel_tuples_weighted(cdfs)[0]
+
+
+def _checked_cdfs(
+    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None
+) -> tuple[list[NDArray[np.uint8]], NDArray[np.float64]]:
+    flist = as_frame_list(frames)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != flist[0].shape[:2]:
+            raise ValueError(f"mask has shape {mask.shape}, frames are {flist[0].shape[:2]}")
+        if not mask.any():
+            raise ValueError("mask excludes every pixel")
+    hists = np.stack([channel_histograms(f, mask) for f in flist], axis=1)  # (C, P, 256)
+    return flist, np.cumsum(hists, axis=2) / hists.sum(axis=2, keepdims=True)
+
+
+def quantile_tuples(
+    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None = None
+) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
+    """Every informative histogram tuple of every channel, with its pixel share.
+
+    The complete, unsubsampled form of :func:`sample_grossberg` (Grossberg &
+    Nayar 2003): per channel ``(codes, widths)`` with ``codes`` ``(T, P)``
+    uint8 (``T <= P * 255 + 1``) and ``widths`` ``(T,)`` the fraction of the
+    (masked) pixels each tuple stands for.  A solver that weights each tuple
+    by its width sees the same data as one that visits every pixel of an
+    aligned bracket whose brightness transfer is monotone, at a cost that does
+    not depend on the image size.
+    """
+    _, cdfs = _checked_cdfs(frames, mask)
+    return [_channel_tuples_weighted(cdfs[c]) for c in range(cdfs.shape[0])]
 
 
 def sample_grossberg(
@@ -132,15 +174,7 @@ def sample_grossberg(
         raise ValueError(f"n_samples must be an integer, got {n_samples!r}")
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-    flist = as_frame_list(frames)
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != flist[0].shape[:2]:
-            raise ValueError(f"mask has shape {mask.shape}, frames are {flist[0].shape[:2]}")
-        if not mask.any():
-            raise ValueError("mask excludes every pixel")
-    hists = np.stack([channel_histograms(f, mask) for f in flist], axis=1)  # (C, P, 256)
-    cdfs = np.cumsum(hists, axis=2) / hists.sum(axis=2, keepdims=True)
+    flist, cdfs = _checked_cdfs(frames, mask)
     tuples = [_channel_tuples(cdfs[c]) for c in range(cdfs.shape[0])]
     n = min(int(n_samples), min(t.shape[0] for t in tuples))
     n_frames = len(flist)

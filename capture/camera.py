@@ -23,6 +23,9 @@ import numpy as np
 
 __all__ = [
     "CameraError",
+    "CameraDisconnected",
+    "CameraTimeout",
+    "BadFrame",
     "CameraIdentity",
     "FrameMeta",
     "Frame",
@@ -32,7 +35,7 @@ __all__ = [
     "SUPPORTED_SCHEMES",
 ]
 
-SUPPORTED_SCHEMES: tuple[str, ...] = ("sim",)
+SUPPORTED_SCHEMES: tuple[str, ...] = ("sim", "ptpip", "ptp-usb", "v4l2")
 
 _SLUG_BAD = re.compile(r"[^A-Za-z0-9._-]+")
 _SLUG_DOTS = re.compile(r"\.{2,}")
@@ -41,6 +44,18 @@ _SLUG_PART_MAX = 64
 
 class CameraError(Exception):
     """A user-facing camera failure; the message is a single line."""
+
+
+class CameraDisconnected(CameraError):
+    """The device went away; it must be re-opened before the next capture."""
+
+
+class CameraTimeout(CameraError):
+    """A capture did not complete in time; the device may still be usable."""
+
+
+class BadFrame(CameraError):
+    """A frame arrived damaged (truncated, wrong size or depth); the bracket it belongs to is unusable."""
 
 
 def _slug_part(text: str) -> str:
@@ -156,6 +171,14 @@ def open_camera(uri: str) -> Camera:
         from capture.sim.camera import SimCamera
 
         return SimCamera.from_uri(uri.strip())
+    if scheme in ("ptpip", "ptp-usb"):
+        from capture.ptp import open_ptp_usb, open_ptpip
+
+        return (open_ptpip if scheme == "ptpip" else open_ptp_usb)(uri.strip())
+    if scheme == "v4l2":
+        from capture.v4l2 import V4L2Camera
+
+        return V4L2Camera.from_uri(uri.strip())
     raise CameraError(
         f"unsupported camera URI {uri!r}: unknown scheme {scheme or '(none)'!r} "
         f"(supported: {', '.join(s + '://' for s in SUPPORTED_SCHEMES)})"

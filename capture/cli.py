@@ -14,13 +14,13 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from .commands import align, daemon, merge
+from .commands import align, calibrate, cameras, curves, daemon, merge, tonemap
 from .errors import EXIT_CAMERA, EXIT_INTERNAL, EXIT_OK, EXIT_OPENCL, EXIT_USAGE, UserError
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_USAGE", "EXIT_CAMERA", "EXIT_OPENCL", "EXIT_INTERNAL"]
 
 # Subcommand modules, in the order `hdrcap --help` lists them.
-COMMANDS = [merge, align, daemon]
+COMMANDS = [merge, align, daemon, tonemap, cameras, calibrate, curves]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .camera import CameraError
     from .frames import FrameReadError
     from .radiance_io import RadianceFileError
+    from calib.store import StoreError
 
     try:
         select_device(args.cl_device)
@@ -56,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CameraError as exc:
         print(f"hdrcap: error: {exc}", file=sys.stderr)
         return EXIT_CAMERA
-    except (UserError, FrameReadError, RadianceFileError, ValueError) as exc:
+    except (UserError, FrameReadError, RadianceFileError, StoreError, ValueError) as exc:
         print(f"hdrcap: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -32,9 +32,26 @@ class RadianceFileError(Exception):
 
 
 def atomic_temp(path: Path) -> tuple[int, str]:
-    """A temporary file beside ``path`` for an atomic write (fd, name)."""
+    """A temporary file beside ``path`` for an atomic write (fd, name).
+
+    ``mkstemp`` creates files readable by the owner only; the file gets the
+    permissions an ordinary ``open()`` would give (0666 less the umask), so
+    outputs can be served or shared as usual.
+    """
     # Keep the extension last: OpenCV chooses the codec from it.
-    return tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)
+    return fd, name
+
+
+def _read_umask() -> int:
+    # Read once at import: os.umask is process-wide, so toggling it later could race other threads.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
 
 
 def write_radiance(

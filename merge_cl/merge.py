@@ -11,17 +11,36 @@ units of ``g / dt``.
 
 Weightings
 ----------
+``"noise"`` (default)
+    Inverse variance of ``ln E`` from the noise model (shot + read +
+    quantisation, :mod:`merge_cl.noise`): ``w = s² / var(s)`` with ``s`` the
+    signal as a fraction of the white level (Granados et al. 2010, Hasinoff
+    et al. 2010, Hanji et al. 2020). For 8-bit data the quantisation step is
+    propagated through the slope of the inverse response. The model is given
+    (``noise=``) or fitted to the bracket (:func:`merge_cl.noise.estimate_noise`).
 ``"hat"``
     The paper's triangle ``w(z) = z`` for ``z <= 127``, ``255 - z`` above;
     zero at both clip ends. Kept to compare with the peers (OpenCV, Luminance HDR).
-``"hat_dt"`` (default)
-    The hat times ``dt_k``. With shot noise the variance of ``ln E`` estimated
-    from one frame falls as ``1 / (E * dt)``, so longer exposures deserve
-    proportionally more weight (Robertson et al. 2003; Hasinoff et al. 2010
-    show the optimum under shot noise is proportional to exposure).
+``"hat_dt"``
+    The hat times ``dt_k`` (the foundation's default; Robertson et al. 2003).
+
+Saturation
+----------
+Per-channel white levels are detected from the data
+(:func:`merge_cl.noise.detect_white_levels`) and codes from the white level
+less a noise margin up get no weight (:func:`merge_cl.noise.white_cutoff`);
+for 16-bit frames the hat spans 0 … white, so 12/14-bit raw in uint16 works.
+A guard lowers a frame's weight (×1e-4, all channels) where the next darker
+frame predicts that it reaches the cut-off in some channel (Luminance HDR's
+anti-saturation, PR #263), so no highlight is tinted by a clipping channel.
 
 Pixels clipped in every frame take the shortest exposure's value when it is
-clipped high, the longest's otherwise, and are reported in ``MergeResult.clipped``.
+clipped high, the longest's otherwise, and are reported in ``MergeResult.clipped``;
+one clipped high in all three channels is made neutral (each channel gets the
+largest of the three): a white light source stays white.
+
+Optional ghost removal (``deghost=True``, :mod:`merge_cl.ghost`) replaces
+regions whose frames disagree beyond the noise model by one frame's radiance.
 
 References
 ----------
@@ -39,9 +58,23 @@ import numpy as np
 import pyopencl as cl
 
 from .context import kernel, runtime
+from .noise import (
+    DEFAULT_NOISE,
+    NoiseModel,
+    detect_white_levels,
+    estimate_noise,
+    noise_weight_tables,
+    quantisation_variance,
+    white_cutoff,
+)
+
+#: Passes of the noise-optimal merge: the first weights the measured codes,
+#: each further one the signal predicted by the previous estimate (Granados et al. 2010).
+NOISE_PASSES = 2
 
 MAX_FRAMES = 32
-WEIGHTINGS = ("hat", "hat_dt")
+WEIGHTINGS = ("noise", "hat", "hat_dt")
+DEFAULT_WEIGHTING = "noise"
 
 CLIPPED_HIGH = 1
 CLIPPED_LOW = 2
@@ -57,11 +90,19 @@ class MergeResult:
         exposure), ``CLIPPED_LOW`` (2) where clipped low in every frame (value
         from the longest).
     kernel_s : time spent in the kernel, from OpenCL profiling.
+    white, cutoff : per-channel white level and first untrusted code (see
+        :mod:`merge_cl.noise`).
+    noise : the noise model used (given, or fitted to the bracket).
+    ghost : H×W bool ghost mask when ``deghost=True``, else None.
     """
 
     radiance: np.ndarray
     clipped: np.ndarray
     kernel_s: float
+    white: np.ndarray | None = None
+    cutoff: np.ndarray | None = None
+    noise: NoiseModel | None = None
+    ghost: np.ndarray | None = None
 
 
 def hat_weights(n_codes: int = 256) -> np.ndarray:
@@ -71,16 +112,113 @@ def hat_weights(n_codes: int = 256) -> np.ndarray:
     return np.where(z <= zmax / 2.0, z, zmax - z)
 
 
-def frame_weight_tables(times_s: np.ndarray, weighting: str) -> np.ndarray:
-    """Per-frame weight tables ``w_k(z)`` (nframes × 256, float64) for a weighting name."""
+def hat_scale(times_s: np.ndarray, weighting: str) -> np.ndarray:
+    """Per-frame factor of the hat: 1 (``"hat"``) or ``dt_k / dt_max`` (``"hat_dt"``)."""
+    if weighting == "hat":
+        return np.ones_like(times_s)
+    return times_s / times_s.max()
+
+
+def _check_weighting(weighting: str) -> None:
     if weighting not in WEIGHTINGS:
         raise ValueError(f"unknown weighting '{weighting}' (choose from {', '.join(WEIGHTINGS)})")
-    hat = hat_weights()
-    if weighting == "hat":
-        scale = np.ones_like(times_s)
+
+
+@dataclass(frozen=True)
+class MergePlan:
+    """Everything the kernel needs besides the pixels (float64; the launcher casts to float32).
+
+    tab : n×3×256, 8-bit ``ln g - ln dt``; 16-bit ``g / dt``.
+    wtab : 8-bit n×3×256 weights; 16-bit n×3×8 weight parameters (see merge.cl).
+    ntab : 8-bit ``"noise"``: n×3×258, per code read² + quantisation variance,
+        then ``dt_k / g(white)`` and the gain (for the predicted-signal passes).
+    guard : n×3 radiance (8-bit: log) at which frame k reaches the cut-off.
+    """
+
+    tab: np.ndarray
+    wtab: np.ndarray
+    ntab: np.ndarray
+    guard: np.ndarray
+    order: np.ndarray
+    white: np.ndarray
+    cutoff: np.ndarray
+    noise: tuple[NoiseModel, ...]
+    weighting: str
+    is16: bool
+
+
+def _g_at(inv: np.ndarray, codes: np.ndarray, is16: bool) -> np.ndarray:
+    """Inverse response per channel at per-channel codes (16-bit: values, read at v/257 interpolated)."""
+    if not is16:
+        return inv[np.arange(3), codes]
+    grid = np.arange(256.0)
+    return np.array([np.interp(codes[c] / 257.0, grid, inv[c]) for c in range(3)])
+
+
+def plan_merge(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    inv: np.ndarray,
+    offsets: np.ndarray | None,
+    weighting: str,
+    noise: NoiseModel | Sequence[NoiseModel] | None,
+    white: np.ndarray | None = None,
+) -> MergePlan:
+    """White levels, cut-offs, noise model and the per-frame tables of a bracket."""
+    _check_weighting(weighting)
+    n = len(frames)
+    is16 = frames[0].dtype == np.uint16
+    white = detect_white_levels(frames) if white is None else np.asarray(white, dtype=np.int64).reshape(3)
+    top = 65535 if is16 else 255
+    if np.any(white < 2) or np.any(white > top):
+        raise ValueError(f"white levels must lie in 2..{top}, got {white.tolist()}")
+    curve_for_cut = None if is16 else inv
+    if noise is None:
+        pre_cut = white_cutoff(white, DEFAULT_NOISE, curve_for_cut)
+        models: tuple[NoiseModel, ...] = (DEFAULT_NOISE,) * n
+        if weighting == "noise":
+            fitted = estimate_noise(frames, times, inv, white, pre_cut, offsets)
+            models = (fitted,) * n
+    elif isinstance(noise, NoiseModel):
+        models = (noise,) * n
     else:
-        scale = times_s / times_s.max()
-    return scale[:, None] * hat[None, :]
+        models = tuple(noise)
+        if len(models) != n or not all(isinstance(m, NoiseModel) for m in models):
+            raise ValueError(f"noise: one NoiseModel per frame expected ({n} frames, got {len(models)})")
+    cutoff = white_cutoff(white, models[int(np.argmax(times))], curve_for_cut)
+    g_cut = _g_at(inv, cutoff, is16)
+    guard = g_cut[None, :] / times[:, None]
+    ntab = np.zeros(1)
+    if is16:
+        tab = inv[None, :, :] / times[:, None, None]
+        g_white = _g_at(inv, white, True)
+        wtab = np.zeros((n, 3, 8))
+        hs = hat_scale(times, weighting)
+        for k, m in enumerate(models):
+            wtab[k, :, 0] = times[k] / g_white
+            wtab[k, :, 1] = m.gain
+            wtab[k, :, 2] = m.read**2 + 1.0 / (12.0 * white.astype(np.float64) ** 2)
+            wtab[k, :, 3] = hs[k]
+            wtab[k, :, 4] = 255.0 / white
+            wtab[k, :, 5] = cutoff
+    else:
+        tab = np.log(inv)[None, :, :] - np.log(times)[:, None, None]
+        guard = np.log(guard)
+        if weighting == "noise":
+            wtab = noise_weight_tables(inv, white, cutoff, models)
+            q = quantisation_variance(inv, white)
+            g_white = inv[np.arange(3), white]
+            ntab = np.zeros((n, 3, 258))
+            for k, m in enumerate(models):
+                ntab[k, :, :256] = m.read**2 + q
+                ntab[k, :, 256] = times[k] / g_white
+                ntab[k, :, 257] = m.gain
+        else:
+            codes = np.arange(256)[None, :]
+            valid = (codes > 0) & (codes < cutoff[:, None])
+            wtab = hat_scale(times, weighting)[:, None, None] * np.where(valid, hat_weights()[None, :], 0.0)[None]
+    return MergePlan(tab, wtab, ntab, guard, np.argsort(times, kind="stable").astype(np.int32), white,
+                     cutoff, models, weighting, is16)
 
 
 def _check_inputs(
@@ -132,20 +270,17 @@ class _Merger:
         self,
         frames: Sequence[np.ndarray],
         times: np.ndarray,
-        inv: np.ndarray,
         offs: np.ndarray,
-        weighting: str,
+        plan: MergePlan,
+        guard: bool,
         out: np.ndarray | None,
     ) -> MergeResult:
         rt = runtime()
-        is16 = frames[0].dtype == np.uint16
+        is16 = plan.is16
         h, w = frames[0].shape[:2]
         n = len(frames)
-        wtab = frame_weight_tables(times, weighting).astype(np.float32)
-        if is16:
-            tab = (inv[None, :, :] / times[:, None, None]).astype(np.float32)
-        else:
-            tab = (np.log(inv)[None, :, :] - np.log(times)[:, None, None]).astype(np.float32)
+        tab = plan.tab.astype(np.float32)
+        wtab = plan.wtab.astype(np.float32)
         if out is None:
             out = np.empty((h, w, 3), dtype=np.float32)
         elif out.shape != (h, w, 3) or out.dtype != np.float32 or not out.flags.c_contiguous:
@@ -165,9 +300,16 @@ class _Merger:
         offbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs))
         tbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(tab))
         wbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(wtab))
+        guard_buf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.guard.astype(np.float32)))
+        order_buf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.order))
+        ntab_buf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.ntab.astype(np.float32)))
+        npass = NOISE_PASSES if plan.weighting == "noise" else 1
         shortest = int(np.argmin(times))
         longest = int(np.argmax(times))
-        knl = kernel("merge.cl", "merge_debevec", f"-DMAX_FRAMES={MAX_FRAMES}" + (" -DIS16" if is16 else ""))
+        opts = f"-DMAX_FRAMES={MAX_FRAMES}" + (" -DIS16" if is16 else "")
+        if plan.weighting == "noise":
+            opts += " -DNOISE_W"
+        knl = kernel("merge.cl", "merge_debevec", opts)
         knl.set_args(
             *args,
             np.int32(n),
@@ -176,8 +318,13 @@ class _Merger:
             offbuf,
             tbuf,
             wbuf,
+            guard_buf,
+            order_buf,
+            ntab_buf,
+            np.int32(npass),
             np.int32(shortest),
             np.int32(longest),
+            np.int32(1 if guard else 0),
             obuf,
             gbuf,
         )
@@ -198,7 +345,7 @@ class _Merger:
                 cl.enqueue_copy(rt.queue, out, obuf)
                 cl.enqueue_copy(rt.queue, flags, gbuf).wait()
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
-        return MergeResult(out, flags, kernel_s)
+        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))])
 
 
 _merger = _Merger()
@@ -209,8 +356,12 @@ def merge_debevec(
     times_s: Sequence[float] | np.ndarray,
     inverse_response: np.ndarray,
     offsets: Sequence[tuple[int, int]] | None = None,
-    weighting: str = "hat_dt",
+    weighting: str = DEFAULT_WEIGHTING,
     out: np.ndarray | None = None,
+    noise: NoiseModel | Sequence[NoiseModel] | None = None,
+    white: Sequence[int] | np.ndarray | None = None,
+    guard: bool = True,
+    deghost: bool = False,
 ) -> MergeResult:
     """Merge a bracket into a linear radiance map (Debevec & Malik 1997).
 
@@ -222,8 +373,14 @@ def merge_debevec(
     offsets : per-frame ``(dx, dy)`` from alignment (OpenCV's convention: the
         translation that lines the frame up with the reference); the output is
         in the reference's coordinates. ``None``: no shifts.
-    weighting : ``"hat_dt"`` (default) or ``"hat"``.
+    weighting : ``"noise"`` (default), ``"hat_dt"`` or ``"hat"``.
     out : optional preallocated H×W×3 float32 output (reused across brackets).
+    noise : the sensor's :class:`~merge_cl.noise.NoiseModel` (one, or one per
+        frame); ``None`` fits one to the bracket (``"noise"`` weighting or
+        ``deghost``), else uses the default model for the margins.
+    white : per-channel white level; ``None`` detects it from the data.
+    guard : lower a frame's weight where the darker frame predicts clipping.
+    deghost : detect and remove ghosts (:func:`merge_cl.ghost.remove_ghosts`).
 
     Examples
     --------
@@ -234,8 +391,20 @@ def merge_debevec(
     >>> bool(np.all(np.isfinite(r.radiance)))
     True
     """
+    _check_weighting(weighting)
     times, inv, offs = _check_inputs(frames, times_s, inverse_response, offsets)
-    return _merger.run(frames, times, inv, offs, weighting, out)
+    if noise is None and deghost and weighting != "noise":
+        pre = plan_merge(frames, times, inv, offs, "noise", None, white)
+        noise = pre.noise
+    plan = plan_merge(frames, times, inv, offs, weighting, noise, white)
+    result = _merger.run(frames, times, offs, plan, guard, out)
+    if not deghost:
+        return result
+    from .ghost import remove_ghosts
+
+    g = remove_ghosts(frames, times, inv, offs, result.radiance, plan.white, plan.cutoff, plan.noise)
+    return MergeResult(g.radiance, result.clipped, result.kernel_s, plan.white, plan.cutoff,
+                       result.noise, g.mask)
 
 
 def merge(
@@ -244,7 +413,7 @@ def merge(
     inverse_response: np.ndarray,
     offsets: Sequence[tuple[int, int]] | None = None,
 ) -> np.ndarray:
-    """Radiance map (H×W×3 float32) of a bracket; see :func:`merge_debevec`."""
+    """Radiance map (H×W×3 float32) of a bracket (default weighting); see :func:`merge_debevec`."""
     return merge_debevec(frames, times, inverse_response, offsets).radiance
 
 

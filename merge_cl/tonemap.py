@@ -1,4 +1,14 @@
-"""Tone mapping of radiance maps for display previews, on OpenCL.
+"""Tone mapping of radiance maps for display previews, on OpenCL; :func:`tonemap` dispatches.
+
+Operators (``OPERATORS``; each returns H×W×3 uint8 sRGB, colours keeping their
+ratios, negative values taken as 0, NaN/Inf refused with a ValueError):
+
+* ``reinhard``       — Reinhard et al. 2002 global (this module);
+* ``reinhard-local`` — Reinhard et al. 2002 dodging and burning (:mod:`.tonemap_local`);
+* ``drago``          — Drago et al. 2003 adaptive logarithmic (:mod:`.tonemap_drago`);
+* ``durand``         — Durand & Dorsey 2002 bilateral, bilateral-grid filter (:mod:`.tonemap_durand`).
+
+The global operator:
 
 Reinhard, Stark, Shirley & Ferwerda 2002, "Photographic Tone Reproduction for
 Digital Images", SIGGRAPH: the global operator, eq. (1)-(4):
@@ -14,37 +24,19 @@ with key ``a = 0.18`` and ``Lwhite`` the largest scaled luminance by default
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
 import pyopencl as cl
 
 from .context import kernel, runtime
+from .tonemap_common import check_radiance, log_average_luminance, srgb8_thresholds
+from .tonemap_drago import drago
+from .tonemap_durand import durand
+from .tonemap_local import reinhard_local
 
-
-def log_average_luminance(radiance: np.ndarray, delta: float = 1e-6) -> tuple[float, float]:
-    """(log-average, maximum) of Rec. 709 luminance over an H×W×3 float32 map, on OpenCL."""
-    rt = runtime()
-    rgb = np.ascontiguousarray(radiance, dtype=np.float32)
-    npix = rgb.shape[0] * rgb.shape[1]
-    mf = cl.mem_flags
-    use = mf.USE_HOST_PTR if rt.is_cpu else mf.COPY_HOST_PTR
-    ibuf = cl.Buffer(rt.context, mf.READ_ONLY | use, hostbuf=rgb)
-    local = 64
-    groups = 64
-    psum = np.empty(groups, np.float32)
-    pmax = np.empty(groups, np.float32)
-    sbuf = cl.Buffer(rt.context, mf.WRITE_ONLY, psum.nbytes)
-    mbuf = cl.Buffer(rt.context, mf.WRITE_ONLY, pmax.nbytes)
-    knl = kernel("tonemap.cl", "log_lum_partial")
-    knl.set_args(
-        ibuf, np.int32(npix), np.float32(delta),
-        sbuf, mbuf, cl.LocalMemory(4 * local), cl.LocalMemory(4 * local),
-    )
-    cl.enqueue_nd_range_kernel(rt.queue, knl, (groups * local,), (local,))
-    cl.enqueue_copy(rt.queue, psum, sbuf)
-    cl.enqueue_copy(rt.queue, pmax, mbuf).wait()
-    return math.exp(float(psum.astype(np.float64).sum()) / npix), float(pmax.max())
+__all__ = ["OPERATORS", "tonemap", "reinhard_global", "reinhard_local", "drago", "durand", "log_average_luminance"]
 
 
 def reinhard_global(
@@ -55,10 +47,12 @@ def reinhard_global(
     ``white`` is the smallest luminance mapped to pure white, in the map's own
     units; ``None`` uses the map's maximum.
     """
-    if radiance.ndim != 3 or radiance.shape[2] != 3:
-        raise ValueError(f"expected an H×W×3 radiance map, got shape {radiance.shape}")
+    if not key > 0:
+        raise ValueError(f"key must be > 0, got {key}")
+    if white is not None and not white > 0:
+        raise ValueError(f"white must be > 0, got {white}")
+    rgb = check_radiance(radiance)
     rt = runtime()
-    rgb = np.ascontiguousarray(radiance, dtype=np.float32)
     lavg, lmax = log_average_luminance(rgb, delta)
     scale = key / max(lavg, 1e-30)
     lwhite = scale * (lmax if white is None else white)
@@ -72,7 +66,34 @@ def reinhard_global(
     obuf = cl.Buffer(rt.context, mf.WRITE_ONLY, out.nbytes)
     local = 64
     knl = kernel("tonemap.cl", "reinhard_global")
-    knl.set_args(ibuf, np.int32(npix), np.float32(scale), np.float32(inv_white2), obuf)
+    knl.set_args(ibuf, np.int32(npix), np.float32(scale), np.float32(inv_white2), srgb8_thresholds(), obuf)
     cl.enqueue_nd_range_kernel(rt.queue, knl, ((npix + local - 1) // local * local,), (local,))
     cl.enqueue_copy(rt.queue, out, obuf).wait()
     return out
+
+
+OPERATORS = {
+    "reinhard": reinhard_global,
+    "reinhard-local": reinhard_local,
+    "drago": drago,
+    "durand": durand,
+}
+
+
+def tonemap(radiance: np.ndarray, operator: str = "reinhard", **params) -> np.ndarray:
+    """H×W×3 uint8 sRGB preview of a linear radiance map with the named operator.
+
+    ``params`` are the operator's keyword options (e.g. ``key``, ``phi``,
+    ``epsilon`` for ``reinhard-local``; ``bias`` for ``drago``; ``contrast``,
+    ``sigma_space``, ``sigma_range`` for ``durand``); ``None`` values mean the
+    operator's default. Unknown operators or options raise ValueError.
+    """
+    fn = OPERATORS.get(operator)
+    if fn is None:
+        raise ValueError(f"unknown tone-mapping operator {operator!r} (use {', '.join(OPERATORS)})")
+    given = {k: v for k, v in params.items() if v is not None}
+    accepted = set(inspect.signature(fn).parameters) - {"radiance"}
+    unknown = sorted(set(given) - accepted)
+    if unknown:
+        raise ValueError(f"operator {operator!r} has no option {unknown[0]!r} (options: {', '.join(sorted(accepted))})")
+    return fn(radiance, **given)

@@ -1,14 +1,20 @@
-"""Float64 numpy reference of the Debevec & Malik merge that merge_cl runs on OpenCL.
+"""Float64 numpy reference of the radiance merge that merge_cl runs on OpenCL.
 
 Independent of the kernel's table layout: it evaluates eq. (6) of Debevec & Malik 1997
-directly, with the same weightings and the same rule for pixels clipped in every frame.
+directly per pixel, with the weights written out from their definitions (hat, hat × Δt,
+inverse variance s² / (gain·s + read² + Δs²/12)), the white-level cut-off, the
+saturation guard and the rules for pixels clipped in every frame. White levels,
+cut-offs and the noise model are inputs (by default those the merge itself chose,
+from ``merge_cl.noise``), so the comparison checks the kernel, not the estimators.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from merge_cl.merge import frame_weight_tables
+from merge_cl.noise import NoiseModel
+
+GUARD_FACTOR = 1e-4
 
 
 def _shifted(frame: np.ndarray, dx: int, dy: int) -> tuple[np.ndarray, np.ndarray]:
@@ -22,51 +28,100 @@ def _shifted(frame: np.ndarray, dx: int, dy: int) -> tuple[np.ndarray, np.ndarra
     return frame[yc, xc], valid
 
 
-def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="hat_dt"):
+def _g(inv_c: np.ndarray, z: np.ndarray, is16: bool) -> np.ndarray:
+    if is16:
+        return np.interp(np.asarray(z, np.float64) / 257.0, np.arange(256.0), inv_c)
+    return inv_c[np.asarray(z, np.intp)]
+
+
+def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="noise",
+                    white=None, cutoff=None, noise=None, guard=True):
+    """Returns (radiance float64 H×W×3, flags uint8 H×W).
+
+    ``white``, ``cutoff``: per-channel codes; ``noise``: NoiseModel or one per frame.
+    Defaults are taken from a merge_cl plan of the same input (detection only).
+    """
+    from merge_cl.merge import plan_merge
+
     times = np.asarray(times_s, dtype=np.float64)
     inv = np.asarray(inverse_response, dtype=np.float64)
     n = len(frames)
-    offsets = [(0, 0)] * n if offsets is None else offsets
-    wt = frame_weight_tables(times, weighting)
+    offsets = [(0, 0)] * n if offsets is None else [tuple(map(int, o)) for o in offsets]
+    if white is None or cutoff is None or noise is None:
+        plan = plan_merge(frames, times, inv, np.asarray(offsets), weighting, noise, white)
+        white = plan.white if white is None else white
+        cutoff = plan.cutoff if cutoff is None else cutoff
+        noise = plan.noise if noise is None else noise
+    white = np.asarray(white, np.int64)
+    cutoff = np.asarray(cutoff, np.int64)
+    models = [noise] * n if isinstance(noise, NoiseModel) else list(noise)
     h, w = frames[0].shape[:2]
     is16 = frames[0].dtype == np.uint16
-    sw = np.zeros((h, w, 3))
-    sl = np.zeros((h, w, 3))
-    codes = np.arange(256, dtype=np.float64)
+    hat_s = np.ones(n) if weighting == "hat" else times / times.max()
 
-    def lookup(k, samples):
-        out_w = np.empty(samples.shape)
-        out_l = np.empty(samples.shape)
+    def sample(k, est=None):
+        s, valid = _shifted(frames[k], *offsets[k])
+        z = s.astype(np.int64)
+        lin = np.stack([_g(inv[c], z[..., c], is16) for c in range(3)], axis=-1)  # g(z)
+        wk = np.zeros((h, w, 3))
         for c in range(3):
-            z = samples[..., c].astype(np.float64)
-            if is16:
-                u = z / 257.0
-                out_w[..., c] = np.interp(u, codes, wt[k])
-                out_l[..., c] = np.log(np.interp(u, codes, inv[c])) - np.log(times[k])
+            zc = z[..., c]
+            ok = (zc > 0) & (zc < cutoff[c])
+            if weighting == "noise":
+                gw = float(_g(inv[c], np.array([white[c]]), is16)[0])
+                sig = lin[..., c] / gw
+                if is16:
+                    q = 1.0 / (12.0 * float(white[c]) ** 2)
+                else:
+                    # central difference of g (one-sided at the ends), as a fraction of g(white)
+                    zp, zm = np.minimum(zc + 1, 255), np.maximum(zc - 1, 0)
+                    q = ((inv[c][zp] - inv[c][zm]) / (zp - zm) / gw) ** 2 / 12.0
+                if est is not None:  # later passes: the signal predicted by the previous estimate
+                    sig = est[..., c] * times[k] / gw
+                var = models[k].gain * sig + models[k].read ** 2 + q
+                wc = sig**2 / var
+            elif is16:
+                u = zc * (255.0 / white[c])
+                wc = hat_s[k] * np.minimum(u, 255.0 - u)
             else:
-                zi = samples[..., c].astype(np.intp)
-                out_w[..., c] = wt[k][zi]
-                out_l[..., c] = np.log(inv[c][zi]) - np.log(times[k])
-        return out_w, out_l
+                wc = hat_s[k] * np.where(zc <= 127, zc, 255 - zc).astype(np.float64)
+            wk[..., c] = np.where(ok, wc, 0.0)
+        e = lin / times[k]
+        # state: 0 code 0, 1 usable, 2 cut off
+        st = np.where(z == 0, 0, np.where(z >= cutoff[None, None, :], 2, 1))
+        return wk * valid[..., None], e, st, valid
 
-    for k, (f, (dx, dy)) in enumerate(zip(frames, offsets)):
-        s, valid = _shifted(f, int(dx), int(dy))
-        wk, lk = lookup(k, s)
-        wk = wk * valid[..., None]
-        sw += wk
-        sl += wk * lk
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rad = np.exp(sl / sw)
+    n_pass = 2 if weighting == "noise" else 1  # merge_cl.merge.NOISE_PASSES (Granados et al. 2010)
+    est = None
+    for _ in range(n_pass):
+        sw = np.zeros((h, w, 3))
+        sl = np.zeros((h, w, 3))
+        prev = None
+        for k in np.argsort(times, kind="stable"):
+            wk, e, st, valid = sample(int(k), est)
+            if guard and prev is not None:
+                pe, pst, pvalid = prev
+                g_cut = np.array([_g(inv[c], np.array([cutoff[c]]), is16)[0] for c in range(3)]) / times[k]
+                predicted = np.any((pst == 2) | ((pst == 1) & (pe >= g_cut)), axis=2) & pvalid
+                wk = wk * np.where(predicted, GUARD_FACTOR, 1.0)[..., None]
+            sw += wk
+            sl += wk * np.log(e)
+            prev = (e, st, valid)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            est = np.where(sw > 0, np.exp(sl / np.where(sw > 0, sw, 1.0)), 0.0)
+    rad = np.where(sw > 0, est, np.nan)
     ks, kl = int(np.argmin(times)), int(np.argmax(times))
-    s_short, _ = _shifted(frames[ks], *map(int, offsets[ks]))
-    s_long, _ = _shifted(frames[kl], *map(int, offsets[kl]))
+    s_short, _ = _shifted(frames[ks], *offsets[ks])
+    s_long, _ = _shifted(frames[kl], *offsets[kl])
     scale = 257.0 if is16 else 1.0
     high = s_short.astype(np.float64) / scale >= 127.5
-    _, l_short = lookup(ks, s_short)
-    _, l_long = lookup(kl, s_long)
-    fallback = np.where(high, np.exp(l_short), np.exp(l_long))
+    e_short = np.stack([_g(inv[c], s_short[..., c], is16) for c in range(3)], -1) / times[ks]
+    e_long = np.stack([_g(inv[c], s_long[..., c], is16) for c in range(3)], -1) / times[kl]
+    fallback = np.where(high, e_short, e_long)
     empty = sw <= 0
     rad = np.where(empty, fallback, rad)
+    all_high = np.all(empty & high, axis=2)
+    rad[all_high] = rad[all_high].max(axis=1, keepdims=True)
     flags = np.zeros((h, w), np.uint8)
     flags |= np.any(empty & high, axis=2).astype(np.uint8) * 1
     flags |= np.any(empty & ~high, axis=2).astype(np.uint8) * 2

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from merge_cl.merge import CLIPPED_HIGH, CLIPPED_LOW, merge, merge_debevec
+from merge_cl.noise import NoiseModel
 from reference_merge import merge_reference
 
 TIMES = [1 / 256, 1 / 64, 1 / 16, 1 / 4, 1.0]
@@ -27,27 +28,41 @@ def _frames(rng, shape=(67, 91), n=5, dtype=np.uint8):
     return frames
 
 
-@pytest.mark.parametrize("weighting", ["hat", "hat_dt"])
+@pytest.mark.parametrize("guard", [True, False])
+@pytest.mark.parametrize("weighting", ["noise", "hat", "hat_dt"])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_matches_float64_reference(weighting, dtype):
+def test_matches_float64_reference(weighting, dtype, guard):
     rng = np.random.default_rng(7)
     frames = _frames(rng, dtype=dtype)
     offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
-    got = merge_debevec(frames, TIMES, _curve(), offsets, weighting=weighting)
-    ref, flags = merge_reference(frames, TIMES, _curve(), offsets, weighting=weighting)
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    got = merge_debevec(frames, TIMES, _curve(), offsets, weighting=weighting, noise=noise, guard=guard)
+    ref, flags = merge_reference(frames, TIMES, _curve(), offsets, weighting=weighting,
+                                 white=got.white, cutoff=got.cutoff, noise=noise, guard=guard)
     rel = np.abs(got.radiance.astype(np.float64) - ref) / ref
     assert rel.max() <= 1e-5
     np.testing.assert_array_equal(got.clipped, flags)
 
 
+def test_reference_on_sim_bracket_with_fitted_noise(sim_bracket):
+    """Realistic codes (clipping, guard active): kernel equals the float64 reference, default weighting."""
+    cam, br = sim_bracket(curve="filmic", count=5, ev_step=2.0, scene="window", seed=2, width=160, height=120)
+    inv = cam.truth.inverse_response
+    got = merge_debevec(br.pixels, br.times_s, inv)
+    ref, flags = merge_reference(br.pixels, br.times_s, inv, white=got.white, cutoff=got.cutoff, noise=got.noise)
+    assert np.max(np.abs(got.radiance - ref) / ref) <= 1e-5
+    np.testing.assert_array_equal(got.clipped, flags)
+
+
 def test_clipped_everywhere_takes_shortest_or_longest_and_is_flagged():
+    """High: the shortest exposure's value, made neutral (largest channel); low: the longest's."""
     rng = np.random.default_rng(1)
     frames = _frames(rng)
     g = _curve()
     r = merge_debevec(frames, TIMES, g)
     high = r.radiance[5:15, 5:25]
     low = r.radiance[40:50, 60:80]
-    np.testing.assert_allclose(high, np.broadcast_to(g[:, 255] / TIMES[0], high.shape), rtol=1e-6)
+    np.testing.assert_allclose(high, np.full(high.shape, g[:, 255].max() / TIMES[0]), rtol=1e-6)
     np.testing.assert_allclose(low, np.broadcast_to(g[:, 0] / TIMES[-1], low.shape), rtol=1e-6)
     assert np.all(r.clipped[5:15, 5:25] == CLIPPED_HIGH)
     assert np.all(r.clipped[40:50, 60:80] == CLIPPED_LOW)
@@ -77,8 +92,9 @@ def test_offsets_shift_the_sampling():
     t = TIMES[:3]
     dx, dy = 4, -3
     shifted = [np.roll(np.roll(f, -dy, axis=0), -dx, axis=1) for f in base]
-    a = merge(base, t, _curve())
-    b = merge(shifted, t, _curve(), offsets=[(dx, dy)] * 3)
+    nm = NoiseModel.from_electrons(8000.0, 3.0)  # given: a fit would see the rolled-in borders
+    a = merge_debevec(base, t, _curve(), noise=nm).radiance
+    b = merge_debevec(shifted, t, _curve(), offsets=[(dx, dy)] * 3, noise=nm).radiance
     np.testing.assert_allclose(b[10:50, 10:70], a[10:50, 10:70], rtol=1e-6)
 
 

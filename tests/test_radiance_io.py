@@ -82,3 +82,10 @@ def test_reads_debevec_memorial_hdr_with_view_line_first():
     rad, _ = read_radiance(path)
     assert rad.shape == (768, 512, 3)
     assert np.all(np.isfinite(rad)) and rad.max() > 100 * np.median(rad)
+
+
+def test_outputs_get_ordinary_permissions(tmp_path):
+    from capture import radiance_io
+
+    path = write_radiance(tmp_path / "m.exr", _map())
+    assert path.stat().st_mode & 0o777 == 0o666 & ~radiance_io._UMASK

@@ -1,51 +1,72 @@
-"""`hdrcap daemon`: capture and merge brackets continuously."""
+"""`hdrcap daemon`: capture, align, merge and write brackets continuously (see :mod:`capture.daemon`).
+
+Options given on the command line override the config file (``--config``);
+each maps to one config key (shown in ``--help``), validated by the same rules.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
+import os
+import sys
+import threading
 
-from ..errors import EXIT_OK, UserError
+from ..errors import UserError
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..bracket import parse_exposure_time
-    from ..daemon import DaemonOptions, run_daemon
+    from ..daemon import run_daemon
 
-    try:
-        center = parse_exposure_time(args.center)
-    except ValueError as exc:
-        raise UserError(f"--center: {exc}") from None
-    if args.ev_step <= 0:
-        raise UserError(f"--ev-step {args.ev_step}: must be positive")
-    if args.frames < 2:
-        raise UserError(f"--frames {args.frames}: a bracket needs at least 2 frames")
     if args.brackets is not None and args.brackets < 1:
         raise UserError(f"--brackets {args.brackets}: must be at least 1")
-    opts = DaemonOptions(
-        camera_uri=args.camera,
-        out_dir=Path(args.out),
-        brackets=args.brackets,
-        center_s=center,
-        ev_step=args.ev_step,
-        frames=args.frames,
-        interval_s=args.interval,
-        fmt="." + args.format,
-        align=not args.no_align,
-    )
-    return run_daemon(opts)
+    overrides: dict[str, object] = {}
+    for opt, key in (("camera", "camera.uri"), ("out", "output.dir"), ("center", "bracket.center"),
+                     ("ev_step", "bracket.ev_step"), ("frames", "bracket.frames"), ("format", "output.format"),
+                     ("listen", "http.listen")):
+        value = getattr(args, opt)
+        if value is not None:
+            overrides[key] = value
+    if args.interval is not None:
+        overrides["schedule.interval_s"] = args.interval
+        overrides["schedule.mode"] = "interval"
+    if args.no_align:
+        overrides["pipeline.align"] = False
+    if args.log_json:
+        overrides["log.format"] = "json"
+    if args.auto_bracket:
+        overrides["bracket.mode"] = "auto"
+    if args.config is None and "output.dir" not in overrides:
+        overrides["output.dir"] = "out"
+    code = run_daemon(args.config, overrides, brackets=args.brackets)
+    if any(t.name in ("hdrcap-align", "hdrcap-merge") and t.is_alive() for t in threading.enumerate()):
+        # Stopped while a stage was inside a long kernel: its result is discarded anyway; exit now rather
+        # than wait for it (outputs are written atomically and the writer has finished).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _int_arg(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("daemon", help="capture, align, merge and write brackets continuously")
-    d.add_argument("--camera", required=True, metavar="URI", help="camera URI, e.g. sim://?scene=window")
-    d.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
-    d.add_argument("--brackets", type=int, metavar="N", help="stop after N brackets (default: run until stopped)")
-    d.add_argument("--center", default="1/60", metavar="T", help="centre exposure in seconds (default 1/60)")
-    d.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
-    d.add_argument("--frames", type=int, default=5, metavar="N", help="frames per bracket (default 5)")
-    d.add_argument("--interval", type=float, default=0.0, metavar="S", help="seconds between bracket starts")
-    d.add_argument("--format", choices=("exr", "hdr"), default="exr", help="radiance file format")
-    d.add_argument("--no-align", action="store_true", help="skip MTB alignment")
+    d.add_argument("--config", metavar="FILE", help="TOML config (see hdrcap.example.toml); options below override it")
+    d.add_argument("--camera", metavar="URI", help="camera URI, e.g. sim://?scene=window [camera.uri]")
+    d.add_argument("--out", metavar="DIR", help="output folder (default: out) [output.dir]")
+    d.add_argument("--brackets", type=_int_arg, metavar="N", help="stop after N written brackets (default: run until stopped)")
+    d.add_argument("--center", metavar="T", help="centre exposure in seconds (default 1/60) [bracket.center]")
+    d.add_argument("--ev-step", type=float, metavar="S", help="stops between frames (default 2) [bracket.ev_step]")
+    d.add_argument("--frames", type=_int_arg, metavar="N", help="frames per bracket (default 5) [bracket.frames]")
+    d.add_argument("--auto-bracket", action="store_true", help="choose exposures from the last map [bracket.mode]")
+    d.add_argument("--interval", type=float, metavar="S", help="seconds between bracket starts [schedule.interval_s]")
+    d.add_argument("--format", choices=("exr", "hdr"), help="radiance file format (default exr) [output.format]")
+    d.add_argument("--no-align", action="store_true", help="skip MTB alignment [pipeline.align]")
+    d.add_argument("--listen", metavar="HOST:PORT", help="HTTP address (default 127.0.0.1:8765; '' disables) [http.listen]")
+    d.add_argument("--log-json", action="store_true", help="JSON log lines [log.format]")
     d.set_defaults(func=run)

@@ -39,6 +39,31 @@ def _frame_times(frames, times: list[float] | None) -> list[float]:
     return [float(f.exif_exposure_s) for f in frames]
 
 
+def _stored_curve(args: argparse.Namespace, frames):
+    """Current stored curve for --camera-id, else for the frames' EXIF identity when one is stored."""
+    from calib.store import CalibrationStore, CameraKey, default_store_path
+
+    if args.camera_id:
+        key = CameraKey.parse(args.camera_id)
+    else:
+        f = frames[0]
+        if not (f.make or f.model or f.serial):
+            return None, None
+        key = CameraKey(f.make or "", f.model or "", f.serial or "")
+    path = Path(args.store) if args.store else default_store_path()
+    if not path.is_file():
+        if args.camera_id:
+            raise UserError(f"--camera-id {args.camera_id}: calibration store {path} does not exist")
+        return None, None
+    with CalibrationStore(path, readonly=True) as store:
+        stored = store.current_curve(key)
+    if stored is None:
+        if args.camera_id:
+            raise UserError(f"--camera-id {args.camera_id}: no curve stored for {key} in {path}")
+        return None, None
+    return stored.curve.inverse, f"store:{path}#{stored.id}"
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -56,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
     inv = load_curve(args.curve).inverse if args.curve else None
+    if inv is None:
+        inv, args.curve = _stored_curve(args, frames)
     result = process_bracket(
         [f.pixels for f in frames],
         times,
@@ -64,16 +91,24 @@ def run(args: argparse.Namespace) -> int:
         reference=args.reference,
         weighting=args.weighting,
         preview=args.preview is not None,
+        deghost=args.deghost,
+        exposure_source="pixels" if args.trust_pixels else "metadata",
+        verify=True,
     )
     first = frames[0]
     meta = {
-        "exposure_times_s": ",".join(repr(float(t)) for t in times),
+        "exposure_times_s": ",".join(repr(float(t)) for t in result.times_used),
         "frames": ",".join(f.path.name for f in frames),
         "camera": " ".join(x for x in (first.make, first.model, first.serial) if x) or "unknown",
         "curve": str(args.curve) if args.curve else result.curve_source,
         "weighting": args.weighting,
         "units": "relative radiance (inverse response / exposure time)",
     }
+    if args.trust_pixels:
+        meta["exposure_source"] = "pixels"
+        meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
+    if result.ghost is not None:
+        meta["ghost_pixels"] = int(np.count_nonzero(result.ghost))
     if result.alignment is not None:
         meta["offsets"] = json.dumps(result.alignment.offsets)
         meta["reference_frame"] = frames[result.alignment.reference].path.name
@@ -85,6 +120,11 @@ def run(args: argparse.Namespace) -> int:
     n_clip = int(np.count_nonzero(result.clipped))
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {meta['curve']}, "
           f"{n_clip} pixel(s) clipped in every frame)")
+    if result.exposure_check is not None:
+        for line in result.exposure_check.messages([f.path.name for f in frames]):
+            print(f"  warning: {line}" + ("" if args.trust_pixels else " (use --trust-pixels to merge with it)"))
+    if result.ghost is not None:
+        print(f"  ghost removal: {int(np.count_nonzero(result.ghost))} pixel(s) filled from single frames")
     if result.alignment is not None:
         for f, (dx, dy), c in zip(frames, result.alignment.offsets, result.alignment.confidence):
             print(f"  {f.path.name}: dx={dx:+d} dy={dy:+d} confidence={c:.3f}")
@@ -96,9 +136,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("frames", nargs="+", metavar="FRAME", help="8/16-bit PNG, TIFF or JPEG frames")
     m.add_argument("--times", nargs="+", metavar="T", help="exposure times in seconds (1/60 allowed); default: EXIF")
     m.add_argument("--curve", metavar="FILE", help="inverse response (.csv code,r,g,b or .npy); default: recovered from the frames")
+    m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve (MAKE/MODEL/SERIAL or a name)")
+    m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
     m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
     m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame (default: the middle exposure)")
-    m.add_argument("--weighting", choices=("hat_dt", "hat"), default="hat_dt", help="merge weights (default hat_dt)")
+    m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise",
+                   help="merge weights: noise-optimal inverse variance (default), hat×Δt, or the paper's hat")
+    m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
+    m.add_argument("--trust-pixels", action="store_true",
+                   help="merge with the exposure ratios measured from the pixels instead of the metadata")
     m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
     m.add_argument("--preview", metavar="JPG", help="also write a tone-mapped preview")
     m.add_argument("-o", "--output", required=True, metavar="OUT", help="output .exr, .hdr or .pfm")

@@ -19,11 +19,21 @@ URI options (``sim://?scene=window&seed=3&curve=filmic&…``): ``scene``
 (name or .exr/.hdr path), ``scale`` (file scenes), ``seed``, ``curve``,
 ``width``, ``height``, ``shake``, ``mover`` (0/1), ``raw`` (0, 12, 14),
 ``full_well``, ``read_noise``, ``iso``.
+
+Fault injection (for the daemon's fault tests; all off by default):
+``fail_every=N`` — every N-th call of :meth:`SimCamera.capture` on one opened
+instance raises :class:`~capture.camera.CameraDisconnected` and the instance
+stays disconnected until it is closed and a new one opened (as a USB camera
+that was unplugged); ``truncate_every=N`` — every N-th capture returns a frame
+whose pixel array lost its bottom half (a truncated transfer; the frame's
+metadata is unchanged, so only a size check notices); ``delay=S`` — each
+capture takes S extra seconds (a slow camera).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -32,7 +42,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit
 import numpy as np
 
 from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
-from capture.camera import CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
+from capture.camera import CameraBase, CameraDisconnected, CameraError, CameraIdentity, Frame, FrameMeta
 from capture.sim.response import CURVES, encode_8bit, inverse_response
 from capture.sim.scenes import SCENES, FileScene, Rendered, WaveTexture, make_scene
 from capture.sim.sensor import SensorModel, noise_rng
@@ -124,6 +134,9 @@ class SimCamera(CameraBase):
         iso: float = 100.0,
         scale: float = 1.0,
         uri: str | None = None,
+        fail_every: int = 0,
+        truncate_every: int = 0,
+        delay: float = 0.0,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise CameraError(f"sim camera: seed must be an integer >= 0, got {seed!r}")
@@ -146,6 +159,14 @@ class SimCamera(CameraBase):
         if 2 * shake >= min(self.width, self.height):
             raise CameraError(f"sim camera: shake {shake} px is too large for a {self.width}x{self.height} frame")
         self.shake = int(shake)
+        for name, v in (("fail_every", fail_every), ("truncate_every", truncate_every)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise CameraError(f"sim camera: {name} must be an integer >= 0, got {v!r}")
+        if not isinstance(delay, (int, float)) or not math.isfinite(delay) or not 0 <= delay <= 60:
+            raise CameraError(f"sim camera: delay must be 0..60 s, got {delay!r}")
+        self.fail_every, self.truncate_every, self.delay = int(fail_every), int(truncate_every), float(delay)
+        self._calls = 0
+        self._disconnected = False
         self.identity = CameraIdentity("hdrcap", "SimCam", f"SIM-{self.seed:04d}")
         self.uri = uri or self._canonical_uri(scale)
         self._supported = nominal_shutter_speeds(1 / 8000, 30.0)
@@ -218,6 +239,7 @@ class SimCamera(CameraBase):
             "width": ("width", int), "height": ("height", int), "shake": ("shake", int),
             "mover": ("mover", _parse_bool), "raw": ("raw_bits", int), "full_well": ("full_well", float),
             "read_noise": ("read_noise", float), "iso": ("iso", float), "scale": ("scale", float),
+            "fail_every": ("fail_every", int), "truncate_every": ("truncate_every", int), "delay": ("delay", float),
         }
         kwargs: dict[str, object] = {}
         try:
@@ -266,6 +288,12 @@ class SimCamera(CameraBase):
     def capture(self) -> Frame:
         """Render, expose, add noise and encode one frame; increments the sequence."""
         self._check_open()
+        self._calls += 1
+        if self._disconnected or (self.fail_every and self._calls % self.fail_every == 0):
+            self._disconnected = True
+            raise CameraDisconnected(f"camera {self.uri!r} disconnected (simulated, fail_every={self.fail_every})")
+        if self.delay:
+            time.sleep(self.delay)
         seq = self._sequence
         t_true = true_time_for_nominal(self._nominal)
         radiance = self._frame_scene(seq).radiance
@@ -279,6 +307,8 @@ class SimCamera(CameraBase):
             pixels = encode_8bit(xp, self.curve)
             bits = 8
         self._sequence += 1
+        if self.truncate_every and self._calls % self.truncate_every == 0:
+            pixels = pixels[: pixels.shape[0] // 2]
         meta = FrameMeta(
             camera=self.identity, nominal_exposure_s=float(self._nominal), true_exposure_s=t_true,
             iso=float(self.sensor.iso), f_number=None, captured_at=datetime.now(timezone.utc),

@@ -1,0 +1,129 @@
+"""How well a bracket agrees with an inverse response curve (calibration drift check).
+
+With the right inverse response ``I`` and exposure times, every well-exposed
+pixel gives the same radiance estimate ``E = I(z) / t`` in every frame
+(Debevec & Malik 1997, eq. 2: ``ln E = g(z) - ln t``).  The disagreement of
+co-located estimates between frames, in stops, therefore measures how far the
+curve (or the times) is from the camera that took the bracket.
+
+Choices: pairs are frames adjacent in exposure time (they overlap most);
+"well exposed" means codes ``lo..hi`` (default 10..245) in both frames of the
+pair, per channel; co-location uses the alignment offsets (OpenCV's
+convention, as :func:`merge_cl.align.align_mtb` returns them: the translation
+that lines a frame up with the reference); frames larger than ``max_pixels``
+are visited on a regular stride grid.  The per-pair mean log ratio is part of
+the disagreement (a wrong time or a wrong curve both show up there).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .curve import validate_inverse_response
+from .debevec import _validate_times
+from .sampling import as_frame_list
+
+__all__ = ["ConsistencyReport", "PairConsistency", "bracket_consistency"]
+
+
+@dataclass(frozen=True)
+class PairConsistency:
+    """Disagreement of one frame pair (indices into the frames as given)."""
+
+    frame_a: int
+    frame_b: int
+    rms_stops: float  # RMS of log2(E_a / E_b) over the pair's samples
+    mean_stops: float  # mean of log2(E_a / E_b): a systematic offset (time or curve error)
+    n_samples: int
+
+
+@dataclass(frozen=True)
+class ConsistencyReport:
+    rms_stops: float  # RMS over all pairs' samples together
+    pairs: list[PairConsistency]
+    n_samples: int
+
+
+def _overlap(h: int, w: int, oa: tuple[int, int], ob: tuple[int, int]):
+    """Slices of frame a and frame b that show the same reference pixels."""
+    # Reference pixel (x, y) is frame k's pixel (x - dx_k, y - dy_k).
+    dxa, dya = oa
+    dxb, dyb = ob
+    x0 = max(0, dxa, dxb)
+    x1 = min(w, w + dxa, w + dxb)
+    y0 = max(0, dya, dyb)
+    y1 = min(h, h + dya, h + dyb)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (
+        (slice(y0 - dya, y1 - dya), slice(x0 - dxa, x1 - dxa)),
+        (slice(y0 - dyb, y1 - dyb), slice(x0 - dxb, x1 - dxb)),
+    )
+
+
+def bracket_consistency(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    inverse_response: NDArray[np.float64],
+    offsets: Sequence[tuple[int, int]] | None = None,
+    *,
+    lo: int = 10,
+    hi: int = 245,
+    max_pixels: int = 1 << 20,
+) -> ConsistencyReport:
+    """RMS disagreement (stops) of exposure-normalised radiance between adjacent frames.
+
+    ``frames`` uint8 ``H x W x 3`` (or grey), ``times_s`` seconds,
+    ``inverse_response`` ``(3, 256)``, ``offsets`` per-frame ``(dx, dy)`` or
+    None.  Raises ``ValueError`` for bad input or when no pair has a
+    well-exposed co-located pixel.
+    """
+    flist = as_frame_list(frames)
+    times = _validate_times(times_s, len(flist))
+    inv = validate_inverse_response(inverse_response)
+    if offsets is None:
+        offs = [(0, 0)] * len(flist)
+    else:
+        offs = [(int(o[0]), int(o[1])) for o in offsets]
+        if len(offs) != len(flist):
+            raise ValueError(f"got {len(flist)} frames but {len(offs)} offsets")
+    if not 0 < lo < hi < 255:
+        raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
+    log_inv = np.log2(inv)
+    h, w = flist[0].shape[:2]
+    stride = max(1, int(np.ceil(np.sqrt(h * w / max_pixels))))
+    order = np.argsort(times)
+    pairs: list[PairConsistency] = []
+    total_sq = 0.0
+    total_n = 0
+    for a, b in zip(order[:-1], order[1:]):
+        sl = _overlap(h, w, offs[a], offs[b])
+        if sl is None:
+            pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
+            continue
+        za = flist[a][sl[0]][::stride, ::stride]
+        zb = flist[b][sl[1]][::stride, ::stride]
+        if za.ndim == 2:
+            za, zb = za[..., None], zb[..., None]
+        ds = []
+        for c in range(za.shape[2]):
+            ca, cb = za[..., c], zb[..., c]
+            ok = (ca >= lo) & (ca <= hi) & (cb >= lo) & (cb <= hi)
+            ds.append(
+                (log_inv[c, ca[ok]] - np.log2(times[a])) - (log_inv[c, cb[ok]] - np.log2(times[b]))
+            )
+        d = np.concatenate(ds)
+        if d.size == 0:
+            pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
+            continue
+        sq = float(np.sum(d**2))
+        pairs.append(PairConsistency(int(a), int(b), float(np.sqrt(sq / d.size)), float(d.mean()), int(d.size)))
+        total_sq += sq
+        total_n += int(d.size)
+    if total_n == 0:
+        raise ValueError(f"no frame pair has co-located pixels with codes {lo}..{hi}; nothing to compare")
+    return ConsistencyReport(rms_stops=float(np.sqrt(total_sq / total_n)), pairs=pairs, n_samples=total_n)

@@ -1,0 +1,255 @@
+"""Polynomial response with exposure-ratio re-estimation, Mitsunaga & Nayar 1999.
+
+Mitsunaga & Nayar 1999, "Radiometric self calibration", CVPR, sec. 3: the
+inverse response is a polynomial of the normalised code ``M = z / 255``,
+
+    I(M) = sum_{n=0}^{N} c_n M^n,   I(1) = 1  (i.e. sum c_n = 1),
+
+and for a scene point ``p`` seen in consecutive frames ``q, q+1`` with exposure
+ratio ``R_q = t_q / t_{q+1}``, ``I(M_{p,q}) = R_q I(M_{p,q+1})``.  Minimising
+
+    eps = sum_q sum_p [I(M_{p,q}) - R_q I(M_{p,q+1})]^2
+
+over ``c`` (linear, with ``c_N`` eliminated by the constraint) for fixed
+``R``, then updating ``R_q = mean_p I(M_{p,q}) / I(M_{p,q+1})`` (eq. 9 of the
+paper), and repeating from the nominal ratios until the ratios stop changing,
+recovers the response *and* the true exposure ratios — the point of the method
+when the marked shutter speeds (1/15, 1/60 …) are not the real ones (1/16,
+1/64 …).
+
+Choices where the paper is silent:
+
+* **Samples**: every informative histogram tuple (Grossberg & Nayar 2003,
+  :func:`calib.sampling.quantile_tuples`) weighted by its pixel share; a pair
+  enters only when both codes lie in ``[lo, hi]`` (default 5..250: away from
+  clipping).  No pixel correspondence needed.
+* **Channels**: one polynomial per channel, **one set of ratios** for all
+  channels (the exposure is physical), **one order** for all channels.
+* **Order**: for ``N = 1 .. max_order`` (default 10) the full iteration is
+  run; the error is the weighted RMS of ``I(M_q) - R_q I(M_{q+1})`` relative
+  to ``I(M_q)``, summed over channels.  Among the orders whose curve is
+  positive and non-decreasing over the constrained codes of every channel
+  (within ``1e-6``), the smallest whose error is within ``order_tolerance``
+  (default 5 %) of the best is chosen.
+* **Ratio update**: weighted mean of ``I(M_q) / I(M_{q+1})`` over the pairs
+  where both codes lie in ``[ratio_lo, hi]`` (default 20..250), so that the
+  polynomial's weakest part (the toe, where relative errors explode) does not
+  pull the ratios.  Stop when the largest change of ``ln R`` is below ``tol``
+  (default ``1e-7``) or after ``max_iter`` rounds (default 100).
+* **Exponential ambiguity** (Grossberg & Nayar 2003): the data determine
+  curve and ratios only up to ``I -> I^gamma, R -> R^gamma``; left free, the
+  iteration drifts along it (measured: all ratios 20–55 % off on the
+  simulated camera).  After every update the ratios are rescaled so that
+  their geometric mean equals the nominal ratios' one: the *relative* ratios
+  are estimated, the total span of the bracket is taken from the nominal
+  times (off by 0.6 % per ratio for marked 1/4 … 1/1000 vs true 1/4 … 1/1024).
+* **Times**: ``summary["times_s_estimated"]`` are the estimated ratios chained
+  from the shortest frame, scaled so that their geometric mean equals the
+  nominal one (only ratios are knowable).  ``summary["ratios_nominal"]`` and
+  ``summary["ratios_estimated"]`` list ``t_{q+1} / t_q`` (> 1) per pair in
+  increasing-exposure order.
+* **Curve**: ``I(z / 255)`` at the constrained codes; codes where the
+  polynomial is not positive, or that no sample constrains, are filled /
+  extrapolated in ``ln I`` as in :mod:`calib.debevec`, then made strictly
+  increasing (isotonic regression); normalised so that code 128 is 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .debevec import _extrapolate_ends, _monotone, _validate_times
+from .robertson import _fill_log
+from .sampling import as_frame_list, quantile_tuples
+
+__all__ = ["calibrate_mitsunaga_nayar"]
+
+METHOD = "mitsunaga-nayar-1999/grossberg-nayar-2003-histogram-tuples"
+
+
+def _pairs(codes: NDArray[np.uint8], widths: NDArray[np.float64], q: int, lo: int, hi: int):
+    a = codes[:, q].astype(np.intp)
+    b = codes[:, q + 1].astype(np.intp)
+    keep = (a >= lo) & (a <= hi) & (b >= lo) & (b <= hi)
+    return a[keep], b[keep], widths[keep]
+
+
+_POWERS = (np.arange(N_CODES) / 255.0)[:, None] ** np.arange(11)[None, :]
+
+
+def _fit_poly(pairs, ratios: NDArray[np.float64], order: int) -> NDArray[np.float64]:
+    """Weighted LSQ coefficients c_0..c_N with sum c = 1 for one channel."""
+    rows, rhs = [], []
+    for (a, b, w), r in zip(pairs, ratios):
+        if a.size == 0:
+            continue
+        d = _POWERS[a, : order + 1] - r * _POWERS[b, : order + 1]  # (n, N+1)
+        sw = np.sqrt(w)[:, None]
+        rows.append(sw * (d[:, :-1] - d[:, -1:]))
+        rhs.append(-sw[:, 0] * d[:, -1])
+    a_mat = np.concatenate(rows)
+    b_vec = np.concatenate(rhs)
+    c_free = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
+    return np.concatenate((c_free, [1.0 - c_free.sum()]))
+
+
+def _poly_table(c: NDArray[np.float64]) -> NDArray[np.float64]:
+    m = np.arange(N_CODES) / 255.0
+    return np.polynomial.polynomial.polyval(m, c)
+
+
+def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter):
+    """Alternate polynomial fit and ratio update; returns (tables, ratios, iterations, error)."""
+    ratios = ratios0.copy()
+    n_ch = len(all_pairs)
+    it = 0
+    for it in range(1, max_iter + 1):
+        tables = [_poly_table(_fit_poly(all_pairs[c], ratios, order)) for c in range(n_ch)]
+        new = np.empty_like(ratios)
+        for q in range(ratios.size):
+            num = den = 0.0
+            for c in range(n_ch):
+                a, b, w = ratio_pairs[c][q]
+                ia, ib = tables[c][a], tables[c][b]
+                ok = (ia > 0) & (ib > 0)
+                num += float((w[ok] * ia[ok] / ib[ok]).sum())
+                den += float(w[ok].sum())
+            new[q] = num / den if den > 0 else ratios[q]
+        if (new > 0).all():  # exponential ambiguity: hold the geometric mean at the nominal one
+            new *= np.exp(np.mean(np.log(ratios0)) - np.mean(np.log(new)))
+        step = float(np.max(np.abs(np.log(new) - np.log(ratios)))) if (new > 0).all() else np.inf
+        if not np.isfinite(step):
+            break
+        ratios = new
+        if step < tol:
+            break
+    tables = [_poly_table(_fit_poly(all_pairs[c], ratios, order)) for c in range(n_ch)]
+    sq = sw = 0.0
+    for c in range(n_ch):
+        for (a, b, w), r in zip(all_pairs[c], ratios):
+            ia, ib = tables[c][a], tables[c][b]
+            scale = np.maximum(np.abs(ia), 1e-12)
+            sq += float((w * ((ia - r * ib) / scale) ** 2).sum())
+            sw += float(w.sum())
+    return tables, ratios, it, float(np.sqrt(sq / sw))
+
+
+def calibrate_mitsunaga_nayar(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    *,
+    max_order: int = 10,
+    order_tolerance: float = 0.05,
+    tol: float = 1e-7,
+    max_iter: int = 100,
+    lo: int = 5,
+    hi: int = 250,
+    ratio_lo: int = 20,
+    mask: NDArray[np.bool_] | None = None,
+) -> ResponseCurve:
+    """Recover a polynomial inverse response and the true exposure ratios (Mitsunaga & Nayar 1999).
+
+    ``times_s`` are the *nominal* exposure times (only their ratios are used,
+    as the starting point).  Returns a :class:`calib.curve.ResponseCurve`
+    whose ``summary`` adds ``ratios_nominal``, ``ratios_estimated`` and
+    ``times_s_estimated`` (in the frames' given order) and whose ``params``
+    hold the chosen ``order``, the coefficients per channel and the error of
+    every order tried.  Raises ``ValueError`` for bad input or a bracket with
+    no usable pair of frames.
+    """
+    flist = as_frame_list(frames)
+    times = _validate_times(times_s, len(flist))
+    if isinstance(max_order, bool) or not 1 <= int(max_order) <= 10:
+        raise ValueError(f"max_order must be between 1 and 10, got {max_order}")
+    if not 0 < lo < ratio_lo < hi < N_CODES - 1:
+        raise ValueError(f"need 0 < lo < ratio_lo < hi < 255, got lo={lo} ratio_lo={ratio_lo} hi={hi}")
+    order_idx = np.argsort(times)
+    ts = times[order_idx]
+    tuples = quantile_tuples(flist, mask)
+    n_pairs = len(flist) - 1
+    all_pairs, ratio_pairs = [], []
+    for codes, widths in tuples:
+        cs = codes[:, order_idx]
+        all_pairs.append([_pairs(cs, widths, q, lo, hi) for q in range(n_pairs)])
+        ratio_pairs.append([_pairs(cs, widths, q, ratio_lo, hi) for q in range(n_pairs)])
+    for q in range(n_pairs):
+        if sum(p[q][0].size for p in all_pairs) == 0:
+            raise ValueError(
+                f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
+                f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
+            )
+    ratios0 = ts[:-1] / ts[1:]
+
+    constrained = np.zeros((len(tuples), N_CODES), dtype=bool)
+    for c, pairs in enumerate(all_pairs):
+        for a, b, _ in pairs:
+            constrained[c, a] = constrained[c, b] = True
+
+    errors: dict[int, float] = {}
+    fits = {}
+    for order in range(1, int(max_order) + 1):
+        tables, ratios, it, err = _solve(all_pairs, ratio_pairs, ratios0, order, tol, int(max_iter))
+        ok = all(
+            (tab[con] > 0).all() and (np.diff(tab[con]) >= -1e-6).all()
+            for tab, con in zip(tables, constrained)
+        )
+        errors[order] = err
+        if ok and np.isfinite(err):
+            fits[order] = (tables, ratios, it)
+    if not fits:
+        raise ValueError(
+            "Mitsunaga-Nayar: no polynomial order up to "
+            f"{max_order} gives a positive, increasing curve over the constrained codes"
+        )
+    best = min(errors[o] for o in fits)
+    order = min(o for o in fits if errors[o] <= (1.0 + order_tolerance) * best)
+    tables, ratios, iterations = fits[order]
+
+    g_all = np.empty((len(tuples), N_CODES))
+    unconstrained = np.empty((len(tuples), N_CODES), dtype=bool)
+    for c, tab in enumerate(tables):
+        valid = constrained[c] & (tab > 0)
+        g = _fill_log(np.log(np.where(valid, tab, 1.0)), valid)
+        g = _extrapolate_ends(g, valid, 8, 1e-4)
+        hits = np.bincount(tuples[c][0].ravel(), minlength=N_CODES).astype(np.float64)
+        g_all[c] = _monotone(g - g[NORM_CODE], 1.0 + hits)
+        unconstrained[c] = ~valid
+    if len(tuples) == 1:
+        g_all = np.repeat(g_all, 3, axis=0)
+        unconstrained = np.repeat(unconstrained, 3, axis=0)
+
+    t_sorted = np.concatenate(([1.0], np.cumprod(1.0 / ratios)))
+    t_sorted *= np.exp(np.mean(np.log(ts)) - np.mean(np.log(t_sorted)))
+    t_est = np.empty_like(t_sorted)
+    t_est[order_idx] = t_sorted
+    shape = flist[0].shape
+    return ResponseCurve(
+        inverse=np.exp(g_all),
+        method=METHOD,
+        residual=errors[order],
+        unconstrained=unconstrained,
+        summary={
+            "n_frames": len(flist),
+            "times_s": times.tolist(),
+            "times_s_estimated": t_est.tolist(),
+            "ratios_nominal": (1.0 / ratios0).tolist(),
+            "ratios_estimated": (1.0 / ratios).tolist(),
+            "n_samples": int(min(t[0].shape[0] for t in tuples)),
+            "image_size": (int(shape[0]), int(shape[1])),
+            "channels": 1 if len(shape) == 2 else 3,
+        },
+        params={
+            "order": int(order),
+            "errors_by_order": {int(k): float(v) for k, v in errors.items()},
+            "iterations": int(iterations),
+            "max_order": int(max_order),
+            "order_tolerance": float(order_tolerance),
+            "lo": int(lo),
+            "hi": int(hi),
+            "ratio_lo": int(ratio_lo),
+        },
+    )

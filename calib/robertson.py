@@ -1,0 +1,313 @@
+"""Camera response recovery by maximum likelihood, Robertson, Borman & Stevenson 2003.
+
+Robertson, Borman & Stevenson 2003, "Estimation-theoretic approach to dynamic
+range enhancement using multiple exposures", Journal of Electronic Imaging
+12(2), sec. 3: with codes ``z_ij`` of pixel ``i`` in frame ``j``, exposure
+times ``t_j`` and the inverse response ``I(z)`` (relative exposure per code),
+minimise
+
+    sum_ij w(z_ij) (I(z_ij) - t_j E_i)^2
+
+by alternating the two closed-form steps (eqs. 8 and 10 of the paper)
+
+    E_i  = sum_j w(z_ij) t_j I(z_ij) / sum_j w(z_ij) t_j^2
+    I(m) = mean of t_j E_i over all (i, j) with z_ij = m
+
+and renormalising ``I`` after every round (the paper fixes ``I(128) = 1``,
+as does :mod:`calib.curve`).  Choices where the paper is silent or where this
+implementation differs, all deliberate:
+
+* **Data = histogram tuples, weighted by pixel share.**  Instead of visiting
+  every pixel of every frame (OpenCV's ``CalibrateRobertson`` does, and takes
+  over a minute on 12 MP), the solver runs on every informative code tuple of
+  the bracket's histograms (Grossberg & Nayar 2003, see
+  :func:`calib.sampling.quantile_tuples`), each weighted by the share of
+  pixels it stands for.  For an aligned static scene whose brightness transfer
+  between exposures is monotone that is the same data, at most
+  ``P * 255 + 1`` rows per channel whatever the image size, it needs no pixel
+  correspondence (shake and misregistration do not corrupt it) and it is
+  deterministic.
+* **Weights**: the paper's Gaussian-like ``w(z) = exp(-4 (z - 127.5)^2 /
+  127.5^2)``; clipped codes 0 and 255 get weight 0 and never enter the
+  ``I(m)`` update (they only bound the exposure: censored, as in
+  :mod:`calib.debevec`).
+* **Start**: the Debevec–Malik curve of the same bracket (``init="debevec"``,
+  default) or the paper's linear ``I(z) = z / 128`` (``init="linear"``).
+  Measured on the simulated camera (tests/test_calibration.py): brackets 2
+  stops apart split the codes into chains ``m, 4m, 16m …`` that the ML
+  objective couples only through sub-code overlaps, so the plain iteration's
+  leading eigenvalue gap is ~2e-5 — from a linear start 2000 rounds leave it
+  0.05–0.08 stops RMS off the truth, and its exact fixed point is 0.1–0.2
+  stops off.  A good start plus the prior below makes the rounds refinements.
+* **Smoothness prior** (a deviation from the paper, like Debevec's lambda):
+  after each ``I(m)`` update, ``ln I`` is replaced by the minimiser of
+  ``sum_m c_m (g_m - ln I_m)^2 + smoothness^2 sum (second differences of g)^2``
+  with ``c_m`` the per-code data mass times ``w(m)`` (mean 1), a banded
+  sparse solve; ``smoothness=0`` gives the paper's plain iteration.
+* **Stop**: when the largest change of ``ln I`` over the constrained codes in
+  one round falls below ``tol`` (default ``1e-5``), or after ``max_iter``
+  rounds (default 50); the number of rounds and whether it converged are
+  reported in ``params``.  A capped run still returns its current estimate
+  (the cap is what keeps a 12 MP bracket far under 2 s).
+* **Unconstrained codes**: codes no unclipped tuple hit get ``ln I``
+  interpolated linearly between the neighbouring constrained codes; below the
+  first / above the last constrained code ``ln I`` is extrapolated linearly
+  (shared with :mod:`calib.debevec`); all are flagged in
+  ``ResponseCurve.unconstrained``.
+* **Monotonicity**: weighted isotonic regression of ``ln I`` as in
+  :mod:`calib.debevec`, then strictly increasing by ``1e-9 z``.
+* **Residual**: RMS over the data of ``ln I(z_ij) - ln(t_j E_i)``, weighted by
+  ``w(z_ij)`` and the pixel share (natural-log units, comparable with the
+  Debevec solver's residual).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.linalg import spsolve
+
+from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .debevec import calibrate_debevec, _extrapolate_ends, _monotone, _validate_times
+from .sampling import as_frame_list, quantile_tuples
+
+__all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
+
+METHOD = "robertson-2003/grossberg-nayar-2003-histogram-tuples"
+
+
+def robertson_weights() -> NDArray[np.float64]:
+    """Robertson et al. 2003 weights ``exp(-4 (z - 127.5)^2 / 127.5^2)``, codes 0 and 255 set to 0."""
+    z = np.arange(N_CODES, dtype=np.float64)
+    w = np.exp(-4.0 * (z - 127.5) ** 2 / 127.5**2)
+    w[0] = w[-1] = 0.0
+    return w
+
+
+def solve_robertson_channel(
+    codes: NDArray[np.uint8],
+    counts: NDArray[np.float64],
+    times_s: NDArray[np.float64],
+    weights: NDArray[np.float64],
+    tol: float = 1e-6,
+    max_iter: int = 2000,
+    smoothness: float = 1.0,
+    init: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool]:
+    """Robertson's alternating ML iteration for one channel.
+
+    ``codes`` ``(T, P)`` uint8 (row ``i`` = one scene point in the ``P``
+    frames), ``counts`` ``(T,)`` the number (or share) of pixels behind each
+    row, ``times_s`` ``(P,)`` seconds, ``weights`` ``(256,)`` with 0 at the
+    censored codes.  Returns ``(I, constrained, iterations, converged)``:
+    ``I`` ``(256,)`` with ``I[128] == 1`` (values at unconstrained codes are
+    not meaningful yet), ``constrained`` the codes with positive weight that
+    occur in the data.
+    """
+    z = codes.astype(np.intp)
+    w = weights[z]  # (T, P)
+    t = times_s[None, :]
+    n = np.broadcast_to(counts[:, None], z.shape)
+    use = w > 0
+    zu, nu = z[use], n[use]
+    mass = np.bincount(zu, weights=nu, minlength=N_CODES)
+    constrained = mass > 0
+    if not constrained[NORM_CODE]:
+        raise ValueError(
+            f"code {NORM_CODE} never occurs unclipped in the bracket; the curve cannot be normalised there"
+        )
+    conf = mass * weights
+    conf = conf / conf[constrained].mean()
+    if init is None:
+        inv = np.arange(N_CODES, dtype=np.float64) / NORM_CODE
+        inv[0] = 0.5 / NORM_CODE
+    else:
+        inv = np.asarray(init, dtype=np.float64) / float(init[NORM_CODE])
+    wt = w * t
+    den_e = (wt * t).sum(axis=1)
+    ok_rows = den_e > 0
+    converged = False
+    it = 0
+    log_prev = np.log(inv[constrained])
+    while it < max_iter:
+        it += 1
+        e = np.zeros(z.shape[0])
+        e[ok_rows] = (wt * inv[z]).sum(axis=1)[ok_rows] / den_e[ok_rows]
+        x = (e[:, None] * t)[use]
+        num = np.bincount(zu, weights=nu * x, minlength=N_CODES)
+        mean = num[constrained] / mass[constrained]
+        if (mean <= 0).any():
+            raise ValueError("Robertson iteration produced a non-positive exposure; the bracket is degenerate")
+        if smoothness > 0:
+            g = _smooth_log(np.log(mean), conf[constrained], constrained, smoothness)
+        else:
+            g = np.full(N_CODES, 0.0)
+            g[constrained] = np.log(mean)
+        inv = np.exp(g - g[NORM_CODE])
+        log_now = np.log(inv[constrained])
+        step = float(np.max(np.abs(log_now - log_prev)))
+        log_prev = log_now
+        if step < tol:
+            converged = True
+            break
+    return inv, constrained, it, converged
+
+
+def _smooth_log(
+    log_mean: NDArray[np.float64], conf: NDArray[np.float64], constrained: NDArray[np.bool_], smoothness: float
+) -> NDArray[np.float64]:
+    """``argmin_g sum_m conf_m (g_m - log_mean_m)^2 + smoothness^2 sum_z (g_{z-1} - 2 g_z + g_{z+1})^2``.
+
+    Data terms only at the constrained codes; the second differences span all
+    256 codes (interpolating the gaps).  A banded symmetric solve.
+    """
+    a = np.zeros(N_CODES)
+    b = np.zeros(N_CODES)
+    a[constrained] = conf
+    b[constrained] = conf * log_mean
+    d2 = sp.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(N_CODES - 2, N_CODES))
+    lhs = (sp.diags(a) + smoothness**2 * (d2.T @ d2)).tocsc()
+    return spsolve(lhs, b)
+
+
+def _fill_log(g: NDArray[np.float64], constrained: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Linear interpolation of ``g`` across interior codes that are not constrained."""
+    idx = np.flatnonzero(constrained)
+    out = g.copy()
+    inner = np.arange(idx[0], idx[-1] + 1)
+    out[inner] = np.interp(inner, idx, g[idx])
+    return out
+
+
+def calibrate_robertson(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    *,
+    tol: float = 1e-5,
+    max_iter: int = 50,
+    smoothness: float = 1.0,
+    init: str = "debevec",
+    extrapolation_span: int = 8,
+    min_slope: float = 1e-4,
+    mask: NDArray[np.bool_] | None = None,
+) -> ResponseCurve:
+    """Recover the inverse camera response of a bracket (Robertson et al. 2003).
+
+    Parameters
+    ----------
+    frames:
+        ``P >= 2`` uint8 frames of one scene, equal shapes, ``H x W x 3`` RGB
+        or ``H x W`` grey (grey gives three identical rows).  Alignment is not
+        needed (histogram tuples, see the module docstring).
+    times_s:
+        Exposure time of each frame in seconds: finite, ``> 0``, distinct.
+    tol, max_iter:
+        Convergence threshold on the per-round change of ``ln I`` and the
+        iteration cap.
+    smoothness, init:
+        Weight of the second-difference prior on ``ln I`` and the start
+        (module docstring).
+    extrapolation_span, min_slope:
+        Linear extrapolation of ``ln I`` at unconstrained end codes.
+    mask:
+        Optional H×W bool of the pixels to use.
+
+    Returns
+    -------
+    :class:`calib.curve.ResponseCurve`, strictly increasing, ``inverse[c, 128] == 1``;
+    ``params["iterations"]`` and ``params["converged"]`` per channel.
+
+    Raises
+    ------
+    ValueError
+        Bad frames, times or parameters, or a bracket with fewer than 2
+        unclipped codes in a channel.
+    """
+    flist = as_frame_list(frames)
+    times = _validate_times(times_s, len(flist))
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be finite and > 0, got {tol}")
+    if init not in ("debevec", "linear"):
+        raise ValueError(f"init must be 'debevec' or 'linear', got {init!r}")
+    if not (np.isfinite(smoothness) and smoothness >= 0):
+        raise ValueError(f"smoothness must be finite and >= 0, got {smoothness}")
+    if isinstance(max_iter, bool) or int(max_iter) < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
+        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
+    if not (np.isfinite(min_slope) and min_slope > 0):
+        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+
+    tuples = quantile_tuples(flist, mask)
+    start = calibrate_debevec(flist, times, mask=mask).inverse if init == "debevec" else None
+    weights = robertson_weights()
+    n_ch = len(tuples)
+    g_all = np.empty((n_ch, N_CODES))
+    unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
+    iterations: list[int] = []
+    converged: list[bool] = []
+    sq_res = sq_w = 0.0
+    for c, (codes, widths) in enumerate(tuples):
+        if codes.shape[0] == 0:
+            raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
+        inv, constrained, it, conv = solve_robertson_channel(
+            codes, widths, times, weights, tol, int(max_iter), float(smoothness),
+            None if start is None else start[min(c, start.shape[0] - 1)],
+        )
+        if constrained.sum() < 2:
+            raise ValueError(
+                f"channel {c}: fewer than 2 unclipped codes in the bracket; it carries no usable "
+                "response information"
+            )
+        g = _fill_log(np.log(np.where(constrained, inv, 1.0)), constrained)
+        g = _extrapolate_ends(g, constrained, int(extrapolation_span), float(min_slope))
+        hits = np.bincount(codes.ravel(), minlength=N_CODES).astype(np.float64)
+        g = _monotone(g, 1.0 + hits)
+        g_all[c] = g
+        unconstrained[c] = ~constrained
+        iterations.append(it)
+        converged.append(conv)
+        # Residual of the returned curve with E re-estimated from it.
+        w = weights[codes]
+        x = np.exp(g)[codes]
+        den = (w * times**2).sum(axis=1)
+        ok = den > 0
+        e = (w * times * x).sum(axis=1)[ok] / den[ok]
+        r = np.log(x[ok]) - np.log(np.maximum(e[:, None] * times, 1e-300))
+        ww = (w[ok] * widths[ok, None])
+        sq_res += float((ww * r**2).sum())
+        sq_w += float(ww.sum())
+
+    if n_ch == 1:
+        g_all = np.repeat(g_all, 3, axis=0)
+        unconstrained = np.repeat(unconstrained, 3, axis=0)
+        iterations, converged = iterations * 3, converged * 3
+    shape = flist[0].shape
+    return ResponseCurve(
+        inverse=np.exp(g_all),
+        method=METHOD,
+        residual=float(np.sqrt(sq_res / sq_w)) if sq_w > 0 else float("nan"),
+        unconstrained=unconstrained,
+        summary={
+            "n_frames": len(flist),
+            "times_s": times.tolist(),
+            "n_samples": int(min(t[0].shape[0] for t in tuples)),
+            "image_size": (int(shape[0]), int(shape[1])),
+            "channels": 1 if len(shape) == 2 else 3,
+        },
+        params={
+            "tol": float(tol),
+            "smoothness": float(smoothness),
+            "init": init,
+            "max_iter": int(max_iter),
+            "iterations": iterations,
+            "converged": converged,
+            "weights": "robertson-2003-gaussian, codes 0/255 censored",
+            "extrapolation_span": int(extrapolation_span),
+            "min_slope": float(min_slope),
+            "sampling": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",
+        },
+    )

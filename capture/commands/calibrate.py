@@ -1,0 +1,145 @@
+"""`hdrcap calibrate`: capture (or read) a bracket, recover the response, store it.
+
+Choices: the camera identity of a captured bracket is the camera's own
+(make/model/serial); settings stored are ``iso`` (when known).  With
+``--from`` the identity is ``--camera-id`` ("MAKE/MODEL/SERIAL" or a free
+name, :meth:`calib.store.CameraKey.parse`).  Mitsunaga–Nayar prints the
+estimated exposure ratios next to the nominal ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import EXIT_OK, UserError
+
+METHODS = ("debevec", "robertson", "mitsunaga-nayar")
+
+
+def solve(method: str, pixels, times):
+    from calib.debevec import calibrate_debevec
+    from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
+    from calib.robertson import calibrate_robertson
+
+    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
+          "mitsunaga-nayar": calibrate_mitsunaga_nayar}[method]
+    return fn(pixels, times)
+
+
+def plot_curve(curve, path: Path, pixels=None) -> None:
+    """Log2 relative exposure against code per channel, constrained codes as dots (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from capture.radiance_io import atomic_temp
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    z = np.arange(256)
+    for c, col in enumerate(("red", "green", "blue")):
+        g = np.log2(curve.inverse[c])
+        ax.plot(z, g, color=col, lw=1.2, label=col)
+        hit = ~curve.unconstrained[c]
+        ax.plot(z[hit], g[hit], ".", color=col, ms=2)
+    ax.set_xlabel("pixel code z")
+    ax.set_ylabel("log2 relative exposure")
+    ax.set_title(curve.method, fontsize=8)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    if not path.parent.is_dir():
+        raise UserError(f"--plot {path}: folder {path.parent} does not exist")
+    fd, tmp = atomic_temp(path)
+    import os
+
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from calib.store import CalibrationStore, CameraKey
+
+    if args.plot is not None and Path(args.plot).suffix.lower() != ".png":
+        raise UserError(f"--plot {args.plot}: must be a .png file")
+    settings: dict[str, str] = {}
+    if args.from_files:
+        from ..frames import check_times, read_bracket_files
+        from .merge import _frame_times, _parse_times
+
+        if args.camera is not None:
+            raise UserError("give either --camera or --from, not both")
+        if not args.camera_id:
+            raise UserError("--from needs --camera-id NAME (MAKE/MODEL/SERIAL or a free name)")
+        key = CameraKey.parse(args.camera_id)
+        frames = read_bracket_files(args.from_files)
+        if frames[0].pixels.dtype != np.uint8:
+            raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
+        times = check_times(_frame_times(frames, _parse_times(args.times)), [f.path.name for f in frames])
+        pixels = [f.pixels for f in frames]
+        if frames[0].iso:
+            settings["iso"] = f"{frames[0].iso:g}"
+    else:
+        if args.camera is None:
+            raise UserError("give --camera URI or --from FRAME...")
+        from ..bracket import capture_bracket, parse_exposure_time, plan_bracket
+        from ..camera import open_camera
+
+        try:
+            center = parse_exposure_time(args.center)
+        except ValueError as exc:
+            raise UserError(f"--center: {exc}") from None
+        if args.ev_step <= 0:
+            raise UserError(f"--ev-step {args.ev_step}: must be positive")
+        if args.frames < 2:
+            raise UserError(f"--frames {args.frames}: a bracket needs at least 2 frames")
+        with open_camera(args.camera) as cam:
+            plan = plan_bracket(center, args.ev_step, args.frames, cam.supported_exposures_s())
+            bracket = capture_bracket(cam, plan)
+            ident = cam.identity
+        if bracket.frames[0].meta.bit_depth != 8:
+            raise UserError(f"{args.camera}: the camera delivers linear raw frames; nothing to calibrate")
+        pixels = bracket.pixels
+        # Mitsunaga-Nayar is for nominal times; the others use what the camera reports (true when known).
+        if args.method == "mitsunaga-nayar":
+            times = np.array([f.meta.nominal_exposure_s for f in bracket.frames])
+        else:
+            times = bracket.times_s
+        key = CameraKey(ident.make, ident.model, ident.serial)
+        if bracket.frames[0].meta.iso:
+            settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
+    curve = solve(args.method, pixels, times)
+    with CalibrationStore(args.store) as store:
+        cid = store.add_curve(key, curve, settings)
+        where = store.path
+    print(f"stored curve {cid} for {key} in {where} (method {args.method}, residual {curve.residual:.4g})")
+    if "ratios_estimated" in curve.summary:
+        for q, (n, e) in enumerate(zip(curve.summary["ratios_nominal"], curve.summary["ratios_estimated"])):
+            print(f"  exposure ratio {q}->{q + 1}: nominal {n:.4f} estimated {e:.4f}")
+    if args.plot is not None:
+        plot_curve(curve, Path(args.plot))
+        print(f"wrote {args.plot}")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser("calibrate", help="recover a camera's response curve and store it")
+    c.add_argument("--camera", metavar="URI", help="camera to capture a calibration bracket from")
+    c.add_argument("--from", dest="from_files", nargs="+", metavar="FRAME", help="calibrate from these frames")
+    c.add_argument("--times", nargs="+", metavar="T", help="exposure times for --from (default: EXIF)")
+    c.add_argument("--camera-id", metavar="NAME", help="identity for --from: MAKE/MODEL/SERIAL or a free name")
+    c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
+    c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
+    c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")
+    c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")
+    c.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
+    c.add_argument("--plot", metavar="FILE.png", help="draw the curve per channel")
+    c.set_defaults(func=run)

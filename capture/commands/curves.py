@@ -1,0 +1,68 @@
+"""`hdrcap curves`: list, show, export, import and pin stored response curves."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..errors import EXIT_OK, UserError
+
+
+def _line(s) -> str:
+    settings = ",".join(f"{k}={v}" for k, v in sorted(s.settings.items())) or "-"
+    return (f"{s.id:5d}{'*' if s.pinned else ' '} {str(s.camera):32s} {settings:20s} {s.curve.method:48s} "
+            f"residual {s.curve.residual:.4g}  {s.created_at.isoformat(timespec='seconds')}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.store import CalibrationStore, CameraKey, export_curve, read_curve_file
+
+    act = args.action
+    if act == "import":
+        try:
+            curve, cam, settings = read_curve_file(args.file)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        key = CameraKey.parse(args.camera_id) if args.camera_id else cam
+        if key is None:
+            raise UserError(f"{args.file}: carries no camera identity; give --camera-id NAME")
+        with CalibrationStore(args.store) as store:
+            cid = store.add_curve(key, curve, settings or {})
+        print(f"imported {args.file} as curve {cid} for {key}")
+        return EXIT_OK
+    readonly = act in ("list", "show", "export")
+    with CalibrationStore(args.store, readonly=readonly) as store:
+        if act == "list":
+            for s in store.list_curves():
+                print(_line(s))
+        elif act == "show":
+            s = store.get_curve(args.id)
+            print(_line(s))
+            print(json.dumps({"summary": s.curve.summary, "params": s.curve.params}, indent=1, default=str))
+        elif act == "export":
+            s = store.get_curve(args.id)
+            out = export_curve(s, args.output, args.format)
+            print(f"wrote {out}")
+        elif act == "pin":
+            store.pin(args.id)
+            print(f"pinned curve {args.id}")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser("curves", help="manage the calibration store")
+    c.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
+    s = c.add_subparsers(dest="action", required=True)
+    s.add_parser("list", help="all stored curves (* = pinned)")
+    sh = s.add_parser("show", help="one curve's details")
+    sh.add_argument("id", type=int)
+    ex = s.add_parser("export", help="write a curve to a file")
+    ex.add_argument("id", type=int)
+    ex.add_argument("-o", "--output", required=True, metavar="FILE")
+    ex.add_argument("--format", choices=("json", "csv"), help="default: from the extension (.csv, else json)")
+    im = s.add_parser("import", help="add a curve from JSON, CSV or .npy (OpenCV 256x1x3 allowed)")
+    im.add_argument("file")
+    im.add_argument("--camera-id", metavar="NAME", help="MAKE/MODEL/SERIAL or a free name (JSON carries its own)")
+    pn = s.add_parser("pin", help="make a curve current for its camera and settings")
+    pn.add_argument("id", type=int)
+    c.set_defaults(func=run)

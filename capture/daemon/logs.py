@@ -1,0 +1,60 @@
+"""Structured logs: one line per event, plain text or JSON (``[log] format = "json"``).
+
+Events are logged with :func:`event` (a short snake-case name plus fields);
+the JSON form is ``{"ts": ISO-8601 UTC, "level": "warning", "logger": …,
+"event": "camera_reopened", "msg": …, <fields>}``, one object per line on
+stderr, so ``journalctl -o cat | jq`` works.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from datetime import datetime, timezone
+from typing import Any
+
+__all__ = ["event", "setup_logging"]
+
+
+def event(log: logging.Logger, level: int, name: str, msg: str, **fields: Any) -> None:
+    """Log event ``name`` with a human message and structured ``fields``."""
+    log.log(level, msg, extra={"event": name, "fields": fields})
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "ts": datetime.fromtimestamp(record.created, timezone.utc).isoformat(timespec="milliseconds"),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "event": getattr(record, "event", "log"),
+            "msg": record.getMessage(),
+        }
+        for k, v in (getattr(record, "fields", None) or {}).items():
+            out.setdefault(k, v)
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info).splitlines()[-1]
+        return json.dumps(out, default=str)
+
+
+class TextFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        ts = datetime.fromtimestamp(record.created, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        ev = getattr(record, "event", None)
+        head = f"{ts[:-4]}Z hdrcap {record.levelname.lower()}"
+        return f"{head} [{ev}] {record.getMessage()}" if ev else f"{head} {record.getMessage()}"
+
+
+def setup_logging(fmt: str, level: str) -> None:
+    """(Re)configure the ``hdrcap`` logger tree; called at start and on SIGHUP."""
+    root = logging.getLogger("hdrcap")
+    for h in list(root.handlers):
+        if getattr(h, "_hdrcap_daemon", False):
+            root.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)
+    handler._hdrcap_daemon = True  # type: ignore[attr-defined]
+    handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
+    root.addHandler(handler)
+    root.setLevel(getattr(logging, level.upper()))
+    root.propagate = False

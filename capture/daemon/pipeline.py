@@ -1,0 +1,626 @@
+"""The daemon's pipeline: capture → align → merge → write, one thread per stage, bounded queues.
+
+Capturing bracket n+1 overlaps aligning, merging and writing bracket n (the
+OpenCL kernels and numpy release the GIL). Queues hold at most
+``pipeline.queue_size`` brackets each (:mod:`.queues`), so memory is bounded
+by about (3·queue_size + 4) brackets whatever the camera's pace; when a queue
+is full the stage feeding it logs ``stage_behind`` and either waits
+(``on_full = "wait"``: the camera slows to the pipeline's pace) or drops the
+oldest waiting bracket (``"drop_oldest"``: counted, and recorded in the
+catalog as ``dropped``).
+
+Faults. A camera error discards the bracket in flight — a bracket is never
+merged from a partial set of frames — and is counted by kind;
+:class:`~capture.camera.CameraDisconnected` (or ``max_consecutive_errors``
+errors in a row) closes the camera and re-opens it with exponential backoff
+(``reopen_backoff_s`` doubling up to ``reopen_backoff_max_s``). Frames are
+checked before they count: all frames of a bracket, and of consecutive
+brackets, must have one shape, dtype and bit depth (a truncated transfer is a
+:class:`~capture.camera.BadFrame`). A watchdog thread flags a stage busy on one
+bracket for more than ``stall_s`` (log, metric, ``/healthz`` 503).
+
+Disk. Before each write and every ``retention.check_interval_s`` the
+retention policy runs (:mod:`.retention`); if free space stays under the
+floor, or a write fails with ENOSPC, the bracket is discarded (its partial
+outputs removed; files are written to temporary names and renamed, so none is
+ever broken), capture pauses with a warning, and resumes once retention or the
+operator has made room and a probe write succeeds.
+
+Stop. SIGTERM/SIGINT: capture stops at once (a partly captured bracket is
+discarded: ``shutdown``); the later stages finish what is queued for up to
+``shutdown_grace_s`` seconds, then discard the rest; the process exits 0.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from calib.debevec import calibrate_debevec
+from merge_cl.align import align_mtb
+from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
+from merge_cl.tonemap import reinhard_global
+
+from ..bracket import plan_bracket, true_time_for_nominal
+from ..camera import BadFrame, Camera, CameraDisconnected, CameraError, CameraTimeout, Frame, open_camera
+from ..outputs import BracketPaths, bracket_paths, write_preview
+from ..pipeline import linear_inverse_response, to_8bit_for_alignment
+from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
+from .autobracket import plan_auto_bracket
+from .calibration import CurveChoice, DriftMonitor
+from .catalog import Catalog, CatalogError
+from .config import DaemonConfig
+from .faults import check_write
+from .logs import event
+from .metrics import Metrics
+from .queues import Closed, StageQueue
+from .retention import DiskState, Retention
+from .schedule import Schedule
+
+__all__ = ["Pipeline", "Job"]
+
+log = logging.getLogger("hdrcap.daemon")
+STAGES = ("capture", "align", "merge", "write")
+
+
+@dataclass
+class Job:
+    """One bracket on its way through the stages."""
+
+    n: int
+    nominal_s: list[float]
+    frames: list[Frame]
+    captured_at: datetime
+    stage_s: dict[str, float] = field(default_factory=dict)
+    offsets: list[tuple[int, int]] | None = None
+    confidence: list[float] | None = None
+    reference: int = 0
+    radiance: np.ndarray | None = None
+    clipped: np.ndarray | None = None
+    preview: np.ndarray | None = None
+    inverse: np.ndarray | None = None
+    curve_source: str = ""
+    curve_id: int | None = None
+    stats: dict[str, float] | None = None
+    clipped_share: float | None = None
+    consistency_rms: float | None = None
+
+    @property
+    def times_s(self) -> np.ndarray:
+        return np.array([f.meta.exposure_s for f in self.frames], dtype=np.float64)
+
+
+class _Shutdown(Exception):
+    pass
+
+
+class DiskFull(Exception):
+    pass
+
+
+def _is_enospc(exc: BaseException | None) -> bool:
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+class Pipeline:
+    """The running daemon's stages and shared state; built and driven by :mod:`.runner`."""
+
+    def __init__(self, cfg: DaemonConfig, camera: Camera, curve: CurveChoice, catalog: Catalog,
+                 drift_check: bool) -> None:
+        self.cfg = cfg
+        self.camera: Camera | None = camera
+        self.identity = camera.identity
+        self.supported = camera.supported_exposures_s()
+        self.curve = curve
+        self.catalog = catalog
+        self.metrics = Metrics()
+        self.schedule = Schedule(cfg)
+        self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics) if drift_check else None
+        self.retention = Retention(cfg.out_dir, catalog, cfg.max_age_days, cfg.min_free_gb, cfg.min_free_percent,
+                                   on_prune=lambda n: self.metrics.inc("hdrcap_pruned_brackets_total", n))
+        self.stop = threading.Event()  # stop capturing
+        self.abandon = threading.Event()  # stop finishing queued brackets
+        self.paused = threading.Event()  # disk full
+        self.queues = {name: StageQueue(name, cfg.queue_size, cfg.on_full) for name in ("align", "merge", "write")}
+        self._lock = threading.Lock()
+        self._busy_since: dict[str, float | None] = {s: None for s in STAGES}
+        self._stalled: set[str] = set()
+        self._in_flight = 0
+        self._written = 0
+        self._n = 0
+        self._frame_shape: tuple[tuple[int, ...], str, int] | None = None
+        self._recovered: np.ndarray | None = None
+        self._last_radiance: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._plan = self._fixed_plan(cfg)
+        self.warnings: dict[str, str] = {}
+        self.last_bracket: dict[str, Any] | None = None
+        self.latest_preview: Path | None = None
+        self.camera_connected = True
+        self.state = "starting"
+        self.state_reason = ""
+        self.disk_state: DiskState | None = None
+        self.threads: list[threading.Thread] = []
+        self.metrics.set("hdrcap_camera_connected", 1)
+        self.metrics.set("hdrcap_capture_paused", 0)
+
+    # -- configuration ---------------------------------------------------------
+    def _fixed_plan(self, cfg: DaemonConfig) -> list[float]:
+        allowed = [s for s in self.supported if cfg.min_exposure_s * 0.99 <= s <= cfg.max_exposure_s * 1.01]
+        plan = plan_bracket(cfg.center_s, cfg.ev_step, cfg.frames, allowed or self.supported)
+        if len(plan) < 2:
+            raise ValueError(f"bracket: the plan collapsed to {len(plan)} exposure(s) within the camera's limits")
+        return plan
+
+    def apply_config(self, cfg: DaemonConfig) -> None:
+        """Take over the settings a running pipeline can change (SIGHUP)."""
+        plan = self._fixed_plan(cfg)
+        with self._lock:
+            self.cfg = cfg
+            self._plan = plan
+            self.schedule = Schedule(cfg)
+            for q in self.queues.values():
+                q.policy = cfg.on_full
+            if self.drift is not None:
+                self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics)
+            self.retention.max_age_days = cfg.max_age_days
+            self.retention.min_free_gb, self.retention.min_free_percent = cfg.min_free_gb, cfg.min_free_percent
+
+    def current_plan(self) -> list[float]:
+        with self._lock:
+            if self.cfg.bracket_mode == "auto" and self._last_radiance is not None:
+                rad, inv, clipped = self._last_radiance
+                return plan_auto_bracket(rad, inv, self.supported, clipped, self.cfg.auto_max_ev_step,
+                                         self.cfg.auto_min_frames, self.cfg.auto_max_frames,
+                                         self.cfg.min_exposure_s, self.cfg.max_exposure_s, true_time_for_nominal)
+            return list(self._plan)
+
+    # -- bookkeeping -----------------------------------------------------------
+    def _warn(self, key: str, message: str | None) -> None:
+        with self._lock:
+            if message is None:
+                self.warnings.pop(key, None)
+            else:
+                self.warnings[key] = message
+
+    def _target_reached(self) -> bool:
+        n = self.cfg.brackets
+        with self._lock:
+            return n is not None and self._written + self._in_flight >= n
+
+    def finished(self) -> bool:
+        n = self.cfg.brackets
+        with self._lock:
+            return n is not None and self._written >= n
+
+    def _record(self, status: str, reason: str, nominal: list[float], frames: list[Frame] | None,
+                captured_at: datetime, error: str = "", extra: dict[str, Any] | None = None) -> None:
+        row: dict[str, Any] = {
+            "captured_at": captured_at.astimezone(timezone.utc).isoformat(),
+            "camera": f"{self.identity.make} {self.identity.model} {self.identity.serial}",
+            "status": status, "reason": reason or None, "nominal_s": [float(t) for t in nominal],
+            "true_s": [f.meta.exposure_s for f in frames] if frames else None, "error": error or None,
+        }
+        row.update(extra or {})
+        try:
+            self.catalog.add(row)
+        except CatalogError as exc:
+            event(log, logging.ERROR, "catalog_error", str(exc))
+
+    def _discard(self, job: Job | None, reason: str, error: str = "", nominal: list[float] | None = None,
+                 frames: list[Frame] | None = None, counted_in_flight: bool = True) -> None:
+        label = "dropped" if reason == "dropped" else "discarded"
+        self.metrics.inc("hdrcap_brackets_dropped_total" if label == "dropped" else "hdrcap_brackets_discarded_total",
+                         **({} if label == "dropped" else {"reason": reason}))
+        if job is not None:
+            nominal, frames = job.nominal_s, job.frames
+            when = job.captured_at
+        else:
+            when = datetime.now(timezone.utc)
+        event(log, logging.WARNING, f"bracket_{label}", f"bracket {label}: {reason}" + (f" ({error})" if error else ""),
+              reason=reason, error=error)
+        self._record(label, reason, nominal or [], frames, when, error)
+        if job is not None and counted_in_flight:
+            with self._lock:
+                self._in_flight -= 1
+
+    def _busy(self, stage: str, on: bool) -> None:
+        with self._lock:
+            self._busy_since[stage] = time.monotonic() if on else None
+
+    def busy(self, stage: str) -> bool:
+        with self._lock:
+            return self._busy_since[stage] is not None
+
+    def _put(self, stage: str, qname: str, job: Job) -> None:
+        q = self.queues[qname]
+        full, dropped = q.put(job, self.abandon)
+        if full:
+            self.metrics.inc("hdrcap_queue_full_total", queue=qname)
+            event(log, logging.WARNING, "stage_behind",
+                  f"stage {qname} is behind: its queue is full ({q.maxsize}); policy {q.policy}",
+                  stage=qname, policy=q.policy)
+        if dropped is job:  # abandoned while waiting
+            self._discard(job, "shutdown")
+        elif dropped is not None:
+            self._discard(dropped, "dropped")
+        self.metrics.set("hdrcap_queue_depth", len(q), queue=qname)
+
+    # -- camera ------------------------------------------------------------------
+    def _validate(self, frames: list[Frame]) -> None:
+        ref = self._frame_shape
+        for i, f in enumerate(frames):
+            px = f.pixels
+            sig = (tuple(px.shape), str(px.dtype), int(f.meta.bit_depth))
+            if px.ndim != 3 or px.shape[2] != 3 or px.size == 0:
+                raise BadFrame(f"frame {i} of the bracket: pixels {px.shape} are not H×W×3")
+            if (px.dtype == np.uint8) != (f.meta.bit_depth == 8):
+                raise BadFrame(f"frame {i} of the bracket: {px.dtype} pixels but bit depth {f.meta.bit_depth}")
+            if ref is None:
+                ref = sig
+            elif sig != ref:
+                raise BadFrame(f"frame {i} of the bracket: {px.shape[1]}x{px.shape[0]} {px.dtype} "
+                               f"{f.meta.bit_depth}-bit, expected {ref[0][1]}x{ref[0][0]} {ref[1]} {ref[2]}-bit "
+                               "(truncated or damaged)")
+        self._frame_shape = ref
+
+    def _reopen(self, attempt: int) -> Camera | None:
+        delay = min(self.cfg.reopen_backoff_s * 2.0 ** attempt, self.cfg.reopen_backoff_max_s)
+        self.state, self.state_reason = "camera_down", f"re-opening the camera in {delay:.1f} s"
+        if self.stop.wait(delay):
+            return None
+        try:
+            cam = open_camera(self.cfg.camera_uri)
+        except CameraError as exc:
+            self.metrics.inc("hdrcap_camera_errors_total", kind="open_failed")
+            event(log, logging.WARNING, "camera_open_failed", f"cannot re-open the camera (attempt {attempt + 1}): "
+                  f"{exc}", attempt=attempt + 1, error=str(exc))
+            return None
+        self.metrics.inc("hdrcap_camera_reopens_total")
+        self.metrics.set("hdrcap_camera_connected", 1)
+        self.camera_connected = True
+        self._warn("camera", None)
+        event(log, logging.INFO, "camera_reopened", f"camera re-opened after {attempt + 1} attempt(s)")
+        return cam
+
+    def _close_camera(self) -> None:
+        cam, self.camera = self.camera, None
+        self.camera_connected = False
+        self.metrics.set("hdrcap_camera_connected", 0)
+        if cam is not None:
+            try:
+                cam.close()
+            except Exception as exc:  # a dead device may fail to close; it is dropped either way
+                event(log, logging.DEBUG, "camera_close_failed", str(exc))
+
+    def capture_loop(self) -> None:
+        consecutive = 0
+        attempts = 0
+        last_start: datetime | None = None
+        while not self.stop.is_set():
+            if self._target_reached():
+                break
+            if self.paused.is_set():
+                self.state, self.state_reason = "paused", "disk full"
+                self.stop.wait(0.2)
+                continue
+            if self.camera is None:
+                self.camera = self._reopen(attempts)
+                attempts = 0 if self.camera is not None else attempts + 1
+                continue
+            d = self.schedule.decide(datetime.now(timezone.utc), last_start)
+            if d.wait_s > 0:
+                self.state, self.state_reason = "idle", d.reason
+                self.stop.wait(min(d.wait_s, 0.5))
+                continue
+            self.state, self.state_reason = "running", ""
+            plan = self.current_plan()
+            last_start = datetime.now(timezone.utc)
+            t0 = time.monotonic()
+            frames: list[Frame] = []
+            event(log, logging.DEBUG, "capture_started", f"capturing {len(plan)} frames",
+                  nominal_s=[float(t) for t in plan])
+            self._busy("capture", True)
+            try:
+                for t in plan:
+                    if self.stop.is_set():
+                        raise _Shutdown
+                    self.camera.set_exposure(float(t))
+                    frames.append(self.camera.capture())
+                self._validate(frames)
+            except _Shutdown:
+                self._discard(None, "shutdown", "stopped mid-bracket", plan, frames)
+                break
+            except CameraError as exc:
+                kind = {CameraDisconnected: "disconnected", CameraTimeout: "timeout", BadFrame: "bad_frame"}.get(
+                    type(exc), "other")
+                self.metrics.inc("hdrcap_camera_errors_total", kind=kind)
+                self._discard(None, f"camera_{kind}", str(exc), plan, frames)
+                consecutive += 1
+                if isinstance(exc, CameraDisconnected) or consecutive >= self.cfg.max_consecutive_errors:
+                    self._warn("camera", f"camera lost: {exc}")
+                    self._close_camera()
+                    consecutive = 0
+                continue
+            finally:
+                self._busy("capture", False)
+            consecutive = 0
+            dt = time.monotonic() - t0
+            self.metrics.observe("capture", dt)
+            self.metrics.inc("hdrcap_brackets_captured_total")
+            with self._lock:
+                self._n += 1
+                self._in_flight += 1
+                n = self._n
+            job = Job(n, list(plan), frames, frames[len(frames) // 2].meta.captured_at, {"capture": dt})
+            self._put("capture", "align", job)
+        self.queues["align"].close()
+
+    # -- processing stages -------------------------------------------------------
+    def _stage_loop(self, stage: str, inq: str, outq: str | None, work) -> None:
+        q = self.queues[inq]
+        while True:
+            try:
+                job = q.get()
+            except Closed:
+                break
+            self.metrics.set("hdrcap_queue_depth", len(q), queue=inq)
+            if job is None:
+                continue
+            if self.abandon.is_set():
+                self._discard(job, "shutdown", f"not {stage}d before the shutdown grace ran out")
+                continue
+            t0 = time.monotonic()
+            self._busy(stage, True)
+            try:
+                ok = work(job)
+            except Exception as exc:  # one bad bracket must not kill the daemon
+                log.debug("stage %s failed", stage, exc_info=True)
+                self._discard(job, f"{stage}_failed", f"{type(exc).__name__}: {exc}")
+                ok = False
+            finally:
+                self._busy(stage, False)
+            dt = time.monotonic() - t0
+            job.stage_s[stage] = dt
+            self.metrics.observe(stage, dt)
+            if ok and outq is not None:
+                self._put(stage, outq, job)
+        if outq is not None:
+            self.queues[outq].close()
+
+    def align_loop(self) -> None:
+        self._stage_loop("align", "align", "merge", self._align)
+
+    def merge_loop(self) -> None:
+        self._stage_loop("merge", "merge", "write", self._merge)
+
+    def write_loop(self) -> None:
+        self._stage_loop("write", "write", None, self._write)
+
+    def _align(self, job: Job) -> bool:
+        times = job.times_s
+        if not self.cfg.align:
+            job.reference = int(np.argsort(times)[len(times) // 2])
+            return True
+        res = align_mtb([to_8bit_for_alignment(f.pixels) for f in job.frames], times=times)
+        rx, ry = res.offsets[res.reference]
+        job.offsets = [(dx - rx, dy - ry) for dx, dy in res.offsets]
+        job.confidence = [float(c) for c in res.confidence]
+        job.reference = res.reference
+        return True
+
+    def _merge(self, job: Job) -> bool:
+        pixels = [f.pixels for f in job.frames]
+        times = job.times_s
+        if pixels[0].dtype != np.uint8:
+            inv, source = linear_inverse_response(), "linear"
+        elif self.curve.inverse is not None:
+            inv, source = self.curve.inverse, "store"
+            job.curve_id = self.curve.curve_id
+        else:
+            if self._recovered is None:
+                self._recovered = calibrate_debevec(pixels, times).inverse
+                event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
+            inv, source = self._recovered, "recovered"
+        res = merge_debevec(pixels, times, inv, job.offsets)
+        job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, inv, source
+        job.preview = reinhard_global(res.radiance)
+        job.stats = radiance_stats(res.radiance)
+        job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
+        if self.drift is not None and source in ("store", "recovered"):
+            job.consistency_rms = self.drift.check(pixels, times, inv, job.offsets)
+            self._warn("calibration_drift", "calibration drift: brackets disagree with the stored curve"
+                       if self.drift.drifting else None)
+        with self._lock:
+            self._last_radiance = (res.radiance, inv, res.clipped)
+        self.metrics.inc("hdrcap_brackets_merged_total")
+        return True
+
+    # -- writing -------------------------------------------------------------------
+    def check_disk(self) -> DiskState:
+        state = self.retention.enforce()
+        self.disk_state = state
+        self.metrics.set("hdrcap_disk_free_bytes", state.free_bytes)
+        return state
+
+    def _pause(self, why: str) -> None:
+        if not self.paused.is_set():
+            self.paused.set()
+            self.metrics.set("hdrcap_capture_paused", 1)
+            self._warn("disk", f"capture paused: {why}")
+            event(log, logging.WARNING, "capture_paused", f"capture paused: {why}", reason=why)
+
+    def probe_resume(self) -> None:
+        """While paused: make room, and resume when a probe write succeeds."""
+        state = self.check_disk()
+        if state.low:
+            return
+        probe = Path(self.cfg.out_dir) / ".hdrcap-probe"
+        try:
+            check_write(probe)
+            fd, tmp = atomic_temp(probe)
+            try:
+                os.write(fd, b"\0" * 65536)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+                unlink_quietly(tmp)
+        except OSError:
+            return
+        self.paused.clear()
+        self.metrics.set("hdrcap_capture_paused", 0)
+        self._warn("disk", None)
+        event(log, logging.INFO, "capture_resumed", f"capture resumed ({state.free_bytes / 1e9:.2f} GB free)",
+              free_bytes=state.free_bytes)
+
+    def _write_files(self, job: Job, paths: BracketPaths) -> list[Path]:
+        written: list[Path] = []
+        try:
+            meta = {
+                "camera": f"{self.identity.make} {self.identity.model} {self.identity.serial}",
+                "captured_at": job.captured_at.isoformat(),
+                "exposure_times_s": ",".join(repr(float(t)) for t in job.times_s),
+                "nominal_exposure_times_s": ",".join(repr(float(f.meta.nominal_exposure_s)) for f in job.frames),
+                "curve": job.curve_source + (f":{job.curve_id}" if job.curve_id is not None else ""),
+                "units": "relative radiance (inverse response / exposure time)",
+            }
+            if job.offsets is not None:
+                meta["offsets"] = str(job.offsets)
+            check_write(paths.radiance)
+            write_radiance(paths.radiance, job.radiance, meta)
+            written.append(paths.radiance)
+            check_write(paths.preview)
+            write_preview(paths.preview, job.preview, self.cfg.preview_quality)
+            written.append(paths.preview)
+            if self.cfg.save_frames:
+                for i, f in enumerate(job.frames):
+                    p = paths.radiance.with_name(f"{paths.radiance.stem}_f{i}.png")
+                    check_write(p)
+                    fd, tmp = atomic_temp(p)
+                    os.close(fd)
+                    try:
+                        if not cv2.imwrite(tmp, cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR)):
+                            raise RadianceFileError(f"{p}: OpenCV could not write the frame")
+                        os.replace(tmp, p)
+                    except BaseException:
+                        unlink_quietly(tmp)
+                        raise
+                    written.append(p)
+        except BaseException:
+            for p in written:  # all or nothing per bracket
+                unlink_quietly(str(p))
+            raise
+        return written
+
+    def _write(self, job: Job) -> bool:
+        state = self.check_disk()
+        if state.low:
+            self._pause(f"disk nearly full ({state.free_bytes / 1e9:.2f} GB free, floor "
+                        f"{state.floor_bytes / 1e9:.2f} GB) and nothing left to prune")
+            self._discard(job, "disk_full", "free space below the retention floor")
+            return False
+        paths = bracket_paths(self.cfg.out_dir, self.identity.slug(), job.captured_at, self.cfg.fmt)
+        try:
+            files = self._write_files(job, paths)
+        except Exception as exc:
+            self.metrics.inc("hdrcap_write_errors_total")
+            if _is_enospc(exc):
+                self._pause(f"no space left on device writing {paths.radiance.name}")
+                self._discard(job, "disk_full", str(exc))
+            else:
+                self._discard(job, "write_failed", str(exc))
+            return False
+        stats = job.stats or {}
+        frames = [str(p) for p in files[2:]]
+        self._record("written", "", job.nominal_s, job.frames, job.captured_at, extra={
+            "curve_id": job.curve_id, "curve_source": job.curve_source, "offsets": job.offsets,
+            "confidence": job.confidence, "radiance_path": str(paths.radiance), "preview_path": str(paths.preview),
+            "frame_paths": frames, "lum_min": stats.get("min"), "lum_p01": stats.get("p01"),
+            "lum_p50": stats.get("p50"), "lum_p99": stats.get("p99"), "lum_max": stats.get("max"),
+            "clipped_share": job.clipped_share, "consistency_rms": job.consistency_rms,
+            "stage_s": {k: round(v, 4) for k, v in job.stage_s.items()},
+        })
+        with self._lock:
+            self._in_flight -= 1
+            self._written += 1
+            done = self._written
+        self.metrics.inc("hdrcap_brackets_written_total")
+        self.latest_preview = paths.preview
+        self.last_bracket = {
+            "n": done, "captured_at": job.captured_at.isoformat(), "radiance": str(paths.radiance),
+            "preview": str(paths.preview), "exposures_s": [float(t) for t in job.times_s],
+            "nominal_s": job.nominal_s, "offsets": job.offsets, "curve_source": job.curve_source,
+            "curve_id": job.curve_id, "luminance": stats, "clipped_share": job.clipped_share,
+            "consistency_rms": job.consistency_rms,
+        }
+        hi = np.count_nonzero(job.clipped & CLIPPED_HIGH) / job.clipped.size if job.clipped is not None else 0.0
+        print(f"bracket {done}: wrote {paths.radiance} and {paths.preview} "
+              f"(luminance {stats.get('min', 0):.3g}..{stats.get('max', 0):.3g}, clipped "
+              f"{job.clipped_share or 0:.2%} ({hi:.2%} high), offsets {job.offsets or []})", flush=True)
+        event(log, logging.INFO, "bracket_written", f"bracket {done} written: {paths.radiance}",
+              radiance=str(paths.radiance), stage_s=json.dumps({k: round(v, 4) for k, v in job.stage_s.items()}))
+        job.frames = []  # release memory early
+        job.radiance = job.preview = None
+        return True
+
+    # -- watchdog ------------------------------------------------------------------
+    def watchdog_loop(self) -> None:
+        next_disk = 0.0
+        while not self.abandon.is_set():
+            now = time.monotonic()
+            with self._lock:
+                busy = dict(self._busy_since)
+            for stage, since in busy.items():
+                stalled = since is not None and now - since > self.cfg.stall_s
+                self.metrics.set("hdrcap_stage_stalled", 1 if stalled else 0, stage=stage)
+                if stalled and stage not in self._stalled:
+                    self._stalled.add(stage)
+                    self._warn(f"stalled_{stage}", f"stage {stage} stalled for {now - since:.0f} s")
+                    event(log, logging.ERROR, "stage_stalled",
+                          f"watchdog: stage {stage} busy on one bracket for {now - since:.0f} s", stage=stage)
+                elif not stalled and stage in self._stalled:
+                    self._stalled.discard(stage)
+                    self._warn(f"stalled_{stage}", None)
+                    event(log, logging.INFO, "stage_recovered", f"watchdog: stage {stage} is moving again")
+            if now >= next_disk:
+                try:
+                    if self.paused.is_set():
+                        self.probe_resume()
+                    else:
+                        self.check_disk()
+                except (OSError, CatalogError) as exc:
+                    event(log, logging.WARNING, "disk_check_failed", str(exc))
+                next_disk = now + (min(self.cfg.check_interval_s, 2.0) if self.paused.is_set()
+                                   else self.cfg.check_interval_s)
+            for name, q in self.queues.items():
+                self.metrics.set("hdrcap_queue_depth", len(q), queue=name)
+            self.abandon.wait(0.25)
+
+    @property
+    def stalled(self) -> set[str]:
+        return set(self._stalled)
+
+    def start(self) -> None:
+        for name, target in (("capture", self.capture_loop), ("align", self.align_loop),
+                             ("merge", self.merge_loop), ("write", self.write_loop),
+                             ("watchdog", self.watchdog_loop)):
+            t = threading.Thread(target=target, name=f"hdrcap-{name}", daemon=True)
+            t.start()
+            self.threads.append(t)
+
+    def stages_alive(self) -> bool:
+        return all(t.is_alive() for t in self.threads[:4])

@@ -1,0 +1,193 @@
+"""Start, run and stop the daemon: config → camera → curve → catalog → pipeline → HTTP; signals.
+
+Exit codes (:mod:`capture.errors`): 0 after a clean stop (SIGTERM/SIGINT or
+``--brackets N`` done); 2 configuration error (raised as
+:class:`~.config.ConfigError` before anything is captured); 3 the camera
+cannot be opened at start (:class:`~capture.camera.CameraError` propagates to
+the CLI). Once running, camera failures are retried, never fatal.
+
+SIGHUP re-reads the config file: schedule, bracket plan, queue policy,
+retention, drift and log settings apply to the next bracket; a bad file is
+logged and the running config kept; changes to ``camera.uri``,
+``output.dir``, ``catalog.path``, ``calibration.*`` store settings or
+``http.*`` need a restart (logged).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from ..camera import open_camera
+from .calibration import CurveChoice, choose_curve
+from .catalog import Catalog, CatalogError
+from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
+from .http import HttpServer
+from .logs import event, setup_logging
+from .pipeline import Pipeline
+
+__all__ = ["run_daemon"]
+
+log = logging.getLogger("hdrcap.daemon")
+_RESTART_FIELDS = ("camera_uri", "out_dir", "catalog_path", "store_path", "on_missing_curve", "listen", "token", "fmt")
+
+
+def _sweep_temps(out_dir: Path) -> None:
+    """Remove temporary files a killed run left behind (``.<name>.XXXX.tmp<ext>`` in dated folders)."""
+    for p in out_dir.glob("[0-9][0-9][0-9][0-9]-[0-9][0-9]-[0-9][0-9]/.*.tmp*"):
+        try:
+            p.unlink()
+            event(log, logging.INFO, "stale_temp_removed", f"removed {p} left by an interrupted run", path=str(p))
+        except OSError:
+            pass
+
+
+def _curve(cfg: DaemonConfig, identity) -> tuple[CurveChoice, bool]:
+    try:
+        choice = choose_curve(identity, cfg.store_path, cfg.on_missing_curve)
+    except ModuleNotFoundError as exc:
+        if exc.name != "calib.store":
+            raise
+        if cfg.on_missing_curve == "refuse":
+            raise ConfigError("calibration.on_missing_curve: \"refuse\" but this build has no calibration store") from None
+        event(log, logging.WARNING, "no_store", "no calibration store in this build: recovering the curve "
+              "from the first bracket")
+        choice = CurveChoice(None, None, "recover", None)
+    try:
+        import calib.consistency  # noqa: F401
+        drift = True
+    except ModuleNotFoundError:
+        drift = False
+        event(log, logging.WARNING, "no_drift_check", "calib.consistency unavailable: calibration drift not checked")
+    return choice, drift
+
+
+def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | None = None,
+               brackets: int | None = None) -> int:
+    """Run until stopped or ``brackets`` are written; returns the exit code (0)."""
+    cfg = replace(load_config(config_path, overrides), brackets=brackets)
+    setup_logging(cfg.log_format, cfg.log_level)
+    try:
+        cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"output.dir: cannot create {cfg.out_dir}: {exc.strerror}") from None
+    _sweep_temps(cfg.out_dir)
+    try:
+        catalog = Catalog(cfg.catalog_file)
+    except CatalogError as exc:
+        raise ConfigError(f"catalog.path: {exc}") from None
+    camera = open_camera(cfg.camera_uri)  # CameraError → exit 3
+    server: HttpServer | None = None
+    try:
+        curve, drift = _curve(cfg, camera.identity)
+        pipe = Pipeline(cfg, camera, curve, catalog, drift)
+        if cfg.listen:
+            try:
+                server = HttpServer(pipe, cfg.listen, cfg.token)
+            except OSError as exc:
+                if cfg.listen != DEFAULT_LISTEN or (overrides and "http.listen" in overrides):
+                    raise ConfigError(f"http.listen: cannot listen on {cfg.listen}: {exc.strerror}") from None
+                event(log, logging.WARNING, "http_unavailable",
+                      f"default HTTP address {cfg.listen} unavailable ({exc.strerror}); running without HTTP")
+        ident = camera.identity
+        plan = ", ".join(_fmt_time(t) for t in pipe.current_plan())
+        auto = " (first bracket; auto-bracketing after it)" if cfg.bracket_mode == "auto" else ""
+        print(f"camera {ident.make} {ident.model} {ident.serial}: bracket {plan}{auto}", flush=True)
+        return _drive(pipe, server, config_path, overrides)
+    finally:
+        if server is not None:
+            server.close()
+        catalog.close()
+
+
+def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) -> int:
+    reload = threading.Event()
+    previous: dict[int, Any] = {}
+    in_main = threading.current_thread() is threading.main_thread()
+
+    def on_stop(signum, _frame) -> None:
+        if not pipe.stop.is_set():
+            event(log, logging.WARNING, "stopping", f"signal {signal.Signals(signum).name}: stopping "
+                  f"(finishing queued brackets for up to {pipe.cfg.shutdown_grace_s:g} s)")
+        pipe.stop.set()
+
+    if in_main:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous[sig] = signal.signal(sig, on_stop)
+        previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, lambda *_: reload.set())
+    try:
+        pipe.start()
+        if server is not None:
+            server.start()
+        event(log, logging.INFO, "started", "daemon started", camera=pipe.cfg.camera_uri, out=str(pipe.cfg.out_dir))
+        while not pipe.stop.is_set() and not pipe.finished():
+            if reload.is_set():
+                reload.clear()
+                _reload(pipe, config_path, overrides)
+            if not pipe.threads[0].is_alive() and not any(t.is_alive() for t in pipe.threads[1:4]):
+                break
+            pipe.stop.wait(0.1)
+        pipe.stop.set()
+        pipe.state = "stopping"
+        deadline = time.monotonic() + pipe.cfg.shutdown_grace_s
+        for t in pipe.threads[:4]:
+            t.join(max(0.0, deadline - time.monotonic()))
+        pipe.abandon.set()  # grace over: what is still queued is discarded
+        writer = pipe.threads[3]
+        writer.join(15.0 if pipe.busy("write") else 1.0)  # a write in progress finishes (no temp files left)
+        for t in pipe.threads:
+            t.join(0.5)  # align/merge may be inside a long kernel: not waited for (the process exits anyway)
+        for q in pipe.queues.values():
+            for job in q.drain():
+                pipe._discard(job, "shutdown", "still queued at exit")
+        summary = {
+            "written": int(pipe.metrics.total("hdrcap_brackets_written_total")),
+            "captured": int(pipe.metrics.total("hdrcap_brackets_captured_total")),
+            "dropped": int(pipe.metrics.total("hdrcap_brackets_dropped_total")),
+            "discarded": int(pipe.metrics.total("hdrcap_brackets_discarded_total")),
+            "camera_errors": int(pipe.metrics.total("hdrcap_camera_errors_total")),
+            "uptime_s": round(time.monotonic() - pipe.metrics.started, 3),
+            "stages": pipe.metrics.stage_summary(),
+        }
+        event(log, logging.INFO, "stopped", "daemon stopped", **summary)
+        return 0
+    finally:
+        pipe.stop.set()
+        pipe.abandon.set()
+        if in_main:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if pipe.camera is not None:
+            try:
+                pipe.camera.close()
+            except Exception:
+                pass
+
+
+def _reload(pipe: Pipeline, config_path, overrides) -> None:
+    if config_path is None:
+        event(log, logging.WARNING, "reload_skipped", "SIGHUP: no config file to reload (started without --config)")
+        return
+    try:
+        new = replace(load_config(config_path, overrides), brackets=pipe.cfg.brackets)
+        pipe.apply_config(new)
+    except (ConfigError, ValueError) as exc:
+        event(log, logging.ERROR, "reload_failed", f"SIGHUP: config not reloaded, keeping the running one: {exc}")
+        return
+    old = pipe.cfg
+    setup_logging(new.log_format, new.log_level)
+    changed = [f for f in _RESTART_FIELDS if getattr(old, f) != getattr(new, f)]
+    if changed:
+        event(log, logging.WARNING, "reload_needs_restart",
+              f"SIGHUP: {', '.join(changed)} changed; takes effect after a restart")
+    event(log, logging.INFO, "reloaded", f"SIGHUP: config {config_path} reloaded")
+
+
+def _fmt_time(t: float) -> str:
+    return f"1/{round(1 / t):d}" if t < 1 else f"{t:g}"

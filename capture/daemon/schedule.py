@@ -1,0 +1,96 @@
+"""When the next bracket may start: continuous, every S seconds, or inside daily time windows.
+
+* ``continuous`` — the next bracket starts as soon as the capture stage is free.
+* ``interval`` — bracket *starts* are ``interval_s`` apart (a slow bracket is
+  not followed by a burst: the next start is ``max(now, last + interval)``).
+* ``windows`` — like ``interval`` (``interval_s = 0``: continuous) but only
+  inside one of the daily windows. A window edge is a local clock time in
+  ``schedule.timezone`` or ``sunrise``/``sunset`` (:mod:`.solar`, NOAA) at
+  ``schedule.latitude``/``longitude``, each plus its offset in minutes. A
+  window whose end is before its start wraps past midnight (22:00–04:00). In
+  polar day a sunrise–sunset window lasts the whole day; in polar night it is
+  empty. Windows are evaluated on the local calendar date.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import date, datetime, timedelta, timezone
+from zoneinfo import ZoneInfo
+
+from .config import DaemonConfig, Window, clock_time
+from .solar import sun_events
+
+__all__ = ["Schedule", "Decision"]
+
+
+@dataclass(frozen=True)
+class Decision:
+    wait_s: float  # 0: start now
+    reason: str  # "now", "interval", "outside window (next at …)"
+
+
+class Schedule:
+    """Stateless given (now, last start); rebuilt from the config on SIGHUP."""
+
+    def __init__(self, cfg: DaemonConfig) -> None:
+        self.mode = cfg.schedule_mode
+        self.interval_s = cfg.interval_s
+        self.tz = ZoneInfo(cfg.timezone)
+        self.lat, self.lon = cfg.latitude, cfg.longitude
+        self.windows = cfg.windows
+
+    def _edge(self, day: date, edge: str, offset_min: float) -> datetime | str:
+        if edge in ("sunrise", "sunset"):
+            assert self.lat is not None and self.lon is not None
+            # The local date's solar events: use the UTC date of local noon.
+            noon = datetime(day.year, day.month, day.day, 12, tzinfo=self.tz).astimezone(timezone.utc)
+            ev = sun_events(noon.date(), self.lat, self.lon)
+            if ev.polar is not None:
+                return ev.polar
+            t = ev.sunrise if edge == "sunrise" else ev.sunset
+            assert t is not None
+        else:
+            t = datetime.combine(day, clock_time(edge), tzinfo=self.tz)
+        return t + timedelta(minutes=offset_min)
+
+    def intervals(self, day: date, w: Window) -> list[tuple[datetime, datetime]]:
+        """The window on local date ``day`` as UTC-aware (start, end) pairs (empty in polar night)."""
+        s, e = self._edge(day, w.start, w.start_offset_min), self._edge(day, w.end, w.end_offset_min)
+        day_start = datetime.combine(day, datetime.min.time(), tzinfo=self.tz)
+        if "night" in (s, e):
+            return []
+        if s == "day" or e == "day":
+            return [(day_start, day_start + timedelta(days=1))]
+        assert isinstance(s, datetime) and isinstance(e, datetime)
+        if e <= s:
+            e = e + timedelta(days=1)
+        return [(s, e)]
+
+    def _window_at(self, now: datetime) -> tuple[bool, datetime | None]:
+        """(inside a window now, start of the next window if not)."""
+        local = now.astimezone(self.tz).date()
+        nxt: datetime | None = None
+        for d in range(-1, 3):
+            day = local + timedelta(days=d)
+            for w in self.windows:
+                for s, e in self.intervals(day, w):
+                    if s <= now < e:
+                        return True, None
+                    if s > now and (nxt is None or s < nxt):
+                        nxt = s
+        return False, nxt
+
+    def decide(self, now: datetime, last_start: datetime | None) -> Decision:
+        """How long to wait before the next bracket may start."""
+        if self.mode == "windows":
+            inside, nxt = self._window_at(now)
+            if not inside:
+                if nxt is None:
+                    return Decision(3600.0, "outside window (none in the next 2 days)")
+                return Decision(max(0.0, (nxt - now).total_seconds()), f"outside window (next at {nxt.isoformat()})")
+        if self.mode in ("interval", "windows") and last_start is not None and self.interval_s > 0:
+            wait = (last_start + timedelta(seconds=self.interval_s) - now).total_seconds()
+            if wait > 0:
+                return Decision(wait, "interval")
+        return Decision(0.0, "now")

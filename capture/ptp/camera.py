@@ -1,0 +1,305 @@
+"""A PTP camera (``ptpip://``, ``ptp-usb://``) behind the :class:`capture.camera.Camera` protocol.
+
+Generic PTP flow (ISO 15740; libgphoto2 ``library.c`` L5895-5990):
+OpenSession → ExposureProgramMode set to manual (1) where settable →
+ExposureTime (0x500D, UINT32 in 0.1 ms) described by GetDevicePropDesc, whose
+enumeration (or small range) is the list of supported shutter speeds (Bulb
+0xFFFFFFFF and Time 0xFFFFFFFD are left out) → per frame
+SetDevicePropValue, InitiateCapture(0, 0), wait for ObjectAdded (an
+Association, i.e. a new DCIM folder, is skipped) and CaptureComplete in
+either order, GetObjectInfo, GetObject (GetPartialObject in 1 MiB chunks for
+objects over 1 MiB when offered), DeleteObject.  Canon EOS bodies take the
+:mod:`capture.ptp.canon` path instead.
+
+The exposure the frame really had is read back from its EXIF ExposureTime
+(cameras silently round the commanded value); ``FrameMeta.nominal_exposure_s``
+is the value the camera's property reported.
+
+Recovery (documented): a lost connection, a timeout or a malformed
+container during a capture makes the camera reconnect once (transport reset,
+new session, exposure re-applied) and finish that frame — re-downloading the
+object when its handle was already known, else capturing again; a second
+failure raises.  DeviceBusy is retried inside :class:`~capture.ptp.session.PTPSession`.
+
+URI options: ``iso=N`` (nearest ExposureIndex the camera offers),
+``delete=0`` keeps the pictures on the card (default: delete after download),
+``timeout=S`` (seconds, default 20).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+import time
+from datetime import datetime, timezone
+from typing import Callable
+from urllib.parse import parse_qsl
+
+import cv2
+import numpy as np
+
+from capture.camera import CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
+
+from . import codes as C
+from .datasets import DevicePropDesc
+from .errors import PTPDisconnected, PTPError, PTPProtocolError, PTPTimeout
+from .session import PTPSession, Transport
+
+log = logging.getLogger("hdrcap.ptp")
+
+__all__ = ["PTPCamera", "decode_image", "parse_options", "CHUNK"]
+
+CHUNK = 1 << 20  # 1 MiB partial-object reads ("the EOS R does not like 5MB", library.c L4600-4623)
+MAX_OBJECT = 1 << 30
+_SPECIAL_TIMES = (0, 0xFFFFFFFF, 0xFFFFFFFD)
+_RECOVERABLE = (PTPDisconnected, PTPTimeout, PTPProtocolError)
+
+
+def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | str | None], int]:
+    """Decode a downloaded object: ``(H×W×3 RGB pixels, EXIF fields, bit depth)``.
+
+    JPEG/TIFF through OpenCV, RAW (DNG, CR2, NEF …) through :mod:`capture.raw`;
+    EXIF ExposureTime/ISO/FNumber through Pillow.
+    """
+    from capture.frames import EXIF_EXPOSURE_TIME, EXIF_FNUMBER, EXIF_IFD, EXIF_ISO
+
+    arr = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if len(arr) else None
+    exif: dict[str, float | str | None] = {"exposure": None, "iso": None, "fnumber": None}
+    if img is None:
+        from capture.raw import RawDecodeError, decode_raw
+
+        try:
+            raw = decode_raw(data, name)
+        except RawDecodeError as exc:
+            raise CameraError(f"{name}: downloaded object is neither an image nor a RAW file ({exc})") from None
+        exif.update(raw.exif)
+        return raw.pixels, exif, raw.bit_depth
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    rgb = np.ascontiguousarray(cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2RGB))
+    try:
+        from PIL import Image
+
+        with Image.open(io.BytesIO(data)) as im:
+            sub = im.getexif().get_ifd(EXIF_IFD)
+        for key, tag in (("exposure", EXIF_EXPOSURE_TIME), ("iso", EXIF_ISO), ("fnumber", EXIF_FNUMBER)):
+            v = sub.get(tag)
+            if isinstance(v, (tuple, list)):
+                v = v[0] if v else None
+            try:
+                f = float(v) if v is not None else None
+            except (TypeError, ValueError, ZeroDivisionError):
+                f = None
+            exif[key] = f if f is not None and math.isfinite(f) and f > 0 else None
+    except Exception:  # no or unreadable EXIF: the nominal exposure is used
+        pass
+    return rgb, exif, 8 if rgb.dtype == np.uint8 else 16
+
+
+def parse_options(query: str, uri: str, known: dict[str, Callable[[str], object]]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    try:
+        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise CameraError(f"malformed query in camera URI {uri!r}") from None
+    for k, v in pairs:
+        if k not in known:
+            raise CameraError(f"unknown option {k!r} in camera URI {uri!r} (known: {', '.join(known)})")
+        try:
+            out[k] = known[k](v)
+        except ValueError:
+            raise CameraError(f"invalid value {v!r} for option {k!r} in camera URI {uri!r}") from None
+    return out
+
+
+class PTPCamera(CameraBase):
+    """A camera driven over a PTP :class:`~capture.ptp.session.Transport` (see the module docstring)."""
+
+    def __init__(self, uri: str, connect: Callable[[], Transport], iso: float | None = None, delete: bool = True,
+                 capture_timeout_s: float = 100.0, busy_retries: int = 10) -> None:
+        self.uri = uri
+        self._connect = connect
+        self.delete = bool(delete)
+        self.capture_timeout_s = float(capture_timeout_s)
+        self.busy_retries = int(busy_retries)
+        self._iso = iso
+        self._closed = False
+        self._sequence = 0
+        self.recoveries = 0
+        self.deleted: list[int] = []
+        self._code: int | None = None
+        self._open_session()
+
+    # -- session set-up ---------------------------------------------------------
+    def _open_session(self) -> None:
+        self.session = PTPSession(self._connect(), busy_retries=self.busy_retries)
+        try:
+            info = self.session.open()
+            self.identity = CameraIdentity(info.manufacturer or "unknown", info.model or "PTP camera",
+                                           info.serial_number or "unknown")
+            from .canon import EOSDriver, is_eos
+
+            self.driver = EOSDriver(self.session, self.uri) if is_eos(info) else GenericDriver(self.session, self.uri)
+            self.driver.prepare(self._iso)
+            if self._code is not None:
+                self.driver.set_code(self._code)
+        except BaseException:
+            self.session.close()
+            raise
+
+    def _recover(self, exc: Exception) -> None:
+        log.warning("%s: %s; reconnecting", self.uri, exc)
+        self.recoveries += 1
+        try:
+            self.session.close()
+        except PTPError:
+            pass
+        self._open_session()
+
+    # -- Camera protocol ------------------------------------------------------------
+    def supported_exposures_s(self) -> list[float]:
+        return [t for t, _ in self.driver.speeds]
+
+    def set_exposure(self, nominal_s: float) -> float:
+        self._check_open()
+        if not math.isfinite(nominal_s) or nominal_s <= 0:
+            raise CameraError(f"{self.uri}: invalid exposure time {nominal_s!r}")
+        target = math.log2(nominal_s)
+        t, code = min(self.driver.speeds, key=lambda tc: abs(math.log2(tc[0]) - target))
+        try:
+            self.driver.set_code(code)
+        except _RECOVERABLE as exc:
+            self._recover(exc)
+            self.driver.set_code(code)
+        self._code, self._nominal = code, t
+        return t
+
+    def capture(self) -> Frame:
+        self._check_open()
+        if self._code is None:
+            self.set_exposure(self.driver.speeds[len(self.driver.speeds) // 2][0])
+        handle: int | None = None
+        for attempt in (0, 1):
+            try:
+                if handle is None:
+                    handle = self.driver.trigger(self.capture_timeout_s)
+                data, name = self.driver.download(handle)
+                break
+            except _RECOVERABLE as exc:
+                if attempt == 1:
+                    raise
+                self._recover(exc)
+                if not self.driver.handles_survive_reconnect:
+                    handle = None
+        pixels, exif, bits = decode_image(data, name)
+        if self.delete:
+            self.driver.dispose(handle)
+            self.deleted.append(handle)
+        seq = self._sequence
+        self._sequence += 1
+        meta = FrameMeta(
+            camera=self.identity, nominal_exposure_s=float(self._nominal),
+            true_exposure_s=exif.get("exposure"),  # type: ignore[arg-type]
+            iso=exif.get("iso"), f_number=exif.get("fnumber"),  # type: ignore[arg-type]
+            captured_at=datetime.now(timezone.utc), sequence=seq, bit_depth=bits,
+        )
+        return Frame(pixels=pixels, meta=meta)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.session.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise CameraError(f"camera {self.uri!r} is closed")
+
+
+class GenericDriver:
+    """Standard PTP properties and InitiateCapture (Nikon bodies and most others take this path)."""
+
+    handles_survive_reconnect = True
+
+    def __init__(self, session: PTPSession, uri: str) -> None:
+        self.s, self.uri = session, uri
+        self.speeds: list[tuple[float, int]] = []
+
+    def prepare(self, iso: float | None) -> None:
+        s = self.s
+        if C.DPC_ExposureTime not in (s.info.properties if s.info else ()):
+            raise CameraError(f"{self.uri}: the camera does not offer ExposureTime (0x500D) over PTP")
+        if C.DPC_ExposureProgramMode in s.info.properties:  # type: ignore[union-attr]
+            mode = s.get_prop_desc(C.DPC_ExposureProgramMode)
+            if mode.current != C.PROGRAM_MANUAL:
+                if not mode.get_set:
+                    raise CameraError(f"{self.uri}: the camera is in exposure program {mode.current}, not manual; "
+                                      "turn the mode dial to M")
+                s.set_prop_value(C.DPC_ExposureProgramMode, mode.datatype, C.PROGRAM_MANUAL)
+        desc = s.get_prop_desc(C.DPC_ExposureTime)
+        self.desc = desc
+        if not desc.get_set:
+            raise CameraError(f"{self.uri}: ExposureTime is read-only on this camera (is it in manual mode?)")
+        values = [v for v in desc.allowed() if isinstance(v, int) and v not in _SPECIAL_TIMES]
+        if not values:
+            raise CameraError(f"{self.uri}: the camera lists no settable shutter speeds")
+        self.speeds = sorted((v * C.EXPOSURE_TIME_UNIT_S, v) for v in set(values))
+        if iso is not None:
+            self._set_nearest(C.DPC_ExposureIndex, iso, "ISO")
+
+    def _set_nearest(self, prop: int, value: float, what: str) -> None:
+        if C.DPC_ExposureIndex not in self.s.info.properties:  # type: ignore[union-attr]
+            raise CameraError(f"{self.uri}: the camera does not offer {what} over PTP")
+        d: DevicePropDesc = self.s.get_prop_desc(prop)
+        allowed = [v for v in d.allowed() if isinstance(v, int) and 0 < v < 0xFFFF]
+        if not allowed:
+            raise CameraError(f"{self.uri}: the camera lists no {what} values")
+        best = min(allowed, key=lambda v: abs(math.log2(v) - math.log2(value)))
+        self.s.set_prop_value(prop, d.datatype, best)
+
+    def set_code(self, code: int) -> None:
+        self.s.set_prop_value(C.DPC_ExposureTime, self.desc.datatype, code)
+
+    def trigger(self, timeout_s: float) -> int:
+        t = self.s.t
+        while t.event(0.0) is not None:  # drop stale events
+            pass
+        self.s.initiate_capture()
+        deadline = time.monotonic() + timeout_s
+        handle: int | None = None
+        complete = False
+        while time.monotonic() < deadline and not (handle is not None and complete):
+            ev = t.event(min(0.5, max(deadline - time.monotonic(), 0.0)))
+            if ev is None:
+                continue
+            if ev.code == C.EC_ObjectAdded and ev.params:
+                info = self.s.object_info(ev.params[0])
+                if info.object_format == C.OFC_Association:
+                    continue  # a new DCIM folder, not the picture
+                handle = ev.params[0]
+            elif ev.code == C.EC_CaptureComplete:
+                complete = True
+        if handle is None:
+            raise PTPTimeout(f"{self.uri}: no ObjectAdded event within {timeout_s:g} s of InitiateCapture")
+        return handle
+
+    def download(self, handle: int) -> tuple[bytes, str]:
+        info = self.s.object_info(handle)
+        size = info.compressed_size
+        if size <= 0 or size > MAX_OBJECT:
+            raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X} has implausible size {size}")
+        if size > CHUNK and self.s.supports(C.OC_GetPartialObject):
+            data = bytearray()
+            while len(data) < size:
+                part = self.s.get_partial_object(C.OC_GetPartialObject, handle, len(data), min(CHUNK, size - len(data)))
+                if not part:
+                    raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: empty partial read at {len(data)}")
+                data += part
+            if len(data) != size:
+                raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: {len(data)} bytes, expected {size}")
+            return bytes(data), info.filename or f"object-{handle:08X}"
+        return self.s.get_object(handle, size), info.filename or f"object-{handle:08X}"
+
+    def dispose(self, handle: int) -> None:
+        self.s.delete_object(handle)

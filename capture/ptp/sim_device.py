@@ -1,0 +1,679 @@
+"""A simulated PTP camera (device side) for tests: real protocol bytes over PTP/IP and fake USB endpoints.
+
+:class:`SimResponder` is the camera's PTP logic: DeviceInfo, sessions and
+transaction ids, the ExposureTime (0x500D, enumeration of the marked third
+stops 1/2000 s … 30 s in 0.1 ms units), ExposureIndex, FNumber and
+ExposureProgramMode properties, InitiateCapture producing an Association
+(new DCIM folder, first capture only) then ObjectAdded + CaptureComplete,
+GetObjectInfo / GetObject / GetPartialObject / DeleteObject.  With
+``personality="eos"`` it is a Canon EOS body instead (remote/event mode,
+GetEvent records, SetDevicePropValueEx with APEX×8 codes, capture to PC RAM,
+RemoteReleaseOn/Off, 1 MiB partial reads, TransferComplete, KeepDeviceOn).
+Each picture is rendered by :class:`capture.sim.SimCamera` at the commanded
+speed (the marked speed nearest to the property value, shot at its true
+power-of-two time), JPEG-encoded by ``cv2.imencode`` with an EXIF block from
+Pillow whose ExposureTime is the time the shutter really ran.
+
+:class:`Misbehaviour` switches, each a count of occurrences left: ``busy``
+(answer DeviceBusy), ``disconnect`` (drop the link half-way through the next
+object download), ``malformed`` (a response container with a broken length),
+``wrong_length`` (a data phase whose bytes disagree with its announced
+length), ``stall`` (USB: halt the bulk-IN endpoint once), ``stuck_session``
+(OpenSession answers InvalidTransactionID until a device reset).
+
+Transports: :class:`SimPTPIPServer` (127.0.0.1, an ephemeral port, threads
+with socket timeouts; it stops by itself after ``idle_s`` without a client)
+and :class:`FakeUSBDevice` (the subset of ``usb.core.Device`` the USB
+transport calls, with bulk-IN/OUT and interrupt endpoints and ZLPs).
+"""
+
+from __future__ import annotations
+
+import errno
+import queue
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from fractions import Fraction
+
+import cv2
+import numpy as np
+
+from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
+from capture.sim.camera import SimCamera
+
+from . import codes as C
+from .canon import iso_code_to_iso, pack_eos_record, s_to_shutter_code, shutter_code_to_s
+from .container import HEADER, pack_container, params_of, parse_container, unpack_params
+from .datasets import FORM_ENUM, DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
+from .ip import PKT, decode_name, encode_name, read_packet, send_packet
+
+__all__ = ["Misbehaviour", "SimResponder", "SimPTPIPServer", "FakeUSBDevice", "jpeg_with_exif"]
+
+STORAGE_ID = 0x00010001
+_DATA_OUT_OPS = {C.OC_SetDevicePropValue, C.OC_EOS_SetDevicePropValueEx}
+
+
+def jpeg_with_exif(rgb: np.ndarray, exposure_s: float, iso: float, f_number: float, make: str, model: str,
+                   serial: str, when: datetime | None = None, quality: int = 95) -> bytes:
+    """``cv2.imencode`` JPEG with an APP1 EXIF segment built by Pillow (ExposureTime, ISO, FNumber …)."""
+    from PIL import Image
+    from PIL.TiffImagePlugin import IFDRational
+
+    ok, enc = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("cv2.imencode failed")
+    ex = Image.Exif()
+    ex[0x010F], ex[0x0110] = make, model
+    ifd = ex.get_ifd(0x8769)
+    fr = Fraction(exposure_s).limit_denominator(1 << 24)
+    ifd[0x829A] = IFDRational(fr.numerator, fr.denominator)
+    ifd[0x8827] = int(round(iso))
+    fn = Fraction(f_number).limit_denominator(100)
+    ifd[0x829D] = IFDRational(fn.numerator, fn.denominator)
+    ifd[0xA431] = serial
+    ifd[0x9003] = (when or datetime.now()).strftime("%Y:%m:%d %H:%M:%S")
+    app1 = ex.tobytes()
+    body = enc.tobytes()
+    return body[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + body[2:]
+
+
+@dataclass
+class Misbehaviour:
+    busy: int = 0
+    disconnect: int = 0
+    malformed: int = 0
+    wrong_length: int = 0
+    stall: int = 0
+    stuck_session: int = 0
+
+
+class _Drop(Exception):
+    """Internal: the simulated link goes down now."""
+
+
+class SimResponder:
+    """The device-side PTP state machine (transport independent)."""
+
+    def __init__(self, personality: str = "generic", misbehave: Misbehaviour | None = None, width: int = 160,
+                 height: int = 120, scene: str = "window", curve: str = "filmic", seed: int = 0,
+                 serial: str = "SIMPTP-0001") -> None:
+        if personality not in ("generic", "eos"):
+            raise ValueError(f"unknown personality {personality!r}")
+        self.personality = personality
+        self.mis = misbehave or Misbehaviour()
+        self.sim = SimCamera(scene=scene, width=width, height=height, curve=curve, seed=seed)
+        self.serial = serial
+        self.marks = nominal_shutter_speeds(1 / 2000, 30.0, 3)
+        self.exp_values = [int(round(m * 1e4)) for m in self.marks]
+        self.exposure = self.exp_values[self.marks.index(snap_to_supported(1 / 60, self.marks))]
+        self.iso, self.program, self.fnumber = 100, 1, 800
+        self.eos_codes = sorted({s_to_shutter_code(m) for m in self.marks})
+        self.eos_shutter = s_to_shutter_code(1 / 60)
+        self.eos_iso = 0x48
+        self.session = 0
+        self.objects: dict[int, tuple[ObjectInfo, bytes]] = {}
+        self.next_handle = 0x1000
+        self.events: queue.Queue[tuple[int, tuple[int, ...]]] = queue.Queue()
+        self.eos_queue: list[bytes] = []
+        self.folder_made = False
+        self.deleted: list[int] = []
+        self.captured: list[tuple[float, float]] = []  # (commanded marked speed, true time) per picture
+        self.ops: list[int] = []
+        self.remote_mode = self.event_mode = 0
+        self.keepalives = 0
+        self.capture_dest = 2
+        self.lock = threading.Lock()
+
+    # -- datasets -------------------------------------------------------------------
+    def device_info(self) -> DeviceInfo:
+        ops = [C.OC_GetDeviceInfo, C.OC_OpenSession, C.OC_CloseSession, C.OC_GetObjectInfo, C.OC_GetObject,
+               C.OC_DeleteObject, C.OC_InitiateCapture, C.OC_GetDevicePropDesc, C.OC_GetDevicePropValue,
+               C.OC_SetDevicePropValue, C.OC_GetPartialObject]
+        if self.personality == "eos":
+            ops += [C.OC_EOS_GetPartialObject, C.OC_EOS_SetDevicePropValueEx, C.OC_EOS_SetRemoteMode,
+                    C.OC_EOS_SetEventMode, C.OC_EOS_GetEvent, C.OC_EOS_TransferComplete, C.OC_EOS_PCHDDCapacity,
+                    C.OC_EOS_KeepDeviceOn, C.OC_EOS_RemoteReleaseOn, C.OC_EOS_RemoteReleaseOff]
+            return DeviceInfo(100, C.VENDOR_CANON, 100, "", 0, tuple(ops), (), (), (C.OFC_EXIF_JPEG,),
+                              (C.OFC_EXIF_JPEG,), "Canon Inc.", "Canon EOS SimPTP", "1.0", self.serial)
+        props = (C.DPC_FNumber, C.DPC_ExposureTime, C.DPC_ExposureProgramMode, C.DPC_ExposureIndex)
+        return DeviceInfo(100, 0, 0, "", 0, tuple(ops), (C.EC_ObjectAdded, C.EC_CaptureComplete), props,
+                          (C.OFC_EXIF_JPEG,), (C.OFC_EXIF_JPEG, C.OFC_Association), "hdrcap", "SimPTP",
+                          "1.0", self.serial)
+
+    def prop_desc(self, prop: int) -> DevicePropDesc | None:
+        if prop == C.DPC_ExposureTime:
+            return DevicePropDesc(prop, C.DT_UINT32, 1, self.exp_values[0], self.exposure, FORM_ENUM, None,
+                                  tuple(self.exp_values))
+        if prop == C.DPC_ExposureIndex:
+            return DevicePropDesc(prop, C.DT_UINT16, 1, 100, self.iso, FORM_ENUM, None, (100, 200, 400, 800))
+        if prop == C.DPC_ExposureProgramMode:
+            return DevicePropDesc(prop, C.DT_UINT16, 1, 2, self.program, FORM_ENUM, None, (1, 2, 3, 4))
+        if prop == C.DPC_FNumber:
+            return DevicePropDesc(prop, C.DT_UINT16, 1, 800, self.fnumber, FORM_ENUM, None, (400, 560, 800))
+        return None
+
+    # -- capture ------------------------------------------------------------------------
+    def _shoot(self, nominal_s: float, iso: float) -> int:
+        marked = snap_to_supported(nominal_s, self.marks)
+        self.sim.set_exposure(marked)
+        frame = self.sim.capture()
+        t_true = true_time_for_nominal(marked)
+        data = jpeg_with_exif(frame.pixels, t_true, iso, self.fnumber / 100, "hdrcap", "SimPTP", self.serial)
+        self.captured.append((marked, t_true))
+        handle = self.next_handle
+        self.next_handle += 1
+        h, w = frame.pixels.shape[:2]
+        info = ObjectInfo(STORAGE_ID, C.OFC_EXIF_JPEG, 0, len(data), image_width=w, image_height=h,
+                          image_bit_depth=24, parent_object=0x100, filename=f"IMG_{handle:04X}.JPG",
+                          capture_date=datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S"))
+        self.objects[handle] = (info, data)
+        return handle
+
+    def _eos_snapshot(self) -> None:
+        rec = lambda prop, v: pack_eos_record(C.EOS_EC_PropValueChanged, struct.pack("<II", prop, v))  # noqa: E731
+        avail = lambda prop, vals: pack_eos_record(  # noqa: E731
+            C.EOS_EC_AvailListChanged, struct.pack(f"<III{len(vals)}I", prop, C.DT_UINT32, len(vals), *vals))
+        self.eos_queue += [rec(C.EOS_DPC_ShutterSpeed, self.eos_shutter), rec(C.EOS_DPC_ISOSpeed, self.eos_iso),
+                           avail(C.EOS_DPC_ShutterSpeed, [0x0C] + self.eos_codes),
+                           avail(C.EOS_DPC_ISOSpeed, [0x48, 0x50, 0x58, 0x60])]
+
+    # -- transactions -----------------------------------------------------------------------
+    def handle(self, op: int, params: tuple[int, ...], tid: int, data: bytes | None) -> tuple[int, tuple, bytes | None]:
+        """``(response code, response params, data-in bytes or None)`` for one operation."""
+        with self.lock:
+            self.ops.append(op)
+            if self.mis.busy and op not in (C.OC_GetDeviceInfo, C.OC_OpenSession):
+                self.mis.busy -= 1
+                return C.RC_DeviceBusy, (), None
+            return self._handle(op, params, data)
+
+    def _handle(self, op: int, p: tuple[int, ...], data: bytes | None) -> tuple[int, tuple, bytes | None]:
+        OK = C.RC_OK
+        if op == C.OC_GetDeviceInfo:
+            return OK, (), self.device_info().pack()
+        if op == C.OC_OpenSession:
+            if self.mis.stuck_session:
+                return C.RC_InvalidTransactionID, (), None
+            if not p or p[0] == 0:
+                return C.RC_InvalidParameter, (), None
+            self.session = p[0]
+            return OK, (), None
+        if not self.session:
+            return C.RC_SessionNotOpen, (), None
+        if op == C.OC_CloseSession:
+            self.session = 0
+            return OK, (), None
+        if op == C.OC_GetDevicePropDesc:
+            d = self.prop_desc(p[0] if p else 0)
+            return (OK, (), d.pack()) if d else (C.RC_DevicePropNotSupported, (), None)
+        if op == C.OC_GetDevicePropValue:
+            d = self.prop_desc(p[0] if p else 0)
+            return (OK, (), pack_value(d.datatype, d.current)) if d else (C.RC_DevicePropNotSupported, (), None)
+        if op == C.OC_SetDevicePropValue:
+            d = self.prop_desc(p[0] if p else 0)
+            if d is None:
+                return C.RC_DevicePropNotSupported, (), None
+            try:
+                v = Reader(data or b"", "value").value(d.datatype, "value")
+            except Exception:
+                return C.RC_InvalidDevicePropFormat, (), None
+            if v not in d.enum:
+                return C.RC_InvalidDevicePropValue, (), None
+            attr = {C.DPC_ExposureTime: "exposure", C.DPC_ExposureIndex: "iso", C.DPC_ExposureProgramMode: "program",
+                    C.DPC_FNumber: "fnumber"}[d.code]
+            setattr(self, attr, v)
+            return OK, (), None
+        if op == C.OC_InitiateCapture:
+            if self.program != 1:
+                return C.RC_AccessDenied, (), None
+            if not self.folder_made:
+                self.folder_made = True
+                fh = self.next_handle
+                self.next_handle += 1
+                self.objects[fh] = (ObjectInfo(STORAGE_ID, C.OFC_Association, filename="100SIMPT"), b"")
+                self.events.put((C.EC_ObjectAdded, (fh,)))
+            h = self._shoot(self.exposure * 1e-4, self.iso)
+            self.events.put((C.EC_ObjectAdded, (h,)))
+            self.events.put((C.EC_CaptureComplete, ()))
+            return OK, (), None
+        if op in (C.OC_GetObjectInfo, C.OC_GetObject, C.OC_DeleteObject, C.OC_GetPartialObject,
+                  C.OC_EOS_GetPartialObject, C.OC_EOS_TransferComplete):
+            h = p[0] if p else 0
+            if h not in self.objects:
+                return C.RC_InvalidObjectHandle, (), None
+            info, blob = self.objects[h]
+            if op == C.OC_GetObjectInfo:
+                return OK, (), info.pack()
+            if op == C.OC_GetObject:
+                return OK, (), blob
+            if op in (C.OC_GetPartialObject, C.OC_EOS_GetPartialObject):
+                off, n = (p[1], p[2]) if len(p) >= 3 else (0, 0)
+                part = blob[off:off + n]
+                return OK, (len(part),), part
+            self.objects.pop(h)
+            self.deleted.append(h)
+            return OK, (), None
+        if self.personality == "eos":
+            return self._handle_eos(op, p, data)
+        return C.RC_OperationNotSupported, (), None
+
+    def _handle_eos(self, op: int, p: tuple[int, ...], data: bytes | None) -> tuple[int, tuple, bytes | None]:
+        OK = C.RC_OK
+        if op == C.OC_EOS_SetRemoteMode:
+            self.remote_mode = p[0] if p else 0
+            return OK, (), None
+        if op == C.OC_EOS_SetEventMode:
+            self.event_mode = p[0] if p else 0
+            self._eos_snapshot()
+            return OK, (), None
+        if op == C.OC_EOS_GetEvent:
+            out = b"".join(self.eos_queue) + struct.pack("<II", 8, 0)
+            self.eos_queue.clear()
+            return OK, (), out
+        if op == C.OC_EOS_SetDevicePropValueEx:
+            if not data or len(data) < 12:
+                return C.RC_InvalidDevicePropFormat, (), None
+            size, prop, value = struct.unpack_from("<III", data)
+            if prop == C.EOS_DPC_ShutterSpeed:
+                if value not in self.eos_codes:
+                    return C.RC_InvalidDevicePropValue, (), None
+                self.eos_shutter = value
+            elif prop == C.EOS_DPC_ISOSpeed:
+                self.eos_iso = value
+            elif prop == C.EOS_DPC_CaptureDestination:
+                self.capture_dest = value
+            else:
+                return C.RC_DevicePropNotSupported, (), None
+            self.eos_queue.append(pack_eos_record(C.EOS_EC_PropValueChanged, struct.pack("<II", prop, value)))
+            return OK, (), None
+        if op == C.OC_EOS_PCHDDCapacity:
+            self.eos_queue.append(pack_eos_record(C.EOS_EC_PropValueChanged,
+                                                  struct.pack("<II", C.EOS_DPC_AvailableShots, 999)))
+            return OK, (), None
+        if op == C.OC_EOS_KeepDeviceOn:
+            self.keepalives += 1
+            return OK, (), None
+        if op == C.OC_EOS_RemoteReleaseOn:
+            if self.remote_mode != 1 or self.capture_dest != C.EOS_CAPTUREDEST_PC:
+                return C.RC_GeneralError, (), None
+            h = self._shoot(shutter_code_to_s(self.eos_shutter), iso_code_to_iso(self.eos_iso))
+            info = self.objects[h][0]
+            name = info.filename.encode("ascii") + b"\x00"
+            body = struct.pack("<IIIIII", h, C.OFC_EXIF_JPEG, 0, info.compressed_size, 0, 0)[:0x14] + \
+                struct.pack("<II", info.compressed_size, 0) + name
+            self.eos_queue.append(pack_eos_record(C.EOS_EC_RequestObjectTransfer, body))
+            return OK, (), None
+        if op == C.OC_EOS_RemoteReleaseOff:
+            return OK, (), None
+        return C.RC_OperationNotSupported, (), None
+
+    def take_event(self, timeout_s: float) -> tuple[int, tuple[int, ...]] | None:
+        try:
+            return self.events.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def reset(self) -> None:
+        """Device reset: the session ends, a stuck session clears, pending events are dropped."""
+        with self.lock:
+            self.session = 0
+            self.mis.stuck_session = 0
+            while not self.events.empty():
+                self.events.get_nowait()
+
+    def is_download(self, op: int) -> bool:
+        return op in (C.OC_GetObject, C.OC_GetPartialObject, C.OC_EOS_GetPartialObject)
+
+
+# ---------------------------------------------------------------------------------------------
+class SimPTPIPServer:
+    """PTP/IP responder on 127.0.0.1 (ephemeral port); ``with SimPTPIPServer(...) as srv: srv.uri``."""
+
+    def __init__(self, responder: SimResponder, idle_s: float = 30.0, ping_every_s: float | None = None) -> None:
+        self.r = responder
+        self.idle_s = float(idle_s)
+        self.ping_every_s = ping_every_s
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.uri = f"ptpip://127.0.0.1:{self.port}"
+        self.stop_flag = threading.Event()
+        self.connections = 0
+        self.client_name = ""
+        self.client_guid = b""
+        self.pongs = 0
+        self._cmd: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        t = threading.Thread(target=self._accept_loop, name="sim-ptpip-accept", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def __enter__(self) -> "SimPTPIPServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        self.stop_flag.set()
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def _accept_loop(self) -> None:
+        last = time.monotonic()
+        pending_cmd: dict[int, socket.socket] = {}
+        while not self.stop_flag.is_set() and time.monotonic() - last < self.idle_s:
+            try:
+                conn, _ = self.sock.accept()
+            except (socket.timeout, OSError):
+                continue
+            last = time.monotonic()
+            conn.settimeout(5.0)
+            try:
+                ptype, payload = read_packet(conn)
+            except Exception:
+                conn.close()
+                continue
+            if ptype == PKT.InitCommandRequest:
+                self.connections += 1
+                self.client_guid = payload[:16]
+                self.client_name = decode_name(payload[16:], "Init_Command_Request")[0]
+                number = self.connections
+                send_packet(conn, PKT.InitCommandAck, struct.pack("<I", number) + b"S" * 16 + encode_name("SimPTP")
+                            + struct.pack("<I", 0x00010000))
+                pending_cmd[number] = conn
+            elif ptype == PKT.InitEventRequest and len(payload) == 4:
+                number = struct.unpack("<I", payload)[0]
+                cmd = pending_cmd.pop(number, None)
+                if cmd is None:
+                    send_packet(conn, PKT.InitFail, struct.pack("<I", 3))
+                    conn.close()
+                    continue
+                send_packet(conn, PKT.InitEventAck)
+                self.r.reset()
+                stop = threading.Event()
+                for target, s in ((self._serve_cmd, cmd), (self._serve_events, conn)):
+                    t = threading.Thread(target=target, args=(s, stop, cmd, conn), daemon=True)
+                    t.start()
+                    self._threads.append(t)
+            else:
+                conn.close()
+
+    def _serve_cmd(self, sock: socket.socket, stop: threading.Event, cmd: socket.socket, evt: socket.socket) -> None:
+        sock.settimeout(0.2)
+        try:
+            while not self.stop_flag.is_set() and not stop.is_set():
+                try:
+                    ptype, payload = read_packet(sock, max_payload=1 << 20)
+                except Exception as exc:  # timeout: keep waiting; anything else: the client went away
+                    if "timed out" in str(exc):
+                        continue
+                    return
+                if ptype != PKT.OperationRequest or len(payload) < 10:
+                    return
+                phase, op, tid = struct.unpack_from("<IHI", payload)
+                params = struct.unpack_from(f"<{(len(payload) - 10) // 4}I", payload, 10)
+                data = None
+                if phase == 2:
+                    sock.settimeout(5.0)
+                    ptype, sd = read_packet(sock)
+                    total = struct.unpack_from("<IQ", sd)[1]
+                    buf = bytearray()
+                    while True:
+                        ptype, pl = read_packet(sock, max_payload=1 << 20)
+                        buf += pl[4:]
+                        if ptype == PKT.EndData:
+                            break
+                    data = bytes(buf[:total])
+                    sock.settimeout(0.2)
+                code, rparams, out = self.r.handle(op, params, tid, data)
+                self._reply(sock, op, tid, code, rparams, out)
+        except _Drop:
+            return
+        finally:
+            stop.set()
+            for s in (cmd, evt):
+                try:
+                    s.close()
+                except OSError:
+                    pass
+
+    def _reply(self, sock: socket.socket, op: int, tid: int, code: int, rparams: tuple, out: bytes | None) -> None:
+        m = self.r.mis
+        if out is not None:
+            total = len(out)
+            if m.wrong_length and self.r.is_download(op):
+                m.wrong_length -= 1
+                total += 100  # announce more than is sent
+            send_packet(sock, PKT.StartData, struct.pack("<IQ", tid, total))
+            if m.disconnect and self.r.is_download(op):
+                m.disconnect -= 1
+                send_packet(sock, PKT.Data, struct.pack("<I", tid) + out[: len(out) // 2])
+                raise _Drop()
+            chunk = 64 * 1024
+            pieces = [out[i:i + chunk] for i in range(0, len(out), chunk)] or [b""]
+            for piece in pieces[:-1]:
+                send_packet(sock, PKT.Data, struct.pack("<I", tid) + piece)
+            send_packet(sock, PKT.EndData, struct.pack("<I", tid) + pieces[-1])
+        if m.malformed and op != C.OC_GetDeviceInfo:
+            m.malformed -= 1
+            # 3 bytes of parameter: not a whole u32
+            sock.sendall(struct.pack("<II", 8 + 6 + 3, PKT.OperationResponse) + struct.pack("<HI", code, tid) + b"\0\0\0")
+            return
+        send_packet(sock, PKT.OperationResponse, struct.pack(f"<HI{len(rparams)}I", code, tid, *rparams))
+
+    def _serve_events(self, sock: socket.socket, stop: threading.Event, cmd: socket.socket, evt: socket.socket) -> None:
+        last_ping = time.monotonic()
+        try:
+            while not self.stop_flag.is_set() and not stop.is_set():
+                ev = self.r.take_event(0.02)
+                if ev is not None:
+                    code, params = ev
+                    send_packet(sock, PKT.Event, struct.pack(f"<HI{len(params)}I", code, 0xFFFFFFFF, *params))
+                if self.ping_every_s and time.monotonic() - last_ping > self.ping_every_s:
+                    send_packet(sock, PKT.ProbeRequest)
+                    last_ping = time.monotonic()
+                import select
+
+                ready, _, _ = select.select([sock], [], [], 0)
+                if ready:
+                    ptype, _ = read_packet(sock)
+                    if ptype == PKT.ProbeRequest:
+                        send_packet(sock, PKT.ProbeResponse)
+                    elif ptype == PKT.ProbeResponse:
+                        self.pongs += 1
+        except Exception:  # the client closed the event connection
+            return
+        finally:
+            stop.set()
+
+
+# ---------------------------------------------------------------------------------------------
+class _Endpoint:
+    def __init__(self, address: int, attributes: int, packet: int) -> None:
+        self.bEndpointAddress, self.bmAttributes, self.wMaxPacketSize = address, attributes, packet
+
+
+class _Interface(list):
+    def __init__(self, number: int, cls: int, eps: list[_Endpoint]) -> None:
+        super().__init__(eps)
+        self.bInterfaceNumber, self.bInterfaceClass = number, cls
+
+
+class _Ctx:
+    def __init__(self, dev: "FakeUSBDevice") -> None:
+        self.dev = dev
+
+    def managed_claim_interface(self, device, interface) -> None:
+        from usb.core import USBError
+
+        if self.dev.held_by_other:
+            raise USBError("Resource busy", errno=errno.EBUSY)
+        self.dev.claimed = True
+        if self.dev.dead:  # claiming after a drop stands for the camera re-enumerating
+            self.dev.dead = False
+            self.dev.in_q.clear()
+            self.dev.out_buf.clear()
+
+    def managed_release_interface(self, device, interface) -> None:
+        self.dev.claimed = False
+
+    def dispose(self, device, close_handle: bool = True) -> None:
+        self.dev.claimed = False
+
+
+class FakeUSBDevice:
+    """Stands where a ``usb.core.Device`` would: class-6 interface, EP 0x81 bulk-IN, 0x02 bulk-OUT, 0x83 interrupt."""
+
+    EP_IN, EP_OUT, EP_INT = 0x81, 0x02, 0x83
+
+    def __init__(self, responder: SimResponder, packet: int = 512, bus: int = 1, address: int = 7,
+                 kernel_driver: bool = True) -> None:
+        self.r = responder
+        self.packet = packet
+        self.bus, self.address, self.idVendor, self.idProduct = bus, address, 0x1D6B, 0x0104
+        self.iManufacturer = self.iProduct = 0
+        self.cfg = [_Interface(0, 6, [_Endpoint(self.EP_IN, 2, packet), _Endpoint(self.EP_OUT, 2, packet),
+                                      _Endpoint(self.EP_INT, 3, 64)])]
+        self._ctx = _Ctx(self)
+        self.kernel_driver = kernel_driver
+        self.detached = False
+        self.held_by_other = False
+        self.claimed = False
+        self.halted = False
+        self.halts_cleared = 0
+        self.resets = 0
+        self.class_resets = 0
+        self.out_buf = bytearray()
+        self.pending_cmd: tuple[int, tuple, int] | None = None
+        self.in_q: list[bytes] = []
+        self.zlps_received = 0
+        self.dead = False
+
+    # descriptors
+    def __iter__(self):
+        return iter([self.cfg])
+
+    def get_active_configuration(self):
+        return self.cfg
+
+    def set_configuration(self, *a) -> None:
+        return None
+
+    def is_kernel_driver_active(self, n: int) -> bool:
+        return self.kernel_driver and not self.detached
+
+    def detach_kernel_driver(self, n: int) -> None:
+        self.detached = True
+
+    # control
+    def ctrl_transfer(self, bm, req, value, index, data=None, timeout=None):
+        if bm == 0x21 and req == 0x66:
+            self.class_resets += 1
+        return 0
+
+    def clear_halt(self, ep: int) -> None:
+        self.halted = False
+        self.halts_cleared += 1
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.dead = False
+        self.in_q.clear()
+        self.out_buf.clear()
+        self.pending_cmd = None
+        self.r.reset()
+
+    # bulk/interrupt
+    def write(self, ep: int, data, timeout=None) -> int:
+        from usb.core import USBError
+
+        if self.dead:
+            raise USBError("No such device", errno=errno.ENODEV)
+        data = bytes(data)
+        if not data:
+            self.zlps_received += 1
+            return 0
+        self.out_buf += data
+        while len(self.out_buf) >= HEADER.size:
+            length = struct.unpack_from("<I", self.out_buf)[0]
+            if len(self.out_buf) < length:
+                break
+            c = parse_container(bytes(self.out_buf[:length]))
+            del self.out_buf[:length]
+            if c.type == C.CT_COMMAND:
+                if c.code in _DATA_OUT_OPS:
+                    self.pending_cmd = (c.code, unpack_params(c.payload), c.tid)
+                else:
+                    self._run(c.code, unpack_params(c.payload), c.tid, None)
+            elif c.type == C.CT_DATA and self.pending_cmd is not None:
+                op, params, tid = self.pending_cmd
+                self.pending_cmd = None
+                self._run(op, params, tid, c.payload)
+        return len(data)
+
+    def _queue(self, blob: bytes) -> None:
+        self.in_q.append(blob)
+        if len(blob) % self.packet == 0:
+            self.in_q.append(b"")  # ZLP
+
+    def _run(self, op: int, params: tuple, tid: int, data: bytes | None) -> None:
+        code, rparams, out = self.r.handle(op, params, tid, data)
+        m = self.r.mis
+        if out is not None:
+            blob = pack_container(C.CT_DATA, op, tid, out)
+            if m.wrong_length and self.r.is_download(op):
+                m.wrong_length -= 1
+                blob = struct.pack("<I", len(blob) + 100) + blob[4:]  # claims 100 bytes that never come
+            if m.disconnect and self.r.is_download(op):
+                m.disconnect -= 1
+                self.in_q.append(blob[: len(blob) // 2])
+                self.in_q.append(None)  # type: ignore[arg-type]  # the link dies here
+                return
+            self._queue(blob)
+        resp = pack_container(C.CT_RESPONSE, code, tid, params_of(*rparams))
+        if m.malformed and op != C.OC_GetDeviceInfo:
+            m.malformed -= 1
+            resp = struct.pack("<I", len(resp) + 2) + resp[4:] + b"\0\0"  # 12 + 4n + 2 bytes
+        if m.stall:
+            m.stall -= 1
+            self.halted = True
+        self._queue(resp)
+
+    def read(self, ep: int, size: int, timeout=None):
+        from usb.core import USBError, USBTimeoutError
+
+        if self.dead:
+            raise USBError("No such device", errno=errno.ENODEV)
+        if ep == self.EP_INT:
+            ev = self.r.take_event(min((timeout or 0) / 1000.0, 0.05))
+            if ev is None:
+                raise USBTimeoutError("Operation timed out", errno=errno.ETIMEDOUT)
+            code, params = ev
+            return bytearray(pack_container(C.CT_EVENT, code, 0xFFFFFFFF, params_of(*params)))
+        if self.halted:
+            raise USBError("Pipe error", errno=errno.EPIPE)
+        if not self.in_q:
+            raise USBTimeoutError("Operation timed out", errno=errno.ETIMEDOUT)
+        head = self.in_q[0]
+        if head is None:
+            self.in_q.clear()
+            self.dead = True
+            raise USBError("Input/Output Error", errno=errno.EIO)
+        n = min(size, len(head))
+        out, rest = head[:n], head[n:]
+        if rest:
+            self.in_q[0] = rest
+        else:
+            self.in_q.pop(0)
+        return bytearray(out)
+
+

@@ -1,0 +1,321 @@
+"""``ptp-usb://``: PTP over USB bulk pipes (USB Still Image Capture Device Definition 1.0) on pyusb.
+
+The camera's interface of class 6 (Still Image) gives one bulk-IN, one
+bulk-OUT and one interrupt-IN endpoint; a device lacking any of them is
+refused (as ptpy's ``__setup_device``).  A kernel driver bound to the
+interface is detached before claiming.  Containers are
+:mod:`capture.ptp.container`; a data phase whose length is a multiple of
+wMaxPacketSize is terminated by a zero-length packet, and a stray ZLP at the
+start of a read is skipped (libgphoto2 ``usb.c`` L189-191, L216-219).  A
+data container with length 0xFFFFFFFF is read until a short packet.
+
+Recovery (documented behaviour): a stalled endpoint (EPIPE) is cleared with
+CLEAR_FEATURE(HALT) and the transfer retried once (``usb.c`` L87-93,
+L224-230); :meth:`USBTransport.reset` sends the class Device Reset Request
+(0x66) and resets the port — :class:`~capture.ptp.session.PTPSession` uses it
+when OpenSession keeps failing.  When another process has claimed the
+interface (EBUSY), :class:`~capture.ptp.errors.PTPDeviceHeld` names it, found
+by scanning ``/proc/*/fd`` for the device node ``/dev/bus/usb/BBB/DDD``.
+
+URIs: ``ptp-usb://`` (the first PTP device), ``ptp-usb://VVVV:PPPP`` (USB
+vendor:product in hex), ``ptp-usb://BUS/ADDRESS`` (decimal).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+from typing import Any
+
+from . import codes as C
+from .container import HEADER, UNKNOWN_LENGTH, pack_container, params_of, parse_header, unpack_params
+from .errors import PTPDeviceHeld, PTPDisconnected, PTPError, PTPProtocolError, PTPTimeout
+from .session import Event, Response
+
+__all__ = ["USBTransport", "find_ptp_devices", "processes_holding", "device_node", "select_device",
+           "PTP_INTERFACE_CLASS"]
+
+PTP_INTERFACE_CLASS = 6
+READLEN = 512 * 1024  # bulk read size (libgphoto2 usb.c L239)
+NORMAL_TIMEOUT_MS = 20_000  # library.c L56
+CAPTURE_TIMEOUT_MS = 100_000  # library.c L58
+REQ_CANCEL, REQ_DEVICE_RESET = 0x64, 0x66
+_CLASS_INTERFACE_OUT = 0x21
+_SLOW_OPS = {C.OC_InitiateCapture, C.OC_GetObject, C.OC_GetPartialObject, C.OC_EOS_GetPartialObject,
+             C.OC_EOS_RemoteReleaseOn}
+
+
+def _usb():
+    import usb.core
+    import usb.util
+
+    return usb
+
+
+def find_ptp_devices() -> list[Any]:
+    """USB devices with a class-6 interface (pyusb; raises :class:`PTPError` when libusb is missing)."""
+    usb = _usb()
+    try:
+        return list(usb.core.find(find_all=True, custom_match=_has_ptp_interface) or [])
+    except usb.core.NoBackendError:
+        raise PTPError("ptp-usb: pyusb found no libusb backend (install libusb-1.0)") from None
+
+
+def _has_ptp_interface(dev: Any) -> bool:
+    try:
+        return any(intf.bInterfaceClass == PTP_INTERFACE_CLASS for cfg in dev for intf in cfg)
+    except Exception:  # a device we may not even read descriptors of
+        return False
+
+
+def device_node(dev: Any) -> str:
+    return f"/dev/bus/usb/{int(dev.bus):03d}/{int(dev.address):03d}"
+
+
+def processes_holding(path: str, proc_root: str = "/proc") -> list[tuple[int, str]]:
+    """(pid, command name) of every process with an open file descriptor on ``path``."""
+    try:
+        target = os.path.realpath(path)
+    except OSError:
+        return []
+    out = []
+    for entry in Path(proc_root).iterdir() if Path(proc_root).is_dir() else []:
+        if not entry.name.isdigit():
+            continue
+        try:
+            fds = list((entry / "fd").iterdir())
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(fd) == target:
+                    name = (entry / "comm").read_text().strip() or "?"
+                    out.append((int(entry.name), name))
+                    break
+            except OSError:
+                continue
+    return out
+
+
+def select_device(spec: str, devices: list[Any]) -> Any:
+    """Pick the device a ``ptp-usb://`` URI names from ``devices``."""
+    spec = spec.strip().strip("/")
+    if not devices:
+        raise PTPError("ptp-usb: no USB camera with a PTP (class 6) interface is connected")
+    if not spec:
+        return devices[0]
+    if ":" in spec:
+        vid_s, _, pid_s = spec.partition(":")
+        try:
+            vid, pid = int(vid_s, 16), int(pid_s, 16)
+        except ValueError:
+            raise PTPError(f"ptp-usb://{spec}: expected VVVV:PPPP in hex") from None
+        match = [d for d in devices if d.idVendor == vid and d.idProduct == pid]
+    elif "/" in spec:
+        bus_s, _, addr_s = spec.partition("/")
+        try:
+            bus, addr = int(bus_s), int(addr_s)
+        except ValueError:
+            raise PTPError(f"ptp-usb://{spec}: expected BUS/ADDRESS in decimal") from None
+        match = [d for d in devices if d.bus == bus and d.address == addr]
+    else:
+        raise PTPError(f"ptp-usb://{spec}: expected VVVV:PPPP or BUS/ADDRESS")
+    if not match:
+        raise PTPError(f"ptp-usb://{spec}: no such PTP device connected")
+    return match[0]
+
+
+class USBTransport:
+    """Bulk/interrupt transport on one pyusb device (or an object with the same methods)."""
+
+    def __init__(self, dev: Any, timeout_ms: int = NORMAL_TIMEOUT_MS, capture_timeout_ms: int = CAPTURE_TIMEOUT_MS):
+        self.usb = _usb()
+        self.dev = dev
+        self.timeout_ms, self.capture_timeout_ms = int(timeout_ms), int(capture_timeout_ms)
+        self.description = f"ptp-usb://{int(dev.bus)}/{int(dev.address)}"
+        self.halts_cleared = 0
+        self.resets = 0
+        self._setup()
+
+    # -- setup ---------------------------------------------------------------
+    def _setup(self) -> None:
+        u = self.usb.util
+        try:
+            cfg = self.dev.get_active_configuration()
+        except self.usb.core.USBError:
+            self.dev.set_configuration()
+            cfg = self.dev.get_active_configuration()
+        intf = next((i for i in cfg if i.bInterfaceClass == PTP_INTERFACE_CLASS), None)
+        if intf is None:
+            raise PTPError(f"{self.description}: no PTP (class 6) interface")
+        self.intf = int(intf.bInterfaceNumber)
+        eps = list(intf)
+
+        def pick(direction: int, etype: int):
+            return next((e for e in eps if u.endpoint_direction(e.bEndpointAddress) == direction
+                         and u.endpoint_type(e.bmAttributes) == etype), None)
+
+        self.ep_in = pick(u.ENDPOINT_IN, u.ENDPOINT_TYPE_BULK)
+        self.ep_out = pick(u.ENDPOINT_OUT, u.ENDPOINT_TYPE_BULK)
+        self.ep_int = pick(u.ENDPOINT_IN, u.ENDPOINT_TYPE_INTR)
+        missing = [n for n, e in (("bulk-IN", self.ep_in), ("bulk-OUT", self.ep_out),
+                                  ("interrupt-IN", self.ep_int)) if e is None]
+        if missing:
+            raise PTPError(f"{self.description}: PTP interface lacks the {', '.join(missing)} endpoint")
+        self.packet = int(self.ep_in.wMaxPacketSize) or 512
+        try:
+            if self.dev.is_kernel_driver_active(self.intf):
+                self.dev.detach_kernel_driver(self.intf)
+        except NotImplementedError:  # backends without the call (not Linux)
+            pass
+        except self.usb.core.USBError as exc:
+            self._raise_claim(exc)
+        try:
+            u.claim_interface(self.dev, self.intf)
+        except self.usb.core.USBError as exc:
+            self._raise_claim(exc)
+        self._drain()
+
+    def _drain(self) -> None:
+        """Drop whatever a previous, broken transaction left in the bulk-IN pipe (bounded)."""
+        for _ in range(16):
+            try:
+                if not len(self.dev.read(self.ep_in.bEndpointAddress, READLEN, 50)):
+                    continue
+            except self.usb.core.USBError:
+                return
+
+    def _raise_claim(self, exc: Exception) -> None:
+        if getattr(exc, "errno", None) in (errno.EBUSY, errno.EACCES, errno.EPERM):
+            node = device_node(self.dev)
+            holders = [p for p in processes_holding(node) if p[0] != os.getpid()]
+            if getattr(exc, "errno", None) == errno.EBUSY:
+                who = (", ".join(f"{name} (pid {pid})" for pid, name in holders)
+                       if holders else "another program (e.g. gvfs-gphoto2-volume-monitor)")
+                raise PTPDeviceHeld(f"{self.description}: the camera ({node}) is in use by {who}; "
+                                    "quit it or unmount the camera, then retry") from None
+            raise PTPDeviceHeld(f"{self.description}: no permission to open {node} "
+                                "(add a udev rule or run as a member of the plugdev group)") from None
+        raise PTPDisconnected(f"{self.description}: cannot claim the PTP interface: {exc}") from None
+
+    # -- raw transfers --------------------------------------------------------
+    def _io(self, fn, ep, arg, timeout_ms: int):
+        """One transfer; EPIPE → clear-halt and retry once; timeouts and unplugging mapped to PTP errors."""
+        usb = self.usb
+        for attempt in (0, 1):
+            try:
+                return fn(ep.bEndpointAddress, arg, timeout_ms)
+            except usb.core.USBTimeoutError:
+                raise PTPTimeout(f"{self.description}: no answer within {timeout_ms / 1000:g} s") from None
+            except usb.core.USBError as exc:
+                if exc.errno == errno.EPIPE and attempt == 0:
+                    self.dev.clear_halt(ep.bEndpointAddress)
+                    self.halts_cleared += 1
+                    continue
+                if exc.errno in (errno.ENODEV, errno.EIO, errno.ENOENT, None) or attempt == 1:
+                    raise PTPDisconnected(f"{self.description}: USB transfer failed: {exc}") from None
+                raise PTPError(f"{self.description}: USB transfer failed: {exc}") from None
+        raise AssertionError("unreachable")
+
+    def _write(self, data: bytes, timeout_ms: int) -> None:
+        self._io(self.dev.write, self.ep_out, data, timeout_ms)
+        if len(data) % int(self.ep_out.wMaxPacketSize or 512) == 0:
+            self._io(self.dev.write, self.ep_out, b"", timeout_ms)  # zero-length packet ends the transfer
+
+    def _read(self, size: int, timeout_ms: int) -> bytes:
+        return bytes(self._io(self.dev.read, self.ep_in, size, timeout_ms))
+
+    def _read_container(self, max_data: int, timeout_ms: int) -> tuple[int, int, int, bytes]:
+        buf = self._read(READLEN, timeout_ms)
+        if not buf:  # stray ZLP from the previous transfer
+            buf = self._read(READLEN, timeout_ms)
+        length, ctype, code, tid = parse_header(buf, max_length=max_data + HEADER.size)
+        out = bytearray(buf)
+        if length == UNKNOWN_LENGTH:
+            last = len(buf)
+            while last == READLEN or (last and last % self.packet == 0):
+                chunk = self._read(READLEN, timeout_ms)
+                last = len(chunk)
+                out += chunk
+                if len(out) > max_data + HEADER.size:
+                    raise PTPProtocolError(f"{self.description}: open-ended data phase exceeds {max_data} bytes")
+        else:
+            short = len(buf) % self.packet != 0  # a short packet ends the transfer
+            while len(out) < length:
+                want = min(READLEN, length - len(out))
+                chunk = b"" if short else self._read(-(-want // self.packet) * self.packet, timeout_ms)
+                short = len(chunk) % self.packet != 0
+                if not chunk:
+                    raise PTPProtocolError(f"{self.description}: container announced {length} bytes, transfer "
+                                           f"ended after {len(out)}")
+                out += chunk
+            if len(out) != length:
+                raise PTPProtocolError(f"{self.description}: container length field {length}, "
+                                       f"{len(out)} bytes received")
+        return ctype, code, tid, bytes(out[HEADER.size:])
+
+    # -- Transport -------------------------------------------------------------
+    def transaction(self, op: int, params: tuple[int, ...], tid: int, data_out: bytes | None,
+                    max_data: int) -> Response:
+        timeout = self.capture_timeout_ms if op in _SLOW_OPS else self.timeout_ms
+        self._write(pack_container(C.CT_COMMAND, op, tid, params_of(*params)), timeout)
+        if data_out is not None:
+            self._write(pack_container(C.CT_DATA, op, tid, data_out), timeout)
+        data = b""
+        ctype, code, rtid, payload = self._read_container(max_data, timeout)
+        if ctype == C.CT_DATA:
+            if code != op or rtid != tid:
+                raise PTPProtocolError(f"{self.description}: data container for 0x{code:04X}/transaction {rtid}, "
+                                       f"expected 0x{op:04X}/{tid}")
+            data = payload
+            ctype, code, rtid, payload = self._read_container(0, timeout)
+        if ctype != C.CT_RESPONSE:
+            raise PTPProtocolError(f"{self.description}: expected a response container for 0x{op:04X}, "
+                                   f"got container type {ctype}")
+        if rtid != tid:
+            raise PTPProtocolError(f"{self.description}: response for transaction {rtid}, expected {tid}")
+        return Response(code, unpack_params(payload), data)
+
+    def event(self, timeout_s: float) -> Event | None:
+        """One event container from the interrupt pipe (Canon may split it over several reads)."""
+        try:
+            buf = bytes(self.dev.read(self.ep_int.bEndpointAddress, 64, max(int(timeout_s * 1000), 1)))
+        except self.usb.core.USBTimeoutError:
+            return None
+        except self.usb.core.USBError as exc:
+            raise PTPDisconnected(f"{self.description}: interrupt pipe failed: {exc}") from None
+        if not buf:
+            return None
+        length, ctype, code, tid = parse_header(buf)
+        while len(buf) < length:
+            more = self._io(self.dev.read, self.ep_int, 64, self.timeout_ms)
+            if not len(more):
+                break
+            buf += bytes(more)
+        if ctype != C.CT_EVENT or len(buf) != length:
+            raise PTPProtocolError(f"{self.description}: malformed event container (type {ctype}, "
+                                   f"length field {length}, {len(buf)} bytes)")
+        return Event(code, tid, unpack_params(buf[HEADER.size:]))
+
+    def reset(self) -> None:
+        """Class Device Reset Request (0x66), then a USB port reset and a fresh claim."""
+        self.resets += 1
+        try:
+            self.dev.ctrl_transfer(_CLASS_INTERFACE_OUT, REQ_DEVICE_RESET, 0, self.intf, None, self.timeout_ms)
+        except self.usb.core.USBError:
+            pass
+        try:
+            self.dev.reset()
+        except self.usb.core.USBError as exc:
+            raise PTPDisconnected(f"{self.description}: USB reset failed: {exc}") from None
+        self._setup()
+
+    def close(self) -> None:
+        try:
+            self.usb.util.release_interface(self.dev, self.intf)
+            self.usb.util.dispose_resources(self.dev)
+        except Exception:  # closing must never mask the error that led here
+            pass
+
+

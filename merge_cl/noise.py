@@ -1,0 +1,311 @@
+"""Sensor noise model, white levels and noise-optimal merge weights.
+
+Signal convention: ``s`` is the linear signal of a channel as a fraction of its
+white level (``s = g(z) / g(white)``; 1 = clipping), the normalised exposure X
+of the EMVA 1288 linear camera model. Its variance is
+
+    var(s) = gain * s + read**2 + q(z)
+
+with ``gain`` the inverse of the electrons collected at the white level (shot
+noise, Poisson), ``read`` the read noise as a fraction of the white level, and
+``q`` the quantisation variance of the code (Δs² / 12, Δs the step of ``s``
+between neighbouring codes: for 8-bit data the slope of the inverse response).
+
+Merged domain: the merge averages ``ln E``; one sample's variance there is
+``var(s) / s²``, so its inverse-variance (Fisher information) weight is
+
+    w(z) = s² / (gain * s + read**2 + q(z))
+
+as in Granados et al., "Optimal HDR reconstruction with linear digital
+cameras", CVPR 2010; Hasinoff et al., "Noise-optimal capture for high dynamic
+range photography", CVPR 2010; Hanji et al., "Noise-aware merging of high
+dynamic range image stacks without camera calibration", ECCV W 2020. The
+weight depends on the frame only through its gain (ISO): for the same scene
+radiance a longer exposure has the larger ``s`` and so the larger weight.
+
+:class:`NoiseModel` is a plain dataclass of floats so that a per-camera
+calibration can be stored; :func:`estimate_noise` fits it to a bracket
+(photon-transfer style: variance of co-located pixels of neighbouring frames
+against level).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.optimize import nnls
+
+__all__ = [
+    "NoiseModel",
+    "DEFAULT_NOISE",
+    "detect_white_levels",
+    "white_cutoff",
+    "quantisation_variance",
+    "noise_weight_tables",
+    "estimate_noise",
+]
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """``var(s) = gain·s + read²`` with ``s`` the signal as a fraction of the white level.
+
+    gain : 1 / (electrons at the white level); shot noise.
+    read : read noise rms as a fraction of the white level.
+    """
+
+    gain: float
+    read: float
+
+    def __post_init__(self) -> None:
+        for name in ("gain", "read"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"noise model: {name} must be finite and >= 0, got {v!r}")
+        if self.gain == 0 and self.read == 0:
+            raise ValueError("noise model: gain and read noise cannot both be 0")
+
+    @classmethod
+    def from_electrons(cls, clip_electrons: float, read_electrons: float) -> "NoiseModel":
+        """From the photon-transfer parameters: electrons at clipping and read noise (e⁻ rms)."""
+        if not clip_electrons > 0:
+            raise ValueError(f"noise model: electrons at clipping must be > 0, got {clip_electrons!r}")
+        return cls(gain=1.0 / float(clip_electrons), read=float(read_electrons) / float(clip_electrons))
+
+    def variance(self, s: np.ndarray | float) -> np.ndarray:
+        """Variance of the normalised signal ``s`` (without quantisation)."""
+        return self.gain * np.maximum(np.asarray(s, dtype=np.float64), 0.0) + self.read**2
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+#: Used when a bracket is too small or too uniform to fit a model: a typical
+#: sensor (20 000 e⁻ at clipping, 3 e⁻ read noise — also the simulator's default).
+DEFAULT_NOISE = NoiseModel.from_electrons(20000.0, 3.0)
+
+
+def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -> np.ndarray:
+    """Per-channel white level (the code where the sensor or encoder clips), from the data.
+
+    The largest value of a channel over all frames is the white level when at
+    least ``min_share`` of the pixels of some frame sit at it and that count is
+    at least 4× the mean count of the 8 values below (a clipping pile-up, not
+    the tail of a distribution); otherwise nothing clipped and the nominal full scale is used
+    (255 for 8-bit, the smallest ``2^b − 1`` ≥ the maximum for 16-bit, so
+    12- and 14-bit raw stored in uint16 get 4095 and 16383).
+    """
+    is16 = frames[0].dtype == np.uint16
+    white = np.empty(3, dtype=np.int64)
+    step = max(1, int(np.sqrt(frames[0].shape[0] * frames[0].shape[1] / 250_000)))
+    views = [f[::step, ::step] for f in frames]  # a pile-up shows in a subsample just as well
+    for c in range(3):
+        vmax = max(int(f[..., c].max()) for f in views)
+        pile = 0.0
+        for f in views:
+            ch = f[..., c]
+            at = np.count_nonzero(ch == vmax)
+            below = np.count_nonzero((ch >= vmax - 8) & (ch < vmax)) / 8.0
+            if at >= 4.0 * below:  # a peak at the top, not the tail of a distribution
+                pile = max(pile, at / ch.size)
+        if pile >= min_share and vmax > 0:
+            white[c] = vmax
+        elif is16:
+            white[c] = (1 << max(1, int(vmax).bit_length())) - 1
+        else:
+            white[c] = 255
+    return white
+
+
+def white_cutoff(
+    white: np.ndarray,
+    noise: NoiseModel,
+    inverse_response: np.ndarray | None = None,
+    k_sigma: float = 3.0,
+) -> np.ndarray:
+    """First code per channel that is no longer trusted: the white level less a margin.
+
+    Margin: ``k_sigma`` standard deviations of the noise at the white level
+    (a sample that close to the white level may have been clipped, which
+    biases it low). For 16-bit (linear) data the noise is in DN of the white
+    level; for 8-bit data (``inverse_response`` given) it is converted to codes
+    through the slope of the inverse response just below the white level,
+    and the margin is at least 2 codes (JPEG ringing next to clipped areas).
+    16-bit margins are at least 1 DN.
+    """
+    white = np.asarray(white, dtype=np.int64)
+    sigma = float(np.sqrt(noise.gain + noise.read**2))
+    if inverse_response is None:
+        margin = np.maximum(np.ceil(k_sigma * sigma * white.astype(np.float64)), 1.0)
+    else:
+        g = np.asarray(inverse_response, dtype=np.float64)
+        ch = np.arange(3)
+        gw = g[ch, white]
+        step = (gw - g[ch, np.maximum(white - 1, 0)]) / gw
+        margin = np.maximum(np.ceil(k_sigma * sigma / np.maximum(step, 1e-12)), 2.0)
+        margin = np.minimum(margin, 32.0)
+    return np.maximum(white - margin.astype(np.int64), 1)
+
+
+def quantisation_variance(inverse_response: np.ndarray, white: np.ndarray) -> np.ndarray:
+    """Quantisation variance of ``s`` per channel and 8-bit code (3×256): (Δs)² / 12.
+
+    Δs is the central difference of the inverse response (one-sided at the
+    ends), normalised by its value at the white level.
+    """
+    g = np.asarray(inverse_response, dtype=np.float64)
+    gw = g[np.arange(3), np.asarray(white, dtype=np.intp)][:, None]
+    step = np.gradient(g, axis=1) / gw
+    return step**2 / 12.0
+
+
+def noise_weight_tables(
+    inverse_response: np.ndarray,
+    white: np.ndarray,
+    cutoff: np.ndarray,
+    noise: Sequence[NoiseModel],
+) -> np.ndarray:
+    """Inverse-variance weights of ``ln E`` per frame, channel and 8-bit code (n×3×256).
+
+    ``noise[k]`` is frame k's model (frames differ only by ISO gain, if at all).
+    Zero at code 0 and from ``cutoff[c]`` up.
+    """
+    g = np.asarray(inverse_response, dtype=np.float64)
+    gw = g[np.arange(3), np.asarray(white, dtype=np.intp)][:, None]
+    s = g / gw
+    q = quantisation_variance(g, white)
+    codes = np.arange(256)[None, :]
+    valid = (codes > 0) & (codes < np.asarray(cutoff)[:, None])
+    out = np.empty((len(noise), 3, 256))
+    for k, nm in enumerate(noise):
+        out[k] = np.where(valid, s**2 / (nm.variance(s) + q), 0.0)
+    return out
+
+
+def signal_of_codes(z: np.ndarray, g_c: np.ndarray, white_c: int) -> np.ndarray:
+    """Normalised linear signal ``g(z) / g(white)`` of one channel's codes (float64).
+
+    8-bit codes index ``g_c``; 16-bit values are read on the same 0..255 scale
+    (v / 257) with linear interpolation, as the merge kernel does.
+    """
+    if z.dtype == np.uint8:
+        return g_c[z] / g_c[white_c]
+    codes = np.arange(256.0)
+    return np.interp(z / 257.0, codes, g_c) / np.interp(white_c / 257.0, codes, g_c)
+
+
+def _overlap(a: np.ndarray, b: np.ndarray, oa: tuple[int, int], ob: tuple[int, int], step: int):
+    """Co-located samples of two frames with alignment offsets (output coords x: a[x − oa], b[x − ob])."""
+    h, w = a.shape[:2]
+    dx0, dy0 = max(oa[0], ob[0], 0), max(oa[1], ob[1], 0)
+    dx1, dy1 = min(w + oa[0], w + ob[0], w), min(h + oa[1], h + ob[1], h)
+    if dx1 - dx0 < 2 or dy1 - dy0 < 2:
+        return None
+    sa = a[dy0 - oa[1] : dy1 - oa[1] : step, dx0 - oa[0] : dx1 - oa[0] : step]
+    sb = b[dy0 - ob[1] : dy1 - ob[1] : step, dx0 - ob[0] : dx1 - ob[0] : step]
+    return sa, sb
+
+
+def colocated_pairs(
+    frames: Sequence[np.ndarray],
+    times_s: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None,
+    max_samples: int = 60_000,
+):
+    """Yield ``(j, k, a, b)`` for neighbours in exposure order (j shorter): co-located, subsampled samples."""
+    n = len(frames)
+    offs = [(0, 0)] * n if offsets is None else [tuple(int(v) for v in o) for o in offsets]
+    h, w = frames[0].shape[:2]
+    step = max(1, int(np.sqrt(h * w / max_samples)))
+    order = np.argsort(times_s, kind="stable")
+    for j, k in zip(order[:-1], order[1:]):
+        pair = _overlap(frames[j], frames[k], offs[j], offs[k], step)
+        if pair is not None:
+            yield int(j), int(k), pair[0], pair[1]
+
+
+def estimate_noise(
+    frames: Sequence[np.ndarray],
+    times_s: Sequence[float] | np.ndarray,
+    inverse_response: np.ndarray,
+    white: np.ndarray,
+    cutoff: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    fallback: NoiseModel = DEFAULT_NOISE,
+) -> NoiseModel:
+    """Fit ``gain`` and ``read`` to a bracket (photon transfer across frames).
+
+    For neighbouring frames j, k (t_k > t_j, ratio r) and co-located samples
+    unclipped in both, ``d = s_k − r·s_j`` has variance
+    ``gain·(s_k + r²·s_j) + read²·(1 + r²) + q_k + r²·q_j``. The samples are
+    binned by level; each bin's variance is taken robustly (1.4826 · MAD about
+    the bin median, so motion, misalignment and a slightly wrong ratio do
+    not inflate it) and ``gain``, ``read²`` solved by non-negative least squares
+    on the relative residual. Robustness to moving objects: a moving object
+    fills the level bins of its own radiance in one pair of frames only, so
+    per channel and level a pair whose variance exceeds twice the median over
+    the pairs is dropped; then bins more than 1.5× (or 3 median residuals)
+    off the fit are dropped and the fit repeated. Returns ``fallback`` when fewer than 3 bins hold
+    enough samples.
+    """
+    times = np.asarray(times_s, dtype=np.float64)
+    g = np.asarray(inverse_response, dtype=np.float64)
+    is8 = frames[0].dtype == np.uint8
+    q_tab = quantisation_variance(g, white) if is8 else None
+    rows, ys, groups = [], [], []
+    edges = np.geomspace(1e-3, 1.0, 25)
+    for j, k, a, b in colocated_pairs(frames, times, offsets):
+        r = times[k] / times[j]
+        for c in range(3):
+            za, zb = a[..., c].ravel(), b[..., c].ravel()
+            ok = (za > 0) & (zb > 0) & (za < cutoff[c]) & (zb < cutoff[c])
+            if np.count_nonzero(ok) < 200:
+                continue
+            za, zb = za[ok], zb[ok]
+            sa = signal_of_codes(za, g[c], int(white[c]))
+            sb = signal_of_codes(zb, g[c], int(white[c]))
+            if is8:
+                qa, qb = q_tab[c][za], q_tab[c][zb]
+            else:
+                qa = qb = np.full(za.shape, 1.0 / (12.0 * float(white[c]) ** 2))
+            d = sb - r * sa
+            idx = np.digitize(sb, edges)
+            for bi in np.unique(idx):
+                m = idx == bi
+                if np.count_nonzero(m) < 100:
+                    continue
+                dm = d[m]
+                var = (1.4826 * np.median(np.abs(dm - np.median(dm)))) ** 2
+                xg = float(np.mean(sb[m] + r * r * sa[m]))
+                xr = 1.0 + r * r
+                qv = float(np.mean(qb[m] + r * r * qa[m]))
+                scale = xg * fallback.gain + xr * fallback.read**2 + qv
+                rows.append([xg / scale, xr / scale])
+                ys.append((var - qv) / scale)
+                groups.append(c * 100 + int(bi))
+    if len(rows) < 3:
+        return fallback
+    a, y = np.asarray(rows), np.asarray(ys)
+    # A moving object fills the level bins of its own radiance in one pair of
+    # frames only (the pairs map it to different levels): per channel and
+    # level, drop pairs whose variance is over twice the median of the pairs.
+    grp = np.asarray(groups)
+    keep = np.ones(len(y), bool)
+    for gv in np.unique(grp):
+        m = grp == gv
+        if m.sum() >= 3:
+            keep[m] = y[m] <= 2.0 * np.median(y[m])
+    for _ in range(4):  # drop bins a moving object or a bad ratio inflated, refit
+        sol, _ = nnls(a[keep], y[keep])
+        pred = a @ sol
+        resid = np.abs(np.log(np.maximum(y, 1e-12) / np.maximum(pred, 1e-12)))
+        new_keep = resid < max(np.log(1.5), np.median(resid[keep]) * 3.0)
+        if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    gain, read2 = float(sol[0]), float(sol[1])
+    if not (np.isfinite(gain) and np.isfinite(read2)) or gain + read2 <= 0:
+        return fallback
+    return NoiseModel(gain=gain, read=float(np.sqrt(read2)))

@@ -1,0 +1,406 @@
+"""The capture daemon as a real subprocess on the simulated camera (issue 4), plus its pure parts.
+
+Subprocess tests use ≤ 160×120 frames, 3-frame brackets and short backoffs so
+the file runs in well under a minute on two cores.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from datetime import date, datetime, timezone
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.bracket import capture_bracket, plan_bracket, true_time_for_nominal
+from capture.cli import main
+from capture.daemon.autobracket import plan_auto_bracket
+from capture.daemon.catalog import Catalog
+from capture.daemon.config import ConfigError, load_config
+from capture.daemon.queues import StageQueue
+from capture.daemon.retention import Retention
+from capture.daemon.schedule import Schedule
+from capture.daemon.solar import sun_events
+from capture.errors import EXIT_USAGE
+from capture.pipeline import process_bracket
+from capture.radiance_io import read_radiance
+from capture.sim import SimCamera
+
+ROOT = Path(__file__).resolve().parents[1]
+CAM = "sim://?scene=checker&width=160&height=120&shake=2"
+
+
+class Daemon:
+    """``hdrcap daemon`` in a subprocess with JSON logs; collects its log events."""
+
+    def __init__(self, tmp: Path, *args: str, config: str | None = None, env: dict[str, str] | None = None):
+        self.out = tmp / "out"
+        cmd = [sys.executable, "-m", "capture.cli", "daemon", "--out", str(self.out), "--log-json",
+               "--listen", "127.0.0.1:0", *args]
+        if config is not None:
+            cfg = tmp / "hdrcap.toml"
+            cfg.write_text(config)
+            cmd += ["--config", str(cfg)]
+        e = {**os.environ, "HDRCAP_STORE": str(tmp / "no-store.sqlite"), **(env or {})}
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.events: list[dict] = []
+        self.stdout: list[str] = []
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read_err, daemon=True).start()
+        threading.Thread(target=self._read_out, daemon=True).start()
+
+    def _read_err(self):
+        for line in self.proc.stderr:
+            try:
+                ev = json.loads(line)
+            except json.JSONDecodeError:
+                ev = {"event": "raw", "msg": line.rstrip()}
+            with self._lock:
+                self.events.append(ev)
+
+    def _read_out(self):
+        for line in self.proc.stdout:
+            with self._lock:
+                self.stdout.append(line)
+
+    def wait_for(self, pred, timeout=20.0, what="condition"):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                got = pred(self)
+            if got:
+                return got
+            if self.proc.poll() is not None and not pred(self):
+                raise AssertionError(f"daemon exited ({self.proc.returncode}) before {what}: {self.events[-5:]}")
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}; last events {self.events[-5:]}")
+
+    def written(self) -> int:
+        return sum(1 for e in self.events if e.get("event") == "bracket_written")
+
+    @property
+    def url(self) -> str:
+        ev = self.wait_for(lambda d: next((e for e in d.events if e.get("event") == "http_listening"), None),
+                           what="HTTP")
+        return f"http://{ev['address']}"
+
+    def get(self, path: str, token: str | None = None) -> tuple[int, bytes]:
+        req = urllib.request.Request(self.url + path)
+        if token:
+            req.add_header("Authorization", f"Bearer {token}")
+        try:
+            with urllib.request.urlopen(req, timeout=5) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read()
+
+    def stop(self, sig=signal.SIGTERM, timeout=8.0) -> tuple[int, float]:
+        t0 = time.monotonic()
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        rc = self.proc.wait(timeout)
+        return rc, time.monotonic() - t0
+
+
+def catalog_rows(out: Path) -> list[dict]:
+    db = sqlite3.connect(f"file:{out / 'catalog.sqlite'}?mode=ro", uri=True)
+    db.row_factory = sqlite3.Row
+    try:
+        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        return [dict(r) for r in db.execute("SELECT * FROM brackets ORDER BY id")]
+    finally:
+        db.close()
+
+
+def assert_outputs_consistent(out: Path) -> list[dict]:
+    """No temporary files; every output on disk is a readable, catalogued, written bracket and vice versa."""
+    assert not [p for p in out.rglob(".*") if ".tmp" in p.name], "temporary files left behind"
+    rows = catalog_rows(out)
+    written = [r for r in rows if r["status"] == "written"]
+    on_disk = {str(p) for p in out.glob("*/*.exr")}
+    assert on_disk == {r["radiance_path"] for r in written}
+    assert {str(p) for p in out.glob("*/*.jpg")} == {r["preview_path"] for r in written}
+    for r in written:
+        rad, meta = read_radiance(r["radiance_path"])
+        assert rad.shape == (120, 160, 3) and np.all(np.isfinite(rad)) and rad.min() > 0
+        assert len(json.loads(r["true_s"])) == 3 and len(json.loads(r["nominal_s"])) == 3
+        assert cv2.imread(r["preview_path"]).shape == (120, 160, 3)
+    return rows
+
+
+def test_daemon_writes_brackets_and_catalog(tmp_path):
+    d = Daemon(tmp_path, "--camera", CAM, "--brackets", "3", "--frames", "3")
+    rc = d.proc.wait(40)
+    assert rc == 0, d.events[-5:]
+    rows = assert_outputs_consistent(d.out)
+    written = [r for r in rows if r["status"] == "written"]
+    assert len(written) == 3
+    cam = SimCamera(scene="checker", width=160, height=120, shake=2)
+    for r in written:
+        assert r["camera"] == "hdrcap SimCam SIM-0000" and r["curve_source"] == "recovered"
+        true_s = json.loads(r["true_s"])
+        assert true_s == [true_time_for_nominal(t) for t in json.loads(r["nominal_s"])]
+        assert 0 < r["lum_min"] <= r["lum_p01"] <= r["lum_p50"] <= r["lum_p99"] <= r["lum_max"]
+        assert 0 <= r["clipped_share"] < 1 and len(json.loads(r["offsets"])) == 3
+    assert cam.identity.slug() in written[0]["radiance_path"]
+    # the summary event counts what the catalog holds
+    summary = next(e for e in d.events if e.get("event") == "stopped")
+    assert summary["written"] == 3 and summary["dropped"] == 0
+
+
+def test_sigterm_mid_bracket_exits_cleanly(tmp_path):
+    d = Daemon(tmp_path, "--camera", CAM + "&delay=0.25", "--frames", "3", config='[log]\nlevel = "debug"\n')
+    d.wait_for(lambda d: d.written() >= 1, what="first bracket")
+    n = sum(e.get("event") == "capture_started" for e in d.events)
+    d.wait_for(lambda d: sum(e.get("event") == "capture_started" for e in d.events) > n, what="next bracket")
+    time.sleep(0.3)  # inside that bracket's capture (3 × 0.25 s)
+    rc, took = d.stop()
+    assert rc == 0 and took < 6.0
+    rows = assert_outputs_consistent(d.out)
+    assert any(r["status"] == "discarded" and r["reason"] == "shutdown" for r in rows)
+
+
+def test_disconnects_and_truncated_frames_cost_only_brackets_in_flight(tmp_path):
+    config = "[camera]\nreopen_backoff_s = 0.05\nreopen_backoff_max_s = 0.2\n"
+    d = Daemon(tmp_path, "--camera", CAM + "&fail_every=7&truncate_every=5", "--brackets", "3", "--frames", "3",
+               config=config)
+    rc = d.proc.wait(40)
+    assert rc == 0, d.events[-5:]
+    rows = assert_outputs_consistent(d.out)
+    reasons = [r["reason"] for r in rows if r["status"] == "discarded"]
+    assert "camera_disconnected" in reasons and "camera_bad_frame" in reasons
+    assert sum(r["status"] == "written" for r in rows) == 3
+    assert any(e.get("event") == "camera_reopened" for e in d.events)
+
+
+def test_disk_full_pauses_without_damage_and_resumes(tmp_path):
+    flag = tmp_path / "disk-full"
+    config = ("[retention]\nmin_free_gb = 0.0\nmin_free_percent = 0.0\ncheck_interval_s = 0.2\n"
+              "[schedule]\nmode = \"interval\"\ninterval_s = 0.1\n")
+    d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=config, env={"HDRCAP_FAULT_ENOSPC": str(flag)})
+    d.wait_for(lambda d: d.written() >= 2, what="two brackets")
+    before = {p: p.read_bytes() for p in d.out.glob("*/*.exr")}
+    flag.touch()
+    d.wait_for(lambda d: any(e.get("event") == "capture_paused" for e in d.events), what="pause")
+    code, body = d.get("/healthz")
+    assert code == 503 and b"disk" in body
+    status = json.loads(d.get("/status")[1])
+    assert status["disk"]["paused"] and any("paused" in w for w in status["warnings"])
+    n_paused = d.written()
+    time.sleep(0.8)
+    assert d.written() == n_paused, "kept writing on a full disk"
+    assert_outputs_consistent(d.out)
+    assert all(p.read_bytes() == b for p, b in before.items()), "existing outputs changed"
+    flag.unlink()
+    d.wait_for(lambda d: d.written() > n_paused, what="resume after space is back")
+    rc, _ = d.stop()
+    assert rc == 0
+    rows = assert_outputs_consistent(d.out)
+    assert any(r["reason"] == "disk_full" for r in rows)
+
+
+def test_http_endpoints_and_token(tmp_path):
+    token = "s3cret-token-0123456789"
+    d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=f'[http]\ntoken = "{token}"\n')
+    d.wait_for(lambda d: d.written() >= 1, what="first bracket")
+    assert d.get("/healthz")[0] == 401
+    code, body = d.get("/healthz", token)
+    assert code == 200 and body.startswith(b"ok")
+    st = json.loads(d.get("/status", token)[1])
+    assert st["camera"]["serial"] == "SIM-0000" and set(st["queues"]) == {"align", "merge", "write"}
+    assert st["last_bracket"]["radiance"].endswith(".exr") and st["counters"]["written"] >= 1
+    code, metrics = d.get("/metrics", token)
+    text = metrics.decode()
+    written = [float(l.split()[-1]) for l in text.splitlines() if l.startswith("hdrcap_brackets_written_total ")]
+    assert code == 200 and written and written[0] >= 1
+    assert 'hdrcap_stage_seconds_count{stage="merge"}' in text and "hdrcap_disk_free_bytes" in text
+    code, jpg = d.get("/latest.jpg", token)
+    img = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+    assert code == 200 and img.shape == (120, 160, 3)
+    rc, _ = d.stop(signal.SIGINT)
+    assert rc == 0
+
+
+def test_config_errors_name_the_key(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[pipeline]\nqueue_sise = 2\n")
+    with pytest.raises(ConfigError, match=r"pipeline\.queue_sise: unknown key"):
+        load_config(cfg, {"camera.uri": "sim://"})
+    cfg.write_text("[schedule]\ninterval_s = -1\n")
+    with pytest.raises(ConfigError, match=r"schedule\.interval_s: must be >= 0"):
+        load_config(cfg, {"camera.uri": "sim://"})
+    cfg.write_text('[schedule]\nmode = "windows"\nwindows = [{start = "sunrise", end = "25:00"}]\n')
+    with pytest.raises(ConfigError, match=r"schedule\.windows\[0\]\.end"):
+        load_config(cfg, {"camera.uri": "sim://"})
+    with pytest.raises(ConfigError, match=r"http\.token"):
+        load_config(None, {"camera.uri": "sim://", "http.listen": "0.0.0.0:8080"})
+    cfg.write_text("[output]\nformat = 'tiff'\n")
+    code = main(["daemon", "--config", str(cfg), "--camera", CAM, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and "output.format" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_example_config_is_valid_and_documented():
+    cfg = load_config(ROOT / "hdrcap.example.toml")
+    assert cfg.camera_uri.startswith("sim://")
+    readme = (ROOT / "README.md").read_text()
+    import tomllib
+
+    data = tomllib.loads((ROOT / "hdrcap.example.toml").read_text())
+    for section, table in data.items():
+        for key in table:
+            assert f"`{section}.{key}`" in readme, f"{section}.{key} not documented in README"
+
+
+def test_sunrise_sunset_match_published_times():
+    # London, 2024-06-21: sunrise 04:43 BST, sunset 21:21 BST (HM Nautical Almanac Office / NOAA).
+    ev = sun_events(date(2024, 6, 21), 51.5074, -0.1278)
+    assert abs((ev.sunrise - datetime(2024, 6, 21, 3, 43, tzinfo=timezone.utc)).total_seconds()) < 90
+    assert abs((ev.sunset - datetime(2024, 6, 21, 20, 21, tzinfo=timezone.utc)).total_seconds()) < 90
+    # Equator at the March equinox: day ≈ 12 h 7 min (refraction + semi-diameter).
+    ev = sun_events(date(2024, 3, 20), 0.0, 0.0)
+    assert abs((ev.sunset - ev.sunrise).total_seconds() / 60 - 727) < 3
+    assert sun_events(date(2024, 12, 21), 78.2, 15.6).polar == "night"
+    assert sun_events(date(2024, 6, 21), 78.2, 15.6).polar == "day"
+
+
+def test_schedule_windows():
+    cfg = load_config(None, {"camera.uri": "sim://", "schedule.mode": "windows", "schedule.latitude": 51.5074,
+                             "schedule.longitude": -0.1278, "schedule.timezone": "Europe/London",
+                             "schedule.windows": [{"start": "sunrise", "end": "sunset"}]})
+    s = Schedule(cfg)
+    night = datetime(2024, 6, 21, 1, 0, tzinfo=timezone.utc)
+    d = s.decide(night, None)
+    assert abs(d.wait_s - (2 * 3600 + 43 * 60)) < 120  # until sunrise 03:43 UTC
+    assert s.decide(datetime(2024, 6, 21, 12, 0, tzinfo=timezone.utc), None).wait_s == 0
+    wrap = Schedule(load_config(None, {"camera.uri": "sim://", "schedule.mode": "windows", "schedule.interval_s": 60.0,
+                                       "schedule.windows": [{"start": "22:00", "end": "04:00"}]}))
+    t = datetime(2024, 1, 1, 3, 0, tzinfo=timezone.utc)
+    assert wrap.decide(t, None).wait_s == 0
+    assert wrap.decide(t, datetime(2024, 1, 1, 2, 59, 30, tzinfo=timezone.utc)).wait_s == pytest.approx(30)
+    assert wrap.decide(datetime(2024, 1, 1, 12, 0, tzinfo=timezone.utc), None).wait_s == pytest.approx(10 * 3600)
+
+
+@pytest.mark.parametrize("scene", ["window", "checker"])
+def test_auto_bracketing_exposes_both_ends(scene):
+    cam = SimCamera(scene=scene, width=200, height=150)
+    sup = cam.supported_exposures_s()
+    inv = cam.truth.inverse_response
+    plan = plan_bracket(1 / 60, 2, 3, sup)
+    for _ in range(3):
+        b = capture_bracket(cam, plan)
+        r = process_bracket(b.pixels, b.times_s, inverse_response=inv, align=False)
+        plan = plan_auto_bracket(r.radiance, inv, sup, r.clipped, true_time=true_time_for_nominal)
+    b = capture_bracket(cam, plan)
+    src = cam.truth.source_mask(b.frames[0])
+    assert np.mean((b.frames[0].pixels.max(axis=2) >= 250) & ~src) < 1e-3  # bright end below clipping
+    assert np.percentile(b.frames[-1].pixels.max(axis=2), 1) >= 30  # dark end well above the noise floor
+    steps = np.diff(np.log2([true_time_for_nominal(t) for t in plan]))
+    assert np.all(steps <= 2.0 + 1 / 3 + 1e-9)  # overlap kept
+    span = np.log2(true_time_for_nominal(plan[-1]) / true_time_for_nominal(plan[0]))
+    assert len(plan) <= int(np.ceil(span / 2.0 - 1e-9)) + 2  # no more frames than the span needs (+1 for snapping)
+    capped = plan_auto_bracket(r.radiance, inv, sup, r.clipped, max_exposure_s=1 / 30, true_time=true_time_for_nominal)
+    assert max(capped) <= 1 / 30 * 1.01 and min(capped) >= 1 / 8000
+
+
+def test_drop_oldest_queue_and_wait_queue():
+    abort = threading.Event()
+    q = StageQueue("merge", 2, "drop_oldest")
+    assert q.put(1, abort) == (False, None) and q.put(2, abort) == (False, None)
+    assert q.put(3, abort) == (True, 1)
+    assert [q.get(), q.get()] == [2, 3]
+    w = StageQueue("write", 1, "wait")
+    w.put("a", abort)
+    t = threading.Timer(0.2, w.get)
+    t.start()
+    t0 = time.monotonic()
+    assert w.put("b", abort) == (True, None) and time.monotonic() - t0 >= 0.15
+    abort.set()
+    assert w.put("c", abort) == (True, "c")  # gives up instead of blocking forever
+
+
+def test_retention_prunes_oldest_catalogued_outputs_only(tmp_path):
+    cat = Catalog(tmp_path / "catalog.sqlite")
+    day = tmp_path / "2024-01-01"
+    day.mkdir()
+    files = []
+    for i in range(4):
+        p = day / f"b{i}.exr"
+        p.write_bytes(b"x" * 1000)
+        files.append(p)
+        cat.add({"captured_at": f"2024-01-01T00:00:0{i}+00:00", "camera": "c", "status": "written",
+                 "radiance_path": str(p), "preview_path": None})
+    stranger = day / "notes.txt"
+    stranger.write_text("mine")
+    free = {"bytes": 500}
+
+    def usage(_p):
+        return (10_000, 0, free["bytes"] + 1000 * sum(not f.exists() for f in files))
+
+    r = Retention(tmp_path, cat, 0.0, 0.0, 20.0, disk_usage=usage)  # floor 2000 bytes
+    state = r.enforce()
+    assert not state.low
+    assert [f.exists() for f in files] == [False, False, True, True]
+    assert stranger.exists()
+    free["bytes"] = -10_000
+    assert r.enforce().low  # nothing left to prune: the caller pauses
+    assert stranger.exists()
+
+
+def _store_with(tmp_path: Path, inverse: np.ndarray) -> Path:
+    from calib.curve import ResponseCurve
+    from calib.store import CalibrationStore, CameraKey
+
+    path = tmp_path / "store.sqlite"
+    with CalibrationStore(path) as store:
+        store.add_curve(CameraKey("hdrcap", "SimCam", "SIM-0000"),
+                        ResponseCurve(inverse, "test:true-curve", float("nan"), np.zeros((3, 256), bool)))
+    return path
+
+
+def test_stored_curve_used_and_drift_detected(tmp_path):
+    pytest.importorskip("calib.store")
+    from capture.sim.response import inverse_response
+
+    good = _store_with(tmp_path / "good", inverse_response("filmic"))
+    d = Daemon(tmp_path / "good", "--camera", CAM, "--brackets", "2", "--frames", "3",
+               env={"HDRCAP_STORE": str(good)})
+    assert d.proc.wait(40) == 0, d.events[-5:]
+    rows = [r for r in catalog_rows(d.out) if r["status"] == "written"]
+    assert all(r["curve_source"] == "store" and r["curve_id"] == 1 for r in rows)
+    assert all(r["consistency_rms"] < 0.1 for r in rows)
+    assert not any(e.get("event") == "calibration_drift" for e in d.events)
+    # The camera's true curve is filmic; a gamma curve in the store disagrees bracket after bracket.
+    bad = _store_with(tmp_path / "bad", inverse_response("gamma"))
+    d = Daemon(tmp_path / "bad", "--camera", CAM, "--brackets", "3", "--frames", "3",
+               config="[calibration]\ndrift_window = 2\n", env={"HDRCAP_STORE": str(bad)})
+    assert d.proc.wait(40) == 0, d.events[-5:]
+    rows = [r for r in catalog_rows(d.out) if r["status"] == "written"]
+    assert all(r["consistency_rms"] > 0.15 for r in rows)
+    assert any(e.get("event") == "calibration_drift" for e in d.events)
+
+
+def test_refuse_without_curve_is_a_config_error(tmp_path, capsys):
+    code = main(["daemon", "--camera", CAM, "--out", str(tmp_path / "o"), "--listen", "", "--config",
+                 str(_write(tmp_path / "c.toml", f'[calibration]\non_missing_curve = "refuse"\n'
+                                                 f'store = "{tmp_path / "none.sqlite"}"\n'))])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and "on_missing_curve" in err and "SIM-0000" in err
+
+
+def _write(p: Path, text: str) -> Path:
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text)
+    return p

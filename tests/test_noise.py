@@ -1,0 +1,126 @@
+"""Noise-optimal merge weights against the simulated sensor's noise bound; white levels; neutral highlights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from capture.pipeline import linear_inverse_response
+from merge_cl.merge import CLIPPED_HIGH, merge_debevec
+from merge_cl.noise import NoiseModel, detect_white_levels, estimate_noise, white_cutoff
+from metrics import log2_errors_after_scale, rms, seen_mask
+from noise_bound import bound_rms_stops
+
+SIZE = {"width": 240, "height": 180}
+
+
+def _errors(cam, br, inv, mask, **kw):
+    truth = cam.truth.radiance(br.frames[0])
+    out = {}
+    for w in ("hat", "hat_dt", "noise"):
+        rad = merge_debevec(br.pixels, br.times_s, inv, weighting=w, **kw).radiance
+        out[w] = rms(log2_errors_after_scale(rad, truth, mask))
+    return out
+
+
+def test_noise_optimal_8bit_within_15_percent_of_bound_and_beats_hat_dt(sim_bracket):
+    cam, br = sim_bracket(curve="filmic", count=7, ev_step=2.0, scene="window", seed=5, **SIZE)
+    inv = cam.truth.inverse_response
+    truth = cam.truth.radiance(br.frames[0])
+    m = seen_mask(truth, br.times_s, inv)
+    err = _errors(cam, br, inv, m)
+    bound = bound_rms_stops(truth, m, br.times_s, cam.sensor, inv)
+    assert err["noise"] <= 1.15 * bound, (err, bound)
+    assert err["noise"] < err["hat_dt"] < err["hat"]
+
+
+def _raw_seen(truth, times, bits):
+    seen = np.zeros(truth.shape, bool)
+    for t in times:
+        x = truth * t
+        seen |= (x * (2**bits - 1) >= 20) & (x < 0.98)
+    return seen
+
+
+def test_noise_optimal_raw12_within_15_percent_of_bound(sim_bracket):
+    cam, br = sim_bracket(curve="linear", count=7, ev_step=2.0, scene="window", seed=5, raw_bits=12, **SIZE)
+    truth = cam.truth.radiance(br.frames[0])
+    m = _raw_seen(truth, br.times_s, 12)
+    err = _errors(cam, br, linear_inverse_response(), m)
+    bound = bound_rms_stops(truth, m, br.times_s, cam.sensor, None, raw_bits=12)
+    assert err["noise"] <= 1.15 * bound, (err, bound)
+    assert err["noise"] < err["hat_dt"]
+
+
+@pytest.mark.parametrize("full_well", [20000.0, 4000.0])
+def test_estimated_shot_noise_matches_the_sensor(sim_bracket, full_well):
+    """Raw frames: the fitted gain is 1/electrons-at-clipping within 15 %."""
+    cam, br = sim_bracket(curve="linear", count=5, ev_step=1.0, scene="checker", seed=1, raw_bits=14,
+                          full_well=full_well, **SIZE)
+    white = detect_white_levels(br.pixels)
+    assert white.tolist() == [16383] * 3
+    inv = linear_inverse_response()
+    nm = estimate_noise(br.pixels, br.times_s, inv, white, white_cutoff(white, NoiseModel(1e-4, 0.0)))
+    assert nm.gain == pytest.approx(1.0 / cam.sensor.clip_electrons, rel=0.15)
+
+
+def test_white_level_detected_per_channel():
+    rng = np.random.default_rng(0)
+    f = rng.integers(0, 3000, (50, 60, 3)).astype(np.uint16)
+    f[:10, :, 0] = 3890  # red clips early (a raw white level below full scale)
+    f[:10, :, 1] = 4095
+    assert detect_white_levels([f]).tolist() == [3890, 4095, 4095]  # blue: nothing clipped -> 2^12 - 1
+    g = rng.integers(0, 200, (50, 60, 3)).astype(np.uint8)
+    g[:5, :, 2] = 250
+    assert detect_white_levels([g]).tolist() == [255, 255, 250]
+
+
+def test_12bit_raw_clipping_is_cut_off_not_averaged(sim_bracket):
+    """4095 in a 12-bit raw frame is clipping: the merge does not average it in (white level, not 65535)."""
+    cam, br = sim_bracket(curve="linear", count=5, ev_step=2.0, scene="window", seed=3, raw_bits=12, **SIZE)
+    r = merge_debevec(br.pixels, br.times_s, linear_inverse_response())
+    assert r.white.tolist() == [4095] * 3 and np.all(r.cutoff < 4095)
+    truth = cam.truth.radiance(br.frames[0])
+    longest = br.pixels[-1]
+    sat = np.all(longest == 4095, axis=2) & ~np.all(br.pixels[0] == 4095, axis=2)  # clipped in the long frame only
+    ratio = r.radiance[sat] / truth[sat]
+    scale = np.median(r.radiance / truth)
+    assert np.abs(np.log2(np.median(ratio) / scale)) < 0.02
+
+
+def test_highlight_clipped_everywhere_is_neutral_with_recovered_curve(sim_bracket):
+    """The checker's light source is white: clipped in every frame, it must come out neutral (R = G = B)."""
+    from calib.debevec import calibrate_debevec
+
+    cam, br = sim_bracket(curve="perchannel", count=5, ev_step=2.0, scene="checker", seed=2, **SIZE)
+    inv = calibrate_debevec(br.pixels, br.times_s).inverse
+    assert np.ptp(inv[:, 255]) > 0.01 * inv[:, 255].mean()  # the channels' curves do end differently
+    src = cam.truth.source_mask(br.frames[0])
+    r = merge_debevec(br.pixels, br.times_s, inv)
+    assert src.sum() > 100
+    assert np.all(r.clipped[src] == CLIPPED_HIGH)
+    rad = r.radiance[src]
+    np.testing.assert_array_equal(rad[:, 0], rad[:, 1])
+    np.testing.assert_array_equal(rad[:, 1], rad[:, 2])
+
+
+def test_guard_keeps_bright_neutral_patches_neutral(sim_bracket):
+    """Neutral (white) checker patches near clipping: chroma stays within 1 % with the guard."""
+    cam, br = sim_bracket(curve="srgb", count=5, ev_step=2.0, scene="checker", seed=2, **SIZE)
+    inv = cam.truth.inverse_response
+    truth = cam.truth.radiance(br.frames[0])
+    neutral = (np.ptp(truth, axis=2) < 1e-6 * truth.max(axis=2)) & ~cam.truth.source_mask(br.frames[0])
+    bright = neutral & (truth[..., 1] * br.times_s[0] > 0.05)  # bright enough to clip in the longer frames
+    assert bright.sum() > 500
+    rad = merge_debevec(br.pixels, br.times_s, inv).radiance[bright]
+    chroma = np.log2(rad[:, [0, 2]] / rad[:, [1]])
+    assert np.abs(np.median(chroma, axis=0)).max() < 0.01
+    assert np.percentile(np.abs(chroma), 99) < 0.15
+
+
+def test_noise_model_validation():
+    with pytest.raises(ValueError, match="gain"):
+        NoiseModel(gain=-1.0, read=0.0)
+    nm = NoiseModel.from_electrons(20000, 3)
+    assert nm.gain == pytest.approx(5e-5) and nm.read == pytest.approx(1.5e-4)
+    assert nm.as_dict() == {"gain": nm.gain, "read": nm.read}
