@@ -117,6 +117,19 @@ def main() -> int:
 
     ours_merge_s, _ = best_of(ours_merge, args.repeats)
     kernel_s = min(kernel_runs)
+    # a calibrated camera (noise model given): no per-bracket noise fit (a fixed ~0.2 s in numpy)
+    from merge_cl.noise import DEFAULT_NOISE
+
+    given_runs: list[float] = []
+
+    def ours_merge_given():
+        r = merge_debevec(frames, times, inv, res.offsets, out=out, noise=DEFAULT_NOISE)
+        given_runs.append(r.kernel_s)
+        return r
+
+    ours_merge_given()
+    given_s, _ = best_of(ours_merge_given, args.repeats)
+    given_kernel_s = min(given_runs)
     bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
     cv_resp = np.ascontiguousarray(inv[::-1].T.reshape(256, 1, 3), dtype=np.float32)
     cvm = cv2.createMergeDebevec()
@@ -136,6 +149,24 @@ def main() -> int:
 
     floor_s, _ = best_of(floor, args.repeats)
 
+    # preview: Reinhard 2002 global (OpenCV's TonemapReinhard is Reinhard & Devlin 2005: a
+    # different operator, timed only as a yardstick on the same map)
+    from merge_cl.tonemap import reinhard_global
+
+    reinhard_global(out)
+    tm_s, _ = best_of(lambda: reinhard_global(out), args.repeats)
+    cvt = cv2.createTonemapReinhard()
+    cv_tm_s, _ = best_of(lambda: cvt.process(out), args.repeats)
+
+    # peak memory of a 12 MP × 5 merge in a fresh process (bench/scaling.py's child)
+    import subprocess
+
+    mem = None
+    p = subprocess.run([sys.executable, str(ROOT / "bench" / "scaling.py"), "--child", f"{mp:g}", str(args.frames),
+                        "--repeats", "1", "--no-opencv"], capture_output=True, text=True)
+    if p.returncode == 0:
+        mem = json.loads(p.stdout.strip().splitlines()[-1])
+
     # check the fast path against the float64 reference on a crop
     from reference_merge import merge_reference
 
@@ -148,6 +179,8 @@ def main() -> int:
     rows = [
         ("merge (numpy in → numpy out)", ours_merge_s, cv_merge_s),
         ("merge kernel only", kernel_s, cv_merge_s),
+        ("merge, noise model given (numpy in → numpy out)", given_s, cv_merge_s),
+        ("merge kernel only, noise model given", given_kernel_s, cv_merge_s),
         ("align (MTB, 5 frames)", ours_align_s, cv_align_s),
     ]
     print()
@@ -155,7 +188,13 @@ def main() -> int:
     print(f"|---|---:|---:|---:|")
     for name, ours, theirs in rows:
         print(f"| {name} | {ours * 1e3:.0f} | {theirs * 1e3:.0f} | {theirs / ours:.1f}× |")
-    print(f"| memory floor (copy of the merge's bytes) | {floor_s * 1e3:.0f} | | merge = {ours_merge_s / floor_s:.1f}× floor |")
+    print(f"| preview (Reinhard global; OpenCV: Reinhard–Devlin) | {tm_s * 1e3:.0f} | {cv_tm_s * 1e3:.0f} | "
+          f"{cv_tm_s / tm_s:.1f}× |")
+    print(f"| memory floor (copy of the merge's bytes) | {floor_s * 1e3:.0f} | | merge = {ours_merge_s / floor_s:.1f}× floor, "
+          f"given-noise merge = {given_s / floor_s:.1f}× floor |")
+    if mem is not None:
+        print(f"\npeak memory of a merge (fresh process, VmHWM): {mem['peak_mb']:.0f} MB above the idle process; "
+              f"inputs + output + 25 % = {mem['budget_mb']:.0f} MB")
     print()
     print(f"merge vs float64 reference (256×256 crop): max relative error {max_rel:.2e}")
     print(f"align: hdrcap exact {sum(align_exact)}/{len(align_exact)} true shifts, "

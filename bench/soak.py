@@ -1,6 +1,6 @@
 """Soak run of the capture daemon: sustained brackets/s, peak memory, drops, per-stage durations.
 
-    .venv/bin/python bench/soak.py [SECONDS=60] [WIDTHxHEIGHT=4000x3000] [FRAMES=5]
+    .venv/bin/python bench/soak.py [SECONDS=60] [WIDTHxHEIGHT=4000x3000] [FRAMES=5] [cache|render]
 
 Runs ``hdrcap daemon`` as a subprocess on the simulated camera (12 MP, 5-frame
 brackets by default) with ``pipeline.on_full = "drop_oldest"`` — so a stage
@@ -9,6 +9,15 @@ for SECONDS, then SIGTERM. Reports what the daemon's final ``stopped`` event
 and its catalog say, the child's peak RSS (``getrusage``), and — measured in
 the same run on one bracket of the same size — OpenCV's ``MergeDebevec`` time
 as the yardstick for the merge stage. Not part of the test suite.
+
+By default the simulated camera runs with ``cache=1``: each exposure is
+rendered once and its pixels copied afterwards, so the soak measures the
+daemon, not the simulator (rendering a 12 MP frame — scene, shot noise,
+response — takes 2–5 s on two cores, 10–25 s per 5-frame bracket, which
+would make the test camera the bottleneck). ``render`` renders every frame.
+``DELAY`` (5th argument, default 0.5 s) paces the camera like a real one
+(exposure + readout + transfer of a 12 MP frame); 0 lets a cached camera run
+flat out, which only measures how fast it can drop brackets.
 """
 
 from __future__ import annotations
@@ -53,11 +62,14 @@ def main() -> int:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 60.0
     w, h = (int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "4000x3000").split("x"))
     frames = int(sys.argv[3]) if len(sys.argv) > 3 else 5
+    cache = (sys.argv[4] if len(sys.argv) > 4 else "cache") != "render"
+    delay = float(sys.argv[5]) if len(sys.argv) > 5 else 0.5
     with tempfile.TemporaryDirectory(prefix="hdrcap-soak-") as tmp:
         cfg = Path(tmp) / "soak.toml"
         cfg.write_text('[pipeline]\non_full = "drop_oldest"\n[retention]\nmin_free_gb = 0.5\nmin_free_percent = 0.0\n')
         cmd = [sys.executable, "-m", "capture.cli", "daemon", "--config", str(cfg), "--camera",
-               f"sim://?scene=window&seed=1&curve=filmic&shake=6&width={w}&height={h}", "--out", f"{tmp}/out",
+               f"sim://?scene=window&seed=1&curve=filmic&shake=6&width={w}&height={h}&cache={int(cache)}&delay={delay:g}",
+               "--out", f"{tmp}/out",
                "--frames", str(frames), "--log-json", "--listen", "127.0.0.1:0"]
         env = {**os.environ, "HDRCAP_STORE": f"{tmp}/none.sqlite"}
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -80,7 +92,8 @@ def main() -> int:
     cv_s = opencv_merge_s(w, h, frames)
     wall = t_stop - t0
     written = summary["written"]
-    print(f"soak: {w}x{h} ({w * h / 1e6:.1f} MP), {frames} frames/bracket, {wall:.0f} s, on_full=drop_oldest")
+    print(f"soak: {w}x{h} ({w * h / 1e6:.1f} MP), {frames} frames/bracket, {wall:.0f} s, on_full=drop_oldest, "
+          f"sim camera {'cached frames' if cache else 'rendering every frame'}, {delay:g} s per frame extra")
     print(f"  brackets written {written}, dropped {summary['dropped']}, discarded {summary['discarded']} "
           f"(catalog: {statuses}); sustained {written / wall:.3f} brackets/s")
     print(f"  peak RSS {peak_mb:.0f} MB; SIGTERM → exit {stop_s:.1f} s, exit code {proc.returncode}")

@@ -48,6 +48,17 @@ Choices where the paper is silent:
   nominal one (only ratios are knowable).  ``summary["ratios_nominal"]`` and
   ``summary["ratios_estimated"]`` list ``t_{q+1} / t_q`` (> 1) per pair in
   increasing-exposure order.
+* **Where it cannot work** (measured, not fixed): on ``memorial`` (16 film
+  scans 1 stop apart) every order 1..10 is refused as not positive and
+  increasing over the constrained codes 5..250, and on the simulated camera
+  the merged radiance is 0.064 (filmic), 0.066 (perchannel), 0.103 (linear)
+  stops RMS off the truth, not 0.06.  Cause: the fit minimises *absolute*
+  errors of ``I`` in linear exposure, so codes whose exposure is a small
+  fraction of ``I(1)`` (the toe: film's spans several stops below code 50;
+  a linear camera's bottom codes are a few thousandths of full scale) weigh
+  almost nothing, and an order-≤10 polynomial fitted to the bright codes
+  dips below zero or turns down there.  Refusing such a curve (instead of
+  clamping it) is deliberate: its low codes would carry no information.
 * **Curve**: ``I(z / 255)`` at the constrained codes; codes where the
   polynomial is not positive, or that no sample constrains, are filled /
   extrapolated in ``ln I`` as in :mod:`calib.debevec`, then made strictly

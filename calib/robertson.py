@@ -28,9 +28,20 @@ implementation differs, all deliberate:
   correspondence (shake and misregistration do not corrupt it) and it is
   deterministic.
 * **Weights**: the paper's Gaussian-like ``w(z) = exp(-4 (z - 127.5)^2 /
-  127.5^2)``; clipped codes 0 and 255 get weight 0 and never enter the
-  ``I(m)`` update (they only bound the exposure: censored, as in
-  :mod:`calib.debevec`).
+  127.5^2)``; codes outside ``lo..hi`` (default 3..238) get weight 0 and
+  never enter the ``I(m)`` update (censored, as clipped codes are in
+  :mod:`calib.debevec`); the curve there is extrapolated.  Why a margin and
+  not just 0 and 255: ``E_i`` weights frame ``j`` by ``w t_j^2``, so the
+  longest unclipped exposure — the one whose code is nearest clipping —
+  dominates every estimate.  On JPEG frames the codes next to a clipped area
+  (ringing, 4:2:0 chroma bleeding from saturated neighbours) are not the
+  scene's: measured on the simulated camera (sRGB, JPEG quality 90), with
+  only 0/255 censored the normalised objective is 1000× that of the PNG
+  frames and the ML rounds *follow* that data to 0.40 stops RMS off the true
+  curve (green 0.38); censoring 239..254 and 1..2 brings the objective back
+  to the PNG level and the green channel to 0.013 stops (blue stays as far
+  off as Debevec's, 4:2:0 chroma).  On PNG frames the margin changes nothing
+  measurable.
 * **Start**: the Debevec–Malik curve of the same bracket (``init="debevec"``,
   default) or the paper's linear ``I(z) = z / 128`` (``init="linear"``).
   Measured on the simulated camera (tests/test_calibration.py): brackets 2
@@ -44,11 +55,17 @@ implementation differs, all deliberate:
   ``sum_m c_m (g_m - ln I_m)^2 + smoothness^2 sum (second differences of g)^2``
   with ``c_m`` the per-code data mass times ``w(m)`` (mean 1), a banded
   sparse solve; ``smoothness=0`` gives the paper's plain iteration.
-* **Stop**: when the largest change of ``ln I`` over the constrained codes in
-  one round falls below ``tol`` (default ``1e-5``), or after ``max_iter``
-  rounds (default 50); the number of rounds and whether it converged are
-  reported in ``params``.  A capped run still returns its current estimate
-  (the cap is what keeps a 12 MP bracket far under 2 s).
+* **Stop**: when a round lowers the normalised ML objective
+  ``sum n w (I(z) - t E)^2 / sum n w I(z)^2`` by less than the share ``tol``
+  of its value (default ``1e-3``; an increase — possible through the
+  smoothness prior — also stops), or after ``max_iter`` rounds (default 100);
+  the rounds and whether the threshold was reached are reported in
+  ``params``.  A criterion on the change of ``ln I`` (the previous one) never
+  fired: the iteration has modes that contract by ~0.9995 per round
+  (measured), so ``ln I`` creeps by ~4e-5 per round for thousands of rounds
+  while the objective has stopped improving (relative decrease < 1e-4 after
+  5 rounds on the simulated PNG bracket) and the curve's error does not
+  change.  A capped run still returns its current estimate.
 * **Unconstrained codes**: codes no unclipped tuple hit get ``ln I``
   interpolated linearly between the neighbouring constrained codes; below the
   first / above the last constrained code ``ln I`` is extrapolated linearly
@@ -79,11 +96,12 @@ __all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"
 METHOD = "robertson-2003/grossberg-nayar-2003-histogram-tuples"
 
 
-def robertson_weights() -> NDArray[np.float64]:
-    """Robertson et al. 2003 weights ``exp(-4 (z - 127.5)^2 / 127.5^2)``, codes 0 and 255 set to 0."""
+def robertson_weights(lo: int = 1, hi: int = 254) -> NDArray[np.float64]:
+    """Robertson et al. 2003 weights ``exp(-4 (z - 127.5)^2 / 127.5^2)``, 0 outside ``lo..hi`` (censored)."""
     z = np.arange(N_CODES, dtype=np.float64)
     w = np.exp(-4.0 * (z - 127.5) ** 2 / 127.5**2)
-    w[0] = w[-1] = 0.0
+    w[:lo] = 0.0
+    w[hi + 1 :] = 0.0
     return w
 
 
@@ -92,8 +110,8 @@ def solve_robertson_channel(
     counts: NDArray[np.float64],
     times_s: NDArray[np.float64],
     weights: NDArray[np.float64],
-    tol: float = 1e-6,
-    max_iter: int = 2000,
+    tol: float = 1e-3,
+    max_iter: int = 100,
     smoothness: float = 1.0,
     init: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool]:
@@ -105,7 +123,9 @@ def solve_robertson_channel(
     censored codes.  Returns ``(I, constrained, iterations, converged)``:
     ``I`` ``(256,)`` with ``I[128] == 1`` (values at unconstrained codes are
     not meaningful yet), ``constrained`` the codes with positive weight that
-    occur in the data.
+    occur in the data.  Stops when a round lowers the normalised objective
+    ``sum n w (I(z) - t E)^2 / sum n w I(z)^2`` by less than the share ``tol``
+    of its value (or raises it), or after ``max_iter`` rounds.
     """
     z = codes.astype(np.intp)
     w = weights[z]  # (T, P)
@@ -131,12 +151,19 @@ def solve_robertson_channel(
     ok_rows = den_e > 0
     converged = False
     it = 0
-    log_prev = np.log(inv[constrained])
+    wn = w[use] * nu
+    obj_prev = np.inf
     while it < max_iter:
         it += 1
         e = np.zeros(z.shape[0])
         e[ok_rows] = (wt * inv[z]).sum(axis=1)[ok_rows] / den_e[ok_rows]
         x = (e[:, None] * t)[use]
+        iz = inv[zu]
+        obj = float((wn * (iz - x) ** 2).sum() / (wn * iz**2).sum())
+        if np.isfinite(obj_prev) and obj_prev - obj <= tol * obj_prev:
+            converged = True
+            break
+        obj_prev = obj
         num = np.bincount(zu, weights=nu * x, minlength=N_CODES)
         mean = num[constrained] / mass[constrained]
         if (mean <= 0).any():
@@ -147,12 +174,6 @@ def solve_robertson_channel(
             g = np.full(N_CODES, 0.0)
             g[constrained] = np.log(mean)
         inv = np.exp(g - g[NORM_CODE])
-        log_now = np.log(inv[constrained])
-        step = float(np.max(np.abs(log_now - log_prev)))
-        log_prev = log_now
-        if step < tol:
-            converged = True
-            break
     return inv, constrained, it, converged
 
 
@@ -186,10 +207,12 @@ def calibrate_robertson(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
     *,
-    tol: float = 1e-5,
-    max_iter: int = 50,
+    tol: float = 1e-3,
+    max_iter: int = 100,
     smoothness: float = 1.0,
     init: str = "debevec",
+    lo: int = 3,
+    hi: int = 238,
     extrapolation_span: int = 8,
     min_slope: float = 1e-4,
     mask: NDArray[np.bool_] | None = None,
@@ -205,8 +228,10 @@ def calibrate_robertson(
     times_s:
         Exposure time of each frame in seconds: finite, ``> 0``, distinct.
     tol, max_iter:
-        Convergence threshold on the per-round change of ``ln I`` and the
-        iteration cap.
+        Convergence threshold (relative decrease of the objective per round)
+        and the iteration cap.
+    lo, hi:
+        Codes outside ``lo..hi`` are censored (weight 0, extrapolated).
     smoothness, init:
         Weight of the second-difference prior on ``ln I`` and the start
         (module docstring).
@@ -236,6 +261,8 @@ def calibrate_robertson(
         raise ValueError(f"smoothness must be finite and >= 0, got {smoothness}")
     if isinstance(max_iter, bool) or int(max_iter) < 1:
         raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+    if not 0 < int(lo) < NORM_CODE < int(hi) < N_CODES - 1:
+        raise ValueError(f"need 0 < lo < 128 < hi < 255, got lo={lo} hi={hi}")
     if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
         raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
     if not (np.isfinite(min_slope) and min_slope > 0):
@@ -243,7 +270,7 @@ def calibrate_robertson(
 
     tuples = quantile_tuples(flist, mask)
     start = calibrate_debevec(flist, times, mask=mask).inverse if init == "debevec" else None
-    weights = robertson_weights()
+    weights = robertson_weights(int(lo), int(hi))
     n_ch = len(tuples)
     g_all = np.empty((n_ch, N_CODES))
     unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
@@ -305,7 +332,9 @@ def calibrate_robertson(
             "max_iter": int(max_iter),
             "iterations": iterations,
             "converged": converged,
-            "weights": "robertson-2003-gaussian, codes 0/255 censored",
+            "weights": f"robertson-2003-gaussian, codes outside {int(lo)}..{int(hi)} censored",
+            "lo": int(lo),
+            "hi": int(hi),
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
             "sampling": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",

@@ -31,12 +31,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = ["as_frame_list", "channel_histograms", "quantile_tuples", "sample_grossberg"]
 
-_CHUNK_PIXELS = 1 << 20
 
 
 def as_frame_list(frames: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.uint8]]:
@@ -72,18 +72,18 @@ def as_frame_list(frames: Sequence[NDArray[np.uint8]]) -> list[NDArray[np.uint8]
 def channel_histograms(frame: NDArray[np.uint8], mask: NDArray[np.bool_] | None = None) -> NDArray[np.int64]:
     """Per-channel 256-bin histograms of one frame, shape ``(C, 256)``.
 
-    ``C`` is 1 for a grey frame, 3 for RGB.  Counted in chunks of about a
-    million pixels so that memory stays bounded on large frames.  ``mask``
-    (H×W bool) keeps only the pixels where it is True.
+    ``C`` is 1 for a grey frame, 3 for RGB.  ``mask`` (H×W bool) keeps only
+    the pixels where it is True.  Every pixel counts: spatial subsampling
+    would break the correspondence-free property under hand shake (frames
+    shifted against each other would sample different scene rows).  Counted
+    with OpenCV's ``calcHist`` (multi-threaded, about 3× ``np.bincount``).
     """
     f = frame if frame.ndim == 3 else frame[:, :, None]
-    n_ch = f.shape[2]
-    flat = f.reshape(-1, n_ch) if mask is None else f[mask]
-    hist = np.zeros((n_ch, 256), dtype=np.int64)
-    for start in range(0, flat.shape[0], _CHUNK_PIXELS):
-        chunk = flat[start : start + _CHUNK_PIXELS]
-        for c in range(n_ch):
-            hist[c] += np.bincount(chunk[:, c], minlength=256)
+    f = np.ascontiguousarray(f)
+    m = None if mask is None else np.ascontiguousarray(mask, dtype=np.uint8)
+    hist = np.empty((f.shape[2], 256), dtype=np.int64)
+    for c in range(f.shape[2]):
+        hist[c] = cv2.calcHist([f], [c], m, [256], [0, 256]).ravel().astype(np.int64)
     return hist
 
 

@@ -20,6 +20,17 @@
 * **Files**: :func:`export_curve` writes JSON (this store's own format,
   :data:`JSON_FORMAT`) or CSV ``code,r,g,b``; :func:`read_curve_file` reads
   JSON, CSV and ``.npy`` (3×256 RGB or OpenCV's 256×1×3 BGR).
+* **Models** (schema v3): ``models`` holds the other per-camera calibrations,
+  one row per version, ``kind`` ``vignetting`` (:class:`calib.vignetting.VignettingModel`),
+  ``absolute`` (:class:`calib.absolute.AbsoluteScale`) or ``noise``
+  (``{"gain", "read"}`` of ``merge_cl.noise.NoiseModel``): camera, settings,
+  parameters as canonical JSON, an optional blob (the vignetting grid), UTC
+  time and a SHA-256 checksum over all of them.  Methods
+  ``add_vignetting/current_vignetting``, ``add_absolute_scale/current_absolute_scale``,
+  ``add_noise_model/current_noise_model`` return/take :class:`StoredModel`;
+  "current" is the newest valid record for the camera and exact settings
+  (``settings=None``: any settings); no pins; a record failing its checksum
+  is skipped with a warning by ``current_*`` and refused by :meth:`CalibrationStore.get_model`.
 * **Camera identity strings** (:meth:`CameraKey.parse`): ``MAKE/MODEL/SERIAL``
   (exactly two slashes), or a free name, stored as ``CameraKey(name, "", "")``.
 """
@@ -50,6 +61,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "StoreError",
     "StoredCurve",
+    "StoredModel",
     "default_store_path",
     "export_curve",
     "read_curve_file",
@@ -87,6 +99,18 @@ MIGRATIONS: list[str] = [
         settings TEXT NOT NULL,
         curve_id INTEGER NOT NULL REFERENCES curves(id),
         PRIMARY KEY (camera_id, settings));
+    """,
+    """
+    CREATE TABLE models (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        camera_id INTEGER NOT NULL REFERENCES cameras(id),
+        kind TEXT NOT NULL,
+        settings TEXT NOT NULL,
+        params TEXT NOT NULL,
+        data BLOB NOT NULL,
+        created_at TEXT NOT NULL,
+        checksum TEXT NOT NULL);
+    CREATE INDEX models_by_camera ON models (camera_id, kind, settings, id);
     """,
 ]
 SCHEMA_VERSION = len(MIGRATIONS)
@@ -172,6 +196,28 @@ def _checksum(cam: CameraKey, settings: str, method: str, params: str, summary: 
     h.update(head.encode())
     h.update(inverse)
     h.update(unconstrained)
+    return h.hexdigest()
+
+
+MODEL_KINDS = ("vignetting", "absolute", "noise")
+
+
+@dataclass(frozen=True)
+class StoredModel:
+    """A stored non-curve calibration; ``value`` is a VignettingModel, AbsoluteScale or {"gain", "read"}."""
+
+    id: int
+    camera: CameraKey
+    kind: str
+    settings: dict[str, str]
+    value: Any
+    created_at: datetime
+
+
+def _model_checksum(kind: str, cam: CameraKey, settings: str, params: str, data: bytes, created_at: str) -> str:
+    h = hashlib.sha256()
+    h.update(_dumps([kind, cam.make, cam.model, cam.serial, settings, params, created_at]).encode())
+    h.update(data)
     return h.hexdigest()
 
 
@@ -338,6 +384,129 @@ class CalibrationStore:
             return None
         pinned = [s for s in cands if s.pinned]
         return max(pinned or cands, key=lambda s: s.id)
+
+    # -- models (schema v3): vignetting, absolute scale, noise ----------------
+    def _add_model(self, kind: str, camera: CameraKey, params: Mapping[str, Any], data: bytes,
+                   settings: Mapping[str, str] | None) -> int:
+        self._writable()
+        st, pj = _settings_json(settings), _dumps(dict(params))
+        created = datetime.now(timezone.utc).isoformat(timespec="microseconds")
+        chk = _model_checksum(kind, camera, st, pj, data, created)
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("INSERT OR IGNORE INTO cameras (make, model, serial) VALUES (?, ?, ?)",
+                                 (camera.make, camera.model, camera.serial))
+                cam_id = self._db.execute("SELECT id FROM cameras WHERE make=? AND model=? AND serial=?",
+                                          (camera.make, camera.model, camera.serial)).fetchone()[0]
+                cur = self._db.execute(
+                    "INSERT INTO models (camera_id, kind, settings, params, data, created_at, checksum) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?)", (cam_id, kind, st, pj, data, created, chk))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: cannot add a {kind} record for {camera} ({exc})") from None
+        return int(cur.lastrowid)
+
+    _SELECT_MODEL = ("SELECT o.id, m.make, m.model, m.serial, o.kind, o.settings, o.params, o.data, o.created_at, "
+                     "o.checksum FROM models o JOIN cameras m ON m.id = o.camera_id")
+
+    def _decode_model(self, row: tuple) -> StoredModel:
+        mid, make, model, serial, kind, st, params, data, created, chk = row
+        cam = CameraKey(make, model, serial)
+        if _model_checksum(kind, cam, st, params, data, created) != chk:
+            raise StoreError(f"{self.path}: {kind} record {mid} ({cam}) fails its checksum; not used")
+        try:
+            p = json.loads(params)
+            if kind == "vignetting":
+                from .vignetting import VignettingModel
+
+                value: Any = VignettingModel.from_record(p, bytes(data))
+            elif kind == "absolute":
+                from .absolute import AbsoluteScale
+
+                value = AbsoluteScale.from_dict(p)
+            elif kind == "noise":
+                value = {"gain": float(p["gain"]), "read": float(p["read"])}
+            else:
+                raise ValueError(f"unknown kind {kind!r}")
+        except (ValueError, KeyError, TypeError, json.JSONDecodeError) as exc:
+            raise StoreError(f"{self.path}: {kind} record {mid} ({cam}) is invalid: {exc}") from None
+        return StoredModel(id=int(mid), camera=cam, kind=kind, settings=json.loads(st), value=value,
+                           created_at=datetime.fromisoformat(created))
+
+    def get_model(self, model_id: int) -> StoredModel:
+        """The model record ``model_id`` (any kind); :class:`StoreError` if missing or corrupt."""
+        try:
+            row = self._db.execute(self._SELECT_MODEL + " WHERE o.id=?", (int(model_id),)).fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: cannot read model record {model_id} ({exc})") from None
+        if row is None:
+            raise StoreError(f"{self.path}: no model record with id {model_id}")
+        return self._decode_model(row)
+
+    def list_models(self, kind: str, camera: CameraKey | None = None) -> list[StoredModel]:
+        """Valid records of ``kind`` (oldest first), of one camera or of all; corrupt ones logged and skipped."""
+        if kind not in MODEL_KINDS:
+            raise ValueError(f"model kind {kind!r}: use one of {', '.join(MODEL_KINDS)}")
+        q, args = self._SELECT_MODEL + " WHERE o.kind=?", (kind,)
+        if camera is not None:
+            q += " AND m.make=? AND m.model=? AND m.serial=?"
+            args += (camera.make, camera.model, camera.serial)
+        try:
+            rows = self._db.execute(q + " ORDER BY o.id", args).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: cannot list {kind} records ({exc})") from None
+        out = []
+        for r in rows:
+            try:
+                out.append(self._decode_model(r))
+            except StoreError as exc:
+                log.warning("%s", exc)
+        return out
+
+    def _current_model(self, kind: str, camera: CameraKey, settings: Mapping[str, str] | None) -> StoredModel | None:
+        cands = self.list_models(kind, camera)
+        if settings is not None:
+            want = json.loads(_settings_json(settings))
+            cands = [s for s in cands if s.settings == want]
+        return max(cands, key=lambda s: s.id) if cands else None
+
+    def add_vignetting(self, camera: CameraKey, model: Any, settings: Mapping[str, str] | None = None) -> int:
+        """Store a :class:`calib.vignetting.VignettingModel` (settings e.g. lens, aperture); returns its id."""
+        params, data = model.to_record()
+        return self._add_model("vignetting", camera, params, data, settings)
+
+    def current_vignetting(self, camera: CameraKey, settings: Mapping[str, str] | None = None) -> StoredModel | None:
+        """Newest valid vignetting model for ``camera`` (+ exact ``settings``; None: any)."""
+        return self._current_model("vignetting", camera, settings)
+
+    def add_absolute_scale(self, camera: CameraKey, scale: Any, settings: Mapping[str, str] | None = None) -> int:
+        """Store a :class:`calib.absolute.AbsoluteScale`; returns its id."""
+        return self._add_model("absolute", camera, scale.as_dict(), b"", settings)
+
+    def current_absolute_scale(self, camera: CameraKey,
+                               settings: Mapping[str, str] | None = None) -> StoredModel | None:
+        """Newest valid absolute scale for ``camera`` (+ exact ``settings``; None: any)."""
+        return self._current_model("absolute", camera, settings)
+
+    def add_noise_model(self, camera: CameraKey, model: Any, settings: Mapping[str, str] | None = None) -> int:
+        """Store a sensor noise model (``merge_cl.noise.NoiseModel`` or a {"gain", "read"} mapping); returns its id."""
+        d = model.as_dict() if hasattr(model, "as_dict") else dict(model)
+        try:
+            vals = {"gain": float(d["gain"]), "read": float(d["read"])}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"noise model: needs numeric 'gain' and 'read' ({exc})") from None
+        for k, v in vals.items():
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"noise model: {k} must be finite and >= 0, got {v!r}")
+        return self._add_model("noise", camera, vals, b"", settings)
+
+    def current_noise_model(self, camera: CameraKey, settings: Mapping[str, str] | None = None) -> StoredModel | None:
+        """Newest valid noise model (``value`` = {"gain", "read"}; ``NoiseModel(**value)``) for ``camera``."""
+        return self._current_model("noise", camera, settings)
 
     def close(self) -> None:
         self._db.close()

@@ -8,9 +8,15 @@ brackets where the gap to the previous file exceeds ``gap_s`` or where an
 exposure time repeats (a new bracket sequence started); a group must hold at
 least two distinct exposures.  The newest group is held back until it is
 ``gap_s`` old, so a bracket still arriving is not cut short.  Processed files
-are moved to ``PATH/processed/`` (``move=1``, default) or kept and remembered.
+are moved to ``PATH/processed/`` (``move=1``, default) or kept and remembered
+(for the life of this object: a restarted daemon with ``move=0`` sees kept
+files again). A bracket being worked on is *claimed* (:meth:`claim`): it is
+not offered again, and :meth:`release` puts it back (e.g. discarded at
+shutdown, so the next run merges it).
 
-URI: ``folder:///PATH?move=0|1&settle=S&gap=S``.
+URI: ``folder:///PATH?move=0|1&settle=S&gap=S&make=M&model=M&serial=S`` (the
+last three name the camera for the calibration store and output names;
+default ``folder``, the folder's name, ``0``).
 """
 
 from __future__ import annotations
@@ -61,6 +67,8 @@ class FolderSource:
         self.move, self.settle_s, self.gap_s = bool(move), float(settle_s), float(gap_s)
         self._seen: dict[Path, tuple[int, float]] = {}
         self._done: set[Path] = set()
+        self.uri = f"folder://{self.folder}"
+        self.names = ("folder", self.folder.name or "root", "0")
 
     @classmethod
     def from_uri(cls, uri: str) -> "FolderSource":
@@ -68,8 +76,22 @@ class FolderSource:
 
         parts = urlsplit(uri)
         o = parse_options(parts.query, uri, {"move": lambda v: v not in ("0", "false", "no"), "settle": float,
-                                             "gap": float})
-        return cls(unquote(parts.netloc + parts.path), o.get("move", True), o.get("settle", 2.0), o.get("gap", 2.0))
+                                             "gap": float, "make": str, "model": str, "serial": str})
+        src = cls(unquote(parts.netloc + parts.path), o.get("move", True), o.get("settle", 2.0), o.get("gap", 2.0))
+        src.uri = uri
+        src.names = (str(o.get("make", "folder")), str(o.get("model", src.folder.name or "root")),
+                     str(o.get("serial", "0")))
+        return src
+
+    def claim(self, bracket: FolderBracket) -> None:
+        """Hold ``bracket``'s files back from later scans while it is being processed."""
+        self._done.update(bracket.paths)
+
+    def release(self, bracket: FolderBracket) -> None:
+        """Offer a claimed, unprocessed bracket again on the next scans."""
+        for p in bracket.paths:
+            self._done.discard(p)
+            self._seen.pop(p, None)
 
     def ready_files(self, now: float | None = None) -> list[Path]:
         now = time.time() if now is None else now

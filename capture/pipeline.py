@@ -7,12 +7,13 @@ takes arrays and returns arrays; writing files is the caller's business.
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from calib.debevec import calibrate_debevec
+from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
@@ -20,6 +21,9 @@ from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
 log = logging.getLogger("hdrcap.pipeline")
+
+#: Where the merge takes exposure times from (``exposure_source``).
+EXPOSURE_SOURCES = ("metadata", "pixels")
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,76 @@ def to_8bit_for_alignment(frame: np.ndarray) -> np.ndarray:
     return (frame >> 8).astype(np.uint8)
 
 
+def check_options(exposure_source: str, tonemap_operator: str | None = None) -> None:
+    """Validate ``exposure_source`` and (unless None) the preview's ``tonemap_operator``; ValueError names it."""
+    if exposure_source not in EXPOSURE_SOURCES:
+        raise ValueError(f"exposure_source {exposure_source!r}: use 'metadata' or 'pixels'")
+    if tonemap_operator is not None and tonemap_operator not in TONEMAP_OPERATORS:
+        raise ValueError(f"tonemap_operator {tonemap_operator!r}: unknown (use {', '.join(TONEMAP_OPERATORS)})")
+
+
+def align_frames(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    align: bool = True,
+    reference: int | None = None,
+) -> tuple[AlignResult | None, list[tuple[int, int]] | None, int]:
+    """Stage 1: MTB alignment (Ward 2003, :func:`merge_cl.align.align_mtb`).
+
+    Returns ``(alignment, offsets, reference)`` with the offsets made relative
+    to the reference frame, so the merge's output is in its coordinates;
+    ``align=False`` gives no offsets and the middle exposure (or ``reference``).
+    """
+    if not align:
+        ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
+        return None, None, ref
+    alignment = align_mtb([to_8bit_for_alignment(f) for f in frames], reference=reference, times=times)
+    ref = alignment.reference
+    rx, ry = alignment.offsets[ref]
+    offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]
+    return alignment, offsets, ref
+
+
+def resolve_exposures(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    inv: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None,
+    exposure_source: str = "metadata",
+    verify: bool = False,
+    recalibrate: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray]:
+    """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
+
+    ``verify`` checks the metadata against the pixels (flagged frames are
+    logged as warnings; a bracket too flat to measure is skipped with a
+    warning); ``exposure_source="pixels"`` merges with the estimated times
+    (an unmeasurable bracket then raises ValueError) and, with
+    ``recalibrate`` (a curve recovered from this very bracket), re-solves the
+    curve with them. ``warn`` receives each warning line (default: this
+    module's logger). Returns ``(check, times, inverse_response)``.
+    """
+    warn = warn or log.warning
+    check = None
+    if verify or exposure_source == "pixels":
+        try:
+            check = verify_exposures(frames, times, inv, offsets)
+        except ValueError as exc:
+            if exposure_source == "pixels":
+                raise
+            warn(f"exposure check skipped: {exc}")
+    if check is not None:
+        for msg in check.messages():
+            warn(msg)
+        if exposure_source == "pixels":
+            times = check.times_pixels
+            if recalibrate:
+                inv = calibrate_debevec(list(frames), times).inverse
+                times = verify_exposures(frames, times, inv, offsets).times_pixels
+    return check, times, inv
+
+
 def process_bracket(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -67,6 +141,7 @@ def process_bracket(
     deghost: bool = False,
     exposure_source: str = "metadata",
     verify: bool = False,
+    flat_field: VignettingModel | None = None,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -77,51 +152,27 @@ def process_bracket(
     ``deghost`` removes ghosts (``merge_cl.ghost``). ``verify`` checks the
     exposure times against the pixels (``merge_cl.exposure``; flagged frames
     are logged); ``exposure_source="pixels"`` also merges with the estimated
-    times (a recovered curve is then recalibrated with them).
+    times (a recovered curve is then recalibrated with them). ``flat_field``
+    (optional) divides the merged map by a vignetting model's gain
+    (:func:`calib.vignetting.correct_vignetting`; the reference frame's sensor
+    grid, so the small shifts of the other frames are ignored).
     """
-    if exposure_source not in ("metadata", "pixels"):
-        raise ValueError(f"exposure_source {exposure_source!r}: use 'metadata' or 'pixels'")
-    if preview and tonemap_operator not in TONEMAP_OPERATORS:
-        raise ValueError(f"tonemap_operator {tonemap_operator!r}: unknown (use {', '.join(TONEMAP_OPERATORS)})")
+    check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
-    alignment: AlignResult | None = None
-    offsets = None
-    if align:
-        alignment = align_mtb([to_8bit_for_alignment(f) for f in frames], reference=reference, times=times)
-        offsets = alignment.offsets
-        ref = alignment.reference
-    else:
-        ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
+    alignment, offsets, ref = align_frames(frames, times, align, reference)
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
         inv, source = calibrate_debevec(list(frames), times).inverse, "recovered"
     else:
         inv, source = linear_inverse_response(), "linear"
-    if offsets is not None and offsets[ref] != (0, 0):
-        # Output in the reference frame's coordinates.
-        rx, ry = offsets[ref]
-        offsets = [(dx - rx, dy - ry) for dx, dy in offsets]
-    check = None
-    if verify or exposure_source == "pixels":
-        try:
-            check = verify_exposures(frames, times, inv, offsets)
-        except ValueError as exc:
-            if exposure_source == "pixels":
-                raise
-            log.warning("exposure check skipped: %s", exc)
-    if check is not None:
-        for msg in check.messages():
-            log.warning(msg)
-        if exposure_source == "pixels":
-            times = check.times_pixels
-            if source == "recovered":
-                inv = calibrate_debevec(list(frames), times).inverse
-                times = verify_exposures(frames, times, inv, offsets).times_pixels
+    check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
+                                          recalibrate=source == "recovered")
     result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost)
-    shown = tonemap(result.radiance, tonemap_operator) if preview else None
+    radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
+    shown = tonemap(radiance, tonemap_operator) if preview else None
     return BracketResult(
-        radiance=result.radiance,
+        radiance=radiance,
         clipped=result.clipped,
         alignment=alignment,
         inverse_response=inv,

@@ -59,8 +59,13 @@ def write_radiance(
     radiance: np.ndarray,
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
+    exr_attributes: Mapping[str, object] | None = None,
 ) -> Path:
     """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+
+    ``exr_attributes`` are standard OpenEXR header attributes written under
+    their own names (e.g. ``whiteLuminance``: float, the luminance in cd/m² of
+    RGB (1, 1, 1); ``chromaticities``: 8 floats); ignored for .hdr/.pfm.
 
     Half-float EXR cannot hold values above 65504: such maps are written as
     float32 automatically rather than clipped.
@@ -85,6 +90,8 @@ def write_radiance(
             }
             for key, value in (metadata or {}).items():
                 header[f"hdrcap:{key}"] = str(value)
+            for key, value in (exr_attributes or {}).items():
+                header[str(key)] = tuple(float(v) for v in value) if isinstance(value, (tuple, list)) else value
             pixels = rgb.astype(np.float16) if use_half else rgb
             with OpenEXR.File(header, {"RGB": pixels}) as f:
                 f.write(tmp)

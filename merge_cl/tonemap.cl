@@ -1,6 +1,6 @@
 /* Reinhard et al. 2002 global photographic operator, for previews.
  *
- * Pass 1 (log_lum_partial): per work-group sums of ln(delta + Lw) and the
+ * Pass 1 (log_lum_partial): per work-item sums of log2(delta + Lw) and the
  * maximum of Lw, reduced on the host -> log-average luminance Lavg.
  * Pass 2 (reinhard_global): Lm = a Lw / Lavg,
  *     Ld = Lm (1 + Lm / Lwhite^2) / (1 + Lm),
@@ -11,53 +11,56 @@
 
 #define LUM(r, g, b) (0.2126f * (r) + 0.7152f * (g) + 0.0722f * (b))
 
+/* Work-item i folds the LL_CHUNK pixels i, i + G, i + 2G ... (G the global
+ * size, so neighbouring work-items read neighbouring pixels); the unrolled,
+ * branch-free loop lets PoCL vectorise across work-items (the earlier
+ * grid-stride loop + local-memory tree ran scalar: 1.9 s at 12 MP; see
+ * bench/NOTES.md). The host folds the G partials in float64. */
+#define LL_CHUNK 16
 kernel void log_lum_partial(global const float *restrict rgb, const int npix,
                             const float delta, global float *restrict partial_sum,
-                            global float *restrict partial_max,
-                            local float *scratch_sum, local float *scratch_max)
+                            global float *restrict partial_max)
 {
-    const int lid = get_local_id(0);
-    const int lsz = get_local_size(0);
+    const int i = get_global_id(0);
+    const int gs = get_global_size(0);
     float s = 0.0f, m = 0.0f;
-    for (int i = get_global_id(0); i < npix; i += get_global_size(0)) {
-        const float l = LUM(rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]);
-        s += log(delta + fmax(l, 0.0f));
+#pragma unroll
+    for (int j = 0; j < LL_CHUNK; ++j) {
+        const int p0 = i + j * gs;
+        const int p = min(p0, npix - 1);
+        const float l = LUM(rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]);
+        /* log2 (x ln 2 on the host): PoCL's log2 is ~4x faster than its log */
+        const float v = log2(delta + fmax(l, 0.0f));
+        s += p0 < npix ? v : 0.0f;
         m = fmax(m, l);
     }
-    scratch_sum[lid] = s;
-    scratch_max[lid] = m;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int off = lsz / 2; off > 0; off >>= 1) {
-        if (lid < off) {
-            scratch_sum[lid] += scratch_sum[lid + off];
-            scratch_max[lid] = fmax(scratch_max[lid], scratch_max[lid + off]);
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0) {
-        partial_sum[get_group_id(0)] = scratch_sum[0];
-        partial_max[get_group_id(0)] = scratch_max[0];
-    }
+    partial_sum[i] = s;
+    partial_max[i] = m;
 }
 
 /* 8-bit sRGB code of a linear value: round(255 * srgb(v)) is the number of
  * code boundaries at or below v. thresholds[c] (c = 0..255) is the linear value
  * whose sRGB encoding is (c + 0.5) / 255 (thresholds[255] = +inf), computed on
- * the host in float64, so an 8-step binary search gives the rounded code
- * exactly, without a pow per channel (slow on PoCL). */
-inline uchar srgb8(float v, constant float *thresholds)
+ * the host in float64. v is clamped to [0, 1] (NaN -> 0) and its float bits
+ * >> SRGB_SHIFT index a table (``srgb8_tables`` in tonemap_common.py) holding
+ * the code of the bucket's smallest value; the host checks that no bucket
+ * holds more than one boundary, so one comparison gives the rounded code
+ * exactly. Two table reads per channel and no data-dependent loop, so PoCL
+ * vectorises the work-items (an 8-step binary search per channel did not:
+ * 2.9 s at 12 MP; see bench/NOTES.md). */
+#define SRGB_SHIFT 15
+inline uchar srgb8(float v, global const uchar *restrict lut, global const float *restrict thresholds)
 {
-    int lo = 0;
-    for (int step = 128; step > 0; step >>= 1)
-        if (v >= thresholds[lo + step - 1])
-            lo += step;
-    return (uchar)lo;
+    const float u = fmin(fmax(v, 0.0f), 1.0f);
+    const uint c = lut[as_uint(u) >> SRGB_SHIFT];
+    return (uchar)(c + (u >= thresholds[c] ? 1u : 0u));
 }
 
 kernel void reinhard_global(global const float *restrict rgb, const int npix,
                             const float scale,       /* a / Lavg */
                             const float inv_white2,  /* 1 / Lwhite^2 (scaled units) */
-                            constant float *thresholds,
+                            global const uchar *restrict lut,
+                            global const float *restrict thresholds,
                             global uchar *restrict out)
 {
     const int i = get_global_id(0);
@@ -68,23 +71,24 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
     const float lm = scale * lw;
     const float ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
     const float k = lw > 0.0f ? ld / lw : 0.0f;
-    out[3 * i] = srgb8(k * r, thresholds);
-    out[3 * i + 1] = srgb8(k * g, thresholds);
-    out[3 * i + 2] = srgb8(k * b, thresholds);
+    out[3 * i] = srgb8(k * r, lut, thresholds);
+    out[3 * i + 1] = srgb8(k * g, lut, thresholds);
+    out[3 * i + 2] = srgb8(k * b, lut, thresholds);
 }
 
 /* ---- shared by the other operators (tonemap_local.cl, tonemap_drago.cl,
  * tonemap_durand.cl): each computes a per-pixel colour scale k = Ld / Lw and
  * this kernel encodes max(k * rgb, 0) with the sRGB transfer function. */
 kernel void scale_to_srgb8(global const float *restrict rgb, global const float *restrict k,
-                           const int npix, constant float *thresholds, global uchar *restrict out)
+                           const int npix, global const uchar *restrict lut,
+                           global const float *restrict thresholds, global uchar *restrict out)
 {
     const int i = get_global_id(0);
     if (i >= npix)
         return;
     const float s = k[i];
     for (int c = 0; c < 3; ++c)
-        out[3 * i + c] = srgb8(s * rgb[3 * i + c], thresholds);
+        out[3 * i + c] = srgb8(s * rgb[3 * i + c], lut, thresholds);
 }
 
 /* Rec. 709 luminance of non-negative RGB, one float per pixel. */

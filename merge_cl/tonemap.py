@@ -31,7 +31,7 @@ import numpy as np
 import pyopencl as cl
 
 from .context import kernel, runtime
-from .tonemap_common import check_radiance, log_average_luminance, srgb8_thresholds
+from .tonemap_common import check_radiance, log_average_luminance, srgb8_tables
 from .tonemap_drago import drago
 from .tonemap_durand import durand
 from .tonemap_local import reinhard_local
@@ -63,12 +63,19 @@ def reinhard_global(
     mf = cl.mem_flags
     use = mf.USE_HOST_PTR if rt.is_cpu else mf.COPY_HOST_PTR
     ibuf = cl.Buffer(rt.context, mf.READ_ONLY | use, hostbuf=rgb)
-    obuf = cl.Buffer(rt.context, mf.WRITE_ONLY, out.nbytes)
+    # zero-copy output on CPU devices (the map below only makes the host view coherent)
+    obuf = cl.Buffer(rt.context, mf.WRITE_ONLY | (mf.USE_HOST_PTR if rt.is_cpu else 0),
+                     **({"hostbuf": out} if rt.is_cpu else {"size": out.nbytes}))
     local = 64
     knl = kernel("tonemap.cl", "reinhard_global")
-    knl.set_args(ibuf, np.int32(npix), np.float32(scale), np.float32(inv_white2), srgb8_thresholds(), obuf)
+    knl.set_args(ibuf, np.int32(npix), np.float32(scale), np.float32(inv_white2), *srgb8_tables(), obuf)
     cl.enqueue_nd_range_kernel(rt.queue, knl, ((npix + local - 1) // local * local,), (local,))
-    cl.enqueue_copy(rt.queue, out, obuf).wait()
+    if rt.is_cpu:
+        mapped, evt = cl.enqueue_map_buffer(rt.queue, obuf, cl.map_flags.READ, 0, out.shape, out.dtype)
+        evt.wait()
+        mapped.base.release()
+    else:
+        cl.enqueue_copy(rt.queue, out, obuf).wait()
     return out
 
 

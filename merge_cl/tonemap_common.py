@@ -66,19 +66,25 @@ def gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, int]
     return (w / w.sum()).astype(np.float32), radius
 
 
+_LL_CHUNK = 16  # pixels per work-item of log_lum_partial (LL_CHUNK in tonemap.cl)
+
+
 def log_average_luminance_buf(rgb_buf: cl.Buffer, npix: int, delta: float) -> tuple[float, float]:
     """(exp(mean ln(delta + Lw)), max Lw) of Rec. 709 luminance, from an RGB float32 buffer."""
-    psum = np.empty(_GROUPS, np.float32)
-    pmax = np.empty(_GROUPS, np.float32)
+    n_items = -(-npix // _LL_CHUNK)
+    local = _LOCAL if n_items >= _LOCAL else n_items
+    n_items = -(-n_items // local) * local
+    psum = np.empty(n_items, np.float32)
+    pmax = np.empty(n_items, np.float32)
     sbuf, mbuf = device_buffer(psum.nbytes), device_buffer(pmax.nbytes)
     knl = kernel("tonemap.cl", "log_lum_partial")
-    knl.set_args(rgb_buf, np.int32(npix), np.float32(delta), sbuf, mbuf,
-                 cl.LocalMemory(4 * _LOCAL), cl.LocalMemory(4 * _LOCAL))
+    knl.set_args(rgb_buf, np.int32(npix), np.float32(delta), sbuf, mbuf)
     q = runtime().queue
-    cl.enqueue_nd_range_kernel(q, knl, (_GROUPS * _LOCAL,), (_LOCAL,))
+    cl.enqueue_nd_range_kernel(q, knl, (n_items,), (local,))
     cl.enqueue_copy(q, psum, sbuf)
     cl.enqueue_copy(q, pmax, mbuf).wait()
-    return math.exp(float(psum.astype(np.float64).sum()) / npix), float(pmax.max())
+    # the kernel sums log2 (faster than log on PoCL, see bench/NOTES.md): back to ln here
+    return math.exp(math.log(2.0) * float(psum.sum(dtype=np.float64)) / npix), float(pmax.max())
 
 
 def log_average_luminance(radiance: np.ndarray, delta: float = 1e-6) -> tuple[float, float]:
@@ -108,26 +114,49 @@ def luminance_buf(rgb_buf: cl.Buffer, npix: int) -> cl.Buffer:
     return lum
 
 
-_thresholds: dict[int, cl.Buffer] = {}
+_tables: dict[int, tuple[cl.Buffer, cl.Buffer]] = {}
+
+#: float32 bits >> SRGB_SHIFT index the bucket table (``SRGB_SHIFT`` in tonemap.cl).
+SRGB_SHIFT = 15
 
 
-def srgb8_thresholds() -> cl.Buffer:
-    """Linear values at which the rounded 8-bit sRGB code steps up (``srgb8`` in tonemap.cl).
+def srgb8_host_tables() -> tuple[np.ndarray, np.ndarray]:
+    """The bucket table and the thresholds of ``srgb8`` in tonemap.cl (host arrays).
 
-    thresholds[c] = decode((c + 0.5) / 255), c = 0..254, IEC 61966-2-1 in float64;
+    thresholds[c] = decode((c + 0.5) / 255), c = 0..254, IEC 61966-2-1 in float64,
+    rounded up to float32 where rounding would move a boundary down;
     thresholds[255] = +inf. Negative and NaN inputs fall below every threshold (code 0).
+    lut[i] is the code of the smallest float32 in [0, 1] whose bits >> SRGB_SHIFT
+    equal i; every bucket holds at most one threshold (checked here), so the
+    kernel's ``lut[i] + (v >= thresholds[lut[i]])`` is the exactly rounded code.
     """
+    s = (np.arange(255, dtype=np.float64) + 0.5) / 255.0
+    lin = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
+    t = np.append(lin, np.inf).astype(np.float32)
+    # float32 rounding must not move a boundary below the float64 one: step up to the next float
+    below = t[:-1].astype(np.float64) < lin
+    t[:-1][below] = np.nextafter(t[:-1][below], np.float32(np.inf))
+    nb = (int(np.float32(1.0).view(np.uint32)) >> SRGB_SHIFT) + 1
+    starts = (np.arange(nb, dtype=np.uint32) << SRGB_SHIFT).view(np.float32)
+    ends = np.minimum(((np.arange(nb, dtype=np.uint32) + 1) << SRGB_SHIFT) - 1, np.float32(1.0).view(np.uint32))
+    ends = ends.astype(np.uint32).view(np.float32)
+    lut = np.searchsorted(t[:255], starts, side="right")
+    span = np.searchsorted(t[:255], ends, side="right") - lut
+    if span.max() > 1:  # a construction invariant of the table, not an input error
+        raise AssertionError("sRGB bucket table: a bucket holds more than one code boundary")
+    return lut.astype(np.uint8), t
+
+
+def srgb8_tables() -> tuple[cl.Buffer, cl.Buffer]:
+    """Device copies of :func:`srgb8_host_tables` (bucket table, thresholds), built once per context."""
     rt = runtime()
-    buf = _thresholds.get(id(rt.context))
-    if buf is None:
-        s = (np.arange(255, dtype=np.float64) + 0.5) / 255.0
-        lin = np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
-        t = np.append(lin, np.inf).astype(np.float32)
-        # float32 rounding must not move a boundary below the float64 one: step up to the next float
-        below = t[:-1].astype(np.float64) < lin
-        t[:-1][below] = np.nextafter(t[:-1][below], np.float32(np.inf))
-        buf = _thresholds[id(rt.context)] = const_buffer(t)
-    return buf
+    bufs = _tables.get(id(rt.context))
+    if bufs is None:
+        lut, t = srgb8_host_tables()
+        mf = cl.mem_flags
+        lbuf = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=lut)
+        bufs = _tables[id(rt.context)] = (lbuf, const_buffer(t))
+    return bufs
 
 
 def encode_srgb8(rgb_buf: cl.Buffer, k_buf: cl.Buffer, shape: tuple[int, int]) -> np.ndarray:
@@ -136,7 +165,7 @@ def encode_srgb8(rgb_buf: cl.Buffer, k_buf: cl.Buffer, shape: tuple[int, int]) -
     npix = h * w
     out = np.empty((h, w, 3), np.uint8)
     obuf = device_buffer(out.nbytes)
-    launch("tonemap.cl", "scale_to_srgb8", (npix,), rgb_buf, k_buf, np.int32(npix), srgb8_thresholds(), obuf)
+    launch("tonemap.cl", "scale_to_srgb8", (npix,), rgb_buf, k_buf, np.int32(npix), *srgb8_tables(), obuf)
     cl.enqueue_copy(runtime().queue, out, obuf).wait()
     return out
 

@@ -33,11 +33,14 @@ def curve_error(inv: np.ndarray, curve_name: str) -> float:
 def opencv_inverse(frames, times, kind: str) -> np.ndarray:
     cal = cv2.createCalibrateDebevec() if kind == "debevec" else cv2.createCalibrateRobertson()
     crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], np.asarray(times, np.float32))
-    inv = np.maximum(crv[:, 0, ::-1].T.astype(np.float64), 1e-12)
+    inv = crv[:, 0, ::-1].T.astype(np.float64)
+    for c in range(3):  # OpenCV's Robertson leaves NaN at codes no pixel hit (memorial): interpolate them
+        ok = np.isfinite(inv[c]) & (inv[c] > 0)
+        inv[c] = np.interp(np.arange(256), np.flatnonzero(ok), inv[c][ok])
     return inv / inv[:, 128:129]
 
 
-@pytest.mark.parametrize("shake", [0, 4])
+@pytest.mark.parametrize("shake", [4])  # shake 0 is the easier case of the same histogram sampling
 @pytest.mark.parametrize("curve_name", CURVES)
 @pytest.mark.parametrize("solver", list(SOLVERS))
 def test_recovers_true_curve(sim_bracket, solver, curve_name, shake):
@@ -50,11 +53,16 @@ def test_recovers_true_curve(sim_bracket, solver, curve_name, shake):
 
 
 def test_robertson_reports_iterations_and_cap(sim_bracket):
-    _, br = sim_bracket(curve="gamma")
-    c = calibrate_robertson(br.pixels, br.times_s, max_iter=3)
-    assert c.params["iterations"] == [3, 3, 3] and c.params["converged"] == [False] * 3
-    loose = calibrate_robertson(br.pixels, br.times_s, tol=1.0)
-    assert loose.params["iterations"] == [1, 1, 1] and all(loose.params["converged"])
+    _, br = sim_bracket(curve="gamma", shake=4)
+    c = calibrate_robertson(br.pixels, br.times_s, max_iter=2)
+    assert c.params["iterations"] == [2, 2, 2] and c.params["converged"] == [False] * 3
+    # The default threshold is reached well before the cap, and the curve is then the accurate one.
+    d = calibrate_robertson(br.pixels, br.times_s)
+    assert all(d.params["converged"]) and max(d.params["iterations"]) < d.params["max_iter"]
+    assert curve_error(d.inverse, "gamma") <= 0.03
+    # A stricter threshold takes more rounds (it is a real criterion, not a fixed count).
+    strict = calibrate_robertson(br.pixels, br.times_s, tol=1e-5, max_iter=30)
+    assert min(strict.params["iterations"]) > max(d.params["iterations"])
     with pytest.raises(ValueError, match="init"):
         calibrate_robertson(br.pixels, br.times_s, init="zero")
 
@@ -62,7 +70,7 @@ def test_robertson_reports_iterations_and_cap(sim_bracket):
 def test_opencv_comparison_printed(sim_bracket, capsys):
     rows = []
     for name in CURVES:
-        _, br = sim_bracket(curve=name, shake=4)
+        _, br = sim_bracket(curve=name, shake=4, width=240, height=180)  # OpenCV's Robertson is slow
         ours = {k: curve_error(fn(br.pixels, br.times_s).inverse, name) for k, fn in SOLVERS.items()}
         cv = {k: curve_error(opencv_inverse(br.pixels, br.times_s, k), name) for k in SOLVERS}
         rows.append((name, ours, cv))
@@ -101,8 +109,12 @@ def test_jpeg_frames(sim_bracket):
     for p in br.pixels:
         ok, buf = cv2.imencode(".jpg", p[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
         jpg.append(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy())
-    # Debevec only: Robertson on these JPEGs is 0.40 stops off (known gap, see the issue-3 report).
     assert curve_error(calibrate_debevec(jpg, br.times_s).inverse, "srgb") <= 0.15  # 4:2:0 chroma, quality 90
+    # Robertson censors the near-clipped codes (JPEG ringing next to clipped areas); without that it
+    # followed them to 0.40 stops off.  Green (mostly luma) is as good as on PNG frames.
+    rob = calibrate_robertson(jpg, br.times_s).inverse
+    assert curve_error(rob, "srgb") <= 0.08
+    assert curve_error(rob[1:2], "srgb") <= 0.03
 
 
 def test_consistency_detects_a_wrong_curve(sim_bracket):
@@ -151,25 +163,41 @@ def _load(name: str):
         [float(r["exposure_time_s"]) for r in rows])
 
 
-def _split(px, times, inv):
+def _split(px, times, inv, mask, lo=10, hi=245):
+    """Split-halves protocol: odd / even frames merged with one curve, compared where both halves measured.
+
+    A pixel-channel counts when each half has a frame with its code in ``lo..hi`` (not clipped or
+    near-clipped in every frame of that half) and ``mask`` keeps it (memorial: not a blue registration
+    marker).  Returns (RMS stops, systematic part): the systematic part is the RMS over 20 radiance
+    quantile bins of the bin's mean log ratio, what a curve error produces (noise and sub-pixel
+    registration average out in a bin).
+    """
     o, e = list(range(0, len(px), 2)), list(range(1, len(px), 2))
     a = merge_debevec([px[i] for i in o], times[o], inv).radiance
     b = merge_debevec([px[i] for i in e], times[e], inv).radiance
-    return float(np.sqrt(np.mean(np.log2(a / b) ** 2)))
+    m = np.repeat(mask[..., None], 3, axis=2)
+    for half in (o, e):
+        m &= np.any([(px[i] >= lo) & (px[i] <= hi) for i in half], axis=0)
+    d = np.log2(a[m] / b[m])
+    level = np.log2(a[m] * b[m])
+    bins = np.digitize(level, np.quantile(level, np.linspace(0, 1, 21)[1:-1]))
+    sys_part = np.sqrt(np.mean([d[bins == k].mean() ** 2 for k in range(20)]))
+    return float(np.sqrt(np.mean(d**2))), float(sys_part)
 
 
-@pytest.mark.parametrize("solver", ["debevec"])
+@pytest.mark.parametrize("solver", ["debevec", "robertson"])
 def test_real_split_halves(solver, capsys):
     px, times = _load("memorial")
     marker = np.zeros(px[0].shape[:2], bool)
     for p in px:
         marker |= np.all(p == (0, 0, 255), axis=2)
-    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
-          "mitsunaga-nayar": calibrate_mitsunaga_nayar}[solver]
-    ours = _split(px, times, fn(px, times, mask=~marker).inverse)
-    cv = _split(px, times, np.maximum.accumulate(opencv_inverse(px, times, "robertson" if solver == "robertson"
-                                                                else "debevec"), axis=1))
+    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson}[solver]
+    ours, ours_sys = _split(px, times, fn(px, times, mask=~marker).inverse, ~marker)
+    cv, cv_sys = _split(px, times, np.maximum.accumulate(opencv_inverse(px, times, solver), axis=1), ~marker)
     with capsys.disabled():
-        print(f"\n[split halves memorial] {solver}: ours {ours:.4f} opencv {cv:.4f} stops RMS", end="")
-    # The issue asks 0.15 stops RMS; measured 0.246 (OpenCV 0.241): not met, see the report.
-    assert ours <= 1.1 * cv
+        print(f"\n[split halves memorial] {solver}: ours {ours:.4f} (systematic {ours_sys:.4f}) "
+              f"opencv {cv:.4f} (systematic {cv_sys:.4f}) stops RMS", end="")
+    # The issue asks 0.15 stops RMS; under this protocol ours is 0.17-0.19 and OpenCV's 0.19-0.23: the
+    # rest is zero-mean per radiance level (film grain, registration), not the curve (see the report).
+    assert ours <= 1.02 * cv
+    assert ours_sys <= 0.05

@@ -255,3 +255,25 @@ def test_cli_real_radiance_map(tmp_path, capsys):
         assert code == EXIT_OK, cap.err
         img = cv2.imread(str(out))
         assert img.shape == (768, 512, 3) and 20 < img.mean() < 235, name
+
+
+def test_srgb8_encoder_rounds_exactly_at_every_code_boundary():
+    """The bucket-table encoder (tonemap.cl srgb8) equals float64 IEC 61966-2-1 rounding, also one
+    float32 step either side of each of the 255 code boundaries; negatives, 0, NaN -> 0; >= 1 -> 255."""
+    from merge_cl.tonemap_common import const_buffer, encode_srgb8, in_buffer, srgb8_host_tables
+
+    _, t = srgb8_host_tables()
+    edges = t[:255]
+    rng = np.random.default_rng(0)
+    v = np.concatenate([
+        edges, np.nextafter(edges, np.float32(0)), np.nextafter(edges, np.float32(2)),
+        np.exp(rng.uniform(np.log(1e-7), np.log(2.0), 20000)).astype(np.float32),
+        np.array([-1.0, 0.0, 1.0, 5.0, np.inf], np.float32),
+    ]).astype(np.float32)
+    v = np.concatenate([v, np.zeros((-v.size) % 3, np.float32)])
+    rgb = np.ascontiguousarray(v.reshape(1, -1, 3))
+    npix = rgb.shape[1]
+    got = encode_srgb8(in_buffer(rgb), const_buffer(np.ones(npix, np.float32)), (1, npix)).ravel()
+    np.testing.assert_array_equal(got, ref.encode_srgb8(v.astype(np.float64)))
+    nan = np.full((1, 1, 3), np.nan, np.float32)
+    assert encode_srgb8(in_buffer(nan), const_buffer(np.ones(1, np.float32)), (1, 1)).ravel().tolist() == [0, 0, 0]

@@ -80,6 +80,13 @@ def run(args: argparse.Namespace) -> int:
     times = check_times(_frame_times(frames, _parse_times(args.times)), [f.path.name for f in frames])
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
+    if args.units == "cd/m2" and out.suffix.lower() != ".exr":
+        raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
+    from .calibrate_absolute import check_provenance, stored_absolute_scale
+    from .calibrate_flat import stored_vignetting
+
+    flat = stored_vignetting(args, frames) if args.flat_field else None
+    absolute = stored_absolute_scale(args, frames) if args.units == "cd/m2" else None
     inv = load_curve(args.curve).inverse if args.curve else None
     if inv is None:
         inv, args.curve = _stored_curve(args, frames)
@@ -94,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
         deghost=args.deghost,
         exposure_source="pixels" if args.trust_pixels else "metadata",
         verify=True,
+        flat_field=None if flat is None else flat.value,
     )
     first = frames[0]
     meta = {
@@ -112,7 +120,18 @@ def run(args: argparse.Namespace) -> int:
     if result.alignment is not None:
         meta["offsets"] = json.dumps(result.alignment.offsets)
         meta["reference_frame"] = frames[result.alignment.reference].path.name
-    write_radiance(out, result.radiance, meta, float32=args.float32)
+    radiance, exr_attributes = result.radiance, None
+    if flat is not None:
+        meta["flat_field"] = f"store#{flat.id} ({flat.value.describe()})"
+    if absolute is not None:
+        from calib.absolute import REC709_CHROMATICITIES, UNITS_CD_M2, to_luminance_units
+
+        check_provenance(absolute, meta["curve"], flat is not None)
+        radiance = to_luminance_units(result.radiance, absolute.value)
+        meta["units"] = f"{UNITS_CD_M2} (linear sRGB/Rec.709 primaries; luminance Y = 0.2126R + 0.7152G + 0.0722B)"
+        meta["absolute_scale"] = f"{absolute.value.factor!r} (store#{absolute.id})"
+        exr_attributes = {"whiteLuminance": 1.0, "chromaticities": REC709_CHROMATICITIES}
+    write_radiance(out, radiance, meta, float32=args.float32, exr_attributes=exr_attributes)
     if args.preview is not None and result.preview is not None:
         from ..outputs import write_preview
 
@@ -146,6 +165,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--trust-pixels", action="store_true",
                    help="merge with the exposure ratios measured from the pixels instead of the metadata")
     m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
+    m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
+                   help="cd/m2: scale by the camera's stored absolute calibration (hdrcap calibrate-absolute)")
+    m.add_argument("--flat-field", action="store_true",
+                   help="divide by the camera's stored vignetting model (hdrcap calibrate-flat)")
+    m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
+    m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
+    m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")
     m.add_argument("--preview", metavar="JPG", help="also write a tone-mapped preview")
     m.add_argument("-o", "--output", required=True, metavar="OUT", help="output .exr, .hdr or .pfm")
     m.set_defaults(func=run)

@@ -25,7 +25,11 @@ from pathlib import Path
 from typing import Any, Callable
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
+from merge_cl.merge import DEFAULT_WEIGHTING, WEIGHTINGS
+from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
+
 from ..bracket import parse_exposure_time
+from ..pipeline import EXPOSURE_SOURCES
 from ..errors import UserError
 
 __all__ = ["ConfigError", "DaemonConfig", "Window", "load_config", "parse_listen", "DEFAULT_LISTEN"]
@@ -88,6 +92,13 @@ class DaemonConfig:
     align: bool = True
     stall_s: float = 120.0
     shutdown_grace_s: float = 5.0
+    # [merge] (capture.pipeline's stages, as `hdrcap merge`)
+    weighting: str = DEFAULT_WEIGHTING  # merge_cl.merge.WEIGHTINGS
+    deghost: bool = False
+    exposure_source: str = "metadata"  # metadata | pixels
+    verify_exposures: bool = True
+    # [preview]
+    preview_operator: str = "reinhard"  # merge_cl.tonemap.OPERATORS
     # [retention]
     max_age_days: float = 0.0  # 0: keep forever
     min_free_gb: float = 1.0
@@ -273,6 +284,13 @@ _SCHEMA: dict[str, dict[str, tuple[str, Callable[[Any], Any]]]] = {
         "stall_s": ("stall_s", _num(0.0, 86400.0, lo_open=True)),
         "shutdown_grace_s": ("shutdown_grace_s", _num(0.0, 600.0)),
     },
+    "merge": {
+        "weighting": ("weighting", _choice(*WEIGHTINGS)),
+        "deghost": ("deghost", _bool),
+        "exposure_source": ("exposure_source", _choice(*EXPOSURE_SOURCES)),
+        "verify_exposures": ("verify_exposures", _bool),
+    },
+    "preview": {"operator": ("preview_operator", _choice(*TONEMAP_OPERATORS))},
     "retention": {
         "max_age_days": ("max_age_days", _num(0.0)),
         "min_free_gb": ("min_free_gb", _num(0.0)),

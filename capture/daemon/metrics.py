@@ -24,6 +24,7 @@ METRIC_HELP: dict[str, tuple[str, str]] = {
     "hdrcap_camera_reopens_total": ("counter", "Times the camera was re-opened"),
     "hdrcap_queue_full_total": ("counter", "Times a stage found its output queue full, by queue"),
     "hdrcap_write_errors_total": ("counter", "Output writes that failed"),
+    "hdrcap_exposure_mismatch_total": ("counter", "Frames whose pixels disagree with their exposure metadata"),
     "hdrcap_pruned_brackets_total": ("counter", "Brackets whose outputs retention deleted"),
     "hdrcap_stage_seconds": ("summary", "Time a stage spent per bracket"),
     "hdrcap_stage_last_seconds": ("gauge", "Time the stage spent on its last bracket"),

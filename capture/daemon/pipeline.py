@@ -26,6 +26,22 @@ outputs removed; files are written to temporary names and renamed, so none is
 ever broken), capture pauses with a warning, and resumes once retention or the
 operator has made room and a probe write succeeds.
 
+Stages. Align, merge and preview are :mod:`capture.pipeline`'s stage
+functions — the same code as ``hdrcap merge``: :func:`~capture.pipeline.align_frames`,
+:func:`~capture.pipeline.resolve_exposures` (``merge.exposure_source``,
+``merge.verify_exposures``: frames whose pixels disagree with their metadata
+are logged as ``exposure_check`` events), :func:`merge_cl.merge.merge_debevec`
+(``merge.weighting``, ``merge.deghost``) and :func:`merge_cl.tonemap.tonemap`
+(``preview.operator``). The merge writes into a radiance buffer from a pool
+of ``queue_size + 2`` (one being merged, a full write queue, one being
+written), returned when the bracket is written or discarded, so the largest
+per-bracket array is never reallocated. A response curve recovered from the
+first bracket (no stored curve) is solved on a ≤ 1 MP strided subsample
+(histogram sampling needs no pixel correspondence) and reused.
+
+Sources (:mod:`.sources`): a camera the capture stage drives, or a watched
+folder (``folder://``) whose brackets arrive as grouped.
+
 Stop. SIGTERM/SIGINT: capture stops at once (a partly captured bracket is
 discarded: ``shutdown``); the later stages finish what is queued for up to
 ``shutdown_grace_s`` seconds, then discard the rest; the process exits 0.
@@ -48,30 +64,73 @@ import cv2
 import numpy as np
 
 from calib.debevec import calibrate_debevec
-from merge_cl.align import align_mtb
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
-from merge_cl.tonemap import reinhard_global
+from merge_cl.tonemap import tonemap
 
 from ..bracket import plan_bracket, true_time_for_nominal
-from ..camera import BadFrame, Camera, CameraDisconnected, CameraError, CameraTimeout, Frame, open_camera
+from ..camera import BadFrame, CameraDisconnected, CameraError, CameraTimeout, Frame
 from ..outputs import BracketPaths, bracket_paths, write_preview
-from ..pipeline import linear_inverse_response, to_8bit_for_alignment
+from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
 from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
 from .autobracket import plan_auto_bracket
 from .calibration import CurveChoice, DriftMonitor
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
-from .faults import check_write
+from .faults import check_write, disk_usage
 from .logs import event
 from .metrics import Metrics
 from .queues import Closed, StageQueue
 from .retention import DiskState, Retention
 from .schedule import Schedule
+from .sources import BracketSource, Interrupted, Taken, open_source
 
 __all__ = ["Pipeline", "Job"]
 
 log = logging.getLogger("hdrcap.daemon")
 STAGES = ("capture", "align", "merge", "write")
+#: Pixels kept of a radiance map for auto-bracketing and of a bracket for curve recovery (strided subsample).
+SUBSAMPLE_PIXELS = 1 << 20
+
+
+def subsample(a: np.ndarray, max_pixels: int = SUBSAMPLE_PIXELS) -> np.ndarray:
+    """A strided copy of ``a`` (H×W[×C]) with at most about ``max_pixels`` pixels."""
+    step = max(1, int(np.ceil(np.sqrt(a.shape[0] * a.shape[1] / max_pixels))))
+    return np.ascontiguousarray(a[::step, ::step])
+
+
+class BufferPool:
+    """At most ``size`` preallocated H×W×3 float32 radiance buffers, reused bracket after bracket.
+
+    :meth:`acquire` blocks while all are out (until ``abort`` is set: None);
+    a new frame size frees the pool's buffers of the old size.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._cond = threading.Condition()
+        self._free: list[np.ndarray] = []
+        self._out = 0
+        self._shape: tuple[int, int] | None = None
+
+    def acquire(self, h: int, w: int, abort: threading.Event) -> np.ndarray | None:
+        with self._cond:
+            if self._shape != (h, w):
+                self._shape, self._free = (h, w), []
+            while not self._free and self._out >= self.size:
+                if abort.is_set():
+                    return None
+                self._cond.wait(0.2)
+            self._out += 1
+            return self._free.pop() if self._free else np.empty((h, w, 3), np.float32)
+
+    def release(self, buf: np.ndarray | None) -> None:
+        if buf is None:
+            return
+        with self._cond:
+            self._out -= 1
+            if buf.shape[:2] == self._shape and len(self._free) + self._out < self.size:
+                self._free.append(buf)
+            self._cond.notify()
 
 
 @dataclass
@@ -95,14 +154,14 @@ class Job:
     stats: dict[str, float] | None = None
     clipped_share: float | None = None
     consistency_rms: float | None = None
+    taken: Taken | None = None
+    buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
+    times_used: np.ndarray | None = None  # what the merge used (exposure_source = "pixels": from the pixels)
+    exposure_flagged: list[int] | None = None
 
     @property
     def times_s(self) -> np.ndarray:
         return np.array([f.meta.exposure_s for f in self.frames], dtype=np.float64)
-
-
-class _Shutdown(Exception):
-    pass
 
 
 class DiskFull(Exception):
@@ -120,10 +179,11 @@ def _is_enospc(exc: BaseException | None) -> bool:
 class Pipeline:
     """The running daemon's stages and shared state; built and driven by :mod:`.runner`."""
 
-    def __init__(self, cfg: DaemonConfig, camera: Camera, curve: CurveChoice, catalog: Catalog,
+    def __init__(self, cfg: DaemonConfig, camera: BracketSource, curve: CurveChoice, catalog: Catalog,
                  drift_check: bool) -> None:
         self.cfg = cfg
-        self.camera: Camera | None = camera
+        self.camera: BracketSource | None = camera
+        self.pool = BufferPool(cfg.queue_size + 2)
         self.identity = camera.identity
         self.supported = camera.supported_exposures_s()
         self.curve = curve
@@ -132,6 +192,7 @@ class Pipeline:
         self.schedule = Schedule(cfg)
         self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics) if drift_check else None
         self.retention = Retention(cfg.out_dir, catalog, cfg.max_age_days, cfg.min_free_gb, cfg.min_free_percent,
+                                   disk_usage=disk_usage,
                                    on_prune=lambda n: self.metrics.inc("hdrcap_pruned_brackets_total", n))
         self.stop = threading.Event()  # stop capturing
         self.abandon = threading.Event()  # stop finishing queued brackets
@@ -229,6 +290,7 @@ class Pipeline:
         if job is not None:
             nominal, frames = job.nominal_s, job.frames
             when = job.captured_at
+            self._finish(job, "shutdown" if reason == "shutdown" else ("dropped" if label == "dropped" else "failed"))
         else:
             when = datetime.now(timezone.utc)
         event(log, logging.WARNING, f"bracket_{label}", f"bracket {label}: {reason}" + (f" ({error})" if error else ""),
@@ -237,6 +299,18 @@ class Pipeline:
         if job is not None and counted_in_flight:
             with self._lock:
                 self._in_flight -= 1
+
+    def _finish(self, job: Job, outcome: str) -> None:
+        """Return the job's radiance buffer and tell the source how its bracket ended."""
+        buf, job.buffer = job.buffer, None
+        job.radiance = None
+        self.pool.release(buf)
+        taken, job.taken = job.taken, None
+        if taken is not None and self.camera is not None:
+            try:
+                self.camera.done(taken, outcome)
+            except OSError as exc:
+                event(log, logging.WARNING, "source_done_failed", f"cannot finish the source's files: {exc}")
 
     def _busy(self, stage: str, on: bool) -> None:
         with self._lock:
@@ -262,7 +336,8 @@ class Pipeline:
 
     # -- camera ------------------------------------------------------------------
     def _validate(self, frames: list[Frame]) -> None:
-        ref = self._frame_shape
+        # A camera keeps one format; a folder may hold brackets of several cameras: check within the bracket.
+        ref = self._frame_shape if self.camera is None or self.camera.commands_exposure else None
         for i, f in enumerate(frames):
             px = f.pixels
             sig = (tuple(px.shape), str(px.dtype), int(f.meta.bit_depth))
@@ -284,7 +359,7 @@ class Pipeline:
         if self.stop.wait(delay):
             return None
         try:
-            cam = open_camera(self.cfg.camera_uri)
+            cam = open_source(self.cfg.camera_uri)
         except CameraError as exc:
             self.metrics.inc("hdrcap_camera_errors_total", kind="open_failed")
             event(log, logging.WARNING, "camera_open_failed", f"cannot re-open the camera (attempt {attempt + 1}): "
@@ -328,24 +403,30 @@ class Pipeline:
                 self.stop.wait(min(d.wait_s, 0.5))
                 continue
             self.state, self.state_reason = "running", ""
-            plan = self.current_plan()
-            last_start = datetime.now(timezone.utc)
+            plan = self.current_plan() if self.camera.commands_exposure else []
+            started = datetime.now(timezone.utc)
             t0 = time.monotonic()
             frames: list[Frame] = []
-            event(log, logging.DEBUG, "capture_started", f"capturing {len(plan)} frames",
-                  nominal_s=[float(t) for t in plan])
+            taken: Taken | None = None
+            if self.camera.commands_exposure:
+                event(log, logging.DEBUG, "capture_started", f"capturing {len(plan)} frames",
+                      nominal_s=[float(t) for t in plan])
             self._busy("capture", True)
             try:
-                for t in plan:
-                    if self.stop.is_set():
-                        raise _Shutdown
-                    self.camera.set_exposure(float(t))
-                    frames.append(self.camera.capture())
+                taken = self.camera.take(plan, self.stop, frames)
+                if taken is None:  # a folder with no complete bracket yet
+                    self.state, self.state_reason = "idle", "waiting for a complete bracket in the folder"
+                    self._busy("capture", False)
+                    self.stop.wait(0.25)
+                    continue
+                plan = taken.nominal_s
                 self._validate(frames)
-            except _Shutdown:
+            except Interrupted:
                 self._discard(None, "shutdown", "stopped mid-bracket", plan, frames)
                 break
             except CameraError as exc:
+                if taken is not None:
+                    self.camera.done(taken, "failed")
                 kind = {CameraDisconnected: "disconnected", CameraTimeout: "timeout", BadFrame: "bad_frame"}.get(
                     type(exc), "other")
                 self.metrics.inc("hdrcap_camera_errors_total", kind=kind)
@@ -359,6 +440,7 @@ class Pipeline:
             finally:
                 self._busy("capture", False)
             consecutive = 0
+            last_start = started
             dt = time.monotonic() - t0
             self.metrics.observe("capture", dt)
             self.metrics.inc("hdrcap_brackets_captured_total")
@@ -366,7 +448,8 @@ class Pipeline:
                 self._n += 1
                 self._in_flight += 1
                 n = self._n
-            job = Job(n, list(plan), frames, frames[len(frames) // 2].meta.captured_at, {"capture": dt})
+            job = Job(n, list(plan), frames, frames[len(frames) // 2].meta.captured_at, {"capture": dt},
+                      taken=taken)
             self._put("capture", "align", job)
         self.queues["align"].close()
 
@@ -412,41 +495,57 @@ class Pipeline:
         self._stage_loop("write", "write", None, self._write)
 
     def _align(self, job: Job) -> bool:
-        times = job.times_s
-        if not self.cfg.align:
-            job.reference = int(np.argsort(times)[len(times) // 2])
-            return True
-        res = align_mtb([to_8bit_for_alignment(f.pixels) for f in job.frames], times=times)
-        rx, ry = res.offsets[res.reference]
-        job.offsets = [(dx - rx, dy - ry) for dx, dy in res.offsets]
-        job.confidence = [float(c) for c in res.confidence]
-        job.reference = res.reference
+        alignment, job.offsets, job.reference = align_frames([f.pixels for f in job.frames], job.times_s,
+                                                             self.cfg.align)
+        if alignment is not None:
+            job.confidence = [float(c) for c in alignment.confidence]
         return True
 
+    def _curve_for(self, job: Job, pixels: list[np.ndarray], times: np.ndarray) -> tuple[np.ndarray, str, bool]:
+        """(inverse response, source, recovered from this very bracket)."""
+        if pixels[0].dtype != np.uint8:
+            return linear_inverse_response(), "linear", False
+        if self.curve.inverse is not None:
+            job.curve_id = self.curve.curve_id
+            return self.curve.inverse, "store", False
+        if self._recovered is not None:
+            return self._recovered, "recovered", False
+        inv = calibrate_debevec([subsample(p) for p in pixels], times).inverse
+        self._recovered = inv
+        event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
+        return inv, "recovered", True
+
     def _merge(self, job: Job) -> bool:
+        cfg = self.cfg
         pixels = [f.pixels for f in job.frames]
         times = job.times_s
-        if pixels[0].dtype != np.uint8:
-            inv, source = linear_inverse_response(), "linear"
-        elif self.curve.inverse is not None:
-            inv, source = self.curve.inverse, "store"
-            job.curve_id = self.curve.curve_id
-        else:
-            if self._recovered is None:
-                self._recovered = calibrate_debevec(pixels, times).inverse
-                event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
-            inv, source = self._recovered, "recovered"
-        res = merge_debevec(pixels, times, inv, job.offsets)
+        inv, source, fresh = self._curve_for(job, pixels, times)
+        check, times, inv = resolve_exposures(pixels, times, inv, job.offsets, cfg.exposure_source,
+                                              cfg.verify_exposures, recalibrate=fresh,
+                                              warn=lambda m: event(log, logging.WARNING, "exposure_check", m))
+        if fresh and cfg.exposure_source == "pixels":
+            self._recovered = inv  # the curve re-solved with the measured times
+        if check is not None and check.flagged:
+            job.exposure_flagged = list(check.flagged)
+            self.metrics.inc("hdrcap_exposure_mismatch_total", len(check.flagged))
+        h, w = pixels[0].shape[:2]
+        job.buffer = self.pool.acquire(h, w, self.abandon)
+        if job.buffer is None:
+            self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
+            return False
+        res = merge_debevec(pixels, times, inv, job.offsets, weighting=cfg.weighting, out=job.buffer,
+                            deghost=cfg.deghost)
+        job.times_used = np.asarray(times, dtype=np.float64)
         job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, inv, source
-        job.preview = reinhard_global(res.radiance)
+        job.preview = tonemap(res.radiance, cfg.preview_operator)
         job.stats = radiance_stats(res.radiance)
         job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
         if self.drift is not None and source in ("store", "recovered"):
             job.consistency_rms = self.drift.check(pixels, times, inv, job.offsets)
             self._warn("calibration_drift", "calibration drift: brackets disagree with the stored curve"
                        if self.drift.drifting else None)
-        with self._lock:
-            self._last_radiance = (res.radiance, inv, res.clipped)
+        with self._lock:  # a small copy: the buffer goes back to the pool
+            self._last_radiance = (subsample(res.radiance), inv, subsample(res.clipped))
         self.metrics.inc("hdrcap_brackets_merged_total")
         return True
 
@@ -493,7 +592,8 @@ class Pipeline:
             meta = {
                 "camera": f"{self.identity.make} {self.identity.model} {self.identity.serial}",
                 "captured_at": job.captured_at.isoformat(),
-                "exposure_times_s": ",".join(repr(float(t)) for t in job.times_s),
+                "exposure_times_s": ",".join(repr(float(t)) for t in
+                                             (job.times_used if job.times_used is not None else job.times_s)),
                 "nominal_exposure_times_s": ",".join(repr(float(f.meta.nominal_exposure_s)) for f in job.frames),
                 "curve": job.curve_source + (f":{job.curve_id}" if job.curve_id is not None else ""),
                 "units": "relative radiance (inverse response / exposure time)",
@@ -573,8 +673,9 @@ class Pipeline:
               f"{job.clipped_share or 0:.2%} ({hi:.2%} high), offsets {job.offsets or []})", flush=True)
         event(log, logging.INFO, "bracket_written", f"bracket {done} written: {paths.radiance}",
               radiance=str(paths.radiance), stage_s=json.dumps({k: round(v, 4) for k, v in job.stage_s.items()}))
+        self._finish(job, "written")
         job.frames = []  # release memory early
-        job.radiance = job.preview = None
+        job.preview = None
         return True
 
     # -- watchdog ------------------------------------------------------------------

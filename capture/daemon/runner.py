@@ -7,7 +7,8 @@ cannot be opened at start (:class:`~capture.camera.CameraError` propagates to
 the CLI). Once running, camera failures are retried, never fatal.
 
 SIGHUP re-reads the config file: schedule, bracket plan, queue policy,
-retention, drift and log settings apply to the next bracket; a bad file is
+retention, drift, ``merge.*``, ``preview.*`` and log settings apply to the
+next bracket; a bad file is
 logged and the running config kept; changes to ``camera.uri``,
 ``output.dir``, ``catalog.path``, ``calibration.*`` store settings or
 ``http.*`` need a restart (logged).
@@ -24,13 +25,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from ..camera import open_camera
 from .calibration import CurveChoice, choose_curve
 from .catalog import Catalog, CatalogError
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
 from .logs import event, setup_logging
 from .pipeline import Pipeline
+from .sources import open_source
 
 __all__ = ["run_daemon"]
 
@@ -82,7 +83,7 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
         catalog = Catalog(cfg.catalog_file)
     except CatalogError as exc:
         raise ConfigError(f"catalog.path: {exc}") from None
-    camera = open_camera(cfg.camera_uri)  # CameraError → exit 3
+    camera = open_source(cfg.camera_uri)  # CameraError → exit 3 (a camera, or folder:// — see .sources)
     server: HttpServer | None = None
     try:
         curve, drift = _curve(cfg, camera.identity)
@@ -98,6 +99,8 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
         ident = camera.identity
         plan = ", ".join(_fmt_time(t) for t in pipe.current_plan())
         auto = " (first bracket; auto-bracketing after it)" if cfg.bracket_mode == "auto" else ""
+        if not camera.commands_exposure:
+            plan, auto = "as grouped from the folder", ""
         print(f"camera {ident.make} {ident.model} {ident.serial}: bracket {plan}{auto}", flush=True)
         return _drive(pipe, server, config_path, overrides)
     finally:

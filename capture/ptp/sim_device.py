@@ -49,6 +49,7 @@ from . import codes as C
 from .canon import iso_code_to_iso, pack_eos_record, s_to_shutter_code, shutter_code_to_s
 from .container import HEADER, pack_container, params_of, parse_container, unpack_params
 from .datasets import FORM_ENUM, DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
+from .errors import PTPDisconnected
 from .ip import PKT, decode_name, encode_name, read_packet, send_packet
 
 __all__ = ["Misbehaviour", "SimResponder", "SimPTPIPServer", "FakeUSBDevice", "jpeg_with_exif"]
@@ -436,7 +437,8 @@ class SimPTPIPServer:
                     sock.settimeout(0.2)
                 code, rparams, out = self.r.handle(op, params, tid, data)
                 self._reply(sock, op, tid, code, rparams, out)
-        except _Drop:
+        except (_Drop, PTPDisconnected, OSError):
+            # a simulated drop, or the client closed/reset the connection mid-exchange: end quietly
             return
         finally:
             stop.set()

@@ -6,8 +6,8 @@
 * :mod:`capture.sim.camera`   – :class:`SimCamera` tying them together.
 """
 
-from capture.sim.camera import SimCamera, SimTruth
+from capture.sim.camera import CD_M2_PER_UNIT, SimCamera, SimTruth
 from capture.sim.response import CURVES, inverse_response
 from capture.sim.scenes import SCENES, SOURCE_RADIANCE, scene_names
 
-__all__ = ["SimCamera", "SimTruth", "CURVES", "inverse_response", "SCENES", "SOURCE_RADIANCE", "scene_names"]
+__all__ = ["SimCamera", "SimTruth", "CD_M2_PER_UNIT", "CURVES", "inverse_response", "SCENES", "SOURCE_RADIANCE", "scene_names"]

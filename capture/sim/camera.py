@@ -18,7 +18,18 @@ reproducible and :attr:`SimCamera.truth` gives the noise-free ground truth.
 URI options (``sim://?scene=window&seed=3&curve=filmic&…``): ``scene``
 (name or .exr/.hdr path), ``scale`` (file scenes), ``seed``, ``curve``,
 ``width``, ``height``, ``shake``, ``mover`` (0/1), ``raw`` (0, 12, 14),
-``full_well``, ``read_noise``, ``iso``.
+``full_well``, ``read_noise``, ``iso``, ``vignette`` (0 ≤ V < 1: cos⁴ falloff,
+:func:`vignetting_gain`), ``vignette_cx``/``vignette_cy`` (optical centre as a
+fraction of the frame, default 0.5).
+
+Optics: frame pixel (x, y) receives E·V(x, y), the vignetting gain fixed to the
+sensor (it does not move with the shake); :attr:`SimTruth.radiance` stays the
+scene radiance, :meth:`SimTruth.vignetting` gives V.
+
+Absolute scale: the scene's linear RGB (full wells/s) is taken in linear sRGB
+primaries and one unit is :data:`CD_M2_PER_UNIT` cd/m², so a pixel's true
+luminance is ``CD_M2_PER_UNIT · (0.2126 R + 0.7152 G + 0.0722 B)``
+(:meth:`SimTruth.luminance`).
 
 Fault injection (for the daemon's fault tests; all off by default):
 ``fail_every=N`` — every N-th call of :meth:`SimCamera.capture` on one opened
@@ -27,7 +38,16 @@ stays disconnected until it is closed and a new one opened (as a USB camera
 that was unplugged); ``truncate_every=N`` — every N-th capture returns a frame
 whose pixel array lost its bottom half (a truncated transfer; the frame's
 metadata is unchanged, so only a size check notices); ``delay=S`` — each
-capture takes S extra seconds (a slow camera).
+capture takes S extra seconds (a slow camera); ``timeout_every=N`` — every
+N-th capture raises :class:`~capture.camera.CameraTimeout` (the device stays
+usable, as a camera that missed one trigger).
+
+Speed (soak runs): ``cache=1`` renders each marked exposure once and returns
+copies of those pixels afterwards (fresh metadata, the sequence still
+counts), so a 12 MP soak measures the daemon rather than the simulator's
+per-frame noise generation (about 2–5 s per 12 MP frame on two cores).
+Ground truth (``truth.shift`` …) then describes the first frame rendered at
+each exposure; not for accuracy tests.
 """
 
 from __future__ import annotations
@@ -42,12 +62,15 @@ from urllib.parse import parse_qsl, urlencode, urlsplit
 import numpy as np
 
 from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
-from capture.camera import CameraBase, CameraDisconnected, CameraError, CameraIdentity, Frame, FrameMeta
+from capture.camera import CameraBase, CameraDisconnected, CameraError, CameraIdentity, CameraTimeout, Frame, FrameMeta
 from capture.sim.response import CURVES, encode_8bit, inverse_response
-from capture.sim.scenes import SCENES, FileScene, Rendered, WaveTexture, make_scene
+from capture.sim.scenes import SCENES, TARGETS, FileScene, Rendered, WaveTexture, make_scene
 from capture.sim.sensor import SensorModel, noise_rng
 
-__all__ = ["SimCamera", "SimTruth", "MOVER_RADIANCE"]
+__all__ = ["SimCamera", "SimTruth", "MOVER_RADIANCE", "CD_M2_PER_UNIT", "vignetting_gain"]
+
+#: Photometric scale of the simulator: luminance (cd/m²) of one unit of scene radiance (full well/s).
+CD_M2_PER_UNIT = 100.0
 
 #: Mean radiance of the moving disc: mid-range (X ≈ 0.08 at 1/60 s).
 MOVER_RADIANCE = 5.0
@@ -56,6 +79,22 @@ _MOVER_STREAM = 0x30BE
 _DEFAULT_SIZE = (640, 480)
 _MIN_SIZE = 16
 _MAX_SIZE = 16384
+
+
+def vignetting_gain(width: int, height: int, vignette: float, cx: float = 0.5, cy: float = 0.5) -> np.ndarray:
+    """Natural vignetting of the simulator, H×W float64: cos⁴θ = (1 + (r/f)²)⁻².
+
+    r is the distance (px) of a pixel centre from the optical centre
+    (cx·(W−1), cy·(H−1)); f is chosen so that the gain is 1 − ``vignette`` at
+    the half-diagonal 0.5·hypot(W−1, H−1) (a corner, for a centred axis).
+    """
+    if vignette == 0.0:
+        return np.ones((height, width))
+    half_diag = 0.5 * math.hypot(width - 1, height - 1)
+    f = half_diag / math.sqrt((1.0 - vignette) ** -0.5 - 1.0)
+    xs = (np.arange(width) - cx * (width - 1)) / f
+    ys = (np.arange(height) - cy * (height - 1)) / f
+    return (1.0 + xs[None, :] ** 2 + ys[:, None] ** 2) ** -2.0
 
 
 def _sequence_of(frame: Frame | int) -> int:
@@ -103,6 +142,15 @@ class SimTruth:
             mask[ys, xs] = local
         return mask
 
+    def vignetting(self) -> np.ndarray:
+        """The optics' vignetting gain V (H×W float64, 1 on the axis); frame pixels receive E·V."""
+        return self._cam._vignetting.copy()
+
+    def luminance(self, frame: Frame | int) -> np.ndarray:
+        """True photometric luminance (cd/m², H×W float64) in that frame's pixel grid (see CD_M2_PER_UNIT)."""
+        e = self.radiance(frame)
+        return CD_M2_PER_UNIT * (0.2126 * e[..., 0] + 0.7152 * e[..., 1] + 0.0722 * e[..., 2])
+
     @property
     def inverse_response(self) -> np.ndarray | None:
         """True inverse response (3, 256) float64 (f⁻¹(z/255)); None in raw mode."""
@@ -137,6 +185,11 @@ class SimCamera(CameraBase):
         fail_every: int = 0,
         truncate_every: int = 0,
         delay: float = 0.0,
+        timeout_every: int = 0,
+        cache: bool = False,
+        vignette: float = 0.0,
+        vignette_cx: float = 0.5,
+        vignette_cy: float = 0.5,
     ) -> None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise CameraError(f"sim camera: seed must be an integer >= 0, got {seed!r}")
@@ -159,12 +212,20 @@ class SimCamera(CameraBase):
         if 2 * shake >= min(self.width, self.height):
             raise CameraError(f"sim camera: shake {shake} px is too large for a {self.width}x{self.height} frame")
         self.shake = int(shake)
-        for name, v in (("fail_every", fail_every), ("truncate_every", truncate_every)):
+        for name, v in (("fail_every", fail_every), ("truncate_every", truncate_every),
+                        ("timeout_every", timeout_every)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise CameraError(f"sim camera: {name} must be an integer >= 0, got {v!r}")
         if not isinstance(delay, (int, float)) or not math.isfinite(delay) or not 0 <= delay <= 60:
             raise CameraError(f"sim camera: delay must be 0..60 s, got {delay!r}")
         self.fail_every, self.truncate_every, self.delay = int(fail_every), int(truncate_every), float(delay)
+        self.timeout_every, self.cache = int(timeout_every), bool(cache)
+        self._cached: dict[float, tuple[np.ndarray, int]] = {}
+        for name, v, hi in (("vignette", vignette, 0.95), ("vignette_cx", vignette_cx, 1.0), ("vignette_cy", vignette_cy, 1.0)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= hi:
+                raise CameraError(f"sim camera: {name} must be in 0..{hi}, got {v!r}")
+        self.vignette, self.vignette_cx, self.vignette_cy = float(vignette), float(vignette_cx), float(vignette_cy)
+        self._vignetting = vignetting_gain(self.width, self.height, self.vignette, self.vignette_cx, self.vignette_cy)
         self._calls = 0
         self._disconnected = False
         self.identity = CameraIdentity("hdrcap", "SimCam", f"SIM-{self.seed:04d}")
@@ -182,7 +243,7 @@ class SimCamera(CameraBase):
 
     # -- construction helpers ------------------------------------------------
     def _make_scene(self, scene: str, width: int | None, height: int | None, scale: float):
-        is_file = scene not in SCENES
+        is_file = scene not in SCENES and scene not in TARGETS
         if is_file and Path(scene).suffix.lower() not in (".exr", ".hdr"):
             raise CameraError(
                 f"sim camera: unknown scene {scene!r} (choose from {', '.join(SCENES)} or a .exr/.hdr path)"
@@ -221,6 +282,8 @@ class SimCamera(CameraBase):
                 "full_well": self.sensor.full_well, "read_noise": self.sensor.read_noise, "iso": self.sensor.iso}
         if scale != 1.0:
             opts["scale"] = scale
+        if self.vignette:
+            opts.update(vignette=self.vignette, vignette_cx=self.vignette_cx, vignette_cy=self.vignette_cy)
         return "sim://?" + urlencode(opts)
 
     @classmethod
@@ -240,6 +303,8 @@ class SimCamera(CameraBase):
             "mover": ("mover", _parse_bool), "raw": ("raw_bits", int), "full_well": ("full_well", float),
             "read_noise": ("read_noise", float), "iso": ("iso", float), "scale": ("scale", float),
             "fail_every": ("fail_every", int), "truncate_every": ("truncate_every", int), "delay": ("delay", float),
+            "timeout_every": ("timeout_every", int), "cache": ("cache", _parse_bool),
+            "vignette": ("vignette", float), "vignette_cx": ("vignette_cx", float), "vignette_cy": ("vignette_cy", float),
         }
         kwargs: dict[str, object] = {}
         try:
@@ -294,18 +359,28 @@ class SimCamera(CameraBase):
             raise CameraDisconnected(f"camera {self.uri!r} disconnected (simulated, fail_every={self.fail_every})")
         if self.delay:
             time.sleep(self.delay)
+        if self.timeout_every and self._calls % self.timeout_every == 0:
+            raise CameraTimeout(f"camera {self.uri!r}: capture timed out (simulated, timeout_every={self.timeout_every})")
         seq = self._sequence
         t_true = true_time_for_nominal(self._nominal)
-        radiance = self._frame_scene(seq).radiance
-        x = radiance * np.float32(t_true)
-        xp = self.sensor.expose(x, noise_rng(self.seed, seq))
-        if self.raw_bits:
-            xp *= np.float32(2**self.raw_bits - 1)
-            pixels = np.rint(xp).astype(np.uint16)
-            bits = self.raw_bits
+        hit = self._cached.get(self._nominal) if self.cache else None
+        if hit is not None:
+            pixels, bits = hit[0].copy(), hit[1]
         else:
-            pixels = encode_8bit(xp, self.curve)
-            bits = 8
+            radiance = self._frame_scene(seq).radiance
+            x = radiance * np.float32(t_true)
+            if self.vignette:
+                x *= self._vignetting[..., None].astype(np.float32)
+            xp = self.sensor.expose(x, noise_rng(self.seed, seq))
+            if self.raw_bits:
+                xp *= np.float32(2**self.raw_bits - 1)
+                pixels = np.rint(xp).astype(np.uint16)
+                bits = self.raw_bits
+            else:
+                pixels = encode_8bit(xp, self.curve)
+                bits = 8
+            if self.cache:
+                self._cached[self._nominal] = (pixels.copy(), bits)
         self._sequence += 1
         if self.truncate_every and self._calls % self.truncate_every == 0:
             pixels = pixels[: pixels.shape[0] // 2]
@@ -320,6 +395,7 @@ class SimCamera(CameraBase):
         """Release the (simulated) device; :attr:`truth` stays usable."""
         self._closed = True
         self._static = None
+        self._cached.clear()
 
     def _check_open(self) -> None:
         if self._closed:

@@ -33,6 +33,8 @@ import numpy as np
 
 __all__ = [
     "SOURCE_RADIANCE",
+    "FLAT_RADIANCE",
+    "TARGETS",
     "Rendered",
     "Scene",
     "WaveTexture",
@@ -272,12 +274,33 @@ class CheckerScene(_ProceduralScene):
                 cv.paint(m, float(levels[idx]) * tex, int(colors[idx]))
 
 
+#: Radiance of the uniform ``flat`` target, full wells/s per channel (X ≈ 0.19 at 1/64 s).
+FLAT_RADIANCE = 12.0
+
+
+class FlatScene:
+    """A uniform, neutral target (R = G = B = :data:`FLAT_RADIANCE`): ground truth for flat-field calibration."""
+
+    name = "flat"
+
+    def __init__(self, width: int, height: int, seed: int) -> None:
+        self.width, self.height, self.seed = int(width), int(height), int(seed)
+
+    def render(self, x: np.ndarray, y: np.ndarray) -> Rendered:
+        shape = (np.asarray(y).size, np.asarray(x).size)
+        return Rendered(radiance=np.full((*shape, 3), FLAT_RADIANCE, dtype=np.float32),
+                        source=np.zeros(shape, dtype=bool))
+
+
 SCENES: dict[str, Callable[[int, int, int], Scene]] = {
     "window": WindowScene,
     "sky": SkyScene,
     "lamp": LampScene,
     "checker": CheckerScene,
 }
+
+#: Calibration targets (not HDR test scenes, so not in :data:`SCENES`): ``scene=flat``.
+TARGETS: dict[str, Callable[[int, int, int], Scene]] = {"flat": FlatScene}
 
 
 def scene_names() -> list[str]:
@@ -354,6 +377,8 @@ def make_scene(name: str, width: int, height: int, seed: int, scale: float = 1.0
         if scale != 1.0:
             raise ValueError("option 'scale' only applies to radiance-map file scenes")
         return SCENES[name](width, height, seed)
+    if name in TARGETS:
+        return TARGETS[name](width, height, seed)
     if Path(name).suffix.lower() in (".exr", ".hdr"):
         return FileScene(name, width, height, scale)
     raise ValueError(f"unknown scene {name!r} (choose from {', '.join(SCENES)} or a .exr/.hdr path)")

@@ -1,0 +1,110 @@
+"""`hdrcap calibrate-absolute`: the cd/m² scale of a camera from a reference reading on a merged map.
+
+Choices: the input is a relative radiance map written by ``hdrcap merge``
+(``.exr``/``.hdr``/``.pfm``; a map already in cd/m² is refused); the
+reference is ``--luminance`` (a luminance meter's cd/m² over ``--region``) or
+``--reflectance`` with ``--illuminance`` (a grey card, L = ρ·E_v/π); settings
+stored: ``lens``, ``aperture``, ``iso`` when given.  The record keeps the map's
+curve and flat-field provenance; :func:`stored_absolute_scale` (used by
+``hdrcap merge --units cd/m2``) warns when the merge's differ, since the scale
+holds only for the same response curve and flat-field state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ..errors import EXIT_OK, UserError
+from .calibrate_flat import _store_path, camera_key, settings_from
+
+log = logging.getLogger("hdrcap.calibrate_absolute")
+
+
+def stored_absolute_scale(args: argparse.Namespace, frames):
+    """The stored absolute scale for ``hdrcap merge --units cd/m2`` (a StoredModel); UserError if none."""
+    from calib.store import CalibrationStore
+
+    key = camera_key(args, frames, "--units cd/m2")
+    path = _store_path(args)
+    if not path.is_file():
+        raise UserError(f"--units cd/m2: calibration store {path} does not exist (run hdrcap calibrate-absolute)")
+    settings = settings_from(args, iso=True) or None
+    with CalibrationStore(path, readonly=True) as store:
+        rec = store.current_absolute_scale(key, settings)
+    if rec is None:
+        which = "" if settings is None else f" with {settings}"
+        raise UserError(f"--units cd/m2: no absolute scale stored for {key}{which} in {path} "
+                        "(run hdrcap calibrate-absolute)")
+    return rec
+
+
+def check_provenance(rec, curve: str, flat_field: bool) -> None:
+    """Log a warning when the merge's curve or flat-field state differs from the calibration's."""
+    info = rec.value.info
+    if info.get("flat_field") is not None and bool(info["flat_field"]) != flat_field:
+        log.warning("absolute scale %d was measured %s flat-field correction, this merge is %s it",
+                    rec.id, "with" if info["flat_field"] else "without", "with" if flat_field else "without")
+    if info.get("curve") and info["curve"] != curve:
+        log.warning("absolute scale %d was measured with curve %s, this merge uses %s", rec.id, info["curve"], curve)
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.absolute import UNITS_CD_M2, calibrate_absolute, grey_card_luminance, parse_region
+    from calib.store import CalibrationStore, CameraKey
+
+    from ..radiance_io import read_radiance
+
+    settings = settings_from(args, iso=True)
+    if args.luminance is not None and (args.reflectance is not None or args.illuminance is not None):
+        raise UserError("give either --luminance or --reflectance with --illuminance, not both")
+    if args.luminance is not None:
+        reference, method = float(args.luminance), "meter"
+        if not reference > 0 or reference == float("inf"):
+            raise UserError(f"--luminance {args.luminance}: must be a positive number of cd/m²")
+    elif args.reflectance is not None and args.illuminance is not None:
+        try:
+            reference = grey_card_luminance(float(args.reflectance), float(args.illuminance))
+        except ValueError as exc:
+            raise UserError(f"--reflectance/--illuminance: {exc}") from None
+        method = "grey card"
+    else:
+        raise UserError("give --luminance CD_M2, or --reflectance R with --illuminance LUX")
+    try:
+        region = parse_region(args.region)
+    except ValueError as exc:
+        raise UserError(f"--region: {exc}") from None
+    key = CameraKey.parse(args.camera_id)
+    src = Path(args.from_file)
+    radiance, meta = read_radiance(src)
+    if meta.get("units", "").startswith(UNITS_CD_M2):
+        raise UserError(f"{src}: already in {UNITS_CD_M2}; calibrate on a relative map")
+    info = {"source": src.name, "curve": meta.get("curve", ""), "flat_field": "flat_field" in meta}
+    if method == "grey card":
+        info.update(reflectance=float(args.reflectance), illuminance_lux=float(args.illuminance))
+    try:
+        scale = calibrate_absolute(radiance, region, reference, method=method, info=info)
+    except ValueError as exc:
+        raise UserError(f"{src}: --region {args.region}: {exc}") from None
+    with CalibrationStore(args.store) as store:
+        sid = store.add_absolute_scale(key, scale, settings)
+        where = store.path
+    print(f"stored absolute scale {sid} for {key} in {where}: {scale.factor:.6g} cd/m² per unit "
+          f"(region mean {scale.measured_relative:.6g} relative = {reference:.6g} cd/m², {method})")
+    return EXIT_OK
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser("calibrate-absolute", help="store a camera's cd/m² scale from a reference luminance reading")
+    c.add_argument("--from", dest="from_file", required=True, metavar="HDR", help="relative radiance map (.exr/.hdr/.pfm)")
+    c.add_argument("--region", required=True, metavar="x,y,w,h", help="the metered region, pixels")
+    c.add_argument("--luminance", type=float, metavar="CD_M2", help="luminance meter reading of the region")
+    c.add_argument("--reflectance", type=float, metavar="R", help="grey card reflectance (0..1) in the region")
+    c.add_argument("--illuminance", type=float, metavar="LUX", help="illuminance on the grey card")
+    c.add_argument("--camera-id", required=True, metavar="NAME", help="MAKE/MODEL/SERIAL or a free name")
+    c.add_argument("--lens", metavar="L", help="lens name stored with the scale")
+    c.add_argument("--aperture", type=float, metavar="F", help="f-number stored with the scale")
+    c.add_argument("--iso", type=float, metavar="ISO", help="ISO stored with the scale")
+    c.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
+    c.set_defaults(func=run)

@@ -1,0 +1,194 @@
+"""`hdrcap calibrate`, `hdrcap curves …` and `hdrcap merge --camera-id` / EXIF identity against a real store file."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from calib.store import CalibrationStore, CameraKey
+from capture.cli import main
+from capture.radiance_io import read_radiance
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = "sim://?width=240&height=180&curve=gamma&seed=3"
+
+
+def run_cli(args, capsys):
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def store_dump(path: Path):
+    db = sqlite3.connect(path)
+    rows = db.execute("SELECT * FROM curves ORDER BY id").fetchall()
+    db.close()
+    return rows
+
+
+@pytest.mark.parametrize("method", ["debevec", "robertson", "mitsunaga-nayar"])
+def test_calibrate_sim_camera_each_method(tmp_path, capsys, method):
+    store = tmp_path / "s.sqlite"
+    rc, out, err = run_cli(["calibrate", "--camera", SIM, "--method", method, "--frames", "5",
+                            "--store", store, *(["--plot", tmp_path / "c.png"] if method == "debevec" else [])], capsys)
+    assert rc == 0, err
+    assert f"in {store}" in out and "stored curve 1 for hdrcap/SimCam/SIM-0003" in out
+    with CalibrationStore(store, readonly=True) as st:
+        cur = st.current_curve(CameraKey("hdrcap", "SimCam", "SIM-0003"))
+        assert cur.id == 1 and cur.curve.summary["n_frames"] == 5 and method.split("-")[0] in cur.curve.method
+        # the curve is the camera's (gamma 2.2), not just any monotone curve
+        true = 2.2 * np.log2(np.arange(20, 236) / 255.0)
+        d = np.log2(cur.curve.inverse[:, 20:236]) - true
+        d -= d.mean(axis=1, keepdims=True)
+        assert np.sqrt(np.mean(d**2)) < 0.1
+    if method == "mitsunaga-nayar":
+        assert out.count("exposure ratio") == 4
+    if method == "debevec":
+        png = tmp_path / "c.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        im = np.asarray(Image.open(png).convert("RGB"))
+        assert im.shape[0] > 100 and (im[..., 0] > 200).sum() and (im[..., 2] > 200).sum()
+
+
+def _write_bracket(tmp_path, n=4, exif=True, make="Canon", model="EOS 550D", serial="42"):
+    from capture.bracket import capture_bracket, plan_bracket
+    from capture.sim import SimCamera
+
+    cam = SimCamera(width=200, height=150, curve="srgb", seed=5)
+    br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, n, cam.supported_exposures_s()))
+    paths = []
+    for k, (px, t) in enumerate(zip(br.pixels, br.times_s)):
+        p = tmp_path / f"f{k}.jpg"
+        im = Image.fromarray(px)
+        ex = Image.Exif()
+        if exif:
+            ex[0x010F], ex[0x0110] = make, model
+            ex.get_ifd(0x8769)[0x829A] = float(t)
+            ex.get_ifd(0x8769)[0xA431] = serial
+            ex.get_ifd(0x8769)[0x8827] = 200
+        im.save(p, quality=95, exif=ex)
+        paths.append(p)
+    return paths, br.times_s
+
+
+def test_calibrate_from_files_exif_and_times(tmp_path, capsys, monkeypatch):
+    paths, times = _write_bracket(tmp_path)
+    store = tmp_path / "env.sqlite"
+    monkeypatch.setenv("HDRCAP_STORE", str(store))  # no --store: the environment picks the file
+    rc, out, err = run_cli(["calibrate", "--from", *paths, "--camera-id", "Canon/EOS 550D/42"], capsys)
+    assert rc == 0, err and store.is_file()
+    rc, out, err = run_cli(["calibrate", "--from", *paths, "--times", *[repr(float(t)) for t in times],
+                            "--camera-id", "lab-cam", "--method", "robertson"], capsys)
+    assert rc == 0, err
+    with CalibrationStore(store, readonly=True) as st:
+        a = st.current_curve(CameraKey("Canon", "EOS 550D", "42"))
+        b = st.current_curve(CameraKey.parse("lab-cam"))
+        assert a.settings == {"iso": "200"} and a.curve.summary["times_s"] == pytest.approx(list(times), rel=1e-6)
+        assert b.curve.summary["times_s"] == pytest.approx(list(times))
+
+
+def test_curves_list_show_export_import_pin(tmp_path, capsys):
+    store = tmp_path / "s.sqlite"
+    for _ in range(2):
+        assert run_cli(["calibrate", "--camera", SIM, "--frames", "4", "--store", store], capsys)[0] == 0
+    rc, out, _ = run_cli(["curves", "--store", store, "list"], capsys)
+    assert rc == 0 and len(out.splitlines()) == 2 and "hdrcap/SimCam/SIM-0003" in out
+    rc, out, _ = run_cli(["curves", "--store", store, "show", "1"], capsys)
+    assert rc == 0 and json.loads(out.split("\n", 1)[1])["summary"]["n_frames"] == 4
+    assert run_cli(["curves", "--store", store, "export", "1", "-o", tmp_path / "c.json"], capsys)[0] == 0
+    assert run_cli(["curves", "--store", store, "export", "1", "-o", tmp_path / "c.txt", "--format", "csv"],
+                   capsys)[0] == 0
+    assert (tmp_path / "c.txt").read_text().startswith("code,r,g,b\n0,")
+    rc, out, _ = run_cli(["curves", "--store", store, "import", tmp_path / "c.json"], capsys)
+    assert rc == 0 and "as curve 3 for hdrcap/SimCam/SIM-0003" in out
+    rc, _, err = run_cli(["curves", "--store", store, "import", tmp_path / "c.txt", "--camera-id", "other"], capsys)
+    assert rc == 2 and "unsupported curve file type" in err  # the extension decides how a file is read
+    (tmp_path / "c.txt").rename(tmp_path / "c2.csv")
+    rc, out, _ = run_cli(["curves", "--store", store, "import", tmp_path / "c2.csv", "--camera-id", "other"], capsys)
+    assert rc == 0 and "as curve 4 for other" in out
+    with CalibrationStore(store, readonly=True) as st:
+        np.testing.assert_array_equal(st.get_curve(3).curve.inverse, st.get_curve(1).curve.inverse)
+        assert st.current_curve(CameraKey("hdrcap", "SimCam", "SIM-0003")).id == 3
+    assert run_cli(["curves", "--store", store, "pin", "1"], capsys)[0] == 0
+    rc, out, _ = run_cli(["curves", "--store", store, "list"], capsys)
+    assert out.splitlines()[0].split()[0] == "1*"
+    with CalibrationStore(store, readonly=True) as st:
+        assert st.current_curve(CameraKey("hdrcap", "SimCam", "SIM-0003")).id == 1
+
+
+def test_merge_picks_the_stored_curve(tmp_path, capsys):
+    paths, _ = _write_bracket(tmp_path, n=3)
+    store = tmp_path / "s.sqlite"
+    rc, out, err = run_cli(["calibrate", "--from", *paths, "--camera-id", "Canon/EOS 550D/42", "--store", store],
+                           capsys)
+    assert rc == 0, err
+    rc, out, err = run_cli(["merge", *paths, "--store", store, "-o", tmp_path / "a.exr"], capsys)
+    assert rc == 0, err and f"store:{store}#1" in out  # EXIF identity picked curve 1
+    _, meta = read_radiance(tmp_path / "a.exr")
+    assert meta["curve"] == f"store:{store}#1"
+    assert run_cli(["curves", "--store", store, "import", tmp_path / "missing.csv", "--camera-id", "x"],
+                   capsys)[0] == 2
+    np.savetxt(tmp_path / "lin.csv", np.c_[np.arange(256), np.tile(np.arange(1, 257) / 129.0, (3, 1)).T],
+               delimiter=",", header="code,r,g,b", comments="", fmt=["%d", "%.17g", "%.17g", "%.17g"])
+    assert run_cli(["curves", "--store", store, "import", tmp_path / "lin.csv", "--camera-id", "bench"],
+                   capsys)[0] == 0
+    rc, out, err = run_cli(["merge", *paths, "--store", store, "--camera-id", "bench", "-o", tmp_path / "b.exr"],
+                           capsys)
+    assert rc == 0, err and f"store:{store}#2" in out
+    a, _ = read_radiance(tmp_path / "a.exr")
+    b, _ = read_radiance(tmp_path / "b.exr")
+    assert not np.allclose(a, b, rtol=0.05)  # a different curve really was used
+    rc, _, err = run_cli(["merge", *paths, "--store", store, "--camera-id", "nobody", "-o", tmp_path / "c.exr"],
+                         capsys)
+    assert rc == 2 and "no curve stored for nobody" in err and not (tmp_path / "c.exr").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["calibrate"], "give --camera URI or --from"),
+        (["calibrate", "--from", "{f0}", "{f1}"], "--from needs --camera-id"),
+        (["calibrate", "--from", "{f0}", "{f1}", "--camera-id", "a/b"], "MAKE/MODEL/SERIAL"),
+        (["calibrate", "--from", "{f0}", "{f1}", "--camera-id", "x", "--times", "1/60"], "--times gives 1 values"),
+        (["calibrate", "--from", "{f0}", "{nope}", "--camera-id", "x"], "nope.png: no such file"),
+        (["calibrate", "--camera", SIM, "--frames", "1"], "--frames 1"),
+        (["calibrate", "--camera", SIM, "--plot", "{tmp}/c.jpg"], "must be a .png"),
+        (["curves", "show", "99"], "no curve with id 99"),
+        (["curves", "pin", "99"], "no curve with id 99"),
+        (["curves", "export", "1", "-o", "{tmp}/no/dir/c.json"], "does not exist"),
+        (["curves", "import", "{bad}", "--camera-id", "x"], "header must be 'code,r,g,b'"),
+        (["curves", "import", "{tmp}/c.csv"], "carries no camera identity"),
+    ],
+)
+def test_bad_input_exit_2_one_line_store_intact(tmp_path, capsys, args, message):
+    store = tmp_path / "s.sqlite"
+    assert run_cli(["calibrate", "--camera", SIM, "--frames", "3", "--store", store], capsys)[0] == 0
+    assert run_cli(["curves", "--store", store, "export", "1", "-o", tmp_path / "c.csv"], capsys)[0] == 0
+    px = np.full((20, 20, 3), 100, np.uint8)
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), px)
+    (tmp_path / "bad.csv").write_text("a,b\n")
+    before = store_dump(store)
+    fmt = {"f0": tmp_path / "f0.png", "f1": tmp_path / "f1.png", "nope": tmp_path / "nope.png",
+           "tmp": tmp_path, "bad": tmp_path / "bad.csv"}
+    argv = [a.format(**fmt) for a in args]
+    argv = argv[:1] + ["--store", str(store)] + argv[1:] if argv[0] == "curves" else argv + ["--store", str(store)]
+    rc, out, err = run_cli(argv, capsys)
+    assert rc == 2
+    assert err.startswith("hdrcap: error: ") and message in err and err.count("\n") == 1
+    assert store_dump(store) == before
+
+
+def test_cli_subprocess_no_traceback(tmp_path):
+    """Through the real entry point: exit 2, one line, no traceback, nothing written."""
+    p = subprocess.run([sys.executable, "-m", "capture.cli", "curves", "--store", str(tmp_path / "s.sqlite"),
+                        "show", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1
