@@ -14,6 +14,7 @@ both; radiometric code must use :attr:`FrameMeta.exposure_s`.
 from __future__ import annotations
 
 import re
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Protocol, runtime_checkable
@@ -142,11 +143,12 @@ class Camera(Protocol):
         ...
 
 
-class CameraBase:
+class CameraBase(ABC):
     """Context-manager behaviour for backends: ``with open_camera(uri) as cam: …``."""
 
-    def close(self) -> None:  # pragma: no cover - overridden by every backend
-        raise NotImplementedError
+    @abstractmethod
+    def close(self) -> None:
+        """Release the device (each backend its own)."""
 
     def __enter__(self):
         return self

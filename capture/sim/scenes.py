@@ -25,6 +25,7 @@ contrast above 1:100 000; light sources have E ≥ 1e6 (they clip even at
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
@@ -143,7 +144,7 @@ def _factor(tex: np.ndarray, amplitude: float) -> np.ndarray:
     return np.maximum(np.float32(1.0) + np.float32(amplitude) * tex, np.float32(0.05))
 
 
-class _ProceduralScene:
+class _ProceduralScene(ABC):
     name = "procedural"
     palette: list[tuple[float, float, float]] = [(1.0, 1.0, 1.0)]
 
@@ -162,8 +163,9 @@ class _ProceduralScene:
         self._draw(cv, *self._textures(cv.px, cv.py))
         return cv.finish()
 
+    @abstractmethod
     def _draw(self, cv: _Canvas, fine: np.ndarray, coarse: np.ndarray) -> None:
-        raise NotImplementedError
+        """Paint the scene's radiance onto the canvas (each scene its own)."""
 
 
 class WindowScene(_ProceduralScene):
