@@ -11,6 +11,10 @@ Exposures", J. Graphics Tools 8(2)).
   does), with OpenCV's default threading;
 * ``reference`` (optional, slow): ``tests/reference_mtb.py``.
 
+Ours and OpenCV are run interleaved, best of ``repeats`` each.
+``kernel_profile(frames)`` gives the OpenCL profiling-event time per kernel of
+one ``align_mtb`` call (sum over launches, and the launch count).
+
 ``synthetic_bracket(h, w)`` makes a textured, exposure-bracketed, shifted test
 input; ``python bench/bench_align.py`` prints a 12-megapixel 5-frame result.
 """
@@ -21,10 +25,15 @@ import json
 import time
 from typing import Sequence
 
+import sys
+from pathlib import Path
+
 import cv2
 import numpy as np
 
-from merge_cl.align import align_mtb
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
+
+from merge_cl.align import align_mtb  # noqa: E402
 
 
 def _best_of(fn, repeats: int) -> tuple[float, object]:
@@ -43,8 +52,6 @@ def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: b
     first = align_mtb(frames)
     ours_first = time.perf_counter() - t0
     ref = first.reference
-    ours_s, res = _best_of(lambda: align_mtb(frames, reference=ref), repeats)
-
     mtb = cv2.createAlignMTB()
 
     def run_cv() -> list[tuple[int, int]]:
@@ -52,7 +59,13 @@ def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: b
         return [(0, 0) if i == ref else tuple(int(v) for v in mtb.calculateShift(g[ref], gi))
                 for i, gi in enumerate(g)]
 
-    cv_s, cv_off = _best_of(run_cv, repeats)
+    # interleaved (ours, OpenCV, ours, ...) so that load from other jobs hits both alike
+    ours_s = cv_s = float("inf")
+    for _ in range(repeats):
+        t, res = _best_of(lambda: align_mtb(frames, reference=ref), 1)
+        ours_s = min(ours_s, t)
+        t, cv_off = _best_of(run_cv, 1)
+        cv_s = min(cv_s, t)
     out = {
         "shape": list(frames[0].shape),
         "frames": len(frames),
@@ -98,10 +111,53 @@ def synthetic_bracket(h: int, w: int, n: int = 5, stops: float = 1.0, max_shift:
     return frames, [(sx - r[0], sy - r[1]) for sx, sy in shifts]
 
 
+def kernel_profile(frames: Sequence[np.ndarray], repeats: int = 3, **kw) -> dict:
+    """Per-kernel device seconds of one ``align_mtb(frames, **kw)`` (best of ``repeats`` by total).
+
+    Wraps the module's kernel objects so every launch's profiling event is kept;
+    the queue is created with profiling enabled (``merge_cl.context``).
+    """
+    import collections
+    import sys
+
+    mod = sys.modules["merge_cl.align"]
+    align_mtb(frames, **kw)  # build, buffers
+    kern = mod._kernels
+    events: dict[str, list] = collections.defaultdict(list)
+    saved = dict(vars(kern))
+
+    def wrap(name, k):
+        def call(*a, **k2):
+            e = k(*a, **k2)
+            events[name].append(e)
+            return e
+        return call
+
+    best: dict | None = None
+    try:
+        for name, k in saved.items():
+            setattr(kern, name, wrap(name, k))
+        for _ in range(repeats):
+            events.clear()
+            t0 = time.perf_counter()
+            align_mtb(frames, **kw)
+            wall = time.perf_counter() - t0
+            prof = {n: {"s": sum(e.profile.end - e.profile.start for e in ev) * 1e-9, "launches": len(ev)}
+                    for n, ev in events.items()}
+            total = sum(v["s"] for v in prof.values())
+            if best is None or total < best["kernels_s"]:
+                best = {"wall_s": wall, "kernels_s": total, "per_kernel": prof}
+    finally:
+        for name, k in saved.items():
+            setattr(kern, name, k)
+    return best
+
+
 if __name__ == "__main__":
     fr, truth = synthetic_bracket(3000, 4000)
-    result = time_align(fr)
+    result = time_align(fr, repeats=5)
     result["true_offsets"] = [list(t) for t in truth]
+    result["kernel_profile"] = kernel_profile(fr, reference=result["reference"])
     print(json.dumps(result, indent=1))
 
 

@@ -19,40 +19,112 @@ inline uint grey_of(__global const uchar *p)
     return (54u * (uint)p[0] + 183u * (uint)p[1] + 19u * (uint)p[2]) >> 8;
 }
 
-/* RGB -> grey level 0 and the 2x2 box average level 1, one 2x2 block per item.
- * Global size: (ceil(W/2), ceil(H/2)).  Level 1 is (W/2) x (H/2) (floor); the
- * odd last row/column of level 0 is converted but not averaged. */
-__kernel void grey_pyr(__global const uchar *rgb,
-                       __global uchar *g0,
-                       __global uchar *g1,
-                       const int W, const int H)
+/* ---- fused level 0/1 pass (issue 7) ------------------------------------
+ * One work-item per RP row pairs: RGB -> grey level 0, the 2x2 level 1 and
+ * both levels' 256-bin histograms, in one read of the frame.  16 pixels per
+ * step: three uchar16 loads of interleaved RGB deinterleaved with swizzles,
+ * grey computed on even/odd bytes as ushort8 (54+183+19 = 256, so
+ * 54 R + 183 G + 19 B <= 65280 fits), even + odd grey of a row is the
+ * horizontal half of the 2x2 sum.  Operators only besides vload/vstore
+ * (PoCL's builtins are out-of-line calls, bench/NOTES.md).
+ * Histograms are private per item (four interleaved sub-histograms for level
+ * 0, two for level 1, hiding the store->load dependency of equal bins) and
+ * written to partial[item * 512 + (0..255 level 0, 256..511 level 1)]; the
+ * host sums the rows.  Exact: the integer formulas of grey_of and downsample
+ * (tests/test_align.py compares levels and histograms with numpy).
+ * Global size: ceil(ceil(H/2) / RP), local size 1. */
+#define RP 8
+
+#define R16(A, B, C) ((uchar16)(A.s0369, A.scf, B.s258b, B.se, C.s147a, C.sd))
+#define G16(A, B, C) ((uchar16)(A.s147a, A.sd, B.s0369, B.scf, C.s258b, C.se))
+#define B16(A, B, C) ((uchar16)(A.s258b, A.se, B.s147a, B.sd, C.s0369, C.scf))
+
+inline uchar16 grey16(__global const uchar *p, ushort8 *pair)
 {
-    const int bx = get_global_id(0);
-    const int by = get_global_id(1);
-    const int x = 2 * bx, y = 2 * by;
-    if (x >= W || y >= H)
+    const uchar16 A = vload16(0, p), B = vload16(1, p), C = vload16(2, p);
+    const ushort8 r = as_ushort8(R16(A, B, C)), g = as_ushort8(G16(A, B, C)), b = as_ushort8(B16(A, B, C));
+    const ushort8 m = (ushort8)0xffu;
+    const ushort8 ge = ((ushort8)54u * (r & m) + (ushort8)183u * (g & m) + (ushort8)19u * (b & m)) >> (ushort8)8u;
+    const ushort8 go = ((ushort8)54u * (r >> (ushort8)8u) + (ushort8)183u * (g >> (ushort8)8u)
+                        + (ushort8)19u * (b >> (ushort8)8u)) >> (ushort8)8u;
+    *pair = ge + go;
+    return as_uchar16(ge | (go << (ushort8)8u));
+}
+
+#define H4(h, v) do { \
+    h[0][v.s0]++; h[1][v.s1]++; h[2][v.s2]++; h[3][v.s3]++; \
+    h[0][v.s4]++; h[1][v.s5]++; h[2][v.s6]++; h[3][v.s7]++; \
+    h[0][v.s8]++; h[1][v.s9]++; h[2][v.sa]++; h[3][v.sb]++; \
+    h[0][v.sc]++; h[1][v.sd]++; h[2][v.se]++; h[3][v.sf]++; } while (0)
+#define H2(h, v) do { \
+    h[0][v.s0]++; h[1][v.s1]++; h[0][v.s2]++; h[1][v.s3]++; \
+    h[0][v.s4]++; h[1][v.s5]++; h[0][v.s6]++; h[1][v.s7]++; } while (0)
+
+__kernel void grey_pyr_hist(__global const uchar *rgb,
+                            __global uchar *g0,
+                            __global uchar *g1,
+                            __global uint *partial,
+                            const int W, const int H)
+{
+    const int item = get_global_id(0);
+    const int ylo = item * 2 * RP;
+    if (ylo >= H)
         return;
-    const int has_r = (x + 1 < W);
-    const int has_d = (y + 1 < H);
-    __global const uchar *row0 = rgb + ((size_t)y * W + x) * 3;
-    const uint a = grey_of(row0);
-    g0[(size_t)y * W + x] = (uchar)a;
-    uint b = 0, c = 0, d = 0;
-    if (has_r) {
-        b = grey_of(row0 + 3);
-        g0[(size_t)y * W + x + 1] = (uchar)b;
+    uint h0[4][256], h1[2][256];
+    for (int k = 0; k < 256; ++k) {
+        h0[0][k] = 0u; h0[1][k] = 0u; h0[2][k] = 0u; h0[3][k] = 0u;
+        h1[0][k] = 0u; h1[1][k] = 0u;
     }
-    if (has_d) {
-        __global const uchar *row1 = row0 + (size_t)W * 3;
-        c = grey_of(row1);
-        g0[(size_t)(y + 1) * W + x] = (uchar)c;
-        if (has_r) {
-            d = grey_of(row1 + 3);
-            g0[(size_t)(y + 1) * W + x + 1] = (uchar)d;
+    const int W1 = W / 2;
+    const int nv = W / 16;
+    for (int rp = 0; rp < RP; ++rp) {
+        const int y = ylo + 2 * rp;
+        if (y >= H)
+            break;
+        const int two = (y + 1 < H);
+        __global const uchar *s0 = rgb + (size_t)y * W * 3;
+        __global const uchar *s1 = two ? s0 + (size_t)W * 3 : s0;
+        __global uchar *d0 = g0 + (size_t)y * W;
+        __global uchar *d1 = d0 + W;
+        __global uchar *e = g1 + (size_t)(y / 2) * W1;
+        for (int v = 0; v < nv; ++v) {
+            ushort8 pa, pb;
+            const uchar16 a = grey16(s0 + 48 * v, &pa);
+            const uchar16 b = grey16(s1 + 48 * v, &pb);
+            vstore16(a, v, d0);
+            H4(h0, a);
+            if (two) {
+                vstore16(b, v, d1);
+                H4(h0, b);
+                const uchar8 m = as_uchar16((pa + pb + (ushort8)2u) >> (ushort8)2u).even;
+                vstore8(m, v, e);
+                H2(h1, m);
+            }
+        }
+        for (int x = 16 * nv; x < W; ++x) {
+            const uint a = grey_of(s0 + 3 * x);
+            d0[x] = (uchar)a;
+            h0[0][a]++;
+            if (two) {
+                const uint b = grey_of(s1 + 3 * x);
+                d1[x] = (uchar)b;
+                h0[1][b]++;
+            }
+        }
+        if (two) {
+            for (int bx = 8 * nv; bx < W1; ++bx) {
+                const uint m = ((uint)d0[2 * bx] + (uint)d0[2 * bx + 1] + (uint)d1[2 * bx]
+                                + (uint)d1[2 * bx + 1] + 2u) >> 2;
+                e[bx] = (uchar)m;
+                h1[0][m]++;
+            }
         }
     }
-    if (has_r && has_d)
-        g1[(size_t)by * (W / 2) + bx] = (uchar)((a + b + c + d + 2u) >> 2);
+    __global uint *out = partial + (size_t)item * 512u;
+    for (int k = 0; k < 256; ++k) {
+        out[k] = h0[0][k] + h0[1][k] + h0[2][k] + h0[3][k];
+        out[256 + k] = h1[0][k] + h1[1][k];
+    }
 }
 
 /* 2x2 box average, rounded half up: dst(x,y) = (s(2x,2y)+s(2x+1,2y)+s(2x,2y+1)+s(2x+1,2y+1)+2)>>2.
@@ -119,15 +191,18 @@ __kernel void pack(__global const uchar *img,
     __global uint *vo = valid + (size_t)y * wpr;
     const int full = W / 32;
     const uchar16 tt = (uchar16)((uchar)t);
-    const uchar16 ee = (uchar16)((uchar)excl);
+    /* |g - t| > excl  <=>  g > t + excl  or  g < t - excl (bounds clamped to 0..255:
+     * nothing is > 255 or < 0); operators only (abs_diff is an out-of-line call) */
+    const uchar16 hh = (uchar16)((uchar)min(t + excl, 255));
+    const uchar16 ll = (uchar16)((uchar)max(t - excl, 0));
     const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
     for (int w = 0; w < full; ++w) {
         __global const uchar *p = row + 32 * w;
         const uchar16 g0 = vload16(0, p), g1 = vload16(1, p);
         const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
         const ulong2 b1 = ((as_ulong2(g1 > tt) & WT) * MUL) >> 56;
-        const ulong2 v0 = ((as_ulong2(abs_diff(g0, tt) > ee) & WT) * MUL) >> 56;
-        const ulong2 v1 = ((as_ulong2(abs_diff(g1, tt) > ee) & WT) * MUL) >> 56;
+        const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & WT) * MUL) >> 56;
+        const ulong2 v1 = ((as_ulong2((g1 > hh) | (g1 < ll)) & WT) * MUL) >> 56;
         bo[w] = (uint)(b0.x | (b0.y << 8) | (b1.x << 16) | (b1.y << 24));
         vo[w] = (uint)(v0.x | (v0.y << 8) | (v1.x << 16) | (v1.y << 24));
     }
@@ -161,6 +236,25 @@ inline uint fetch(__global const uint *row, const int wpr, const int w, const in
 inline uint16 fetch16(__global const uint *row, const int i, const int r)
 {
     return (vload16(0, row + i) >> (uint)r) | (vload16(0, row + i + 1) << (uint)(32 - r));
+}
+
+/* Population count with operators only (SWAR, Hacker's Delight 5-1): PoCL's
+ * popcount builtin is an out-of-line call.  popc16 sums the per-byte counts of
+ * each lane (<= 32, no overflow) with the multiply. */
+inline uint16 popc16(uint16 x)
+{
+    x = x - ((x >> (uint16)1u) & (uint16)0x55555555u);
+    x = (x & (uint16)0x33333333u) + ((x >> (uint16)2u) & (uint16)0x33333333u);
+    x = (x + (x >> (uint16)4u)) & (uint16)0x0f0f0f0fu;
+    return (x * (uint16)0x01010101u) >> (uint16)24u;
+}
+
+inline uint popc(uint x)
+{
+    x = x - ((x >> 1) & 0x55555555u);
+    x = (x & 0x33333333u) + ((x >> 2) & 0x33333333u);
+    x = (x + (x >> 4)) & 0x0f0f0f0fu;
+    return (x * 0x01010101u) >> 24;
 }
 
 inline uint hsum16(const uint16 v)
@@ -220,29 +314,29 @@ __kernel void score9(__global const uint *rbits,
             int w = 0;
             for (; w < wlo && w < wpr; ++w) {
                 const uint m = rv_row[w] & fetch(fv_row, wpr, w, q, r);
-                d += popcount((rb_row[w] ^ fetch(fb_row, wpr, w, q, r)) & m);
-                c += popcount(m);
+                d += popc((rb_row[w] ^ fetch(fb_row, wpr, w, q, r)) & m);
+                c += popc(m);
             }
             uint16 dv = (uint16)0u, cv = (uint16)0u;
             if (r == 0) {
                 for (; w + 16 <= whi; w += 16) {
                     const uint16 m = vload16(0, rv_row + w) & vload16(0, fv_row + w + q);
-                    dv += popcount((vload16(0, rb_row + w) ^ vload16(0, fb_row + w + q)) & m);
-                    cv += popcount(m);
+                    dv += popc16((vload16(0, rb_row + w) ^ vload16(0, fb_row + w + q)) & m);
+                    cv += popc16(m);
                 }
             } else {
                 for (; w + 16 <= whi; w += 16) {
                     const uint16 m = vload16(0, rv_row + w) & fetch16(fv_row, w + q, r);
-                    dv += popcount((vload16(0, rb_row + w) ^ fetch16(fb_row, w + q, r)) & m);
-                    cv += popcount(m);
+                    dv += popc16((vload16(0, rb_row + w) ^ fetch16(fb_row, w + q, r)) & m);
+                    cv += popc16(m);
                 }
             }
             d += hsum16(dv);
             c += hsum16(cv);
             for (; w < wpr; ++w) {
                 const uint m = rv_row[w] & fetch(fv_row, wpr, w, q, r);
-                d += popcount((rb_row[w] ^ fetch(fb_row, wpr, w, q, r)) & m);
-                c += popcount(m);
+                d += popc((rb_row[w] ^ fetch(fb_row, wpr, w, q, r)) & m);
+                c += popc(m);
             }
             acc[2 * (cy * 3 + cx)] = d;
             acc[2 * (cy * 3 + cx) + 1] = c;

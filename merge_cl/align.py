@@ -75,19 +75,25 @@ Direct stays the default: it is as good at the 2-stop spacing the daemon
 uses, and a chained link error propagates into every frame beyond it;
 chaining helps only when the far pairs are ~9 stops from the reference.
 
-Timing (this 2-core VM, PoCL CPU device, shared with other jobs, best of 5,
-same input and run): 4000 x 3000 RGB, 5 frames, ``align_mtb`` 0.30 s
-(first call 0.46 s incl. buffers) vs OpenCV 4/5 ``AlignMTB`` (cvtColor +
-calculateShift per frame) 1.09 s: 3.6x.  Kernel time then: grey_pyr ~90 ms,
-pack ~95 ms, score9 ~55 ms, histogram ~45 ms, downsample ~8 ms.
+Timing (this 2-core VM, PoCL CPU device, shared with other jobs: load
+average 2.5-4 while measured; ``bench/bench_align.py``, ours and OpenCV
+interleaved, best of 5, same input and run): 4000 x 3000 RGB, 5 frames,
+``align_mtb`` 0.21 s vs OpenCV 4/5 ``AlignMTB`` (cvtColor + calculateShift per
+frame) 1.45 s: 6.9x (was 3.6-4.2x).  Kernel time then (sum over launches):
+grey_pyr_hist ~120-180 ms (5), pack ~30-65 ms (36), score9 ~12-28 ms (24),
+downsample ~10-15 ms (20), histogram ~3-5 ms (20).  See bench/NOTES.md.
 
 OpenCL layout
 -------------
-``align.cl``: ``grey_pyr`` (RGB -> grey + first 2x2 level in one pass),
-``downsample`` (further levels), ``histogram`` (private per-item 256-bin
-histograms, partial rows summed on the host), ``pack`` (threshold and valid
-words), ``score9`` (the 9 candidates of one level in one launch, per-row
-partial sums reduced on the host).  Frames are uploaded once as
+``align.cl``: ``grey_pyr_hist`` (RGB -> grey level 0, the 2x2 level 1 and
+both levels' histograms in one read of the frame; private per-item
+histograms, partial rows summed on the host), ``downsample`` (further levels,
+and level 1 of grey input), ``histogram`` (those levels' histograms),
+``pack`` (threshold and valid words), ``score9`` (the 9 candidates of one
+level in one launch, per-row partial sums reduced on the host).  Kernels use
+operators only besides vload/vstore: PoCL's ``abs_diff`` and ``popcount``
+are out-of-line calls, and replacing them (band test as two compares, SWAR
+popcount) made pack and score9 ~3-4x faster (bench/NOTES.md).  Frames are uploaded once as
 ``USE_HOST_PTR`` buffers (zero-copy on PoCL's CPU device); only histograms
 and 18 counters per row come back.  Device buffers are cached per frame size
 across calls (the daemon aligns a bracket every few seconds).
@@ -123,6 +129,7 @@ MIN_SIDE = 8
 
 _HIST_CHUNK = 1 << 17  # pixels per histogram work-item
 _LOCAL = 4  # work-group size of the one-item-per-row kernels
+_FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_hist work-item (RP in align.cl)
 
 
 def _rows(h: int) -> tuple[int]:
@@ -242,8 +249,8 @@ class _Kernels:
     def __init__(self) -> None:
         prg = program("align.cl")
         i32, u32 = np.int32, np.uint32
-        self.grey_pyr = cl.Kernel(prg, "grey_pyr")
-        self.grey_pyr.set_scalar_arg_dtypes([None, None, None, i32, i32])
+        self.grey_pyr_hist = cl.Kernel(prg, "grey_pyr_hist")
+        self.grey_pyr_hist.set_scalar_arg_dtypes([None, None, None, None, i32, i32])
         self.downsample = cl.Kernel(prg, "downsample")
         self.downsample.set_scalar_arg_dtypes([None, None, i32, i32, i32])
         self.histogram = cl.Kernel(prg, "histogram")
@@ -264,6 +271,9 @@ class _Workspace:
         self.hist_dev: list[list[cl.Buffer]] = []
         self.hist_host: list[list[np.ndarray]] = []
         self.nchunk = [max(1, -(-(h * w) // _HIST_CHUNK)) for h, w in dims]
+        self.nfused = max(1, -(-((dims[0][0] + 1) // 2) // _FUSED_ROW_PAIRS))
+        self.fused_dev: list[cl.Buffer] = []
+        self.fused_host: list[np.ndarray] = []
         self.wpr = [-(-w // 32) for _, w in dims]
         self.bitmaps: dict[int, list[tuple[cl.Buffer, cl.Buffer]]] = {}
         h0 = dims[0][0]
@@ -276,6 +286,8 @@ class _Workspace:
             self.pyr.append([cl.Buffer(self.ctx, mf.READ_WRITE, h * w) for h, w in self.dims])
             self.hist_dev.append([cl.Buffer(self.ctx, mf.READ_WRITE, c * 256 * 4) for c in self.nchunk])
             self.hist_host.append([np.empty((c, 256), np.uint32) for c in self.nchunk])
+            self.fused_dev.append(cl.Buffer(self.ctx, mf.READ_WRITE, self.nfused * 512 * 4))
+            self.fused_host.append(np.empty((self.nfused, 2, 256), np.uint32))
 
     def bitmap(self, level: int, slot: int) -> tuple[cl.Buffer, cl.Buffer]:
         pool = self.bitmaps.setdefault(level, [])
@@ -320,35 +332,49 @@ class _Bracket:
         ctx = self.ws.ctx
         h, w = dims[0]
         self.levels: list[list[cl.Buffer]] = []
+        self._fused: list[bool] = []
         for i, f in enumerate(frames):
             # zero-copy on PoCL's CPU device; read-only arrays (shared ground truth) get copied
             host_flag = mf.USE_HOST_PTR if f.flags.writeable else mf.COPY_HOST_PTR
             src = cl.Buffer(ctx, mf.READ_ONLY | host_flag, hostbuf=f)
             bufs = self.ws.pyr[i]
             if f.ndim == 3:
-                lv = [bufs[0]] + bufs[1:]
-                if len(dims) > 1:
-                    self.k.grey_pyr(self.q, ((w + 1) // 2, (h + 1) // 2), None, src, lv[0], lv[1], w, h)
-                else:  # single level: the kernel needs a level-1 target only for averaging
-                    tmp = cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
-                    self.k.grey_pyr(self.q, ((w + 1) // 2, (h + 1) // 2), None, src, lv[0], tmp, w, h)
+                lv = list(bufs)
+                # level 1 target even for a single level (its histogram is then ignored)
+                g1 = bufs[1] if len(dims) > 1 else cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
+                self.k.grey_pyr_hist(self.q, (self.ws.nfused,), (1,), src, lv[0], g1, self.ws.fused_dev[i], w, h)
                 start = 2
+                hist_from = 2
             else:
                 lv = [src] + bufs[1:]
                 start = 1
+                hist_from = 0
             for l in range(start, len(dims)):
                 (hs, ws_), (hd, wd) = dims[l - 1], dims[l]
                 self.k.downsample(self.q, (wd, hd), None, lv[l - 1], lv[l], ws_, wd, hd)
             self.levels.append(lv)
-            for l, (hl, wl) in enumerate(dims):
+            for l in range(hist_from, len(dims)):
+                hl, wl = dims[l]
                 c = self.ws.nchunk[l]
                 self.k.histogram(self.q, (c,), (1,), lv[l], self.ws.hist_dev[i][l], hl * wl, _HIST_CHUNK)
+            self._fused.append(f.ndim == 3)
         for i in range(n):
-            for l in range(len(dims)):
+            first = 2 if self._fused[i] else 0
+            if self._fused[i]:
+                cl.enqueue_copy(self.q, self.ws.fused_host[i], self.ws.fused_dev[i], is_blocking=False)
+            for l in range(first, len(dims)):
                 cl.enqueue_copy(self.q, self.ws.hist_host[i][l], self.ws.hist_dev[i][l], is_blocking=False)
         self.q.finish()
-        self.hist = [[self.ws.hist_host[i][l].sum(axis=0, dtype=np.int64) for l in range(len(dims))]
-                     for i in range(n)]
+        self.hist = []
+        for i in range(n):
+            hs = [self.ws.hist_host[i][l].sum(axis=0, dtype=np.int64) if l >= (2 if self._fused[i] else 0) else None
+                  for l in range(len(dims))]
+            if self._fused[i]:
+                fh = self.ws.fused_host[i].sum(axis=0, dtype=np.int64)
+                hs[0] = fh[0]
+                if len(dims) > 1:
+                    hs[1] = fh[1]
+            self.hist.append(hs)
         self._bitmap_slots: dict[tuple[int, int, int], tuple[cl.Buffer, cl.Buffer]] = {}
         self._next_slot = [0] * len(dims)
 

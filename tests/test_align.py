@@ -240,3 +240,29 @@ def test_bad_arguments():
         align_mtb(f, times=[1.0, 2.0])
     with pytest.raises(ValueError, match="max_bits"):
         align_mtb(f, max_bits=0)
+
+
+@pytest.mark.parametrize("h, w, max_bits", [(333, 517, 6), (97, 130, 4), (9, 11, 1), (17, 15, 2), (64, 48, 3)])
+def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits):
+    """grey_pyr_hist (RGB -> level 0, level 1 and both histograms in one pass) and the
+    later levels are bit-identical to the numpy reference, including odd sides, widths
+    that are not a multiple of its 16-pixel step (or below it), an odd last row, and
+    the single-level pyramid (level-1 target unused)."""
+    import pyopencl as cl
+    import sys
+    A = sys.modules["merge_cl.align"]
+    rng = np.random.default_rng(h * w)
+    frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(2)]
+    frames[1][: h // 2] = 255  # a clipped block: many equal bins in a row
+    dims = A.pyramid_dims(h, w, max_bits)
+    with A._lock:
+        br = A._Bracket(frames, dims, 4)
+        for i, f in enumerate(frames):
+            want = reference_mtb.pyramid(reference_mtb.grey(f), max_bits)
+            assert len(want) == len(dims)
+            for l, (hl, wl) in enumerate(dims):
+                got = np.empty(hl * wl, np.uint8)
+                cl.enqueue_copy(br.q, got, br.levels[i][l], is_blocking=True)
+                assert np.array_equal(got.reshape(hl, wl), want[l]), (i, l)
+                assert np.array_equal(br.hist[i][l], np.bincount(want[l].ravel(), minlength=256)), (i, l)
+        br.frames = []
