@@ -190,7 +190,7 @@ def test_disk_full_pauses_without_damage_and_resumes(tmp_path):
               "[schedule]\nmode = \"interval\"\ninterval_s = 0.1\n")
     d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=config, env={"HDRCAP_FAULT_ENOSPC": str(flag)})
     d.wait_for(lambda d: d.written() >= 2, what="two brackets")
-    before = {p: p.read_bytes() for p in d.out.glob("*/*.exr")}
+    before = {p: p.read_bytes() for p in d.out.glob("*/*.exr") if not p.name.startswith(".")}  # not temporaries in flight
     flag.touch()
     d.wait_for(lambda d: any(e.get("event") == "capture_paused" for e in d.events), what="pause")
     code, body = d.get("/healthz")
