@@ -29,7 +29,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 from capture.frames import FrameReadError, read_frame
-from capture.raw import RAW_SUFFIXES
+from capture.raw import RAW_SUFFIXES, RawDecodeError, is_raw_path, read_raw_metadata
 
 __all__ = ["FolderSource", "FolderBracket", "capture_time"]
 
@@ -37,7 +37,16 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff", ".png") + RAW_SUFFIXES
 
 
 def capture_time(path: Path) -> float:
-    """EXIF DateTimeOriginal (or DateTime) as a POSIX time; the file's mtime without EXIF."""
+    """EXIF DateTimeOriginal (or DateTime) as a POSIX time; the file's mtime without EXIF.
+
+    RAW files: :func:`capture.raw.read_raw_metadata` (their TIFF/EXIF tags, else LibRaw's timestamp).
+    """
+    if is_raw_path(path):
+        try:
+            stamp = read_raw_metadata(path).captured_at
+        except RawDecodeError:
+            stamp = None
+        return stamp.timestamp() if stamp is not None else path.stat().st_mtime
     try:
         from PIL import Image
 
@@ -46,7 +55,7 @@ def capture_time(path: Path) -> float:
             text = ex.get_ifd(0x8769).get(0x9003) or ex.get(0x0132)
         if text:
             return datetime.strptime(str(text).strip("\x00 "), "%Y:%m:%d %H:%M:%S").timestamp()
-    except Exception:  # unreadable or RAW: fall back to the mtime
+    except Exception:  # unreadable: fall back to the mtime
         pass
     return path.stat().st_mtime
 
@@ -113,8 +122,8 @@ class FolderSource:
         items = []
         for p in self.ready_files(now):
             try:
-                t = read_frame(p).exif_exposure_s if p.suffix.lower() not in RAW_SUFFIXES else None
-            except FrameReadError:
+                t = read_raw_metadata(p).exposure_s if is_raw_path(p) else read_frame(p).exif_exposure_s
+            except (FrameReadError, RawDecodeError):
                 continue
             if t is not None:
                 items.append((capture_time(p), p, t))

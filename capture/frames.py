@@ -1,9 +1,12 @@
-"""Reading bracket frames from files: 8/16-bit PNG, TIFF and JPEG, and their EXIF exposure.
+"""Reading bracket frames from files: 8/16-bit PNG, TIFF and JPEG, RAW, and their EXIF exposure.
 
 Pixels are decoded by OpenCV (``IMREAD_UNCHANGED``, so 16-bit stays 16-bit),
 returned as H×W×3 RGB (grey frames are replicated to three channels, alpha is
 dropped). The exposure time comes from EXIF ExposureTime (tag 0x829A in the
 Exif IFD, CIPA DC-008 / JEITA CP-3451), read with Pillow.
+RAW files (:data:`capture.raw.RAW_SUFFIXES`, chosen by the file name) are
+decoded by :func:`capture.raw.decode_raw` to linear 16-bit camera RGB, with
+the exposure time, ISO, f-number and camera from their TIFF/EXIF tags or LibRaw.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from capture.raw import RawDecodeError, decode_raw, is_raw_path
 
 EXIF_IFD = 0x8769
 EXIF_EXPOSURE_TIME = 0x829A
@@ -80,10 +85,12 @@ def _exif(path: Path) -> dict[str, object]:
 
 
 def read_frame(path: str | os.PathLike[str]) -> FileFrame:
-    """Read one LDR frame (PNG/TIFF/JPEG, 8 or 16 bit) as RGB with its EXIF exposure."""
+    """Read one frame (PNG/TIFF/JPEG, 8 or 16 bit, or RAW → linear 16 bit) as RGB with its EXIF exposure."""
     path = Path(path)
     if not path.is_file():
         raise FrameReadError(f"{path}: no such file")
+    if is_raw_path(path):
+        return _read_raw_frame(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
@@ -108,6 +115,16 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         iso=ex.get("iso"),  # type: ignore[arg-type]
         f_number=ex.get("fnumber"),  # type: ignore[arg-type]
     )
+
+
+def _read_raw_frame(path: Path) -> FileFrame:
+    try:
+        raw = decode_raw(path, str(path))
+    except RawDecodeError as exc:
+        raise FrameReadError(str(exc)) from None
+    m = raw.metadata
+    return FileFrame(path=path, pixels=raw.pixels, exif_exposure_s=m.exposure_s, make=m.make, model=m.model,
+                     serial=m.serial, iso=m.iso, f_number=m.f_number)
 
 
 def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2) -> list[FileFrame]:
