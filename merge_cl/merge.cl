@@ -244,3 +244,233 @@ kernel void merge_debevec(
     out[o + 2] = v[2];
     flags[(size_t)y * width + x] = flag;
 }
+
+/* ---- 8-bit fast path (merge8): same result as merge_debevec for 8-bit
+ * frames, written as explicit vector code for PoCL's CPU device (see
+ * bench/NOTES.md): each work-item merges VW (8 or 16) consecutive pixels of
+ * one row, one vector lane per pixel, so nothing depends on PoCL's implicit
+ * work-item-loop vectoriser (which refused the scalar form: LLVM's SLP pass
+ * packed the three channels first).
+ *
+ *  - NFRAMES is a compile-time constant and the host passes the frames, their
+ *    offsets and their table rows already sorted by exposure time, so the frame
+ *    loop unrolls completely with constant frame pointers.
+ *  - One table load per sample: tab4[k][c][z] = {w, ln E, var0, guard flag},
+ *    gathered lane by lane. The guard flag is host-precomputed from frame k's
+ *    code alone: code > 0 and either cut off (w = 0) or ln E >= guard[k+1][c]
+ *    (the darker frame predicts that frame k+1 reaches the cut-off) --
+ *    exactly merge_debevec's test on the previous frame, evaluated in float32
+ *    on the same float32 values.
+ *  - No per-lane branches: a frame that does not cover a lane's pixel is read
+ *    at clamped coordinates and its weight selected to 0; the clipped-everywhere
+ *    fallback reuses those clamped samples (exactly as merge_debevec).
+ *  - Each input byte is read once: for the second (predicted-signal) noise
+ *    pass the samples stay in private memory.
+ *
+ * Arguments in time order; LONGEST (compile-time) is the position in that
+ * order of argmax(times); the shortest is position 0. */
+#ifdef NFRAMES
+#ifndef VW
+#define VW 16
+#endif
+#if VW == 16
+typedef float16 vf;
+typedef int16 vi;
+#define convert_vi convert_int16
+#define convert_vf convert_float16
+#define as_vf as_float16
+#define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7) \
+    M(8, 8) M(9, 9) M(a, 10) M(b, 11) M(c, 12) M(d, 13) M(e, 14) M(f, 15)
+#elif VW == 8
+typedef float8 vf;
+typedef int8 vi;
+#define convert_vi convert_int8
+#define convert_vf convert_float8
+#define as_vf as_float8
+#define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7))
+#define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7)
+#else
+#error "VW must be 8 or 16"
+#endif
+
+/* exp with operators only: 2^t = 2^n * 2^f, n = floor(t + 1/2), f in [-1/2, 1/2],
+ * 2^f by its Taylor series to degree 7 (truncation error < 6e-9 relative,
+ * below float32 rounding; tests/test_merge.py checks the kernel against the
+ * float64 reference at <= 1e-5 relative). t is clamped to the normal range. */
+inline vf exp_v(const vf x)
+{
+    vf t = x * 1.44269504088896341f;
+    t = t < -126.0f ? (vf)(-126.0f) : t;
+    t = t > 127.0f ? (vf)(127.0f) : t;
+    const vf u = t + 0.5f;
+    vi n = convert_vi(u);                       /* truncation toward 0 */
+    n -= (convert_vf(n) > u) ? (vi)(1) : (vi)(0); /* floor */
+    const vf f = (t - convert_vf(n)) * 0.69314718055994531f;
+    vf p = (vf)(1.0f / 5040.0f);
+    p = p * f + 1.0f / 720.0f;
+    p = p * f + 1.0f / 120.0f;
+    p = p * f + 1.0f / 24.0f;
+    p = p * f + 1.0f / 6.0f;
+    p = p * f + 0.5f;
+    p = p * f + 1.0f;
+    p = p * f + 1.0f;
+    return p * as_vf((n + 127) << 23);
+}
+
+kernel void merge8(
+    FRAME_PARAM(0), FRAME_PARAM(1), FRAME_PARAM(2), FRAME_PARAM(3),
+    FRAME_PARAM(4), FRAME_PARAM(5), FRAME_PARAM(6), FRAME_PARAM(7),
+    FRAME_PARAM(8), FRAME_PARAM(9), FRAME_PARAM(10), FRAME_PARAM(11),
+    FRAME_PARAM(12), FRAME_PARAM(13), FRAME_PARAM(14), FRAME_PARAM(15),
+    FRAME_PARAM(16), FRAME_PARAM(17), FRAME_PARAM(18), FRAME_PARAM(19),
+    FRAME_PARAM(20), FRAME_PARAM(21), FRAME_PARAM(22), FRAME_PARAM(23),
+    FRAME_PARAM(24), FRAME_PARAM(25), FRAME_PARAM(26), FRAME_PARAM(27),
+    FRAME_PARAM(28), FRAME_PARAM(29), FRAME_PARAM(30), FRAME_PARAM(31),
+    const int width,
+    const int height,
+    global const int *restrict offsets,   /* NFRAMES x (dx, dy), time order */
+    global const float4 *restrict tab4,   /* NFRAMES x 3 x 256: {w, ln g - ln dt, var0, guard flag} */
+    global const float *restrict ntab,    /* NOISE_W: NFRAMES x 3 x 2: dt_k / g_c(white), gain_k */
+    const int use_guard,
+    global float *restrict out,           /* H x W x 3 */
+    global uchar *restrict flags)         /* H x W */
+{
+    const int x0 = get_global_id(0) * VW;
+    const int y = get_global_id(1);
+    if (x0 >= width || y >= height)
+        return;                            /* padding work-items */
+
+    global const pix_t *frames[MAX_FRAMES] = {
+        f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10, f11, f12, f13, f14, f15,
+        f16, f17, f18, f19, f20, f21, f22, f23, f24, f25, f26, f27, f28, f29, f30, f31};
+
+    const vi xs = x0 + VLANE;
+    const vi xc = xs < width ? xs : (vi)(width - 1);  /* lanes past the row compute, then do not store */
+    vf sw[3], sl[3];
+    vf lf[3];                              /* fallback log radiance (longest frame) */
+    vf l0[3];                              /* shortest frame's log radiance at clamped coords */
+    vi high[3];
+#ifdef NOISE_W
+    vf wk[NFRAMES][3], lk[NFRAMES][3], vk[NFRAMES][3], gk[NFRAMES];
+#endif
+    vi prev_valid = (vi)(0);
+    vi prev_flag = (vi)(0);                /* OR over channels of the previous frame's guard flags */
+
+#pragma unroll
+    for (int k = 0; k < NFRAMES; ++k) {
+        const vi sx = xc - offsets[2 * k];
+        const int sy = y - offsets[2 * k + 1];
+        const int row_ok = (sy >= 0) & (sy < height);
+        const vi valid = (sx >= 0) & (sx < width) & (row_ok ? (vi)(-1) : (vi)(0));
+        vi cx = sx < 0 ? (vi)(0) : sx;
+        cx = cx > width - 1 ? (vi)(width - 1) : cx;
+        const int cy = sy < 0 ? 0 : (sy > height - 1 ? height - 1 : sy);
+        global const pix_t *row = frames[k] + (size_t)3 * cy * width;
+        const vi px = 3 * cx;
+        const vi gmask = (use_guard != 0) ? (prev_valid & prev_flag) : (vi)(0);
+        const vf gf = gmask ? (vf)(GUARD_FACTOR) : (vf)(1.0f);
+        vi flag_or = (vi)(0);
+#pragma unroll
+        for (int c = 0; c < 3; ++c) {
+            global const float4 *t = tab4 + (k * 3 + c) * 256;
+            vi z;
+            vf w, l, gfl;
+#ifdef NOISE_W
+            vf v;
+#define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
+                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; gfl.s##L = e.w; }
+#else
+#define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
+                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; gfl.s##L = e.w; }
+#endif
+            FOR_LANES(GATHER)
+#undef GATHER
+            flag_or |= gfl > 0.0f;
+            const vf wc = valid ? w * gf : (vf)(0.0f);
+            if (k == 0) {
+                sw[c] = wc;
+                sl[c] = wc * l;
+                high[c] = z >= 128;        /* z >= 127.5 */
+                l0[c] = l;
+            } else {
+                sw[c] += wc;
+                sl[c] += wc * l;
+            }
+            if (k == LONGEST)              /* compile-time */
+                lf[c] = l;
+#ifdef NOISE_W
+            wk[k][c] = valid ? w : (vf)(0.0f);   /* 0 where the frame does not count */
+            lk[k][c] = l;
+            vk[k][c] = v;
+#endif
+        }
+#ifdef NOISE_W
+        gk[k] = gf;                         /* the guard decision carries over to later passes */
+#endif
+        prev_valid = valid;
+        prev_flag = flag_or;
+    }
+
+#ifdef NOISE_W
+#pragma unroll
+    for (int pass = 1; pass < NOISE_PASSES_CL; ++pass) {
+        vf est[3];
+#pragma unroll
+        for (int c = 0; c < 3; ++c) {
+            est[c] = sw[c] > 0.0f ? exp_v(sl[c] / sw[c]) : (vf)(0.0f);
+            sw[c] = (vf)(0.0f);
+            sl[c] = (vf)(0.0f);
+        }
+#pragma unroll
+        for (int k = 0; k < NFRAMES; ++k) {
+#pragma unroll
+            for (int c = 0; c < 3; ++c) {
+                const float ns = ntab[(k * 3 + c) * 2];
+                const float gain = ntab[(k * 3 + c) * 2 + 1];
+                const vf s = est[c] * ns;
+                const vf wn = s * s / (gain * s + vk[k][c]);
+                const vf wc = (wk[k][c] > 0.0f ? wn : (vf)(0.0f)) * gk[k];
+                sw[c] += wc;
+                sl[c] += wc * lk[k][c];
+            }
+        }
+    }
+#endif
+
+    vi flag = (vi)(0);
+    vi nhigh = (vi)(0);
+    vf v[3];
+#pragma unroll
+    for (int c = 0; c < 3; ++c) {
+        const vi ok = sw[c] > 0.0f;
+        /* clipped in every frame (or covered by none): the shortest exposure
+         * if it is clipped high, else the longest (merge_debevec's rule) */
+        const vf lfb = high[c] ? l0[c] : lf[c];
+        v[c] = exp_v(ok ? sl[c] / sw[c] : lfb);
+        flag |= ok ? (vi)(0) : (high[c] ? (vi)(1) : (vi)(2));  /* 1: high, 2: low */
+        nhigh += (ok ? (vi)(0) : high[c]) & 1;
+    }
+    {
+        const vf m01 = v[0] > v[1] ? v[0] : v[1];
+        const vf m = m01 > v[2] ? m01 : v[2];
+        const vi neutral = nhigh == 3;
+        v[0] = neutral ? m : v[0];
+        v[1] = neutral ? m : v[1];
+        v[2] = neutral ? m : v[2];
+    }
+    global float *o = out + (size_t)3 * ((size_t)y * width + x0);
+    global uchar *fo = flags + (size_t)y * width + x0;
+    if (x0 + VW <= width) {
+#define STORE(L, I) o[3 * I] = v[0].s##L; o[3 * I + 1] = v[1].s##L; o[3 * I + 2] = v[2].s##L; \
+                    fo[I] = (uchar)flag.s##L;
+        FOR_LANES(STORE)
+#undef STORE
+    } else {
+#define STORE_TAIL(L, I) if (x0 + I < width) { o[3 * I] = v[0].s##L; o[3 * I + 1] = v[1].s##L; \
+                    o[3 * I + 2] = v[2].s##L; fo[I] = (uchar)flag.s##L; }
+        FOR_LANES(STORE_TAIL)
+#undef STORE_TAIL
+    }
+}
+#endif

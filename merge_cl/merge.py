@@ -279,6 +279,8 @@ class _Merger:
         is16 = plan.is16
         h, w = frames[0].shape[:2]
         n = len(frames)
+        if not is16:
+            return self._run8(frames, times, offs, plan, guard, out)
         tab = plan.tab.astype(np.float32)
         wtab = plan.wtab.astype(np.float32)
         if out is None:
@@ -346,6 +348,143 @@ class _Merger:
                 cl.enqueue_copy(rt.queue, flags, gbuf).wait()
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
         return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))])
+
+
+    def _run8(
+        self,
+        frames: Sequence[np.ndarray],
+        times: np.ndarray,
+        offs: np.ndarray,
+        plan: MergePlan,
+        guard: bool,
+        out: np.ndarray | None,
+    ) -> MergeResult:
+        """8-bit frames: ``merge8`` (merge.cl), the frames passed in time order, one build per frame count."""
+        rt = runtime()
+        h, w = frames[0].shape[:2]
+        n = len(frames)
+        out = _check_out(out, h, w)
+        flags = np.empty((h, w), dtype=np.uint8)
+        order = plan.order
+        longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
+        mf = cl.mem_flags
+        ctx = rt.context
+        fbufs = [_in_buffer(frames[k]) for k in order]
+        args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
+        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+        noise_w = plan.weighting == "noise"
+        tab4, nsmall = merge8_tables(plan)
+        obuf = _out_buffer(out)
+        gbuf = _out_buffer(flags)
+        opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
+        if noise_w:
+            opts += f" -DNOISE_W -DNOISE_PASSES_CL={NOISE_PASSES}"
+        knl = kernel("merge.cl", "merge8", opts)
+        # kept referenced until the kernel has run (clSetKernelArg does not retain buffers)
+        small = [
+            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32)),
+            cl.Buffer(ctx, ro, hostbuf=tab4),
+            cl.Buffer(ctx, ro, hostbuf=nsmall),
+        ]
+        knl.set_args(
+            *args,
+            np.int32(w),
+            np.int32(h),
+            *small,
+            np.int32(1 if guard else 0),
+            obuf,
+            gbuf,
+        )
+        items = (w + MERGE8_LANES - 1) // MERGE8_LANES
+        lx = min(MERGE8_LOCAL, items)
+        gx = (items + lx - 1) // lx * lx
+        with self._lock:
+            evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
+            evt.wait()
+            for buf, host in ((obuf, out), (gbuf, flags)):
+                _read_back(buf, host)
+        kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
+        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))])
+
+
+#: Pixels per work-item of ``merge8`` (its vector width: 8 or 16; the CPU's AVX-512 takes 16 floats).
+MERGE8_LANES = 16
+#: Work-items per work-group of ``merge8`` along a row.
+MERGE8_LOCAL = 16
+
+
+def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
+    """The per-sample table of ``merge8`` and its per-frame noise constants, in time order.
+
+    ``tab4[k, c, z] = (w, ln g - ln dt, var0, guard flag)`` (float32, n×3×256×4):
+    the weight and log radiance of code ``z`` (as ``plan.wtab`` and ``plan.tab``),
+    read² + quantisation variance (``plan.ntab``; 0 without noise weighting), and
+    1 where this code, seen in frame k, guards frame k+1: the code is non-zero and
+    either cut off (weight 0) or its log radiance reaches frame k+1's guard level
+    (Luminance HDR's anti-saturation, as ``merge_debevec`` tests the previous frame,
+    here in float32 on the kernel's own float32 values). ``nsmall[k, c]`` =
+    (``dt_k / g_c(white)``, gain_k) for the predicted-signal noise pass.
+    """
+    order = plan.order
+    n = order.size
+    w = plan.wtab[order].astype(np.float32)
+    lg = plan.tab[order].astype(np.float32)
+    gd = plan.guard[order].astype(np.float32)
+    tab4 = np.zeros((n, 3, 256, 4), dtype=np.float32)
+    tab4[..., 0] = w
+    tab4[..., 1] = lg
+    nsmall = np.zeros((n, 3, 2), dtype=np.float32)
+    if plan.weighting == "noise":
+        nt = plan.ntab[order].astype(np.float32)
+        tab4[..., 2] = nt[..., :256]
+        nsmall[..., 0] = nt[..., 256]
+        nsmall[..., 1] = nt[..., 257]
+    nonzero = np.arange(256) > 0
+    cut = nonzero & (w <= 0.0)
+    reach = nonzero & (w[:-1] > 0.0) & (lg[:-1] >= gd[1:, :, None])
+    tab4[:-1, :, :, 3] = (cut[:-1] | reach).astype(np.float32)
+    return tab4, nsmall
+
+
+def _check_out(out: np.ndarray | None, h: int, w: int) -> np.ndarray:
+    if out is None:
+        return np.empty((h, w, 3), dtype=np.float32)
+    if out.shape != (h, w, 3) or out.dtype != np.float32 or not out.flags.c_contiguous or not out.flags.writeable:
+        raise ValueError(f"out must be a writable C-contiguous {h}×{w}×3 float32 array")
+    return out
+
+
+def _in_buffer(a: np.ndarray) -> cl.Buffer:
+    """Read-only device view of a frame: zero-copy on CPU devices when the array allows it.
+
+    A read-only or non-contiguous array (e.g. a cached test fixture) cannot
+    back a USE_HOST_PTR buffer, so it is copied.
+    """
+    rt = runtime()
+    mf = cl.mem_flags
+    if rt.is_cpu and a.flags.c_contiguous and a.flags.writeable:
+        return cl.Buffer(rt.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
+    return cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
+
+
+def _out_buffer(host: np.ndarray) -> cl.Buffer:
+    """Write-only buffer of ``host``: the host memory itself on CPU devices (zero-copy)."""
+    rt = runtime()
+    mf = cl.mem_flags
+    if rt.is_cpu:
+        return cl.Buffer(rt.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=host)
+    return cl.Buffer(rt.context, mf.WRITE_ONLY, host.nbytes)
+
+
+def _read_back(buf: cl.Buffer, host: np.ndarray) -> None:
+    """Make ``host`` hold the buffer's contents (a map/unmap on CPU devices, else a copy)."""
+    rt = runtime()
+    if rt.is_cpu:
+        mapped, mevt = cl.enqueue_map_buffer(rt.queue, buf, cl.map_flags.READ, 0, host.shape, host.dtype)
+        mevt.wait()
+        mapped.base.release()
+    else:
+        cl.enqueue_copy(rt.queue, host, buf).wait()
 
 
 _merger = _Merger()

@@ -272,15 +272,21 @@ def estimate_noise(
                 qa = qb = np.full(za.shape, 1.0 / (12.0 * float(white[c]) ** 2))
             d = sb - r * sa
             idx = np.digitize(sb, edges)
-            for bi in np.unique(idx):
-                m = idx == bi
-                if np.count_nonzero(m) < 100:
+            # group the samples by level bin once (a stable sort keeps each bin's
+            # samples in their original order, so the statistics are unchanged)
+            # instead of one boolean mask over all samples per bin
+            by = np.argsort(idx, kind="stable")
+            idx, d, xs, qs = idx[by], d[by], (sb + r * r * sa)[by], (qb + r * r * qa)[by]
+            bins, starts, counts = np.unique(idx, return_index=True, return_counts=True)
+            for bi, s0, cnt in zip(bins, starts, counts):
+                if cnt < 100:
                     continue
+                m = slice(s0, s0 + cnt)
                 dm = d[m]
                 var = (1.4826 * np.median(np.abs(dm - np.median(dm)))) ** 2
-                xg = float(np.mean(sb[m] + r * r * sa[m]))
+                xg = float(np.mean(xs[m]))
                 xr = 1.0 + r * r
-                qv = float(np.mean(qb[m] + r * r * qa[m]))
+                qv = float(np.mean(qs[m]))
                 scale = xg * fallback.gain + xr * fallback.read**2 + qv
                 rows.append([xg / scale, xr / scale])
                 ys.append((var - qv) / scale)

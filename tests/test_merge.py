@@ -123,3 +123,58 @@ def test_mismatched_frames_rejected():
     frames[1] = frames[1][:-1]
     with pytest.raises(ValueError, match="frame 1"):
         merge_debevec(frames, TIMES[:2], _curve())
+
+
+@pytest.mark.parametrize("weighting", ["noise", "hat"])
+@pytest.mark.parametrize("n", [2, 9])
+def test_fast_path_any_frame_order_and_count(weighting, n):
+    """The 8-bit kernel takes the frames sorted by time: unsorted input, tied longest times and
+    other frame counts (one build per count) still match the float64 reference."""
+    rng = np.random.default_rng(11 + n)
+    frames = _frames(rng, shape=(41, 77), n=n)
+    times = list(np.geomspace(1 / 512, 1.0, n)[rng.permutation(n)])
+    times[int(np.argmin(times))] = max(times)  # argmax is now not the last frame in stable time order
+    offsets = [tuple(int(v) for v in rng.integers(-6, 7, 2)) for _ in range(n)]
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    got = merge_debevec(frames, times, _curve(), offsets, weighting=weighting, noise=noise)
+    ref, flags = merge_reference(frames, times, _curve(), offsets, weighting=weighting,
+                                 white=got.white, cutoff=got.cutoff, noise=noise)
+    assert np.max(np.abs(got.radiance.astype(np.float64) - ref) / ref) <= 1e-5
+    np.testing.assert_array_equal(got.clipped, flags)
+
+
+def test_read_only_frames_and_reused_output():
+    """Read-only frames (cannot back a zero-copy buffer) give the same map; ``out=`` is filled in place."""
+    rng = np.random.default_rng(4)
+    frames = _frames(rng)
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    a = merge_debevec(frames, TIMES, _curve(), noise=noise).radiance
+    ro = [f.copy() for f in frames]
+    for f in ro:
+        f.flags.writeable = False
+    out = np.full(frames[0].shape, -1.0, np.float32)
+    b = merge_debevec(ro, TIMES, _curve(), noise=noise, out=out)
+    assert b.radiance is out
+    np.testing.assert_array_equal(out, a)
+    with pytest.raises(ValueError, match="out must be"):
+        merge_debevec(frames, TIMES, _curve(), noise=noise, out=np.empty((3, 3, 3), np.float32))
+
+
+@pytest.mark.parametrize("width", [5, 16, 33])
+def test_fast_path_row_tails_and_narrow_frames(width):
+    """``merge8`` merges 16 pixels per work-item: frames narrower than one vector, an exact multiple
+    and a partial last vector (lanes past the row computed but not stored), with shifts that put
+    lanes outside the frame, all match the float64 reference; nothing is written past the row."""
+    rng = np.random.default_rng(20 + width)
+    frames = _frames(rng, shape=(23, width), n=3)
+    offsets = [(2, 1), (0, 0), (-3, -2)]
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    h = frames[0].shape[0]
+    backing = np.full(h * width * 3 + 64, -7.0, np.float32)  # sentinel after the map
+    out = backing[: h * width * 3].reshape(h, width, 3)
+    got = merge_debevec(frames, TIMES[:3], _curve(), offsets, noise=noise, out=out)
+    ref, flags = merge_reference(frames, TIMES[:3], _curve(), offsets,
+                                 white=got.white, cutoff=got.cutoff, noise=noise)
+    assert np.max(np.abs(got.radiance.astype(np.float64) - ref) / ref) <= 1e-5
+    np.testing.assert_array_equal(got.clipped, flags)
+    assert np.all(backing[h * width * 3 :] == -7.0)
