@@ -17,6 +17,7 @@ from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
+from merge_cl.noise import NoiseModel
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
@@ -142,6 +143,7 @@ def process_bracket(
     exposure_source: str = "metadata",
     verify: bool = False,
     flat_field: VignettingModel | None = None,
+    noise: NoiseModel | None = None,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -168,7 +170,7 @@ def process_bracket(
         inv, source = linear_inverse_response(), "linear"
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
                                           recalibrate=source == "recovered")
-    result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost)
+    result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise)
     radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
     shown = tonemap(radiance, tonemap_operator) if preview else None
     return BracketResult(

@@ -192,3 +192,37 @@ def test_cli_subprocess_no_traceback(tmp_path):
     p = subprocess.run([sys.executable, "-m", "capture.cli", "curves", "--store", str(tmp_path / "s.sqlite"),
                         "show", "1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1
+
+
+def test_calibrate_stores_a_noise_model_that_merge_uses(tmp_path, capsys):
+    """`calibrate` fits the sensor's noise (photon transfer) and stores it; `merge` of that camera uses it."""
+    import cv2
+
+    from calib.store import CalibrationStore, CameraKey
+    from capture.bracket import capture_bracket, plan_bracket
+    from capture.cli import main
+    from capture.radiance_io import read_radiance
+    from capture.sim import SimCamera
+
+    store = tmp_path / "store.sqlite"
+    uri = "sim://?scene=window&curve=filmic&width=240&height=180&full_well=4000&seed=3"
+    assert main(["calibrate", "--camera", uri, "--frames", "5", "--store", str(store)]) == 0
+    assert "stored noise model" in capsys.readouterr().out
+    cam = SimCamera.from_uri(uri)
+    key = CameraKey(cam.identity.make, cam.identity.model, cam.identity.serial)
+    with CalibrationStore(store, readonly=True) as s:
+        model = s.current_noise_model(key)
+    assert model is not None
+    assert abs(1.0 / model.value["gain"] - 4000) / 4000 < 0.2  # electrons at white, within 20 %
+    br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, 3, cam.supported_exposures_s()))
+    paths = []
+    for i, f in enumerate(br.frames):
+        p = tmp_path / f"f{i}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR))
+        paths.append(str(p))
+    out = tmp_path / "m.exr"
+    args = ["merge", *paths, "--times", *(repr(float(t)) for t in br.times_s), "--store", str(store),
+            "--camera-id", f"{key.make}/{key.model}/{key.serial}", "-o", str(out)]
+    assert main(args) == 0
+    _, meta = read_radiance(out)
+    assert meta["noise_model"].startswith(f"store:{store}#{model.id}")

@@ -223,10 +223,18 @@ def test_hdrcap_cameras_lists_sim_and_says_plainly_when_none(capsys, plug_usb, m
     assert "ptp-usb://1d6b:0104" in capsys.readouterr().out
 
 
-def test_hdrcap_calibrate_over_ptpip(tmp_path, capsys):
+@pytest.mark.parametrize("transport", ["ip", "usb"])
+def test_hdrcap_calibrate_end_to_end(transport, tmp_path, plug_usb, capsys):
     resp = SimResponder()
-    with SimPTPIPServer(resp) as srv:
-        code = main(["calibrate", "--camera", srv.uri, "--frames", "5", "--store", str(tmp_path / "store")])
+    srv = SimPTPIPServer(resp) if transport == "ip" else None
+    if srv is None:
+        plug_usb(FakeUSBDevice(resp))
+    try:
+        uri = srv.uri if srv else "ptp-usb://"
+        code = main(["calibrate", "--camera", uri, "--frames", "5", "--store", str(tmp_path / "store")])
+    finally:
+        if srv:
+            srv.stop()
     out = capsys.readouterr()
     assert code == EXIT_OK, out.err
     assert len(resp.captured) == 5 and len(resp.deleted) == 5

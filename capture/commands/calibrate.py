@@ -63,6 +63,16 @@ def plot_curve(curve, path: Path, pixels=None) -> None:
         Path(tmp).unlink(missing_ok=True)
 
 
+def _sensor_noise(pixels, times, inverse):
+    """Photon-transfer fit of the bracket's sensor noise (``merge_cl.noise.estimate_noise``), stored with the curve
+    so that later merges of this camera use a calibrated noise model instead of fitting each bracket."""
+    from merge_cl.noise import DEFAULT_NOISE, detect_white_levels, estimate_noise, white_cutoff
+
+    white = detect_white_levels(pixels)
+    cutoff = white_cutoff(white, DEFAULT_NOISE, inverse)
+    return estimate_noise(pixels, [float(t) for t in times], inverse, white, cutoff)
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -117,10 +127,14 @@ def run(args: argparse.Namespace) -> int:
         if bracket.frames[0].meta.iso:
             settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
     curve = solve(args.method, pixels, times)
+    noise = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
     with CalibrationStore(args.store) as store:
         cid = store.add_curve(key, curve, settings)
+        nid = store.add_noise_model(key, noise, settings)
         where = store.path
     print(f"stored curve {cid} for {key} in {where} (method {args.method}, residual {curve.residual:.4g})")
+    print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
+          f"read noise {noise.read:.3g} of white")
     if "ratios_estimated" in curve.summary:
         for q, (n, e) in enumerate(zip(curve.summary["ratios_nominal"], curve.summary["ratios_estimated"])):
             print(f"  exposure ratio {q}->{q + 1}: nominal {n:.4f} estimated {e:.4f}")

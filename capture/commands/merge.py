@@ -64,6 +64,32 @@ def _stored_curve(args: argparse.Namespace, frames):
     return stored.curve.inverse, f"store:{path}#{stored.id}"
 
 
+def _stored_noise(args: argparse.Namespace, frames):
+    """The camera's stored sensor noise model (``hdrcap calibrate`` stores one), or None.
+
+    Looked up like the curve (--camera-id, else the frames' EXIF identity); when
+    none is stored the merge estimates the noise from the bracket itself.
+    """
+    from calib.store import CalibrationStore, CameraKey, default_store_path
+    from merge_cl.noise import NoiseModel
+
+    f = frames[0]
+    if args.camera_id:
+        key = CameraKey.parse(args.camera_id)
+    elif f.make or f.model or f.serial:
+        key = CameraKey(f.make or "", f.model or "", f.serial or "")
+    else:
+        return None, None
+    path = Path(args.store) if args.store else default_store_path()
+    if not path.is_file():
+        return None, None
+    with CalibrationStore(path, readonly=True) as store:
+        stored = store.current_noise_model(key)
+    if stored is None:
+        return None, None
+    return NoiseModel(**stored.value), f"store:{path}#{stored.id}"
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -90,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     inv = load_curve(args.curve).inverse if args.curve else None
     if inv is None:
         inv, args.curve = _stored_curve(args, frames)
+    noise, noise_source = _stored_noise(args, frames) if args.weighting == "noise" else (None, None)
     result = process_bracket(
         [f.pixels for f in frames],
         times,
@@ -102,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         exposure_source="pixels" if args.trust_pixels else "metadata",
         verify=True,
         flat_field=None if flat is None else flat.value,
+        noise=noise,
     )
     first = frames[0]
     meta = {
@@ -112,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
         "weighting": args.weighting,
         "units": "relative radiance (inverse response / exposure time)",
     }
+    if noise_source is not None:
+        meta["noise_model"] = f"{noise_source} (gain {noise.gain:.4g}, read {noise.read:.4g})"
     if args.trust_pixels:
         meta["exposure_source"] = "pixels"
         meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
