@@ -45,7 +45,9 @@ from merge_cl.context import runtime  # noqa: E402
 from merge_cl.tonemap import tonemap  # noqa: E402
 
 # bytes per pixel of device buffers (float32 images, uint8 flags, uint8 RGB out), from the modules
-DEVICE_BYTES_PER_PX = {"reinhard": 3, "reinhard-local": 6 * 4 + 1 + 3, "drago": 2 * 4 + 3, "durand": 3 * 4 + 3}
+# reinhard-local: padded luminance (+ 2·pad columns per row, not counted), row scratch (reused as k),
+# two blur levels, chosen, done flags, uint8 out; drago: k, out; durand: log I, base, k, out (grid is tiny)
+DEVICE_BYTES_PER_PX = {"reinhard": 3, "reinhard-local": 5 * 4 + 1 + 3, "drago": 4 + 3, "durand": 3 * 4 + 3}
 
 
 def best_of(fn, repeats: int):
@@ -86,7 +88,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=4000)
     ap.add_argument("--height", type=int, default=3000)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
     cam = SimCamera(scene="window", seed=11, width=args.width, height=args.height)

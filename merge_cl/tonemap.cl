@@ -16,6 +16,27 @@
  * branch-free loop lets PoCL vectorise across work-items (the earlier
  * grid-stride loop + local-memory tree ran scalar: 1.9 s at 12 MP; see
  * bench/NOTES.md). The host folds the G partials in float64. */
+/* log2 from arithmetic and bit operations only (the same as tonemap_drago.cl's
+ * tm_log2; no #include between programs here). PoCL's log2 is an out-of-line
+ * library call, and a call in the body stops the work-item loop from being
+ * vectorised (bench/NOTES.md). x > 0 finite (normal or not):
+ *   log2 x = e + log2 m, m in [sqrt(1/2), sqrt 2), ln m = 2 atanh t,
+ *   t = (m - 1) / (m + 1), |t| < 0.1716, series to t^9 (truncation < 4e-10);
+ *   Abramowitz & Stegun 4.1.28 (atanh series). */
+inline float tm_log2(float x)
+{
+    const float xs = x < 1.17549435e-38f ? x * 16777216.0f : x;   /* subnormal: scale by 2^24 */
+    const int bits = as_int(xs);
+    int e = ((bits >> 23) & 0xff) - 127 - (x < 1.17549435e-38f ? 24 : 0);
+    float m = as_float((bits & 0x007fffff) | 0x3f800000);          /* [1, 2) */
+    const int big = m > 1.41421356f;
+    m = big ? 0.5f * m : m;
+    e += big;
+    const float t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
+    const float s = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
+    return (float)e + s * 1.44269504f;
+}
+
 #define LL_CHUNK 16
 kernel void log_lum_partial(global const float *restrict rgb, const int npix,
                             const float delta, global float *restrict partial_sum,
@@ -27,12 +48,12 @@ kernel void log_lum_partial(global const float *restrict rgb, const int npix,
 #pragma unroll
     for (int j = 0; j < LL_CHUNK; ++j) {
         const int p0 = i + j * gs;
-        const int p = min(p0, npix - 1);
+        const int p = p0 < npix ? p0 : npix - 1;
         const float l = LUM(rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]);
-        /* log2 (x ln 2 on the host): PoCL's log2 is ~4x faster than its log */
-        const float v = log2(delta + fmax(l, 0.0f));
+        /* log2 (x ln 2 on the host), call-free tm_log2; selects, not fmax/min calls */
+        const float v = tm_log2(delta + (l > 0.0f ? l : 0.0f));
         s += p0 < npix ? v : 0.0f;
-        m = fmax(m, l);
+        m = l > m ? l : m;
     }
     partial_sum[i] = s;
     partial_max[i] = m;
@@ -51,7 +72,9 @@ kernel void log_lum_partial(global const float *restrict rgb, const int npix,
 #define SRGB_SHIFT 15
 inline uchar srgb8(float v, global const uchar *restrict lut, global const float *restrict thresholds)
 {
-    const float u = fmin(fmax(v, 0.0f), 1.0f);
+    /* selects, not fmin/fmax calls (NaN compares false: -> 0) */
+    const float u0 = v > 0.0f ? v : 0.0f;
+    const float u = u0 < 1.0f ? u0 : 1.0f;
     const uint c = lut[as_uint(u) >> SRGB_SHIFT];
     return (uchar)(c + (u >= thresholds[c] ? 1u : 0u));
 }
@@ -100,30 +123,24 @@ kernel void luminance709(global const float *restrict rgb, const int npix, globa
     lum[i] = LUM(fmax(rgb[3 * i], 0.0f), fmax(rgb[3 * i + 1], 0.0f), fmax(rgb[3 * i + 2], 0.0f));
 }
 
-/* Per work-group minimum and maximum of a float image (reduced on the host). */
+/* Per work-item minimum and maximum of a float image over LL_CHUNK values
+ * i, i + G, ... (G the global size), folded on the host: the same unrolled,
+ * select-only pattern as log_lum_partial, so PoCL vectorises it (the earlier
+ * grid-stride loop with fmin/fmax calls and a local-memory tree: ~150 ms per
+ * call at 12 MP). */
 kernel void minmax_partial(global const float *restrict x, const int n,
-                           global float *restrict partial_min, global float *restrict partial_max,
-                           local float *scratch_min, local float *scratch_max)
+                           global float *restrict partial_min, global float *restrict partial_max)
 {
-    const int lid = get_local_id(0);
-    const int lsz = get_local_size(0);
+    const int i = get_global_id(0);
+    const int gs = get_global_size(0);
     float lo = INFINITY, hi = -INFINITY;
-    for (int i = get_global_id(0); i < n; i += get_global_size(0)) {
-        lo = fmin(lo, x[i]);
-        hi = fmax(hi, x[i]);
+#pragma unroll
+    for (int j = 0; j < LL_CHUNK; ++j) {
+        const int p0 = i + j * gs;
+        const float v = x[p0 < n ? p0 : n - 1];
+        lo = v < lo ? v : lo;
+        hi = v > hi ? v : hi;
     }
-    scratch_min[lid] = lo;
-    scratch_max[lid] = hi;
-    barrier(CLK_LOCAL_MEM_FENCE);
-    for (int off = lsz / 2; off > 0; off >>= 1) {
-        if (lid < off) {
-            scratch_min[lid] = fmin(scratch_min[lid], scratch_min[lid + off]);
-            scratch_max[lid] = fmax(scratch_max[lid], scratch_max[lid + off]);
-        }
-        barrier(CLK_LOCAL_MEM_FENCE);
-    }
-    if (lid == 0) {
-        partial_min[get_group_id(0)] = scratch_min[0];
-        partial_max[get_group_id(0)] = scratch_max[0];
-    }
+    partial_min[i] = lo;
+    partial_max[i] = hi;
 }

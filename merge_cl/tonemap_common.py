@@ -15,7 +15,6 @@ import pyopencl as cl
 
 from .context import kernel, runtime
 
-_GROUPS = 64
 _LOCAL = 64
 
 
@@ -94,14 +93,17 @@ def log_average_luminance(radiance: np.ndarray, delta: float = 1e-6) -> tuple[fl
 
 
 def minmax(buf: cl.Buffer, n: int) -> tuple[float, float]:
-    """(min, max) of a float32 device buffer of ``n`` values."""
-    pmin = np.empty(_GROUPS, np.float32)
-    pmax = np.empty(_GROUPS, np.float32)
+    """(min, max) of a float32 device buffer of ``n`` values (per-work-item partials, folded here)."""
+    n_items = -(-n // _LL_CHUNK)
+    local = _LOCAL if n_items >= _LOCAL else n_items
+    n_items = -(-n_items // local) * local
+    pmin = np.empty(n_items, np.float32)
+    pmax = np.empty(n_items, np.float32)
     bmin, bmax = device_buffer(pmin.nbytes), device_buffer(pmax.nbytes)
     knl = kernel("tonemap.cl", "minmax_partial")
-    knl.set_args(buf, np.int32(n), bmin, bmax, cl.LocalMemory(4 * _LOCAL), cl.LocalMemory(4 * _LOCAL))
+    knl.set_args(buf, np.int32(n), bmin, bmax)
     q = runtime().queue
-    cl.enqueue_nd_range_kernel(q, knl, (_GROUPS * _LOCAL,), (_LOCAL,))
+    cl.enqueue_nd_range_kernel(q, knl, (n_items,), (local,))
     cl.enqueue_copy(q, pmin, bmin)
     cl.enqueue_copy(q, pmax, bmax).wait()
     return float(pmin.min()), float(pmax.max())

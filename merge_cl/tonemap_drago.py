@@ -11,6 +11,9 @@ adaptation luminance (its exposure factor is 1); Lwmax is the largest such
 value. Choices where the paper is silent or device-specific: colours keep their
 ratios (scaled by Ld / Lw) and are encoded with the sRGB transfer function
 instead of the paper's Rec. 709 gamma, like the other hdrcap operators.
+
+Passes over the map: the log-average/maximum reduction, ``drago_scale`` (luminance
+and k = Ld / Lw from the RGB, in log2/exp2 form) and the sRGB encoder.
 """
 
 from __future__ import annotations
@@ -19,9 +22,7 @@ import math
 
 import numpy as np
 
-from .tonemap_common import (
-    check_radiance, device_buffer, encode_srgb8, in_buffer, launch, log_average_luminance_buf, luminance_buf,
-)
+from .tonemap_common import check_radiance, device_buffer, encode_srgb8, in_buffer, launch, log_average_luminance_buf
 
 
 def drago(radiance: np.ndarray, bias: float = 0.85, ld_max: float = 100.0, delta: float = 1e-6) -> np.ndarray:
@@ -34,13 +35,12 @@ def drago(radiance: np.ndarray, bias: float = 0.85, ld_max: float = 100.0, delta
     h, w = rgb.shape[:2]
     npix = h * w
     rgb_buf = in_buffer(rgb)
-    lum = luminance_buf(rgb_buf, npix)
     lwa, ymax = log_average_luminance_buf(rgb_buf, npix, delta)
     lwmax = ymax / max(lwa, 1e-30)
     if not lwmax > 0:  # an all-black map stays black
         return np.zeros((h, w, 3), np.uint8)
     norm = (ld_max / 100.0) / math.log10(lwmax + 1.0)
     k = device_buffer(4 * npix)
-    launch("tonemap_drago.cl", "drago_scale", (npix,), lum, np.int32(npix), np.float32(1.0 / lwa),
+    launch("tonemap_drago.cl", "drago_scale", (npix,), rgb_buf, np.int32(npix), np.float32(1.0 / lwa),
            np.float32(1.0 / lwmax), np.float32(norm), np.float32(math.log(bias) / math.log(0.5)), k)
     return encode_srgb8(rgb_buf, k, (h, w))

@@ -9,7 +9,50 @@
  * outside); durand_scale slices the blurred grid trilinearly at (x/CELL,
  * y/CELL, (v - vmin)/CR), base = sum(w v) / sum(w), and writes the colour
  * scale k = I' / I = 10^((base - max base) * c - base) for tonemap.cl.
+ *
+ * Speed (bench/NOTES.md, "Tone mapping"): log10 and exp10 are written with the
+ * call-free tm_log2 / tm_exp2 below (log10 x = log2 x * log10 2, 10^y = 2^(y log2 10))
+ * and clamp/min/max/fmax/floor are selects, so PoCL vectorises the per-pixel
+ * kernels.
  */
+
+#define POS(v) ((v) > 0.0f ? (v) : 0.0f)
+#define LOG10_2 0.301029996f
+#define LOG2_10 3.32192809f
+/* log2 and exp2 from arithmetic and bit operations only (as in tonemap_drago.cl;
+ * no #include between programs here). PoCL's log2/exp2
+ * are out-of-line library calls, and a call in the body stops the work-item
+ * loop from being vectorised (bench/NOTES.md). x > 0 finite (normal or not):
+ *   log2 x = e + log2 m, m in [sqrt(1/2), sqrt 2), ln m = 2 atanh t,
+ *   t = (m - 1) / (m + 1), |t| < 0.1716, series to t^9 (truncation < 4e-10);
+ *   2^x = 2^n 2^f, n = round(x), |f| <= 1/2, Taylor of e^(f ln 2) to degree 7
+ *   (truncation < 6e-9 relative), 2^n assembled in the exponent bits
+ *   (x clamped to [-126, 127]).  Abramowitz & Stegun 4.1.28 (atanh series)
+ *   and 4.2.1 (exponential series). */
+inline float tm_log2(float x)
+{
+    const float xs = x < 1.17549435e-38f ? x * 16777216.0f : x;   /* subnormal: scale by 2^24 */
+    const int bits = as_int(xs);
+    int e = ((bits >> 23) & 0xff) - 127 - (x < 1.17549435e-38f ? 24 : 0);
+    float m = as_float((bits & 0x007fffff) | 0x3f800000);          /* [1, 2) */
+    const int big = m > 1.41421356f;
+    m = big ? 0.5f * m : m;
+    e += big;
+    const float t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
+    const float s = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
+    return (float)e + s * 1.44269504f;
+}
+
+inline float tm_exp2(float x)
+{
+    const float xc = x < -126.0f ? -126.0f : (x > 127.0f ? 127.0f : x);
+    const int n = (int)(xc + (xc >= 0.0f ? 0.5f : -0.5f));
+    const float f = (xc - (float)n) * 0.693147181f;
+    const float p = 1.0f + f * (1.0f + f * (0.5f + f * (0.166666667f + f * (0.0416666667f
+                    + f * (0.00833333333f + f * (0.00138888889f + f * 0.000198412698f))))));
+    return p * as_float((n + 127) << 23);
+}
+
 
 kernel void log_intensity(global const float *restrict rgb, const int npix, const float delta,
                           global float *restrict logi)
@@ -17,8 +60,8 @@ kernel void log_intensity(global const float *restrict rgb, const int npix, cons
     const int i = get_global_id(0);
     if (i >= npix)
         return;
-    const float r = fmax(rgb[3 * i], 0.0f), g = fmax(rgb[3 * i + 1], 0.0f), b = fmax(rgb[3 * i + 2], 0.0f);
-    logi[i] = log10((20.0f * r + 40.0f * g + b) / 61.0f + delta);
+    const float r = POS(rgb[3 * i]), g = POS(rgb[3 * i + 1]), b = POS(rgb[3 * i + 2]);
+    logi[i] = LOG10_2 * tm_log2((20.0f * r + 40.0f * g + b) / 61.0f + delta);
 }
 
 /* One work-item per spatial cell (gx, gy): it owns its column of nz cells, so no atomics.
@@ -75,10 +118,12 @@ kernel void durand_slice(global const float *restrict logi, global const float2 
         return;
     const size_t i = (size_t)y * w + x;
     const float v = logi[i];
-    const float fx = clamp((float)x / cell, 0.0f, (float)(nx - 1));
-    const float fy = clamp((float)y / cell, 0.0f, (float)(ny - 1));
-    const float fz = clamp((v - vmin) * inv_cr, 0.0f, (float)(nz - 1));
-    const int x0 = min((int)fx, nx - 2), y0 = min((int)fy, ny - 2), z0 = min((int)fz, nz - 2);
+    /* x / cell and y / cell are inside the grid by construction (grid_dims) */
+    const float fx = (float)x / cell, fy = (float)y / cell;
+    const float fz0 = (v - vmin) * inv_cr;
+    const float fz = fz0 < 0.0f ? 0.0f : (fz0 > (float)(nz - 1) ? (float)(nz - 1) : fz0);
+    const int ix = (int)fx, iy = (int)fy, iz = (int)fz;
+    const int x0 = ix < nx - 2 ? ix : nx - 2, y0 = iy < ny - 2 ? iy : ny - 2, z0 = iz < nz - 2 ? iz : nz - 2;
     const float tx = fx - x0, ty = fy - y0, tz = fz - z0;
     float2 acc = (float2)(0.0f, 0.0f);
     for (int dy = 0; dy < 2; ++dy)
@@ -97,5 +142,5 @@ kernel void durand_scale(global const float *restrict base, const int npix, cons
     if (i >= npix)
         return;
     const float b = base[i];
-    k[i] = exp10((b - bmax) * factor - b);
+    k[i] = tm_exp2(LOG2_10 * ((b - bmax) * factor - b));
 }

@@ -22,27 +22,38 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from .context import runtime
+from .context import kernel, runtime
 from .tonemap_common import (
-    check_radiance, const_buffer, device_buffer, encode_srgb8, gaussian_taps, in_buffer, launch,
-    log_average_luminance_buf, luminance_buf,
+    check_radiance, const_buffer, device_buffer, encode_srgb8, gaussian_taps, in_buffer, log_average_luminance_buf,
 )
 
 _CL = "tonemap_local.cl"
 
 
-def _blur(src: cl.Buffer, dst: cl.Buffer, tmp: cl.Buffer, w: int, h: int, sigma: float) -> None:
-    taps, r = gaussian_taps(sigma)
-    wbuf = const_buffer(taps)
-    launch(_CL, "blur_rows", (w, h), src, tmp, np.int32(w), np.int32(h), wbuf, np.int32(r))
-    launch(_CL, "blur_cols", (w, h), tmp, dst, np.int32(w), np.int32(h), wbuf, np.int32(r))
+_COL_STRIP = (16, 128)  # columns × rows per work-item of the column passes (COL_ROWS in the .cl)
+
+
+def _run(name: str, radius: int, size: tuple[int, int], *args) -> None:
+    """Launch ``name`` built for a compile-time tap radius (``-DR=radius``)."""
+    knl = kernel(_CL, name, f"-DR={radius}")
+    knl.set_args(*args)
+    cl.enqueue_nd_range_kernel(runtime().queue, knl, size, None)
+
+
+def _strips(w: int, h: int) -> tuple[int, int]:
+    return -(-w // _COL_STRIP[0]), -(-h // _COL_STRIP[1])
 
 
 def reinhard_local(
     radiance: np.ndarray, key: float = 0.18, phi: float = 8.0, epsilon: float = 0.05,
     scales: int = 8, ratio: float = 1.6, delta: float = 1e-6,
 ) -> np.ndarray:
-    """8-bit sRGB preview (H×W×3 uint8) of a linear radiance map, Reinhard et al. 2002 local operator."""
+    """8-bit sRGB preview (H×W×3 uint8) of a linear radiance map, Reinhard et al. 2002 local operator.
+
+    Passes: the log-average reduction, the padded luminance, then per scale a
+    row blur and a column blur fused with the scale choice (``scales + 1``
+    Gaussians in all, each built for its radius), the colour scale and the encoder.
+    """
     if not key > 0:
         raise ValueError(f"key must be > 0, got {key}")
     if not epsilon > 0:
@@ -53,23 +64,29 @@ def reinhard_local(
     h, w = rgb.shape[:2]
     npix = h * w
     rgb_buf = in_buffer(rgb)
-    lum = luminance_buf(rgb_buf, npix)
     lavg, _ = log_average_luminance_buf(rgb_buf, npix, delta)
     scale = np.float32(key / max(lavg, 1e-30))
-    tmp, small, large = (device_buffer(4 * npix) for _ in range(3))
-    chosen = device_buffer(4 * npix)
+    taps = [gaussian_taps(ratio**i / 4.0) for i in range(int(scales) + 1)]
+    pad = max(r for _, r in taps)
+    wi, hi, pi = np.int32(w), np.int32(h), np.int32(pad)
+    lp = device_buffer(4 * (w + 2 * pad) * h)
+    _run("pad_luminance", 1, (w + 2 * pad, h), rgb_buf, wi, hi, pi, lp)
+    tmp, small, large, chosen = (device_buffer(4 * npix) for _ in range(4))
     done = device_buffer(npix)
     q = runtime().queue
-    _blur(lum, small, tmp, w, h, ratio**0 / 4.0)
+    cl.enqueue_fill_buffer(q, done, np.uint8(0), 0, npix)
+    wbufs = [const_buffer(t) for t, _ in taps]
+    _run("blur_rows", taps[0][1], (w, h), lp, wi, hi, pi, wbufs[0], tmp)
+    _run("blur_cols", taps[0][1], _strips(w, h), tmp, wi, hi, wbufs[0], small)
     # chosen holds V1(s_m) in Lw units (the blurs run on Lw); a pixel failing at once keeps V1(s_1)
     cl.enqueue_copy(q, chosen, small)
-    cl.enqueue_fill_buffer(q, done, np.uint8(0), 0, npix)
     for i in range(int(scales)):
         s = ratio**i
-        _blur(lum, large, tmp, w, h, ratio ** (i + 1) / 4.0)
-        launch(_CL, "activity_step", (npix,), small, large, chosen, done, np.int32(npix), scale,
-               np.float32(2.0**phi * key / (s * s)), np.float32(epsilon))
+        r = taps[i + 1][1]
+        _run("blur_rows", r, (w, h), lp, wi, hi, pi, wbufs[i + 1], tmp)
+        _run("blur_cols_step", r, _strips(w, h), tmp, wi, hi, wbufs[i + 1], small, large, chosen, done, scale,
+             np.float32(2.0**phi * key / (s * s)), np.float32(epsilon))
         small, large = large, small
-    k = device_buffer(4 * npix)
-    launch(_CL, "local_scale", (npix,), lum, chosen, np.int32(npix), scale, k)
+    k = tmp  # the row-pass scratch is free now
+    _run("local_scale", 1, (w, h), lp, wi, hi, pi, chosen, scale, k)
     return encode_srgb8(rgb_buf, k, (h, w))

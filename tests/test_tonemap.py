@@ -70,6 +70,14 @@ def test_kernels_match_float64_reference(scene, operator, params):
     assert 20 < ours.mean() < 235, "a usable preview is neither black nor white"
 
 
+@pytest.mark.parametrize("operator", list(OPERATORS))
+def test_kernels_match_reference_at_an_odd_size(scene, operator):
+    """237×171: the width is not a multiple of the 16-column strips of the Reinhard-local column blurs
+    (their scalar tail path) nor of the reduction chunks; the height not a multiple of the 128-row strips."""
+    crop = np.ascontiguousarray(scene[:171, :237])
+    _assert_matches(tonemap(crop, operator), ref.encode_srgb8(REFERENCES[operator](crop.astype(np.float64))))
+
+
 def test_operators_differ_from_each_other(scene):
     """Guards against a dispatch that maps every name to the same function."""
     outs = {name: tonemap(scene, name) for name in OPERATORS}

@@ -43,6 +43,7 @@ class CurveChoice:
     curve_id: int | None
     source: str  # "store" | "recover"
     store_path: Path | None
+    noise: object | None = None  # merge_cl.noise.NoiseModel stored by `hdrcap calibrate`, else fitted per bracket
 
 
 def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: str) -> CurveChoice:
@@ -51,24 +52,32 @@ def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: 
 
     path = Path(store_path) if store_path is not None else default_store_path()
     key = CameraKey(identity.make, identity.model, identity.serial)
-    stored = None
+    from merge_cl.noise import NoiseModel
+
+    stored = noise_record = None
     if path.exists():
         try:
             with CalibrationStore(path, readonly=True) as store:
                 stored = store.current_curve(key)
+                noise_record = store.current_noise_model(key)
         except StoreError as exc:
             raise ConfigError(f"calibration.store: {exc}") from None
     who = f"{identity.make} {identity.model} {identity.serial}"
+    noise = None
+    if noise_record is not None:
+        noise = NoiseModel(**noise_record.value)
+        event(log, logging.INFO, "noise_from_store", f"using noise model {noise_record.id} from {path} for {who}",
+              noise_id=noise_record.id, store=str(path))
     if stored is not None:
         event(log, logging.INFO, "curve_from_store", f"using curve {stored.id} from {path} for {who}",
               curve_id=stored.id, store=str(path))
-        return CurveChoice(np.asarray(stored.curve.inverse, dtype=np.float64), stored.id, "store", path)
+        return CurveChoice(np.asarray(stored.curve.inverse, dtype=np.float64), stored.id, "store", path, noise)
     if on_missing == "refuse":
         raise ConfigError(f"calibration.on_missing_curve: no curve for camera {who} in {path} "
                           f"(calibrate it first, or set on_missing_curve = \"recover\")")
     event(log, logging.WARNING, "no_stored_curve", f"no curve for camera {who} in {path}: "
           "recovering one from the first bracket", store=str(path))
-    return CurveChoice(None, None, "recover", path)
+    return CurveChoice(None, None, "recover", path, noise)
 
 
 class DriftMonitor:

@@ -187,6 +187,7 @@ class Pipeline:
         self.identity = camera.identity
         self.supported = camera.supported_exposures_s()
         self.curve = curve
+        self._run_noise = None  # noise model fitted on the first bracket when none is stored
         self.catalog = catalog
         self.metrics = Metrics()
         self.schedule = Schedule(cfg)
@@ -533,8 +534,12 @@ class Pipeline:
         if job.buffer is None:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
+        # Noise model: the stored calibration, else fitted on the first bracket and kept for the run.
+        noise = self.curve.noise if self.curve.noise is not None else self._run_noise
         res = merge_debevec(pixels, times, inv, job.offsets, weighting=cfg.weighting, out=job.buffer,
-                            deghost=cfg.deghost)
+                            deghost=cfg.deghost, noise=noise)
+        if noise is None and cfg.weighting == "noise":
+            self._run_noise = res.noise
         job.times_used = np.asarray(times, dtype=np.float64)
         job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, inv, source
         job.preview = tonemap(res.radiance, cfg.preview_operator)
