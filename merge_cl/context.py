@@ -17,6 +17,7 @@ The context is built once, on first use, and reused for every bracket; each
 from __future__ import annotations
 
 import os
+import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +138,22 @@ def runtime() -> ClRuntime:
         return _runtime
 
 
+_INCLUDE = re.compile(r'^[ \t]*#[ \t]*include[ \t]+"([A-Za-z0-9_]+\.cl)"[ \t]*$', re.M)
+
+
+def _source(cl_file: str, _seen: frozenset[str] = frozenset()) -> str:
+    """The text of ``merge_cl/<cl_file>`` with ``#include "other.cl"`` lines inlined.
+
+    Inlining on the host (instead of the compiler's ``-I``) keeps the whole
+    source in the program text, so PoCL's kernel cache, keyed by that text,
+    notices a change to an included file.
+    """
+    if cl_file in _seen:
+        raise ValueError(f"merge_cl/{cl_file}: recursive #include")
+    text = (_KERNEL_DIR / cl_file).read_text()
+    return _INCLUDE.sub(lambda m: _source(m.group(1), _seen | {cl_file}), text)
+
+
 def program(cl_file: str, options: str = "") -> cl.Program:
     """The compiled program of ``merge_cl/<cl_file>``, built once per process."""
     key = (cl_file, options)
@@ -144,7 +161,7 @@ def program(cl_file: str, options: str = "") -> cl.Program:
         prg = _programs.get(key)
         if prg is None:
             rt = runtime()
-            src = (_KERNEL_DIR / cl_file).read_text()
+            src = _source(cl_file)
             prg = cl.Program(rt.context, src).build(options=options.split() if options else [])
             _programs[key] = prg
         return prg

@@ -16,26 +16,7 @@
  * branch-free loop lets PoCL vectorise across work-items (the earlier
  * grid-stride loop + local-memory tree ran scalar: 1.9 s at 12 MP; see
  * bench/NOTES.md). The host folds the G partials in float64. */
-/* log2 from arithmetic and bit operations only (the same as tonemap_drago.cl's
- * tm_log2; no #include between programs here). PoCL's log2 is an out-of-line
- * library call, and a call in the body stops the work-item loop from being
- * vectorised (bench/NOTES.md). x > 0 finite (normal or not):
- *   log2 x = e + log2 m, m in [sqrt(1/2), sqrt 2), ln m = 2 atanh t,
- *   t = (m - 1) / (m + 1), |t| < 0.1716, series to t^9 (truncation < 4e-10);
- *   Abramowitz & Stegun 4.1.28 (atanh series). */
-inline float tm_log2(float x)
-{
-    const float xs = x < 1.17549435e-38f ? x * 16777216.0f : x;   /* subnormal: scale by 2^24 */
-    const int bits = as_int(xs);
-    int e = ((bits >> 23) & 0xff) - 127 - (x < 1.17549435e-38f ? 24 : 0);
-    float m = as_float((bits & 0x007fffff) | 0x3f800000);          /* [1, 2) */
-    const int big = m > 1.41421356f;
-    m = big ? 0.5f * m : m;
-    e += big;
-    const float t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
-    const float s = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
-    return (float)e + s * 1.44269504f;
-}
+#include "fastmath.cl"
 
 #define LL_CHUNK 16
 kernel void log_lum_partial(global const float *restrict rgb, const int npix,

@@ -1,0 +1,41 @@
+/* Call-free log2 / exp2 shared by the tone-mapping programs.
+ * Included textually by merge_cl.context.program (`#include "fastmath.cl"`),
+ * so each program's source — and PoCL's cache key — contains it. */
+
+#ifndef HDRCAP_FASTMATH_CL
+#define HDRCAP_FASTMATH_CL
+
+/* log2 and exp2 from arithmetic and bit operations only. PoCL's log2/exp2
+ * are out-of-line library calls, and a call in the body stops the work-item
+ * loop from being vectorised (bench/NOTES.md). x > 0 finite (normal or not):
+ *   log2 x = e + log2 m, m in [sqrt(1/2), sqrt 2), ln m = 2 atanh t,
+ *   t = (m - 1) / (m + 1), |t| < 0.1716, series to t^9 (truncation < 4e-10);
+ *   2^x = 2^n 2^f, n = round(x), |f| <= 1/2, Taylor of e^(f ln 2) to degree 7
+ *   (truncation < 6e-9 relative), 2^n assembled in the exponent bits
+ *   (x clamped to [-126, 127]).  Abramowitz & Stegun 4.1.28 (atanh series)
+ *   and 4.2.1 (exponential series). */
+inline float tm_log2(float x)
+{
+    const float xs = x < 1.17549435e-38f ? x * 16777216.0f : x;   /* subnormal: scale by 2^24 */
+    const int bits = as_int(xs);
+    int e = ((bits >> 23) & 0xff) - 127 - (x < 1.17549435e-38f ? 24 : 0);
+    float m = as_float((bits & 0x007fffff) | 0x3f800000);          /* [1, 2) */
+    const int big = m > 1.41421356f;
+    m = big ? 0.5f * m : m;
+    e += big;
+    const float t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
+    const float s = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
+    return (float)e + s * 1.44269504f;
+}
+
+inline float tm_exp2(float x)
+{
+    const float xc = x < -126.0f ? -126.0f : (x > 127.0f ? 127.0f : x);
+    const int n = (int)(xc + (xc >= 0.0f ? 0.5f : -0.5f));
+    const float f = (xc - (float)n) * 0.693147181f;
+    const float p = 1.0f + f * (1.0f + f * (0.5f + f * (0.166666667f + f * (0.0416666667f
+                    + f * (0.00833333333f + f * (0.00138888889f + f * 0.000198412698f))))));
+    return p * as_float((n + 127) << 23);
+}
+
+#endif
