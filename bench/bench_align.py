@@ -34,15 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
 from merge_cl.align import align_mtb  # noqa: E402
-
-
-def _best_of(fn, repeats: int) -> tuple[float, object]:
-    best, out = float("inf"), None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+from timing import best_of  # noqa: E402
 
 
 def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: bool = False) -> dict:
@@ -62,9 +54,9 @@ def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: b
     # interleaved (ours, OpenCV, ours, ...) so that load from other jobs hits both alike
     ours_s = cv_s = float("inf")
     for _ in range(repeats):
-        t, res = _best_of(lambda: align_mtb(frames, reference=ref), 1)
+        t, res = best_of(lambda: align_mtb(frames, reference=ref), 1)
         ours_s = min(ours_s, t)
-        t, cv_off = _best_of(run_cv, 1)
+        t, cv_off = best_of(run_cv, 1)
         cv_s = min(cv_s, t)
     out = {
         "shape": list(frames[0].shape),
@@ -81,7 +73,7 @@ def time_align(frames: Sequence[np.ndarray], repeats: int = 3, with_reference: b
     if with_reference:
         from tests import reference_mtb
 
-        rs, roff = _best_of(lambda: reference_mtb.align_mtb(frames, reference=ref), 1)
+        rs, roff = best_of(lambda: reference_mtb.align_mtb(frames, reference=ref), 1)
         out["reference_s"] = rs
         out["reference_offsets"] = [list(o) for o in roff]
     return out

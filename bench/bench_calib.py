@@ -36,15 +36,7 @@ from calib.debevec import calibrate_debevec  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
 from capture.sim.camera import SimCamera  # noqa: E402
-
-
-def best_of(fn, repeats: int):
-    best, out = float("inf"), None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+from timing import best_of  # noqa: E402
 
 
 def curve_error(inv: np.ndarray, truth: np.ndarray) -> float:

@@ -43,21 +43,12 @@ import reference_tonemap as ref  # noqa: E402
 from capture.sim.camera import SimCamera  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
 from merge_cl.tonemap import tonemap  # noqa: E402
+from timing import best_of  # noqa: E402
 
 # bytes per pixel of device buffers (float32 images, uint8 flags, uint8 RGB out), from the modules
 # reinhard-local: padded luminance (+ 2·pad columns per row, not counted), row scratch (reused as k),
 # two blur levels, chosen, done flags, uint8 out; drago: k, out; durand: log I, base, k, out (grid is tiny)
 DEVICE_BYTES_PER_PX = {"reinhard": 3, "reinhard-local": 5 * 4 + 1 + 3, "drago": 4 + 3, "durand": 3 * 4 + 3}
-
-
-def best_of(fn, repeats: int):
-    fn()  # warm-up: program build, first-touch of buffers
-    best, out = float("inf"), None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def srgb_decode(v8: np.ndarray) -> np.ndarray:
@@ -117,7 +108,7 @@ def main() -> int:
     print(header)
     print("-" * len(header))
     for name, reference in references.items():
-        t_ours, ours = best_of(lambda: tonemap(rad, name), args.repeats)
+        t_ours, ours = best_of(lambda: tonemap(rad, name), args.repeats, warmup=True)
         r_ours = tonemap(small, name)
         r_ref = ref.encode_srgb8(reference(small.astype(np.float64)))
         d = np.abs(r_ours.astype(np.int16) - r_ref)
@@ -126,7 +117,7 @@ def main() -> int:
             cv_label, make = cv_ops[name]
             if cv_label not in cv_times:
                 op = make()
-                cv_times[cv_label], cv_outs[cv_label] = best_of(lambda: op.process(bgr), args.repeats)
+                cv_times[cv_label], cv_outs[cv_label] = best_of(lambda: op.process(bgr), args.repeats, warmup=True)
             t_cv = cv_times[cv_label]
             agree = agreement(ours, cv_outs[cv_label])
         cv_ms = f"{1e3 * t_cv:10.0f}" if t_cv else f"{'—':>10}"
