@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench bench-scaling bench-soak clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,8 +19,21 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# On demand, never in CI: speed against OpenCV in the same run (merge, align, preview, memory),
+# calibration (OpenCV's Robertson alone takes minutes at 12 MP), tone mapping, radiance accuracy.
 bench: $(STAMP)
 	$(PY) bench/run.py
+	$(PY) bench/bench_calib.py
+	$(PY) bench/bench_tonemap.py
+	$(PY) bench/accuracy.py
+
+# Time and peak memory against megapixels and frame count (writes bench/scaling.png).
+bench-scaling: $(STAMP)
+	$(PY) bench/scaling.py
+
+# The daemon at 12 MP × 5 frames for two minutes: brackets/s, peak memory, drops, stage times.
+bench-soak: $(STAMP)
+	$(PY) bench/soak.py 120
 
 clean:
 	rm -rf out .pytest_cache

@@ -29,9 +29,11 @@ def test_sighup_reloads_config_and_keeps_it_when_the_new_one_is_bad(tmp_path):
     cfg = tmp_path / "hdrcap.toml"
     d = Daemon(tmp_path, "--camera", CAM, config="[bracket]\nframes = 3\n")
     d.wait_for(lambda d: d.written() >= 1, what="first bracket")
-    cfg.write_text("[bracket]\nframes = 4\n")
+    cfg.write_text("[bracket]\nframes = 4\n[output]\nformat = \"hdr\"\n")  # the format needs a restart
     d.proc.send_signal(signal.SIGHUP)
     d.wait_for(lambda d: any(e.get("event") == "reloaded" for e in d.events), what="reload")
+    restart = [e for e in d.events if e.get("event") == "reload_needs_restart"]
+    assert restart and "fmt" in restart[0]["msg"]
     n = d.written()
     d.wait_for(lambda d: d.written() >= n + 2, what="brackets after the reload")
     cfg.write_text("[bracket]\nframes = 5\nfarmes = 2\n")  # a typo: the whole file is refused
@@ -46,6 +48,7 @@ def test_sighup_reloads_config_and_keeps_it_when_the_new_one_is_bad(tmp_path):
     counts = [len(json.loads(r["nominal_s"])) for r in _written(catalog_rows(d.out))]
     assert counts[0] == 3 and counts[-1] == 4 and 5 not in counts
     assert counts == sorted(counts)  # 3 … 3, 4 … 4: the new plan from one bracket on, never back
+    assert not list(d.out.glob("*/*.hdr"))  # the running format stays until a restart
 
 
 def test_camera_timeouts_discard_only_that_bracket_without_reopening(tmp_path):

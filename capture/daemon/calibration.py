@@ -16,6 +16,22 @@ pixels across frame pairs). When the last ``drift_window`` brackets all
 exceed ``drift_threshold_stops`` a "calibration drift" warning is logged once
 and the ``hdrcap_calibration_drift`` gauge goes to 1, back to 0 (with a log
 line) when a bracket agrees again.
+
+Flat field and absolute luminance (issue 6, as ``hdrcap merge --flat-field
+--units cd/m2``): with ``calibration.flat_field = true`` the radiance is
+divided by the camera's current stored vignetting model
+(:func:`calib.vignetting.correct_vignetting`'s gain); with ``output.units =
+"cd/m2"`` it is multiplied by the stored absolute scale k
+(:func:`calib.absolute.to_luminance_units`), so Y = 0.2126R + 0.7152G +
+0.0722B is in cd/m². Both are looked up once at start, like the curve
+(:func:`choose_corrections`), and folded into one per-pixel factor k / V
+applied in place to the merged buffer. Choices: ``calibration.lens`` /
+``calibration.aperture`` pick the exact stored settings of both records
+(neither given: the camera's newest record of any settings, as
+``hdrcap calibrate-flat``'s lookup); the absolute scale is looked up with
+those same settings and no ISO key; a missing record or store is a
+:class:`ConfigError` naming the key (exit 2), and a vignetting model for
+another frame size discards each bracket with a message naming the key.
 """
 
 from __future__ import annotations
@@ -32,7 +48,7 @@ from ..camera import CameraIdentity
 from .config import ConfigError
 from .logs import event
 
-__all__ = ["CurveChoice", "choose_curve", "DriftMonitor"]
+__all__ = ["CurveChoice", "choose_curve", "Corrections", "choose_corrections", "DriftMonitor"]
 
 log = logging.getLogger("hdrcap.daemon.calibration")
 
@@ -78,6 +94,96 @@ def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: 
     event(log, logging.WARNING, "no_stored_curve", f"no curve for camera {who} in {path}: "
           "recovering one from the first bracket", store=str(path))
     return CurveChoice(None, None, "recover", path, noise)
+
+
+@dataclass(frozen=True)
+class Corrections:
+    """The stored flat field and absolute scale the daemon applies after every merge.
+
+    ``flat`` and ``absolute`` are :class:`calib.store.StoredModel` records
+    (value :class:`calib.vignetting.VignettingModel` / :class:`calib.absolute.AbsoluteScale`)
+    or None; ``factor`` is k / V — H×W×1 (radial model) or H×W×3 float32 — or the scalar k.
+    """
+
+    flat: object | None
+    absolute: object | None
+    factor: np.ndarray | float
+
+    def apply(self, radiance: np.ndarray) -> None:
+        """Multiply ``radiance`` (H×W×3 float32) by k / V in place; ValueError naming the key on a size mismatch."""
+        if self.flat is not None:
+            m = self.flat.value
+            if radiance.shape[:2] != (m.height, m.width):
+                raise ValueError(f"calibration.flat_field: vignetting record {self.flat.id} is for "
+                                 f"{m.width}x{m.height} frames, this bracket is "
+                                 f"{radiance.shape[1]}x{radiance.shape[0]}")
+        np.multiply(radiance, self.factor, out=radiance)
+
+    def metadata(self) -> tuple[dict[str, str], dict[str, object] | None]:
+        """(``hdrcap:`` attributes, OpenEXR standard attributes) as ``hdrcap merge`` writes them."""
+        from calib.absolute import REC709_CHROMATICITIES, UNITS_CD_M2
+
+        meta: dict[str, str] = {}
+        if self.flat is not None:
+            meta["flat_field"] = f"store#{self.flat.id} ({self.flat.value.describe()})"
+        if self.absolute is None:
+            return meta, None
+        meta["units"] = f"{UNITS_CD_M2} (linear sRGB/Rec.709 primaries; luminance Y = 0.2126R + 0.7152G + 0.0722B)"
+        meta["absolute_scale"] = f"{self.absolute.value.factor!r} (store#{self.absolute.id})"
+        return meta, {"whiteLuminance": 1.0, "chromaticities": REC709_CHROMATICITIES}
+
+
+def choose_corrections(identity: CameraIdentity, store_path: Path | None, flat_field: bool, units: str,
+                       lens: str | None, aperture: float | None, curve: CurveChoice) -> Corrections | None:
+    """Look the camera's vignetting model / absolute scale up (read-only) once at start; None when neither is on.
+
+    ConfigError naming ``calibration.flat_field`` or ``output.units`` when the record (or the store) is missing.
+    """
+    if not flat_field and units != "cd/m2":
+        return None
+    from calib.store import CalibrationStore, CameraKey, StoreError, default_store_path
+
+    from ..commands.calibrate_absolute import check_provenance
+
+    path = Path(store_path) if store_path is not None else default_store_path()
+    key = CameraKey(identity.make, identity.model, identity.serial)
+    settings: dict[str, str] = {}
+    if lens is not None:
+        settings["lens"] = lens
+    if aperture is not None:
+        settings["aperture"] = f"{float(aperture):g}"
+    which = f" with {settings}" if settings else ""
+    wanted = [k for k, on in (("calibration.flat_field", flat_field), ("output.units", units == "cd/m2")) if on]
+    if not path.is_file():
+        raise ConfigError(f"{wanted[0]}: calibration store {path} does not exist "
+                          f"(run hdrcap calibrate-flat / calibrate-absolute)")
+    try:
+        with CalibrationStore(path, readonly=True) as store:
+            flat = store.current_vignetting(key, settings or None) if flat_field else None
+            absolute = store.current_absolute_scale(key, settings or None) if units == "cd/m2" else None
+    except StoreError as exc:
+        raise ConfigError(f"calibration.store: {exc}") from None
+    if flat_field and flat is None:
+        raise ConfigError(f"calibration.flat_field: no vignetting model stored for {key}{which} in {path} "
+                          "(run hdrcap calibrate-flat)")
+    if units == "cd/m2" and absolute is None:
+        raise ConfigError(f"output.units: \"cd/m2\" but no absolute scale stored for {key}{which} in {path} "
+                          "(run hdrcap calibrate-absolute)")
+    k = float(absolute.value.factor) if absolute is not None else 1.0
+    factor: np.ndarray | float = k
+    if flat is not None:
+        gain = flat.value.gain()
+        if flat.value.kind == "radial":  # one plane repeated over the channels: keep one
+            gain = gain[..., :1]
+        factor = np.ascontiguousarray(np.float32(k) / gain, dtype=np.float32)
+        event(log, logging.INFO, "flat_field_from_store", f"flat field: vignetting model {flat.id} from {path} "
+              f"({flat.value.describe()})", vignetting_id=flat.id, store=str(path))
+    if absolute is not None:
+        event(log, logging.INFO, "absolute_from_store", f"units cd/m2: absolute scale {absolute.id} from {path} "
+              f"({k:.6g} cd/m² per unit)", absolute_id=absolute.id, store=str(path))
+        curve_desc = f"store:{path}#{curve.curve_id}" if curve.curve_id is not None else curve.source
+        check_provenance(absolute, curve_desc, flat is not None)
+    return Corrections(flat, absolute, factor)
 
 
 class DriftMonitor:

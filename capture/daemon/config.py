@@ -81,11 +81,15 @@ class DaemonConfig:
     fmt: str = ".exr"
     save_frames: bool = False
     preview_quality: int = 92
+    units: str = "relative"  # relative | cd/m2 (the stored absolute scale; exr only)
     # [calibration]
     store_path: Path | None = None  # None: calib.store.default_store_path()
     on_missing_curve: str = "recover"  # recover | refuse
     drift_threshold_stops: float = 0.15
     drift_window: int = 5
+    flat_field: bool = False  # divide by the camera's stored vignetting model
+    calib_lens: str | None = None  # settings that pick the stored vignetting model / absolute scale
+    calib_aperture: float | None = None
     # [pipeline]
     queue_size: int = 2
     on_full: str = "wait"  # wait | drop_oldest
@@ -184,6 +188,13 @@ def _format(v: Any) -> str:
     return "." + _choice("exr", "hdr")(v)
 
 
+def _lens(v: Any) -> str:
+    s = _str(v).strip()
+    if not s:
+        raise ValueError("must not be empty (leave the key out to match any lens)")
+    return s
+
+
 def _tz(v: Any) -> str:
     s = _str(v)
     try:
@@ -270,12 +281,16 @@ _SCHEMA: dict[str, dict[str, tuple[str, Callable[[Any], Any]]]] = {
         "format": ("fmt", _format),
         "save_frames": ("save_frames", _bool),
         "preview_quality": ("preview_quality", _int(1, 100)),
+        "units": ("units", _choice("relative", "cd/m2")),
     },
     "calibration": {
         "store": ("store_path", _path),
         "on_missing_curve": ("on_missing_curve", _choice("recover", "refuse")),
         "drift_threshold_stops": ("drift_threshold_stops", _num(0.0, 10.0, lo_open=True)),
         "drift_window": ("drift_window", _int(1, 1000)),
+        "flat_field": ("flat_field", _bool),
+        "lens": ("calib_lens", _lens),
+        "aperture": ("calib_aperture", _num(0.0, 1000.0, lo_open=True)),
     },
     "pipeline": {
         "queue_size": ("queue_size", _int(1, 64)),
@@ -403,6 +418,9 @@ def _cross_check(cfg: DaemonConfig, where: str) -> None:
         raise ConfigError(f"{where}bracket.max_exposure: must be >= bracket.min_exposure")
     if cfg.auto_max_frames < cfg.auto_min_frames:
         raise ConfigError(f"{where}bracket.auto_max_frames: must be >= bracket.auto_min_frames")
+    if cfg.units == "cd/m2" and cfg.fmt != ".exr":
+        raise ConfigError(f"{where}output.units: \"cd/m2\" needs output.format = \"exr\" "
+                          f"(only OpenEXR carries the units attributes), got \"{cfg.fmt.lstrip('.')}\"")
     if cfg.schedule_mode == "windows":
         if not cfg.windows:
             raise ConfigError(f"{where}schedule.windows: mode \"windows\" needs at least one window")

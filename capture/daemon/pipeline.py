@@ -38,6 +38,10 @@ written), returned when the bracket is written or discarded, so the largest
 per-bracket array is never reallocated. A response curve recovered from the
 first bracket (no stored curve) is solved on a ≤ 1 MP strided subsample
 (histogram sampling needs no pixel correspondence) and reused.
+With ``calibration.flat_field`` / ``output.units = "cd/m2"`` the merged
+buffer is multiplied in place by k / V (:class:`.calibration.Corrections`)
+before the statistics and the preview, and the EXR carries the same
+attributes as ``hdrcap merge --flat-field --units cd/m2``.
 
 Sources (:mod:`.sources`): a camera the capture stage drives, or a watched
 folder (``folder://``) whose brackets arrive as grouped.
@@ -73,7 +77,7 @@ from ..outputs import BracketPaths, bracket_paths, write_preview
 from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
 from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
 from .autobracket import plan_auto_bracket
-from .calibration import CurveChoice, DriftMonitor
+from .calibration import CurveChoice, DriftMonitor, choose_corrections
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
 from .faults import check_write, disk_usage
@@ -187,6 +191,9 @@ class Pipeline:
         self.identity = camera.identity
         self.supported = camera.supported_exposures_s()
         self.curve = curve
+        # Flat field / absolute scale (calibration.flat_field, output.units): looked up once, like the curve.
+        self.corrections = choose_corrections(camera.identity, cfg.store_path, cfg.flat_field, cfg.units,
+                                              cfg.calib_lens, cfg.calib_aperture, curve)
         self._run_noise = None  # noise model fitted on the first bracket when none is stored
         self.catalog = catalog
         self.metrics = Metrics()
@@ -231,6 +238,7 @@ class Pipeline:
     def apply_config(self, cfg: DaemonConfig) -> None:
         """Take over the settings a running pipeline can change (SIGHUP)."""
         plan = self._fixed_plan(cfg)
+        cfg = self._pin_corrections(cfg)
         with self._lock:
             self.cfg = cfg
             self._plan = plan
@@ -241,6 +249,21 @@ class Pipeline:
                 self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics)
             self.retention.max_age_days = cfg.max_age_days
             self.retention.min_free_gb, self.retention.min_free_percent = cfg.min_free_gb, cfg.min_free_percent
+
+    def _pin_corrections(self, cfg: DaemonConfig) -> DaemonConfig:
+        """Keep the start's flat-field / units settings (looked up once, like the curve; a restart applies them)."""
+        from dataclasses import replace
+
+        keys = {"flat_field": "calibration.flat_field", "calib_lens": "calibration.lens",
+                "calib_aperture": "calibration.aperture", "units": "output.units"}
+        changed = [dotted for name, dotted in keys.items() if getattr(cfg, name) != getattr(self.cfg, name)]
+        if self.cfg.units == "cd/m2" and cfg.fmt != ".exr":
+            raise ValueError(f"output.format: the running daemon writes cd/m2 (output.units), which needs "
+                             f"\"exr\"; restart to change output.units")
+        if changed:
+            event(log, logging.WARNING, "reload_needs_restart",
+                  f"SIGHUP: {', '.join(changed)} changed; the running flat field / units are kept until a restart")
+        return replace(cfg, **{name: getattr(self.cfg, name) for name in keys})
 
     def current_plan(self) -> list[float]:
         with self._lock:
@@ -541,6 +564,10 @@ class Pipeline:
         if noise is None and cfg.weighting == "noise":
             self._run_noise = res.noise
         job.times_used = np.asarray(times, dtype=np.float64)
+        # Auto-bracketing predicts codes from relative radiance: keep a copy taken before the corrections.
+        relative_small = np.array(subsample(res.radiance), copy=True)
+        if self.corrections is not None:
+            self.corrections.apply(res.radiance)  # in place on the pooled buffer, before stats and preview
         job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, inv, source
         job.preview = tonemap(res.radiance, cfg.preview_operator)
         job.stats = radiance_stats(res.radiance)
@@ -550,7 +577,7 @@ class Pipeline:
             self._warn("calibration_drift", "calibration drift: brackets disagree with the stored curve"
                        if self.drift.drifting else None)
         with self._lock:  # a small copy: the buffer goes back to the pool
-            self._last_radiance = (subsample(res.radiance), inv, subsample(res.clipped))
+            self._last_radiance = (relative_small, inv, subsample(res.clipped))
         self.metrics.inc("hdrcap_brackets_merged_total")
         return True
 
@@ -605,8 +632,12 @@ class Pipeline:
             }
             if job.offsets is not None:
                 meta["offsets"] = str(job.offsets)
+            exr_attributes = None
+            if self.corrections is not None:
+                extra, exr_attributes = self.corrections.metadata()
+                meta.update(extra)
             check_write(paths.radiance)
-            write_radiance(paths.radiance, job.radiance, meta)
+            write_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes)
             written.append(paths.radiance)
             check_write(paths.preview)
             write_preview(paths.preview, job.preview, self.cfg.preview_quality)

@@ -177,15 +177,17 @@ def _reload(pipe: Pipeline, config_path, overrides) -> None:
     if config_path is None:
         event(log, logging.WARNING, "reload_skipped", "SIGHUP: no config file to reload (started without --config)")
         return
+    old = pipe.cfg
     try:
-        new = replace(load_config(config_path, overrides), brackets=pipe.cfg.brackets)
+        new = replace(load_config(config_path, overrides), brackets=old.brackets)
+        # Settings that only a restart can change keep their running values.
+        changed = [f for f in _RESTART_FIELDS if getattr(old, f) != getattr(new, f)]
+        new = replace(new, **{f: getattr(old, f) for f in changed})
         pipe.apply_config(new)
     except (ConfigError, ValueError) as exc:
         event(log, logging.ERROR, "reload_failed", f"SIGHUP: config not reloaded, keeping the running one: {exc}")
         return
-    old = pipe.cfg
     setup_logging(new.log_format, new.log_level)
-    changed = [f for f in _RESTART_FIELDS if getattr(old, f) != getattr(new, f)]
     if changed:
         event(log, logging.WARNING, "reload_needs_restart",
               f"SIGHUP: {', '.join(changed)} changed; takes effect after a restart")
