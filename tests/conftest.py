@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import sys
+
 import pytest
 
 from capture.bracket import Bracket, capture_bracket, plan_bracket
@@ -38,3 +40,17 @@ def sim_bracket() -> SimBracketFactory:
         return cache[key]
 
     return make
+
+
+@pytest.fixture(autouse=True)
+def _no_stray_daemons():
+    """A daemon subprocess a failed test did not stop is killed, so it cannot outlive the run."""
+    yield
+    mod = sys.modules.get("test_daemon")
+    if mod is None:
+        return
+    for proc in mod.Daemon.spawned:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    mod.Daemon.spawned.clear()

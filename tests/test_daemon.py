@@ -42,6 +42,8 @@ CAM = "sim://?scene=checker&width=160&height=120&shake=2"
 
 
 class Daemon:
+    spawned: list[subprocess.Popen] = []
+
     """``hdrcap daemon`` in a subprocess with JSON logs; collects its log events."""
 
     def __init__(self, tmp: Path, *args: str, config: str | None = None, env: dict[str, str] | None = None):
@@ -54,6 +56,7 @@ class Daemon:
             cmd += ["--config", str(cfg)]
         e = {**os.environ, "HDRCAP_STORE": str(tmp / "no-store.sqlite"), **(env or {})}
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        Daemon.spawned.append(self.proc)  # killed after the test if still running (conftest)
         self.events: list[dict] = []
         self.stdout: list[str] = []
         self._lock = threading.Lock()
