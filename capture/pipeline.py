@@ -54,10 +54,30 @@ def linear_inverse_response() -> np.ndarray:
 
 
 def to_8bit_for_alignment(frame: np.ndarray) -> np.ndarray:
-    """MTB works on 8-bit grey levels; 16-bit frames are scaled down (the median/percentile is scale-free)."""
+    """8-bit grey levels for MTB from an 8- or 16-bit frame.
+
+    16-bit frames hold linear data of some bit depth (12/14-bit raw in uint16,
+    or developed RAW scaled to 16 bits): the depth is taken from the largest
+    value, and the values go through a square root before 8-bit quantisation,
+    so dark levels are not all crushed into a few codes. MTB thresholds at
+    percentiles, so this monotone mapping changes nothing but how finely the
+    levels (and the ±4-level exclusion band) resolve the signal.
+    """
     if frame.dtype == np.uint8:
         return frame
-    return (frame >> 8).astype(np.uint8)
+    bits = max(8, int(frame.max()).bit_length())
+    return _sqrt_lut(bits)[frame]
+
+
+_SQRT_LUTS: dict[int, np.ndarray] = {}
+
+
+def _sqrt_lut(bits: int) -> np.ndarray:
+    lut = _SQRT_LUTS.get(bits)
+    if lut is None:
+        v = np.arange(1 << 16, dtype=np.float64) / ((1 << bits) - 1)
+        lut = _SQRT_LUTS[bits] = np.round(255.0 * np.sqrt(np.minimum(v, 1.0))).astype(np.uint8)
+    return lut
 
 
 def check_options(exposure_source: str, tonemap_operator: str | None = None) -> None:
