@@ -53,20 +53,26 @@ def linear_inverse_response() -> np.ndarray:
     return np.tile(np.maximum(z, 0.5 / 257.0) / 255.0, (3, 1))
 
 
-def to_8bit_for_alignment(frame: np.ndarray) -> np.ndarray:
+def to_8bit_for_alignment(frame: np.ndarray, bits: int | None = None) -> np.ndarray:
     """8-bit grey levels for MTB from an 8- or 16-bit frame.
 
     16-bit frames hold linear data of some bit depth (12/14-bit raw in uint16,
-    or developed RAW scaled to 16 bits): the depth is taken from the largest
-    value, and the values go through a square root before 8-bit quantisation,
+    or developed RAW scaled to 16 bits): ``bits`` is that depth — pass the
+    bracket's (:func:`bracket_bit_depth`) so every frame is scaled alike; by
+    default the frame's own largest value decides. The values go through a
+    square root before 8-bit quantisation,
     so dark levels are not all crushed into a few codes. MTB thresholds at
     percentiles, so this monotone mapping changes nothing but how finely the
     levels (and the ±4-level exclusion band) resolve the signal.
     """
     if frame.dtype == np.uint8:
         return frame
-    bits = max(8, int(frame.max()).bit_length())
-    return _sqrt_lut(bits)[frame]
+    return _sqrt_lut(bracket_bit_depth([frame]) if bits is None else bits)[frame]
+
+
+def bracket_bit_depth(frames: Sequence[np.ndarray]) -> int:
+    """Bit depth of linear 16-bit data, from the largest value in the bracket (at least 8)."""
+    return max(8, max(int(f.max()) for f in frames).bit_length())
 
 
 _SQRT_LUTS: dict[int, np.ndarray] = {}
@@ -103,7 +109,8 @@ def align_frames(
     if not align:
         ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
         return None, None, ref
-    alignment = align_mtb([to_8bit_for_alignment(f) for f in frames], reference=reference, times=times)
+    bits = bracket_bit_depth(frames) if frames[0].dtype == np.uint16 else None
+    alignment = align_mtb([to_8bit_for_alignment(f, bits) for f in frames], reference=reference, times=times)
     ref = alignment.reference
     rx, ry = alignment.offsets[ref]
     offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]

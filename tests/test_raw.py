@@ -239,11 +239,12 @@ def test_folder_groups_dngs_by_capture_time_and_exposure(tmp_path, sim_bracket):
 
 def test_raw_brackets_align_exactly(sim_bracket):
     """12-bit linear frames (uint16 holding 0..4095) still align to the true shifts."""
-    from capture.pipeline import to_8bit_for_alignment
+    from capture.pipeline import bracket_bit_depth, to_8bit_for_alignment
     from merge_cl.align import align_mtb
 
     cam, br = sim_bracket(raw_bits=12, shake=8, count=5, scene="window", seed=2)
-    grey = [to_8bit_for_alignment(f) for f in br.pixels]
+    assert bracket_bit_depth(br.pixels) == 12
+    grey = [to_8bit_for_alignment(f, 12) for f in br.pixels]
     assert all(g.dtype == np.uint8 and g.max() > 128 for g in grey)  # the 8-bit range is used
     res = align_mtb(grey, times=br.times_s)
     expected = [cam.truth.expected_offset(f, br.frames[res.reference]) for f in br.frames]
