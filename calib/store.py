@@ -286,6 +286,18 @@ class CalibrationStore:
         residual = None if not np.isfinite(curve.residual) else float(curve.residual)
         created = datetime.now(timezone.utc).isoformat(timespec="microseconds")
         chk = _checksum(camera, st, curve.method, params, summary, residual, inv, unc, created)
+        return self._insert(
+            camera, f"a curve for {camera}",
+            "INSERT INTO curves (camera_id, settings, method, params, summary, residual, inverse, "
+            "unconstrained, created_at, checksum) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (st, curve.method, params, summary, residual, inv, unc, created, chk))
+
+    def _insert(self, camera: CameraKey, what: str, sql: str, values: tuple) -> int:
+        """One record for ``camera`` (its row created if new) in one write transaction; returns its id.
+
+        ``sql`` takes the camera's row id first, then ``values``. ``BEGIN IMMEDIATE`` takes the
+        write lock up front, so a concurrent writer waits (busy timeout) instead of failing midway.
+        """
         try:
             self._db.execute("BEGIN IMMEDIATE")
             try:
@@ -293,16 +305,13 @@ class CalibrationStore:
                                  (camera.make, camera.model, camera.serial))
                 cam_id = self._db.execute("SELECT id FROM cameras WHERE make=? AND model=? AND serial=?",
                                           (camera.make, camera.model, camera.serial)).fetchone()[0]
-                cur = self._db.execute(
-                    "INSERT INTO curves (camera_id, settings, method, params, summary, residual, inverse, "
-                    "unconstrained, created_at, checksum) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (cam_id, st, curve.method, params, summary, residual, inv, unc, created, chk))
+                cur = self._db.execute(sql, (cam_id, *values))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
         except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path}: cannot add a curve for {camera} ({exc})") from None
+            raise StoreError(f"{self.path}: cannot add {what} ({exc})") from None
         return int(cur.lastrowid)
 
     def pin(self, curve_id: int) -> None:
@@ -392,23 +401,10 @@ class CalibrationStore:
         st, pj = _settings_json(settings), _dumps(dict(params))
         created = datetime.now(timezone.utc).isoformat(timespec="microseconds")
         chk = _model_checksum(kind, camera, st, pj, data, created)
-        try:
-            self._db.execute("BEGIN IMMEDIATE")
-            try:
-                self._db.execute("INSERT OR IGNORE INTO cameras (make, model, serial) VALUES (?, ?, ?)",
-                                 (camera.make, camera.model, camera.serial))
-                cam_id = self._db.execute("SELECT id FROM cameras WHERE make=? AND model=? AND serial=?",
-                                          (camera.make, camera.model, camera.serial)).fetchone()[0]
-                cur = self._db.execute(
-                    "INSERT INTO models (camera_id, kind, settings, params, data, created_at, checksum) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?)", (cam_id, kind, st, pj, data, created, chk))
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
-                raise
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path}: cannot add a {kind} record for {camera} ({exc})") from None
-        return int(cur.lastrowid)
+        return self._insert(
+            camera, f"a {kind} record for {camera}",
+            "INSERT INTO models (camera_id, kind, settings, params, data, created_at, checksum) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?)", (kind, st, pj, data, created, chk))
 
     _SELECT_MODEL = ("SELECT o.id, m.make, m.model, m.serial, o.kind, o.settings, o.params, o.data, o.created_at, "
                      "o.checksum FROM models o JOIN cameras m ON m.id = o.camera_id")
