@@ -50,19 +50,21 @@ Choices where the paper is silent:
   increasing-exposure order.
 * **Where it cannot work** (measured, not fixed): on ``memorial`` (16 film
   scans 1 stop apart) every order 1..10 is refused as not positive and
-  increasing over the constrained codes 5..250, and on the simulated camera
-  the merged radiance is 0.064 (filmic), 0.066 (perchannel), 0.103 (linear)
-  stops RMS off the truth, not 0.06.  Cause: the fit minimises *absolute*
-  errors of ``I`` in linear exposure, so codes whose exposure is a small
-  fraction of ``I(1)`` (the toe: film's spans several stops below code 50;
-  a linear camera's bottom codes are a few thousandths of full scale) weigh
-  almost nothing, and an order-≤10 polynomial fitted to the bright codes
-  dips below zero or turns down there.  Refusing such a curve (instead of
-  clamping it) is deliberate: its low codes would carry no information.
-* **Curve**: ``I(z / 255)`` at the constrained codes; codes where the
-  polynomial is not positive, or that no sample constrains, are filled /
-  extrapolated in ``ln I`` as in :mod:`calib.debevec`, then made strictly
-  increasing (isotonic regression); normalised so that code 128 is 1.
+  increasing over the constrained codes 5..250.  Cause: the fit minimises
+  *absolute* errors of ``I`` in linear exposure, so codes whose exposure is a
+  small fraction of ``I(1)`` (film's toe spans several stops below code 50)
+  weigh almost nothing, and an order-≤10 polynomial fitted to the bright
+  codes dips below zero or turns down there.  Refusing such a curve (instead
+  of clamping it) is deliberate: its low codes would carry no information.
+* **Curve**: ``I(z / 255)`` at the constrained codes, continued outwards with
+  the polynomial itself while it stays positive and strictly increasing (the
+  paper's model spans ``M`` in 0..1; a log-linear extrapolation from codes
+  5..12 instead put a linear camera's codes 1..4 up to 0.4 stop off, and
+  the merged radiance 0.10 stop RMS off the truth instead of 0.05);
+  beyond that, and at codes no sample constrains, filled / extrapolated in
+  ``ln I`` as in :mod:`calib.debevec`, then made strictly increasing
+  (isotonic regression); normalised so that code 128 is 1.  Codes outside the
+  constrained range stay flagged ``unconstrained``.
 """
 
 from __future__ import annotations
@@ -111,6 +113,23 @@ def _fit_poly(pairs, ratios: NDArray[np.float64], order: int) -> NDArray[np.floa
 def _poly_table(c: NDArray[np.float64]) -> NDArray[np.float64]:
     m = np.arange(N_CODES) / 255.0
     return np.polynomial.polynomial.polyval(m, c)
+
+
+def _polynomial_continuation(tab: NDArray[np.float64], valid: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Codes where the polynomial itself is used: the constrained ones, continued outwards while it stays
+    positive and strictly increasing (the model of the paper spans 0..1; where the polynomial turns, the
+    ends are extrapolated in ``ln I`` instead)."""
+    use = valid.copy()
+    idx = np.flatnonzero(valid)
+    z = int(idx[0])
+    while z > 1 and 0 < tab[z - 1] < tab[z]:
+        z -= 1
+        use[z] = True
+    z = int(idx[-1])
+    while z < N_CODES - 1 and tab[z + 1] > tab[z]:
+        z += 1
+        use[z] = True
+    return use
 
 
 def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter):
@@ -224,8 +243,9 @@ def calibrate_mitsunaga_nayar(
     unconstrained = np.empty((len(tuples), N_CODES), dtype=bool)
     for c, tab in enumerate(tables):
         valid = constrained[c] & (tab > 0)
-        g = _fill_log(np.log(np.where(valid, tab, 1.0)), valid)
-        g = _extrapolate_ends(g, valid, 8, 1e-4)
+        model = _polynomial_continuation(tab, valid)
+        g = _fill_log(np.log(np.where(model, tab, 1.0)), model)
+        g = _extrapolate_ends(g, model, 8, 1e-4)
         hits = np.bincount(tuples[c][0].ravel(), minlength=N_CODES).astype(np.float64)
         g_all[c] = _monotone(g - g[NORM_CODE], 1.0 + hits)
         unconstrained[c] = ~valid

@@ -100,7 +100,7 @@ def test_mitsunaga_nayar_ratios_and_merge(sim_bracket, curve_name):
     truth = cam.truth.radiance(br.frames[0])
     err = rms(log2_errors_after_scale(rad, truth, seen_mask(truth, br.times_s, inverse_response(curve_name))))
     print(f"[mitsunaga-nayar] {curve_name}: order {c.params['order']}, merged radiance {err:.4f} stops RMS")
-    assert err <= 0.06 if curve_name in ("gamma", "srgb") else err <= 0.11
+    assert err <= 0.06
 
 
 def test_jpeg_frames(sim_bracket):
