@@ -16,6 +16,7 @@ from PIL import Image
 from calib.store import CalibrationStore, CameraKey
 from capture.cli import main
 from capture.radiance_io import read_radiance
+from capture.sim import inverse_response
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = "sim://?width=240&height=180&curve=gamma&seed=3"
@@ -226,3 +227,70 @@ def test_calibrate_stores_a_noise_model_that_merge_uses(tmp_path, capsys):
     assert main(args) == 0
     _, meta = read_radiance(out)
     assert meta["noise_model"].startswith(f"store:{store}#{model.id}")
+
+
+def _marked_bracket(sim_bracket, tmp_path):
+    """A sim bracket as PNG files with a pure-blue marker block in every other frame (as memorial's scans)."""
+    _, br = sim_bracket(curve="gamma", shake=0, width=320, height=240)
+    paths = []
+    for k, p in enumerate(br.pixels):
+        q = p.copy()
+        if k % 2 == 0:
+            q[40:200, 20:180] = (0, 0, 255)
+        path = tmp_path / f"f{k}.png"
+        cv2.imwrite(str(path), q[..., ::-1])
+        paths.append(path)
+    times = [f"{t:.10g}" for t in br.times_s]
+    return paths, times
+
+
+def _stored_error(store: Path, name: str) -> float:
+    with CalibrationStore(store, readonly=True) as st:
+        inv = st.current_curve(CameraKey.parse(name)).curve.inverse
+    d = np.log2(inv[:, 10:246]) - np.log2(inverse_response("gamma")[:, 10:246])
+    d -= d.mean(axis=1, keepdims=True)
+    return float(np.sqrt(np.mean(d**2)))
+
+
+def test_calibrate_mask_file_and_marker_colour(sim_bracket, tmp_path, capsys):
+    paths, times = _marked_bracket(sim_bracket, tmp_path)
+    store = tmp_path / "s.sqlite"
+    base = ["calibrate", "--from", *paths, "--times", *times, "--store", store]
+    assert run_cli([*base, "--camera-id", "plain"], capsys)[0] == 0
+    assert run_cli([*base, "--camera-id", "colour", "--mask-colour", "0,0,255"], capsys)[0] == 0
+    keep = np.full((240, 320), 255, np.uint8)
+    keep[40:200, 20:180] = 0
+    cv2.imwrite(str(tmp_path / "keep.png"), keep)
+    assert run_cli([*base, "--camera-id", "file", "--mask", tmp_path / "keep.png"], capsys)[0] == 0
+    plain, colour, file = (_stored_error(store, n) for n in ("plain", "colour", "file"))
+    print(f"[calibrate --mask] curve error plain {plain:.4f} colour {colour:.4f} file {file:.4f} stops RMS")
+    assert colour < 0.05 and file < 0.05, (colour, file)
+    assert plain > 10 * max(colour, file), (plain, colour, file)
+    # exactly the API's masked solve on the same frames
+    from calib.debevec import calibrate_debevec
+
+    px = [cv2.imread(str(p))[..., ::-1] for p in paths]
+    api = calibrate_debevec(px, [float(t) for t in times], mask=keep > 0).inverse
+    with CalibrationStore(store, readonly=True) as st:
+        for name in ("colour", "file"):
+            np.testing.assert_allclose(st.current_curve(CameraKey.parse(name)).curve.inverse, api, rtol=1e-9)
+
+
+def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
+    paths, times = _marked_bracket(sim_bracket, tmp_path)
+    store = tmp_path / "s.sqlite"
+    base = ["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", "x"]
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((10, 10), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "black.png"), np.zeros((240, 320), np.uint8))
+    (tmp_path / "junk.png").write_bytes(b"not an image")
+    cases = [(["--mask", tmp_path / "small.png"], "small.png: 10×10 but the frames are 320×240"),
+             (["--mask", tmp_path / "black.png"], "the mask leaves no pixel"),
+             (["--mask", tmp_path / "junk.png"], "junk.png: not an image"),
+             (["--mask", tmp_path / "none.png"], "none.png: no such file"),
+             (["--mask-colour", "0,0"], "--mask-colour 0,0: expected R,G,B"),
+             (["--mask-colour", "0,0,256"], "--mask-colour 0,0,256: expected R,G,B")]
+    for extra, msg in cases:
+        rc, out, err = run_cli([*base, *extra], capsys)
+        assert rc == 2 and msg in err and "Traceback" not in err, (extra, err)
+        assert len(err.strip().splitlines()) == 1
+    assert not store.exists() or store_dump(store) == []

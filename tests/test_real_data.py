@@ -100,3 +100,20 @@ def test_piccante_handheld_alignment_makes_the_split_agree():
     aligned = _split_disagreement(px, times, g, res.offsets)
     unaligned = _split_disagreement(px, times, g, [(0, 0)] * len(px))
     assert np.median(aligned) < 0.5 * np.median(unaligned)
+
+
+def test_memorial_cli_mask_colour_leaves_the_markers_out(tmp_path, capsys):
+    from calib.store import CalibrationStore, CameraKey
+
+    folder, frames, times = _load("memorial")
+    px = [f.pixels for f in frames]
+    store = tmp_path / "s.sqlite"
+    rc = main(["calibrate", "--from", *(str(f.path) for f in frames), "--times", *(f"{t:.17g}" for t in times),
+               "--camera-id", "debevec-memorial", "--store", str(store), "--mask-colour", "0,0,255"])
+    assert rc == 0, capsys.readouterr().err
+    marker = np.zeros(px[0].shape[:2], bool)
+    for p in px:
+        marker |= np.all(p == (0, 0, 255), axis=2)
+    with CalibrationStore(store, readonly=True) as st:
+        stored = st.current_curve(CameraKey.parse("debevec-memorial")).curve.inverse
+    np.testing.assert_allclose(stored, calibrate_debevec(px, times, mask=~marker).inverse, rtol=1e-9)

@@ -17,14 +17,60 @@ from ..errors import EXIT_OK, UserError
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
 
-def solve(method: str, pixels, times):
+def solve(method: str, pixels, times, mask=None):
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
 
     fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
           "mitsunaga-nayar": calibrate_mitsunaga_nayar}[method]
-    return fn(pixels, times)
+    return fn(pixels, times, mask=mask)
+
+
+def parse_colour(text: str) -> tuple[int, int, int]:
+    """``R,G,B`` 8-bit codes (``--mask-colour``)."""
+    parts = text.split(",")
+    try:
+        rgb = tuple(int(p) for p in parts)
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0 <= v <= 255 for v in rgb):
+        raise UserError(f"--mask-colour {text}: expected R,G,B codes 0..255, e.g. 0,0,255")
+    return rgb  # type: ignore[return-value]
+
+
+def build_mask(pixels, mask_file: str | None, colours: list[str] | None):
+    """Pixels the solver may use: ``--mask FILE`` (non-zero = use) and not ``--mask-colour`` in any frame.
+
+    A marker colour is matched exactly in every frame (Debevec's memorial scans mark the registration
+    borders pure blue, 0,0,255): a pixel that shows it in any frame carries no weight in any frame.
+    Returns ``None`` when neither option is given.
+    """
+    import numpy as np
+
+    if mask_file is None and not colours:
+        return None
+    h, w = pixels[0].shape[:2]
+    keep = np.ones((h, w), dtype=bool)
+    if mask_file is not None:
+        import cv2
+
+        path = Path(mask_file)
+        if not path.is_file():
+            raise UserError(f"--mask {path}: no such file")
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise UserError(f"--mask {path}: not an image OpenCV can read")
+        if img.shape[:2] != (h, w):
+            raise UserError(f"--mask {path}: {img.shape[1]}×{img.shape[0]} but the frames are {w}×{h}")
+        keep &= (img.reshape(h, w, -1) != 0).any(axis=2)
+    for text in colours or []:
+        rgb = np.array(parse_colour(text), dtype=np.uint8)
+        for p in pixels:
+            keep &= ~np.all(p == rgb, axis=2)
+    if not keep.any():
+        raise UserError("the mask leaves no pixel to calibrate from (check --mask / --mask-colour)")
+    return keep
 
 
 def plot_curve(curve, path: Path, pixels=None) -> None:
@@ -126,7 +172,11 @@ def run(args: argparse.Namespace) -> int:
         key = CameraKey(ident.make, ident.model, ident.serial)
         if bracket.frames[0].meta.iso:
             settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
-    curve = solve(args.method, pixels, times)
+    mask = build_mask(pixels, args.mask, args.mask_colour)
+    try:
+        curve = solve(args.method, pixels, times, mask)
+    except ValueError as exc:
+        raise UserError(f"calibration ({args.method}): {exc}") from None
     noise = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
     with CalibrationStore(args.store) as store:
         cid = store.add_curve(key, curve, settings)
@@ -156,4 +206,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")
     c.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
     c.add_argument("--plot", metavar="FILE.png", help="draw the curve per channel")
+    c.add_argument("--mask", metavar="FILE", help="image of the frames' size: only its non-zero pixels are used")
+    c.add_argument("--mask-colour", action="append", metavar="R,G,B",
+                   help="leave out pixels of exactly this colour in any frame (repeatable; memorial: 0,0,255)")
     c.set_defaults(func=run)
