@@ -20,12 +20,14 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 # On demand, never in CI: speed against OpenCV in the same run (merge, align, preview, memory),
-# calibration (OpenCV's Robertson alone takes minutes at 12 MP), tone mapping, radiance accuracy.
+# calibration (OpenCV's Robertson alone takes minutes at 12 MP), tone mapping, radiance accuracy,
+# split-halves agreement on the real brackets.
 bench: $(STAMP)
 	$(PY) bench/run.py
 	$(PY) bench/bench_calib.py
 	$(PY) bench/bench_tonemap.py
 	$(PY) bench/accuracy.py
+	$(PY) bench/split_halves.py
 
 # Time and peak memory against megapixels and frame count (writes bench/scaling.png).
 bench-scaling: $(STAMP)

@@ -1,0 +1,143 @@
+"""Split-halves agreement on the real brackets in ``$HDRCAP_TEST_DATA`` (default ``../shared/data``).
+
+The ground-truth-free check of the calibration issue: calibrate on all frames,
+merge the odd and the even frames (in exposure order) separately with that
+curve, compare the two radiance maps. Printed per bracket and pipeline:
+
+* RMS, median and 99th percentile of |log2(odd / even)| in stops, over the
+  pixel-channels that both halves measured: each half has a frame whose code
+  lies in 10..245 there, neither half fell back to a clipped value, and the
+  pixel is not a registration marker (memorial's pure blue);
+* ``sys``: the RMS over 20 radiance-quantile bins of each bin's mean log ratio
+  — what an error of the curve produces (noise and registration average out);
+* ``edges``: the share of the squared disagreement on the 20 % of pixels with
+  the strongest local contrast (registration, JPEG ringing and chroma
+  subsampling act there, not the curve).
+
+Pipelines: hdrcap (Debevec or Robertson curve, noise-optimal merge, MTB
+offsets), OpenCV's curve through hdrcap's merge, and OpenCV end to end
+(CalibrateX + MergeDebevec, AlignMTB for the hand-held bracket).
+
+    .venv/bin/python bench/split_halves.py
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT)]
+
+from calib.debevec import calibrate_debevec  # noqa: E402
+from calib.robertson import calibrate_robertson  # noqa: E402
+from capture.frames import read_frame  # noqa: E402
+from merge_cl.align import align_mtb  # noqa: E402
+from merge_cl.merge import merge_debevec  # noqa: E402
+
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", ROOT / ".." / "shared" / "data"))
+SETS = ("memorial", "piccante_room", "piccante_handheld")
+LO, HI = 10, 245
+
+
+def load(name: str):
+    rows = list(csv.DictReader((DATA / name / "exposure_times.csv").open()))
+    frames = [read_frame(DATA / name / r["filename"]).pixels for r in rows]
+    times = np.array([float(r["exposure_time_s"]) for r in rows])
+    order = np.argsort(times, kind="stable")
+    return [frames[i] for i in order], times[order]
+
+
+def opencv_curve(frames, times, kind: str) -> np.ndarray:
+    cal = cv2.createCalibrateDebevec() if kind == "debevec" else cv2.createCalibrateRobertson()
+    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], np.asarray(times, np.float32))
+    inv = crv[:, 0, ::-1].T.astype(np.float64)
+    for c in range(3):  # NaN / 0 at codes no pixel hit: interpolate, then non-decreasing
+        ok = np.isfinite(inv[c]) & (inv[c] > 0)
+        inv[c] = np.interp(np.arange(256), np.flatnonzero(ok), inv[c][ok])
+    return np.maximum.accumulate(inv / inv[:, 128:129], axis=1)
+
+
+def opencv_shifted(frames):
+    mtb = cv2.createAlignMTB()
+    grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
+    ref = len(frames) // 2
+    return [mtb.shiftMat(f, np.array(mtb.calculateShift(grey[ref], g))) for f, g in zip(frames, grey)]
+
+
+def stats(a, b, valid, frames):
+    """The figures above for maps ``a``, ``b`` (H×W×3) over ``valid`` (H×W×3 bool)."""
+    d = np.log2(a[valid] / b[valid])
+    level = np.log2(a[valid] * b[valid])
+    bins = np.digitize(level, np.quantile(level, np.linspace(0, 1, 21)[1:-1]))
+    sys_part = np.sqrt(np.mean([d[bins == k].mean() ** 2 for k in range(20) if np.any(bins == k)]))
+    grey = cv2.cvtColor(frames[len(frames) // 2], cv2.COLOR_RGB2GRAY)
+    contrast = cv2.morphologyEx(grey, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(np.float64)
+    edge = np.repeat((contrast >= np.quantile(contrast, 0.8))[..., None], 3, axis=2)[valid]
+    return {"rms": float(np.sqrt(np.mean(d**2))), "median": float(np.median(np.abs(d))),
+            "p99": float(np.quantile(np.abs(d), 0.99)), "sys": float(sys_part),
+            "edges": float(np.sum(d[edge] ** 2) / np.sum(d**2)), "n": int(d.size)}
+
+
+def measured(frames, halves, keep):
+    """Pixel-channels each half saw between codes LO and HI, outside the markers."""
+    m = np.repeat(keep[..., None], 3, axis=2)
+    for half in halves:
+        m &= np.any([(frames[i] >= LO) & (frames[i] <= HI) for i in half], axis=0)
+    return m
+
+
+def run_set(name: str) -> list[tuple[str, dict]]:
+    frames, times = load(name)
+    keep = np.ones(frames[0].shape[:2], bool)
+    if name == "memorial":
+        for f in frames:
+            keep &= ~np.all(f == (0, 0, 255), axis=2)
+    halves = (list(range(0, len(frames), 2)), list(range(1, len(frames), 2)))
+    offsets = align_mtb(frames, times=times).offsets if name == "piccante_handheld" else None
+    rows = []
+    for kind, solver in (("debevec", calibrate_debevec), ("robertson", calibrate_robertson)):
+        curves = {"hdrcap": solver(frames, times, mask=keep).inverse,
+                  "opencv curve, hdrcap merge": opencv_curve(frames, times, kind)}
+        for label, inv in curves.items():
+            res = [merge_debevec([frames[i] for i in h], times[h],  inv,
+                                 None if offsets is None else [offsets[i] for i in h]) for h in halves]
+            valid = measured(frames, halves, keep) & np.repeat(
+                ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
+            rows.append((f"{kind:9s} {label}", stats(res[0].radiance, res[1].radiance, valid, frames)))
+        src = opencv_shifted(frames) if name == "piccante_handheld" else frames
+        cal = opencv_curve(frames, times, kind)
+        crv = np.ascontiguousarray(cal.T[:, None, ::-1]).astype(np.float32)
+        maps = []
+        for h in halves:
+            bgr = [np.ascontiguousarray(src[i][..., ::-1]) for i in h]
+            maps.append(cv2.createMergeDebevec().process(bgr, times[h].astype(np.float32), crv)[..., ::-1])
+        ok = np.all(np.isfinite(maps[0]) & np.isfinite(maps[1]) & (maps[0] > 0) & (maps[1] > 0), axis=2)
+        valid = measured(frames, halves, keep & ok)
+        rows.append((f"{kind:9s} opencv end to end", stats(maps[0], maps[1], valid, frames)))
+    return rows
+
+
+def main() -> int:
+    if not (DATA / "memorial" / "exposure_times.csv").is_file():
+        print(f"split halves: real data not found under {DATA} (set HDRCAP_TEST_DATA); skipped")
+        return 0
+    print(f"Split halves (odd vs even frames in exposure order, codes {LO}..{HI}; stops)")
+    print(f"{'bracket':18s} {'pipeline':38s} {'RMS':>6s} {'median':>7s} {'p99':>6s} {'sys':>6s} {'edges':>6s}")
+    for name in SETS:
+        if not (DATA / name / "exposure_times.csv").is_file():
+            print(f"{name:18s} not found, skipped")
+            continue
+        for label, s in run_set(name):
+            print(f"{name:18s} {label:38s} {s['rms']:6.3f} {s['median']:7.3f} {s['p99']:6.3f} "
+                  f"{s['sys']:6.3f} {s['edges']:6.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
