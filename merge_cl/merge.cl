@@ -238,7 +238,8 @@ kernel void merge_debevec(
  *    offsets and their table rows already sorted by exposure time, so the frame
  *    loop unrolls completely with constant frame pointers.
  *  - One table load per sample: tab4[k][c][z] = {w, ln E, var0, guard flag},
- *    gathered lane by lane. The guard flag is host-precomputed from frame k's
+ *    gathered lane by lane. Interior work-items (every frame covers all VW
+ *    lanes unclamped) read the codes at constant offsets from one row pointer. The guard flag is host-precomputed from frame k's
  *    code alone: code > 0 and either cut off (w = 0) or ln E >= guard[k+1][c]
  *    (the darker frame predicts that frame k+1 reaches the cut-off) --
  *    exactly merge_debevec's test on the previous frame, evaluated in float32
@@ -329,6 +330,16 @@ kernel void merge8(
 #endif
     vi prev_valid = (vi)(0);
     vi prev_flag = (vi)(0);                /* OR over channels of the previous frame's guard flags */
+    /* Interior work-item: every frame covers all VW lanes without clamping, so
+     * lane L of frame k reads byte 3 * (x0 - dx_k + L) + c of its row -- constant
+     * offsets from one row pointer, no per-lane address extraction. */
+    int interior = x0 + VW <= width;
+#pragma unroll
+    for (int k = 0; k < NFRAMES; ++k) {
+        const int sx0 = x0 - offsets[2 * k];
+        const int sy = y - offsets[2 * k + 1];
+        interior &= (sx0 >= 0) & (sx0 + VW <= width) & (sy >= 0) & (sy < height);
+    }
 
 #pragma unroll
     for (int k = 0; k < NFRAMES; ++k) {
@@ -353,12 +364,22 @@ kernel void merge8(
             vf v;
 #define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
                 z.s##L = zi; w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; gfl.s##L = e.w; }
+#define GATHER_I(L, I) { const int zi = rowi[3 * I + c]; const float4 e = t[zi]; \
+                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; gfl.s##L = e.w; }
 #else
 #define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
                 z.s##L = zi; w.s##L = e.x; l.s##L = e.y; gfl.s##L = e.w; }
+#define GATHER_I(L, I) { const int zi = rowi[3 * I + c]; const float4 e = t[zi]; \
+                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; gfl.s##L = e.w; }
 #endif
-            FOR_LANES(GATHER)
+            if (interior) {
+                global const pix_t *rowi = row + 3 * (x0 - offsets[2 * k]);
+                FOR_LANES(GATHER_I)
+            } else {
+                FOR_LANES(GATHER)
+            }
 #undef GATHER
+#undef GATHER_I
             flag_or |= gfl > 0.0f;
             const vf wc = valid ? w * gf : (vf)(0.0f);
             if (k == 0) {
