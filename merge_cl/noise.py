@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 from scipy.optimize import nnls
 
@@ -101,15 +102,33 @@ def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -
     white = np.empty(3, dtype=np.int64)
     step = max(1, int(np.sqrt(frames[0].shape[0] * frames[0].shape[1] / 250_000)))
     views = [f[::step, ::step] for f in frames]  # a pile-up shows in a subsample just as well
-    for c in range(3):
-        vmax = max(int(f[..., c].max()) for f in views)
-        pile = 0.0
+    # per frame and channel, the histogram of the subsample (8-bit: cv2.calcHist, one
+    # pass per channel; 16-bit: the values near the top are counted directly)
+    hists = None
+    if not is16:
+        hists = []
         for f in views:
-            ch = f[..., c]
-            at = np.count_nonzero(ch == vmax)
-            below = np.count_nonzero((ch >= vmax - 8) & (ch < vmax)) / 8.0
+            sub = np.ascontiguousarray(f)
+            hists.append([cv2.calcHist([sub], [c], None, [256], [0, 256]).ravel() for c in range(3)])
+    for c in range(3):
+        if hists is not None:
+            vmax = max(int(np.flatnonzero(h[c])[-1]) for h in hists)
+        else:
+            vmax = max(int(f[..., c].max()) for f in views)
+        pile = 0.0
+        for k, f in enumerate(views):
+            if hists is not None:
+                h = hists[k][c]
+                at = float(h[vmax])
+                below = float(h[max(vmax - 8, 0):vmax].sum()) / 8.0
+                size = float(h.sum())
+            else:
+                ch = f[..., c]
+                at = np.count_nonzero(ch == vmax)
+                below = np.count_nonzero((ch >= vmax - 8) & (ch < vmax)) / 8.0
+                size = ch.size
             if at >= 4.0 * below:  # a peak at the top, not the tail of a distribution
-                pile = max(pile, at / ch.size)
+                pile = max(pile, at / size)
         if pile >= min_share and vmax > 0:
             white[c] = vmax
         elif is16:
@@ -226,6 +245,19 @@ def colocated_pairs(
             yield int(j), int(k), pair[0], pair[1]
 
 
+def _unit_key(v: np.ndarray) -> np.ndarray:
+    """``v`` mapped monotonically into [0, 0.5]: added to an integer bin index it sorts by (bin, v)."""
+    lo, hi = float(v.min()), float(v.max())
+    return (v - lo) * (0.5 / (hi - lo)) if hi > lo else np.zeros_like(v)
+
+
+def _sorted_medians(v: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Median of each run ``v[s:s+n]`` of a sequence sorted within runs (np.median's value)."""
+    lo = v[starts + (counts - 1) // 2]
+    hi = v[starts + counts // 2]
+    return (lo + hi) / 2.0
+
+
 def estimate_noise(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -256,6 +288,9 @@ def estimate_noise(
     q_tab = quantisation_variance(g, white) if is8 else None
     rows, ys, groups = [], [], []
     edges = np.geomspace(1e-3, 1.0, 25)
+    if is8:
+        bin_of_code = [np.digitize(signal_of_codes(np.arange(256, dtype=np.uint8), g[c], int(white[c])), edges)
+                       for c in range(3)]
     for j, k, a, b in colocated_pairs(frames, times, offsets):
         r = times[k] / times[j]
         for c in range(3):
@@ -271,25 +306,31 @@ def estimate_noise(
             else:
                 qa = qb = np.full(za.shape, 1.0 / (12.0 * float(white[c]) ** 2))
             d = sb - r * sa
-            idx = np.digitize(sb, edges)
-            # group the samples by level bin once (a stable sort keeps each bin's
-            # samples in their original order, so the statistics are unchanged)
-            # instead of one boolean mask over all samples per bin
-            by = np.argsort(idx, kind="stable")
-            idx, d, xs, qs = idx[by], d[by], (sb + r * r * sa)[by], (qb + r * r * qa)[by]
-            bins, starts, counts = np.unique(idx, return_index=True, return_counts=True)
-            for bi, s0, cnt in zip(bins, starts, counts):
+            # 8-bit: 256 possible levels, so the bin of each code is looked up
+            idx = bin_of_code[c][zb] if is8 else np.digitize(sb, edges)
+            # Per level bin: robust variance 1.4826 · MAD about the bin median, and the
+            # bin means of the model's regressors, vectorised over the bins: one sort
+            # groups the samples by bin and orders each bin by d (np.median's value is
+            # read at the middle index), a second orders |d − median| within the bins.
+            counts_all = np.bincount(idx, minlength=edges.size + 1)
+            bins = np.flatnonzero(counts_all)
+            counts = counts_all[bins]
+            starts = np.cumsum(counts) - counts
+            by = np.argsort(idx + _unit_key(d))
+            ds = d[by]
+            med = _sorted_medians(ds, starts, counts)
+            dev = np.abs(ds - np.repeat(med, counts))
+            mad = _sorted_medians(dev[np.argsort(idx[by] + _unit_key(dev))], starts, counts)
+            xg_all = np.bincount(idx, weights=sb + r * r * sa)[bins] / counts
+            qv_all = np.bincount(idx, weights=qb + r * r * qa)[bins] / counts
+            xr = 1.0 + r * r
+            for bi, cnt, mv, xg, qv in zip(bins, counts, mad, xg_all, qv_all):
                 if cnt < 100:
                     continue
-                m = slice(s0, s0 + cnt)
-                dm = d[m]
-                var = (1.4826 * np.median(np.abs(dm - np.median(dm)))) ** 2
-                xg = float(np.mean(xs[m]))
-                xr = 1.0 + r * r
-                qv = float(np.mean(qs[m]))
-                scale = xg * fallback.gain + xr * fallback.read**2 + qv
-                rows.append([xg / scale, xr / scale])
-                ys.append((var - qv) / scale)
+                var = float((1.4826 * mv) ** 2)
+                scale = float(xg) * fallback.gain + xr * fallback.read**2 + float(qv)
+                rows.append([float(xg) / scale, xr / scale])
+                ys.append((var - float(qv)) / scale)
                 groups.append(c * 100 + int(bi))
     if len(rows) < 3:
         return fallback

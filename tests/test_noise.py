@@ -124,3 +124,35 @@ def test_noise_model_validation():
     nm = NoiseModel.from_electrons(20000, 3)
     assert nm.gain == pytest.approx(5e-5) and nm.read == pytest.approx(1.5e-4)
     assert nm.as_dict() == {"gain": nm.gain, "read": nm.read}
+
+
+def _white_by_counting(frames, min_share=1e-3):
+    """The white-level rule of ``detect_white_levels`` written out with plain counts (8-bit)."""
+    step = max(1, int(np.sqrt(frames[0].shape[0] * frames[0].shape[1] / 250_000)))
+    views = [f[::step, ::step] for f in frames]
+    out = []
+    for c in range(3):
+        vmax = max(int(v[..., c].max()) for v in views)
+        pile = 0.0
+        for v in views:
+            ch = v[..., c]
+            at = np.count_nonzero(ch == vmax)
+            below = np.count_nonzero((ch >= vmax - 8) & (ch < vmax)) / 8.0
+            if at >= 4.0 * below:
+                pile = max(pile, at / ch.size)
+        out.append(vmax if pile >= min_share and vmax > 0 else 255)
+    return out
+
+
+def test_white_level_8bit_histograms_match_counting():
+    rng = np.random.default_rng(5)
+    for trial in range(12):
+        h, w = rng.integers(20, 1200, 2)
+        frames = []
+        for _ in range(int(rng.integers(1, 4))):
+            f = rng.integers(0, int(rng.integers(1, 256)), (h, w, 3)).astype(np.uint8)
+            if rng.random() < 0.6:  # a clipped block in some channel, at some level
+                c, lvl = int(rng.integers(0, 3)), int(rng.integers(3, 256))
+                f[: h // int(rng.integers(2, 50)), :, c] = lvl
+            frames.append(f)
+        assert detect_white_levels(frames).tolist() == _white_by_counting(frames), trial
