@@ -13,6 +13,22 @@
  *                 valid bitmap, so they never count.
  */
 
+/* Vector loads and stores.  PoCL lowers vload16 / vstore16 on an arbitrary
+ * pointer to element-wise accesses (measured: three uchar16 vloads per 16 RGB
+ * pixels 9 ms per 12 MP frame, the same loads through a uchar16 pointer 3 ms).
+ * Built with -DALIGNED16 (the host does so only when every row these kernels
+ * touch starts on a 16-byte boundary: width a multiple of 16 and an aligned
+ * frame) the accesses go through vector pointers. */
+#ifdef ALIGNED16
+#define LD16(k, p) (((__global const uchar16 *)(p))[k])
+#define ST16(v, k, p) (((__global uchar16 *)(p))[k] = (v))
+#define ST8(v, k, p) (((__global uchar8 *)(p))[k] = (v))
+#else
+#define LD16(k, p) vload16(k, p)
+#define ST16(v, k, p) vstore16(v, k, p)
+#define ST8(v, k, p) vstore8(v, k, p)
+#endif
+
 /* grey = (54 R + 183 G + 19 B) >> 8 */
 inline uint grey_of(__global const uchar *p)
 {
@@ -41,7 +57,7 @@ inline uint grey_of(__global const uchar *p)
 
 inline uchar16 grey16(__global const uchar *p, ushort8 *pair)
 {
-    const uchar16 A = vload16(0, p), B = vload16(1, p), C = vload16(2, p);
+    const uchar16 A = LD16(0, p), B = LD16(1, p), C = LD16(2, p);
     const ushort8 r = as_ushort8(R16(A, B, C)), g = as_ushort8(G16(A, B, C)), b = as_ushort8(B16(A, B, C));
     const ushort8 m = (ushort8)0xffu;
     const ushort8 ge = ((ushort8)54u * (r & m) + (ushort8)183u * (g & m) + (ushort8)19u * (b & m)) >> (ushort8)8u;
@@ -91,13 +107,13 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
             ushort8 pa, pb;
             const uchar16 a = grey16(s0 + 48 * v, &pa);
             const uchar16 b = grey16(s1 + 48 * v, &pb);
-            vstore16(a, v, d0);
+            ST16(a, v, d0);
             H4(h0, a);
             if (two) {
-                vstore16(b, v, d1);
+                ST16(b, v, d1);
                 H4(h0, b);
                 const uchar8 m = as_uchar16((pa + pb + (ushort8)2u) >> (ushort8)2u).even;
-                vstore8(m, v, e);
+                ST8(m, v, e);
                 H2(h1, m);
             }
         }
@@ -198,7 +214,7 @@ __kernel void pack(__global const uchar *img,
     const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
     for (int w = 0; w < full; ++w) {
         __global const uchar *p = row + 32 * w;
-        const uchar16 g0 = vload16(0, p), g1 = vload16(1, p);
+        const uchar16 g0 = LD16(0, p), g1 = LD16(1, p);
         const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
         const ulong2 b1 = ((as_ulong2(g1 > tt) & WT) * MUL) >> 56;
         const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & WT) * MUL) >> 56;

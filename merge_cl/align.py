@@ -248,9 +248,15 @@ def best_candidate(counts: np.ndarray, dx0: int, dy0: int) -> tuple[int, int, in
 class _Kernels:
     def __init__(self) -> None:
         prg = program("align.cl")
+        # the same kernels with vector-pointer loads and stores, for rows that start 16-byte aligned
+        aligned = program("align.cl", "-DALIGNED16")
         i32, u32 = np.int32, np.uint32
         self.grey_pyr_hist = cl.Kernel(prg, "grey_pyr_hist")
         self.grey_pyr_hist.set_scalar_arg_dtypes([None, None, None, None, i32, i32])
+        self.grey_pyr_hist16 = cl.Kernel(aligned, "grey_pyr_hist")
+        self.grey_pyr_hist16.set_scalar_arg_dtypes([None, None, None, None, i32, i32])
+        self.pack16 = cl.Kernel(aligned, "pack")
+        self.pack16.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
         self.downsample = cl.Kernel(prg, "downsample")
         self.downsample.set_scalar_arg_dtypes([None, None, i32, i32, i32])
         self.histogram = cl.Kernel(prg, "histogram")
@@ -342,7 +348,11 @@ class _Bracket:
                 lv = list(bufs)
                 # level 1 target even for a single level (its histogram is then ignored)
                 g1 = bufs[1] if len(dims) > 1 else cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
-                self.k.grey_pyr_hist(self.q, (self.ws.nfused,), (1,), src, lv[0], g1, self.ws.fused_dev[i], w, h)
+                # rows aligned: width a multiple of 16 (grey rows, RGB rows of 3·w bytes, level-1
+                # rows of 8·k bytes) and the frame itself on a 16-byte boundary (a copy always is)
+                aligned = w % 16 == 0 and (host_flag == mf.COPY_HOST_PTR or f.ctypes.data % 16 == 0)
+                knl = self.k.grey_pyr_hist16 if aligned else self.k.grey_pyr_hist
+                knl(self.q, (self.ws.nfused,), (1,), src, lv[0], g1, self.ws.fused_dev[i], w, h)
                 start = 2
                 hist_from = 2
             else:
@@ -390,7 +400,11 @@ class _Bracket:
             self._next_slot[level] += 1
             hl, wl = self.dims[level]
             wpr = self.ws.wpr[level]
-            self.k.pack(self.q, _rows(hl), (_LOCAL,), self.levels[i][level], bm[0], bm[1], wl, hl, wpr, t, self.excl)
+            # level buffers are device allocations (aligned): the rows are when the width is a multiple of 16,
+            # except a level 0 that is the caller's grey frame itself
+            own = level > 0 or self._fused[i]
+            knl = self.k.pack16 if own and wl % 16 == 0 else self.k.pack
+            knl(self.q, _rows(hl), (_LOCAL,), self.levels[i][level], bm[0], bm[1], wl, hl, wpr, t, self.excl)
             self._bitmap_slots[key] = bm
         return bm
 

@@ -55,6 +55,53 @@ kernel void blur_rows(global const float *restrict lp, const int w, const int h,
     dst[(size_t)y * w + x] = acc;
 }
 
+/* Row pass, 64 outputs per work-item as four float16 rows of sums: the padded
+ * row needs no bounds logic, so each tap is an unaligned vload16 and a
+ * multiply-add per vector, and the four sums are independent chains (one
+ * chain of 2R + 1 dependent adds per work-item left the FPU waiting: the
+ * per-pixel blur_rows and a one-vector version both ran at ~1 multiply-add
+ * per cycle). Each output's taps are summed in the same order as blur_rows.
+ * The tail of a row (w not a multiple of 64) goes 16 lanes, then scalar. */
+#define ROW_BLOCK 64
+kernel void blur_rows16(global const float *restrict lp, const int w, const int h, const int pad,
+                        constant float *weights, global float *restrict dst)
+{
+    const int x0 = ROW_BLOCK * get_global_id(0), y = get_global_id(1);
+    if (x0 >= w || y >= h)
+        return;
+    global const float *row = lp + (size_t)y * (w + 2 * pad) + pad + x0;
+    global float *out = dst + (size_t)y * w + x0;
+    if (x0 + ROW_BLOCK <= w) {
+        float16 a0 = (float16)(0.0f), a1 = a0, a2 = a0, a3 = a0;
+#pragma unroll
+        for (int j = -R; j <= R; ++j) {
+            const float wj = weights[j + R];
+            a0 += wj * vload16(0, row + j);
+            a1 += wj * vload16(0, row + 16 + j);
+            a2 += wj * vload16(0, row + 32 + j);
+            a3 += wj * vload16(0, row + 48 + j);
+        }
+        vstore16(a0, 0, out);
+        vstore16(a1, 0, out + 16);
+        vstore16(a2, 0, out + 32);
+        vstore16(a3, 0, out + 48);
+    } else {
+        int x = 0;
+        for (; x + 16 <= w - x0; x += 16) {
+            float16 acc = (float16)(0.0f);
+            for (int j = -R; j <= R; ++j)
+                acc += weights[j + R] * vload16(0, row + x + j);
+            vstore16(acc, 0, out + x);
+        }
+        for (; x < w - x0; ++x) {
+            float acc = 0.0f;
+            for (int j = -R; j <= R; ++j)
+                acc += weights[j + R] * row[x + j];
+            out[x] = acc;
+        }
+    }
+}
+
 /* Column passes: one work-item per 16 columns x COL_ROWS rows, explicit
  * float16 vectors (PoCL's implicit vectoriser ran the one-pixel-per-item
  * column blur 5x slower than the row blur: every output row re-read 2R + 1

@@ -76,14 +76,15 @@ def reinhard_local(
     q = runtime().queue
     cl.enqueue_fill_buffer(q, done, np.uint8(0), 0, npix)
     wbufs = [const_buffer(t) for t, _ in taps]
-    _run("blur_rows", taps[0][1], (w, h), lp, wi, hi, pi, wbufs[0], tmp)
+    rows16 = (-(-w // 64), h)  # ROW_BLOCK columns per work-item
+    _run("blur_rows16", taps[0][1], rows16, lp, wi, hi, pi, wbufs[0], tmp)
     _run("blur_cols", taps[0][1], _strips(w, h), tmp, wi, hi, wbufs[0], small)
     # chosen holds V1(s_m) in Lw units (the blurs run on Lw); a pixel failing at once keeps V1(s_1)
     cl.enqueue_copy(q, chosen, small)
     for i in range(int(scales)):
         s = ratio**i
         r = taps[i + 1][1]
-        _run("blur_rows", r, (w, h), lp, wi, hi, pi, wbufs[i + 1], tmp)
+        _run("blur_rows16", r, rows16, lp, wi, hi, pi, wbufs[i + 1], tmp)
         _run("blur_cols_step", r, _strips(w, h), tmp, wi, hi, wbufs[i + 1], small, large, chosen, done, scale,
              np.float32(2.0**phi * key / (s * s)), np.float32(epsilon))
         small, large = large, small

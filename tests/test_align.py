@@ -242,8 +242,10 @@ def test_bad_arguments():
         align_mtb(f, max_bits=0)
 
 
-@pytest.mark.parametrize("h, w, max_bits", [(333, 517, 6), (97, 130, 4), (9, 11, 1), (17, 15, 2), (64, 48, 3)])
-def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits):
+@pytest.mark.parametrize("h, w, max_bits, misalign", [(333, 517, 6, 0), (97, 130, 4, 0), (9, 11, 1, 0), (17, 15, 2, 0),
+                                                       (64, 48, 3, 0), (241, 320, 5, 0), (241, 320, 5, 1),
+                                                       (100, 96, 4, 8)])
+def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits, misalign):
     """grey_pyr_hist (RGB -> level 0, level 1 and both histograms in one pass) and the
     later levels are bit-identical to the numpy reference, including odd sides, widths
     that are not a multiple of its 16-pixel step (or below it), an odd last row, and
@@ -252,7 +254,13 @@ def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits):
     import sys
     A = sys.modules["merge_cl.align"]
     rng = np.random.default_rng(h * w)
-    frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(2)]
+    frames = []
+    for _ in range(2):  # misalign > 0: frames that start off a 16-byte boundary take the vload path
+        buf = np.empty(h * w * 3 + 64, np.uint8)
+        start = (-buf.ctypes.data) % 16 + misalign
+        f = buf[start:start + h * w * 3].reshape(h, w, 3)
+        f[...] = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        frames.append(f)
     frames[1][: h // 2] = 255  # a clipped block: many equal bins in a row
     dims = A.pyramid_dims(h, w, max_bits)
     with A._lock:
