@@ -30,7 +30,7 @@ from .tonemap_common import (
 _CL = "tonemap_local.cl"
 
 
-_COL_STRIP = (16, 128)  # columns × rows per work-item of the column passes (COL_ROWS in the .cl)
+_COL_ROWS = 128  # rows per work-item of the column passes (COL_ROWS in the .cl)
 
 
 def _run(name: str, radius: int, size: tuple[int, int], *args) -> None:
@@ -38,10 +38,6 @@ def _run(name: str, radius: int, size: tuple[int, int], *args) -> None:
     knl = kernel(_CL, name, f"-DR={radius}")
     knl.set_args(*args)
     cl.enqueue_nd_range_kernel(runtime().queue, knl, size, None)
-
-
-def _strips(w: int, h: int) -> tuple[int, int]:
-    return -(-w // _COL_STRIP[0]), -(-h // _COL_STRIP[1])
 
 
 def reinhard_local(
@@ -67,27 +63,30 @@ def reinhard_local(
     lavg, _ = log_average_luminance_buf(rgb_buf, npix, delta)
     scale = np.float32(key / max(lavg, 1e-30))
     taps = [gaussian_taps(ratio**i / 4.0) for i in range(int(scales) + 1)]
-    pad = max(r for _, r in taps)
-    wi, hi, pi = np.int32(w), np.int32(h), np.int32(pad)
-    lp = device_buffer(4 * (w + 2 * pad) * h)
-    _run("pad_luminance", 1, (w + 2 * pad, h), rgb_buf, wi, hi, pi, lp)
-    tmp, small, large, chosen = (device_buffer(4 * npix) for _ in range(4))
-    done = device_buffer(npix)
+    ws = -(-w // 16) * 16  # plane row stride: 16-float aligned rows (tonemap_local.cl)
+    pad = (max(r for _, r in taps) // 16 + 2) * 16
+    wp = pad + ws + pad
+    wsi, hi, pi, wpi = np.int32(ws), np.int32(h), np.int32(pad), np.int32(wp)
+    lp = device_buffer(4 * wp * h)
+    _run("pad_luminance", 1, (wp, h), rgb_buf, np.int32(w), hi, pi, wpi, lp)
+    tmp, small, large, chosen = (device_buffer(4 * ws * h) for _ in range(4))
+    done = device_buffer(ws * h)
     q = runtime().queue
-    cl.enqueue_fill_buffer(q, done, np.uint8(0), 0, npix)
+    cl.enqueue_fill_buffer(q, done, np.uint8(0), 0, ws * h)
     wbufs = [const_buffer(t) for t, _ in taps]
-    rows16 = (-(-w // 64), h)  # ROW_BLOCK columns per work-item
-    _run("blur_rows16", taps[0][1], rows16, lp, wi, hi, pi, wbufs[0], tmp)
-    _run("blur_cols", taps[0][1], _strips(w, h), tmp, wi, hi, wbufs[0], small)
+    rows = (ws // 16, h)
+    cols = (ws // 16, -(-h // _COL_ROWS))
+    _run("blur_rows", taps[0][1], rows, lp, wsi, hi, pi, wpi, wbufs[0], tmp)
+    _run("blur_cols", taps[0][1], cols, tmp, wsi, hi, wbufs[0], small)
     # chosen holds V1(s_m) in Lw units (the blurs run on Lw); a pixel failing at once keeps V1(s_1)
     cl.enqueue_copy(q, chosen, small)
     for i in range(int(scales)):
         s = ratio**i
         r = taps[i + 1][1]
-        _run("blur_rows16", r, rows16, lp, wi, hi, pi, wbufs[i + 1], tmp)
-        _run("blur_cols_step", r, _strips(w, h), tmp, wi, hi, wbufs[i + 1], small, large, chosen, done, scale,
+        _run("blur_rows", r, rows, lp, wsi, hi, pi, wpi, wbufs[i + 1], tmp)
+        _run("blur_cols_step", r, cols, tmp, wsi, hi, wbufs[i + 1], small, large, chosen, done, scale,
              np.float32(2.0**phi * key / (s * s)), np.float32(epsilon))
         small, large = large, small
-    k = tmp  # the row-pass scratch is free now
-    _run("local_scale", 1, (w, h), lp, wi, hi, pi, chosen, scale, k)
+    k = tmp  # the row-pass scratch is free now (k has row stride w, it fits)
+    _run("local_scale", 1, (w, h), lp, np.int32(w), hi, pi, wpi, wsi, chosen, scale, k)
     return encode_srgb8(rgb_buf, k, (h, w))

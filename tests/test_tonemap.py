@@ -72,10 +72,17 @@ def test_kernels_match_float64_reference(scene, operator, params):
 
 @pytest.mark.parametrize("operator", list(OPERATORS))
 def test_kernels_match_reference_at_an_odd_size(scene, operator):
-    """237×171: the width is not a multiple of the 16-column strips of the Reinhard-local column blurs
-    (their scalar tail path) nor of the reduction chunks; the height not a multiple of the 128-row strips."""
+    """237×171: the width is not a multiple of the 16-column strips of the Reinhard-local blurs (their
+    padded plane columns) nor of the reduction chunks; the height not a multiple of the 128-row strips."""
     crop = np.ascontiguousarray(scene[:171, :237])
     _assert_matches(tonemap(crop, operator), ref.encode_srgb8(REFERENCES[operator](crop.astype(np.float64))))
+
+
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 17), (16, 1), (7, 129), (130, 64)])
+def test_reinhard_local_tiny_and_thin_maps(scene, h, w):
+    """Maps narrower than one 16-column vector, single rows and columns, exact multiples of 16."""
+    crop = np.ascontiguousarray(scene[40:40 + h, 60:60 + w])
+    _assert_matches(reinhard_local(crop), ref.encode_srgb8(ref.reinhard_local(crop.astype(np.float64))))
 
 
 def test_operators_differ_from_each_other(scene):
