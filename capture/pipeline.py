@@ -39,6 +39,8 @@ class BracketResult:
     ghost: np.ndarray | None = None  # H×W bool ghost mask (deghost=True)
     exposure_check: ExposureCheck | None = None  # metadata vs pixels (verify / exposure_source="pixels")
     times_used: np.ndarray | None = None  # exposure times the merge used
+    weighting: str | None = None  # the merge's weighting (noise falls back to hat_dt, see merge_cl.merge)
+    noise_misfit: float | None = None  # median misfit of the bracket's fitted noise model, if one was fitted
 
 
 def linear_inverse_response() -> np.ndarray:
@@ -211,4 +213,6 @@ def process_bracket(
         ghost=result.ghost,
         exposure_check=check,
         times_used=times,
+        weighting=result.weighting,
+        noise_misfit=result.noise_misfit,
     )

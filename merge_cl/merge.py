@@ -17,7 +17,16 @@ Weightings
     signal as a fraction of the white level (Granados et al. 2010, Hasinoff
     et al. 2010, Hanji et al. 2020). For 8-bit data the quantisation step is
     propagated through the slope of the inverse response. The model is given
-    (``noise=``) or fitted to the bracket (:func:`merge_cl.noise.estimate_noise`).
+    (``noise=``) or fitted to the bracket (:func:`merge_cl.noise.fit_noise`). A
+    fitted model that does not describe its bracket (median misfit of the
+    measured variances over ×1.3, :data:`merge_cl.noise.MAX_NOISE_MISFIT`:
+    JPEG and film-scan brackets, whose processing is not shot + read +
+    quantisation noise; the simulated camera's PNG frames fit within ×1.23)
+    is not used for weights: that merge falls back to ``"hat_dt"`` and says
+    so in ``MergeResult.weighting``. Simulated JPEG brackets (quality 90)
+    then merge 0.05-0.06 instead of 0.07-0.16 stops RMS off the truth, and
+    the real brackets' split halves agree better (``bench/split_halves.py``:
+    memorial 0.186 → 0.176, piccante_room 0.326 → 0.285 stops RMS).
 ``"hat"``
     The paper's triangle ``w(z) = z`` for ``z <= 127``, ``255 - z`` above;
     zero at both clip ends. Kept to compare with the peers (OpenCV, Luminance HDR).
@@ -50,6 +59,8 @@ Photographs", SIGGRAPH 1997, eq. (6).
 
 from __future__ import annotations
 
+import dataclasses
+
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -62,7 +73,7 @@ from .noise import (
     DEFAULT_NOISE,
     NoiseModel,
     detect_white_levels,
-    estimate_noise,
+    fit_noise,
     noise_weight_tables,
     quantisation_variance,
     white_cutoff,
@@ -94,6 +105,10 @@ class MergeResult:
         :mod:`merge_cl.noise`).
     noise : the noise model used (given, or fitted to the bracket).
     ghost : H×W bool ghost mask when ``deghost=True``, else None.
+    weighting : the weighting the merge used: the one asked for, except that
+        ``"noise"`` with a model fitted to a bracket it does not describe
+        (:attr:`merge_cl.noise.NoiseFit.describes_data`) falls back to ``"hat_dt"``.
+    noise_misfit : that fit's median misfit (:func:`merge_cl.noise.fit_noise`), None when no model was fitted.
     """
 
     radiance: np.ndarray
@@ -103,6 +118,8 @@ class MergeResult:
     cutoff: np.ndarray | None = None
     noise: NoiseModel | None = None
     ghost: np.ndarray | None = None
+    weighting: str | None = None
+    noise_misfit: float | None = None
 
 
 def hat_weights(n_codes: int = 256) -> np.ndarray:
@@ -145,6 +162,7 @@ class MergePlan:
     noise: tuple[NoiseModel, ...]
     weighting: str
     is16: bool
+    noise_misfit: float | None = None
 
 
 def _g_at(inv: np.ndarray, codes: np.ndarray, is16: bool) -> np.ndarray:
@@ -173,12 +191,20 @@ def plan_merge(
     if np.any(white < 2) or np.any(white > top):
         raise ValueError(f"white levels must lie in 2..{top}, got {white.tolist()}")
     curve_for_cut = None if is16 else inv
+    misfit = None
     if noise is None:
         pre_cut = white_cutoff(white, DEFAULT_NOISE, curve_for_cut)
         models: tuple[NoiseModel, ...] = (DEFAULT_NOISE,) * n
         if weighting == "noise":
-            fitted = estimate_noise(frames, times, inv, white, pre_cut, offsets)
-            models = (fitted,) * n
+            fit = fit_noise(frames, times, inv, white, pre_cut, offsets)
+            models = (fit.model,) * n
+            misfit = fit.misfit
+            if not fit.describes_data:
+                # the bracket's variances do not follow the model (JPEG or film processing):
+                # inverse-variance weights from it would be arbitrary; the foundation's hat × Δt,
+                # exactly as asked for (default margins), the misfit kept for the record
+                plan = plan_merge(frames, times, inv, offsets, "hat_dt", None, white)
+                return dataclasses.replace(plan, noise_misfit=misfit)
     elif isinstance(noise, NoiseModel):
         models = (noise,) * n
     else:
@@ -218,7 +244,7 @@ def plan_merge(
             valid = (codes > 0) & (codes < cutoff[:, None])
             wtab = hat_scale(times, weighting)[:, None, None] * np.where(valid, hat_weights()[None, :], 0.0)[None]
     return MergePlan(tab, wtab, ntab, guard, np.argsort(times, kind="stable").astype(np.int32), white,
-                     cutoff, models, weighting, is16)
+                     cutoff, models, weighting, is16, misfit)
 
 
 def _check_inputs(
@@ -347,7 +373,8 @@ class _Merger:
                 cl.enqueue_copy(rt.queue, out, obuf)
                 cl.enqueue_copy(rt.queue, flags, gbuf).wait()
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
-        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))])
+        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
+                           None, plan.weighting, plan.noise_misfit)
 
 
     def _run8(
@@ -404,7 +431,8 @@ class _Merger:
             for buf, host in ((obuf, out), (gbuf, flags)):
                 _read_back(buf, host)
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
-        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))])
+        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
+                           None, plan.weighting, plan.noise_misfit)
 
 
 #: Pixels per work-item of ``merge8`` (its vector width: 8 or 16; the CPU's AVX-512 takes 16 floats).
@@ -543,7 +571,7 @@ def merge_debevec(
 
     g = remove_ghosts(frames, times, inv, offs, result.radiance, plan.white, plan.cutoff, plan.noise)
     return MergeResult(g.radiance, result.clipped, result.kernel_s, plan.white, plan.cutoff,
-                       result.noise, g.mask)
+                       result.noise, g.mask, result.weighting, result.noise_misfit)
 
 
 def merge(

@@ -46,6 +46,9 @@ __all__ = [
     "quantisation_variance",
     "noise_weight_tables",
     "estimate_noise",
+    "fit_noise",
+    "NoiseFit",
+    "MAX_NOISE_MISFIT",
 ]
 
 
@@ -258,6 +261,37 @@ def _sorted_medians(v: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np
     return (lo + hi) / 2.0
 
 
+#: Largest median misfit (|ln(measured / predicted variance)| over the level bins the fit kept) at which
+#: a fitted model still describes a bracket: ×1.3. Measured (fit_noise on simulated brackets, 3-7 frames,
+#: five curves, 240×180 and 480×360, 20000 and 1000 e⁻): 0.06-0.21 over 94 brackets without a moving
+#: object; with one 0.09-1.4 (median 0.16) from 5 frames up, ~3.2 with 3 frames (two pairs cannot
+#: separate the object from the noise); the same frames JPEG-compressed at quality 90: 0.31-4.6 (there
+#: hat × Δt beats the fitted model's weights, 0.05-0.06 vs 0.07-0.16 stops RMS); the real brackets in
+#: ../shared/data: memorial 2.5, piccante_room 1.2, piccante_handheld 1.9.
+MAX_NOISE_MISFIT = float(np.log(1.3))
+#: Fewer level bins than this are too little evidence to judge a fit.
+MIN_MISFIT_BINS = 6
+
+
+@dataclass(frozen=True)
+class NoiseFit:
+    """A fitted model and how well it describes the bracket it came from.
+
+    misfit : median over the level bins of |ln(measured / predicted variance)|
+        (NaN when the fallback was returned: too few bins).
+    bins : number of level bins (pair × channel × level) the fit saw.
+    """
+
+    model: NoiseModel
+    misfit: float
+    bins: int
+
+    @property
+    def describes_data(self) -> bool:
+        """False when the bracket's variances follow the model too poorly for inverse-variance weights."""
+        return not (self.bins >= MIN_MISFIT_BINS and self.misfit > MAX_NOISE_MISFIT)
+
+
 def estimate_noise(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -267,7 +301,20 @@ def estimate_noise(
     offsets: Sequence[tuple[int, int]] | None = None,
     fallback: NoiseModel = DEFAULT_NOISE,
 ) -> NoiseModel:
-    """Fit ``gain`` and ``read`` to a bracket (photon transfer across frames).
+    """The model of :func:`fit_noise` alone."""
+    return fit_noise(frames, times_s, inverse_response, white, cutoff, offsets, fallback).model
+
+
+def fit_noise(
+    frames: Sequence[np.ndarray],
+    times_s: Sequence[float] | np.ndarray,
+    inverse_response: np.ndarray,
+    white: np.ndarray,
+    cutoff: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    fallback: NoiseModel = DEFAULT_NOISE,
+) -> NoiseFit:
+    """Fit ``gain`` and ``read`` to a bracket (photon transfer across frames), with the fit's misfit.
 
     For neighbouring frames j, k (t_k > t_j, ratio r) and co-located samples
     unclipped in both, ``d = s_k − r·s_j`` has variance
@@ -280,13 +327,15 @@ def estimate_noise(
     per channel and level a pair whose variance exceeds twice the median over
     the pairs is dropped; then bins more than 1.5× (or 3 median residuals)
     off the fit are dropped and the fit repeated. Returns ``fallback`` when fewer than 3 bins hold
-    enough samples.
+    enough samples. The misfit (:class:`NoiseFit`) is the median over all bins of the final fit's
+    |ln(measured / predicted)|: a camera whose processing (JPEG, film scanning) does not follow the
+    shot + read + quantisation model shows it there (:data:`MAX_NOISE_MISFIT`).
     """
     times = np.asarray(times_s, dtype=np.float64)
     g = np.asarray(inverse_response, dtype=np.float64)
     is8 = frames[0].dtype == np.uint8
     q_tab = quantisation_variance(g, white) if is8 else None
-    rows, ys, groups = [], [], []
+    rows, ys, groups, scales, qvs = [], [], [], [], []
     edges = np.geomspace(1e-3, 1.0, 25)
     if is8:
         bin_of_code = [np.digitize(signal_of_codes(np.arange(256, dtype=np.uint8), g[c], int(white[c])), edges)
@@ -332,18 +381,23 @@ def estimate_noise(
                 rows.append([float(xg) / scale, xr / scale])
                 ys.append((var - float(qv)) / scale)
                 groups.append(c * 100 + int(bi))
+                scales.append(scale)
+                qvs.append(float(qv))
     if len(rows) < 3:
-        return fallback
+        return NoiseFit(fallback, float("nan"), len(rows))
     a, y = np.asarray(rows), np.asarray(ys)
-    # A moving object fills the level bins of its own radiance in one pair of
-    # frames only (the pairs map it to different levels): per channel and
-    # level, drop pairs whose variance is over twice the median of the pairs.
+    # A moving object (or misregistration) only adds variance, in the pairs it
+    # moved in: per channel and level, the noise is the lower envelope over the
+    # pairs -- drop pairs whose variance is over twice the smallest positive one.
+    # (Twice the median failed when the object moved in half the pairs: a
+    # 5-frame bracket's fit came out with 28× the true shot noise.)
     grp = np.asarray(groups)
     keep = np.ones(len(y), bool)
     for gv in np.unique(grp):
         m = grp == gv
         if m.sum() >= 3:
-            keep[m] = y[m] <= 2.0 * np.median(y[m])
+            pos = y[m][y[m] > 0]
+            keep[m] = y[m] <= 2.0 * (np.min(pos) if pos.size else np.median(y[m]))
     for _ in range(4):  # drop bins a moving object or a bad ratio inflated, refit
         sol, _ = nnls(a[keep], y[keep])
         pred = a @ sol
@@ -354,5 +408,12 @@ def estimate_noise(
         keep = new_keep
     gain, read2 = float(sol[0]), float(sol[1])
     if not (np.isfinite(gain) and np.isfinite(read2)) or gain + read2 <= 0:
-        return fallback
-    return NoiseModel(gain=gain, read=float(np.sqrt(read2)))
+        return NoiseFit(fallback, float("nan"), len(y))
+    pred = a @ sol
+    # misfit on the whole variance (quantisation included, so bins it dominates do not blow up the ratio),
+    # over the bins the fit kept (a moving object's bins are what the filters above are for)
+    sc, qq = np.asarray(scales), np.asarray(qvs)
+    measured, predicted = y * sc + qq, pred * sc + qq
+    ok = keep & (measured > 0) & (predicted > 0)
+    misfit = float(np.median(np.abs(np.log(measured[ok] / predicted[ok])))) if ok.any() else float("nan")
+    return NoiseFit(NoiseModel(gain=gain, read=float(np.sqrt(read2))), misfit, len(y))

@@ -157,6 +157,9 @@ def test_daemon_writes_brackets_and_catalog(tmp_path):
         assert 0 < r["lum_min"] <= r["lum_p01"] <= r["lum_p50"] <= r["lum_p99"] <= r["lum_max"]
         assert 0 <= r["clipped_share"] < 1 and len(json.loads(r["offsets"])) == 3
     assert cam.identity.slug() in written[0]["radiance_path"]
+    # the simulated sensor's noise follows the model: noise-optimal weights, no fallback event
+    assert {read_radiance(r["radiance_path"])[1]["weighting"] for r in written} == {"noise"}
+    assert not any(e.get("event") == "noise_model" for e in d.events)
     # the summary event counts what the catalog holds
     summary = next(e for e in d.events if e.get("event") == "stopped")
     assert summary["written"] == 3 and summary["dropped"] == 0

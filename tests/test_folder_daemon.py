@@ -62,6 +62,9 @@ def test_folder_brackets_become_radiance_maps_and_are_moved(tmp_path):
         rad, meta = read_radiance(r["radiance_path"])
         assert rad.shape == (H, W, 3) and np.isfinite(rad).all() and (rad > 0).all()
         assert _log_error(rad.astype(np.float64), true) < 0.15
+        # JPEG frames: the first bracket's noise fit misfits, the run merges with hat × Δt
+        assert meta["weighting"] == "hat_dt"
+    assert sum(e.get("event") == "noise_model" for e in d.events) == 1
     assert sorted(p.name for p in (src / "processed").iterdir()) == [f"IMG_{k:04d}.JPG" for k in range(6)]
     assert not list(src.glob("*.JPG"))
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from capture.pipeline import linear_inverse_response
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec
-from merge_cl.noise import NoiseModel, detect_white_levels, estimate_noise, white_cutoff
+from merge_cl.noise import MAX_NOISE_MISFIT, NoiseModel, detect_white_levels, estimate_noise, white_cutoff
 from metrics import log2_errors_after_scale, rms, seen_mask
 from noise_bound import bound_rms_stops
 
@@ -156,3 +157,49 @@ def test_white_level_8bit_histograms_match_counting():
                 f[: h // int(rng.integers(2, 50)), :, c] = lvl
             frames.append(f)
         assert detect_white_levels(frames).tolist() == _white_by_counting(frames), trial
+
+
+@pytest.mark.parametrize("opts", [{"curve": "filmic"}, {"curve": "srgb", "full_well": 1000.0},
+                                  {"curve": "filmic", "mover": True}, {"curve": "gamma", "raw_bits": 12}])
+def test_noise_fit_describes_the_simulated_sensor(sim_bracket, opts):
+    cam, br = sim_bracket(count=5, **SIZE, **opts)
+    inv = linear_inverse_response() if opts.get("raw_bits") else cam.truth.inverse_response
+    res = merge_debevec(br.pixels, br.times_s, inv)
+    # measured over 94 simulated brackets without a moving object: 0.06-0.21 (threshold ln 1.3 = 0.26)
+    assert res.weighting == "noise" and res.noise_misfit < MAX_NOISE_MISFIT, res.noise_misfit
+
+
+def test_three_frames_with_a_large_mover_fall_back_to_hat_dt(sim_bracket):
+    """Two frame pairs cannot separate a large moving object's variance from the noise (the fit misses by
+    ~×25): the merge takes hat × Δt rather than weights from that model. Outside the object this costs
+    ~2 % RMS against weights from the true model (measured 0.0845 vs 0.0828 stops)."""
+    cam, br = sim_bracket(count=3, curve="filmic", mover=True, **SIZE)
+    res = merge_debevec(br.pixels, br.times_s, cam.truth.inverse_response)
+    assert res.weighting == "hat_dt" and res.noise_misfit > 2.0
+
+
+def _jpeg(frames, quality=90):
+    return [cv2.imdecode(cv2.imencode(".jpg", p[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])[1], 1)[..., ::-1].copy()
+            for p in frames]
+
+
+@pytest.mark.parametrize("curve", ["filmic", "srgb"])
+def test_jpeg_brackets_fall_back_to_hat_dt_and_that_is_more_accurate(sim_bracket, curve):
+    """JPEG compression adds noise the sensor model does not have: the fitted model misfits, the merge
+    takes hat × Δt (exactly an explicit hat_dt merge), and against the ground truth that is the better map."""
+    from capture.sim import inverse_response
+
+    cam, br = sim_bracket(curve=curve, count=7, **SIZE)
+    jp = _jpeg(br.pixels)
+    inv = cam.truth.inverse_response
+    res = merge_debevec(jp, br.times_s, inv)
+    assert res.weighting == "hat_dt" and res.noise_misfit > MAX_NOISE_MISFIT
+    np.testing.assert_array_equal(res.radiance, merge_debevec(jp, br.times_s, inv, weighting="hat_dt").radiance)
+    forced = merge_debevec(jp, br.times_s, inv, noise=res.noise)  # the fitted model's weights anyway
+    assert forced.weighting == "noise"
+    truth = cam.truth.radiance(br.frames[0])
+    m = seen_mask(truth, br.times_s, inverse_response(curve))
+    e_fallback = rms(log2_errors_after_scale(res.radiance, truth, m))
+    e_forced = rms(log2_errors_after_scale(forced.radiance, truth, m))
+    print(f"[jpeg q90 {curve}] hat×Δt fallback {e_fallback:.4f}, fitted-model weights {e_forced:.4f} stops RMS")
+    assert e_fallback < 0.07 and e_forced > 1.5 * e_fallback

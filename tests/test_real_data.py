@@ -57,11 +57,16 @@ def test_memorial_matches_debevecs_radiance_map():
     ours = merge_debevec(px, times, g).radiance
     theirs, _ = read_radiance(folder / "memorial.hdr")
     valid = np.all(theirs > 0, axis=2) & ~marker
+    medians = []
     for c in range(3):
         d = np.log2(ours[..., c][valid] / theirs[..., c][valid])
         d -= np.median(d)
-        assert np.median(np.abs(d)) < 0.06, f"channel {c}"
-        assert np.sqrt(np.mean(d**2)) < 0.16, f"channel {c}"
+        medians.append(np.median(np.abs(d)))
+        # measured: median 0.033 / 0.031 / 0.061, RMS 0.070 / 0.088 / 0.126 (hat × Δt: the film scans'
+        # noise does not follow the sensor model, merge_cl.merge); a wrong curve is off by >= 0.3
+        assert medians[-1] < 0.07, f"channel {c}"
+        assert np.sqrt(np.mean(d**2)) < 0.14, f"channel {c}"
+    assert np.mean(medians) < 0.05
 
 
 def test_memorial_markers_would_corrupt_the_curve():
@@ -117,3 +122,39 @@ def test_memorial_cli_mask_colour_leaves_the_markers_out(tmp_path, capsys):
     with CalibrationStore(store, readonly=True) as st:
         stored = st.current_curve(CameraKey.parse("debevec-memorial")).curve.inverse
     np.testing.assert_allclose(stored, calibrate_debevec(px, times, mask=~marker).inverse, rtol=1e-9)
+
+
+def test_jpeg_brackets_merge_with_hat_dt_and_say_so(tmp_path, capsys):
+    """piccante_room's JPEG noise does not follow the sensor model: the merge falls back to hat × Δt
+    (recorded in the file), `hdrcap calibrate` stores no noise model for it, and the split halves agree
+    better than with the fitted model's weights."""
+    from calib.store import CalibrationStore, CameraKey
+
+    folder, frames, times = _load("piccante_room")
+    px = [f.pixels for f in frames]
+    out = tmp_path / "room.exr"
+    assert main(["merge", *(str(f.path) for f in frames), "-o", str(out), "--no-align"]) == 0
+    _, meta = read_radiance(out)
+    assert meta["weighting"] == "hat_dt" and meta["weighting_requested"] == "noise"
+    assert float(meta["noise_model_misfit"]) > 0.5
+    store = tmp_path / "s.sqlite"
+    assert main(["calibrate", "--from", *(str(f.path) for f in frames), "--camera-id", "room",
+                 "--store", str(store)]) == 0
+    assert "no noise model stored" in capsys.readouterr().out
+    with CalibrationStore(store, readonly=True) as st:
+        assert st.current_noise_model(CameraKey.parse("room")) is None
+    g = calibrate_debevec(px, times).inverse
+    default = merge_debevec(px, times, g)
+    assert default.weighting == "hat_dt"
+    odd, even = list(range(0, len(px), 2)), list(range(1, len(px), 2))
+
+    def split(**kw):
+        a = merge_debevec([px[i] for i in odd], times[odd], g, **kw)
+        b = merge_debevec([px[i] for i in even], times[even], g, **kw)
+        m = (a.clipped == 0) & (b.clipped == 0)
+        return float(np.sqrt(np.mean(np.log2(a.radiance[m] / b.radiance[m]) ** 2)))
+
+    from merge_cl.noise import DEFAULT_NOISE, detect_white_levels, fit_noise, white_cutoff
+    white = detect_white_levels(px)
+    fitted = fit_noise(px, times, g, white, white_cutoff(white, DEFAULT_NOISE, g)).model
+    assert split() < split(noise=fitted)

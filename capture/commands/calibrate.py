@@ -110,17 +110,20 @@ def plot_curve(curve, path: Path, pixels=None) -> None:
 
 
 def _sensor_noise(pixels, times, inverse):
-    """Photon-transfer fit of the bracket's sensor noise (``merge_cl.noise.estimate_noise``), stored with the curve
-    so that later merges of this camera use a calibrated noise model instead of fitting each bracket."""
-    from merge_cl.noise import DEFAULT_NOISE, detect_white_levels, estimate_noise, white_cutoff
+    """Photon-transfer fit of the bracket's sensor noise (``merge_cl.noise.fit_noise``), stored with the curve
+    so that later merges of this camera use a calibrated noise model instead of fitting each bracket --
+    unless the model does not describe the frames (JPEG, film scans), which the returned fit says."""
+    from merge_cl.noise import DEFAULT_NOISE, detect_white_levels, fit_noise, white_cutoff
 
     white = detect_white_levels(pixels)
     cutoff = white_cutoff(white, DEFAULT_NOISE, inverse)
-    return estimate_noise(pixels, [float(t) for t in times], inverse, white, cutoff)
+    return fit_noise(pixels, [float(t) for t in times], inverse, white, cutoff)
 
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
+
+    from merge_cl.noise import MAX_NOISE_MISFIT
 
     from calib.store import CalibrationStore, CameraKey
 
@@ -177,14 +180,19 @@ def run(args: argparse.Namespace) -> int:
         curve = solve(args.method, pixels, times, mask)
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
-    noise = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
+    fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
+    noise = fit.model
     with CalibrationStore(args.store) as store:
         cid = store.add_curve(key, curve, settings)
-        nid = store.add_noise_model(key, noise, settings)
+        nid = store.add_noise_model(key, noise, settings) if fit.describes_data else None
         where = store.path
     print(f"stored curve {cid} for {key} in {where} (method {args.method}, residual {curve.residual:.4g})")
-    print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
-          f"read noise {noise.read:.3g} of white")
+    if nid is not None:
+        print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
+              f"read noise {noise.read:.3g} of white")
+    else:
+        print(f"no noise model stored: the frames' noise does not follow the sensor model (median misfit "
+              f"{fit.misfit:.2f} > {MAX_NOISE_MISFIT:.2f}); merges of this camera use hat × Δt weights")
     if "ratios_estimated" in curve.summary:
         for q, (n, e) in enumerate(zip(curve.summary["ratios_nominal"], curve.summary["ratios_estimated"])):
             print(f"  exposure ratio {q}->{q + 1}: nominal {n:.4f} estimated {e:.4f}")

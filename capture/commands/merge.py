@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
 from ..errors import EXIT_OK, UserError
+
+log = logging.getLogger("hdrcap.merge")
 
 
 def _parse_times(values: Sequence[str] | None) -> list[float] | None:
@@ -137,11 +140,16 @@ def run(args: argparse.Namespace) -> int:
         "frames": ",".join(f.path.name for f in frames),
         "camera": " ".join(x for x in (first.make, first.model, first.serial) if x) or "unknown",
         "curve": str(args.curve) if args.curve else result.curve_source,
-        "weighting": args.weighting,
+        "weighting": result.weighting or args.weighting,
         "units": "relative radiance (inverse response / exposure time)",
     }
     if noise_source is not None:
         meta["noise_model"] = f"{noise_source} (gain {noise.gain:.4g}, read {noise.read:.4g})"
+    if result.weighting != args.weighting:
+        meta["weighting_requested"] = args.weighting
+        meta["noise_model_misfit"] = f"{result.noise_misfit:.3g}"
+        log.info("%s: the frames' noise does not follow the sensor model (median misfit %.2f): merged with "
+                 "hat × Δt weights", frames[0].path.name, result.noise_misfit)
     if args.trust_pixels:
         meta["exposure_source"] = "pixels"
         meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)

@@ -161,6 +161,7 @@ class Job:
     taken: Taken | None = None
     buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
     times_used: np.ndarray | None = None  # what the merge used (exposure_source = "pixels": from the pixels)
+    weighting: str = ""  # the merge's weighting (merge.weighting, or hat_dt when the noise model misfits)
     exposure_flagged: list[int] | None = None
 
     @property
@@ -195,6 +196,7 @@ class Pipeline:
         self.corrections = choose_corrections(camera.identity, cfg.store_path, cfg.flat_field, cfg.units,
                                               cfg.calib_lens, cfg.calib_aperture, curve)
         self._run_noise = None  # noise model fitted on the first bracket when none is stored
+        self._run_weighting: str | None = None  # that bracket's weighting (noise, or hat_dt when the model misfits)
         self.catalog = catalog
         self.metrics = Metrics()
         self.schedule = Schedule(cfg)
@@ -557,12 +559,21 @@ class Pipeline:
         if job.buffer is None:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
-        # Noise model: the stored calibration, else fitted on the first bracket and kept for the run.
+        # Noise model: the stored calibration, else fitted on the first bracket and kept for the run --
+        # and so is that fit's verdict: a camera whose frames the model does not describe (JPEG
+        # processing) is merged with hat × Δt weights for the rest of the run (merge_cl.merge).
         noise = self.curve.noise if self.curve.noise is not None else self._run_noise
-        res = merge_debevec(pixels, times, inv, job.offsets, weighting=cfg.weighting, out=job.buffer,
+        weighting = self._run_weighting or cfg.weighting
+        res = merge_debevec(pixels, times, inv, job.offsets, weighting=weighting, out=job.buffer,
                             deghost=cfg.deghost, noise=noise)
-        if noise is None and cfg.weighting == "noise":
+        if noise is None and weighting == "noise":
             self._run_noise = res.noise
+            self._run_weighting = res.weighting
+            if res.weighting != weighting:
+                event(log, logging.WARNING, "noise_model",
+                      f"the frames' noise does not follow the sensor model (median misfit {res.noise_misfit:.2f}): "
+                      f"merging with {res.weighting} weights for this run")
+        job.weighting = res.weighting
         job.times_used = np.asarray(times, dtype=np.float64)
         # Auto-bracketing predicts codes from relative radiance: keep a copy taken before the corrections.
         relative_small = np.array(subsample(res.radiance), copy=True)
@@ -628,6 +639,7 @@ class Pipeline:
                                              (job.times_used if job.times_used is not None else job.times_s)),
                 "nominal_exposure_times_s": ",".join(repr(float(f.meta.nominal_exposure_s)) for f in job.frames),
                 "curve": job.curve_source + (f":{job.curve_id}" if job.curve_id is not None else ""),
+                "weighting": job.weighting,
                 "units": "relative radiance (inverse response / exposure time)",
             }
             if job.offsets is not None:
