@@ -14,9 +14,11 @@ curve, compare the two radiance maps. Printed per bracket and pipeline:
   the strongest local contrast (registration, JPEG ringing and chroma
   subsampling act there, not the curve).
 
-Pipelines: hdrcap (Debevec or Robertson curve, noise-optimal merge, MTB
-offsets), OpenCV's curve through hdrcap's merge, and OpenCV end to end
-(CalibrateX + MergeDebevec, AlignMTB for the hand-held bracket).
+Pipelines: hdrcap (Debevec or Robertson curve, the default merge, MTB
+offsets; for the hand-held bracket also the offsets refined into a Euclidean
+or perspective warp, merge_cl.registration), OpenCV's curve through hdrcap's
+merge, and OpenCV end to end (CalibrateX + MergeDebevec, AlignMTB for the
+hand-held bracket).
 
     .venv/bin/python bench/split_halves.py
 """
@@ -39,6 +41,7 @@ from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.frames import read_frame  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
+from merge_cl.registration import refine_registration, warp_frames  # noqa: E402
 
 DATA = Path(os.environ.get("HDRCAP_TEST_DATA", ROOT / ".." / "shared" / "data"))
 SETS = ("memorial", "piccante_room", "piccante_handheld")
@@ -101,6 +104,17 @@ def run_set(name: str) -> list[tuple[str, dict]]:
     halves = (list(range(0, len(frames), 2)), list(range(1, len(frames), 2)))
     offsets = align_mtb(frames, times=times).offsets if name == "piccante_handheld" else None
     rows = []
+    if name == "piccante_handheld":  # the MTB offsets refined into rotation + sub-pixel shift / perspective
+        inv = calibrate_debevec(frames, times, mask=keep).inverse
+        ref = align_mtb(frames, times=times).reference
+        rel = [(dx - offsets[ref][0], dy - offsets[ref][1]) for dx, dy in offsets]
+        for model in ("euclidean", "homography"):
+            warped = warp_frames(frames, refine_registration(frames, times, inv, rel, ref, model))
+            res = [merge_debevec([warped[i] for i in h], times[h], inv) for h in halves]
+            valid = measured(frames, halves, keep) & np.repeat(
+                ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
+            rows.append((f"debevec   hdrcap, {model} registration", stats(res[0].radiance, res[1].radiance, valid,
+                                                                           frames)))
     for kind, solver in (("debevec", calibrate_debevec), ("robertson", calibrate_robertson)):
         curves = {"hdrcap": solver(frames, times, mask=keep).inverse,
                   "opencv curve, hdrcap merge": opencv_curve(frames, times, kind)}
@@ -128,13 +142,13 @@ def main() -> int:
         print(f"split halves: real data not found under {DATA} (set HDRCAP_TEST_DATA); skipped")
         return 0
     print(f"Split halves (odd vs even frames in exposure order, codes {LO}..{HI}; stops)")
-    print(f"{'bracket':18s} {'pipeline':38s} {'RMS':>6s} {'median':>7s} {'p99':>6s} {'sys':>6s} {'edges':>6s}")
+    print(f"{'bracket':18s} {'pipeline':40s} {'RMS':>6s} {'median':>7s} {'p99':>6s} {'sys':>6s} {'edges':>6s}")
     for name in SETS:
         if not (DATA / name / "exposure_times.csv").is_file():
             print(f"{name:18s} not found, skipped")
             continue
         for label, s in run_set(name):
-            print(f"{name:18s} {label:38s} {s['rms']:6.3f} {s['median']:7.3f} {s['p99']:6.3f} "
+            print(f"{name:18s} {label:40s} {s['rms']:6.3f} {s['median']:7.3f} {s['p99']:6.3f} "
                   f"{s['sys']:6.3f} {s['edges']:6.2f}")
     return 0
 

@@ -18,6 +18,7 @@ from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
+from merge_cl.registration import Registration, refine_registration, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
@@ -39,6 +40,7 @@ class BracketResult:
     ghost: np.ndarray | None = None  # H×W bool ghost mask (deghost=True)
     exposure_check: ExposureCheck | None = None  # metadata vs pixels (verify / exposure_source="pixels")
     times_used: np.ndarray | None = None  # exposure times the merge used
+    registration: Registration | None = None  # sub-pixel / rotation refinement of the alignment, if asked for
     weighting: str | None = None  # the merge's weighting (noise falls back to hat_dt, see merge_cl.merge)
     noise_misfit: float | None = None  # median misfit of the bracket's fitted noise model, if one was fitted
 
@@ -173,6 +175,7 @@ def process_bracket(
     verify: bool = False,
     flat_field: VignettingModel | None = None,
     noise: NoiseModel | None = None,
+    registration: str = "mtb",
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -187,6 +190,10 @@ def process_bracket(
     (optional) divides the merged map by a vignetting model's gain
     (:func:`calib.vignetting.correct_vignetting`; the reference frame's sensor
     grid, so the small shifts of the other frames are ignored).
+    ``registration`` other than ``"mtb"`` refines the MTB offsets into that
+    motion model (:mod:`merge_cl.registration`: ``translation``, ``euclidean``,
+    ``affine``, ``homography``; 8-bit frames) and merges the frames resampled
+    onto the reference grid.
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
@@ -199,6 +206,12 @@ def process_bracket(
         inv, source = linear_inverse_response(), "linear"
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
                                           recalibrate=source == "recovered")
+    reg = None
+    if registration != "mtb":
+        if not align:
+            raise ValueError(f"registration {registration!r} refines the alignment: it needs align=True")
+        reg = refine_registration(frames, times, inv, offsets, ref, registration)
+        frames, offsets = warp_frames(frames, reg), None
     result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise)
     radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
     shown = tonemap(radiance, tonemap_operator) if preview else None
@@ -213,6 +226,7 @@ def process_bracket(
         ghost=result.ghost,
         exposure_check=check,
         times_used=times,
+        registration=reg,
         weighting=result.weighting,
         noise_misfit=result.noise_misfit,
     )

@@ -11,6 +11,7 @@ Ground truth is not available for real frames, so the checks are:
 from __future__ import annotations
 
 import csv
+import json
 import os
 from pathlib import Path
 
@@ -158,3 +159,39 @@ def test_jpeg_brackets_merge_with_hat_dt_and_say_so(tmp_path, capsys):
     white = detect_white_levels(px)
     fitted = fit_noise(px, times, g, white, white_cutoff(white, DEFAULT_NOISE, g)).model
     assert split() < split(noise=fitted)
+
+
+def test_piccante_handheld_registration_refinement(tmp_path):
+    """Rotation and sub-pixel shifts of the hand-held frames: a Euclidean refinement of the MTB offsets
+    (merge_cl.registration) makes the split halves agree far better, and `hdrcap merge --registration`
+    records the warps."""
+    from capture.pipeline import align_frames
+    from merge_cl.registration import refine_registration, warp_frames
+
+    _, frames, times = _load("piccante_handheld")
+    order = np.argsort(times)
+    px, times = [frames[i].pixels for i in order], times[order]
+    g = calibrate_debevec(px, times).inverse
+    _, offsets, ref = align_frames(px, times)
+    reg = refine_registration(px, times, g, offsets, ref, "euclidean")
+    assert all(reg.refined)
+    warped = warp_frames(px, reg)
+    halves = ([0, 2], [1])
+
+    def split(fr, offs):
+        a, b = (merge_debevec([fr[i] for i in h], times[h], g, None if offs is None else [offs[i] for i in h])
+                for h in halves)
+        m = np.repeat(((a.clipped == 0) & (b.clipped == 0))[..., None], 3, axis=2)
+        for h in halves:
+            m &= np.any([(px[i] >= 10) & (px[i] <= 245) for i in h], axis=0)
+        m[:20], m[-20:], m[:, :20], m[:, -20:] = False, False, False, False
+        return float(np.sqrt(np.mean(np.log2(a.radiance[m] / b.radiance[m]) ** 2)))
+
+    mtb, refined = split(px, offsets), split(warped, None)
+    print(f"\n[handheld split halves] MTB {mtb:.3f}, euclidean refinement {refined:.3f} stops RMS", end="")
+    assert refined < 0.33 and refined < 0.75 * mtb
+    out = tmp_path / "hh.exr"
+    assert main(["merge", *(str(frames[i].path) for i in order), "-o", str(out), "--registration", "homography"]) == 0
+    rad, meta = read_radiance(out)
+    assert meta["registration"] == "homography" and len(json.loads(meta["registration_warps"])) == 3
+    assert np.all(np.isfinite(rad)) and np.all(rad > 0)

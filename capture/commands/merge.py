@@ -109,6 +109,12 @@ def run(args: argparse.Namespace) -> int:
     times = check_times(_frame_times(frames, _parse_times(args.times)), [f.path.name for f in frames])
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
+    if args.registration != "mtb":
+        if args.no_align:
+            raise UserError(f"--registration {args.registration} refines the alignment: drop --no-align")
+        if frames[0].pixels.dtype != np.uint8:
+            raise UserError(f"{frames[0].path}: --registration {args.registration} needs 8-bit frames "
+                            "(16-bit frames are aligned with integer MTB offsets)")
     if args.units == "cd/m2" and out.suffix.lower() != ".exr":
         raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     from .calibrate_absolute import check_provenance, stored_absolute_scale
@@ -133,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
         verify=True,
         flat_field=None if flat is None else flat.value,
         noise=noise,
+        registration=args.registration,
     )
     first = frames[0]
     meta = {
@@ -158,6 +165,13 @@ def run(args: argparse.Namespace) -> int:
     if result.alignment is not None:
         meta["offsets"] = json.dumps(result.alignment.offsets)
         meta["reference_frame"] = frames[result.alignment.reference].path.name
+    if result.registration is not None:
+        reg = result.registration
+        meta["registration"] = reg.model
+        meta["registration_warps"] = json.dumps([np.round(m, 6).tolist() for m in reg.warps])
+        for k, ok in enumerate(reg.refined):
+            if not ok:
+                log.warning("%s: registration refinement failed, kept the MTB offset", frames[k].path.name)
     radiance, exr_attributes = result.radiance, None
     if flat is not None:
         meta["flat_field"] = f"store#{flat.id} ({flat.value.describe()})"
@@ -196,6 +210,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve (MAKE/MODEL/SERIAL or a name)")
     m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
     m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
+    m.add_argument("--registration", choices=("mtb", "translation", "euclidean", "affine", "homography"),
+                   default="mtb", help="refine the MTB offsets into this motion model (hand-held brackets; "
+                                       "8-bit frames; default mtb: integer shifts only)")
     m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame (default: the middle exposure)")
     m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise",
                    help="merge weights: noise-optimal inverse variance (default), hat×Δt, or the paper's hat")
