@@ -410,3 +410,23 @@ def _write(p: Path, text: str) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(text)
     return p
+
+
+def test_daemon_registration_refinement(tmp_path):
+    """merge.registration refines the align stage's integer offsets; the warps are recorded per bracket."""
+    d = Daemon(tmp_path, "--camera", CAM, "--brackets", "2", "--frames", "3",
+               config='[merge]\nregistration = "euclidean"\n')
+    assert d.proc.wait(40) == 0, d.events[-5:]
+    rows = assert_outputs_consistent(d.out)
+    written = [r for r in rows if r["status"] == "written"]
+    assert len(written) == 2
+    for r in written:
+        _, meta = read_radiance(r["radiance_path"])
+        warps = np.array(json.loads(meta["registration_warps"]))
+        assert meta["registration"] == "euclidean" and warps.shape == (3, 3, 3)
+        # the sim camera's shake is an integer translation: the refinement finds (almost) no rotation
+        offs = json.loads(r["offsets"])
+        for m, (dx, dy) in zip(warps, offs):
+            assert abs(m[0, 1]) < 2e-3 and abs(m[0, 2] + dx) < 0.3 and abs(m[1, 2] + dy) < 0.3
+    with pytest.raises(ConfigError, match="merge.registration"):
+        load_config(None, {"camera.uri": "sim://", "merge.registration": "rigid"})

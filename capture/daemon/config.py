@@ -26,6 +26,7 @@ from typing import Any, Callable
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from merge_cl.merge import DEFAULT_WEIGHTING, WEIGHTINGS
+from merge_cl.registration import MODELS as REGISTRATION_MODELS
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 
 from ..bracket import parse_exposure_time
@@ -99,6 +100,7 @@ class DaemonConfig:
     # [merge] (capture.pipeline's stages, as `hdrcap merge`)
     weighting: str = DEFAULT_WEIGHTING  # merge_cl.merge.WEIGHTINGS
     deghost: bool = False
+    registration: str = "mtb"  # mtb | translation | euclidean | affine | homography (merge_cl.registration)
     exposure_source: str = "metadata"  # metadata | pixels
     verify_exposures: bool = True
     # [preview]
@@ -302,6 +304,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Callable[[Any], Any]]]] = {
     "merge": {
         "weighting": ("weighting", _choice(*WEIGHTINGS)),
         "deghost": ("deghost", _bool),
+        "registration": ("registration", _choice("mtb", *REGISTRATION_MODELS)),
         "exposure_source": ("exposure_source", _choice(*EXPOSURE_SOURCES)),
         "verify_exposures": ("verify_exposures", _bool),
     },

@@ -69,6 +69,7 @@ import numpy as np
 
 from calib.debevec import calibrate_debevec
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
+from merge_cl.registration import refine_registration, warp_frames
 from merge_cl.tonemap import tonemap
 
 from ..bracket import plan_bracket, true_time_for_nominal
@@ -162,6 +163,7 @@ class Job:
     buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
     times_used: np.ndarray | None = None  # what the merge used (exposure_source = "pixels": from the pixels)
     weighting: str = ""  # the merge's weighting (merge.weighting, or hat_dt when the noise model misfits)
+    registration: list | None = None  # 3×3 warps per frame when merge.registration refined the offsets
     exposure_flagged: list[int] | None = None
 
     @property
@@ -559,12 +561,19 @@ class Pipeline:
         if job.buffer is None:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
+        offsets = job.offsets
+        if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype == np.uint8:
+            # hand-held: the MTB offsets refined into sub-pixel / rotation / perspective warps, and the
+            # frames resampled onto the reference (merge_cl.registration); a fit that fails keeps its offset
+            reg = refine_registration(pixels, times, inv, offsets, job.reference, cfg.registration)
+            pixels, offsets = warp_frames(pixels, reg), None
+            job.registration = [np.round(m, 6).tolist() for m in reg.warps]
         # Noise model: the stored calibration, else fitted on the first bracket and kept for the run --
         # and so is that fit's verdict: a camera whose frames the model does not describe (JPEG
         # processing) is merged with hat × Δt weights for the rest of the run (merge_cl.merge).
         noise = self.curve.noise if self.curve.noise is not None else self._run_noise
         weighting = self._run_weighting or cfg.weighting
-        res = merge_debevec(pixels, times, inv, job.offsets, weighting=weighting, out=job.buffer,
+        res = merge_debevec(pixels, times, inv, offsets, weighting=weighting, out=job.buffer,
                             deghost=cfg.deghost, noise=noise)
         if noise is None and weighting == "noise":
             self._run_noise = res.noise
@@ -644,6 +653,9 @@ class Pipeline:
             }
             if job.offsets is not None:
                 meta["offsets"] = str(job.offsets)
+            if job.registration is not None:
+                meta["registration"] = self.cfg.registration
+                meta["registration_warps"] = json.dumps(job.registration)
             exr_attributes = None
             if self.corrections is not None:
                 extra, exr_attributes = self.corrections.metadata()
