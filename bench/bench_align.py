@@ -128,7 +128,10 @@ def kernel_profile(frames: Sequence[np.ndarray], repeats: int = 3, **kw) -> dict
     best: dict | None = None
     try:
         for name, k in saved.items():
-            setattr(kern, name, wrap(name, k))
+            if isinstance(k, dict):  # a family of builds (grey_pyr_hist_for): one name per build
+                setattr(kern, name, {key: wrap(f"{name}{key}", kk) for key, kk in k.items()})
+            else:
+                setattr(kern, name, wrap(name, k))
         for _ in range(repeats):
             events.clear()
             t0 = time.perf_counter()

@@ -43,6 +43,10 @@ inline uint grey_of(__global const uchar *p)
  * 54 R + 183 G + 19 B <= 65280 fits), even + odd grey of a row is the
  * horizontal half of the 2x2 sum.  Operators only besides vload/vstore
  * (PoCL's builtins are out-of-line calls, bench/NOTES.md).
+ * Built with -DNO_HIST0 (every pyramid with a level 1: the level-0 thresholds
+ * come from level 1's histogram, merge_cl/align.py) the level-0 histogram is
+ * left out: its 12 M scalar increments per 12 MP frame were 7 of the pass's
+ * 11 ms; its part of partial[] is then zeros.
  * Histograms are private per item (four interleaved sub-histograms for level
  * 0, two for level 1, hiding the store->load dependency of equal bins) and
  * written to partial[item * 512 + (0..255 level 0, 256..511 level 1)]; the
@@ -108,10 +112,14 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
             const uchar16 a = grey16(s0 + 48 * v, &pa);
             const uchar16 b = grey16(s1 + 48 * v, &pb);
             ST16(a, v, d0);
+#ifndef NO_HIST0
             H4(h0, a);
+#endif
             if (two) {
                 ST16(b, v, d1);
+#ifndef NO_HIST0
                 H4(h0, b);
+#endif
                 const uchar8 m = as_uchar16((pa + pb + (ushort8)2u) >> (ushort8)2u).even;
                 ST8(m, v, e);
                 H2(h1, m);
@@ -120,11 +128,15 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
         for (int x = 16 * nv; x < W; ++x) {
             const uint a = grey_of(s0 + 3 * x);
             d0[x] = (uchar)a;
+#ifndef NO_HIST0
             h0[0][a]++;
+#endif
             if (two) {
                 const uint b = grey_of(s1 + 3 * x);
                 d1[x] = (uchar)b;
+#ifndef NO_HIST0
                 h0[1][b]++;
+#endif
             }
         }
         if (two) {

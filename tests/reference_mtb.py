@@ -49,7 +49,7 @@ def pyramid(g: np.ndarray, max_bits: int) -> list[np.ndarray]:
 
 
 def percentile(a: np.ndarray, b: np.ndarray, plain_median: bool = False) -> float:
-    """Shared percentile of a pair of level-0 grey images (0.5 for ``plain_median``)."""
+    """Shared percentile of a pair of grey images (the statistics level; 0.5 for ``plain_median``)."""
     if plain_median:
         return 0.5
     lo = max(np.count_nonzero(a <= CLIP_LO) / a.size, np.count_nonzero(b <= CLIP_LO) / b.size)
@@ -94,16 +94,22 @@ def pick(cands: list[tuple[int, int, int, int]], dx0: int, dy0: int) -> tuple[in
     return best[3], best[4]
 
 
+def stat_level(levels: list[np.ndarray]) -> int:
+    """The level whose grey distribution gives level 0's thresholds and the clip fractions: 1 if it exists."""
+    return 1 if len(levels) > 1 else 0
+
+
 def align_pair(a: np.ndarray, b: np.ndarray, max_bits: int = 6, exclude_range: int = 4,
                plain_median: bool = False) -> tuple[int, int]:
     """Offset (dx, dy) to apply to frame b so that it lines up with frame a."""
     ga, gb = grey(a), grey(b)
     pa, pb = pyramid(ga, max_bits), pyramid(gb, max_bits)
-    p = percentile(ga, gb, plain_median)
+    s = stat_level(pa)
+    p = percentile(pa[s], pb[s], plain_median)
     dx = dy = 0
     for level in range(len(pa) - 1, -1, -1):
         la, lb = pa[level], pb[level]
-        ta, tb = threshold(la, p), threshold(lb, p)
+        ta, tb = threshold(pa[max(level, s)], p), threshold(pb[max(level, s)], p)
         cands = []
         for j in (-1, 0, 1):
             for i in (-1, 0, 1):
@@ -114,15 +120,22 @@ def align_pair(a: np.ndarray, b: np.ndarray, max_bits: int = 6, exclude_range: i
     return dx, dy
 
 
-def disagreement(a: np.ndarray, b: np.ndarray, dx: int, dy: int, exclude_range: int = 4) -> float:
+def disagreement(a: np.ndarray, b: np.ndarray, dx: int, dy: int, exclude_range: int = 4,
+                 max_bits: int = 6) -> float:
     ga, gb = grey(a), grey(b)
-    p = percentile(ga, gb)
-    d, v = counts(ga, threshold(ga, p), gb, threshold(gb, p), dx, dy, exclude_range)
+    pa, pb = pyramid(ga, max_bits), pyramid(gb, max_bits)
+    s = stat_level(pa)
+    p = percentile(pa[s], pb[s])
+    d, v = counts(ga, threshold(pa[s], p), gb, threshold(pb[s], p), dx, dy, exclude_range)
     return d / v if v else 1.0
 
 
-def reference_index(frames: Sequence[np.ndarray], times: Sequence[float] | None = None) -> int:
-    keys = list(times) if times is not None else [float(grey(f).astype(np.float64).mean()) for f in frames]
+def reference_index(frames: Sequence[np.ndarray], times: Sequence[float] | None = None, max_bits: int = 6) -> int:
+    def mean(f):
+        levels = pyramid(grey(f), max_bits)
+        return float(levels[stat_level(levels)].astype(np.float64).mean())
+
+    keys = list(times) if times is not None else [mean(f) for f in frames]
     order = sorted(range(len(frames)), key=lambda i: (keys[i], i))
     return order[len(frames) // 2]
 
@@ -130,6 +143,6 @@ def reference_index(frames: Sequence[np.ndarray], times: Sequence[float] | None 
 def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None, times: Sequence[float] | None = None,
               max_bits: int = 6, exclude_range: int = 4, plain_median: bool = False) -> list[tuple[int, int]]:
     """Direct-to-reference offsets of every frame, input order."""
-    ref = reference_index(frames, times) if reference is None else reference
+    ref = reference_index(frames, times, max_bits) if reference is None else reference
     return [(0, 0) if i == ref else align_pair(frames[ref], f, max_bits, exclude_range, plain_median)
             for i, f in enumerate(frames)]

@@ -140,11 +140,11 @@ def test_identical_to_numpy_reference(case):
     theirs = reference_mtb.align_mtb(frames, reference=ours.reference, **ref_kw)
     assert ours.offsets == theirs
     assert ours.reference == (kw.get("reference") if "reference" in kw
-                              else reference_mtb.reference_index(frames, kw.get("times")))
+                              else reference_mtb.reference_index(frames, kw.get("times"), kw.get("max_bits", 6)))
     for i, (dx, dy) in enumerate(ours.offsets):
         if i != ours.reference:
             want = reference_mtb.disagreement(frames[ours.reference], frames[i], dx, dy,
-                                              kw.get("exclude_range", 4))
+                                              kw.get("exclude_range", 4), kw.get("max_bits", 6))
             assert ours.disagreement[i] == pytest.approx(want, abs=1e-12)
 
 
@@ -272,5 +272,8 @@ def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits, misalign)
                 got = np.empty(hl * wl, np.uint8)
                 cl.enqueue_copy(br.q, got, br.levels[i][l], is_blocking=True)
                 assert np.array_equal(got.reshape(hl, wl), want[l]), (i, l)
+                if l == 0 and len(dims) > 1:  # level 0's thresholds come from level 1: no histogram of its own
+                    assert br.hist[i][0] is None and br.stat_level == 1
+                    continue
                 assert np.array_equal(br.hist[i][l], np.bincount(want[l].ravel(), minlength=256)), (i, l)
         br.frames = []
