@@ -430,3 +430,15 @@ def test_daemon_registration_refinement(tmp_path):
             assert abs(m[0, 1]) < 2e-3 and abs(m[0, 2] + dx) < 0.3 and abs(m[1, 2] + dy) < 0.3
     with pytest.raises(ConfigError, match="merge.registration"):
         load_config(None, {"camera.uri": "sim://", "merge.registration": "rigid"})
+
+
+def test_daemon_registration_with_linear_frames_warns_and_merges(tmp_path):
+    """16-bit (raw) frames cannot be refined: one warning event, the brackets merged with the MTB offsets."""
+    d = Daemon(tmp_path, "--camera", CAM + "&raw=12", "--brackets", "2", "--frames", "3",
+               config='[merge]\nregistration = "homography"\n')
+    assert d.proc.wait(40) == 0, d.events[-5:]
+    written = [r for r in catalog_rows(d.out) if r["status"] == "written"]
+    assert len(written) == 2
+    assert sum(e.get("event") == "registration" for e in d.events) == 1
+    for r in written:
+        assert "registration" not in read_radiance(r["radiance_path"])[1]

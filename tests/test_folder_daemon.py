@@ -106,3 +106,29 @@ def test_wrong_exif_time_is_flagged_and_corrected_from_the_pixels(tmp_path):
     order = np.argsort(times)
     # the merge used times consistent with the pixels: ratios as the true ones, not the EXIF's
     np.testing.assert_allclose(used[order] / used[order][1], times[order] / times[order][1], rtol=0.08)
+
+
+def test_reload_to_another_weighting_overrides_the_noise_fallback(tmp_path):
+    """The run's noise-model verdict (JPEG frames: hat × Δt) only stands in for `noise`: a SIGHUP asking for
+    `hat` gets `hat`."""
+    import signal
+
+    src = tmp_path / "tether"
+    src.mkdir()
+    _drop(src, n_brackets=1)
+    d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1", config='[merge]\nweighting = "noise"\n')
+    d.wait_for(lambda d: d.written() >= 1, what="first bracket")
+    (tmp_path / "hdrcap.toml").write_text('[merge]\nweighting = "hat"\n')
+    d.proc.send_signal(signal.SIGHUP)
+    d.wait_for(lambda d: any(e.get("event") == "reloaded" for e in d.events), what="reload")
+    later = src / "later"
+    later.mkdir()
+    _drop(later, n_brackets=1)
+    for p in sorted(later.glob("*.JPG")):
+        p.rename(src / f"B{p.name}")
+    d.wait_for(lambda d: d.written() >= 2, what="bracket after the reload")
+    rc, _ = d.stop()
+    assert rc == 0
+    rows = sorted((r for r in catalog_rows(d.out) if r["status"] == "written"), key=lambda r: r["captured_at"])
+    weights = [read_radiance(r["radiance_path"])[1]["weighting"] for r in rows]
+    assert weights[0] == "hat_dt" and weights[-1] == "hat"

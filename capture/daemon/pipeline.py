@@ -562,6 +562,12 @@ class Pipeline:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
         offsets = job.offsets
+        if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype != np.uint8:
+            msg = (f"merge.registration = {cfg.registration!r} needs 8-bit frames: this camera's linear "
+                   "frames are merged with the integer MTB offsets")
+            if "registration" not in self.warnings:
+                event(log, logging.WARNING, "registration", msg)
+            self._warn("registration", msg)
         if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype == np.uint8:
             # hand-held: the MTB offsets refined into sub-pixel / rotation / perspective warps, and the
             # frames resampled onto the reference (merge_cl.registration); a fit that fails keeps its offset
@@ -572,7 +578,8 @@ class Pipeline:
         # and so is that fit's verdict: a camera whose frames the model does not describe (JPEG
         # processing) is merged with hat × Δt weights for the rest of the run (merge_cl.merge).
         noise = self.curve.noise if self.curve.noise is not None else self._run_noise
-        weighting = self._run_weighting or cfg.weighting
+        # (the verdict applies to noise weighting only: a reload that asks for hat or hat_dt gets it)
+        weighting = self._run_weighting if cfg.weighting == "noise" and self._run_weighting else cfg.weighting
         res = merge_debevec(pixels, times, inv, offsets, weighting=weighting, out=job.buffer,
                             deghost=cfg.deghost, noise=noise)
         if noise is None and weighting == "noise":
