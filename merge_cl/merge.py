@@ -309,21 +309,15 @@ class _Merger:
             return self._run8(frames, times, offs, plan, guard, out)
         tab = plan.tab.astype(np.float32)
         wtab = plan.wtab.astype(np.float32)
-        if out is None:
-            out = np.empty((h, w, 3), dtype=np.float32)
-        elif out.shape != (h, w, 3) or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise ValueError(f"out must be a C-contiguous {h}×{w}×3 float32 array")
+        out = _check_out(out, h, w)
         flags = np.empty((h, w), dtype=np.uint8)
 
         mf = cl.mem_flags
         ctx = rt.context
-        use = mf.USE_HOST_PTR if rt.is_cpu else mf.COPY_HOST_PTR
-        fbufs = [
-            cl.Buffer(ctx, mf.READ_ONLY | use, hostbuf=np.ascontiguousarray(f)) for f in frames
-        ]
+        fbufs = [_in_buffer(f) for f in frames]
         args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
-        obuf = cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=out) if rt.is_cpu else cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-        gbuf = cl.Buffer(ctx, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=flags) if rt.is_cpu else cl.Buffer(ctx, mf.WRITE_ONLY, flags.nbytes)
+        obuf = _out_buffer(out)
+        gbuf = _out_buffer(flags)
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         offbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs))
         tbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(tab))
@@ -361,17 +355,8 @@ class _Merger:
         with self._lock:
             evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
             evt.wait()
-            if rt.is_cpu:
-                # Map to make the host copy coherent (a no-op copy on CPU devices).
-                for buf, host in ((obuf, out), (gbuf, flags)):
-                    mapped, mevt = cl.enqueue_map_buffer(
-                        rt.queue, buf, cl.map_flags.READ, 0, host.shape, host.dtype
-                    )
-                    mevt.wait()
-                    mapped.base.release()
-            else:
-                cl.enqueue_copy(rt.queue, out, obuf)
-                cl.enqueue_copy(rt.queue, flags, gbuf).wait()
+            for buf, host in ((obuf, out), (gbuf, flags)):
+                _read_back(buf, host)
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
         return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
                            None, plan.weighting, plan.noise_misfit)

@@ -24,7 +24,7 @@ weight depends on the frame only through its gain (ISO): for the same scene
 radiance a longer exposure has the larger ``s`` and so the larger weight.
 
 :class:`NoiseModel` is a plain dataclass of floats so that a per-camera
-calibration can be stored; :func:`estimate_noise` fits it to a bracket
+calibration can be stored; :func:`fit_noise` fits it to a bracket
 (photon-transfer style: variance of co-located pixels of neighbouring frames
 against level).
 """
@@ -45,7 +45,6 @@ __all__ = [
     "white_cutoff",
     "quantisation_variance",
     "noise_weight_tables",
-    "estimate_noise",
     "fit_noise",
     "NoiseFit",
     "MAX_NOISE_MISFIT",
@@ -290,19 +289,6 @@ class NoiseFit:
     def describes_data(self) -> bool:
         """False when the bracket's variances follow the model too poorly for inverse-variance weights."""
         return not (self.bins >= MIN_MISFIT_BINS and self.misfit > MAX_NOISE_MISFIT)
-
-
-def estimate_noise(
-    frames: Sequence[np.ndarray],
-    times_s: Sequence[float] | np.ndarray,
-    inverse_response: np.ndarray,
-    white: np.ndarray,
-    cutoff: np.ndarray,
-    offsets: Sequence[tuple[int, int]] | None = None,
-    fallback: NoiseModel = DEFAULT_NOISE,
-) -> NoiseModel:
-    """The model of :func:`fit_noise` alone."""
-    return fit_noise(frames, times_s, inverse_response, white, cutoff, offsets, fallback).model
 
 
 def fit_noise(

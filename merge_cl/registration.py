@@ -183,9 +183,7 @@ def warp_frames(frames: Sequence[np.ndarray], registration: Registration, clip_c
         size = (f.shape[1], f.shape[0])
         g = _warp(f, m, size)
         inside = _warp(np.full(f.shape[:2], 255, np.uint8), m, size) == 255
-        for c in range(3):
-            touched = _warp((f[..., c] >= clip_code).astype(np.uint8) * 255, m, size) > 0
-            g[..., c][touched] = 255
+        g[_warp((f >= clip_code).astype(np.uint8) * 255, m, size) > 0] = 255  # per channel, one warp
         g[~inside] = 0
         out.append(g)
     return out

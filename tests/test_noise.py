@@ -8,7 +8,7 @@ import pytest
 
 from capture.pipeline import linear_inverse_response
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec
-from merge_cl.noise import MAX_NOISE_MISFIT, NoiseModel, detect_white_levels, estimate_noise, white_cutoff
+from merge_cl.noise import MAX_NOISE_MISFIT, NoiseModel, detect_white_levels, fit_noise, white_cutoff
 from metrics import log2_errors_after_scale, rms, seen_mask
 from noise_bound import bound_rms_stops
 
@@ -61,7 +61,7 @@ def test_estimated_shot_noise_matches_the_sensor(sim_bracket, full_well):
     white = detect_white_levels(br.pixels)
     assert white.tolist() == [16383] * 3
     inv = linear_inverse_response()
-    nm = estimate_noise(br.pixels, br.times_s, inv, white, white_cutoff(white, NoiseModel(1e-4, 0.0)))
+    nm = fit_noise(br.pixels, br.times_s, inv, white, white_cutoff(white, NoiseModel(1e-4, 0.0))).model
     assert nm.gain == pytest.approx(1.0 / cam.sensor.clip_electrons, rel=0.15)
 
 

@@ -27,6 +27,25 @@ def solve(method: str, pixels, times, mask=None):
     return fn(pixels, times, mask=mask)
 
 
+def files_camera_key(args: argparse.Namespace):
+    """The source options of the calibration commands: ``--camera URI`` or ``--from FRAME... --camera-id NAME``.
+
+    Returns the :class:`calib.store.CameraKey` of ``--camera-id`` for ``--from`` (None for ``--camera``);
+    a one-line UserError for both, neither, or ``--from`` without an id.
+    """
+    from calib.store import CameraKey
+
+    if args.from_files:
+        if args.camera is not None:
+            raise UserError("give either --camera or --from, not both")
+        if not args.camera_id:
+            raise UserError("--from needs --camera-id NAME (MAKE/MODEL/SERIAL or a free name)")
+        return CameraKey.parse(args.camera_id)
+    if args.camera is None:
+        raise UserError("give --camera URI or --from FRAME...")
+    return None
+
+
 def parse_colour(text: str) -> tuple[int, int, int]:
     """``R,G,B`` 8-bit codes (``--mask-colour``)."""
     parts = text.split(",")
@@ -134,11 +153,7 @@ def run(args: argparse.Namespace) -> int:
         from ..frames import check_times, read_bracket_files
         from .merge import _frame_times, _parse_times
 
-        if args.camera is not None:
-            raise UserError("give either --camera or --from, not both")
-        if not args.camera_id:
-            raise UserError("--from needs --camera-id NAME (MAKE/MODEL/SERIAL or a free name)")
-        key = CameraKey.parse(args.camera_id)
+        key = files_camera_key(args)
         frames = read_bracket_files(args.from_files)
         if frames[0].pixels.dtype != np.uint8:
             raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
@@ -147,8 +162,7 @@ def run(args: argparse.Namespace) -> int:
         if frames[0].iso:
             settings["iso"] = f"{frames[0].iso:g}"
     else:
-        if args.camera is None:
-            raise UserError("give --camera URI or --from FRAME...")
+        files_camera_key(args)
         from ..bracket import capture_bracket, parse_exposure_time, plan_bracket
         from ..camera import open_camera
 

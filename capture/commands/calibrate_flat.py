@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import EXIT_OK, UserError
+from .calibrate import files_camera_key
 
 #: Largest share of unusable (clipped or black) pixels a flat-field frame may have.
 MAX_UNUSABLE = 0.01
@@ -125,17 +126,12 @@ def run(args: argparse.Namespace) -> int:
     if args.from_files:
         from ..frames import read_bracket_files
 
-        if args.camera is not None:
-            raise UserError("give either --camera or --from, not both")
-        if not args.camera_id:
-            raise UserError("--from needs --camera-id NAME (MAKE/MODEL/SERIAL or a free name)")
-        key = CameraKey.parse(args.camera_id)
+        key = files_camera_key(args)
         files = read_bracket_files(args.from_files, min_frames=1)
         names = [f.path.name for f in files]
         pixels = [f.pixels for f in files]
     else:
-        if args.camera is None:
-            raise UserError("give --camera URI or --from FRAME...")
+        files_camera_key(args)
         from ..bracket import parse_exposure_time
         from ..camera import open_camera
 
