@@ -237,9 +237,15 @@ kernel void merge_debevec(
  *  - NFRAMES is a compile-time constant and the host passes the frames, their
  *    offsets and their table rows already sorted by exposure time, so the frame
  *    loop unrolls completely with constant frame pointers.
- *  - One table load per sample: tab4[k][c][z] = {w, ln E, var0, guard flag},
- *    gathered lane by lane. Interior work-items (every frame covers all VW
- *    lanes unclamped) read the codes at constant offsets from one row pointer. The guard flag is host-precomputed from frame k's
+ *  - One table load per sample: tab4[k][c][z] = {w, ln E, var0, bits}. Interior
+ *    work-items (every frame covers all VW lanes unclamped) read the codes at
+ *    constant offsets from one row pointer and build each group of four lanes'
+ *    entries as one 64-byte vector of four 16-byte loads, then de-interleave the
+ *    four vectors into {w}, {ln E}, {var0}, {bits} with eight two-source
+ *    shuffles (LLVM had built the same vectors lane by lane: ~4 permutes per
+ *    sample); the other work-items gather lane by lane. The bits field is an
+ *    integer: bit 1 is z >= 128 (the clipped-everywhere rule's "high"), bit 0
+ *    the guard flag, host-precomputed from frame k's
  *    code alone: code > 0 and either cut off (w = 0) or ln E >= guard[k+1][c]
  *    (the darker frame predicts that frame k+1 reaches the cut-off) --
  *    exactly merge_debevec's test on the previous frame, evaluated in float32
@@ -262,6 +268,7 @@ typedef int16 vi;
 #define convert_vi convert_int16
 #define convert_vf convert_float16
 #define as_vf as_float16
+#define as_vi as_int16
 #define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7) \
     M(8, 8) M(9, 9) M(a, 10) M(b, 11) M(c, 12) M(d, 13) M(e, 14) M(f, 15)
@@ -271,11 +278,16 @@ typedef int8 vi;
 #define convert_vi convert_int8
 #define convert_vf convert_float8
 #define as_vf as_float8
+#define as_vi as_int8
 #define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7))
 #define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7)
 #else
 #error "VW must be 8 or 16"
 #endif
+
+/* element-aligned vector types: whole-vector stores at any float / byte address */
+typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
+typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
 
 /* exp with operators only: 2^t = 2^n * 2^f, n = floor(t + 1/2), f in [-1/2, 1/2],
  * 2^f by its Taylor series to degree 7 (truncation error < 6e-9 relative,
@@ -326,7 +338,10 @@ kernel void merge8(
     vf l0[3];                              /* shortest frame's log radiance at clamped coords */
     vi high[3];
 #ifdef NOISE_W
-    vf wk[NFRAMES][3], lk[NFRAMES][3], vk[NFRAMES][3], gk[NFRAMES];
+    /* kept for the second pass: ln E, and var0 -- +inf where the sample does
+     * not count (zero first-pass weight or not covered), which makes its
+     * second-pass weight s^2 / (gain s + inf) exactly 0 */
+    vf lk[NFRAMES][3], vk[NFRAMES][3], gk[NFRAMES];
 #endif
     vi prev_valid = (vi)(0);
     vi prev_flag = (vi)(0);                /* OR over channels of the previous frame's guard flags */
@@ -358,34 +373,59 @@ kernel void merge8(
 #pragma unroll
         for (int c = 0; c < 3; ++c) {
             global const float4 *t = tab4 + (k * 3 + c) * 256;
-            vi z;
-            vf w, l, gfl;
+            vf w, l, bits;
 #ifdef NOISE_W
             vf v;
-#define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
-                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; gfl.s##L = e.w; }
-#define GATHER_I(L, I) { const int zi = rowi[3 * I + c]; const float4 e = t[zi]; \
-                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; gfl.s##L = e.w; }
+#define GATHER(L, I) { const float4 e = t[row[px.s##L + c]]; \
+                w.s##L = e.x; l.s##L = e.y; v.s##L = e.z; bits.s##L = e.w; }
 #else
-#define GATHER(L, I) { const int zi = row[px.s##L + c]; const float4 e = t[zi]; \
-                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; gfl.s##L = e.w; }
-#define GATHER_I(L, I) { const int zi = rowi[3 * I + c]; const float4 e = t[zi]; \
-                z.s##L = zi; w.s##L = e.x; l.s##L = e.y; gfl.s##L = e.w; }
+#define GATHER(L, I) { const float4 e = t[row[px.s##L + c]]; \
+                w.s##L = e.x; l.s##L = e.y; bits.s##L = e.w; }
 #endif
             if (interior) {
                 global const pix_t *rowi = row + 3 * (x0 - offsets[2 * k]);
+#if VW == 16
+#define TE(I) t[rowi[3 * I + c]]
+                /* a_j = entries of lanes 4j..4j+3: {w, l, v, bits} x 4 */
+                const float16 a0 = (float16)(TE(0), TE(1), TE(2), TE(3));
+                const float16 a1 = (float16)(TE(4), TE(5), TE(6), TE(7));
+                const float16 a2 = (float16)(TE(8), TE(9), TE(10), TE(11));
+                const float16 a3 = (float16)(TE(12), TE(13), TE(14), TE(15));
+#undef TE
+                /* b0 = {w, l} of lanes 0..7, b1 = {v, bits} of lanes 0..7; b2, b3: lanes 8..15 */
+                const float16 b0 = __builtin_shufflevector(a0, a1, 0, 4, 8, 12, 16, 20, 24, 28, 1, 5, 9, 13, 17, 21, 25, 29);
+                const float16 b1 = __builtin_shufflevector(a0, a1, 2, 6, 10, 14, 18, 22, 26, 30, 3, 7, 11, 15, 19, 23, 27, 31);
+                const float16 b2 = __builtin_shufflevector(a2, a3, 0, 4, 8, 12, 16, 20, 24, 28, 1, 5, 9, 13, 17, 21, 25, 29);
+                const float16 b3 = __builtin_shufflevector(a2, a3, 2, 6, 10, 14, 18, 22, 26, 30, 3, 7, 11, 15, 19, 23, 27, 31);
+                w = __builtin_shufflevector(b0, b2, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23);
+                l = __builtin_shufflevector(b0, b2, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+#ifdef NOISE_W
+                v = __builtin_shufflevector(b1, b3, 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23);
+#endif
+                bits = __builtin_shufflevector(b1, b3, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
+#else
+#define GATHER_I(L, I) { const float4 e = t[rowi[3 * I + c]]; \
+                w.s##L = e.x; l.s##L = e.y; bits.s##L = e.w; SET_V(L, e) }
+#ifdef NOISE_W
+#define SET_V(L, e) v.s##L = e.z;
+#else
+#define SET_V(L, e)
+#endif
                 FOR_LANES(GATHER_I)
+#undef GATHER_I
+#undef SET_V
+#endif
             } else {
                 FOR_LANES(GATHER)
             }
 #undef GATHER
-#undef GATHER_I
-            flag_or |= gfl > 0.0f;
+            const vi b = as_vi(bits);
+            flag_or |= (b & 1) != 0;
             const vf wc = valid ? w * gf : (vf)(0.0f);
             if (k == 0) {
                 sw[c] = wc;
                 sl[c] = wc * l;
-                high[c] = z >= 128;        /* z >= 127.5 */
+                high[c] = (b & 2) != 0;    /* z >= 127.5 */
                 l0[c] = l;
             } else {
                 sw[c] += wc;
@@ -394,9 +434,8 @@ kernel void merge8(
             if (k == LONGEST)              /* compile-time */
                 lf[c] = l;
 #ifdef NOISE_W
-            wk[k][c] = valid ? w : (vf)(0.0f);   /* 0 where the frame does not count */
             lk[k][c] = l;
-            vk[k][c] = v;
+            vk[k][c] = (valid & (w > 0.0f)) ? v : (vf)(INFINITY);
 #endif
         }
 #ifdef NOISE_W
@@ -424,7 +463,7 @@ kernel void merge8(
                 const float gain = ntab[(k * 3 + c) * 2 + 1];
                 const vf s = est[c] * ns;
                 const vf wn = s * s / (gain * s + vk[k][c]);
-                const vf wc = (wk[k][c] > 0.0f ? wn : (vf)(0.0f)) * gk[k];
+                const vf wc = wn * gk[k];
                 sw[c] += wc;
                 sl[c] += wc * lk[k][c];
             }
@@ -455,6 +494,19 @@ kernel void merge8(
     }
     global float *o = out + (size_t)3 * ((size_t)y * width + x0);
     global uchar *fo = flags + (size_t)y * width + x0;
+#if VW == 16
+    if (x0 + VW <= width) {
+        /* interleave the three channel vectors into 48 consecutive floats:
+         * two shuffles per 16-float store (instead of 48 scalar extracts) */
+        const float16 i0 = __builtin_shufflevector(v[0], v[1], 0, 16, -1, 1, 17, -1, 2, 18, -1, 3, 19, -1, 4, 20, -1, 5);
+        ((global float16u *)o)[0] = __builtin_shufflevector(i0, v[2], 0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15);
+        const float16 i1 = __builtin_shufflevector(v[0], v[1], 21, -1, 6, 22, -1, 7, 23, -1, 8, 24, -1, 9, 25, -1, 10, 26);
+        ((global float16u *)o)[1] = __builtin_shufflevector(i1, v[2], 0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15);
+        const float16 i2 = __builtin_shufflevector(v[0], v[1], -1, 11, 27, -1, 12, 28, -1, 13, 29, -1, 14, 30, -1, 15, 31, -1);
+        ((global float16u *)o)[2] = __builtin_shufflevector(i2, v[2], 26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31);
+        *(global uchar16u *)fo = convert_uchar16(flag);
+    } else
+#endif
     if (x0 + VW <= width) {
 #define STORE(L, I) o[3 * I] = v[0].s##L; o[3 * I + 1] = v[1].s##L; o[3 * I + 2] = v[2].s##L; \
                     fo[I] = (uchar)flag.s##L;

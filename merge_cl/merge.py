@@ -429,10 +429,12 @@ MERGE8_LOCAL = 16
 def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
     """The per-sample table of ``merge8`` and its per-frame noise constants, in time order.
 
-    ``tab4[k, c, z] = (w, ln g - ln dt, var0, guard flag)`` (float32, n×3×256×4):
-    the weight and log radiance of code ``z`` (as ``plan.wtab`` and ``plan.tab``),
-    read² + quantisation variance (``plan.ntab``; 0 without noise weighting), and
-    1 where this code, seen in frame k, guards frame k+1: the code is non-zero and
+    ``tab4[k, c, z] = (w, ln g - ln dt, var0, bits)`` (float32, n×3×256×4; the
+    last field holds int32 bits): the weight and log radiance of code ``z`` (as
+    ``plan.wtab`` and ``plan.tab``), read² + quantisation variance (``plan.ntab``;
+    0 without noise weighting); bit 1 of ``bits`` is ``z >= 128`` (the
+    clipped-everywhere fallback's "clipped high"), bit 0 is set where this code,
+    seen in frame k, guards frame k+1: the code is non-zero and
     either cut off (weight 0) or its log radiance reaches frame k+1's guard level
     (Luminance HDR's anti-saturation, as ``merge_debevec`` tests the previous frame,
     here in float32 on the kernel's own float32 values). ``nsmall[k, c]`` =
@@ -455,7 +457,9 @@ def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
     nonzero = np.arange(256) > 0
     cut = nonzero & (w <= 0.0)
     reach = nonzero & (w[:-1] > 0.0) & (lg[:-1] >= gd[1:, :, None])
-    tab4[:-1, :, :, 3] = (cut[:-1] | reach).astype(np.float32)
+    bits = tab4.view(np.int32)[..., 3]
+    bits[:-1] = (cut[:-1] | reach).astype(np.int32)
+    bits |= (np.arange(256, dtype=np.int32) >= 128) << 1
     return tab4, nsmall
 
 
