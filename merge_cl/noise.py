@@ -90,6 +90,30 @@ class NoiseModel:
 DEFAULT_NOISE = NoiseModel.from_electrons(20000.0, 3.0)
 
 
+def subsample(frame: np.ndarray, step: int) -> np.ndarray:
+    """``frame[::step, ::step]`` as a contiguous array, by OpenCV's nearest-neighbour resize.
+
+    The whole-step block goes through ``cv2.resize`` at exactly 1/step (several
+    times faster than numpy's strided copy, which reads every cache line of the
+    sampled rows in one thread); a last partial row or column is appended from
+    the frame itself. tests/test_noise.py checks equality with the slice.
+    """
+    if step <= 1:
+        return np.ascontiguousarray(frame)
+    h, w = frame.shape[:2]
+    nh, nw = h // step, w // step
+    if nh == 0 or nw == 0:
+        return np.ascontiguousarray(frame[::step, ::step])
+    sub = cv2.resize(frame[: nh * step, : nw * step], (nw, nh), interpolation=cv2.INTER_NEAREST)
+    if sub.ndim < frame.ndim:  # OpenCV drops a single channel axis
+        sub = sub.reshape(nh, nw, *frame.shape[2:])
+    if w > nw * step:
+        sub = np.concatenate([sub, frame[: nh * step : step, nw * step : nw * step + 1]], axis=1)
+    if h > nh * step:
+        sub = np.concatenate([sub, frame[nh * step : nh * step + 1, ::step]], axis=0)
+    return sub
+
+
 def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -> np.ndarray:
     """Per-channel white level (the code where the sensor or encoder clips), from the data.
 
@@ -109,8 +133,8 @@ def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -
     hists = None
     if not is16:
         hists = []
-        for f in views:
-            sub = np.ascontiguousarray(f)
+        for f in frames:
+            sub = subsample(f, step)
             hists.append([cv2.calcHist([sub], [c], None, [256], [0, 256]).ravel() for c in range(3)])
     for c in range(3):
         if hists is not None:
@@ -260,6 +284,75 @@ def _sorted_medians(v: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np
     return (lo + hi) / 2.0
 
 
+def _level_stats(
+    d: np.ndarray, idx: np.ndarray, xg: np.ndarray, qv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per level bin of the differences ``d`` (bin ``idx`` per sample): the bins present, their
+    sample counts, the MAD of ``d`` about the bin median, and the bin means of ``xg`` and ``qv``.
+
+    Vectorised over the bins: one sort groups the samples by bin and orders each
+    bin by d (np.median's value is read at the middle index), a second orders
+    |d − median| within the bins.
+    """
+    counts_all = np.bincount(idx)
+    bins = np.flatnonzero(counts_all)
+    counts = counts_all[bins]
+    starts = np.cumsum(counts) - counts
+    by = np.argsort(idx + _unit_key(d))
+    ds = d[by]
+    med = _sorted_medians(ds, starts, counts)
+    dev = np.abs(ds - np.repeat(med, counts))
+    mad = _sorted_medians(dev[np.argsort(idx[by] + _unit_key(dev))], starts, counts)
+    xg_mean = np.bincount(idx, weights=xg)[bins] / counts
+    qv_mean = np.bincount(idx, weights=qv)[bins] / counts
+    return bins, counts, mad, xg_mean, qv_mean
+
+
+def _weighted_sorted_medians(v: np.ndarray, w: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Median of each run of ``v`` (sorted within runs, ``w`` copies of each value; run
+    ``i`` spans entries ``starts[i]`` .. and holds ``counts[i]`` copies in all):
+    the value ``np.median`` gives for the expanded samples."""
+    cw = np.cumsum(w)
+    base = np.concatenate([[0], cw])[starts]  # copies before each run
+    lo = v[np.searchsorted(cw, base + (counts - 1) // 2, side="right")]
+    hi = v[np.searchsorted(cw, base + counts // 2, side="right")]
+    return (lo + hi) / 2.0
+
+
+def _level_stats_8bit(
+    za: np.ndarray, zb: np.ndarray, r: float, s_of_code: np.ndarray, q_of_code: np.ndarray,
+    bin_of_code: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_level_stats` of an 8-bit pair from its joint code histogram.
+
+    Every sample's ``d = s(zb) − r·s(za)``, level bin and regressors are functions
+    of the code pair, so the statistics are those of the (za, zb) cells weighted by
+    their counts: the medians and MADs are exactly the per-sample ones; the means
+    differ only by summation order. Sorting the occupied cells (a few thousand)
+    instead of the samples (tens of thousands) is what makes it faster.
+    """
+    hist = np.bincount(za.astype(np.intp) * 256 + zb, minlength=65536)
+    cells = np.flatnonzero(hist)
+    w = hist[cells]
+    ca, cb = cells >> 8, cells & 255
+    sa, sb = s_of_code[ca], s_of_code[cb]
+    d = sb - r * sa
+    idx = bin_of_code[cb]
+    counts_all = np.bincount(idx, weights=w).astype(np.int64)
+    bins = np.flatnonzero(counts_all)
+    counts = counts_all[bins]
+    first = np.cumsum(np.bincount(idx)[bins])  # cells per bin -> run starts over cells
+    starts = first - np.bincount(idx)[bins]
+    by = np.lexsort((d, idx))
+    med = _weighted_sorted_medians(d[by], w[by], starts, counts)
+    dev = np.abs(d - med[np.searchsorted(bins, idx)])
+    by2 = np.lexsort((dev, idx))
+    mad = _weighted_sorted_medians(dev[by2], w[by2], starts, counts)
+    xg_mean = np.bincount(idx, weights=w * (sb + r * r * sa))[bins] / counts
+    qv_mean = np.bincount(idx, weights=w * (q_of_code[cb] + r * r * q_of_code[ca]))[bins] / counts
+    return bins, counts, mad, xg_mean, qv_mean
+
+
 #: Largest median misfit (|ln(measured / predicted variance)| over the level bins the fit kept) at which
 #: a fitted model still describes a bracket: ×1.3. Measured (fit_noise on simulated brackets, 3-7 frames,
 #: five curves, 240×180 and 480×360, 20000 and 1000 e⁻): 0.06-0.21 over 94 brackets without a moving
@@ -324,8 +417,8 @@ def fit_noise(
     rows, ys, groups, scales, qvs = [], [], [], [], []
     edges = np.geomspace(1e-3, 1.0, 25)
     if is8:
-        bin_of_code = [np.digitize(signal_of_codes(np.arange(256, dtype=np.uint8), g[c], int(white[c])), edges)
-                       for c in range(3)]
+        s_of_code = [signal_of_codes(np.arange(256, dtype=np.uint8), g[c], int(white[c])) for c in range(3)]
+        bin_of_code = [np.digitize(s_of_code[c], edges) for c in range(3)]
     for j, k, a, b in colocated_pairs(frames, times, offsets):
         r = times[k] / times[j]
         for c in range(3):
@@ -334,30 +427,15 @@ def fit_noise(
             if np.count_nonzero(ok) < 200:
                 continue
             za, zb = za[ok], zb[ok]
-            sa = signal_of_codes(za, g[c], int(white[c]))
-            sb = signal_of_codes(zb, g[c], int(white[c]))
             if is8:
-                qa, qb = q_tab[c][za], q_tab[c][zb]
+                bins, counts, mad, xg_all, qv_all = _level_stats_8bit(
+                    za, zb, r, s_of_code[c], q_tab[c], bin_of_code[c])
             else:
-                qa = qb = np.full(za.shape, 1.0 / (12.0 * float(white[c]) ** 2))
-            d = sb - r * sa
-            # 8-bit: 256 possible levels, so the bin of each code is looked up
-            idx = bin_of_code[c][zb] if is8 else np.digitize(sb, edges)
-            # Per level bin: robust variance 1.4826 · MAD about the bin median, and the
-            # bin means of the model's regressors, vectorised over the bins: one sort
-            # groups the samples by bin and orders each bin by d (np.median's value is
-            # read at the middle index), a second orders |d − median| within the bins.
-            counts_all = np.bincount(idx, minlength=edges.size + 1)
-            bins = np.flatnonzero(counts_all)
-            counts = counts_all[bins]
-            starts = np.cumsum(counts) - counts
-            by = np.argsort(idx + _unit_key(d))
-            ds = d[by]
-            med = _sorted_medians(ds, starts, counts)
-            dev = np.abs(ds - np.repeat(med, counts))
-            mad = _sorted_medians(dev[np.argsort(idx[by] + _unit_key(dev))], starts, counts)
-            xg_all = np.bincount(idx, weights=sb + r * r * sa)[bins] / counts
-            qv_all = np.bincount(idx, weights=qb + r * r * qa)[bins] / counts
+                sa = signal_of_codes(za, g[c], int(white[c]))
+                sb = signal_of_codes(zb, g[c], int(white[c]))
+                qv = 1.0 / (12.0 * float(white[c]) ** 2)
+                bins, counts, mad, xg_all, qv_all = _level_stats(
+                    sb - r * sa, np.digitize(sb, edges), sb + r * r * sa, np.full(sa.shape, qv + r * r * qv))
             xr = 1.0 + r * r
             for bi, cnt, mv, xg, qv in zip(bins, counts, mad, xg_all, qv_all):
                 if cnt < 100:

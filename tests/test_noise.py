@@ -8,7 +8,7 @@ import pytest
 
 from capture.pipeline import linear_inverse_response
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec
-from merge_cl.noise import MAX_NOISE_MISFIT, NoiseModel, detect_white_levels, fit_noise, white_cutoff
+from merge_cl.noise import MAX_NOISE_MISFIT, NoiseModel, detect_white_levels, fit_noise, subsample, white_cutoff
 from metrics import log2_errors_after_scale, rms, seen_mask
 from noise_bound import bound_rms_stops
 
@@ -145,6 +145,21 @@ def _white_by_counting(frames, min_share=1e-3):
     return out
 
 
+def test_subsample_equals_the_strided_slice():
+    """The resize-based subsample is exactly ``f[::step, ::step]``: sizes that are and are not
+    multiples of the step, smaller than it, one channel or three, 8- and 16-bit."""
+    rng = np.random.default_rng(9)
+    for trial in range(60):
+        h, w = (int(v) for v in rng.integers(1, 900, 2))
+        step = int(rng.integers(1, 14))
+        shape = (h, w) if trial % 5 == 0 else (h, w, 3)
+        dtype = np.uint16 if trial % 4 == 0 else np.uint8
+        f = rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True).astype(dtype)
+        got = subsample(f, step)
+        assert got.flags.c_contiguous, trial
+        np.testing.assert_array_equal(got, f[::step, ::step], err_msg=f"trial {trial}: {shape} step {step}")
+
+
 def test_white_level_8bit_histograms_match_counting():
     rng = np.random.default_rng(5)
     for trial in range(12):
@@ -203,3 +218,28 @@ def test_jpeg_brackets_fall_back_to_hat_dt_and_that_is_more_accurate(sim_bracket
     e_forced = rms(log2_errors_after_scale(forced.radiance, truth, m))
     print(f"[jpeg q90 {curve}] hat×Δt fallback {e_fallback:.4f}, fitted-model weights {e_forced:.4f} stops RMS")
     assert e_fallback < 0.07 and e_forced > 1.5 * e_fallback
+
+
+def test_level_stats_from_the_joint_histogram_equal_the_per_sample_ones():
+    """fit_noise's 8-bit statistics come from the (za, zb) code-pair histogram: bin counts, the
+    medians' MADs exactly as per sample (np.median's value, odd and even counts), means to rounding."""
+    from merge_cl.noise import _level_stats, _level_stats_8bit, quantisation_variance, signal_of_codes
+
+    rng = np.random.default_rng(4)
+    g = np.tile(np.linspace(0.002, 1.0, 256) ** 2.2, (3, 1))
+    q = quantisation_variance(g, np.array([255, 255, 255]))[0]
+    s = signal_of_codes(np.arange(256, dtype=np.uint8), g[0], 255)
+    edges = np.geomspace(1e-3, 1.0, 25)
+    bin_of_code = np.digitize(s, edges)
+    for trial in range(20):
+        n = int(rng.integers(50, 40_000))
+        za = rng.integers(1, 200, n).astype(np.uint8)
+        zb = np.clip(za.astype(int) * 2 + rng.integers(-6, 7, n), 1, 250).astype(np.uint8)
+        r = 2.0 + 0.1 * trial
+        sa, sb = s[za], s[zb]
+        want = _level_stats(sb - r * sa, bin_of_code[zb], sb + r * r * sa, q[zb] + r * r * q[za])
+        got = _level_stats_8bit(za, zb, r, s, q, bin_of_code)
+        for w_, g_ in zip(want[:3], got[:3]):  # bins, counts, MADs: exact
+            np.testing.assert_array_equal(g_, w_, err_msg=f"trial {trial}")
+        for w_, g_ in zip(want[3:], got[3:]):
+            np.testing.assert_allclose(g_, w_, rtol=1e-12, err_msg=f"trial {trial}")
