@@ -29,6 +29,9 @@
 #define ST8(v, k, p) vstore8(v, k, p)
 #endif
 
+/* a 64-byte vector at any byte address (clang extended vector; OpenCL C stops at 16) */
+typedef uchar uchar64u __attribute__((ext_vector_type(64), aligned(1)));
+
 /* grey = (54 R + 183 G + 19 B) >> 8 */
 inline uint grey_of(__global const uchar *p)
 {
@@ -107,7 +110,8 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
         __global uchar *d0 = g0 + (size_t)y * W;
         __global uchar *d1 = d0 + W;
         __global uchar *e = g1 + (size_t)(y / 2) * W1;
-        for (int v = 0; v < nv; ++v) {
+        int v = 0;
+        for (; v < nv; ++v) {
             ushort8 pa, pb;
             const uchar16 a = grey16(s0 + 48 * v, &pa);
             const uchar16 b = grey16(s1 + 48 * v, &pb);
@@ -155,19 +159,40 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
     }
 }
 
-/* 2x2 box average, rounded half up: dst(x,y) = (s(2x,2y)+s(2x+1,2y)+s(2x,2y+1)+s(2x+1,2y+1)+2)>>2.
- * Global size: (Wd, Hd) = (Ws/2, Hs/2). */
+/* 2x2 box average (rounded) of a grey level into the next, 16 outputs per item:
+ * item (i, y) writes dst[y][16i .. 16i+15] from two 32-byte source row pieces,
+ * even and odd bytes separated by shuffles; the row's last partial chunk, and a
+ * chunk whose 32 source bytes would run past the source row, go pixel by pixel.
+ * Global size (ceil(Wd / 16), Hd). */
+typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
+
 __kernel void downsample(__global const uchar *src,
                          __global uchar *dst,
                          const int Ws, const int Wd, const int Hd)
 {
-    const int x = get_global_id(0);
+    const int x0 = 16 * get_global_id(0);
     const int y = get_global_id(1);
-    if (x >= Wd || y >= Hd)
+    if (x0 >= Wd || y >= Hd)
         return;
-    __global const uchar *s = src + (size_t)(2 * y) * Ws + 2 * x;
-    const uint v = (uint)s[0] + (uint)s[1] + (uint)s[Ws] + (uint)s[Ws + 1];
-    dst[(size_t)y * Wd + x] = (uchar)((v + 2u) >> 2);
+    __global const uchar *s0 = src + (size_t)(2 * y) * Ws + 2 * x0;
+    __global const uchar *s1 = s0 + Ws;
+    __global uchar *d = dst + (size_t)y * Wd + x0;
+    if (x0 + 16 <= Wd && 2 * x0 + 32 <= Ws) {
+        const uchar16 a0 = *(__global const uchar16u *)s0, a1 = *(__global const uchar16u *)(s0 + 16);
+        const uchar16 b0 = *(__global const uchar16u *)s1, b1 = *(__global const uchar16u *)(s1 + 16);
+        const ushort16 v =
+            convert_ushort16(__builtin_shufflevector(a0, a1, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30)) +
+            convert_ushort16(__builtin_shufflevector(a0, a1, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31)) +
+            convert_ushort16(__builtin_shufflevector(b0, b1, 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30)) +
+            convert_ushort16(__builtin_shufflevector(b0, b1, 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31));
+        *(__global uchar16u *)d = convert_uchar16((v + (ushort16)2) >> (ushort16)2);
+        return;
+    }
+    const int n = min(16, Wd - x0);
+    for (int k = 0; k < n; ++k) {
+        const uint v = (uint)s0[2 * k] + (uint)s0[2 * k + 1] + (uint)s1[2 * k] + (uint)s1[2 * k + 1];
+        d[k] = (uchar)((v + 2u) >> 2);
+    }
 }
 
 /* 256-bin histogram of n pixels: item i counts pixels [i*chunk, min(n,(i+1)*chunk))
@@ -224,7 +249,23 @@ __kernel void pack(__global const uchar *img,
     const uchar16 hh = (uchar16)((uchar)min(t + excl, 255));
     const uchar16 ll = (uchar16)((uchar)max(t - excl, 0));
     const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
-    for (int w = 0; w < full; ++w) {
+    int w = 0;
+    /* 64 pixels at a time as one 512-bit vector: the same byte-weight multiply on
+     * ulong8, the eight mask bytes narrowed to one 64-bit word (two output words) */
+    const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)((uchar)min(t + excl, 255)),
+                   l64 = (uchar64u)((uchar)max(t - excl, 0));
+    for (; w + 2 <= full; w += 2) {
+        const uchar64u g = *(__global const uchar64u *)(row + 32 * w);
+        const ulong8 b = ((__builtin_astype(g > t64, ulong8) & WT) * MUL) >> 56;
+        const ulong8 v = ((__builtin_astype((g > h64) | (g < l64), ulong8) & WT) * MUL) >> 56;
+        const uint2 bw = as_uint2(convert_uchar8(b));
+        const uint2 vw = as_uint2(convert_uchar8(v));
+        bo[w] = bw.x;
+        bo[w + 1] = bw.y;
+        vo[w] = vw.x;
+        vo[w + 1] = vw.y;
+    }
+    for (; w < full; ++w) {
         __global const uchar *p = row + 32 * w;
         const uchar16 g0 = LD16(0, p), g1 = LD16(1, p);
         const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
@@ -261,9 +302,13 @@ inline uint fetch(__global const uint *row, const int wpr, const int w, const in
     return (lo >> r) | (hi << (32 - r));
 }
 
+/* 16 words at any 4-byte boundary (vload16 is lowered element by element, see above) */
+typedef uint uint16u __attribute__((ext_vector_type(16), aligned(4)));
+#define LDU16(p) (*(__global const uint16u *)(p))
+
 inline uint16 fetch16(__global const uint *row, const int i, const int r)
 {
-    return (vload16(0, row + i) >> (uint)r) | (vload16(0, row + i + 1) << (uint)(32 - r));
+    return (LDU16(row + i) >> (uint)r) | (LDU16(row + i + 1) << (uint)(32 - r));
 }
 
 /* Population count with operators only (SWAR, Hacker's Delight 5-1): PoCL's
@@ -348,14 +393,14 @@ __kernel void score9(__global const uint *rbits,
             uint16 dv = (uint16)0u, cv = (uint16)0u;
             if (r == 0) {
                 for (; w + 16 <= whi; w += 16) {
-                    const uint16 m = vload16(0, rv_row + w) & vload16(0, fv_row + w + q);
-                    dv += popc16((vload16(0, rb_row + w) ^ vload16(0, fb_row + w + q)) & m);
+                    const uint16 m = LDU16(rv_row + w) & LDU16(fv_row + w + q);
+                    dv += popc16((LDU16(rb_row + w) ^ LDU16(fb_row + w + q)) & m);
                     cv += popc16(m);
                 }
             } else {
                 for (; w + 16 <= whi; w += 16) {
-                    const uint16 m = vload16(0, rv_row + w) & fetch16(fv_row, w + q, r);
-                    dv += popc16((vload16(0, rb_row + w) ^ fetch16(fb_row, w + q, r)) & m);
+                    const uint16 m = LDU16(rv_row + w) & fetch16(fv_row, w + q, r);
+                    dv += popc16((LDU16(rb_row + w) ^ fetch16(fb_row, w + q, r)) & m);
                     cv += popc16(m);
                 }
             }

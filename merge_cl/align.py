@@ -82,13 +82,13 @@ Direct stays the default: it is as good at the 2-stop spacing the daemon
 uses, and a chained link error propagates into every frame beyond it;
 chaining helps only when the far pairs are ~9 stops from the reference.
 
-Timing (this 2-core VM, PoCL CPU device, shared with other jobs: load
-average 2.5-4 while measured; ``bench/bench_align.py``, ours and OpenCV
-interleaved, best of 5, same input and run): 4000 x 3000 RGB, 5 frames,
-``align_mtb`` 0.21 s vs OpenCV 4/5 ``AlignMTB`` (cvtColor + calculateShift per
-frame) 1.45 s: 6.9x (was 3.6-4.2x).  Kernel time then (sum over launches):
-grey_pyr_hist ~120-180 ms (5), pack ~30-65 ms (36), score9 ~12-28 ms (24),
-downsample ~10-15 ms (20), histogram ~3-5 ms (20).  See bench/NOTES.md.
+Timing (this 2-core VM, PoCL CPU device, shared with other jobs;
+``bench/bench_align.py``, ours and OpenCV interleaved, best of 5, same input
+and run): 4000 x 3000 RGB, 5 frames, ``align_mtb`` 0.070 s vs OpenCV's
+``AlignMTB`` (cvtColor + calculateShift per frame) 1.37 s: 19.6x.  Kernel
+time (sum over launches): grey_pyr_hist ~30 ms (5), pack ~13 ms (36),
+score9 ~11 ms (24), downsample ~6 ms (20), histogram ~3 ms (20).  See
+bench/NOTES.md.
 
 OpenCL layout
 -------------
@@ -372,7 +372,7 @@ class _Bracket:
                 hist_from = 0
             for l in range(start, len(dims)):
                 (hs, ws_), (hd, wd) = dims[l - 1], dims[l]
-                self.k.downsample(self.q, (wd, hd), None, lv[l - 1], lv[l], ws_, wd, hd)
+                self.k.downsample(self.q, ((wd + 15) // 16, hd), None, lv[l - 1], lv[l], ws_, wd, hd)
             self.levels.append(lv)
             for l in range(hist_from, len(dims)):
                 hl, wl = dims[l]
