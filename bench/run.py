@@ -2,9 +2,13 @@
 
 The bracket comes from the simulated camera (window scene, filmic curve, hand
 shake up to ±8 px). Each figure is the best of ``--repeats`` runs after one
-warm-up (program build, buffer set-up); ratios are OpenCV time / our time.
+warm-up (program build, buffer set-up), ours and OpenCV's called in turn
+(a, b, a, b, …) so that load from other tenants of the machine hits both
+alike; ratios are OpenCV time / our time.
 
-* merge: ``merge_cl.merge_debevec`` with alignment offsets applied in the kernel,
+* merge: ``merge_cl.merge_debevec`` with alignment offsets applied in the kernel
+  (default noise weighting with the noise model fitted to the bracket; with a
+  given model, as for a calibrated camera; and with OpenCV's hat weights),
   numpy arrays in → numpy array out (transfers included), kernel time from
   OpenCL profiling reported separately; OpenCV: ``MergeDebevec.process`` with
   the same response (BGR, float32 times, 256×1×3 curve). OpenCV cannot apply
@@ -42,6 +46,7 @@ from capture.sim.camera import SimCamera  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
+from timing import interleaved  # noqa: E402
 
 
 def best_of(fn, repeats: int) -> tuple[float, object]:
@@ -75,7 +80,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=4000)
     ap.add_argument("--height", type=int, default=3000)
     ap.add_argument("--frames", type=int, default=5)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     args = ap.parse_args()
 
@@ -93,14 +98,17 @@ def main() -> int:
     # --- align
     res = align_mtb(frames, times=times)  # warm-up (build, buffers)
     ref = res.reference
-    ours_align_s, res = best_of(lambda: align_mtb(frames, reference=ref, times=times), args.repeats)
     mtb = cv2.createAlignMTB()
 
     def cv_align():
         grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
         return [(0, 0) if i == ref else tuple(mtb.calculateShift(grey[ref], g)) for i, g in enumerate(grey)]
 
-    cv_align_s, cv_offsets = best_of(cv_align, args.repeats)
+    cv_align()
+    best, last = interleaved({"ours": lambda: align_mtb(frames, reference=ref, times=times), "cv": cv_align},
+                             args.repeats)
+    ours_align_s, cv_align_s = best["ours"], best["cv"]
+    res, cv_offsets = last["ours"], last["cv"]
     truth = [cam.truth.expected_offset(f, br.frames[ref]) for f in br.frames]
     align_exact = [tuple(o) == tuple(t) for o, t in zip(res.offsets, truth)]
     cv_exact = [tuple(int(v) for v in o) == tuple(t) for o, t in zip(cv_offsets, truth)]
@@ -108,33 +116,34 @@ def main() -> int:
     # --- merge
     out = np.empty((args.height, args.width, 3), np.float32)
     merge_debevec(frames, times, inv, res.offsets, out=out)  # warm-up
-    kernel_runs: list[float] = []
-
-    def ours_merge():
-        r = merge_debevec(frames, times, inv, res.offsets, out=out)
-        kernel_runs.append(r.kernel_s)
-        return r
-
-    ours_merge_s, _ = best_of(ours_merge, args.repeats)
-    kernel_s = min(kernel_runs)
-    # a calibrated camera (noise model given): no per-bracket noise fit (a fixed ~0.2 s in numpy)
     from merge_cl.noise import DEFAULT_NOISE
 
-    given_runs: list[float] = []
+    kernel_runs: dict[str, list[float]] = {"fit": [], "given": [], "hat": []}
 
-    def ours_merge_given():
-        r = merge_debevec(frames, times, inv, res.offsets, out=out, noise=DEFAULT_NOISE)
-        given_runs.append(r.kernel_s)
-        return r
+    def ours(key, **kw):
+        def run():
+            r = merge_debevec(frames, times, inv, res.offsets, out=out, **kw)
+            kernel_runs[key].append(r.kernel_s)
+            return r
+        return run
 
-    ours_merge_given()
-    given_s, _ = best_of(ours_merge_given, args.repeats)
-    given_kernel_s = min(given_runs)
     bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
     cv_resp = np.ascontiguousarray(inv[::-1].T.reshape(256, 1, 3), dtype=np.float32)
     cvm = cv2.createMergeDebevec()
     cv_times = np.asarray(times, np.float32)
-    cv_merge_s, _ = best_of(lambda: cvm.process(bgr, cv_times, cv_resp), args.repeats)
+    merges = {
+        "fit": ours("fit"),  # the default: noise model fitted to the bracket
+        "given": ours("given", noise=DEFAULT_NOISE),  # a calibrated camera: no per-bracket fit
+        "hat": ours("hat", weighting="hat"),  # OpenCV's own weighting (triangle), like for like
+        "cv": lambda: cvm.process(bgr, cv_times, cv_resp),
+    }
+    for fn in merges.values():  # warm-up: builds, buffers
+        fn()
+    for v in kernel_runs.values():
+        v.clear()
+    best, _ = interleaved(merges, args.repeats)
+    ours_merge_s, given_s, hat_s, cv_merge_s = best["fit"], best["given"], best["hat"], best["cv"]
+    kernel_s, given_kernel_s, hat_kernel_s = (min(kernel_runs[k]) for k in ("fit", "given", "hat"))
 
     # memory floor: read the inputs once, write the output once, into touched buffers
     src = np.stack(frames)
@@ -181,6 +190,8 @@ def main() -> int:
         ("merge kernel only", kernel_s, cv_merge_s),
         ("merge, noise model given (numpy in → numpy out)", given_s, cv_merge_s),
         ("merge kernel only, noise model given", given_kernel_s, cv_merge_s),
+        ("merge, hat weights as OpenCV's (numpy in → numpy out)", hat_s, cv_merge_s),
+        ("merge kernel only, hat weights", hat_kernel_s, cv_merge_s),
         ("align (MTB, 5 frames)", ours_align_s, cv_align_s),
     ]
     print()
@@ -206,7 +217,7 @@ def main() -> int:
         Path(args.json).write_text(json.dumps({
             "megapixels": mp, "frames": args.frames, "merge_s": ours_merge_s, "merge_kernel_s": kernel_s,
             "opencv_merge_s": cv_merge_s, "align_s": ours_align_s, "opencv_align_s": cv_align_s,
-            "floor_s": floor_s, "max_rel_error": max_rel,
+            "merge_given_s": given_s, "merge_hat_s": hat_s, "floor_s": floor_s, "max_rel_error": max_rel,
         }, indent=1))
     return 0
 
