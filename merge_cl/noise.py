@@ -341,8 +341,8 @@ def _level_stats_8bit(
     counts_all = np.bincount(idx, weights=w).astype(np.int64)
     bins = np.flatnonzero(counts_all)
     counts = counts_all[bins]
-    first = np.cumsum(np.bincount(idx)[bins])  # cells per bin -> run starts over cells
-    starts = first - np.bincount(idx)[bins]
+    cells_per_bin = np.bincount(idx)[bins]
+    starts = np.cumsum(cells_per_bin) - cells_per_bin  # each bin's first cell in (bin, value) order
     by = np.lexsort((d, idx))
     med = _weighted_sorted_medians(d[by], w[by], starts, counts)
     dev = np.abs(d - med[np.searchsorted(bins, idx)])
