@@ -89,3 +89,21 @@ def test_outputs_get_ordinary_permissions(tmp_path):
 
     path = write_radiance(tmp_path / "m.exr", _map())
     assert path.stat().st_mode & 0o777 == 0o666 & ~radiance_io._UMASK
+
+
+def test_exr_written_on_the_worker_pool_equals_the_single_threaded_file(tmp_path):
+    """Importing radiance_io gives OpenEXR a pool of one thread per core (its default is none);
+    the file is byte for byte the one a single-threaded write makes."""
+    import OpenEXR
+
+    pool = OpenEXR.global_thread_count()
+    assert pool == max(1, min(os.cpu_count() or 1, 16))
+    rng = np.random.default_rng(2)
+    rad = np.exp(rng.normal(0.0, 2.0, (301, 517, 3))).astype(np.float32)
+    a = write_radiance(tmp_path / "pool.exr", rad, {"source": "test"})
+    try:
+        OpenEXR.set_global_thread_count(0)
+        b = write_radiance(tmp_path / "single.exr", rad, {"source": "test"})
+    finally:
+        OpenEXR.set_global_thread_count(pool)
+    assert a.read_bytes() == b.read_bytes()
