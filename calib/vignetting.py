@@ -45,8 +45,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.interpolate import interp1d
-from scipy.optimize import least_squares
 
 __all__ = [
     "GRID_COLUMNS",
@@ -186,6 +184,8 @@ def _poly(rho2: np.ndarray, coeffs: Sequence[float]) -> np.ndarray:
 def _interp_matrix(n: int, cells: int) -> np.ndarray:
     """n×cells weights that interpolate values at the cell centres of an n-pixel axis (linear, extrapolated)."""
     centres = (np.arange(cells) + 0.5) * (n / cells) - 0.5  # cv2 INTER_AREA / pixel-centre convention
+    from scipy.interpolate import interp1d  # on use (see fit_radial)
+
     f = interp1d(centres, np.eye(cells), kind="linear", axis=0, fill_value="extrapolate", assume_sorted=True)
     return f(np.arange(n, dtype=np.float64))
 
@@ -257,6 +257,8 @@ def fit_radial(grid: np.ndarray, weight: np.ndarray, width: int, height: int) ->
     p0 = np.array([0.5 * (width - 1), 0.5 * (height - 1), float(np.max(v)), *([0.0] * _N_COEFFS)])
     lo = [-0.5 * width, -0.5 * height, 1e-12, *([-np.inf] * _N_COEFFS)]
     hi = [1.5 * width, 1.5 * height, np.inf, *([np.inf] * _N_COEFFS)]
+    from scipy.optimize import least_squares  # on use: a merge that only applies a model needs no scipy.optimize
+
     sol = least_squares(resid, p0, bounds=(lo, hi), x_scale="jac", method="trf")
     p = sol.x
     rms = float(np.sqrt(np.mean(((model(p) - v) / model(p)) ** 2)))

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.debevec import calibrate_debevec
 from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
@@ -156,6 +155,8 @@ def resolve_exposures(
         if exposure_source == "pixels":
             times = check.times_pixels
             if recalibrate:
+                from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
+
                 inv = calibrate_debevec(list(frames), times).inverse
                 times = verify_exposures(frames, times, inv, offsets).times_pixels
     return check, times, inv
@@ -201,6 +202,8 @@ def process_bracket(
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
+        from calib.debevec import calibrate_debevec  # on use (as above)
+
         inv, source = calibrate_debevec(list(frames), times).inverse, "recovered"
     else:
         inv, source = linear_inverse_response(), "linear"

@@ -36,7 +36,6 @@ from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import nnls
 
 __all__ = [
     "NoiseModel",
@@ -410,6 +409,8 @@ def fit_noise(
     |ln(measured / predicted)|: a camera whose processing (JPEG, film scanning) does not follow the
     shot + read + quantisation model shows it there (:data:`MAX_NOISE_MISFIT`).
     """
+    from scipy.optimize import nnls  # on use: importing scipy.optimize costs a command-line merge ~0.3 s
+
     times = np.asarray(times_s, dtype=np.float64)
     g = np.asarray(inverse_response, dtype=np.float64)
     is8 = frames[0].dtype == np.uint8
