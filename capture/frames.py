@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,7 +136,14 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
             if len(paths) == 1
             else f"a bracket needs at least {min_frames} frames, got {len(paths)}"
         )
-    frames = [read_frame(p) for p in paths]
+    # decoded on a thread per core (OpenCV's and LibRaw's decoders release the GIL; five 12 MP JPEGs
+    # 0.47 s one by one); map() hands back results and the first error in the order given
+    workers = min(len(paths), os.cpu_count() or 1)
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            frames = list(pool.map(read_frame, paths))
+    else:
+        frames = [read_frame(p) for p in paths]
     first = frames[0]
     for f in frames[1:]:
         if f.pixels.shape != first.pixels.shape:

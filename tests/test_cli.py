@@ -73,6 +73,19 @@ def test_unreadable_and_bad_extension(tmp_path, capsys, frames):
     assert code == EXIT_USAGE and "unsupported output format" in err
 
 
+def test_first_bad_frame_in_order_is_named(tmp_path, capsys, frames):
+    """Frames are decoded in parallel; the error still names the first bad one in the order given
+    (the second bad file is smaller, so it fails first in time)."""
+    paths, times = frames
+    big_bad = tmp_path / "first_bad.png"
+    big_bad.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(4_000_000))
+    small_bad = tmp_path / "second_bad.png"
+    small_bad.write_bytes(b"junk")
+    code, err = run(capsys, ["merge", paths[0], str(big_bad), str(small_bad), "--times", *times[:3],
+                             "-o", str(tmp_path / "o.exr")])
+    assert code == EXIT_USAGE and "first_bad.png: not a readable image" in err and "second_bad" not in err
+
+
 @pytest.mark.parametrize("ext", [".exr", ".hdr", ".pfm"])
 def test_merge_writes_each_format_and_preview(tmp_path, capsys, frames, ext):
     paths, times = frames
