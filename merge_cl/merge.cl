@@ -47,6 +47,14 @@
  */
 
 #include "frames.cl"
+#include "fastmath.cl"
+
+/* ln, exp and mix from operators only: PoCL's log, exp, mix, min and fmin
+ * are out-of-line calls (a 16-bit 12 MP x 5 merge spent 54 % of its time in
+ * SLEEF's logf); fastmath.cl's log2/exp2 are within 1e-7 relative. */
+#define LOG_F(x) (tm_log2(x) * 0.693147181f)
+#define EXP_F(x) tm_exp2((x) * 1.44269504f)
+#define MIX_F(a, b, t) ((a) + ((b) - (a)) * (t))
 
 #define GUARD_FACTOR 1e-4f
 
@@ -93,7 +101,7 @@ kernel void merge_debevec(
     for (int pass = 0; pass < npass; ++pass) {
     if (pass > 0) {
         for (int c = 0; c < 3; ++c) {
-            est[c] = sw[c] > 0.0f ? exp(sl[c] / sw[c]) : 0.0f;
+            est[c] = sw[c] > 0.0f ? EXP_F(sl[c] / sw[c]) : 0.0f;
             sw[c] = 0.0f;
             sl[c] = 0.0f;
         }
@@ -120,9 +128,9 @@ kernel void merge_debevec(
 #ifdef IS16
             global const float *wp = w_tab + (k * 3 + c) * W16_NPAR;
             const int v = p[c];
-            const int ii = min(v / 257, 254);
+            const int ii = v / 257 < 254 ? v / 257 : 254;
             const float fr = (float)(v - 257 * ii) / 257.0f;
-            const float lin = mix(lt[c * 256 + ii], lt[c * 256 + ii + 1], fr);
+            const float lin = MIX_F(lt[c * 256 + ii], lt[c * 256 + ii + 1], fr);
             float wc;
             const int cut = (float)v >= wp[W16_CUT];
             if (v == 0 || cut) {
@@ -133,11 +141,11 @@ kernel void merge_debevec(
                 wc = s * s / (wp[W16_GAIN] * s + wp[W16_VAR0]);
 #else
                 const float u = (float)v * wp[W16_U];
-                wc = wp[W16_HAT] * fmin(u, 255.0f - u);
+                wc = wp[W16_HAT] * (u < 255.0f - u ? u : 255.0f - u);
 #endif
             }
             w[c] = wc;
-            l[c] = log(lin);
+            l[c] = LOG_F(lin);
             e[c] = lin;
             st[c] = cut ? 2 : (v > 0 ? 1 : 0);
 #else
@@ -188,7 +196,7 @@ kernel void merge_debevec(
     const size_t o = 3 * ((size_t)y * width + x);
     for (int c = 0; c < 3; ++c) {
         if (sw[c] > 0.0f) {
-            v[c] = exp(sl[c] / sw[c]);
+            v[c] = EXP_F(sl[c] / sw[c]);
         } else {
             /* Clipped in every frame (or covered by none): take the shortest
              * exposure if it is clipped high, else the longest. Coordinates are
@@ -207,18 +215,19 @@ kernel void merge_debevec(
             sy = clamp(y - offsets[2 * kk + 1], 0, height - 1);
             const pix_t z = frames[kk][3 * ((size_t)sy * width + sx) + c];
 #ifdef IS16
-            const int i = min((int)z / 257, 254);
+            const int i = (int)z / 257 < 254 ? (int)z / 257 : 254;
             const float fr = (float)((int)z - 257 * i) / 257.0f;
-            v[c] = mix(tab[kk * 768 + c * 256 + i], tab[kk * 768 + c * 256 + i + 1], fr);
+            v[c] = MIX_F(tab[kk * 768 + c * 256 + i], tab[kk * 768 + c * 256 + i + 1], fr);
 #else
-            v[c] = exp(tab[kk * 768 + c * 256 + z]);
+            v[c] = EXP_F(tab[kk * 768 + c * 256 + z]);
 #endif
             flag |= high ? 1 : 2;
             nhigh += high;
         }
     }
     if (nhigh == 3) {
-        const float m = fmax(v[0], fmax(v[1], v[2]));
+        const float m01 = v[0] > v[1] ? v[0] : v[1];
+        const float m = m01 > v[2] ? m01 : v[2];
         v[0] = v[1] = v[2] = m;
     }
     out[o] = v[0];
