@@ -1,4 +1,6 @@
-/* Radiance merge (Debevec & Malik 1997, eq. 6), one work-item per output pixel.
+/* Radiance merge (Debevec & Malik 1997, eq. 6), one work-item per output pixel
+ * (merge_debevec: the rules stated plainly; the production paths are the vector
+ * kernels merge8 (8-bit) and merge16 (16-bit) further down, which follow it).
  *
  *   ln E(x) = sum_k w_k(Z_k) (ln g(Z_k) - ln dt_k) / sum_k w_k(Z_k)
  *
@@ -278,6 +280,7 @@ typedef int16 vi;
 #define convert_vf convert_float16
 #define as_vf as_float16
 #define as_vi as_int16
+#define as_vu as_uint16
 #define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7) \
     M(8, 8) M(9, 9) M(a, 10) M(b, 11) M(c, 12) M(d, 13) M(e, 14) M(f, 15)
@@ -288,6 +291,7 @@ typedef int8 vi;
 #define convert_vf convert_float8
 #define as_vf as_float8
 #define as_vi as_int8
+#define as_vu as_uint8
 #define VLANE ((vi)(0, 1, 2, 3, 4, 5, 6, 7))
 #define FOR_LANES(M) M(0, 0) M(1, 1) M(2, 2) M(3, 3) M(4, 4) M(5, 5) M(6, 6) M(7, 7)
 #else
@@ -322,6 +326,7 @@ inline vf exp_v(const vf x)
     return p * as_vf((n + 127) << 23);
 }
 
+#ifndef IS16
 kernel void merge8(
     FRAME_PARAMS,
     const int width,
@@ -528,4 +533,184 @@ kernel void merge8(
 #undef STORE_TAIL
     }
 }
+
+#else /* IS16 */
+
+/* ---- 16-bit fast path (merge16): merge_debevec's 16-bit rules in explicit
+ * vector code, VW pixels of one row per work-item, frames in time order (as
+ * merge8). Per sample: the code v on the 0..255 scale, i = min(v / 257, 254)
+ * (as (v * 65281) >> 24, exact for every 16-bit v), the radiance interpolated
+ * linearly between g(i)/dt and g(i+1)/dt (one 8-byte table entry per sample),
+ * the weight from the W16_* parameters, ln E by the operator-only log. The
+ * guard compares the previous frame's radiance with this frame's guard level
+ * at run time (a 16-bit value has no per-code table). For the second noise
+ * pass each sample keeps ln E and var0, +inf where it does not count. */
+inline vf log_v(const vf x)
+{
+    /* fastmath.cl's tm_log2 on vectors, times ln 2 (x > 0 normal) */
+    const vi bits = as_vi(x);
+    vi e = ((bits >> 23) & 0xff) - 127;
+    vf m = as_vf((bits & 0x007fffff) | 0x3f800000);
+    const vi big = m > 1.41421356f;
+    m = big ? 0.5f * m : m;
+    e += big & 1;
+    const vf t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
+    const vf sr = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
+    return (convert_vf(e) + sr * 1.44269504f) * 0.693147181f;
+}
+
+kernel void merge16(
+    FRAME_PARAMS,
+    const int width,
+    const int height,
+    global const int *restrict offsets,   /* NFRAMES x (dx, dy), time order */
+    global const float2 *restrict tab2,   /* NFRAMES x 3 x 256: {g(i)/dt, g(i+1)/dt} */
+    global const float *restrict par,     /* NFRAMES x 3 x W16_NPAR */
+    global const float *restrict guard,   /* NFRAMES x 3: radiance at which frame k reaches the cut-off */
+    const int use_guard,
+    global float *restrict out,           /* H x W x 3 */
+    global uchar *restrict flags)         /* H x W */
+{
+    const int x0 = get_global_id(0) * VW;
+    const int y = get_global_id(1);
+    if (x0 >= width || y >= height)
+        return;
+
+    global const pix_t *frames[MAX_FRAMES] = FRAME_POINTERS;
+
+    const vi xs = x0 + VLANE;
+    const vi xc = xs < width ? xs : (vi)(width - 1);
+    vf sw[3], sl[3];
+    vf linf[3], lin0[3];                   /* longest and shortest frame's radiance (fallback) */
+    vi high[3];
+#ifdef NOISE_W
+    vf lk[NFRAMES][3], vk[NFRAMES][3], gk[NFRAMES];
+#endif
+    vi prev_valid = (vi)(0);
+    vf pe[3];                              /* previous frame's radiance */
+    vi pz[3];                              /* previous frame: 1 usable, 2 cut off, 0 code 0 */
+
+#pragma unroll
+    for (int k = 0; k < NFRAMES; ++k) {
+        const vi sx = xc - offsets[2 * k];
+        const int sy = y - offsets[2 * k + 1];
+        const int row_ok = (sy >= 0) & (sy < height);
+        const vi valid = (sx >= 0) & (sx < width) & (row_ok ? (vi)(-1) : (vi)(0));
+        vi cx = sx < 0 ? (vi)(0) : sx;
+        cx = cx > width - 1 ? (vi)(width - 1) : cx;
+        const int cy = sy < 0 ? 0 : (sy > height - 1 ? height - 1 : sy);
+        global const pix_t *row = frames[k] + (size_t)3 * cy * width;
+        const vi px = 3 * cx;
+        /* guard: the darker frame predicts that this one reaches the cut-off in any channel */
+        vi gmask = (vi)(0);
+        if (k > 0 && use_guard) {
+#pragma unroll
+            for (int c = 0; c < 3; ++c)
+                gmask |= (pz[c] == 2) | ((pz[c] == 1) & (pe[c] >= guard[3 * k + c]));
+            gmask &= prev_valid;
+        }
+        const vf gf = gmask ? (vf)(GUARD_FACTOR) : (vf)(1.0f);
+#pragma unroll
+        for (int c = 0; c < 3; ++c) {
+            global const float2 *t = tab2 + (k * 3 + c) * 256;
+            global const float *wp = par + (k * 3 + c) * W16_NPAR;
+            vi v;
+#define LOADV(L, I) v.s##L = row[px.s##L + c];
+            FOR_LANES(LOADV)
+#undef LOADV
+            const vi ii0 = as_vi((as_vu(v) * 65281u) >> 24);
+            const vi ii = ii0 < 254 ? ii0 : (vi)(254);
+            const vf fr = convert_vf(v - 257 * ii) / 257.0f;
+            vf lo, hi;
+#define LOADT(L, I) { const float2 e = t[ii.s##L]; lo.s##L = e.x; hi.s##L = e.y; }
+            FOR_LANES(LOADT)
+#undef LOADT
+            const vf lin = lo + (hi - lo) * fr;
+            const vf fv = convert_vf(v);
+            const vi cut = fv >= wp[W16_CUT];
+            const vi usable = (v != 0) & ~cut;
+#ifdef NOISE_W
+            const vf sg = lin * wp[W16_S];
+            const vf w0 = sg * sg / (wp[W16_GAIN] * sg + wp[W16_VAR0]);
+#else
+            const vf u = fv * wp[W16_U];
+            const vf w0 = wp[W16_HAT] * (u < 255.0f - u ? u : 255.0f - u);
+#endif
+            const vf l = log_v(lin);
+            const vf wc = (valid & usable) ? w0 * gf : (vf)(0.0f);
+            if (k == 0) {
+                sw[c] = wc;
+                sl[c] = wc * l;
+                high[c] = v >= 32768;          /* v >= 127.5 * 257 */
+                lin0[c] = lin;
+            } else {
+                sw[c] += wc;
+                sl[c] += wc * l;
+            }
+            if (k == LONGEST)
+                linf[c] = lin;
+#ifdef NOISE_W
+            lk[k][c] = l;
+            vk[k][c] = (valid & usable) ? (vf)(wp[W16_VAR0]) : (vf)(INFINITY);
+#endif
+            pe[c] = lin;
+            pz[c] = cut ? (vi)(2) : (v > 0 ? (vi)(1) : (vi)(0));
+        }
+#ifdef NOISE_W
+        gk[k] = gf;
+#endif
+        prev_valid = valid;
+    }
+
+#ifdef NOISE_W
+#pragma unroll
+    for (int pass = 1; pass < NOISE_PASSES_CL; ++pass) {
+        vf est[3];
+#pragma unroll
+        for (int c = 0; c < 3; ++c) {
+            est[c] = sw[c] > 0.0f ? exp_v(sl[c] / sw[c]) : (vf)(0.0f);
+            sw[c] = (vf)(0.0f);
+            sl[c] = (vf)(0.0f);
+        }
+#pragma unroll
+        for (int k = 0; k < NFRAMES; ++k) {
+#pragma unroll
+            for (int c = 0; c < 3; ++c) {
+                global const float *wp = par + (k * 3 + c) * W16_NPAR;
+                const vf sg = est[c] * wp[W16_S];
+                const vf wc = sg * sg / (wp[W16_GAIN] * sg + vk[k][c]) * gk[k];
+                sw[c] += wc;
+                sl[c] += wc * lk[k][c];
+            }
+        }
+    }
+#endif
+
+    vi flag = (vi)(0);
+    vi nhigh = (vi)(0);
+    vf res[3];
+#pragma unroll
+    for (int c = 0; c < 3; ++c) {
+        const vi ok = sw[c] > 0.0f;
+        const vf fb = high[c] ? lin0[c] : linf[c];
+        res[c] = ok ? exp_v(sl[c] / sw[c]) : fb;
+        flag |= ok ? (vi)(0) : (high[c] ? (vi)(1) : (vi)(2));
+        nhigh += (ok ? (vi)(0) : high[c]) & 1;
+    }
+    {
+        const vf m01 = res[0] > res[1] ? res[0] : res[1];
+        const vf m = m01 > res[2] ? m01 : res[2];
+        const vi neutral = nhigh == 3;
+        res[0] = neutral ? m : res[0];
+        res[1] = neutral ? m : res[1];
+        res[2] = neutral ? m : res[2];
+    }
+    global float *o = out + (size_t)3 * ((size_t)y * width + x0);
+    global uchar *fo = flags + (size_t)y * width + x0;
+#define STORE16(L, I) if (x0 + I < width) { o[3 * I] = res[0].s##L; o[3 * I + 1] = res[1].s##L; \
+                    o[3 * I + 2] = res[2].s##L; fo[I] = (uchar)flag.s##L; }
+    FOR_LANES(STORE16)
+#undef STORE16
+}
+#endif /* IS16 */
 #endif

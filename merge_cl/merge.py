@@ -48,6 +48,12 @@ clipped high, the longest's otherwise, and are reported in ``MergeResult.clipped
 one clipped high in all three channels is made neutral (each channel gets the
 largest of the three): a white light source stays white.
 
+Kernels: 8-bit frames go through ``merge8`` and 16-bit frames through ``merge16``,
+explicit vector code with 16 pixels per work-item (``merge.cl``, bench/NOTES.md);
+``merge_debevec``, the one-pixel-per-item kernel, states the rules plainly and is
+what the tests compare ``merge16`` with (bit-identical maps and flags on the
+benchmarks; 16-bit 12 MP × 5: 0.41-0.50 s against its 3.8-7.0 s).
+
 Optional ghost removal (``deghost=True``, :mod:`merge_cl.ghost`) replaces
 regions whose frames disagree beyond the noise model by one frame's radiance.
 
@@ -307,6 +313,8 @@ class _Merger:
         n = len(frames)
         if not is16:
             return self._run8(frames, times, offs, plan, guard, out)
+        if _MERGE16:
+            return self._run16(frames, times, offs, plan, guard, out)
         tab = plan.tab.astype(np.float32)
         wtab = plan.wtab.astype(np.float32)
         out = _check_out(out, h, w)
@@ -419,6 +427,62 @@ class _Merger:
         return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
                            None, plan.weighting, plan.noise_misfit)
 
+
+    def _run16(
+        self,
+        frames: Sequence[np.ndarray],
+        times: np.ndarray,
+        offs: np.ndarray,
+        plan: MergePlan,
+        guard: bool,
+        out: np.ndarray | None,
+    ) -> MergeResult:
+        """16-bit frames: ``merge16`` (merge.cl), frames and tables in time order, one build per frame count."""
+        rt = runtime()
+        h, w = frames[0].shape[:2]
+        n = len(frames)
+        out = _check_out(out, h, w)
+        flags = np.empty((h, w), dtype=np.uint8)
+        order = plan.order
+        longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
+        ctx = rt.context
+        fbufs = [_in_buffer(frames[k]) for k in order]
+        args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        tab = plan.tab[order]
+        tab2 = np.empty((n, 3, 256, 2), dtype=np.float32)
+        tab2[..., 0] = tab
+        tab2[..., :255, 1] = tab[..., 1:]
+        tab2[..., 255, 1] = tab[..., 255]
+        opts = f"-DIS16 -DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
+        if plan.weighting == "noise":
+            opts += f" -DNOISE_W -DNOISE_PASSES_CL={NOISE_PASSES}"
+        knl = kernel("merge.cl", "merge16", opts)
+        small = [
+            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32)),
+            cl.Buffer(ctx, ro, hostbuf=tab2),
+            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.wtab[order], dtype=np.float32)),
+            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.guard[order], dtype=np.float32)),
+        ]
+        obuf = _out_buffer(out)
+        gbuf = _out_buffer(flags)
+        knl.set_args(*args, np.int32(w), np.int32(h), *small, np.int32(1 if guard else 0), obuf, gbuf)
+        items = (w + MERGE8_LANES - 1) // MERGE8_LANES
+        lx = min(MERGE8_LOCAL, items)
+        gx = (items + lx - 1) // lx * lx
+        with self._lock:
+            evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
+            evt.wait()
+            for buf, host in ((obuf, out), (gbuf, flags)):
+                _read_back(buf, host)
+        kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
+        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
+                           None, plan.weighting, plan.noise_misfit)
+
+
+#: 16-bit frames go through ``merge16``; False selects the scalar ``merge_debevec`` kernel (the tests
+#: compare the two).
+_MERGE16 = True
 
 #: Pixels per work-item of ``merge8`` (its vector width: 8 or 16; the CPU's AVX-512 takes 16 floats).
 MERGE8_LANES = 16

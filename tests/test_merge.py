@@ -125,13 +125,14 @@ def test_mismatched_frames_rejected():
         merge_debevec(frames, TIMES[:2], _curve())
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("weighting", ["noise", "hat"])
 @pytest.mark.parametrize("n", [2, 9])
-def test_fast_path_any_frame_order_and_count(weighting, n):
-    """The 8-bit kernel takes the frames sorted by time: unsorted input, tied longest times and
-    other frame counts (one build per count) still match the float64 reference."""
+def test_fast_path_any_frame_order_and_count(weighting, n, dtype):
+    """The vector kernels (merge8, merge16) take the frames sorted by time: unsorted input, tied
+    longest times and other frame counts (one build per count) still match the float64 reference."""
     rng = np.random.default_rng(11 + n)
-    frames = _frames(rng, shape=(41, 77), n=n)
+    frames = _frames(rng, shape=(41, 77), n=n, dtype=dtype)
     times = list(np.geomspace(1 / 512, 1.0, n)[rng.permutation(n)])
     times[int(np.argmin(times))] = max(times)  # argmax is now not the last frame in stable time order
     offsets = [tuple(int(v) for v in rng.integers(-6, 7, 2)) for _ in range(n)]
@@ -160,13 +161,14 @@ def test_read_only_frames_and_reused_output():
         merge_debevec(frames, TIMES, _curve(), noise=noise, out=np.empty((3, 3, 3), np.float32))
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("width", [5, 16, 33])
-def test_fast_path_row_tails_and_narrow_frames(width):
+def test_fast_path_row_tails_and_narrow_frames(width, dtype):
     """``merge8`` merges 16 pixels per work-item: frames narrower than one vector, an exact multiple
     and a partial last vector (lanes past the row computed but not stored), with shifts that put
     lanes outside the frame, all match the float64 reference; nothing is written past the row."""
     rng = np.random.default_rng(20 + width)
-    frames = _frames(rng, shape=(23, width), n=3)
+    frames = _frames(rng, shape=(23, width), n=3, dtype=dtype)
     offsets = [(2, 1), (0, 0), (-3, -2)]
     noise = NoiseModel.from_electrons(5000.0, 4.0)
     h = frames[0].shape[0]
@@ -178,3 +180,22 @@ def test_fast_path_row_tails_and_narrow_frames(width):
     assert np.max(np.abs(got.radiance.astype(np.float64) - ref) / ref) <= 1e-5
     np.testing.assert_array_equal(got.clipped, flags)
     assert np.all(backing[h * width * 3 :] == -7.0)
+
+
+@pytest.mark.parametrize("weighting", ["noise", "hat_dt"])
+def test_merge16_equals_the_scalar_16bit_kernel(monkeypatch, weighting):
+    """merge16 (the 16-bit vector path) gives the scalar merge_debevec kernel's map and flags:
+    shifts, clipping high and low, the guard, 12-bit data in 16-bit words."""
+    import importlib
+
+    mod = importlib.import_module("merge_cl.merge")
+    rng = np.random.default_rng(31)
+    frames = [(f >> 4) for f in _frames(rng, shape=(57, 83), dtype=np.uint16)]  # 12-bit values
+    offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    fast = merge_debevec(frames, TIMES, _curve(), offsets, weighting=weighting, noise=noise)
+    monkeypatch.setattr(mod, "_MERGE16", False)
+    slow = merge_debevec(frames, TIMES, _curve(), offsets, weighting=weighting, noise=noise)
+    assert np.max(np.abs(fast.radiance / slow.radiance - 1.0)) <= 1e-6
+    np.testing.assert_array_equal(fast.clipped, slow.clipped)
+    assert (fast.clipped != 0).any() and (fast.clipped == 0).any()
