@@ -145,6 +145,22 @@ def main() -> int:
     ours_merge_s, given_s, hat_s, cv_merge_s = best["fit"], best["given"], best["hat"], best["cv"]
     kernel_s, given_kernel_s, hat_kernel_s = (min(kernel_runs[k]) for k in ("fit", "given", "hat"))
 
+    # 16-bit frames (a linear RAW camera's path, merge16): the same bracket scaled to 16 bits, noise model
+    # given; OpenCV's MergeDebevec takes 8-bit frames only
+    frames16 = [f.astype(np.uint16) * np.uint16(257) for f in frames]
+    out16 = np.empty_like(out)
+    k16: list[float] = []
+
+    def ours16():
+        r = merge_debevec(frames16, times, inv, res.offsets, out=out16, noise=DEFAULT_NOISE)
+        k16.append(r.kernel_s)
+
+    ours16()
+    k16.clear()
+    m16_s, _ = best_of(ours16, args.repeats)
+    m16_kernel_s = min(k16)
+    del frames16, out16
+
     # memory floor: read the inputs once, write the output once, into touched buffers
     src = np.stack(frames)
     dst_in = np.empty_like(src)
@@ -199,6 +215,8 @@ def main() -> int:
     print(f"|---|---:|---:|---:|")
     for name, ours, theirs in rows:
         print(f"| {name} | {ours * 1e3:.0f} | {theirs * 1e3:.0f} | {theirs / ours:.1f}× |")
+    print(f"| merge, 16-bit frames (merge16), noise model given / kernel only | {m16_s * 1e3:.0f} / "
+          f"{m16_kernel_s * 1e3:.0f} | (8-bit only) | |")
     print(f"| preview (Reinhard global; OpenCV: Reinhard–Devlin) | {tm_s * 1e3:.0f} | {cv_tm_s * 1e3:.0f} | "
           f"{cv_tm_s / tm_s:.1f}× |")
     print(f"| memory floor (copy of the merge's bytes) | {floor_s * 1e3:.0f} | | merge = {ours_merge_s / floor_s:.1f}× floor, "
@@ -217,7 +235,8 @@ def main() -> int:
         Path(args.json).write_text(json.dumps({
             "megapixels": mp, "frames": args.frames, "merge_s": ours_merge_s, "merge_kernel_s": kernel_s,
             "opencv_merge_s": cv_merge_s, "align_s": ours_align_s, "opencv_align_s": cv_align_s,
-            "merge_given_s": given_s, "merge_hat_s": hat_s, "floor_s": floor_s, "max_rel_error": max_rel,
+            "merge_given_s": given_s, "merge_hat_s": hat_s, "merge16_s": m16_s, "floor_s": floor_s,
+            "max_rel_error": max_rel,
         }, indent=1))
     return 0
 
