@@ -126,14 +126,13 @@ def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -
     is16 = frames[0].dtype == np.uint16
     white = np.empty(3, dtype=np.int64)
     step = max(1, int(np.sqrt(frames[0].shape[0] * frames[0].shape[1] / 250_000)))
-    views = [f[::step, ::step] for f in frames]  # a pile-up shows in a subsample just as well
+    views = [subsample(f, step) for f in frames]  # a pile-up shows in a subsample just as well
     # per frame and channel, the histogram of the subsample (8-bit: cv2.calcHist, one
     # pass per channel; 16-bit: the values near the top are counted directly)
     hists = None
     if not is16:
         hists = []
-        for f in frames:
-            sub = subsample(f, step)
+        for sub in views:
             hists.append([cv2.calcHist([sub], [c], None, [256], [0, 256]).ravel() for c in range(3)])
     for c in range(3):
         if hists is not None:
