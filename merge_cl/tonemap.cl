@@ -11,35 +11,90 @@
 
 #define LUM(r, g, b) (0.2126f * (r) + 0.7152f * (g) + 0.0722f * (b))
 
-/* Work-item i folds the LL_CHUNK pixels i, i + G, i + 2G ... (G the global
- * size, so neighbouring work-items read neighbouring pixels); the unrolled,
- * branch-free loop lets PoCL vectorise across work-items (the earlier
- * grid-stride loop + local-memory tree ran scalar: 1.9 s at 12 MP; see
- * bench/NOTES.md). The host folds the G partials in float64. */
 #include "fastmath.cl"
 
-#define LL_CHUNK 16
-kernel void log_lum_partial(global const float *restrict rgb, const int npix,
-                            const float delta, global float *restrict partial_sum,
-                            global float *restrict partial_max)
+/* float16 at any 4-byte boundary (clang extended vector; vload16 is lowered element by element) */
+typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
+
+/* tm_log2 on vectors (same operations, lane by lane) */
+inline float16 tm_log2_16(const float16 x)
 {
-    const int i = get_global_id(0);
-    const int gs = get_global_size(0);
-    float s = 0.0f, m = 0.0f;
-#pragma unroll
-    for (int j = 0; j < LL_CHUNK; ++j) {
-        const int p0 = i + j * gs;
-        const int p = p0 < npix ? p0 : npix - 1;
-        const float l = LUM(rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]);
-        /* log2 (x ln 2 on the host), call-free tm_log2; selects, not fmax/min calls */
-        const float v = tm_log2(delta + (l > 0.0f ? l : 0.0f));
-        s += p0 < npix ? v : 0.0f;
-        m = l > m ? l : m;
-    }
-    partial_sum[i] = s;
-    partial_max[i] = m;
+    const int16 sub = x < 1.17549435e-38f;
+    const float16 xs = sub ? x * 16777216.0f : x;
+    const int16 bits = as_int16(xs);
+    int16 e = ((bits >> 23) & 0xff) - 127 - (sub & 24);
+    float16 m = as_float16((bits & 0x007fffff) | 0x3f800000);
+    const int16 big = m > 1.41421356f;
+    m = big ? 0.5f * m : m;
+    e += big & 1;
+    const float16 t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
+    const float16 sr = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
+    return convert_float16(e) + sr * 1.44269504f;
 }
 
+/* a value is not finite when its exponent bits are all ones (inf, NaN) */
+#define NONFINITE(x) ((as_uint(x) & 0x7f800000u) == 0x7f800000u)
+
+/* Work-item i folds pixels LL_PIX * i .. LL_PIX * (i + 1) - 1 as 16-pixel vectors:
+ * three float16 loads of the interleaved RGB, de-interleaved by shuffles, the
+ * luminance, log2(delta + max(Lw, 0)) summed, Lw's maximum, and the count of
+ * non-finite values (the map is checked here, in the same read, instead of by
+ * numpy). The last partial vector of the map goes pixel by pixel. The host
+ * folds the partials in float64. (The one-pixel-per-item form read a
+ * 12 MP map in 70 ms; see bench/NOTES.md.) */
+#define LL_PIX 1024
+kernel void log_lum_partial(global const float *restrict rgb, const int npix,
+                            const float delta, global float *restrict partial_sum,
+                            global float *restrict partial_max,
+                            global uint *restrict partial_bad)
+{
+    const int i = get_global_id(0);
+    const int p0 = i * LL_PIX;
+    const int p1 = p0 + LL_PIX < npix ? p0 + LL_PIX : npix;
+    float16 s = (float16)(0.0f), m = (float16)(0.0f);
+    int16 bad = (int16)(0);
+    int q = p0;
+    for (; q + 16 <= p1; q += 16) {
+        global const float16u *v = (global const float16u *)(rgb + 3 * (size_t)q);
+        const float16 a = v[0], b = v[1], c = v[2];
+        const float16 rt = __builtin_shufflevector(a, b, 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, -1, -1, -1, -1, -1);
+        const float16 rr = __builtin_shufflevector(rt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29);
+        const float16 gt = __builtin_shufflevector(a, b, 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, -1, -1, -1, -1, -1);
+        const float16 gg = __builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
+        const float16 bt = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1, -1, -1, -1, -1);
+        const float16 bb = __builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
+        const float16 l = LUM(rr, gg, bb);
+        s += tm_log2_16(delta + (l > 0.0f ? l : (float16)(0.0f)));
+        m = l > m ? l : m;
+        bad -= (as_uint16(rr) & 0x7f800000u) == 0x7f800000u;   /* -1 per non-finite value */
+        bad -= (as_uint16(gg) & 0x7f800000u) == 0x7f800000u;
+        bad -= (as_uint16(bb) & 0x7f800000u) == 0x7f800000u;
+    }
+    float st = 0.0f, mt = 0.0f;
+    uint badt = 0u;
+    for (; q < p1; ++q) {
+        const float r = rgb[3 * q], g = rgb[3 * q + 1], b = rgb[3 * q + 2];
+        const float l = LUM(r, g, b);
+        st += tm_log2(delta + (l > 0.0f ? l : 0.0f));
+        mt = l > mt ? l : mt;
+        badt += (NONFINITE(r) ? 1u : 0u) + (NONFINITE(g) ? 1u : 0u) + (NONFINITE(b) ? 1u : 0u);
+    }
+    const float8 s8 = s.lo + s.hi;
+    const float4 s4 = s8.lo + s8.hi;
+    const float2 s2 = s4.lo + s4.hi;
+    const float8 m8 = m.lo > m.hi ? m.lo : m.hi;
+    const float4 m4 = m8.lo > m8.hi ? m8.lo : m8.hi;
+    const float2 m2 = m4.lo > m4.hi ? m4.lo : m4.hi;
+    const float mv = m2.x > m2.y ? m2.x : m2.y;
+    const int8 b8 = bad.lo + bad.hi;
+    const int4 b4 = b8.lo + b8.hi;
+    const int2 b2 = b4.lo + b4.hi;
+    partial_sum[i] = s2.x + s2.y + st;
+    partial_max[i] = mv > mt ? mv : mt;
+    partial_bad[i] = (uint)(b2.x + b2.y) + badt;
+}
+
+#define LL_CHUNK 16
 /* 8-bit sRGB code of a linear value: round(255 * srgb(v)) is the number of
  * code boundaries at or below v. thresholds[c] (c = 0..255) is the linear value
  * whose sRGB encoding is (c + 0.5) / 255 (thresholds[255] = +inf), computed on

@@ -51,7 +51,7 @@ def reinhard_global(
         raise ValueError(f"key must be > 0, got {key}")
     if white is not None and not white > 0:
         raise ValueError(f"white must be > 0, got {white}")
-    rgb = check_radiance(radiance)
+    rgb = check_radiance(radiance, finite=False)  # log_average_luminance checks in its pass
     rt = runtime()
     lavg, lmax = log_average_luminance(rgb, delta)
     scale = key / max(lavg, 1e-30)

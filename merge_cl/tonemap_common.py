@@ -18,15 +18,19 @@ from .context import kernel, runtime
 _LOCAL = 64
 
 
-def check_radiance(radiance: np.ndarray) -> np.ndarray:
-    """The map as C-contiguous float32 H×W×3; ValueError naming what is wrong otherwise."""
+def check_radiance(radiance: np.ndarray, finite: bool = True) -> np.ndarray:
+    """The map as C-contiguous float32 H×W×3; ValueError naming what is wrong otherwise.
+
+    ``finite=False`` leaves the NaN / infinity test to the caller's first pass over
+    the map (:func:`log_average_luminance_buf` counts them in the same read).
+    """
     arr = np.asarray(radiance)
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"expected an H×W×3 radiance map, got shape {arr.shape}")
     if arr.shape[0] < 1 or arr.shape[1] < 1:
         raise ValueError(f"radiance map is empty (shape {arr.shape})")
     rgb = np.ascontiguousarray(arr, dtype=np.float32)
-    bad = rgb.size - int(np.count_nonzero(np.isfinite(rgb)))
+    bad = rgb.size - int(np.count_nonzero(np.isfinite(rgb))) if finite else 0
     if bad:
         raise ValueError(f"radiance map has {bad} NaN or infinite value(s)")
     return rgb
@@ -65,23 +69,31 @@ def gaussian_taps(sigma: float, truncate: float = 3.0) -> tuple[np.ndarray, int]
     return (w / w.sum()).astype(np.float32), radius
 
 
-_LL_CHUNK = 16  # pixels per work-item of log_lum_partial (LL_CHUNK in tonemap.cl)
+_LL_CHUNK = 16  # values per work-item of minmax_partial (LL_CHUNK in tonemap.cl)
+_LL_PIX = 1024  # pixels per work-item of log_lum_partial (LL_PIX in tonemap.cl)
 
 
 def log_average_luminance_buf(rgb_buf: cl.Buffer, npix: int, delta: float) -> tuple[float, float]:
-    """(exp(mean ln(delta + Lw)), max Lw) of Rec. 709 luminance, from an RGB float32 buffer."""
-    n_items = -(-npix // _LL_CHUNK)
-    local = _LOCAL if n_items >= _LOCAL else n_items
-    n_items = -(-n_items // local) * local
+    """(exp(mean ln(delta + Lw)), max Lw) of Rec. 709 luminance, from an RGB float32 buffer.
+
+    The same pass counts non-finite values: ValueError when the map has any
+    (callers check only its shape, :func:`check_radiance` with ``finite=False``).
+    """
+    n_items = -(-npix // _LL_PIX)
     psum = np.empty(n_items, np.float32)
     pmax = np.empty(n_items, np.float32)
-    sbuf, mbuf = device_buffer(psum.nbytes), device_buffer(pmax.nbytes)
+    pbad = np.empty(n_items, np.uint32)
+    sbuf, mbuf, bbuf = device_buffer(psum.nbytes), device_buffer(pmax.nbytes), device_buffer(pbad.nbytes)
     knl = kernel("tonemap.cl", "log_lum_partial")
-    knl.set_args(rgb_buf, np.int32(npix), np.float32(delta), sbuf, mbuf)
+    knl.set_args(rgb_buf, np.int32(npix), np.float32(delta), sbuf, mbuf, bbuf)
     q = runtime().queue
-    cl.enqueue_nd_range_kernel(q, knl, (n_items,), (local,))
+    cl.enqueue_nd_range_kernel(q, knl, (n_items,), None)
     cl.enqueue_copy(q, psum, sbuf)
-    cl.enqueue_copy(q, pmax, mbuf).wait()
+    cl.enqueue_copy(q, pmax, mbuf)
+    cl.enqueue_copy(q, pbad, bbuf).wait()
+    bad = int(pbad.sum(dtype=np.int64))
+    if bad:
+        raise ValueError(f"radiance map has {bad} NaN or infinite value(s)")
     # the kernel sums log2 (faster than log on PoCL, see bench/NOTES.md): back to ln here
     return math.exp(math.log(2.0) * float(psum.sum(dtype=np.float64)) / npix), float(pmax.max())
 

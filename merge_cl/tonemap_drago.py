@@ -31,7 +31,7 @@ def drago(radiance: np.ndarray, bias: float = 0.85, ld_max: float = 100.0, delta
         raise ValueError(f"bias must be between 0 and 1 (exclusive), got {bias}")
     if not ld_max > 0:
         raise ValueError(f"ld_max must be > 0, got {ld_max}")
-    rgb = check_radiance(radiance)
+    rgb = check_radiance(radiance, finite=False)  # log_average_luminance checks in its pass
     h, w = rgb.shape[:2]
     npix = h * w
     rgb_buf = in_buffer(rgb)

@@ -56,7 +56,7 @@ def reinhard_local(
         raise ValueError(f"epsilon must be > 0, got {epsilon}")
     if int(scales) < 1 or not ratio > 1:
         raise ValueError(f"need scales >= 1 and ratio > 1, got scales={scales}, ratio={ratio}")
-    rgb = check_radiance(radiance)
+    rgb = check_radiance(radiance, finite=False)  # log_average_luminance checks in its pass
     h, w = rgb.shape[:2]
     npix = h * w
     rgb_buf = in_buffer(rgb)

@@ -182,6 +182,16 @@ def test_dispatch_refuses_bad_input(scene):
             tonemap(bad, name)
     with pytest.raises(ValueError, match="H×W×3"):
         tonemap(scene[..., 0], "durand")
+    # counted in the luminance pass: whole vectors and the pixel-by-pixel tail (237 × 171 leaves 15
+    # pixels after the last 16-pixel vector), NaN and both infinities
+    odd = np.ascontiguousarray(scene[:171, :237])
+    odd[0, 0, 0] = np.inf
+    odd[90, 100, 2] = -np.inf
+    odd[-1, -1, 1] = np.nan
+    odd[-1, -2, 0] = np.nan
+    for name in OPERATORS:
+        with pytest.raises(ValueError, match="has 4 NaN or infinite"):
+            tonemap(odd, name)
 
 
 def test_pipeline_preview_uses_the_chosen_operator(sim_bracket):
