@@ -115,6 +115,12 @@ inline uchar srgb8(float v, global const uchar *restrict lut, global const float
     return (uchar)(c + (u >= thresholds[c] ? 1u : 0u));
 }
 
+typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
+
+/* 16 pixels per work-item: the interleaved RGB read as three float16 and
+ * de-interleaved by shuffles, the tone curve on vectors, srgb8 lane by lane,
+ * the 48 output bytes interleaved back and stored as three uchar16. A last
+ * partial vector goes pixel by pixel. Global size ceil(npix / 16). */
 kernel void reinhard_global(global const float *restrict rgb, const int npix,
                             const float scale,       /* a / Lavg */
                             const float inv_white2,  /* 1 / Lwhite^2 (scaled units) */
@@ -122,17 +128,48 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
                             global const float *restrict thresholds,
                             global uchar *restrict out)
 {
-    const int i = get_global_id(0);
-    if (i >= npix)
+    const int p0 = 16 * get_global_id(0);
+    if (p0 >= npix)
         return;
-    const float r = rgb[3 * i], g = rgb[3 * i + 1], b = rgb[3 * i + 2];
-    const float lw = LUM(r, g, b);
-    const float lm = scale * lw;
-    const float ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
-    const float k = lw > 0.0f ? ld / lw : 0.0f;
-    out[3 * i] = srgb8(k * r, lut, thresholds);
-    out[3 * i + 1] = srgb8(k * g, lut, thresholds);
-    out[3 * i + 2] = srgb8(k * b, lut, thresholds);
+    if (p0 + 16 <= npix) {
+        global const float16u *v = (global const float16u *)(rgb + 3 * (size_t)p0);
+        const float16 a = v[0], b = v[1], c = v[2];
+        const float16 rt = __builtin_shufflevector(a, b, 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, -1, -1, -1, -1, -1);
+        const float16 rr = __builtin_shufflevector(rt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29);
+        const float16 gt = __builtin_shufflevector(a, b, 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, -1, -1, -1, -1, -1);
+        const float16 gg = __builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
+        const float16 bt = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1, -1, -1, -1, -1);
+        const float16 bb = __builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
+        const float16 lw = LUM(rr, gg, bb);
+        const float16 lm = scale * lw;
+        const float16 ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
+        const float16 k = lw > 0.0f ? ld / lw : (float16)(0.0f);
+        const float16 r2 = k * rr, g2 = k * gg, b2 = k * bb;
+        uchar16 cr, cg, cb;
+#define ENC(L) cr.s##L = srgb8(r2.s##L, lut, thresholds); cg.s##L = srgb8(g2.s##L, lut, thresholds); \
+               cb.s##L = srgb8(b2.s##L, lut, thresholds);
+        ENC(0) ENC(1) ENC(2) ENC(3) ENC(4) ENC(5) ENC(6) ENC(7)
+        ENC(8) ENC(9) ENC(a) ENC(b) ENC(c) ENC(d) ENC(e) ENC(f)
+#undef ENC
+        global uchar16u *o = (global uchar16u *)(out + 3 * (size_t)p0);
+        const uchar16 i0 = __builtin_shufflevector(cr, cg, 0, 16, -1, 1, 17, -1, 2, 18, -1, 3, 19, -1, 4, 20, -1, 5);
+        o[0] = __builtin_shufflevector(i0, cb, 0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15);
+        const uchar16 i1 = __builtin_shufflevector(cr, cg, 21, -1, 6, 22, -1, 7, 23, -1, 8, 24, -1, 9, 25, -1, 10, 26);
+        o[1] = __builtin_shufflevector(i1, cb, 0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15);
+        const uchar16 i2 = __builtin_shufflevector(cr, cg, -1, 11, 27, -1, 12, 28, -1, 13, 29, -1, 14, 30, -1, 15, 31, -1);
+        o[2] = __builtin_shufflevector(i2, cb, 26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31);
+        return;
+    }
+    for (int i = p0; i < npix; ++i) {
+        const float r = rgb[3 * i], g = rgb[3 * i + 1], b = rgb[3 * i + 2];
+        const float lw = LUM(r, g, b);
+        const float lm = scale * lw;
+        const float ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
+        const float k = lw > 0.0f ? ld / lw : 0.0f;
+        out[3 * i] = srgb8(k * r, lut, thresholds);
+        out[3 * i + 1] = srgb8(k * g, lut, thresholds);
+        out[3 * i + 2] = srgb8(k * b, lut, thresholds);
+    }
 }
 
 /* ---- shared by the other operators (tonemap_local.cl, tonemap_drago.cl,

@@ -66,10 +66,9 @@ def reinhard_global(
     # zero-copy output on CPU devices (the map below only makes the host view coherent)
     obuf = cl.Buffer(rt.context, mf.WRITE_ONLY | (mf.USE_HOST_PTR if rt.is_cpu else 0),
                      **({"hostbuf": out} if rt.is_cpu else {"size": out.nbytes}))
-    local = 64
-    knl = kernel("tonemap.cl", "reinhard_global")
+    knl = kernel("tonemap.cl", "reinhard_global")  # 16 pixels per work-item
     knl.set_args(ibuf, np.int32(npix), np.float32(scale), np.float32(inv_white2), *srgb8_tables(), obuf)
-    cl.enqueue_nd_range_kernel(rt.queue, knl, ((npix + local - 1) // local * local,), (local,))
+    cl.enqueue_nd_range_kernel(rt.queue, knl, (-(-npix // 16),), None)
     if rt.is_cpu:
         mapped, evt = cl.enqueue_map_buffer(rt.queue, obuf, cl.map_flags.READ, 0, out.shape, out.dtype)
         evt.wait()
