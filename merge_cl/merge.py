@@ -312,9 +312,9 @@ class _Merger:
         h, w = frames[0].shape[:2]
         n = len(frames)
         if not is16:
-            return self._run8(frames, times, offs, plan, guard, out)
+            return self._run_vector("merge8", frames, times, offs, plan, merge8_tables(plan), guard, out)
         if _MERGE16:
-            return self._run16(frames, times, offs, plan, guard, out)
+            return self._run_vector("merge16", frames, times, offs, plan, merge16_tables(plan), guard, out)
         tab = plan.tab.astype(np.float32)
         wtab = plan.wtab.astype(np.float32)
         out = _check_out(out, h, w)
@@ -370,16 +370,19 @@ class _Merger:
                            None, plan.weighting, plan.noise_misfit)
 
 
-    def _run8(
+    def _run_vector(
         self,
+        name: str,
         frames: Sequence[np.ndarray],
         times: np.ndarray,
         offs: np.ndarray,
         plan: MergePlan,
+        tables: Sequence[np.ndarray],
         guard: bool,
         out: np.ndarray | None,
     ) -> MergeResult:
-        """8-bit frames: ``merge8`` (merge.cl), the frames passed in time order, one build per frame count."""
+        """Launch ``merge8`` or ``merge16`` (merge.cl): frames, offsets and ``tables`` in time order,
+        16 pixels of a row per work-item, one build per frame count and weighting."""
         rt = runtime()
         h, w = frames[0].shape[:2]
         n = len(frames)
@@ -387,83 +390,18 @@ class _Merger:
         flags = np.empty((h, w), dtype=np.uint8)
         order = plan.order
         longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
-        mf = cl.mem_flags
-        ctx = rt.context
         fbufs = [_in_buffer(frames[k]) for k in order]
         args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
-        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
-        noise_w = plan.weighting == "noise"
-        tab4, nsmall = merge8_tables(plan)
-        obuf = _out_buffer(out)
-        gbuf = _out_buffer(flags)
         opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
-        if noise_w:
-            opts += f" -DNOISE_W -DNOISE_PASSES_CL={NOISE_PASSES}"
-        knl = kernel("merge.cl", "merge8", opts)
-        # kept referenced until the kernel has run (clSetKernelArg does not retain buffers)
-        small = [
-            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32)),
-            cl.Buffer(ctx, ro, hostbuf=tab4),
-            cl.Buffer(ctx, ro, hostbuf=nsmall),
-        ]
-        knl.set_args(
-            *args,
-            np.int32(w),
-            np.int32(h),
-            *small,
-            np.int32(1 if guard else 0),
-            obuf,
-            gbuf,
-        )
-        items = (w + MERGE8_LANES - 1) // MERGE8_LANES
-        lx = min(MERGE8_LOCAL, items)
-        gx = (items + lx - 1) // lx * lx
-        with self._lock:
-            evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
-            evt.wait()
-            for buf, host in ((obuf, out), (gbuf, flags)):
-                _read_back(buf, host)
-        kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
-        return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
-                           None, plan.weighting, plan.noise_misfit)
-
-
-    def _run16(
-        self,
-        frames: Sequence[np.ndarray],
-        times: np.ndarray,
-        offs: np.ndarray,
-        plan: MergePlan,
-        guard: bool,
-        out: np.ndarray | None,
-    ) -> MergeResult:
-        """16-bit frames: ``merge16`` (merge.cl), frames and tables in time order, one build per frame count."""
-        rt = runtime()
-        h, w = frames[0].shape[:2]
-        n = len(frames)
-        out = _check_out(out, h, w)
-        flags = np.empty((h, w), dtype=np.uint8)
-        order = plan.order
-        longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
-        ctx = rt.context
-        fbufs = [_in_buffer(frames[k]) for k in order]
-        args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
-        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-        tab = plan.tab[order]
-        tab2 = np.empty((n, 3, 256, 2), dtype=np.float32)
-        tab2[..., 0] = tab
-        tab2[..., :255, 1] = tab[..., 1:]
-        tab2[..., 255, 1] = tab[..., 255]
-        opts = f"-DIS16 -DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
+        if plan.is16:
+            opts += " -DIS16"
         if plan.weighting == "noise":
             opts += f" -DNOISE_W -DNOISE_PASSES_CL={NOISE_PASSES}"
-        knl = kernel("merge.cl", "merge16", opts)
-        small = [
-            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32)),
-            cl.Buffer(ctx, ro, hostbuf=tab2),
-            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.wtab[order], dtype=np.float32)),
-            cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(plan.guard[order], dtype=np.float32)),
-        ]
+        knl = kernel("merge.cl", name, opts)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        # kept referenced until the kernel has run (clSetKernelArg does not retain buffers)
+        small = [cl.Buffer(rt.context, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32))]
+        small += [cl.Buffer(rt.context, ro, hostbuf=np.ascontiguousarray(t, dtype=np.float32)) for t in tables]
         obuf = _out_buffer(out)
         gbuf = _out_buffer(flags)
         knl.set_args(*args, np.int32(w), np.int32(h), *small, np.int32(1 if guard else 0), obuf, gbuf)
@@ -525,6 +463,18 @@ def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
     bits[:-1] = (cut[:-1] | reach).astype(np.int32)
     bits |= (np.arange(256, dtype=np.int32) >= 128) << 1
     return tab4, nsmall
+
+
+def merge16_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tables of ``merge16``, in time order: ``tab2[k, c, i] = (g(i)/dt_k, g(i+1)/dt_k)`` (the
+    interpolation's two ends in one 8-byte entry; i = 255 repeats its own value), the W16_* weight
+    parameters (``plan.wtab``) and the linear guard levels (``plan.guard``)."""
+    tab = plan.tab[plan.order]
+    tab2 = np.empty((*tab.shape, 2), dtype=np.float32)
+    tab2[..., 0] = tab
+    tab2[..., :255, 1] = tab[..., 1:]
+    tab2[..., 255, 1] = tab[..., 255]
+    return tab2, plan.wtab[plan.order], plan.guard[plan.order]
 
 
 def _check_out(out: np.ndarray | None, h: int, w: int) -> np.ndarray:
