@@ -107,3 +107,18 @@ def test_exr_written_on_the_worker_pool_equals_the_single_threaded_file(tmp_path
     finally:
         OpenEXR.set_global_thread_count(pool)
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_half_conversion_in_bands_equals_numpy():
+    """The threaded float32 → half conversion of EXR writes is numpy's astype, rounding, subnormals,
+    overflow and NaN included, on a map large enough to be split."""
+    from capture.radiance_io import _to_half
+
+    rng = np.random.default_rng(8)
+    rgb = np.exp(rng.normal(0.0, 6.0, (601, 700, 3))).astype(np.float32)
+    rgb[0, 0] = [np.nan, np.inf, 7e4]
+    rgb[-1, -1] = [1e-8, 6e-5, 65519.0]
+    got = _to_half(rgb)
+    want = rgb.astype(np.float16)
+    assert got.dtype == np.float16 and got.shape == rgb.shape
+    np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
