@@ -80,8 +80,14 @@ def _to_half(rgb: np.ndarray) -> np.ndarray:
     if n == 1 or rgb.size < 1 << 20:
         np.copyto(out, rgb, casting="same_kind")
         return out
+    err = np.geterr()  # the caller's floating-point error handling, which worker threads do not inherit
+
+    def band(b: tuple[int, int]) -> None:
+        with np.errstate(**err):
+            np.copyto(out[b[0]:b[1]], rgb[b[0]:b[1]], casting="same_kind")
+
     with ThreadPoolExecutor(max_workers=n) as pool:
-        list(pool.map(lambda b: np.copyto(out[b[0]:b[1]], rgb[b[0]:b[1]], casting="same_kind"), bands))
+        list(pool.map(band, bands))
     return out
 
 

@@ -118,7 +118,8 @@ def test_half_conversion_in_bands_equals_numpy():
     rgb = np.exp(rng.normal(0.0, 6.0, (601, 700, 3))).astype(np.float32)
     rgb[0, 0] = [np.nan, np.inf, 7e4]
     rgb[-1, -1] = [1e-8, 6e-5, 65519.0]
-    got = _to_half(rgb)
-    want = rgb.astype(np.float16)
+    with np.errstate(over="ignore"):  # 7e4 and 65519 overflow to inf on purpose, in both
+        got = _to_half(rgb)
+        want = rgb.astype(np.float16)
     assert got.dtype == np.float16 and got.shape == rgb.shape
     np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
