@@ -258,14 +258,9 @@ class _Kernels:
         # the same kernels with vector-pointer loads and stores, for rows that start 16-byte aligned
         aligned = program("align.cl", "-DALIGNED16")
         i32, u32 = np.int32, np.uint32
-        # grey_pyr_hist per (rows aligned, level-0 histogram wanted): the histogram only for one-level pyramids
-        self.grey_pyr_hist_for = {}
-        for al in (False, True):
-            for hist0 in (False, True):
-                opts = " ".join(o for o, on in (("-DALIGNED16", al), ("-DNO_HIST0", not hist0)) if on)
-                knl = cl.Kernel(program("align.cl", opts), "grey_pyr_hist")
-                knl.set_scalar_arg_dtypes([None, None, None, None, i32, i32])
-                self.grey_pyr_hist_for[al, hist0] = knl
+        # grey_pyr_hist per (rows aligned, level-0 histogram wanted): the histogram only for one-level
+        # pyramids; each build made on first use (a program load costs ~60 ms even from PoCL's cache)
+        self.grey_pyr_hist_for = _GreyBuilds()
         self.pack16 = cl.Kernel(aligned, "pack")
         self.pack16.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
         self.downsample = cl.Kernel(prg, "downsample")
@@ -276,6 +271,18 @@ class _Kernels:
         self.pack.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
         self.score9 = cl.Kernel(prg, "score9")
         self.score9.set_scalar_arg_dtypes([None, None, None, None, None, i32, i32, i32, i32])
+
+
+class _GreyBuilds(dict):
+    """``grey_pyr_hist`` kernels by (rows 16-byte aligned, level-0 histogram wanted), built when first asked for."""
+
+    def __missing__(self, key: tuple[bool, bool]) -> cl.Kernel:
+        al, hist0 = key
+        opts = " ".join(o for o, on in (("-DALIGNED16", al), ("-DNO_HIST0", not hist0)) if on)
+        knl = cl.Kernel(program("align.cl", opts), "grey_pyr_hist")
+        knl.set_scalar_arg_dtypes([None, None, None, None, np.int32, np.int32])
+        self[key] = knl
+        return knl
 
 
 class _Workspace:
