@@ -7,7 +7,9 @@ takes arrays and returns arrays; writing files is the caller's business.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +75,16 @@ def to_8bit_for_alignment(frame: np.ndarray, bits: int | None = None) -> np.ndar
     return _sqrt_lut(bracket_bit_depth([frame]) if bits is None else bits)[frame]
 
 
+def frames_for_alignment(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """:func:`to_8bit_for_alignment` of a bracket, all frames at the bracket's bit depth (16-bit frames
+    mapped on a thread per core: numpy's table lookup, 0.13 s per 12 MP frame, releases the GIL)."""
+    if frames[0].dtype != np.uint16:
+        return [to_8bit_for_alignment(f) for f in frames]
+    bits = bracket_bit_depth(frames)
+    with ThreadPoolExecutor(max_workers=max(1, min(len(frames), os.cpu_count() or 1))) as pool:
+        return list(pool.map(lambda f: to_8bit_for_alignment(f, bits), frames))
+
+
 def bracket_bit_depth(frames: Sequence[np.ndarray]) -> int:
     """Bit depth of linear 16-bit data, from the largest value in the bracket (at least 8)."""
     return max(8, max(int(f.max()) for f in frames).bit_length())
@@ -112,8 +124,7 @@ def align_frames(
     if not align:
         ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
         return None, None, ref
-    bits = bracket_bit_depth(frames) if frames[0].dtype == np.uint16 else None
-    alignment = align_mtb([to_8bit_for_alignment(f, bits) for f in frames], reference=reference, times=times)
+    alignment = align_mtb(frames_for_alignment(frames), reference=reference, times=times)
     ref = alignment.reference
     rx, ry = alignment.offsets[ref]
     offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]

@@ -249,3 +249,9 @@ def test_raw_brackets_align_exactly(sim_bracket):
     res = align_mtb(grey, times=br.times_s)
     expected = [cam.truth.expected_offset(f, br.frames[res.reference]) for f in br.frames]
     assert res.offsets == expected
+    # the pipeline's threaded mapping gives the same frames, in order, at the bracket's depth
+    from capture.pipeline import frames_for_alignment
+
+    mapped = frames_for_alignment(br.pixels)
+    assert len(mapped) == len(grey) and all(np.array_equal(a, b) for a, b in zip(mapped, grey))
+    assert frames_for_alignment(grey)[2] is grey[2]  # 8-bit frames pass through

@@ -15,15 +15,14 @@ def run(args: argparse.Namespace) -> int:
     from merge_cl.align import align_mtb
 
     from ..frames import read_bracket_files
-    from ..pipeline import bracket_bit_depth, to_8bit_for_alignment
+    from ..pipeline import frames_for_alignment
 
     frames = read_bracket_files(args.frames)
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
     times = [f.exif_exposure_s for f in frames]
     times_arg = None if any(t is None for t in times) else np.asarray(times, dtype=np.float64)
-    bits = bracket_bit_depth([f.pixels for f in frames]) if frames[0].pixels.dtype.itemsize == 2 else None
-    res = align_mtb([to_8bit_for_alignment(f.pixels, bits) for f in frames], reference=args.reference, times=times_arg)
+    res = align_mtb(frames_for_alignment([f.pixels for f in frames]), reference=args.reference, times=times_arg)
     rows = [
         {"frame": str(f.path), "dx": int(dx), "dy": int(dy), "confidence": round(float(c), 4),
          "disagreement": round(float(d), 4), "reference": i == res.reference}
