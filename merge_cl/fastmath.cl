@@ -38,4 +38,24 @@ inline float tm_exp2(float x)
     return p * as_float((n + 127) << 23);
 }
 
+/* tm_log2 on vectors (the same operations lane by lane): tm_log2_8, tm_log2_16 */
+#define TM_LOG2_VEC(N) \
+inline float##N tm_log2_##N(const float##N x) \
+{ \
+    const int##N sub = x < 1.17549435e-38f; \
+    const float##N xs = sub ? x * 16777216.0f : x; \
+    const int##N bits = as_int##N(xs); \
+    int##N e = ((bits >> 23) & 0xff) - 127 - (sub & 24); \
+    float##N m = as_float##N((bits & 0x007fffff) | 0x3f800000); \
+    const int##N big = m > 1.41421356f; \
+    m = big ? 0.5f * m : m; \
+    e += big & 1; \
+    const float##N t = (m - 1.0f) / (m + 1.0f), t2 = t * t; \
+    const float##N s = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f)))); \
+    return convert_float##N(e) + s * 1.44269504f; \
+}
+TM_LOG2_VEC(8)
+TM_LOG2_VEC(16)
+#undef TM_LOG2_VEC
+
 #endif

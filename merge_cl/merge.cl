@@ -326,6 +326,67 @@ inline vf exp_v(const vf x)
     return p * as_vf((n + 127) << 23);
 }
 
+/* The further noise passes (Granados et al. 2010) of merge8 and merge16: each
+ * counting sample's weight from the signal the previous estimate predicts,
+ * s = E * NS(k, c), w = s^2 / (GAIN(k, c) s + var0) times its guard factor
+ * (var0 = vk[k][c], +inf for samples that do not count). */
+#define LATER_NOISE_PASSES(NS, GAIN) \
+    _Pragma("unroll") \
+    for (int pass = 1; pass < NOISE_PASSES_CL; ++pass) { \
+        vf est[3]; \
+        _Pragma("unroll") \
+        for (int c = 0; c < 3; ++c) { \
+            est[c] = sw[c] > 0.0f ? exp_v(sl[c] / sw[c]) : (vf)(0.0f); \
+            sw[c] = (vf)(0.0f); \
+            sl[c] = (vf)(0.0f); \
+        } \
+        _Pragma("unroll") \
+        for (int k = 0; k < NFRAMES; ++k) { \
+            _Pragma("unroll") \
+            for (int c = 0; c < 3; ++c) { \
+                const vf s = est[c] * (NS(k, c)); \
+                const vf wn = s * s / ((GAIN(k, c)) * s + vk[k][c]); \
+                const vf wc = wn * gk[k]; \
+                sw[c] += wc; \
+                sl[c] += wc * lk[k][c]; \
+            } \
+        } \
+    }
+
+/* The end of merge8 and merge16: a pixel clipped high in all three channels
+ * (nhigh == 3) is made neutral (each channel the largest of the three), then
+ * the VW pixels and their flags are stored -- as three interleaved float16 and
+ * one uchar16 when the row holds all of them (VW 16), else lane by lane up to
+ * the row's end (n = width - x0 lanes). */
+inline void store_merged(vf r, vf g, vf b, const vi flag, const vi nhigh,
+                         global float *restrict o, global uchar *restrict fo, const int n)
+{
+    const vf m01 = r > g ? r : g;
+    const vf m = m01 > b ? m01 : b;
+    const vi neutral = nhigh == 3;
+    r = neutral ? m : r;
+    g = neutral ? m : g;
+    b = neutral ? m : b;
+#if VW == 16
+    if (n >= VW) {
+        /* interleave the three channel vectors into 48 consecutive floats:
+         * two shuffles per 16-float store (instead of 48 scalar extracts) */
+        const float16 i0 = __builtin_shufflevector(r, g, 0, 16, -1, 1, 17, -1, 2, 18, -1, 3, 19, -1, 4, 20, -1, 5);
+        ((global float16u *)o)[0] = __builtin_shufflevector(i0, b, 0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15);
+        const float16 i1 = __builtin_shufflevector(r, g, 21, -1, 6, 22, -1, 7, 23, -1, 8, 24, -1, 9, 25, -1, 10, 26);
+        ((global float16u *)o)[1] = __builtin_shufflevector(i1, b, 0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15);
+        const float16 i2 = __builtin_shufflevector(r, g, -1, 11, 27, -1, 12, 28, -1, 13, 29, -1, 14, 30, -1, 15, 31, -1);
+        ((global float16u *)o)[2] = __builtin_shufflevector(i2, b, 26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31);
+        *(global uchar16u *)fo = convert_uchar16(flag);
+        return;
+    }
+#endif
+#define STORE_LANE(L, I) if (I < n) { o[3 * I] = r.s##L; o[3 * I + 1] = g.s##L; o[3 * I + 2] = b.s##L; \
+                    fo[I] = (uchar)flag.s##L; }
+    FOR_LANES(STORE_LANE)
+#undef STORE_LANE
+}
+
 #ifndef IS16
 kernel void merge8(
     FRAME_PARAMS,
@@ -460,29 +521,11 @@ kernel void merge8(
     }
 
 #ifdef NOISE_W
-#pragma unroll
-    for (int pass = 1; pass < NOISE_PASSES_CL; ++pass) {
-        vf est[3];
-#pragma unroll
-        for (int c = 0; c < 3; ++c) {
-            est[c] = sw[c] > 0.0f ? exp_v(sl[c] / sw[c]) : (vf)(0.0f);
-            sw[c] = (vf)(0.0f);
-            sl[c] = (vf)(0.0f);
-        }
-#pragma unroll
-        for (int k = 0; k < NFRAMES; ++k) {
-#pragma unroll
-            for (int c = 0; c < 3; ++c) {
-                const float ns = ntab[(k * 3 + c) * 2];
-                const float gain = ntab[(k * 3 + c) * 2 + 1];
-                const vf s = est[c] * ns;
-                const vf wn = s * s / (gain * s + vk[k][c]);
-                const vf wc = wn * gk[k];
-                sw[c] += wc;
-                sl[c] += wc * lk[k][c];
-            }
-        }
-    }
+#define NS8(k, c) ntab[((k) * 3 + (c)) * 2]
+#define GAIN8(k, c) ntab[((k) * 3 + (c)) * 2 + 1]
+    LATER_NOISE_PASSES(NS8, GAIN8)
+#undef NS8
+#undef GAIN8
 #endif
 
     vi flag = (vi)(0);
@@ -498,40 +541,8 @@ kernel void merge8(
         flag |= ok ? (vi)(0) : (high[c] ? (vi)(1) : (vi)(2));  /* 1: high, 2: low */
         nhigh += (ok ? (vi)(0) : high[c]) & 1;
     }
-    {
-        const vf m01 = v[0] > v[1] ? v[0] : v[1];
-        const vf m = m01 > v[2] ? m01 : v[2];
-        const vi neutral = nhigh == 3;
-        v[0] = neutral ? m : v[0];
-        v[1] = neutral ? m : v[1];
-        v[2] = neutral ? m : v[2];
-    }
-    global float *o = out + (size_t)3 * ((size_t)y * width + x0);
-    global uchar *fo = flags + (size_t)y * width + x0;
-#if VW == 16
-    if (x0 + VW <= width) {
-        /* interleave the three channel vectors into 48 consecutive floats:
-         * two shuffles per 16-float store (instead of 48 scalar extracts) */
-        const float16 i0 = __builtin_shufflevector(v[0], v[1], 0, 16, -1, 1, 17, -1, 2, 18, -1, 3, 19, -1, 4, 20, -1, 5);
-        ((global float16u *)o)[0] = __builtin_shufflevector(i0, v[2], 0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15);
-        const float16 i1 = __builtin_shufflevector(v[0], v[1], 21, -1, 6, 22, -1, 7, 23, -1, 8, 24, -1, 9, 25, -1, 10, 26);
-        ((global float16u *)o)[1] = __builtin_shufflevector(i1, v[2], 0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15);
-        const float16 i2 = __builtin_shufflevector(v[0], v[1], -1, 11, 27, -1, 12, 28, -1, 13, 29, -1, 14, 30, -1, 15, 31, -1);
-        ((global float16u *)o)[2] = __builtin_shufflevector(i2, v[2], 26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31);
-        *(global uchar16u *)fo = convert_uchar16(flag);
-    } else
-#endif
-    if (x0 + VW <= width) {
-#define STORE(L, I) o[3 * I] = v[0].s##L; o[3 * I + 1] = v[1].s##L; o[3 * I + 2] = v[2].s##L; \
-                    fo[I] = (uchar)flag.s##L;
-        FOR_LANES(STORE)
-#undef STORE
-    } else {
-#define STORE_TAIL(L, I) if (x0 + I < width) { o[3 * I] = v[0].s##L; o[3 * I + 1] = v[1].s##L; \
-                    o[3 * I + 2] = v[2].s##L; fo[I] = (uchar)flag.s##L; }
-        FOR_LANES(STORE_TAIL)
-#undef STORE_TAIL
-    }
+    store_merged(v[0], v[1], v[2], flag, nhigh, out + (size_t)3 * ((size_t)y * width + x0),
+                 flags + (size_t)y * width + x0, width - x0);
 }
 
 #else /* IS16 */
@@ -545,19 +556,12 @@ kernel void merge8(
  * guard compares the previous frame's radiance with this frame's guard level
  * at run time (a 16-bit value has no per-code table). For the second noise
  * pass each sample keeps ln E and var0, +inf where it does not count. */
-inline vf log_v(const vf x)
-{
-    /* fastmath.cl's tm_log2 on vectors, times ln 2 (x > 0 normal) */
-    const vi bits = as_vi(x);
-    vi e = ((bits >> 23) & 0xff) - 127;
-    vf m = as_vf((bits & 0x007fffff) | 0x3f800000);
-    const vi big = m > 1.41421356f;
-    m = big ? 0.5f * m : m;
-    e += big & 1;
-    const vf t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
-    const vf sr = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
-    return (convert_vf(e) + sr * 1.44269504f) * 0.693147181f;
-}
+/* ln on vectors: fastmath.cl's tm_log2 lane by lane, times ln 2 */
+#if VW == 16
+#define log_v(x) (tm_log2_16(x) * 0.693147181f)
+#else
+#define log_v(x) (tm_log2_8(x) * 0.693147181f)
+#endif
 
 kernel void merge16(
     FRAME_PARAMS,
@@ -663,27 +667,11 @@ kernel void merge16(
     }
 
 #ifdef NOISE_W
-#pragma unroll
-    for (int pass = 1; pass < NOISE_PASSES_CL; ++pass) {
-        vf est[3];
-#pragma unroll
-        for (int c = 0; c < 3; ++c) {
-            est[c] = sw[c] > 0.0f ? exp_v(sl[c] / sw[c]) : (vf)(0.0f);
-            sw[c] = (vf)(0.0f);
-            sl[c] = (vf)(0.0f);
-        }
-#pragma unroll
-        for (int k = 0; k < NFRAMES; ++k) {
-#pragma unroll
-            for (int c = 0; c < 3; ++c) {
-                global const float *wp = par + (k * 3 + c) * W16_NPAR;
-                const vf sg = est[c] * wp[W16_S];
-                const vf wc = sg * sg / (wp[W16_GAIN] * sg + vk[k][c]) * gk[k];
-                sw[c] += wc;
-                sl[c] += wc * lk[k][c];
-            }
-        }
-    }
+#define NS16(k, c) par[((k) * 3 + (c)) * W16_NPAR + W16_S]
+#define GAIN16(k, c) par[((k) * 3 + (c)) * W16_NPAR + W16_GAIN]
+    LATER_NOISE_PASSES(NS16, GAIN16)
+#undef NS16
+#undef GAIN16
 #endif
 
     vi flag = (vi)(0);
@@ -697,20 +685,8 @@ kernel void merge16(
         flag |= ok ? (vi)(0) : (high[c] ? (vi)(1) : (vi)(2));
         nhigh += (ok ? (vi)(0) : high[c]) & 1;
     }
-    {
-        const vf m01 = res[0] > res[1] ? res[0] : res[1];
-        const vf m = m01 > res[2] ? m01 : res[2];
-        const vi neutral = nhigh == 3;
-        res[0] = neutral ? m : res[0];
-        res[1] = neutral ? m : res[1];
-        res[2] = neutral ? m : res[2];
-    }
-    global float *o = out + (size_t)3 * ((size_t)y * width + x0);
-    global uchar *fo = flags + (size_t)y * width + x0;
-#define STORE16(L, I) if (x0 + I < width) { o[3 * I] = res[0].s##L; o[3 * I + 1] = res[1].s##L; \
-                    o[3 * I + 2] = res[2].s##L; fo[I] = (uchar)flag.s##L; }
-    FOR_LANES(STORE16)
-#undef STORE16
+    store_merged(res[0], res[1], res[2], flag, nhigh, out + (size_t)3 * ((size_t)y * width + x0),
+                 flags + (size_t)y * width + x0, width - x0);
 }
 #endif /* IS16 */
 #endif

@@ -16,22 +16,6 @@
 /* float16 at any 4-byte boundary (clang extended vector; vload16 is lowered element by element) */
 typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
 
-/* tm_log2 on vectors (same operations, lane by lane) */
-inline float16 tm_log2_16(const float16 x)
-{
-    const int16 sub = x < 1.17549435e-38f;
-    const float16 xs = sub ? x * 16777216.0f : x;
-    const int16 bits = as_int16(xs);
-    int16 e = ((bits >> 23) & 0xff) - 127 - (sub & 24);
-    float16 m = as_float16((bits & 0x007fffff) | 0x3f800000);
-    const int16 big = m > 1.41421356f;
-    m = big ? 0.5f * m : m;
-    e += big & 1;
-    const float16 t = (m - 1.0f) / (m + 1.0f), t2 = t * t;
-    const float16 sr = t * (2.0f + t2 * (0.666666667f + t2 * (0.4f + t2 * (0.285714286f + t2 * 0.222222222f))));
-    return convert_float16(e) + sr * 1.44269504f;
-}
-
 /* a value is not finite when its exponent bits are all ones (inf, NaN) */
 #define NONFINITE(x) ((as_uint(x) & 0x7f800000u) == 0x7f800000u)
 
@@ -117,6 +101,9 @@ inline uchar srgb8(float v, global const uchar *restrict lut, global const float
 
 typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
 
+/* Reinhard et al. 2002 eq. 4: display luminance of the scaled luminance lm (scalar or vector) */
+#define REINHARD_LD(lm, inv_white2) ((lm) * (1.0f + (lm) * (inv_white2)) / (1.0f + (lm)))
+
 /* 16 pixels per work-item: the interleaved RGB read as three float16 and
  * de-interleaved by shuffles, the tone curve on vectors, srgb8 lane by lane,
  * the 48 output bytes interleaved back and stored as three uchar16. A last
@@ -140,10 +127,8 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
         const float16 gg = __builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
         const float16 bt = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1, -1, -1, -1, -1);
         const float16 bb = __builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
-        const float16 lw = LUM(rr, gg, bb);
-        const float16 lm = scale * lw;
-        const float16 ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
-        const float16 k = lw > 0.0f ? ld / lw : (float16)(0.0f);
+        const float16 lw = LUM(rr, gg, bb), lm = scale * lw;
+        const float16 k = lw > 0.0f ? REINHARD_LD(lm, inv_white2) / lw : (float16)(0.0f);
         const float16 r2 = k * rr, g2 = k * gg, b2 = k * bb;
         uchar16 cr, cg, cb;
 #define ENC(L) cr.s##L = srgb8(r2.s##L, lut, thresholds); cg.s##L = srgb8(g2.s##L, lut, thresholds); \
@@ -162,10 +147,8 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
     }
     for (int i = p0; i < npix; ++i) {
         const float r = rgb[3 * i], g = rgb[3 * i + 1], b = rgb[3 * i + 2];
-        const float lw = LUM(r, g, b);
-        const float lm = scale * lw;
-        const float ld = lm * (1.0f + lm * inv_white2) / (1.0f + lm);
-        const float k = lw > 0.0f ? ld / lw : 0.0f;
+        const float lw = LUM(r, g, b), lm = scale * lw;
+        const float k = lw > 0.0f ? REINHARD_LD(lm, inv_white2) / lw : 0.0f;
         out[3 * i] = srgb8(k * r, lut, thresholds);
         out[3 * i + 1] = srgb8(k * g, lut, thresholds);
         out[3 * i + 2] = srgb8(k * b, lut, thresholds);
