@@ -240,14 +240,16 @@ def signal_of_codes(z: np.ndarray, g_c: np.ndarray, white_c: int) -> np.ndarray:
 
 
 def _overlap(a: np.ndarray, b: np.ndarray, oa: tuple[int, int], ob: tuple[int, int], step: int):
-    """Co-located samples of two frames with alignment offsets (output coords x: a[x − oa], b[x − ob])."""
+    """Co-located samples of two frames with alignment offsets (output coords x: a[x − oa], b[x − ob]),
+    every ``step``-th row and column of their overlap, as contiguous arrays."""
     h, w = a.shape[:2]
     dx0, dy0 = max(oa[0], ob[0], 0), max(oa[1], ob[1], 0)
     dx1, dy1 = min(w + oa[0], w + ob[0], w), min(h + oa[1], h + ob[1], h)
     if dx1 - dx0 < 2 or dy1 - dy0 < 2:
         return None
-    sa = a[dy0 - oa[1] : dy1 - oa[1] : step, dx0 - oa[0] : dx1 - oa[0] : step]
-    sb = b[dy0 - ob[1] : dy1 - ob[1] : step, dx0 - ob[0] : dx1 - ob[0] : step]
+    # equal to a[y0:y1:step, x0:x1:step], contiguous: the callers' per-channel reads are then cheap
+    sa = subsample(a[dy0 - oa[1] : dy1 - oa[1], dx0 - oa[0] : dx1 - oa[0]], step)
+    sb = subsample(b[dy0 - ob[1] : dy1 - ob[1], dx0 - ob[0] : dx1 - ob[0]], step)
     return sa, sb
 
 
@@ -317,11 +319,44 @@ def _weighted_sorted_medians(v: np.ndarray, w: np.ndarray, starts: np.ndarray, c
     return (lo + hi) / 2.0
 
 
+def joint_code_histogram(a: np.ndarray, b: np.ndarray, channel: int, cutoff: int) -> np.ndarray:
+    """Counts of the code pairs ``(a[..., channel], b[..., channel])`` of two 8-bit RGB sample
+    arrays (same shape) whose codes both lie in ``1 .. cutoff − 1``: a 256 × 256 int64 array, row
+    ``za``, column ``zb``, float32 counts (exact: a pair has far fewer than 2^24 samples).
+
+    One ``cv2.calcHist`` over the two images (its channel list runs on from the first image's
+    channels into the second's), then the rows and columns outside the code range set to 0 — the
+    same counts as ``np.bincount`` of the masked samples (tests/test_noise.py checks it).
+    """
+    hist = cv2.calcHist([a, b], [channel, a.shape[2] + channel], None, [256, 256], [0, 256, 0, 256])
+    hist[0, :] = 0
+    hist[:, 0] = 0
+    hist[cutoff:, :] = 0
+    hist[:, cutoff:] = 0
+    return hist
+
+
 def _level_stats_8bit(
     za: np.ndarray, zb: np.ndarray, r: float, s_of_code: np.ndarray, q_of_code: np.ndarray,
     bin_of_code: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_level_stats` of an 8-bit pair from its joint code histogram.
+    """:func:`_level_stats` of the 8-bit samples ``za``, ``zb`` from their joint code histogram
+    (:func:`_level_stats_of_histogram`)."""
+    hist = np.bincount(za.astype(np.intp) * 256 + zb, minlength=65536)
+    return _level_stats_of_histogram(hist, r, s_of_code, q_of_code, bin_of_code)
+
+
+def _bin_major_order(idx: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``np.lexsort((v, idx))``: by bin, then by value — as two stable argsorts (lexsort is ~10×
+    slower on the few thousand cells of a pair)."""
+    by = np.argsort(v, kind="stable")
+    return by[np.argsort(idx[by], kind="stable")]
+
+
+def _level_stats_of_histogram(
+    hist: np.ndarray, r: float, s_of_code: np.ndarray, q_of_code: np.ndarray, bin_of_code: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_level_stats` of an 8-bit pair from its joint code histogram (65536 counts, za·256 + zb).
 
     Every sample's ``d = s(zb) − r·s(za)``, level bin and regressors are functions
     of the code pair, so the statistics are those of the (za, zb) cells weighted by
@@ -329,9 +364,9 @@ def _level_stats_8bit(
     differ only by summation order. Sorting the occupied cells (a few thousand)
     instead of the samples (tens of thousands) is what makes it faster.
     """
-    hist = np.bincount(za.astype(np.intp) * 256 + zb, minlength=65536)
-    cells = np.flatnonzero(hist)
-    w = hist[cells]
+    hist = hist.ravel()
+    cells = np.flatnonzero(hist > 0)  # through a bool mask: several times faster than on the counts
+    w = hist[cells].astype(np.int64)
     ca, cb = cells >> 8, cells & 255
     sa, sb = s_of_code[ca], s_of_code[cb]
     d = sb - r * sa
@@ -341,10 +376,10 @@ def _level_stats_8bit(
     counts = counts_all[bins]
     cells_per_bin = np.bincount(idx)[bins]
     starts = np.cumsum(cells_per_bin) - cells_per_bin  # each bin's first cell in (bin, value) order
-    by = np.lexsort((d, idx))
+    by = _bin_major_order(idx, d)
     med = _weighted_sorted_medians(d[by], w[by], starts, counts)
     dev = np.abs(d - med[np.searchsorted(bins, idx)])
-    by2 = np.lexsort((dev, idx))
+    by2 = _bin_major_order(idx, dev)
     mad = _weighted_sorted_medians(dev[by2], w[by2], starts, counts)
     xg_mean = np.bincount(idx, weights=w * (sb + r * r * sa))[bins] / counts
     qv_mean = np.bincount(idx, weights=w * (q_of_code[cb] + r * r * q_of_code[ca]))[bins] / counts
@@ -422,15 +457,18 @@ def fit_noise(
     for j, k, a, b in colocated_pairs(frames, times, offsets):
         r = times[k] / times[j]
         for c in range(3):
-            za, zb = a[..., c].ravel(), b[..., c].ravel()
-            ok = (za > 0) & (zb > 0) & (za < cutoff[c]) & (zb < cutoff[c])
-            if np.count_nonzero(ok) < 200:
-                continue
-            za, zb = za[ok], zb[ok]
             if is8:
-                bins, counts, mad, xg_all, qv_all = _level_stats_8bit(
-                    za, zb, r, s_of_code[c], q_tab[c], bin_of_code[c])
+                hist = joint_code_histogram(a, b, c, int(cutoff[c]))
+                if int(hist.sum()) < 200:
+                    continue
+                bins, counts, mad, xg_all, qv_all = _level_stats_of_histogram(
+                    hist, r, s_of_code[c], q_tab[c], bin_of_code[c])
             else:
+                za, zb = a[..., c].ravel(), b[..., c].ravel()
+                ok = (za > 0) & (zb > 0) & (za < cutoff[c]) & (zb < cutoff[c])
+                if np.count_nonzero(ok) < 200:
+                    continue
+                za, zb = za[ok], zb[ok]
                 sa = signal_of_codes(za, g[c], int(white[c]))
                 sb = signal_of_codes(zb, g[c], int(white[c]))
                 qv = 1.0 / (12.0 * float(white[c]) ** 2)

@@ -243,3 +243,24 @@ def test_level_stats_from_the_joint_histogram_equal_the_per_sample_ones():
             np.testing.assert_array_equal(g_, w_, err_msg=f"trial {trial}")
         for w_, g_ in zip(want[3:], got[3:]):
             np.testing.assert_allclose(g_, w_, rtol=1e-12, err_msg=f"trial {trial}")
+
+
+def test_joint_code_histogram_counts_the_masked_code_pairs():
+    """fit_noise's per-channel joint histogram (cv2.calcHist over two frames' samples, codes outside
+    1 .. cutoff − 1 dropped) equals np.bincount of the samples the mask keeps, at every channel."""
+    from merge_cl.noise import joint_code_histogram
+
+    rng = np.random.default_rng(9)
+    for trial in range(6):
+        h, w = int(rng.integers(1, 90)), int(rng.integers(1, 90))
+        a = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        b = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        a[0, 0] = 0
+        b[-1, -1] = 255
+        cutoff = int(rng.integers(2, 256))
+        for c in range(3):
+            za, zb = a[..., c].ravel(), b[..., c].ravel()
+            ok = (za > 0) & (zb > 0) & (za < cutoff) & (zb < cutoff)
+            want = np.bincount(za[ok].astype(np.intp) * 256 + zb[ok], minlength=65536).reshape(256, 256)
+            got = joint_code_histogram(a, b, c, cutoff)
+            np.testing.assert_array_equal(got, want, err_msg=f"trial {trial} channel {c}")
