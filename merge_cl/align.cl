@@ -163,20 +163,22 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
  * item (i, y) writes dst[y][16i .. 16i+15] from two 32-byte source row pieces,
  * even and odd bytes separated by shuffles; the row's last partial chunk, and a
  * chunk whose 32 source bytes would run past the source row, go pixel by pixel.
- * Global size (ceil(Wd / 16), Hd). */
+ * Global size (ceil(Wd / 16), Hd, frames): frame f reads src + f * sstride and
+ * writes dst + f * dstride (one launch per level for the whole bracket). */
 typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
 
-__kernel void downsample(__global const uchar *src,
-                         __global uchar *dst,
+__kernel void downsample(__global const uchar *src, const ulong sstride,
+                         __global uchar *dst, const ulong dstride,
                          const int Ws, const int Wd, const int Hd)
 {
     const int x0 = 16 * get_global_id(0);
     const int y = get_global_id(1);
+    const size_t f = get_global_id(2);
     if (x0 >= Wd || y >= Hd)
         return;
-    __global const uchar *s0 = src + (size_t)(2 * y) * Ws + 2 * x0;
+    __global const uchar *s0 = src + f * sstride + (size_t)(2 * y) * Ws + 2 * x0;
     __global const uchar *s1 = s0 + Ws;
-    __global uchar *d = dst + (size_t)y * Wd + x0;
+    __global uchar *d = dst + f * dstride + (size_t)y * Wd + x0;
     if (x0 + 16 <= Wd && 2 * x0 + 32 <= Ws) {
         const uchar16 a0 = *(__global const uchar16u *)s0, a1 = *(__global const uchar16u *)(s0 + 16);
         const uchar16 b0 = *(__global const uchar16u *)s1, b1 = *(__global const uchar16u *)(s1 + 16);
@@ -196,13 +198,18 @@ __kernel void downsample(__global const uchar *src,
 }
 
 /* 256-bin histogram of n pixels: item i counts pixels [i*chunk, min(n,(i+1)*chunk))
- * into a private histogram and writes it to partial[i*256 ...]; the host sums
- * the rows.  Launch with local size 1 (no cross-item vectorisation, no atomics). */
-__kernel void histogram(__global const uchar *img,
+ * of frame f = get_global_id(1) (at img + f * stride) into a private histogram
+ * and writes it to partial[(f * get_global_size(0) + i) * 256 ...]; the host
+ * sums the rows.  Launch with local size 1 (no cross-item vectorisation, no
+ * atomics). */
+__kernel void histogram(__global const uchar *img, const ulong stride,
                         __global uint *partial,
                         const uint n, const uint chunk)
 {
     const uint i = get_global_id(0);
+    const size_t f = get_global_id(1);
+    img += f * stride;
+    partial += (f * get_global_size(0)) * 256u;
     uint h0[256], h1[256];
     for (int k = 0; k < 256; ++k) {
         h0[k] = 0u;
@@ -226,22 +233,13 @@ __kernel void histogram(__global const uchar *img,
 }
 
 /* Threshold word (bit g > t) and valid word (bit |g - t| > excl, i.e. outside
- * the exclusion band) of every 32-pixel segment of row y.  One item per row
- * (global size >= H, rounded up to the local size).  Full words use 16-byte
- * vector compares; the 0/0xFF bytes of a compare are turned into 8 bits by
- * weighting byte k with bit k and summing the bytes with one multiply. */
-__kernel void pack(__global const uchar *img,
-                   __global uint *bits,
-                   __global uint *valid,
-                   const int W, const int H, const int wpr,
-                   const int t, const int excl)
+ * the exclusion band) of every 32-pixel segment of one row, into bo[] and vo[].
+ * Full words use vector compares; the 0/0xFF bytes of a compare are turned
+ * into 8 bits by weighting byte k with bit k and summing the bytes with one
+ * multiply. */
+inline void pack_row(__global const uchar *row, __global uint *bo, __global uint *vo,
+                     const int W, const int wpr, const int t, const int excl)
 {
-    const int y = get_global_id(0);
-    if (y >= H)
-        return;
-    __global const uchar *row = img + (size_t)y * W;
-    __global uint *bo = bits + (size_t)y * wpr;
-    __global uint *vo = valid + (size_t)y * wpr;
     const int full = W / 32;
     const uchar16 tt = (uchar16)((uchar)t);
     /* |g - t| > excl  <=>  g > t + excl  or  g < t - excl (bounds clamped to 0..255:
@@ -286,6 +284,29 @@ __kernel void pack(__global const uchar *img,
         }
         bo[full] = b;
         vo[full] = v;
+    }
+}
+
+/* The bitmaps of one pyramid level for a whole bracket in one launch: item
+ * (y, j) packs row y of frame groups[j].x (at img + groups[j].x * istride) at
+ * each of its groups[j].z thresholds thr[b], b = groups[j].y ..
+ * groups[j].y + groups[j].z - 1, into bitmap b: threshold words at
+ * bits + b * bstride, valid words H * wpr words after them.  The row is read
+ * from memory once and from cache for the further thresholds (the reference
+ * frame has one per pair).  Global size (>= H rounded to the local size, groups). */
+__kernel void pack(__global const uchar *img, const ulong istride,
+                   __global uint *bits, const ulong bstride,
+                   __global const int4 *groups, __global const int *thr,
+                   const int W, const int H, const int wpr, const int excl)
+{
+    const int y = get_global_id(0);
+    if (y >= H)
+        return;
+    const int4 g = groups[get_global_id(1)];
+    __global const uchar *row = img + (size_t)g.x * istride + (size_t)y * W;
+    for (int b = g.y; b < g.y + g.z; ++b) {
+        __global uint *bo = bits + (size_t)b * bstride + (size_t)y * wpr;
+        pack_row(row, bo, bo + (size_t)H * wpr, W, wpr, thr[b], excl);
     }
 }
 
@@ -344,21 +365,29 @@ inline uint hsum16(const uint16 v)
  * pixel (x, y) meets frame pixel (x - dx, y - dy).
  *   diff  = popcount((rb ^ fb) & rv & fv)      disagreeing valid bits
  *   count = popcount(rv & fv)                  valid bits (overlap, both outside band)
- * Candidate k = (cy + 1) * 3 + (cx + 1); partial[y*18 + 2k] = diff, [.. + 2k+1] = count.
- * One item per reference row (global size >= H), looping over the row's
- * words, 16 at a time where both source words are inside the row; the host
- * sums the per-row partial sums. */
-__kernel void score9(__global const uint *rbits,
-                     __global const uint *rvalid,
-                     __global const uint *fbits,
-                     __global const uint *fvalid,
+ * Candidate k = (cy + 1) * 3 + (cx + 1); partial[(p*H + y)*18 + 2k] = diff,
+ * [.. + 2k+1] = count for pair p.  All pairs of a level in one launch: pair p =
+ * pairs[p] = (reference bitmap, frame bitmap, dx0, dy0), bitmap b's threshold
+ * words at bm + b * bstride and its valid words H * wpr words after them (as
+ * pack writes them).  One item per reference row and pair (global size (>= H,
+ * pairs)), looping over the row's words, 16 at a time where both source words
+ * are inside the row; the host sums the per-row partial sums. */
+__kernel void score9(__global const uint *bm, const ulong bstride,
+                     __global const int4 *pairs,
                      __global uint *partial,
-                     const int H, const int wpr,
-                     const int dx0, const int dy0)
+                     const int H, const int wpr)
 {
     const int y = get_global_id(0);
     if (y >= H)
         return;
+    const size_t p = get_global_id(1);
+    const int4 pr = pairs[p];
+    const int dx0 = pr.z, dy0 = pr.w;
+    __global const uint *rbits = bm + (size_t)pr.x * bstride;
+    __global const uint *rvalid = rbits + (size_t)H * wpr;
+    __global const uint *fbits = bm + (size_t)pr.y * bstride;
+    __global const uint *fvalid = fbits + (size_t)H * wpr;
+    partial += p * (size_t)H * 18;
     uint acc[18];
     for (int k = 0; k < 18; ++k)
         acc[k] = 0u;

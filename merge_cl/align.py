@@ -82,13 +82,12 @@ Direct stays the default: it is as good at the 2-stop spacing the daemon
 uses, and a chained link error propagates into every frame beyond it;
 chaining helps only when the far pairs are ~9 stops from the reference.
 
-Timing (this 2-core VM, PoCL CPU device, shared with other jobs;
-``bench/bench_align.py``, ours and OpenCV interleaved, best of 5, same input
-and run): 4000 x 3000 RGB, 5 frames, ``align_mtb`` 0.070 s vs OpenCV's
-``AlignMTB`` (cvtColor + calculateShift per frame) 1.37 s: 19.6x.  Kernel
-time (sum over launches): grey_pyr_hist ~30 ms (5), pack ~13 ms (36),
-score9 ~11 ms (24), downsample ~6 ms (20), histogram ~3 ms (20).  See
-bench/NOTES.md.
+Timing (this 2-core VM, PoCL CPU device, shared with other jobs): 4000 x 3000
+RGB, 5 frames, ``align_mtb`` 46-50 ms (session 7; 56 ms before the launches
+were merged) against OpenCV's ``AlignMTB`` (cvtColor + calculateShift per
+frame) 625 ms inside ``bench/run.py`` and 1.0-1.1 s in a fresh process. Kernel
+time: grey_pyr_hist ~21 ms (5 launches), pack ~11 ms (6), score9 ~5 ms (6),
+downsample ~2 ms (4), histogram ~2 ms (4). See bench/NOTES.md.
 
 OpenCL layout
 -------------
@@ -96,13 +95,19 @@ OpenCL layout
 both levels' histograms in one read of the frame; private per-item
 histograms, partial rows summed on the host), ``downsample`` (further levels,
 and level 1 of grey input), ``histogram`` (those levels' histograms),
-``pack`` (threshold and valid words), ``score9`` (the 9 candidates of one
-level in one launch, per-row partial sums reduced on the host).  Kernels use
+``pack`` (threshold and valid words), ``score9`` (the 9 candidates of every
+pair of a level, per-row partial sums reduced on the host).  Each pyramid
+level of a bracket is one device buffer (a 4096-byte-aligned slot per frame),
+so ``downsample``, ``histogram``, ``pack`` and ``score9`` take one launch per
+level for all frames and pairs, and the pairs are searched in lockstep: 25
+launches for five frames instead of 117 (PoCL's ~80 us between launches was
+~10 ms of 57); ``pack`` packs each frame row at all the thresholds the pairs
+need from one read (the reference has one per pair).  Kernels use
 operators only besides vload/vstore: PoCL's ``abs_diff`` and ``popcount``
 are out-of-line calls, and replacing them (band test as two compares, SWAR
 popcount) made pack and score9 ~3-4x faster (bench/NOTES.md).  Frames are uploaded once as
 ``USE_HOST_PTR`` buffers (zero-copy on PoCL's CPU device); only histograms
-and 18 counters per row come back.  Device buffers are cached per frame size
+and 18 counters per row and pair come back.  Device buffers are cached per frame size
 across calls (the daemon aligns a bracket every few seconds).
 """
 
@@ -137,10 +142,16 @@ MIN_SIDE = 8
 _HIST_CHUNK = 1 << 17  # pixels per histogram work-item
 _LOCAL = 4  # work-group size of the one-item-per-row kernels
 _FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_hist work-item (RP in align.cl)
+_DS_LOCAL = 8  # work-group size of downsample along a row (PoCL's choice for 63 items: 1.46 ms, 8: 0.63)
 
 
 def _rows(h: int) -> tuple[int]:
     return (-(-h // _LOCAL) * _LOCAL,)
+
+
+def _chunks(w: int) -> tuple[int]:
+    """Global size along a row of ``downsample`` (16 outputs per item), rounded up to its local size."""
+    return (-(-w // (16 * _DS_LOCAL)) * _DS_LOCAL,)
 
 
 @dataclass(frozen=True)
@@ -252,25 +263,33 @@ def best_candidate(counts: np.ndarray, dx0: int, dy0: int) -> tuple[int, int, in
 
 
 # ----------------------------------------------------------------------------- OpenCL state
+_SLOT_ALIGN = 4096  # bytes between frame slots of a level buffer (sub-buffers need 128)
+
+
+def _padded(nbytes: int) -> int:
+    return -(-max(1, nbytes) // _SLOT_ALIGN) * _SLOT_ALIGN
+
+
 class _Kernels:
     def __init__(self) -> None:
         prg = program("align.cl")
         # the same kernels with vector-pointer loads and stores, for rows that start 16-byte aligned
         aligned = program("align.cl", "-DALIGNED16")
-        i32, u32 = np.int32, np.uint32
+        i32, u32, u64 = np.int32, np.uint32, np.uint64
         # grey_pyr_hist per (rows aligned, level-0 histogram wanted): the histogram only for one-level
         # pyramids; each build made on first use (a program load costs ~60 ms even from PoCL's cache)
         self.grey_pyr_hist_for = _GreyBuilds()
+        pack_types = [None, u64, None, u64, None, None, i32, i32, i32, i32]
         self.pack16 = cl.Kernel(aligned, "pack")
-        self.pack16.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
-        self.downsample = cl.Kernel(prg, "downsample")
-        self.downsample.set_scalar_arg_dtypes([None, None, i32, i32, i32])
-        self.histogram = cl.Kernel(prg, "histogram")
-        self.histogram.set_scalar_arg_dtypes([None, None, u32, u32])
+        self.pack16.set_scalar_arg_dtypes(pack_types)
         self.pack = cl.Kernel(prg, "pack")
-        self.pack.set_scalar_arg_dtypes([None, None, None, i32, i32, i32, i32, i32])
+        self.pack.set_scalar_arg_dtypes(pack_types)
+        self.downsample = cl.Kernel(prg, "downsample")
+        self.downsample.set_scalar_arg_dtypes([None, u64, None, u64, i32, i32, i32])
+        self.histogram = cl.Kernel(prg, "histogram")
+        self.histogram.set_scalar_arg_dtypes([None, u64, None, u32, u32])
         self.score9 = cl.Kernel(prg, "score9")
-        self.score9.set_scalar_arg_dtypes([None, None, None, None, None, i32, i32, i32, i32])
+        self.score9.set_scalar_arg_dtypes([None, u64, None, None, i32, i32])
 
 
 class _GreyBuilds(dict):
@@ -286,40 +305,62 @@ class _GreyBuilds(dict):
 
 
 class _Workspace:
-    """Device buffers for one frame size, reused across brackets."""
+    """Device buffers for one frame size, reused across brackets.
+
+    Each pyramid level of the whole bracket lives in one buffer, frame slot ``i``
+    at byte ``i * pstride[l]`` (a sub-buffer per slot for the per-frame grey
+    pass), so that the later levels, their histograms, the bitmaps and the
+    scores take one launch per level for all frames and pairs."""
 
     def __init__(self, dims: list[tuple[int, int]]) -> None:
         self.dims = dims
         self.ctx = runtime().context
-        self.pyr: list[list[cl.Buffer]] = []  # per frame slot: level buffers (level 0 may be unused)
-        self.hist_dev: list[list[cl.Buffer]] = []
-        self.hist_host: list[list[np.ndarray]] = []
         self.nchunk = [max(1, -(-(h * w) // _HIST_CHUNK)) for h, w in dims]
         self.nfused = max(1, -(-((dims[0][0] + 1) // 2) // _FUSED_ROW_PAIRS))
+        self.wpr = [-(-w // 32) for _, w in dims]
+        self.pstride = [_padded(h * w) for h, w in dims]
+        # words per bitmap (threshold words, then valid words), padded like the level slots
+        self.bstride = [_padded(2 * h * wpr * 4) // 4 for (h, _), wpr in zip(dims, self.wpr)]
+        self.slots = 0
+        self.pyr: list[cl.Buffer] = []  # per level, all frame slots
+        self.pyr_sub: list[list[cl.Buffer]] = []  # per frame slot: its level sub-buffers
+        self.hist_dev: list[cl.Buffer] = []  # per level: slots x nchunk x 256 partial counts
+        self.hist_host: list[np.ndarray] = []
         self.fused_dev: list[cl.Buffer] = []
         self.fused_host: list[np.ndarray] = []
-        self.wpr = [-(-w // 32) for _, w in dims]
-        self.bitmaps: dict[int, list[tuple[cl.Buffer, cl.Buffer]]] = {}
-        h0 = dims[0][0]
-        self.score_dev = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, h0 * 18 * 4)
-        self.score_host = np.empty(h0 * 18, np.uint32)
+        self.bm: list[cl.Buffer | None] = [None] * len(dims)  # per level, all bitmaps
+        self.bm_cap = [0] * len(dims)
+        self.score_dev: cl.Buffer | None = None
+        self.score_host = np.empty(0, np.uint32)
 
     def ensure_slots(self, n: int) -> None:
+        if n <= self.slots:
+            return
         mf = cl.mem_flags
-        while len(self.pyr) < n:
-            self.pyr.append([cl.Buffer(self.ctx, mf.READ_WRITE, h * w) for h, w in self.dims])
-            self.hist_dev.append([cl.Buffer(self.ctx, mf.READ_WRITE, c * 256 * 4) for c in self.nchunk])
-            self.hist_host.append([np.empty((c, 256), np.uint32) for c in self.nchunk])
+        self.slots = n
+        self.pyr = [cl.Buffer(self.ctx, mf.READ_WRITE, n * st) for st in self.pstride]
+        self.pyr_sub = [[buf.get_sub_region(i * st, h * w) for buf, st, (h, w) in zip(self.pyr, self.pstride, self.dims)]
+                        for i in range(n)]
+        self.hist_dev = [cl.Buffer(self.ctx, mf.READ_WRITE, n * c * 256 * 4) for c in self.nchunk]
+        self.hist_host = [np.empty((n, c, 256), np.uint32) for c in self.nchunk]
+        while len(self.fused_dev) < n:
             self.fused_dev.append(cl.Buffer(self.ctx, mf.READ_WRITE, self.nfused * 512 * 4))
             self.fused_host.append(np.empty((self.nfused, 2, 256), np.uint32))
 
-    def bitmap(self, level: int, slot: int) -> tuple[cl.Buffer, cl.Buffer]:
-        pool = self.bitmaps.setdefault(level, [])
-        while len(pool) <= slot:
-            nbytes = self.dims[level][0] * self.wpr[level] * 4
-            mf = cl.mem_flags
-            pool.append((cl.Buffer(self.ctx, mf.READ_WRITE, nbytes), cl.Buffer(self.ctx, mf.READ_WRITE, nbytes)))
-        return pool[slot]
+    def bitmaps(self, level: int, count: int) -> cl.Buffer:
+        """The level's bitmap buffer, room for at least ``count`` bitmaps (contents kept only while it fits)."""
+        if count > self.bm_cap[level]:
+            cap = max(count, 2 * self.bm_cap[level])
+            self.bm[level] = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, cap * self.bstride[level] * 4)
+            self.bm_cap[level] = cap
+        return self.bm[level]  # type: ignore[return-value]
+
+    def scores(self, npairs: int) -> tuple[cl.Buffer, np.ndarray]:
+        need = npairs * self.dims[0][0] * 18
+        if self.score_host.size < need:
+            self.score_dev = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, need * 4)
+            self.score_host = np.empty(need, np.uint32)
+        return self.score_dev, self.score_host  # type: ignore[return-value]
 
 
 _lock = threading.Lock()
@@ -342,7 +383,7 @@ def _state(dims: list[tuple[int, int]]) -> tuple[_Kernels, _Workspace]:
 
 
 class _Bracket:
-    """One bracket on the device: grey pyramids, histograms, bitmap cache."""
+    """One bracket on the device: grey pyramids, histograms, the bitmaps made so far."""
 
     def __init__(self, frames: list[np.ndarray], dims: list[tuple[int, int]], exclude_range: int) -> None:
         self.k, self.ws = _state(dims)
@@ -350,55 +391,62 @@ class _Bracket:
         self.dims = dims
         self.excl = exclude_range
         self.frames = frames  # keeps USE_HOST_PTR memory alive
-        n = len(frames)
-        self.ws.ensure_slots(n)
+        n = self.n = len(frames)
+        ws = self.ws
+        ws.ensure_slots(n)
         mf = cl.mem_flags
-        ctx = self.ws.ctx
+        ctx = ws.ctx
         h, w = dims[0]
-        self.levels: list[list[cl.Buffer]] = []
-        self._fused: list[bool] = []
+        #: RGB input: level 0 is the grey of the fused pass, in the workspace; grey input: the frames themselves
+        self.fused = frames[0].ndim == 3
+        self.src: list[cl.Buffer] = []
         for i, f in enumerate(frames):
             # zero-copy on PoCL's CPU device; read-only arrays (shared ground truth) get copied
             host_flag = mf.USE_HOST_PTR if f.flags.writeable else mf.COPY_HOST_PTR
             src = cl.Buffer(ctx, mf.READ_ONLY | host_flag, hostbuf=f)
-            bufs = self.ws.pyr[i]
-            if f.ndim == 3:
-                lv = list(bufs)
+            self.src.append(src)
+            sub = ws.pyr_sub[i]
+            if self.fused:
                 # level 1 target even for a single level (its histogram is then ignored)
-                g1 = bufs[1] if len(dims) > 1 else cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
+                g1 = sub[1] if len(dims) > 1 else cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
                 # rows aligned: width a multiple of 16 (grey rows, RGB rows of 3·w bytes, level-1
                 # rows of 8·k bytes) and the frame itself on a 16-byte boundary (a copy always is)
                 aligned = w % 16 == 0 and (host_flag == mf.COPY_HOST_PTR or f.ctypes.data % 16 == 0)
                 knl = self.k.grey_pyr_hist_for[aligned, len(dims) == 1]
-                knl(self.q, (self.ws.nfused,), (1,), src, lv[0], g1, self.ws.fused_dev[i], w, h)
-                start = 2
-                hist_from = 2
-            else:
-                lv = [src] + bufs[1:]
-                start = 1
-                hist_from = 0
-            for l in range(start, len(dims)):
-                (hs, ws_), (hd, wd) = dims[l - 1], dims[l]
-                self.k.downsample(self.q, ((wd + 15) // 16, hd), None, lv[l - 1], lv[l], ws_, wd, hd)
-            self.levels.append(lv)
-            for l in range(hist_from, len(dims)):
-                hl, wl = dims[l]
-                c = self.ws.nchunk[l]
-                self.k.histogram(self.q, (c,), (1,), lv[l], self.ws.hist_dev[i][l], hl * wl, _HIST_CHUNK)
-            self._fused.append(f.ndim == 3)
-        for i in range(n):
-            first = 2 if self._fused[i] else 0
-            if self._fused[i]:
-                cl.enqueue_copy(self.q, self.ws.fused_host[i], self.ws.fused_dev[i], is_blocking=False)
-            for l in range(first, len(dims)):
-                cl.enqueue_copy(self.q, self.ws.hist_host[i][l], self.ws.hist_dev[i][l], is_blocking=False)
+                knl(self.q, (ws.nfused,), (1,), src, sub[0], g1, ws.fused_dev[i], w, h)
+            elif len(dims) > 1:
+                h1, w1 = dims[1]
+                self.k.downsample(self.q, _chunks(w1) + (h1, 1), (_DS_LOCAL, 1, 1), src, 0, sub[1], 0, w, w1, h1)
+        #: level buffers per frame (the tests read them back)
+        self.levels = [[src if (l == 0 and not self.fused) else ws.pyr_sub[i][l] for l in range(len(dims))]
+                       for i, src in enumerate(self.src)]
+        for l in range(2, len(dims)):
+            (_, ws_), (hd, wd) = dims[l - 1], dims[l]
+            self.k.downsample(self.q, _chunks(wd) + (hd, n), (_DS_LOCAL, 1, 1), ws.pyr[l - 1], ws.pstride[l - 1],
+                              ws.pyr[l], ws.pstride[l], ws_, wd, hd)
+        hist_from = 2 if self.fused else 0
+        if not self.fused:  # level 0 of grey input: the frames' own buffers
+            c = ws.nchunk[0]
+            for i, src in enumerate(self.src):
+                part = ws.hist_dev[0].get_sub_region(i * c * 1024, c * 1024)
+                self.k.histogram(self.q, (c, 1), (1, 1), src, 0, part, h * w, _HIST_CHUNK)
+            hist_from = 1
+        for l in range(hist_from, len(dims)):
+            hl, wl = dims[l]
+            self.k.histogram(self.q, (ws.nchunk[l], n), (1, 1), ws.pyr[l], ws.pstride[l], ws.hist_dev[l],
+                             hl * wl, _HIST_CHUNK)
+        if self.fused:
+            for i in range(n):
+                cl.enqueue_copy(self.q, ws.fused_host[i], ws.fused_dev[i], is_blocking=False)
+        first = 2 if self.fused else 0
+        for l in range(first, len(dims)):
+            cl.enqueue_copy(self.q, ws.hist_host[l], ws.hist_dev[l], is_blocking=False)
         self.q.finish()
         self.hist = []
         for i in range(n):
-            hs = [self.ws.hist_host[i][l].sum(axis=0, dtype=np.int64) if l >= (2 if self._fused[i] else 0) else None
-                  for l in range(len(dims))]
-            if self._fused[i]:
-                fh = self.ws.fused_host[i].sum(axis=0, dtype=np.int64)
+            hs = [ws.hist_host[l][i].sum(axis=0, dtype=np.int64) if l >= first else None for l in range(len(dims))]
+            if self.fused:
+                fh = ws.fused_host[i].sum(axis=0, dtype=np.int64)
                 if len(dims) > 1:
                     hs[1] = fh[1]  # level 0's own histogram is not computed (stat_level)
                 else:
@@ -406,39 +454,70 @@ class _Bracket:
             self.hist.append(hs)
         #: the level whose histogram gives the level-0 thresholds, clip fractions and mean grey
         self.stat_level = 1 if len(dims) > 1 else 0
-        self._bitmap_slots: dict[tuple[int, int, int], tuple[cl.Buffer, cl.Buffer]] = {}
-        self._next_slot = [0] * len(dims)
+        #: per level: (frame, threshold) -> bitmap index in the level's bitmap buffer
+        self._bitmap_index: list[dict[tuple[int, int], int]] = [{} for _ in dims]
 
     def mean_grey(self, i: int) -> float:
         h = self.hist[i][self.stat_level]
         return float((h * np.arange(256)).sum()) / float(h.sum())
 
-    def bitmaps(self, i: int, level: int, t: int) -> tuple[cl.Buffer, cl.Buffer]:
-        key = (i, level, t)
-        bm = self._bitmap_slots.get(key)
-        if bm is None:
-            bm = self.ws.bitmap(level, self._next_slot[level])
-            self._next_slot[level] += 1
-            hl, wl = self.dims[level]
-            wpr = self.ws.wpr[level]
-            # level buffers are device allocations (aligned): the rows are when the width is a multiple of 16,
-            # except a level 0 that is the caller's grey frame itself
-            own = level > 0 or self._fused[i]
-            knl = self.k.pack16 if own and wl % 16 == 0 else self.k.pack
-            knl(self.q, _rows(hl), (_LOCAL,), self.levels[i][level], bm[0], bm[1], wl, hl, wpr, t, self.excl)
-            self._bitmap_slots[key] = bm
-        return bm
+    def _ensure_bitmaps(self, level: int, wanted: set[tuple[int, int]]) -> cl.Buffer:
+        """Pack the (frame, threshold) bitmaps of ``level`` not made yet: one launch for the bracket
+        (per frame for a grey frame's own level 0)."""
+        index = self._bitmap_index[level]
+        new = sorted(wanted - index.keys())
+        ws = self.ws
+        cap_before = ws.bm_cap[level]
+        buf = ws.bitmaps(level, len(index) + len(new))
+        if ws.bm_cap[level] != cap_before and index:  # grown: the earlier bitmaps are gone, pack them again
+            new = sorted(wanted | index.keys())
+            index.clear()
+        if not new:
+            return buf
+        by_frame: dict[int, list[int]] = {}
+        for i, t in new:
+            by_frame.setdefault(i, []).append(t)
+        groups, thr = [], np.zeros(len(index) + len(new), np.int32)
+        for i, ts in by_frame.items():
+            first = len(index)
+            for t in ts:
+                thr[len(index)] = t
+                index[(i, t)] = len(index)
+            groups.append((i, first, len(ts), 0))
+        hl, wl = self.dims[level]
+        wpr = ws.wpr[level]
+        ctx = ws.ctx
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        thr_buf = cl.Buffer(ctx, ro, hostbuf=thr)
+        if level == 0 and not self.fused:  # the caller's grey frames: separate buffers, any alignment
+            for g in groups:
+                gb = cl.Buffer(ctx, ro, hostbuf=np.array([(0,) + g[1:]], np.int32))
+                self.k.pack(self.q, _rows(hl) + (1,), (_LOCAL, 1), self.src[g[0]], 0, buf, ws.bstride[level],
+                            gb, thr_buf, wl, hl, wpr, self.excl)
+        else:
+            gb = cl.Buffer(ctx, ro, hostbuf=np.array(groups, np.int32))
+            # slots are 4096-byte aligned: rows are 16-byte aligned when the width is a multiple of 16
+            knl = self.k.pack16 if wl % 16 == 0 else self.k.pack
+            knl(self.q, _rows(hl) + (len(groups),), (_LOCAL, 1), ws.pyr[level], ws.pstride[level], buf,
+                ws.bstride[level], gb, thr_buf, wl, hl, wpr, self.excl)
+        return buf
 
-    def score(self, a: int, b: int, level: int, ta: int, tb: int, dx0: int, dy0: int) -> np.ndarray:
-        """(9, 2) int64 (diff, valid) counts of the candidates around (dx0, dy0)."""
-        ra = self.bitmaps(a, level, ta)
-        fb = self.bitmaps(b, level, tb)
+    def score(self, level: int, pairs: Sequence[tuple[int, int, int, int, int, int]]) -> np.ndarray:
+        """(pairs, 9, 2) int64 (diff, valid) counts of the candidates around (dx0, dy0) of each pair
+        (reference a, frame b, thresholds ta, tb, dx0, dy0): one pack and one score launch for all."""
+        wanted = {(a, ta) for a, _, ta, _, _, _ in pairs} | {(b, tb) for _, b, _, tb, _, _ in pairs}
+        buf = self._ensure_bitmaps(level, wanted)
+        index = self._bitmap_index[level]
+        table = np.array([(index[(a, ta)], index[(b, tb)], dx0, dy0) for a, b, ta, tb, dx0, dy0 in pairs], np.int32)
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        pbuf = cl.Buffer(self.ws.ctx, ro, hostbuf=table)
         hl = self.dims[level][0]
-        self.k.score9(self.q, _rows(hl), (_LOCAL,), ra[0], ra[1], fb[0], fb[1], self.ws.score_dev,
-                      hl, self.ws.wpr[level], dx0, dy0)
-        host = self.ws.score_host[: hl * 18]
-        cl.enqueue_copy(self.q, host, self.ws.score_dev, is_blocking=True)
-        return host.reshape(hl, 9, 2).sum(axis=0, dtype=np.int64)
+        dev, host = self.ws.scores(len(pairs))
+        self.k.score9(self.q, _rows(hl) + (len(pairs),), (_LOCAL, 1), buf, self.ws.bstride[level], pbuf, dev,
+                      hl, self.ws.wpr[level])
+        host = host[: len(pairs) * hl * 18]
+        cl.enqueue_copy(self.q, host, dev, is_blocking=True)
+        return host.reshape(len(pairs), hl, 9, 2).sum(axis=1, dtype=np.int64)
 
 
 def _pair_thresholds(br: _Bracket, a: int, b: int) -> tuple[list[int], list[int], bool]:
@@ -449,25 +528,32 @@ def _pair_thresholds(br: _Bracket, a: int, b: int) -> tuple[list[int], list[int]
     return ta, tb, ok
 
 
-def _align_pair(br: _Bracket, a: int, b: int) -> tuple[int, int, int, int]:
-    """Offset of frame b onto frame a (pyramid search) and its level-0 (diff, valid)."""
-    ta, tb, ok = _pair_thresholds(br, a, b)
-    if not ok:
-        log.warning("frames %d and %d share no unclipped grey range; alignment is a guess", a, b)
-    dx = dy = d = v = 0
+def _align_pairs(br: _Bracket, pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int, int, int]]:
+    """Offset of frame b onto frame a (pyramid search) and its level-0 (diff, valid), for each pair (a, b);
+    the pairs searched in lockstep, one launch per level for all of them."""
+    thr = []
+    for a, b in pairs:
+        ta, tb, ok = _pair_thresholds(br, a, b)
+        if not ok:
+            log.warning("frames %d and %d share no unclipped grey range; alignment is a guess", a, b)
+        thr.append((ta, tb))
+    est = [(0, 0, 0, 0)] * len(pairs)
     for level in range(len(br.dims) - 1, -1, -1):
-        counts = br.score(a, b, level, ta[level], tb[level], dx, dy)
-        dx, dy, d, v = best_candidate(counts, dx, dy)
+        counts = br.score(level, [(a, b, ta[level], tb[level], e[0], e[1])
+                                  for (a, b), (ta, tb), e in zip(pairs, thr, est)])
+        est = [best_candidate(c, e[0], e[1]) for c, e in zip(counts, est)]
         if level:
-            dx, dy = 2 * dx, 2 * dy
-    return dx, dy, d, v
+            est = [(2 * dx, 2 * dy, d, v) for dx, dy, d, v in est]
+    return est
 
 
-def _evaluate(br: _Bracket, a: int, b: int, dx: int, dy: int) -> tuple[int, int]:
-    """(diff, valid) at level 0 for frame b at offset (dx, dy) against frame a."""
-    ta, tb, _ = _pair_thresholds(br, a, b)
-    c = br.score(a, b, 0, ta[0], tb[0], dx, dy)[4]
-    return int(c[0]), int(c[1])
+def _evaluate(br: _Bracket, pairs: Sequence[tuple[int, int, int, int]]) -> list[tuple[int, int]]:
+    """(diff, valid) at level 0 of frame b at offset (dx, dy) against frame a, for each (a, b, dx, dy)."""
+    rows = []
+    for a, b, dx, dy in pairs:
+        ta, tb, _ = _pair_thresholds(br, a, b)
+        rows.append((a, b, ta[0], tb[0], dx, dy))
+    return [(int(c[4, 0]), int(c[4, 1])) for c in br.score(0, rows)]
 
 
 def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
@@ -504,26 +590,29 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
         if chain:
             order = exposure_order(n, means, times)
             pos = order.index(ref)
+            links = [(order[j - step], order[j]) for step in (-1, 1) for j in range(pos + step, n if step > 0 else -1, step)]
+            found = dict(zip(links, _align_pairs(br, links)))
             for step in (-1, 1):
                 j = pos + step
                 while 0 <= j < n:
                     nb = order[j - step]
-                    ddx, ddy, _, _ = _align_pair(br, nb, order[j])
+                    ddx, ddy, _, _ = found[(nb, order[j])]
                     offsets[order[j]] = (offsets[nb][0] + ddx, offsets[nb][1] + ddy)
                     j += step
+            others = [i for i in range(n) if i != ref]
+            stats = dict(zip(others, _evaluate(br, [(ref, i, *offsets[i]) for i in others])))
         else:
-            for i in range(n):
-                if i != ref:
-                    dx, dy, d, v = _align_pair(br, ref, i)
-                    offsets[i] = (dx, dy)
-                    stats[i] = (d, v)
+            others = [i for i in range(n) if i != ref]
+            for i, (dx, dy, d, v) in zip(others, _align_pairs(br, [(ref, i) for i in others])):
+                offsets[i] = (dx, dy)
+                stats[i] = (d, v)
         conf = [1.0] * n
         dis = [0.0] * n
         npix = dims[0][0] * dims[0][1]
         for i in range(n):
             if i == ref:
                 continue
-            d, v = stats[i] if i in stats else _evaluate(br, ref, i, *offsets[i])
+            d, v = stats[i]
             dis[i] = d / v if v else 1.0
             conf[i] = 1.0 - dis[i]
             if v < MIN_VALID_FRACTION * npix:
@@ -533,6 +622,7 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
                 log.warning("frame %d: %.1f%% of valid bits disagree with reference %d at offset %s; "
                             "alignment unreliable", i, 100.0 * dis[i], ref, offsets[i])
         br.frames = []
+        br.src = []
     return AlignResult(offsets=offsets, confidence=conf, disagreement=dis, reference=ref)
 
 

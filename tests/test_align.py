@@ -277,3 +277,32 @@ def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits, misalign)
                     continue
                 assert np.array_equal(br.hist[i][l], np.bincount(want[l].ravel(), minlength=256)), (i, l)
         br.frames = []
+
+
+def test_bitmaps_added_to_a_level_keep_the_earlier_ones(bracket_480):
+    """The bracket's bitmaps of a level live in one buffer that grows when later pairs need more
+    (chain mode's level-0 evaluation): the counts after growing equal those of a bracket that made
+    all its bitmaps in one go, for the earlier and the later pairs."""
+    import sys
+    A = sys.modules["merge_cl.align"]
+    frames, _, _ = bracket_480
+    fr = A.validate_frames(frames[:4])
+    dims = A.pyramid_dims(*fr[0].shape[:2], 6)
+    first = [(0, 1, 100, 110, 0, 0), (0, 2, 101, 90, 1, -1)]
+    later = [(3, 1, 120, 80, -2, 3), (0, 1, 100, 110, 4, 0), (2, 3, 60, 140, 0, 0)]
+    with A._lock:
+        A._workspaces.clear()
+        br = A._Bracket(fr, dims, 4)
+        a = br.score(0, first)
+        cap = br.ws.bm_cap[0]
+        old = br.ws.bm[0]  # kept alive, so that the grown buffer cannot reuse its memory
+        b = br.score(0, later)
+        assert br.ws.bm_cap[0] > cap  # the buffer did grow
+        c = br.score(0, first)
+        A._workspaces.clear()
+        fresh = A._Bracket(fr, dims, 4)
+        want = fresh.score(0, first + later)
+        br.frames = fresh.frames = []
+        del old
+    assert np.array_equal(a, want[:2]) and np.array_equal(c, want[:2]) and np.array_equal(b, want[2:])
+    assert (want[:, :, 1] > 0).all() and (want[:, :, 0] > 0).any()
