@@ -128,7 +128,7 @@ def kernel_profile(frames: Sequence[np.ndarray], repeats: int = 3, **kw) -> dict
     best: dict | None = None
     try:
         for name, k in saved.items():
-            if isinstance(k, dict):  # a family of builds (grey_pyr_hist_for): one name per build
+            if isinstance(k, dict):  # a family of builds (stat_hist_for, grey_pyr_pack): one name per build
                 setattr(kern, name, {key: wrap(f"{name}{key}", kk) for key, kk in k.items()})
             else:
                 setattr(kern, name, wrap(name, k))

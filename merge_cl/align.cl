@@ -38,24 +38,76 @@ inline uint grey_of(__global const uchar *p)
     return (54u * (uint)p[0] + 183u * (uint)p[1] + 19u * (uint)p[2]) >> 8;
 }
 
-/* ---- fused level 0/1 pass (issue 7) ------------------------------------
- * One work-item per RP row pairs: RGB -> grey level 0, the 2x2 level 1 and
- * both levels' 256-bin histograms, in one read of the frame.  16 pixels per
- * step: three uchar16 loads of interleaved RGB deinterleaved with swizzles,
- * grey computed on even/odd bytes as ushort8 (54+183+19 = 256, so
- * 54 R + 183 G + 19 B <= 65280 fits), even + odd grey of a row is the
+/* Threshold word (bit g > t) and valid word (bit |g - t| > excl, i.e. outside
+ * the exclusion band) of every 32-pixel segment of one row, into bo[] and vo[].
+ * Full words use vector compares; the 0/0xFF bytes of a compare are turned
+ * into 8 bits by weighting byte k with bit k and summing the bytes with one
+ * multiply. */
+inline void pack_row(__global const uchar *row, __global uint *bo, __global uint *vo,
+                     const int W, const int wpr, const int t, const int excl)
+{
+    const int full = W / 32;
+    const uchar16 tt = (uchar16)((uchar)t);
+    /* |g - t| > excl  <=>  g > t + excl  or  g < t - excl (bounds clamped to 0..255:
+     * nothing is > 255 or < 0); operators only (abs_diff is an out-of-line call) */
+    const uchar16 hh = (uchar16)((uchar)min(t + excl, 255));
+    const uchar16 ll = (uchar16)((uchar)max(t - excl, 0));
+    const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
+    int w = 0;
+    /* 64 pixels at a time as one 512-bit vector: the same byte-weight multiply on
+     * ulong8, the eight mask bytes narrowed to one 64-bit word (two output words) */
+    const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)((uchar)min(t + excl, 255)),
+                   l64 = (uchar64u)((uchar)max(t - excl, 0));
+    for (; w + 2 <= full; w += 2) {
+        const uchar64u g = *(__global const uchar64u *)(row + 32 * w);
+        const ulong8 b = ((__builtin_astype(g > t64, ulong8) & WT) * MUL) >> 56;
+        const ulong8 v = ((__builtin_astype((g > h64) | (g < l64), ulong8) & WT) * MUL) >> 56;
+        const uint2 bw = as_uint2(convert_uchar8(b));
+        const uint2 vw = as_uint2(convert_uchar8(v));
+        bo[w] = bw.x;
+        bo[w + 1] = bw.y;
+        vo[w] = vw.x;
+        vo[w + 1] = vw.y;
+    }
+    for (; w < full; ++w) {
+        __global const uchar *p = row + 32 * w;
+        const uchar16 g0 = LD16(0, p), g1 = LD16(1, p);
+        const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
+        const ulong2 b1 = ((as_ulong2(g1 > tt) & WT) * MUL) >> 56;
+        const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & WT) * MUL) >> 56;
+        const ulong2 v1 = ((as_ulong2((g1 > hh) | (g1 < ll)) & WT) * MUL) >> 56;
+        bo[w] = (uint)(b0.x | (b0.y << 8) | (b1.x << 16) | (b1.y << 24));
+        vo[w] = (uint)(v0.x | (v0.y << 8) | (v1.x << 16) | (v1.y << 24));
+    }
+    if (full < wpr) { /* partial last word; bits past the edge stay 0 */
+        __global const uchar *p = row + 32 * full;
+        const int n = W - 32 * full;
+        uint b = 0u, v = 0u;
+        for (int k = 0; k < n; ++k) {
+            const int g = (int)p[k];
+            b |= (uint)(g > t) << k;
+            v |= (uint)(abs(g - t) > excl) << k;
+        }
+        bo[full] = b;
+        vo[full] = v;
+    }
+}
+
+/* ---- the statistics rows and the fused level 0/1 pass (issue 7) ----------
+ * The statistics that choose every pair's thresholds (clip fractions, the
+ * level-0 and level-1 thresholds, the mean grey; merge_cl/align.py) come from
+ * every k-th row of level 1 (level 0 for a one-level pyramid): stat_hist reads
+ * only those rows of the RGB frame, so that the full pass after it, which
+ * knows the level-0 thresholds, packs the level-0 bitmaps straight from RGB
+ * and never writes (or reads back) a level-0 grey image.
+ *
+ * 16 pixels per step: three uchar16 loads of interleaved RGB deinterleaved
+ * with swizzles, grey computed on even/odd bytes as ushort8 (54+183+19 = 256,
+ * so 54 R + 183 G + 19 B <= 65280 fits), even + odd grey of a row is the
  * horizontal half of the 2x2 sum.  Operators only besides vload/vstore
- * (PoCL's builtins are out-of-line calls, bench/NOTES.md).
- * Built with -DNO_HIST0 (every pyramid with a level 1: the level-0 thresholds
- * come from level 1's histogram, merge_cl/align.py) the level-0 histogram is
- * left out: its 12 M scalar increments per 12 MP frame were 7 of the pass's
- * 11 ms; its part of partial[] is then zeros.
- * Histograms are private per item (four interleaved sub-histograms for level
- * 0, two for level 1, hiding the store->load dependency of equal bins) and
- * written to partial[item * 512 + (0..255 level 0, 256..511 level 1)]; the
- * host sums the rows.  Exact: the integer formulas of grey_of and downsample
- * (tests/test_align.py compares levels and histograms with numpy).
- * Global size: ceil(ceil(H/2) / RP), local size 1. */
+ * (PoCL's builtins are out-of-line calls, bench/NOTES.md).  Exact: the integer
+ * formulas of grey_of and downsample (tests/test_align.py compares levels,
+ * histograms and bitmaps with numpy). */
 #define RP 8
 
 #define R16(A, B, C) ((uchar16)(A.s0369, A.scf, B.s258b, B.se, C.s147a, C.sd))
@@ -80,26 +132,137 @@ inline uchar16 grey16(__global const uchar *p, ushort8 *pair)
     h[0][v.s8]++; h[1][v.s9]++; h[2][v.sa]++; h[3][v.sb]++; \
     h[0][v.sc]++; h[1][v.sd]++; h[2][v.se]++; h[3][v.sf]++; } while (0)
 #define H2(h, v) do { \
-    h[0][v.s0]++; h[1][v.s1]++; h[0][v.s2]++; h[1][v.s3]++; \
-    h[0][v.s4]++; h[1][v.s5]++; h[0][v.s6]++; h[1][v.s7]++; } while (0)
+    h[0][v.s0]++; h[1][v.s1]++; h[2][v.s2]++; h[3][v.s3]++; \
+    h[0][v.s4]++; h[1][v.s5]++; h[2][v.s6]++; h[3][v.s7]++; } while (0)
 
-__kernel void grey_pyr_hist(__global const uchar *rgb,
-                            __global uchar *g0,
+/* 256-bin histogram of the statistics rows r = 0, k, 2k, ... (< Hs) of level 1
+ * (Hs = H / 2; built with -DSTAT0: of level 0, Hs = H): item i takes RP of
+ * those rows, counts them into four interleaved private sub-histograms (hiding
+ * the store->load dependency of equal bins) and writes partial[i * 256 ...];
+ * the host sums the rows.  Global size ceil(ceil(Hs / k) / RP), local size 1. */
+__kernel void stat_hist(__global const uchar *rgb,
+                        __global uint *partial,
+                        const int W, const int H, const int k)
+{
+    const int item = get_global_id(0);
+#ifdef STAT0
+    const int Hs = H;
+#else
+    const int Hs = H / 2;
+#endif
+    uint h[4][256];
+    for (int b = 0; b < 256; ++b) {
+        h[0][b] = 0u; h[1][b] = 0u; h[2][b] = 0u; h[3][b] = 0u;
+    }
+    const int nv = W / 16;
+    for (int j = item * RP; j < (item + 1) * RP; ++j) {
+        const int r = j * k;
+        if (r >= Hs)
+            break;
+#ifdef STAT0
+        __global const uchar *s0 = rgb + (size_t)r * W * 3;
+        for (int v = 0; v < nv; ++v) {
+            ushort8 pa;
+            const uchar16 a = grey16(s0 + 48 * v, &pa);
+            H4(h, a);
+        }
+        for (int x = 16 * nv; x < W; ++x)
+            h[0][grey_of(s0 + 3 * x)]++;
+#else
+        __global const uchar *s0 = rgb + (size_t)(2 * r) * W * 3;
+        __global const uchar *s1 = s0 + (size_t)W * 3;
+        for (int v = 0; v < nv; ++v) {
+            ushort8 pa, pb;
+            grey16(s0 + 48 * v, &pa);
+            grey16(s1 + 48 * v, &pb);
+            const uchar8 m = as_uchar16((pa + pb + (ushort8)2u) >> (ushort8)2u).even;
+            H2(h, m);
+        }
+        for (int bx = 8 * nv; bx < W / 2; ++bx) {
+            const uint m = (grey_of(s0 + 6 * bx) + grey_of(s0 + 6 * bx + 3) + grey_of(s1 + 6 * bx)
+                            + grey_of(s1 + 6 * bx + 3) + 2u) >> 2;
+            h[0][m]++;
+        }
+#endif
+    }
+    __global uint *out = partial + (size_t)item * 256u;
+    for (int b = 0; b < 256; ++b)
+        out[b] = h[0][b] + h[1][b] + h[2][b] + h[3][b];
+}
+
+/* The threshold and valid bits of 16 grey pixels at (t, t + excl, t - excl)
+ * (bounds clamped to 0..255) as the low and high 16 bits of one word: byte k
+ * of a compare weighted with bit k, the bytes summed by one multiply. */
+inline uint bits16(const uchar16 g, const uchar16 tt, const uchar16 hh, const uchar16 ll)
+{
+    const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
+    const ulong2 b = ((as_ulong2(g > tt) & WT) * MUL) >> 56;
+    const ulong2 v = ((as_ulong2((g > hh) | (g < ll)) & WT) * MUL) >> 56;
+    return (uint)(b.x | (b.y << 8) | (v.x << 16) | (v.y << 24));
+}
+
+/* 64 RGB pixels (192 bytes) to grey: each channel gathered from the three
+ * 64-byte loads by two byte shuffles (vpermi2b on AVX-512 VBMI), the grey
+ * formula on even and odd bytes as ushort32; *pair = even + odd grey of each
+ * horizontal pixel pair (the horizontal half of the 2x2 sum of level 1).
+ * Channel c of pixel i is byte 3i + c: the first shuffle takes those below 128
+ * from the first two loads, the second the rest from the third. */
+typedef ushort ushort32u __attribute__((ext_vector_type(32)));
+typedef uchar uchar32u __attribute__((ext_vector_type(32), aligned(1)));
+#define RSEL1 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33, 36, 39, 42, 45, 48, 51, 54, 57, 60, 63, 66, 69, 72, 75, 78, 81, 84, 87, 90, 93, 96, 99, 102, 105, 108, 111, 114, 117, 120, 123, 126, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+#define RSEL2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 65, 68, 71, 74, 77, 80, 83, 86, 89, 92, 95, 98, 101, 104, 107, 110, 113, 116, 119, 122, 125
+#define GSEL1 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 34, 37, 40, 43, 46, 49, 52, 55, 58, 61, 64, 67, 70, 73, 76, 79, 82, 85, 88, 91, 94, 97, 100, 103, 106, 109, 112, 115, 118, 121, 124, 127, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+#define GSEL2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 66, 69, 72, 75, 78, 81, 84, 87, 90, 93, 96, 99, 102, 105, 108, 111, 114, 117, 120, 123, 126
+#define BSEL1 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 32, 35, 38, 41, 44, 47, 50, 53, 56, 59, 62, 65, 68, 71, 74, 77, 80, 83, 86, 89, 92, 95, 98, 101, 104, 107, 110, 113, 116, 119, 122, 125, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+#define BSEL2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31, 32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 64, 67, 70, 73, 76, 79, 82, 85, 88, 91, 94, 97, 100, 103, 106, 109, 112, 115, 118, 121, 124, 127
+#define SEL3(A, B, C, S1, S2) \
+    __builtin_convertvector(__builtin_shufflevector( \
+        __builtin_convertvector(__builtin_shufflevector(A, B, S1), uchar64u), C, S2), uchar64u)
+
+inline uchar64u grey64(__global const uchar *p, ushort32u *pair)
+{
+    const uchar64u A = *(__global const uchar64u *)p, B = *(__global const uchar64u *)(p + 64),
+                   C = *(__global const uchar64u *)(p + 128);
+    const ushort32u r = __builtin_astype(SEL3(A, B, C, RSEL1, RSEL2), ushort32u);
+    const ushort32u g = __builtin_astype(SEL3(A, B, C, GSEL1, GSEL2), ushort32u);
+    const ushort32u b = __builtin_astype(SEL3(A, B, C, BSEL1, BSEL2), ushort32u);
+    const ushort32u m = (ushort32u)((ushort)0xffu);
+    const ushort32u s8 = (ushort32u)((ushort)8u);
+    const ushort32u ge = ((ushort32u)((ushort)54u) * (r & m) + (ushort32u)((ushort)183u) * (g & m)
+                          + (ushort32u)((ushort)19u) * (b & m)) >> s8;
+    const ushort32u go = ((ushort32u)((ushort)54u) * (r >> s8) + (ushort32u)((ushort)183u) * (g >> s8)
+                          + (ushort32u)((ushort)19u) * (b >> s8)) >> s8;
+    *pair = ge + go;
+    return __builtin_astype(ge | (go << s8), uchar64u);
+}
+
+/* threshold (x) and valid (v) words of 64 grey pixels g against t64, h64, l64 */
+#define BITS64(g, x, v) do { \
+    const ulong WT_ = 0x8040201008040201UL, MUL_ = 0x0101010101010101UL; \
+    x = as_uint2(convert_uchar8(((__builtin_astype((g) > t64, ulong8) & WT_) * MUL_) >> 56)); \
+    v = as_uint2(convert_uchar8(((__builtin_astype(((g) > h64) | ((g) < l64), ulong8) & WT_) * MUL_) >> 56)); \
+    } while (0)
+
+/* One work-item per RP row pairs: RGB -> grey, the 2x2 level 1 (g1) and the
+ * level-0 bitmaps of this frame at its T thresholds thr[b], b = b0 .. b0+T-1
+ * (bitmap b: threshold words at bits + b * bstride, valid words H * wpr words
+ * after them, as pack writes them; bits past the right edge 0), in one read of
+ * the frame.  Level 0 itself is not stored.  A one-level pyramid passes a
+ * scratch g1.  Global size ceil(ceil(H/2) / RP), local size 1.  (Packing level
+ * 1's row here too, from cache right after it is written, cost the pass as much
+ * as the separate pack launch it saved: 2.4 ms per bracket both ways.) */
+__kernel void grey_pyr_pack(__global const uchar *rgb,
                             __global uchar *g1,
-                            __global uint *partial,
-                            const int W, const int H)
+                            __global uint *bits, const ulong bstride,
+                            __global const int *thr, const int b0, const int T,
+                            const int W, const int H, const int wpr, const int excl)
 {
     const int item = get_global_id(0);
     const int ylo = item * 2 * RP;
     if (ylo >= H)
         return;
-    uint h0[4][256], h1[2][256];
-    for (int k = 0; k < 256; ++k) {
-        h0[0][k] = 0u; h0[1][k] = 0u; h0[2][k] = 0u; h0[3][k] = 0u;
-        h1[0][k] = 0u; h1[1][k] = 0u;
-    }
     const int W1 = W / 2;
-    const int nv = W / 16;
+    const int full = W / 32;
     for (int rp = 0; rp < RP; ++rp) {
         const int y = ylo + 2 * rp;
         if (y >= H)
@@ -107,55 +270,88 @@ __kernel void grey_pyr_hist(__global const uchar *rgb,
         const int two = (y + 1 < H);
         __global const uchar *s0 = rgb + (size_t)y * W * 3;
         __global const uchar *s1 = two ? s0 + (size_t)W * 3 : s0;
-        __global uchar *d0 = g0 + (size_t)y * W;
-        __global uchar *d1 = d0 + W;
         __global uchar *e = g1 + (size_t)(y / 2) * W1;
-        int v = 0;
-        for (; v < nv; ++v) {
-            ushort8 pa, pb;
-            const uchar16 a = grey16(s0 + 48 * v, &pa);
-            const uchar16 b = grey16(s1 + 48 * v, &pb);
-            ST16(a, v, d0);
-#ifndef NO_HIST0
-            H4(h0, a);
-#endif
+        __global uint *o0 = bits + (size_t)y * wpr;       /* + b * bstride: bitmap b's row y */
+        const size_t vo = (size_t)H * wpr;                 /* valid words after the threshold words */
+        int w = 0;
+        /* 64 pixels (two words) at a time: the four 16-pixel grey vectors of a row
+         * joined into one 64-byte vector, packed as pack does (one multiply per
+         * 64 compare bytes) */
+        for (; w + 2 <= full; w += 2) {
+            ushort32u pa, pb;
+            const uchar64u ga = grey64(s0 + 96 * w, &pa), gc = grey64(s1 + 96 * w, &pb);
+            if (two)
+                *(__global uchar32u *)(e + 16 * w) =
+                    __builtin_convertvector((pa + pb + (ushort32u)((ushort)2u)) >> (ushort32u)((ushort)2u), uchar32u);
+            for (int b = b0; b < b0 + T; ++b) {
+                const int t = thr[b];
+                const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)((uchar)min(t + excl, 255)),
+                               l64 = (uchar64u)((uchar)max(t - excl, 0));
+                __global uint *ob = o0 + (size_t)b * bstride;
+                uint2 x, v;
+                BITS64(ga, x, v);
+                ob[w] = x.x; ob[w + 1] = x.y;
+                ob[vo + w] = v.x; ob[vo + w + 1] = v.y;
+                if (two) {
+                    BITS64(gc, x, v);
+                    ob[wpr + w] = x.x; ob[wpr + w + 1] = x.y;
+                    ob[wpr + vo + w] = v.x; ob[wpr + vo + w + 1] = v.y;
+                }
+            }
+        }
+        for (; w < full; ++w) {
+            ushort8 pa0, pb0, pa1, pb1;
+            const uchar16 a0 = grey16(s0 + 96 * w, &pa0), a1 = grey16(s0 + 96 * w + 48, &pa1);
+            const uchar16 c0 = grey16(s1 + 96 * w, &pb0), c1 = grey16(s1 + 96 * w + 48, &pb1);
             if (two) {
-                ST16(b, v, d1);
-#ifndef NO_HIST0
-                H4(h0, b);
-#endif
-                const uchar8 m = as_uchar16((pa + pb + (ushort8)2u) >> (ushort8)2u).even;
-                ST8(m, v, e);
-                H2(h1, m);
+                ST8(as_uchar16((pa0 + pb0 + (ushort8)2u) >> (ushort8)2u).even, 2 * w, e);
+                ST8(as_uchar16((pa1 + pb1 + (ushort8)2u) >> (ushort8)2u).even, 2 * w + 1, e);
+            }
+            for (int b = b0; b < b0 + T; ++b) {
+                const int t = thr[b];
+                const uchar16 tt = (uchar16)((uchar)t), hh = (uchar16)((uchar)min(t + excl, 255)),
+                              ll = (uchar16)((uchar)max(t - excl, 0));
+                __global uint *ob = o0 + (size_t)b * bstride;
+                const uint x0 = bits16(a0, tt, hh, ll), x1 = bits16(a1, tt, hh, ll);
+                ob[w] = (x0 & 0xffffu) | (x1 << 16);
+                ob[vo + w] = (x0 >> 16) | (x1 & 0xffff0000u);
+                if (two) {
+                    const uint z0 = bits16(c0, tt, hh, ll), z1 = bits16(c1, tt, hh, ll);
+                    ob[wpr + w] = (z0 & 0xffffu) | (z1 << 16);
+                    ob[wpr + vo + w] = (z0 >> 16) | (z1 & 0xffff0000u);
+                }
             }
         }
-        for (int x = 16 * nv; x < W; ++x) {
-            const uint a = grey_of(s0 + 3 * x);
-            d0[x] = (uchar)a;
-#ifndef NO_HIST0
-            h0[0][a]++;
-#endif
-            if (two) {
-                const uint b = grey_of(s1 + 3 * x);
-                d1[x] = (uchar)b;
-#ifndef NO_HIST0
-                h0[1][b]++;
-#endif
+        if (full < wpr) { /* the last partial word (< 32 pixels), pixel by pixel */
+            uchar ga[32], gc[32];
+            const int n = W - 32 * full;
+            for (int k = 0; k < n; ++k) {
+                ga[k] = (uchar)grey_of(s0 + 3 * (32 * full + k));
+                gc[k] = (uchar)grey_of(s1 + 3 * (32 * full + k));
+            }
+            if (two)
+                for (int bx = 16 * full; bx < W1; ++bx) {
+                    const int k = 2 * bx - 32 * full;
+                    e[bx] = (uchar)(((uint)ga[k] + (uint)ga[k + 1] + (uint)gc[k] + (uint)gc[k + 1] + 2u) >> 2);
+                }
+            for (int b = b0; b < b0 + T; ++b) {
+                const int t = thr[b];
+                uint xb = 0u, xv = 0u, zb = 0u, zv = 0u;
+                for (int k = 0; k < n; ++k) {
+                    xb |= (uint)((int)ga[k] > t) << k;
+                    xv |= (uint)(abs((int)ga[k] - t) > excl) << k;
+                    zb |= (uint)((int)gc[k] > t) << k;
+                    zv |= (uint)(abs((int)gc[k] - t) > excl) << k;
+                }
+                __global uint *ob = o0 + (size_t)b * bstride;
+                ob[full] = xb;
+                ob[vo + full] = xv;
+                if (two) {
+                    ob[wpr + full] = zb;
+                    ob[wpr + vo + full] = zv;
+                }
             }
         }
-        if (two) {
-            for (int bx = 8 * nv; bx < W1; ++bx) {
-                const uint m = ((uint)d0[2 * bx] + (uint)d0[2 * bx + 1] + (uint)d1[2 * bx]
-                                + (uint)d1[2 * bx + 1] + 2u) >> 2;
-                e[bx] = (uchar)m;
-                h1[0][m]++;
-            }
-        }
-    }
-    __global uint *out = partial + (size_t)item * 512u;
-    for (int k = 0; k < 256; ++k) {
-        out[k] = h0[0][k] + h0[1][k] + h0[2][k] + h0[3][k];
-        out[256 + k] = h1[0][k] + h1[1][k];
     }
 }
 
@@ -230,61 +426,6 @@ __kernel void histogram(__global const uchar *img, const ulong stride,
     __global uint *out = partial + (size_t)i * 256u;
     for (int k = 0; k < 256; ++k)
         out[k] = h0[k] + h1[k];
-}
-
-/* Threshold word (bit g > t) and valid word (bit |g - t| > excl, i.e. outside
- * the exclusion band) of every 32-pixel segment of one row, into bo[] and vo[].
- * Full words use vector compares; the 0/0xFF bytes of a compare are turned
- * into 8 bits by weighting byte k with bit k and summing the bytes with one
- * multiply. */
-inline void pack_row(__global const uchar *row, __global uint *bo, __global uint *vo,
-                     const int W, const int wpr, const int t, const int excl)
-{
-    const int full = W / 32;
-    const uchar16 tt = (uchar16)((uchar)t);
-    /* |g - t| > excl  <=>  g > t + excl  or  g < t - excl (bounds clamped to 0..255:
-     * nothing is > 255 or < 0); operators only (abs_diff is an out-of-line call) */
-    const uchar16 hh = (uchar16)((uchar)min(t + excl, 255));
-    const uchar16 ll = (uchar16)((uchar)max(t - excl, 0));
-    const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
-    int w = 0;
-    /* 64 pixels at a time as one 512-bit vector: the same byte-weight multiply on
-     * ulong8, the eight mask bytes narrowed to one 64-bit word (two output words) */
-    const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)((uchar)min(t + excl, 255)),
-                   l64 = (uchar64u)((uchar)max(t - excl, 0));
-    for (; w + 2 <= full; w += 2) {
-        const uchar64u g = *(__global const uchar64u *)(row + 32 * w);
-        const ulong8 b = ((__builtin_astype(g > t64, ulong8) & WT) * MUL) >> 56;
-        const ulong8 v = ((__builtin_astype((g > h64) | (g < l64), ulong8) & WT) * MUL) >> 56;
-        const uint2 bw = as_uint2(convert_uchar8(b));
-        const uint2 vw = as_uint2(convert_uchar8(v));
-        bo[w] = bw.x;
-        bo[w + 1] = bw.y;
-        vo[w] = vw.x;
-        vo[w + 1] = vw.y;
-    }
-    for (; w < full; ++w) {
-        __global const uchar *p = row + 32 * w;
-        const uchar16 g0 = LD16(0, p), g1 = LD16(1, p);
-        const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
-        const ulong2 b1 = ((as_ulong2(g1 > tt) & WT) * MUL) >> 56;
-        const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & WT) * MUL) >> 56;
-        const ulong2 v1 = ((as_ulong2((g1 > hh) | (g1 < ll)) & WT) * MUL) >> 56;
-        bo[w] = (uint)(b0.x | (b0.y << 8) | (b1.x << 16) | (b1.y << 24));
-        vo[w] = (uint)(v0.x | (v0.y << 8) | (v1.x << 16) | (v1.y << 24));
-    }
-    if (full < wpr) { /* partial last word; bits past the edge stay 0 */
-        __global const uchar *p = row + 32 * full;
-        const int n = W - 32 * full;
-        uint b = 0u, v = 0u;
-        for (int k = 0; k < n; ++k) {
-            const int g = (int)p[k];
-            b |= (uint)(g > t) << k;
-            v |= (uint)(abs(g - t) > excl) << k;
-        }
-        bo[full] = b;
-        vo[full] = v;
-    }
 }
 
 /* The bitmaps of one pyramid level for a whole bracket in one launch: item

@@ -29,13 +29,19 @@ Algorithm
    warning is logged.
    **Per level**, each frame's threshold is the p-th percentile of *that
    level's* grey histogram: the smallest ``t`` with ``#(g <= t) >= p * n`` —
-   except level 0, which takes level 1's (the *statistics level*: level 1
-   whenever the pyramid has one; the clip fractions and the mean grey come
-   from it too). Level 1 is the 2×2 average of level 0, so its percentiles
-   are those of the same grey distribution, measured on a quarter of the
-   pixels; the full-resolution histogram was 7 of the 11 ms of the fused grey
-   pass per 12 MP frame. Measured: offsets unchanged on the simulated and real
-   brackets of the tests (``bench/accuracy.py``: 28/28 exact).
+   except levels 0 and 1, which take the *statistics sample*'s: every k-th row
+   of level 1 (level 0 for a one-level pyramid), ``k = max(1, rows //
+   STAT_ROWS)`` (:func:`stat_row_step`; every row below 256 rows of level 1,
+   every 11th at 12 MP: 137 rows, 274 k pixels); the clip fractions and the
+   mean grey come from it too. Level 1 is the 2×2 average of level 0, so its
+   percentiles are those of the same grey distribution; the rows are a sample
+   of it large enough that a percentile moves by well under one grey level.
+   What it buys: the statistics read only 1/(2k) of each RGB frame, so the
+   one full pass after them already knows every level-0 threshold and packs
+   the level-0 bitmaps straight from RGB — no level-0 grey image is written or
+   read back (12 MP × 5: the pass 21 → 13 ms and level-0 packing, 8.5 ms, gone).
+   Measured: offsets unchanged on the simulated and real brackets of the tests
+   (``bench/accuracy.py``).
 4. **Bitmaps**: threshold bit ``g > t``; valid bit ``|g - t| > exclude_range``
    (outside the exclusion band), packed 32 pixels per uint32 word along rows.
 5. **Search**: at the coarsest level start from (0, 0); at each level double
@@ -83,26 +89,30 @@ uses, and a chained link error propagates into every frame beyond it;
 chaining helps only when the far pairs are ~9 stops from the reference.
 
 Timing (this 2-core VM, PoCL CPU device, shared with other jobs): 4000 x 3000
-RGB, 5 frames, ``align_mtb`` 46-50 ms (session 7; 56 ms before the launches
-were merged) against OpenCV's ``AlignMTB`` (cvtColor + calculateShift per
-frame) 625 ms inside ``bench/run.py`` and 1.0-1.1 s in a fresh process. Kernel
-time: grey_pyr_hist ~21 ms (5 launches), pack ~11 ms (6), score9 ~5 ms (6),
-downsample ~2 ms (4), histogram ~2 ms (4). See bench/NOTES.md.
+RGB, 5 frames, ``align_mtb`` 31-34 ms (session 7; 56 ms at its start) against
+OpenCV's ``AlignMTB`` (cvtColor + calculateShift per frame) ~600 ms inside
+``bench/run.py`` and 0.85-1.1 s in a fresh process. Kernel time: grey_pyr_pack
+~13 ms (5 launches), score9 ~5 ms (6), pack ~3 ms (5), stat_hist ~2 ms (5),
+histogram ~2 ms (4), downsample ~2 ms (4). See bench/NOTES.md.
 
 OpenCL layout
 -------------
-``align.cl``: ``grey_pyr_hist`` (RGB -> grey level 0, the 2x2 level 1 and
-both levels' histograms in one read of the frame; private per-item
-histograms, partial rows summed on the host), ``downsample`` (further levels,
-and level 1 of grey input), ``histogram`` (those levels' histograms),
-``pack`` (threshold and valid words), ``score9`` (the 9 candidates of every
-pair of a level, per-row partial sums reduced on the host).  Each pyramid
-level of a bracket is one device buffer (a 4096-byte-aligned slot per frame),
-so ``downsample``, ``histogram``, ``pack`` and ``score9`` take one launch per
-level for all frames and pairs, and the pairs are searched in lockstep: 25
-launches for five frames instead of 117 (PoCL's ~80 us between launches was
-~10 ms of 57); ``pack`` packs each frame row at all the thresholds the pairs
-need from one read (the reference has one per pair).  Kernels use
+``align.cl``: ``stat_hist`` (the statistics rows of an RGB frame: grey, the
+2x2 level 1 and its histogram; private per-item histograms, partial rows
+summed on the host), ``grey_pyr_pack`` (RGB -> grey -> the 2x2 level 1 and
+the level-0 bitmaps at the frame's thresholds in one read of the frame, 64
+pixels per step: the three channels gathered by byte shuffles, the bits by one
+multiply per 64 compare bytes), ``downsample`` (further levels, and level 1
+of grey input), ``histogram`` (those levels' histograms), ``pack`` (threshold
+and valid words of levels 1 and up, and of a grey frame's level 0),
+``score9`` (the 9 candidates of every pair of a level, per-row partial sums
+reduced on the host).  Each pyramid level of a bracket from 1 up is one
+device buffer (a 4096-byte-aligned slot per frame), so ``downsample``,
+``histogram``, ``pack`` and ``score9`` take one launch per level for all
+frames and pairs, and the pairs are searched in lockstep: 29 launches for
+five frames (117 before; PoCL's ~80 us between launches was ~10 ms of 57);
+``pack`` packs each frame row at all the thresholds the pairs need from one
+read (the reference has one per pair). Kernels use
 operators only besides vload/vstore: PoCL's ``abs_diff`` and ``popcount``
 are out-of-line calls, and replacing them (band test as two compares, SWAR
 popcount) made pack and score9 ~3-4x faster (bench/NOTES.md).  Frames are uploaded once as
@@ -141,7 +151,9 @@ MIN_SIDE = 8
 
 _HIST_CHUNK = 1 << 17  # pixels per histogram work-item
 _LOCAL = 4  # work-group size of the one-item-per-row kernels
-_FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_hist work-item (RP in align.cl)
+_FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_pack work-item, rows per stat_hist work-item (RP in align.cl)
+STAT_ROWS = 128
+"""The statistics level is sampled every ``max(1, rows // STAT_ROWS)``-th row (see :func:`stat_row_step`)."""
 _DS_LOCAL = 8  # work-group size of downsample along a row (PoCL's choice for 63 items: 1.46 ms, 8: 0.63)
 
 
@@ -229,6 +241,12 @@ def percentile_threshold(hist: np.ndarray, p: float) -> int:
     return int(np.searchsorted(cum, need, side="left"))
 
 
+def stat_row_step(rows: int) -> int:
+    """Row step of the statistics sample: every row below 2 * STAT_ROWS rows, else every
+    ``rows // STAT_ROWS``-th (at least STAT_ROWS rows counted; 137 of level 1's 1500 at 12 MP)."""
+    return max(1, rows // STAT_ROWS)
+
+
 def choose_reference(n: int, means: Sequence[float], times: Sequence[float] | None) -> int:
     """Middle (n // 2) of the frames sorted by exposure time, else by mean grey."""
     keys = list(times) if times is not None else list(means)
@@ -276,9 +294,14 @@ class _Kernels:
         # the same kernels with vector-pointer loads and stores, for rows that start 16-byte aligned
         aligned = program("align.cl", "-DALIGNED16")
         i32, u32, u64 = np.int32, np.uint32, np.uint64
-        # grey_pyr_hist per (rows aligned, level-0 histogram wanted): the histogram only for one-level
-        # pyramids; each build made on first use (a program load costs ~60 ms even from PoCL's cache)
-        self.grey_pyr_hist_for = _GreyBuilds()
+        # stat_hist per (rows aligned, statistics on level 0: a one-level pyramid), each build made on
+        # first use (a program load costs ~60 ms even from PoCL's cache)
+        self.stat_hist_for = _StatBuilds()
+        self.grey_pyr_pack = {}
+        for al, prog in ((False, prg), (True, aligned)):
+            knl = cl.Kernel(prog, "grey_pyr_pack")
+            knl.set_scalar_arg_dtypes([None, None, None, u64, None, i32, i32, i32, i32, i32, i32])
+            self.grey_pyr_pack[al] = knl
         pack_types = [None, u64, None, u64, None, None, i32, i32, i32, i32]
         self.pack16 = cl.Kernel(aligned, "pack")
         self.pack16.set_scalar_arg_dtypes(pack_types)
@@ -292,14 +315,14 @@ class _Kernels:
         self.score9.set_scalar_arg_dtypes([None, u64, None, None, i32, i32])
 
 
-class _GreyBuilds(dict):
-    """``grey_pyr_hist`` kernels by (rows 16-byte aligned, level-0 histogram wanted), built when first asked for."""
+class _StatBuilds(dict):
+    """``stat_hist`` kernels by (rows 16-byte aligned, statistics on level 0), built when first asked for."""
 
     def __missing__(self, key: tuple[bool, bool]) -> cl.Kernel:
-        al, hist0 = key
-        opts = " ".join(o for o, on in (("-DALIGNED16", al), ("-DNO_HIST0", not hist0)) if on)
-        knl = cl.Kernel(program("align.cl", opts), "grey_pyr_hist")
-        knl.set_scalar_arg_dtypes([None, None, None, None, np.int32, np.int32])
+        al, stat0 = key
+        opts = " ".join(o for o, on in (("-DALIGNED16", al), ("-DSTAT0", stat0)) if on)
+        knl = cl.Kernel(program("align.cl", opts), "stat_hist")
+        knl.set_scalar_arg_dtypes([None, None, np.int32, np.int32, np.int32])
         self[key] = knl
         return knl
 
@@ -307,27 +330,33 @@ class _GreyBuilds(dict):
 class _Workspace:
     """Device buffers for one frame size, reused across brackets.
 
-    Each pyramid level of the whole bracket lives in one buffer, frame slot ``i``
-    at byte ``i * pstride[l]`` (a sub-buffer per slot for the per-frame grey
-    pass), so that the later levels, their histograms, the bitmaps and the
-    scores take one launch per level for all frames and pairs."""
+    Each pyramid level from 1 up of the whole bracket lives in one buffer, frame
+    slot ``i`` at byte ``i * pstride[l]`` (a sub-buffer per slot for the
+    per-frame pass), so that the later levels, their histograms, the bitmaps and
+    the scores take one launch per level for all frames and pairs.  Level 0 is
+    never stored: RGB frames are packed straight into level-0 bitmaps, grey
+    frames are their own level 0."""
 
     def __init__(self, dims: list[tuple[int, int]]) -> None:
         self.dims = dims
         self.ctx = runtime().context
         self.nchunk = [max(1, -(-(h * w) // _HIST_CHUNK)) for h, w in dims]
         self.nfused = max(1, -(-((dims[0][0] + 1) // 2) // _FUSED_ROW_PAIRS))
+        s = 1 if len(dims) > 1 else 0
+        self.stat_step = stat_row_step(dims[s][0])
+        self.nstat = max(1, -(-(-(-dims[s][0] // self.stat_step)) // _FUSED_ROW_PAIRS))
         self.wpr = [-(-w // 32) for _, w in dims]
         self.pstride = [_padded(h * w) for h, w in dims]
         # words per bitmap (threshold words, then valid words), padded like the level slots
         self.bstride = [_padded(2 * h * wpr * 4) // 4 for (h, _), wpr in zip(dims, self.wpr)]
         self.slots = 0
-        self.pyr: list[cl.Buffer] = []  # per level, all frame slots
-        self.pyr_sub: list[list[cl.Buffer]] = []  # per frame slot: its level sub-buffers
+        self.pyr: list[cl.Buffer | None] = []  # per level (none for level 0), all frame slots
+        self.pyr_sub: list[list[cl.Buffer | None]] = []  # per frame slot: its level sub-buffers
+        self.scratch1: cl.Buffer | None = None  # level-1 target of a one-level pyramid's pass (unused)
         self.hist_dev: list[cl.Buffer] = []  # per level: slots x nchunk x 256 partial counts
         self.hist_host: list[np.ndarray] = []
-        self.fused_dev: list[cl.Buffer] = []
-        self.fused_host: list[np.ndarray] = []
+        self.stat_dev: list[cl.Buffer] = []  # per frame slot: nstat x 256 partial counts
+        self.stat_host: list[np.ndarray] = []
         self.bm: list[cl.Buffer | None] = [None] * len(dims)  # per level, all bitmaps
         self.bm_cap = [0] * len(dims)
         self.score_dev: cl.Buffer | None = None
@@ -338,14 +367,17 @@ class _Workspace:
             return
         mf = cl.mem_flags
         self.slots = n
-        self.pyr = [cl.Buffer(self.ctx, mf.READ_WRITE, n * st) for st in self.pstride]
-        self.pyr_sub = [[buf.get_sub_region(i * st, h * w) for buf, st, (h, w) in zip(self.pyr, self.pstride, self.dims)]
+        self.pyr = [None] + [cl.Buffer(self.ctx, mf.READ_WRITE, n * st) for st in self.pstride[1:]]
+        self.pyr_sub = [[None] + [buf.get_sub_region(i * st, h * w)
+                                  for buf, st, (h, w) in zip(self.pyr[1:], self.pstride[1:], self.dims[1:])]
                         for i in range(n)]
+        h, w = self.dims[0]
+        self.scratch1 = cl.Buffer(self.ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
         self.hist_dev = [cl.Buffer(self.ctx, mf.READ_WRITE, n * c * 256 * 4) for c in self.nchunk]
         self.hist_host = [np.empty((n, c, 256), np.uint32) for c in self.nchunk]
-        while len(self.fused_dev) < n:
-            self.fused_dev.append(cl.Buffer(self.ctx, mf.READ_WRITE, self.nfused * 512 * 4))
-            self.fused_host.append(np.empty((self.nfused, 2, 256), np.uint32))
+        while len(self.stat_dev) < n:
+            self.stat_dev.append(cl.Buffer(self.ctx, mf.READ_WRITE, self.nstat * 256 * 4))
+            self.stat_host.append(np.empty((self.nstat, 256), np.uint32))
 
     def bitmaps(self, level: int, count: int) -> cl.Buffer:
         """The level's bitmap buffer, room for at least ``count`` bitmaps (contents kept only while it fits)."""
@@ -383,7 +415,13 @@ def _state(dims: list[tuple[int, int]]) -> tuple[_Kernels, _Workspace]:
 
 
 class _Bracket:
-    """One bracket on the device: grey pyramids, histograms, the bitmaps made so far."""
+    """One bracket on the device: statistics, grey pyramids, histograms, the bitmaps made so far.
+
+    Made in two steps: the constructor reads the statistics rows of every frame
+    (``hist[i][stat_level]``, enough for every pair's level-0 and level-1
+    thresholds); :meth:`build` then makes, in one read of each frame, level 1
+    and the level-0 bitmaps at the thresholds asked for, and the further levels
+    and their histograms."""
 
     def __init__(self, frames: list[np.ndarray], dims: list[tuple[int, int]], exclude_range: int) -> None:
         self.k, self.ws = _state(dims)
@@ -397,69 +435,97 @@ class _Bracket:
         mf = cl.mem_flags
         ctx = ws.ctx
         h, w = dims[0]
-        #: RGB input: level 0 is the grey of the fused pass, in the workspace; grey input: the frames themselves
-        self.fused = frames[0].ndim == 3
+        #: the level whose (sampled) histogram gives the clip fractions, the mean grey and the
+        #: thresholds of levels 0 and 1; every ``stat_step``-th row of it is counted
+        self.stat_level = s = 1 if len(dims) > 1 else 0
+        self.stat_step = ws.stat_step
+        #: RGB input: level 0 exists only as bitmaps; grey input: the frames themselves
+        self.rgb = frames[0].ndim == 3
         self.src: list[cl.Buffer] = []
+        self.aligned: list[bool] = []
         for i, f in enumerate(frames):
             # zero-copy on PoCL's CPU device; read-only arrays (shared ground truth) get copied
             host_flag = mf.USE_HOST_PTR if f.flags.writeable else mf.COPY_HOST_PTR
-            src = cl.Buffer(ctx, mf.READ_ONLY | host_flag, hostbuf=f)
-            self.src.append(src)
-            sub = ws.pyr_sub[i]
-            if self.fused:
-                # level 1 target even for a single level (its histogram is then ignored)
-                g1 = sub[1] if len(dims) > 1 else cl.Buffer(ctx, mf.READ_WRITE, max(1, (h // 2) * (w // 2)))
-                # rows aligned: width a multiple of 16 (grey rows, RGB rows of 3·w bytes, level-1
-                # rows of 8·k bytes) and the frame itself on a 16-byte boundary (a copy always is)
-                aligned = w % 16 == 0 and (host_flag == mf.COPY_HOST_PTR or f.ctypes.data % 16 == 0)
-                knl = self.k.grey_pyr_hist_for[aligned, len(dims) == 1]
-                knl(self.q, (ws.nfused,), (1,), src, sub[0], g1, ws.fused_dev[i], w, h)
-            elif len(dims) > 1:
-                h1, w1 = dims[1]
-                self.k.downsample(self.q, _chunks(w1) + (h1, 1), (_DS_LOCAL, 1, 1), src, 0, sub[1], 0, w, w1, h1)
-        #: level buffers per frame (the tests read them back)
-        self.levels = [[src if (l == 0 and not self.fused) else ws.pyr_sub[i][l] for l in range(len(dims))]
+            self.src.append(cl.Buffer(ctx, mf.READ_ONLY | host_flag, hostbuf=f))
+            # rows aligned: width a multiple of 16 (RGB rows of 3·w bytes, level-1 rows of 8·k bytes)
+            # and the frame itself on a 16-byte boundary (a copy always is)
+            self.aligned.append(w % 16 == 0 and (host_flag == mf.COPY_HOST_PTR or f.ctypes.data % 16 == 0))
+        self.hist: list[list[np.ndarray | None]] = [[None] * len(dims) for _ in range(n)]
+        if self.rgb:
+            for i, src in enumerate(self.src):
+                knl = self.k.stat_hist_for[self.aligned[i], s == 0]
+                knl(self.q, (ws.nstat,), (1,), src, ws.stat_dev[i], w, h, self.stat_step)
+                cl.enqueue_copy(self.q, ws.stat_host[i], ws.stat_dev[i], is_blocking=False)
+            self.q.finish()
+            for i in range(n):
+                self.hist[i][s] = ws.stat_host[i].sum(axis=0, dtype=np.int64)
+        else:
+            for i, (f, src) in enumerate(zip(frames, self.src)):
+                if s == 1:
+                    h1, w1 = dims[1]
+                    self.k.downsample(self.q, _chunks(w1) + (h1, 1), (_DS_LOCAL, 1, 1), src, 0,
+                                      ws.pyr_sub[i][1], 0, w, w1, h1)
+                    g = np.empty((h1, w1), np.uint8)
+                    cl.enqueue_copy(self.q, g, ws.pyr_sub[i][1], is_blocking=True)
+                else:
+                    g = f
+                self.hist[i][s] = np.bincount(g[:: self.stat_step].ravel(), minlength=256).astype(np.int64)
+        #: level buffers per frame (level 0: the grey frame, or None for RGB input; the tests read them)
+        self.levels = [[(None if self.rgb else src) if l == 0 else ws.pyr_sub[i][l] for l in range(len(dims))]
                        for i, src in enumerate(self.src)]
+        #: per level: (frame, threshold) -> bitmap index in the level's bitmap buffer
+        self._bitmap_index: list[dict[tuple[int, int], int]] = [{} for _ in dims]
+
+    def build(self, level0: dict[int, set[int]]) -> None:
+        """Level 1 and the level-0 bitmaps of each frame at the thresholds ``level0[i]`` (RGB input: one
+        pass over each frame, which is not read again), then levels 2 and up and their histograms."""
+        ws, dims, n = self.ws, self.dims, self.n
+        h, w = dims[0]
+        if self.rgb:
+            index = self._bitmap_index[0]
+            thr = []
+            firsts = []
+            for i in range(n):
+                firsts.append(len(thr))
+                for t in sorted(level0.get(i, ())):
+                    index[(i, t)] = len(thr)
+                    thr.append(t)
+            bm = ws.bitmaps(0, max(1, len(thr)))
+            thr_buf = cl.Buffer(ws.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                                hostbuf=np.array(thr or [0], np.int32))
+            for i, src in enumerate(self.src):
+                g1 = ws.pyr_sub[i][1] if len(dims) > 1 else ws.scratch1
+                count = (firsts[i + 1] if i + 1 < n else len(thr)) - firsts[i]
+                self.k.grey_pyr_pack[self.aligned[i]](self.q, (ws.nfused,), (1,), src, g1, bm, ws.bstride[0],
+                                                      thr_buf, firsts[i], count, w, h, ws.wpr[0], self.excl)
+        else:
+            self._ensure_bitmaps(0, {(i, t) for i, ts in level0.items() for t in ts})
         for l in range(2, len(dims)):
             (_, ws_), (hd, wd) = dims[l - 1], dims[l]
             self.k.downsample(self.q, _chunks(wd) + (hd, n), (_DS_LOCAL, 1, 1), ws.pyr[l - 1], ws.pstride[l - 1],
                               ws.pyr[l], ws.pstride[l], ws_, wd, hd)
-        hist_from = 2 if self.fused else 0
-        if not self.fused:  # level 0 of grey input: the frames' own buffers
-            c = ws.nchunk[0]
-            for i, src in enumerate(self.src):
-                part = ws.hist_dev[0].get_sub_region(i * c * 1024, c * 1024)
-                self.k.histogram(self.q, (c, 1), (1, 1), src, 0, part, h * w, _HIST_CHUNK)
-            hist_from = 1
-        for l in range(hist_from, len(dims)):
+        for l in range(2, len(dims)):
             hl, wl = dims[l]
             self.k.histogram(self.q, (ws.nchunk[l], n), (1, 1), ws.pyr[l], ws.pstride[l], ws.hist_dev[l],
                              hl * wl, _HIST_CHUNK)
-        if self.fused:
-            for i in range(n):
-                cl.enqueue_copy(self.q, ws.fused_host[i], ws.fused_dev[i], is_blocking=False)
-        first = 2 if self.fused else 0
-        for l in range(first, len(dims)):
             cl.enqueue_copy(self.q, ws.hist_host[l], ws.hist_dev[l], is_blocking=False)
         self.q.finish()
-        self.hist = []
         for i in range(n):
-            hs = [ws.hist_host[l][i].sum(axis=0, dtype=np.int64) if l >= first else None for l in range(len(dims))]
-            if self.fused:
-                fh = ws.fused_host[i].sum(axis=0, dtype=np.int64)
-                if len(dims) > 1:
-                    hs[1] = fh[1]  # level 0's own histogram is not computed (stat_level)
-                else:
-                    hs[0] = fh[0]
-            self.hist.append(hs)
-        #: the level whose histogram gives the level-0 thresholds, clip fractions and mean grey
-        self.stat_level = 1 if len(dims) > 1 else 0
-        #: per level: (frame, threshold) -> bitmap index in the level's bitmap buffer
-        self._bitmap_index: list[dict[tuple[int, int], int]] = [{} for _ in dims]
+            for l in range(2, len(dims)):
+                self.hist[i][l] = ws.hist_host[l][i].sum(axis=0, dtype=np.int64)
 
     def mean_grey(self, i: int) -> float:
         h = self.hist[i][self.stat_level]
         return float((h * np.arange(256)).sum()) / float(h.sum())
+
+    def threshold(self, i: int, level: int, p: float) -> int:
+        """Frame i's threshold at ``level`` for percentile p: levels up to the statistics level share its
+        (sampled) histogram, further levels use their own."""
+        return percentile_threshold(self.hist[i][max(level, self.stat_level)], p)
+
+    def percentile(self, a: int, b: int) -> tuple[float, bool]:
+        s = self.stat_level
+        return pair_percentile(clip_fractions(self.hist[a][s]), clip_fractions(self.hist[b][s]))
 
     def _ensure_bitmaps(self, level: int, wanted: set[tuple[int, int]]) -> cl.Buffer:
         """Pack the (frame, threshold) bitmaps of ``level`` not made yet: one launch for the bracket
@@ -468,6 +534,8 @@ class _Bracket:
         new = sorted(wanted - index.keys())
         ws = self.ws
         cap_before = ws.bm_cap[level]
+        if level == 0 and self.rgb and new:
+            raise RuntimeError(f"align: level-0 bitmaps {new} were not made by build()")
         buf = ws.bitmaps(level, len(index) + len(new))
         if ws.bm_cap[level] != cap_before and index:  # grown: the earlier bitmaps are gone, pack them again
             new = sorted(wanted | index.keys())
@@ -489,7 +557,7 @@ class _Bracket:
         ctx = ws.ctx
         ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         thr_buf = cl.Buffer(ctx, ro, hostbuf=thr)
-        if level == 0 and not self.fused:  # the caller's grey frames: separate buffers, any alignment
+        if level == 0:  # the caller's grey frames: separate buffers, any alignment
             for g in groups:
                 gb = cl.Buffer(ctx, ro, hostbuf=np.array([(0,) + g[1:]], np.int32))
                 self.k.pack(self.q, _rows(hl) + (1,), (_LOCAL, 1), self.src[g[0]], 0, buf, ws.bstride[level],
@@ -520,39 +588,41 @@ class _Bracket:
         return host.reshape(len(pairs), hl, 9, 2).sum(axis=1, dtype=np.int64)
 
 
-def _pair_thresholds(br: _Bracket, a: int, b: int) -> tuple[list[int], list[int], bool]:
-    s = br.stat_level
-    p, ok = pair_percentile(clip_fractions(br.hist[a][s]), clip_fractions(br.hist[b][s]))
-    ta = [percentile_threshold(br.hist[a][max(l, s)], p) for l in range(len(br.dims))]
-    tb = [percentile_threshold(br.hist[b][max(l, s)], p) for l in range(len(br.dims))]
-    return ta, tb, ok
-
-
 def _align_pairs(br: _Bracket, pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int, int, int]]:
     """Offset of frame b onto frame a (pyramid search) and its level-0 (diff, valid), for each pair (a, b);
     the pairs searched in lockstep, one launch per level for all of them."""
-    thr = []
+    pct = []
     for a, b in pairs:
-        ta, tb, ok = _pair_thresholds(br, a, b)
+        p, ok = br.percentile(a, b)
         if not ok:
             log.warning("frames %d and %d share no unclipped grey range; alignment is a guess", a, b)
-        thr.append((ta, tb))
+        pct.append(p)
     est = [(0, 0, 0, 0)] * len(pairs)
     for level in range(len(br.dims) - 1, -1, -1):
-        counts = br.score(level, [(a, b, ta[level], tb[level], e[0], e[1])
-                                  for (a, b), (ta, tb), e in zip(pairs, thr, est)])
+        counts = br.score(level, [(a, b, br.threshold(a, level, p), br.threshold(b, level, p), e[0], e[1])
+                                  for (a, b), p, e in zip(pairs, pct, est)])
         est = [best_candidate(c, e[0], e[1]) for c, e in zip(counts, est)]
         if level:
             est = [(2 * dx, 2 * dy, d, v) for dx, dy, d, v in est]
     return est
 
 
+def _level0_thresholds(br: _Bracket, pairs: Sequence[tuple[int, int]]) -> dict[int, set[int]]:
+    """The level-0 thresholds each frame needs for ``pairs`` (its one per pair it is in)."""
+    out: dict[int, set[int]] = {}
+    for a, b in pairs:
+        p, _ = br.percentile(a, b)
+        out.setdefault(a, set()).add(br.threshold(a, 0, p))
+        out.setdefault(b, set()).add(br.threshold(b, 0, p))
+    return out
+
+
 def _evaluate(br: _Bracket, pairs: Sequence[tuple[int, int, int, int]]) -> list[tuple[int, int]]:
     """(diff, valid) at level 0 of frame b at offset (dx, dy) against frame a, for each (a, b, dx, dy)."""
     rows = []
     for a, b, dx, dy in pairs:
-        ta, tb, _ = _pair_thresholds(br, a, b)
-        rows.append((a, b, ta[0], tb[0], dx, dy))
+        p, _ = br.percentile(a, b)
+        rows.append((a, b, br.threshold(a, 0, p), br.threshold(b, 0, p), dx, dy))
     return [(int(c[4, 0]), int(c[4, 1])) for c in br.score(0, rows)]
 
 
@@ -587,10 +657,12 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
         ref = int(reference) if reference is not None else choose_reference(n, means, times)
         offsets: list[tuple[int, int]] = [(0, 0)] * n
         stats: dict[int, tuple[int, int]] = {}
+        others = [i for i in range(n) if i != ref]
         if chain:
             order = exposure_order(n, means, times)
             pos = order.index(ref)
             links = [(order[j - step], order[j]) for step in (-1, 1) for j in range(pos + step, n if step > 0 else -1, step)]
+            br.build(_level0_thresholds(br, links + [(ref, i) for i in others]))
             found = dict(zip(links, _align_pairs(br, links)))
             for step in (-1, 1):
                 j = pos + step
@@ -599,10 +671,9 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
                     ddx, ddy, _, _ = found[(nb, order[j])]
                     offsets[order[j]] = (offsets[nb][0] + ddx, offsets[nb][1] + ddy)
                     j += step
-            others = [i for i in range(n) if i != ref]
             stats = dict(zip(others, _evaluate(br, [(ref, i, *offsets[i]) for i in others])))
         else:
-            others = [i for i in range(n) if i != ref]
+            br.build(_level0_thresholds(br, [(ref, i) for i in others]))
             for i, (dx, dy, d, v) in zip(others, _align_pairs(br, [(ref, i) for i in others])):
                 offsets[i] = (dx, dy)
                 stats[i] = (d, v)

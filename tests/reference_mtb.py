@@ -3,8 +3,8 @@
 Ward 2003, "Fast, Robust Image Registration for Compositing High Dynamic Range
 Photographs from Hand-Held Exposures", J. Graphics Tools 8(2), with the same
 two fixes and the same rules as ``merge_cl/align.py`` (read its module
-docstring): shared per-pair percentile chosen from level-0 clip fractions,
-per-level percentile thresholds, 2x2 box pyramid rounded half up, score =
+docstring): shared per-pair percentile chosen from the clip fractions of the
+statistics sample (every k-th row of level 1), per-level percentile thresholds, 2x2 box pyramid rounded half up, score =
 disagreeing / valid bits, admissible candidates have a valid count >= half the
 best of the 9, ties by |dx|+|dy| then candidate order.  Bitmaps are boolean
 arrays here (not packed words) and the overlap is taken by slicing, so the
@@ -94,9 +94,18 @@ def pick(cands: list[tuple[int, int, int, int]], dx0: int, dy0: int) -> tuple[in
     return best[3], best[4]
 
 
+STAT_ROWS = 128
+
+
 def stat_level(levels: list[np.ndarray]) -> int:
     """The level whose grey distribution gives level 0's thresholds and the clip fractions: 1 if it exists."""
     return 1 if len(levels) > 1 else 0
+
+
+def stat_sample(levels: list[np.ndarray]) -> np.ndarray:
+    """The statistics: every k-th row of the statistics level, k = max(1, rows // STAT_ROWS)."""
+    g = levels[stat_level(levels)]
+    return g[:: max(1, g.shape[0] // STAT_ROWS)]
 
 
 def align_pair(a: np.ndarray, b: np.ndarray, max_bits: int = 6, exclude_range: int = 4,
@@ -105,11 +114,13 @@ def align_pair(a: np.ndarray, b: np.ndarray, max_bits: int = 6, exclude_range: i
     ga, gb = grey(a), grey(b)
     pa, pb = pyramid(ga, max_bits), pyramid(gb, max_bits)
     s = stat_level(pa)
-    p = percentile(pa[s], pb[s], plain_median)
+    sa, sb = stat_sample(pa), stat_sample(pb)
+    p = percentile(sa, sb, plain_median)
     dx = dy = 0
     for level in range(len(pa) - 1, -1, -1):
         la, lb = pa[level], pb[level]
-        ta, tb = threshold(pa[max(level, s)], p), threshold(pb[max(level, s)], p)
+        ta = threshold(sa if level <= s else la, p)
+        tb = threshold(sb if level <= s else lb, p)
         cands = []
         for j in (-1, 0, 1):
             for i in (-1, 0, 1):
@@ -124,16 +135,16 @@ def disagreement(a: np.ndarray, b: np.ndarray, dx: int, dy: int, exclude_range: 
                  max_bits: int = 6) -> float:
     ga, gb = grey(a), grey(b)
     pa, pb = pyramid(ga, max_bits), pyramid(gb, max_bits)
-    s = stat_level(pa)
-    p = percentile(pa[s], pb[s])
-    d, v = counts(ga, threshold(pa[s], p), gb, threshold(pb[s], p), dx, dy, exclude_range)
+    sa, sb = stat_sample(pa), stat_sample(pb)
+    p = percentile(sa, sb)
+    d, v = counts(ga, threshold(sa, p), gb, threshold(sb, p), dx, dy, exclude_range)
     return d / v if v else 1.0
 
 
 def reference_index(frames: Sequence[np.ndarray], times: Sequence[float] | None = None, max_bits: int = 6) -> int:
     def mean(f):
         levels = pyramid(grey(f), max_bits)
-        return float(levels[stat_level(levels)].astype(np.float64).mean())
+        return float(stat_sample(levels).astype(np.float64).mean())
 
     keys = list(times) if times is not None else [mean(f) for f in frames]
     order = sorted(range(len(frames)), key=lambda i: (keys[i], i))

@@ -244,12 +244,13 @@ def test_bad_arguments():
 
 @pytest.mark.parametrize("h, w, max_bits, misalign", [(333, 517, 6, 0), (97, 130, 4, 0), (9, 11, 1, 0), (17, 15, 2, 0),
                                                        (64, 48, 3, 0), (241, 320, 5, 0), (241, 320, 5, 1),
-                                                       (100, 96, 4, 8)])
-def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits, misalign):
-    """grey_pyr_hist (RGB -> level 0, level 1 and both histograms in one pass) and the
-    later levels are bit-identical to the numpy reference, including odd sides, widths
-    that are not a multiple of its 16-pixel step (or below it), an odd last row, and
-    the single-level pyramid (level-1 target unused)."""
+                                                       (100, 96, 4, 8), (600, 72, 6, 0), (517, 90, 5, 3)])
+def test_fused_pass_levels_histograms_and_bitmaps_match_numpy(h, w, max_bits, misalign):
+    """stat_hist (the statistics rows), grey_pyr_pack (RGB -> level 1 and the level-0 bitmaps in
+    one pass) and the later levels are bit-identical to the numpy reference, including odd
+    sides, widths that are not a multiple of its 16- and 32-pixel steps (or below them), an odd
+    last row, a sampled statistics level (every 2nd row at 600 and 517 rows), thresholds at the
+    ends of the grey range, and the single-level pyramid (level-1 target unused)."""
     import pyopencl as cl
     import sys
     A = sys.modules["merge_cl.align"]
@@ -263,26 +264,45 @@ def test_fused_grey_pyramid_and_histograms_match_numpy(h, w, max_bits, misalign)
         frames.append(f)
     frames[1][: h // 2] = 255  # a clipped block: many equal bins in a row
     dims = A.pyramid_dims(h, w, max_bits)
+    wanted = {0: {0, 97, 128}, 1: {3, 200, 255}}
+    excl = 4
     with A._lock:
-        br = A._Bracket(frames, dims, 4)
+        br = A._Bracket(frames, dims, excl)
+        levels = [reference_mtb.pyramid(reference_mtb.grey(f), max_bits) for f in frames]
+        for i in range(2):
+            want = np.bincount(reference_mtb.stat_sample(levels[i]).ravel(), minlength=256)
+            assert np.array_equal(br.hist[i][br.stat_level], want), i
+        assert br.stat_step == (2 if h in (600, 517) else 1)
+        br.build(wanted)
+        ws = br.ws
+        wpr, bstride = ws.wpr[0], ws.bstride[0]
+        bm = np.empty(ws.bm_cap[0] * bstride, np.uint32)
+        cl.enqueue_copy(br.q, bm, ws.bm[0], is_blocking=True)
         for i, f in enumerate(frames):
-            want = reference_mtb.pyramid(reference_mtb.grey(f), max_bits)
+            want = levels[i]
             assert len(want) == len(dims)
-            for l, (hl, wl) in enumerate(dims):
+            for l, (hl, wl) in enumerate(dims[1:], 1):
                 got = np.empty(hl * wl, np.uint8)
                 cl.enqueue_copy(br.q, got, br.levels[i][l], is_blocking=True)
                 assert np.array_equal(got.reshape(hl, wl), want[l]), (i, l)
-                if l == 0 and len(dims) > 1:  # level 0's thresholds come from level 1: no histogram of its own
-                    assert br.hist[i][0] is None and br.stat_level == 1
-                    continue
-                assert np.array_equal(br.hist[i][l], np.bincount(want[l].ravel(), minlength=256)), (i, l)
+                if l >= 2:
+                    assert np.array_equal(br.hist[i][l], np.bincount(want[l].ravel(), minlength=256)), (i, l)
+            assert br.levels[i][0] is None  # level 0 exists only as bitmaps
+            g = want[0].astype(int)
+            for t in wanted[i]:
+                b = br._bitmap_index[0][(i, t)]
+                words = bm[b * bstride: b * bstride + 2 * h * wpr].reshape(2, h, wpr)
+                bits = np.unpackbits(words.view(np.uint8).reshape(2, h, wpr * 4), axis=2, bitorder="little")
+                assert np.array_equal(bits[0, :, :w], g > t), (i, t)
+                assert np.array_equal(bits[1, :, :w], np.abs(g - t) > excl), (i, t)
+                assert not bits[:, :, w:].any()  # bits past the right edge are 0
         br.frames = []
 
 
 def test_bitmaps_added_to_a_level_keep_the_earlier_ones(bracket_480):
-    """The bracket's bitmaps of a level live in one buffer that grows when later pairs need more
-    (chain mode's level-0 evaluation): the counts after growing equal those of a bracket that made
-    all its bitmaps in one go, for the earlier and the later pairs."""
+    """The bracket's bitmaps of a level live in one buffer that grows when later pairs need more:
+    the counts after growing equal those of a bracket that made all its bitmaps in one go, for the
+    earlier and the later pairs."""
     import sys
     A = sys.modules["merge_cl.align"]
     frames, _, _ = bracket_480
@@ -293,15 +313,17 @@ def test_bitmaps_added_to_a_level_keep_the_earlier_ones(bracket_480):
     with A._lock:
         A._workspaces.clear()
         br = A._Bracket(fr, dims, 4)
-        a = br.score(0, first)
-        cap = br.ws.bm_cap[0]
-        old = br.ws.bm[0]  # kept alive, so that the grown buffer cannot reuse its memory
-        b = br.score(0, later)
-        assert br.ws.bm_cap[0] > cap  # the buffer did grow
-        c = br.score(0, first)
+        br.build({})
+        a = br.score(1, first)
+        cap = br.ws.bm_cap[1]
+        old = br.ws.bm[1]  # kept alive, so that the grown buffer cannot reuse its memory
+        b = br.score(1, later)
+        assert br.ws.bm_cap[1] > cap  # the buffer did grow
+        c = br.score(1, first)
         A._workspaces.clear()
         fresh = A._Bracket(fr, dims, 4)
-        want = fresh.score(0, first + later)
+        fresh.build({})
+        want = fresh.score(1, first + later)
         br.frames = fresh.frames = []
         del old
     assert np.array_equal(a, want[:2]) and np.array_equal(c, want[:2]) and np.array_equal(b, want[2:])
