@@ -126,32 +126,36 @@ def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -
     is16 = frames[0].dtype == np.uint16
     white = np.empty(3, dtype=np.int64)
     step = max(1, int(np.sqrt(frames[0].shape[0] * frames[0].shape[1] / 250_000)))
-    views = [subsample(f, step) for f in frames]  # a pile-up shows in a subsample just as well
-    # per frame and channel, the histogram of the subsample (8-bit: cv2.calcHist, one
-    # pass per channel; 16-bit: the values near the top are counted directly)
-    hists = None
-    if not is16:
-        hists = []
-        for sub in views:
-            hists.append([cv2.calcHist([sub], [c], None, [256], [0, 256]).ravel() for c in range(3)])
-    for c in range(3):
-        if hists is not None:
-            vmax = max(int(np.flatnonzero(h[c])[-1]) for h in hists)
-        else:
-            vmax = max(int(f[..., c].max()) for f in views)
-        pile = 0.0
-        for k, f in enumerate(views):
-            if hists is not None:
-                h = hists[k][c]
-                at = float(h[vmax])
-                below = float(h[max(vmax - 8, 0):vmax].sum()) / 8.0
-                size = float(h.sum())
+    # per frame and channel (its top value, the count at it, the mean count of the 8 values
+    # below, pixels), from a subsample (a pile-up shows in one just as well), one frame's
+    # subsample alive at a time; 8-bit: from cv2.calcHist, 16-bit: the top values counted directly
+    tops = []
+    for f in frames:
+        sub = subsample(f, step)
+        per = []
+        for c in range(3):
+            if is16:
+                ch = sub[..., c]
+                top = int(ch.max())
+                at = float(np.count_nonzero(ch == top))
+                below = np.count_nonzero((ch >= top - 8) & (ch < top)) / 8.0
+                size = float(ch.size)
             else:
-                ch = f[..., c]
-                at = np.count_nonzero(ch == vmax)
-                below = np.count_nonzero((ch >= vmax - 8) & (ch < vmax)) / 8.0
-                size = ch.size
-            if at >= 4.0 * below:  # a peak at the top, not the tail of a distribution
+                h = cv2.calcHist([sub], [c], None, [256], [0, 256]).ravel()
+                top = int(np.flatnonzero(h)[-1])
+                at = float(h[top])
+                below = float(h[max(top - 8, 0):top].sum()) / 8.0
+                size = float(h.sum())
+            per.append((top, at, below, size))
+        tops.append(per)
+        del sub
+    for c in range(3):
+        vmax = max(t[c][0] for t in tops)
+        pile = 0.0
+        for t in tops:
+            top, at, below, size = t[c]
+            # a frame whose top is below vmax has none at vmax: no pile-up there
+            if top == vmax and at >= 4.0 * below:  # a peak at the top, not the tail of a distribution
                 pile = max(pile, at / size)
         if pile >= min_share and vmax > 0:
             white[c] = vmax
