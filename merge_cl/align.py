@@ -89,11 +89,12 @@ uses, and a chained link error propagates into every frame beyond it;
 chaining helps only when the far pairs are ~9 stops from the reference.
 
 Timing (this 2-core VM, PoCL CPU device, shared with other jobs): 4000 x 3000
-RGB, 5 frames, ``align_mtb`` 31-34 ms (session 7; 56 ms at its start) against
-OpenCV's ``AlignMTB`` (cvtColor + calculateShift per frame) ~600 ms inside
-``bench/run.py`` and 0.85-1.1 s in a fresh process. Kernel time: grey_pyr_pack
-~13 ms (5 launches), score9 ~5 ms (6), pack ~3 ms (5), stat_hist ~2 ms (5),
-histogram ~2 ms (4), downsample ~2 ms (4). See bench/NOTES.md.
+RGB, 5 frames, ``align_mtb`` 31-34 ms on its own and 43-47 ms in
+``bench/run.py``'s runs, interleaved with OpenCV's ``AlignMTB`` (cvtColor +
+calculateShift per frame: 683-742 ms there, 0.84-1.1 s in a fresh process);
+56 ms at session 7's start. Kernel time: grey_pyr_pack ~13 ms (5 launches),
+score9 ~5 ms (6), pack ~3 ms (5), stat_hist ~2 ms (5), histogram ~2 ms (4),
+downsample ~2 ms (4). See bench/NOTES.md.
 
 OpenCL layout
 -------------
