@@ -38,46 +38,56 @@ inline uint grey_of(__global const uchar *p)
     return (54u * (uint)p[0] + 183u * (uint)p[1] + 19u * (uint)p[2]) >> 8;
 }
 
+/* Threshold and valid bits of grey pixels against t and the band bounds
+ * hi = min(t + excl, 255), lo = max(t - excl, 0) (|g - t| > excl  <=>  g > hi or
+ * g < lo: nothing is > 255 or < 0; operators only, abs_diff is an out-of-line
+ * call): the 0/0xFF bytes of a compare weighted with bit k of byte k and summed
+ * by one multiply per 8 bytes.  bits32: 32 pixels as two uchar16 -> (threshold
+ * word, valid word); BITS64: 64 pixels as one 64-byte vector -> two words each
+ * (t64, h64, l64 the splatted bounds in scope). */
+#define BIT_WT 0x8040201008040201UL
+#define BIT_MUL 0x0101010101010101UL
+
+inline uint2 bits32(const uchar16 g0, const uchar16 g1, const uchar16 tt, const uchar16 hh, const uchar16 ll)
+{
+    const ulong2 b0 = ((as_ulong2(g0 > tt) & BIT_WT) * BIT_MUL) >> 56;
+    const ulong2 b1 = ((as_ulong2(g1 > tt) & BIT_WT) * BIT_MUL) >> 56;
+    const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & BIT_WT) * BIT_MUL) >> 56;
+    const ulong2 v1 = ((as_ulong2((g1 > hh) | (g1 < ll)) & BIT_WT) * BIT_MUL) >> 56;
+    return (uint2)((uint)(b0.x | (b0.y << 8) | (b1.x << 16) | (b1.y << 24)),
+                   (uint)(v0.x | (v0.y << 8) | (v1.x << 16) | (v1.y << 24)));
+}
+
+#define BITS64(g, x, v) do { \
+    x = as_uint2(convert_uchar8(((__builtin_astype((g) > t64, ulong8) & BIT_WT) * BIT_MUL) >> 56)); \
+    v = as_uint2(convert_uchar8(((__builtin_astype(((g) > h64) | ((g) < l64), ulong8) & BIT_WT) * BIT_MUL) >> 56)); \
+    } while (0)
+
 /* Threshold word (bit g > t) and valid word (bit |g - t| > excl, i.e. outside
- * the exclusion band) of every 32-pixel segment of one row, into bo[] and vo[].
- * Full words use vector compares; the 0/0xFF bytes of a compare are turned
- * into 8 bits by weighting byte k with bit k and summing the bytes with one
- * multiply. */
+ * the exclusion band) of every 32-pixel segment of one row, into bo[] and vo[]:
+ * 64 pixels per step, then one 32-pixel word, then the partial last word. */
 inline void pack_row(__global const uchar *row, __global uint *bo, __global uint *vo,
                      const int W, const int wpr, const int t, const int excl)
 {
     const int full = W / 32;
-    const uchar16 tt = (uchar16)((uchar)t);
-    /* |g - t| > excl  <=>  g > t + excl  or  g < t - excl (bounds clamped to 0..255:
-     * nothing is > 255 or < 0); operators only (abs_diff is an out-of-line call) */
-    const uchar16 hh = (uchar16)((uchar)min(t + excl, 255));
-    const uchar16 ll = (uchar16)((uchar)max(t - excl, 0));
-    const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
+    const uchar hi = (uchar)min(t + excl, 255), lo = (uchar)max(t - excl, 0);
+    const uchar16 tt = (uchar16)((uchar)t), hh = (uchar16)hi, ll = (uchar16)lo;
+    const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)hi, l64 = (uchar64u)lo;
     int w = 0;
-    /* 64 pixels at a time as one 512-bit vector: the same byte-weight multiply on
-     * ulong8, the eight mask bytes narrowed to one 64-bit word (two output words) */
-    const uchar64u t64 = (uchar64u)((uchar)t), h64 = (uchar64u)((uchar)min(t + excl, 255)),
-                   l64 = (uchar64u)((uchar)max(t - excl, 0));
     for (; w + 2 <= full; w += 2) {
         const uchar64u g = *(__global const uchar64u *)(row + 32 * w);
-        const ulong8 b = ((__builtin_astype(g > t64, ulong8) & WT) * MUL) >> 56;
-        const ulong8 v = ((__builtin_astype((g > h64) | (g < l64), ulong8) & WT) * MUL) >> 56;
-        const uint2 bw = as_uint2(convert_uchar8(b));
-        const uint2 vw = as_uint2(convert_uchar8(v));
-        bo[w] = bw.x;
-        bo[w + 1] = bw.y;
-        vo[w] = vw.x;
-        vo[w + 1] = vw.y;
+        uint2 x, v;
+        BITS64(g, x, v);
+        bo[w] = x.x;
+        bo[w + 1] = x.y;
+        vo[w] = v.x;
+        vo[w + 1] = v.y;
     }
     for (; w < full; ++w) {
         __global const uchar *p = row + 32 * w;
-        const uchar16 g0 = LD16(0, p), g1 = LD16(1, p);
-        const ulong2 b0 = ((as_ulong2(g0 > tt) & WT) * MUL) >> 56;
-        const ulong2 b1 = ((as_ulong2(g1 > tt) & WT) * MUL) >> 56;
-        const ulong2 v0 = ((as_ulong2((g0 > hh) | (g0 < ll)) & WT) * MUL) >> 56;
-        const ulong2 v1 = ((as_ulong2((g1 > hh) | (g1 < ll)) & WT) * MUL) >> 56;
-        bo[w] = (uint)(b0.x | (b0.y << 8) | (b1.x << 16) | (b1.y << 24));
-        vo[w] = (uint)(v0.x | (v0.y << 8) | (v1.x << 16) | (v1.y << 24));
+        const uint2 r = bits32(LD16(0, p), LD16(1, p), tt, hh, ll);
+        bo[w] = r.x;
+        vo[w] = r.y;
     }
     if (full < wpr) { /* partial last word; bits past the edge stay 0 */
         __global const uchar *p = row + 32 * full;
@@ -190,17 +200,6 @@ __kernel void stat_hist(__global const uchar *rgb,
         out[b] = h[0][b] + h[1][b] + h[2][b] + h[3][b];
 }
 
-/* The threshold and valid bits of 16 grey pixels at (t, t + excl, t - excl)
- * (bounds clamped to 0..255) as the low and high 16 bits of one word: byte k
- * of a compare weighted with bit k, the bytes summed by one multiply. */
-inline uint bits16(const uchar16 g, const uchar16 tt, const uchar16 hh, const uchar16 ll)
-{
-    const ulong WT = 0x8040201008040201UL, MUL = 0x0101010101010101UL;
-    const ulong2 b = ((as_ulong2(g > tt) & WT) * MUL) >> 56;
-    const ulong2 v = ((as_ulong2((g > hh) | (g < ll)) & WT) * MUL) >> 56;
-    return (uint)(b.x | (b.y << 8) | (v.x << 16) | (v.y << 24));
-}
-
 /* 64 RGB pixels (192 bytes) to grey: each channel gathered from the three
  * 64-byte loads by two byte shuffles (vpermi2b on AVX-512 VBMI), the grey
  * formula on even and odd bytes as ushort32; *pair = even + odd grey of each
@@ -235,13 +234,6 @@ inline uchar64u grey64(__global const uchar *p, ushort32u *pair)
     *pair = ge + go;
     return __builtin_astype(ge | (go << s8), uchar64u);
 }
-
-/* threshold (x) and valid (v) words of 64 grey pixels g against t64, h64, l64 */
-#define BITS64(g, x, v) do { \
-    const ulong WT_ = 0x8040201008040201UL, MUL_ = 0x0101010101010101UL; \
-    x = as_uint2(convert_uchar8(((__builtin_astype((g) > t64, ulong8) & WT_) * MUL_) >> 56)); \
-    v = as_uint2(convert_uchar8(((__builtin_astype(((g) > h64) | ((g) < l64), ulong8) & WT_) * MUL_) >> 56)); \
-    } while (0)
 
 /* One work-item per RP row pairs: RGB -> grey, the 2x2 level 1 (g1) and the
  * level-0 bitmaps of this frame at its T thresholds thr[b], b = b0 .. b0+T-1
@@ -312,13 +304,13 @@ __kernel void grey_pyr_pack(__global const uchar *rgb,
                 const uchar16 tt = (uchar16)((uchar)t), hh = (uchar16)((uchar)min(t + excl, 255)),
                               ll = (uchar16)((uchar)max(t - excl, 0));
                 __global uint *ob = o0 + (size_t)b * bstride;
-                const uint x0 = bits16(a0, tt, hh, ll), x1 = bits16(a1, tt, hh, ll);
-                ob[w] = (x0 & 0xffffu) | (x1 << 16);
-                ob[vo + w] = (x0 >> 16) | (x1 & 0xffff0000u);
+                const uint2 x = bits32(a0, a1, tt, hh, ll);
+                ob[w] = x.x;
+                ob[vo + w] = x.y;
                 if (two) {
-                    const uint z0 = bits16(c0, tt, hh, ll), z1 = bits16(c1, tt, hh, ll);
-                    ob[wpr + w] = (z0 & 0xffffu) | (z1 << 16);
-                    ob[wpr + vo + w] = (z0 >> 16) | (z1 & 0xffff0000u);
+                    const uint2 z = bits32(c0, c1, tt, hh, ll);
+                    ob[wpr + w] = z.x;
+                    ob[wpr + vo + w] = z.y;
                 }
             }
         }
