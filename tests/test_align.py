@@ -118,7 +118,8 @@ def test_reference_choice_without_times(bracket_480):
     assert res.offsets == [expected(pos, 3)[i] for i in order]
 
 
-@pytest.mark.parametrize("case", ["bracket_odd", "bracket_far_ref", "grey_same_exposure", "small_params"])
+@pytest.mark.parametrize("case", ["bracket_odd", "bracket_far_ref", "grey_same_exposure", "small_params",
+                                  "tall_sampled_stats", "tall_grey_sampled_stats"])
 def test_identical_to_numpy_reference(case):
     if case == "bracket_odd":
         frames, times, _ = hdr_bracket(333, 517, seed=5)
@@ -132,6 +133,12 @@ def test_identical_to_numpy_reference(case):
         frames = [np.ascontiguousarray(base[20 + b: 220 + b, 20 + a: 321 + a])
                   for a, b in rng.integers(-20, 21, size=(4, 2))]
         kw = {}
+    elif case in ("tall_sampled_stats", "tall_grey_sampled_stats"):
+        # 780 rows: level 1 has 390, so the statistics take every 3rd of its rows (stat_row_step)
+        frames, times, _ = hdr_bracket(780, 150, n=5, seed=9, max_shift=8)
+        if case == "tall_grey_sampled_stats":
+            frames = [reference_mtb.grey(f) for f in frames]
+        kw = dict(times=times)
     else:
         frames, times, _ = hdr_bracket(97, 130, n=3, seed=8, max_shift=6)
         kw = dict(times=times, max_bits=4, exclude_range=2)
