@@ -11,7 +11,9 @@ Choices: pairs are frames adjacent in exposure time (they overlap most);
 pair, per channel; co-location uses the alignment offsets (OpenCV's
 convention, as :func:`merge_cl.align.align_mtb` returns them: the translation
 that lines a frame up with the reference); frames larger than ``max_pixels``
-are visited on a regular stride grid.  The per-pair mean log ratio is part of
+are visited on a regular stride grid.  Every pixel with the same pair of codes
+disagrees by the same amount, so each pair and channel is summed from the
+joint code histogram of the two frames (``cv2.calcHist``), not pixel by pixel.  The per-pair mean log ratio is part of
 the disagreement (a wrong time or a wrong curve both show up there).
 """
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -65,6 +68,18 @@ def _overlap(h: int, w: int, oa: tuple[int, int], ob: tuple[int, int]):
     )
 
 
+def _grid(z: NDArray[np.uint8], stride: int) -> NDArray[np.uint8]:
+    """Every ``stride``-th row and column of ``z`` from the first, as a contiguous H×W×C array
+    (OpenCV's nearest-neighbour resize at exactly 1/stride picks those pixels, several times
+    faster than numpy's strided copy; a last partial row or column is left out)."""
+    z = z if z.ndim == 3 else z[..., None]
+    nh, nw = z.shape[0] // stride, z.shape[1] // stride
+    if stride == 1 or nh == 0 or nw == 0:
+        return np.ascontiguousarray(z[::stride, ::stride])
+    g = cv2.resize(z[: nh * stride, : nw * stride], (nw, nh), interpolation=cv2.INTER_NEAREST)
+    return g.reshape(nh, nw, z.shape[2])
+
+
 def bracket_consistency(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -100,30 +115,31 @@ def bracket_consistency(
     pairs: list[PairConsistency] = []
     total_sq = 0.0
     total_n = 0
+    codes = slice(lo, hi + 1)
     for a, b in zip(order[:-1], order[1:]):
         sl = _overlap(h, w, offs[a], offs[b])
         if sl is None:
             pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
             continue
-        za = flist[a][sl[0]][::stride, ::stride]
-        zb = flist[b][sl[1]][::stride, ::stride]
-        if za.ndim == 2:
-            za, zb = za[..., None], zb[..., None]
-        ds = []
-        for c in range(za.shape[2]):
-            ca, cb = za[..., c], zb[..., c]
-            ok = (ca >= lo) & (ca <= hi) & (cb >= lo) & (cb <= hi)
-            ds.append(
-                (log_inv[c, ca[ok]] - np.log2(times[a])) - (log_inv[c, cb[ok]] - np.log2(times[b]))
-            )
-        d = np.concatenate(ds)
-        if d.size == 0:
+        za, zb = _grid(flist[a][sl[0]], stride), _grid(flist[b][sl[1]], stride)
+        n_ch = za.shape[2]
+        n, s1, s2 = 0, 0.0, 0.0
+        for c in range(n_ch):
+            # the pair's co-located codes as a joint histogram: the disagreement of code i in frame a
+            # against code j in frame b is the same for every pixel with that pair of codes
+            joint = cv2.calcHist([za, zb], [c, n_ch + c], None, [256, 256], [0, 256, 0, 256])
+            hist = joint[codes, codes].astype(np.float64)
+            d = ((log_inv[c, codes] - np.log2(times[a]))[:, None]
+                 - (log_inv[c, codes] - np.log2(times[b]))[None, :])
+            n += int(round(hist.sum()))
+            s1 += float(np.sum(hist * d))
+            s2 += float(np.sum(hist * d * d))
+        if n == 0:
             pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
             continue
-        sq = float(np.sum(d**2))
-        pairs.append(PairConsistency(int(a), int(b), float(np.sqrt(sq / d.size)), float(d.mean()), int(d.size)))
-        total_sq += sq
-        total_n += int(d.size)
+        pairs.append(PairConsistency(int(a), int(b), float(np.sqrt(s2 / n)), s1 / n, n))
+        total_sq += s2
+        total_n += n
     if total_n == 0:
         raise ValueError(f"no frame pair has co-located pixels with codes {lo}..{hi}; nothing to compare")
     return ConsistencyReport(rms_stops=float(np.sqrt(total_sq / total_n)), pairs=pairs, n_samples=total_n)

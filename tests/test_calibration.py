@@ -201,3 +201,41 @@ def test_real_split_halves(solver, capsys):
     # rest is zero-mean per radiance level (film grain, registration), not the curve (see the report).
     assert ours <= 1.02 * cv
     assert ours_sys <= 0.05
+
+
+@pytest.mark.parametrize("max_pixels", [1 << 20, 5000])
+def test_consistency_equals_a_pixel_by_pixel_sum(max_pixels):
+    """The joint-histogram sums give the figures a pixel-by-pixel pass over the same grid gives: per
+    pair RMS and mean, sample counts, with offsets, on every pixel (stride 1) and on a stride grid."""
+    rng = np.random.default_rng(3)
+    h, w = 71, 97
+    frames = [rng.integers(0, 256, (h, w, 3)).astype(np.uint8) for _ in range(4)]
+    times = np.array([1 / 30, 1 / 120, 1 / 60, 1 / 240])
+    inv = np.sort(rng.uniform(0.01, 3.0, (3, 256)), axis=1)
+    offs = [(2, -1), (0, 0), (-3, 4), (1, 2)]
+    got = bracket_consistency(frames, times, inv, offs, max_pixels=max_pixels)
+    stride = max(1, int(np.ceil(np.sqrt(h * w / max_pixels))))
+    order = np.argsort(times)
+    want_sq, want_n = 0.0, 0
+    for (a, b), p in zip(zip(order[:-1], order[1:]), got.pairs):
+        (dxa, dya), (dxb, dyb) = offs[a], offs[b]
+        x0, x1 = max(0, dxa, dxb), min(w, w + dxa, w + dxb)
+        y0, y1 = max(0, dya, dyb), min(h, h + dya, h + dyb)
+        za = frames[a][y0 - dya:y1 - dya, x0 - dxa:x1 - dxa]
+        zb = frames[b][y0 - dyb:y1 - dyb, x0 - dxb:x1 - dxb]
+        nh, nw = za.shape[0] // stride * stride, za.shape[1] // stride * stride
+        if stride > 1:
+            za, zb = za[:nh:stride, :nw:stride], zb[:nh:stride, :nw:stride]
+        d = []
+        for c in range(3):
+            ca, cb = za[..., c].ravel(), zb[..., c].ravel()
+            ok = (ca >= 10) & (ca <= 245) & (cb >= 10) & (cb <= 245)
+            d.append(np.log2(inv[c, ca[ok]] / times[a]) - np.log2(inv[c, cb[ok]] / times[b]))
+        d = np.concatenate(d)
+        assert (p.frame_a, p.frame_b, p.n_samples) == (a, b, d.size)
+        assert p.rms_stops == pytest.approx(np.sqrt(np.mean(d**2)), rel=1e-10)
+        assert p.mean_stops == pytest.approx(d.mean(), rel=1e-9, abs=1e-12)
+        want_sq += float(np.sum(d**2))
+        want_n += d.size
+    assert got.n_samples == want_n and got.rms_stops == pytest.approx(np.sqrt(want_sq / want_n), rel=1e-10)
+    assert (stride > 1) == (max_pixels == 5000)

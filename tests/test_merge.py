@@ -199,3 +199,21 @@ def test_merge16_equals_the_scalar_16bit_kernel(monkeypatch, weighting):
     assert np.max(np.abs(fast.radiance / slow.radiance - 1.0)) <= 1e-6
     np.testing.assert_array_equal(fast.clipped, slow.clipped)
     assert (fast.clipped != 0).any() and (fast.clipped == 0).any()
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (7, 5), (600, 1100)])
+def test_radiance_stats_are_rec709_luminance(shape):
+    """min / max / percentiles of Y = 0.2126 R + 0.7152 G + 0.0722 B against float64 numpy: a swapped
+    channel or weight, or extremes taken from a subsample, would be far off."""
+    from merge_cl.merge import radiance_stats
+
+    rng = np.random.default_rng(5)
+    rad = rng.lognormal(0.0, 3.0, (*shape, 3)).astype(np.float32) * np.float32([1.0, 0.01, 100.0])
+    rad[shape[0] // 2, min(shape[1] - 1, shape[1] // 3 | 1), 1] = 1e6  # one bright green pixel, an odd column
+    y = rad.astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    got = radiance_stats(rad)
+    assert got["min"] == pytest.approx(y.min(), rel=1e-6)
+    assert got["max"] == pytest.approx(y.max(), rel=1e-6)
+    sub = y[:: max(1, shape[0] // 512), :: max(1, shape[1] // 512)]
+    for key, q in (("p01", 1), ("p50", 50), ("p99", 99)):
+        assert got[key] == pytest.approx(np.percentile(sub, q), rel=1e-6)
