@@ -48,7 +48,7 @@ from ..camera import CameraIdentity
 from .config import ConfigError
 from .logs import event
 
-__all__ = ["CurveChoice", "choose_curve", "Corrections", "choose_corrections", "DriftMonitor"]
+__all__ = ["CurveChoice", "choose_curve", "recover_curve", "Corrections", "choose_corrections", "DriftMonitor"]
 
 log = logging.getLogger("hdrcap.daemon.calibration")
 
@@ -60,6 +60,21 @@ class CurveChoice:
     source: str  # "store" | "recover"
     store_path: Path | None
     noise: object | None = None  # merge_cl.noise.NoiseModel stored by `hdrcap calibrate`, else fitted per bracket
+
+
+def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray) -> np.ndarray:
+    """The inverse response recovered from a run's first (8-bit) bracket (Debevec & Malik 1997,
+    :func:`calib.debevec.calibrate_debevec`), from every pixel of every frame.
+
+    Not from a strided subsample: every 2nd or 4th pixel keeps one colour-filter phase of the
+    sensor's mosaic and a shaken frame another, so the frames' histograms stop describing the same
+    scene points (12 MP, shake ±8 px: 0.10–0.13 stops RMS off the true curve at steps 2 and 4,
+    against 0.005 from every pixel; bench/NOTES.md item 29). Every pixel costs ~0.16 s at
+    12 MP × 5, once per run.
+    """
+    from calib.debevec import calibrate_debevec
+
+    return calibrate_debevec(list(pixels), times_s).inverse
 
 
 def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: str) -> CurveChoice:

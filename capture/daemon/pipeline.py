@@ -36,8 +36,9 @@ are logged as ``exposure_check`` events), :func:`merge_cl.merge.merge_debevec`
 of ``queue_size + 2`` (one being merged, a full write queue, one being
 written), returned when the bracket is written or discarded, so the largest
 per-bracket array is never reallocated. A response curve recovered from the
-first bracket (no stored curve) is solved on a ≤ 1 MP strided subsample
-(histogram sampling needs no pixel correspondence) and reused.
+first bracket (no stored curve) is solved from every pixel
+(:func:`.calibration.recover_curve`; a strided subsample picks one
+colour-filter phase) and reused.
 With ``calibration.flat_field`` / ``output.units = "cd/m2"`` the merged
 buffer is multiplied in place by k / V (:class:`.calibration.Corrections`)
 before the statistics and the preview, and the EXR carries the same
@@ -67,7 +68,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from calib.debevec import calibrate_debevec
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
 from merge_cl.registration import refine_registration, warp_frames
 from merge_cl.tonemap import tonemap
@@ -78,7 +78,7 @@ from ..outputs import BracketPaths, bracket_paths, write_preview
 from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
 from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
 from .autobracket import plan_auto_bracket
-from .calibration import CurveChoice, DriftMonitor, choose_corrections
+from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_curve
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
 from .faults import check_write, disk_usage
@@ -93,7 +93,7 @@ __all__ = ["Pipeline", "Job"]
 
 log = logging.getLogger("hdrcap.daemon")
 STAGES = ("capture", "align", "merge", "write")
-#: Pixels kept of a radiance map for auto-bracketing and of a bracket for curve recovery (strided subsample).
+#: Pixels kept of a radiance map for auto-bracketing (strided subsample).
 SUBSAMPLE_PIXELS = 1 << 20
 
 
@@ -538,7 +538,7 @@ class Pipeline:
             return self.curve.inverse, "store", False
         if self._recovered is not None:
             return self._recovered, "recovered", False
-        inv = calibrate_debevec([subsample(p) for p in pixels], times).inverse
+        inv = recover_curve(pixels, times)
         self._recovered = inv
         event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
         return inv, "recovered", True
