@@ -13,8 +13,9 @@ convention, as :func:`merge_cl.align.align_mtb` returns them: the translation
 that lines a frame up with the reference); frames larger than ``max_pixels``
 are visited on a regular stride grid.  Every pixel with the same pair of codes
 disagrees by the same amount, so each pair and channel is summed from the
-joint code histogram of the two frames (``cv2.calcHist``), not pixel by pixel.  The per-pair mean log ratio is part of
-the disagreement (a wrong time or a wrong curve both show up there).
+joint code histogram of the two frames (``cv2.calcHist``), not pixel by
+pixel.  The per-pair mean log ratio is part of the disagreement (a wrong time
+or a wrong curve both show up there).
 """
 
 from __future__ import annotations
