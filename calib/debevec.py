@@ -181,6 +181,7 @@ def calibrate_debevec(
     extrapolation_span: int = 8,
     min_slope: float = 1e-4,
     mask: NDArray[np.bool_] | None = None,
+    cdfs: NDArray[np.float64] | None = None,
 ) -> ResponseCurve:
     """Recover the inverse camera response of a bracket (Debevec & Malik 1997).
 
@@ -202,6 +203,8 @@ def calibrate_debevec(
         Extrapolation of unconstrained end codes (module docstring).
     mask:
         Optional H×W bool of the pixels to use (see :func:`calib.sampling.sample_grossberg`).
+    cdfs:
+        Optional :func:`calib.sampling.bracket_cdfs` of these frames and mask, to reuse them.
 
     Returns
     -------
@@ -227,7 +230,7 @@ def calibrate_debevec(
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
     n_frames = len(flist)
-    samples = sample_grossberg(flist, n_samples=n_samples, mask=mask)  # (C, N, P)
+    samples = sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs)  # (C, N, P)
     n = samples.shape[1]
     if n * (n_frames - 1) < N_CODES - 1:
         raise ValueError(

@@ -89,7 +89,7 @@ from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
 from .debevec import calibrate_debevec, _extrapolate_ends, _monotone, _validate_times
-from .sampling import as_frame_list, quantile_tuples
+from .sampling import as_frame_list, bracket_cdfs, quantile_tuples
 
 __all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
 
@@ -268,8 +268,9 @@ def calibrate_robertson(
     if not (np.isfinite(min_slope) and min_slope > 0):
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
-    tuples = quantile_tuples(flist, mask)
-    start = calibrate_debevec(flist, times, mask=mask).inverse if init == "debevec" else None
+    cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
+    tuples = quantile_tuples(flist, mask, cdfs)
+    start = calibrate_debevec(flist, times, mask=mask, cdfs=cdfs).inverse if init == "debevec" else None
     weights = robertson_weights(int(lo), int(hi))
     n_ch = len(tuples)
     g_all = np.empty((n_ch, N_CODES))

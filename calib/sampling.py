@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["as_frame_list", "channel_histograms", "quantile_tuples", "sample_grossberg"]
+__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "quantile_tuples", "sample_grossberg"]
 
 
 
@@ -113,10 +113,25 @@ def _channel_tuples(cdfs: NDArray[np.float64]) -> NDArray[np.uint8]:
     return _channel_tuples_weighted(cdfs)[0]
 
 
+def bracket_cdfs(frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+    """Cumulative histogram of every frame and channel, ``(C, P, 256)``: ``F_j(z)`` of Grossberg &
+    Nayar 2003, the only thing :func:`sample_grossberg` and :func:`quantile_tuples` read from the
+    frames. Computed once, it can be passed to both (``cdfs=``): the histograms are nearly all of a
+    calibration's cost (12 MP × 5 frames: ~150 ms).
+    """
+    return _checked_cdfs(frames, mask)[1]
+
+
 def _checked_cdfs(
-    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None
+    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None,
+    cdfs: NDArray[np.float64] | None = None,
 ) -> tuple[list[NDArray[np.uint8]], NDArray[np.float64]]:
     flist = as_frame_list(frames)
+    if cdfs is not None:
+        channels = 1 if flist[0].ndim == 2 else 3
+        if np.shape(cdfs) != (channels, len(flist), 256):
+            raise ValueError(f"cdfs has shape {np.shape(cdfs)}, expected {(channels, len(flist), 256)}")
+        return flist, np.asarray(cdfs, dtype=np.float64)
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != flist[0].shape[:2]:
@@ -128,7 +143,8 @@ def _checked_cdfs(
 
 
 def quantile_tuples(
-    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None = None
+    frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | None = None,
+    cdfs: NDArray[np.float64] | None = None,
 ) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
     """Every informative histogram tuple of every channel, with its pixel share.
 
@@ -140,12 +156,13 @@ def quantile_tuples(
     aligned bracket whose brightness transfer is monotone, at a cost that does
     not depend on the image size.
     """
-    _, cdfs = _checked_cdfs(frames, mask)
+    _, cdfs = _checked_cdfs(frames, mask, cdfs)
     return [_channel_tuples_weighted(cdfs[c]) for c in range(cdfs.shape[0])]
 
 
 def sample_grossberg(
-    frames: Sequence[NDArray[np.uint8]], n_samples: int = 512, mask: NDArray[np.bool_] | None = None
+    frames: Sequence[NDArray[np.uint8]], n_samples: int = 512, mask: NDArray[np.bool_] | None = None,
+    cdfs: NDArray[np.float64] | None = None,
 ) -> NDArray[np.uint8]:
     """Correspondence-free samples by histogram (CDF) inversion, Grossberg & Nayar 2003.
 
@@ -160,6 +177,8 @@ def sample_grossberg(
         Optional H×W bool: only these pixels count, in every frame (e.g. to
         leave out registration borders or a known moving region). The same
         pixel set in every frame keeps the histograms comparable.
+    cdfs:
+        Optional :func:`bracket_cdfs` of these frames (and mask), to reuse them.
 
     Returns
     -------
@@ -174,7 +193,7 @@ def sample_grossberg(
         raise ValueError(f"n_samples must be an integer, got {n_samples!r}")
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-    flist, cdfs = _checked_cdfs(frames, mask)
+    flist, cdfs = _checked_cdfs(frames, mask, cdfs)
     tuples = [_channel_tuples(cdfs[c]) for c in range(cdfs.shape[0])]
     n = min(int(n_samples), min(t.shape[0] for t in tuples))
     n_frames = len(flist)

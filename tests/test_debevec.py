@@ -467,3 +467,23 @@ def test_sim_camera_bracket(sim_bracket, curve_name, shake):
     rms, mx = float(np.sqrt(np.mean(d**2))), float(np.abs(d).max())
     assert rms <= 0.05 and mx <= 0.1, (rms, mx)
     assert (np.diff(curve.inverse, axis=1) > 0).all()
+
+
+def test_precomputed_cdfs_give_the_same_samples_and_curve(sim_bracket):
+    """bracket_cdfs computed once and passed on (as calibrate_robertson does for its Debevec start)
+    gives exactly what the frames give; cdfs of another bracket's shape are refused."""
+    from calib.sampling import bracket_cdfs, quantile_tuples, sample_grossberg
+
+    _, br = sim_bracket(curve="srgb", shake=4)
+    frames, mask = list(br.pixels), np.ones(br.pixels[0].shape[:2], bool)
+    mask[:10] = False
+    cdfs = bracket_cdfs(frames, mask)
+    assert cdfs.shape == (3, len(frames), 256) and np.all(cdfs[..., -1] == 1.0)
+    assert np.array_equal(sample_grossberg(frames, mask=mask, cdfs=cdfs), sample_grossberg(frames, mask=mask))
+    for (c1, w1), (c2, w2) in zip(quantile_tuples(frames, mask, cdfs), quantile_tuples(frames, mask)):
+        assert np.array_equal(c1, c2) and np.array_equal(w1, w2)
+    a = calibrate_debevec(frames, br.times_s, mask=mask, cdfs=cdfs)
+    b = calibrate_debevec(frames, br.times_s, mask=mask)
+    assert np.array_equal(a.inverse, b.inverse)
+    with pytest.raises(ValueError, match="cdfs has shape"):
+        sample_grossberg(frames[:3], cdfs=cdfs)
