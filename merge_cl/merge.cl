@@ -563,6 +563,24 @@ kernel void merge8(
 #define log_v(x) (tm_log2_8(x) * 0.693147181f)
 #endif
 
+/* Interior work-items of merge16 (VW 16): each frame's 16 pixels x 3 channels
+ * are 48 consecutive ushorts, read as three 16-element vectors and split into
+ * channels by two shuffles each (channel c of pixel i is element 3i + c: the
+ * first shuffle takes those below 32 from the first two vectors, the second the
+ * rest from the third), instead of 48 lane-by-lane loads and inserts. */
+#if VW == 16
+typedef ushort ushort16u __attribute__((ext_vector_type(16), aligned(2)));
+#define U16_LOAD(p) __builtin_convertvector(*(global const ushort16u *)(p), ushort16)
+#define U16_CHANNEL(A, B, C, S1, S2) __builtin_convertvector(__builtin_shufflevector( \
+    __builtin_convertvector(__builtin_shufflevector(A, B, S1), ushort16), C, S2), int16)
+#define U16_R1 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0
+#define U16_R2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29
+#define U16_G1 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0
+#define U16_G2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30
+#define U16_B1 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0
+#define U16_B2 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31
+#endif
+
 kernel void merge16(
     FRAME_PARAMS,
     const int width,
@@ -593,6 +611,16 @@ kernel void merge16(
     vi prev_valid = (vi)(0);
     vf pe[3];                              /* previous frame's radiance */
     vi pz[3];                              /* previous frame: 1 usable, 2 cut off, 0 code 0 */
+#if VW == 16
+    /* every frame covers all 16 lanes without clamping: vector loads of the codes */
+    int interior = x0 + VW <= width;
+#pragma unroll
+    for (int k = 0; k < NFRAMES; ++k) {
+        const int sx0 = x0 - offsets[2 * k];
+        const int sy = y - offsets[2 * k + 1];
+        interior &= (sx0 >= 0) & (sx0 + VW <= width) & (sy >= 0) & (sy < height);
+    }
+#endif
 
 #pragma unroll
     for (int k = 0; k < NFRAMES; ++k) {
@@ -614,14 +642,31 @@ kernel void merge16(
             gmask &= prev_valid;
         }
         const vf gf = gmask ? (vf)(GUARD_FACTOR) : (vf)(1.0f);
+#if VW == 16
+        vi vin[3];
+        if (interior) {
+            global const pix_t *rowi = row + 3 * (x0 - offsets[2 * k]);
+            const ushort16 A = U16_LOAD(rowi), B = U16_LOAD(rowi + 16), C = U16_LOAD(rowi + 32);
+            vin[0] = U16_CHANNEL(A, B, C, U16_R1, U16_R2);
+            vin[1] = U16_CHANNEL(A, B, C, U16_G1, U16_G2);
+            vin[2] = U16_CHANNEL(A, B, C, U16_B1, U16_B2);
+        }
+#endif
 #pragma unroll
         for (int c = 0; c < 3; ++c) {
             global const float2 *t = tab2 + (k * 3 + c) * 256;
             global const float *wp = par + (k * 3 + c) * W16_NPAR;
             vi v;
+#if VW == 16
+            if (interior) {
+                v = vin[c];
+            } else
+#endif
+            {
 #define LOADV(L, I) v.s##L = row[px.s##L + c];
-            FOR_LANES(LOADV)
+                FOR_LANES(LOADV)
 #undef LOADV
+            }
             const vi ii0 = as_vi((as_vu(v) * 65281u) >> 24);
             const vi ii = ii0 < 254 ? ii0 : (vi)(254);
             const vf fr = convert_vf(v - 257 * ii) / 257.0f;
