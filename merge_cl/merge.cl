@@ -555,7 +555,10 @@ kernel void merge8(
  * the weight from the W16_* parameters, ln E by the operator-only log. The
  * guard compares the previous frame's radiance with this frame's guard level
  * at run time (a 16-bit value has no per-code table). For the second noise
- * pass each sample keeps ln E and var0, +inf where it does not count. */
+ * pass each sample keeps ln E and var0, +inf where it does not count.
+ * Built with -DLINEAR16 (the host's is_linear_curve: g proportional to the
+ * code from code 1 up, a linear sensor's curve) the interpolation is taken in
+ * closed form, two multiply-adds instead of the table gather. */
 /* ln on vectors: fastmath.cl's tm_log2 lane by lane, times ln 2 */
 #if VW == 16
 #define log_v(x) (tm_log2_16(x) * 0.693147181f)
@@ -667,6 +670,13 @@ kernel void merge16(
                 FOR_LANES(LOADV)
 #undef LOADV
             }
+            const vf fv = convert_vf(v);
+#ifdef LINEAR16
+            /* g(z) = g(1) z from code 1 up (a linear sensor; node 0 free): the interpolation is
+             * g(1)/dt * v/257 from v = 257 up, and the line from g(0) to g(1) below -- no table */
+            const float g0 = t[0].x, g1 = t[0].y;
+            const vf lin = v >= 257 ? fv * (g1 / 257.0f) : g0 + fv * ((g1 - g0) / 257.0f);
+#else
             const vi ii0 = as_vi((as_vu(v) * 65281u) >> 24);
             const vi ii = ii0 < 254 ? ii0 : (vi)(254);
             const vf fr = convert_vf(v - 257 * ii) / 257.0f;
@@ -675,7 +685,7 @@ kernel void merge16(
             FOR_LANES(LOADT)
 #undef LOADT
             const vf lin = lo + (hi - lo) * fr;
-            const vf fv = convert_vf(v);
+#endif
             const vi cut = fv >= wp[W16_CUT];
             const vi usable = (v != 0) & ~cut;
 #ifdef NOISE_W

@@ -395,6 +395,8 @@ class _Merger:
         opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
         if plan.is16:
             opts += " -DIS16"
+            if is_linear_curve(plan.tab):
+                opts += " -DLINEAR16"
         if plan.weighting == "noise":
             opts += f" -DNOISE_W -DNOISE_PASSES_CL={NOISE_PASSES}"
         knl = kernel("merge.cl", name, opts)
@@ -463,6 +465,15 @@ def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
     bits[:-1] = (cut[:-1] | reach).astype(np.int32)
     bits |= (np.arange(256, dtype=np.int32) >= 128) << 1
     return tab4, nsmall
+
+
+def is_linear_curve(g: np.ndarray, rtol: float = 1e-9) -> bool:
+    """Whether every row of ``g`` (…×256 curve or table, e.g. a linear sensor's ``g(z)/dt``) is
+    proportional to the code from code 1 up (node 0 is free): then ``merge16`` interpolates it in
+    closed form (``-DLINEAR16``: two multiply-adds instead of a table gather per sample)."""
+    rows = np.asarray(g, dtype=np.float64).reshape(-1, 256)
+    line = rows[:, 1:2] * np.arange(1, 256, dtype=np.float64)[None, :]
+    return bool(np.all(np.abs(rows[:, 1:] - line) <= rtol * np.abs(line)))
 
 
 def merge16_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

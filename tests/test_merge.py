@@ -217,3 +217,32 @@ def test_radiance_stats_are_rec709_luminance(shape):
     sub = y[:: max(1, shape[0] // 512), :: max(1, shape[1] // 512)]
     for key, q in (("p01", 1), ("p50", 50), ("p99", 99)):
         assert got[key] == pytest.approx(np.percentile(sub, q), rel=1e-6)
+
+
+@pytest.mark.parametrize("weighting", ["noise", "hat_dt"])
+def test_merge16_linear_sensor_closed_form(monkeypatch, weighting):
+    """A linear curve (a RAW camera's: g(z) proportional to z from code 1 up) takes merge16's
+    closed-form interpolation (LINEAR16, no table): the same map as the scalar kernel's table
+    interpolation and the float64 reference, including values below 257 (between nodes 0 and 1)."""
+    import importlib
+
+    from capture.pipeline import linear_inverse_response
+
+    mod = importlib.import_module("merge_cl.merge")
+    inv = linear_inverse_response() * np.array([[1.0], [0.8], [1.3]])  # a white balance per channel
+    assert mod.is_linear_curve(inv) and not mod.is_linear_curve(_curve())
+    rng = np.random.default_rng(41)
+    frames = [(f >> 2) for f in _frames(rng, shape=(53, 87), dtype=np.uint16)]  # 14-bit values
+    frames[0][20:30, 30:60] = rng.integers(0, 257, (10, 30, 3))  # dark: below the first node
+    offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
+    noise = NoiseModel.from_electrons(5000.0, 4.0)
+    fast = merge_debevec(frames, TIMES, inv, offsets, weighting=weighting, noise=noise)
+    ref, flags = merge_reference(frames, TIMES, inv, offsets, weighting=weighting,
+                                 white=fast.white, cutoff=fast.cutoff, noise=noise)
+    assert np.max(np.abs(fast.radiance.astype(np.float64) - ref) / ref) <= 1e-5
+    np.testing.assert_array_equal(fast.clipped, flags)
+    monkeypatch.setattr(mod, "_MERGE16", False)
+    slow = merge_debevec(frames, TIMES, inv, offsets, weighting=weighting, noise=noise)
+    # the closed form rounds differently from the table's interpolation: a few float32 ulps
+    assert np.max(np.abs(fast.radiance / slow.radiance - 1.0)) <= 4e-6
+    np.testing.assert_array_equal(fast.clipped, slow.clipped)
