@@ -326,6 +326,21 @@ inline vf exp_v(const vf x)
     return p * as_vf((n + 127) << 23);
 }
 
+/* Whether work-item (x0, y) is interior: every frame covers all VW lanes without
+ * clamping (merge8 and merge16 then read the codes at constant offsets / as vectors). */
+inline int interior_item(const int x0, const int y, const int width, const int height,
+                         global const int *restrict offsets)
+{
+    int interior = x0 + VW <= width;
+#pragma unroll
+    for (int k = 0; k < NFRAMES; ++k) {
+        const int sx0 = x0 - offsets[2 * k];
+        const int sy = y - offsets[2 * k + 1];
+        interior &= (sx0 >= 0) & (sx0 + VW <= width) & (sy >= 0) & (sy < height);
+    }
+    return interior;
+}
+
 /* The further noise passes (Granados et al. 2010) of merge8 and merge16: each
  * counting sample's weight from the signal the previous estimate predicts,
  * s = E * NS(k, c), w = s^2 / (GAIN(k, c) s + var0) times its guard factor
@@ -423,13 +438,7 @@ kernel void merge8(
     /* Interior work-item: every frame covers all VW lanes without clamping, so
      * lane L of frame k reads byte 3 * (x0 - dx_k + L) + c of its row -- constant
      * offsets from one row pointer, no per-lane address extraction. */
-    int interior = x0 + VW <= width;
-#pragma unroll
-    for (int k = 0; k < NFRAMES; ++k) {
-        const int sx0 = x0 - offsets[2 * k];
-        const int sy = y - offsets[2 * k + 1];
-        interior &= (sx0 >= 0) & (sx0 + VW <= width) & (sy >= 0) & (sy < height);
-    }
+    const int interior = interior_item(x0, y, width, height, offsets);
 
 #pragma unroll
     for (int k = 0; k < NFRAMES; ++k) {
@@ -616,13 +625,7 @@ kernel void merge16(
     vi pz[3];                              /* previous frame: 1 usable, 2 cut off, 0 code 0 */
 #if VW == 16
     /* every frame covers all 16 lanes without clamping: vector loads of the codes */
-    int interior = x0 + VW <= width;
-#pragma unroll
-    for (int k = 0; k < NFRAMES; ++k) {
-        const int sx0 = x0 - offsets[2 * k];
-        const int sy = y - offsets[2 * k + 1];
-        interior &= (sx0 >= 0) & (sx0 + VW <= width) & (sy >= 0) & (sy < height);
-    }
+    const int interior = interior_item(x0, y, width, height, offsets);
 #endif
 
 #pragma unroll
