@@ -21,11 +21,9 @@
  * frame) the accesses go through vector pointers. */
 #ifdef ALIGNED16
 #define LD16(k, p) (((__global const uchar16 *)(p))[k])
-#define ST16(v, k, p) (((__global uchar16 *)(p))[k] = (v))
 #define ST8(v, k, p) (((__global uchar8 *)(p))[k] = (v))
 #else
 #define LD16(k, p) vload16(k, p)
-#define ST16(v, k, p) vstore16(v, k, p)
 #define ST8(v, k, p) vstore8(v, k, p)
 #endif
 
