@@ -447,8 +447,8 @@ def test_daemon_registration_with_linear_frames_warns_and_merges(tmp_path):
 def test_curve_recovered_from_the_first_bracket_is_accurate_above_a_megapixel(sim_bracket):
     """The daemon's curve recovery (no stored curve) on a shaken 1.1 MP bracket is within issue 3's
     0.03 stops of the true curve. (It used to solve from a strided subsample of the frames — every
-    2nd pixel at this size — which keeps one colour-filter phase of the mosaic and a shaken frame
-    another: 0.097 stops off here.)"""
+    2nd pixel at this size — whose frames, shaken, sample other points of the scene's whole-pixel
+    periodic stripes: 0.097 stops off here.)"""
     from capture.daemon.calibration import recover_curve
 
     cam, br = sim_bracket(scene="window", seed=4, curve="filmic", width=1200, height=900, shake=8, count=5)

@@ -119,6 +119,26 @@ def test_guard_keeps_bright_neutral_patches_neutral(sim_bracket):
     assert np.percentile(np.abs(chroma), 99) < 0.15
 
 
+
+@pytest.mark.parametrize("curve", ["filmic", "srgb"])
+def test_guard_drops_jpeg_readings_next_to_clipped_highlights(sim_bracket, curve):
+    """JPEG ringing around clipped patches leaves a frame's readings there below its cut-off but wrong;
+    the guard drops them because the darker frame predicts clipping. Against the ground truth the
+    guarded merge must be several times better than the unguarded one — and a guard that believed the
+    prediction only where the frame's own reading lies within 0.1 stop of its cut-off (tried in session
+    8: it looked better on a real JPEG bracket's split halves) fails this: 0.159 vs 0.077 stops (filmic)."""
+    from capture.sim import inverse_response
+
+    cam, br = sim_bracket(curve=curve, count=7, scene="checker", seed=2, width=480, height=360)
+    jp = _jpeg(br.pixels)
+    inv = cam.truth.inverse_response
+    truth = cam.truth.radiance(br.frames[0])
+    m = seen_mask(truth, br.times_s, inverse_response(curve))
+    e = {g: rms(log2_errors_after_scale(merge_debevec(jp, br.times_s, inv, weighting="hat_dt", guard=g).radiance,
+                                        truth, m)) for g in (True, False)}
+    print(f"[jpeg q90 {curve} checker] guard {e[True]:.4f}, no guard {e[False]:.4f} stops RMS")
+    assert e[True] < 0.085 and e[False] > 3.0 * e[True]
+
 def test_noise_model_validation():
     with pytest.raises(ValueError, match="gain"):
         NoiseModel(gain=-1.0, read=0.0)
