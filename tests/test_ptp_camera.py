@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import errno
+import itertools
 import os
+import time
 
 import numpy as np
 import pytest
@@ -13,6 +15,9 @@ from capture.bracket import capture_bracket, plan_bracket, true_time_for_nominal
 from capture.camera import open_camera
 from capture.cli import EXIT_CAMERA, EXIT_OK, main
 from capture.pipeline import process_bracket
+from capture.ptp import codes as C
+from capture.ptp import open_ptp_usb
+from capture.ptp.canon import EOSDriver
 from capture.ptp.errors import PTPDeviceBusy, PTPDeviceHeld, PTPProtocolError
 from capture.ptp.ip import PTPIPTransport
 from capture.ptp.sim_device import FakeUSBDevice, Misbehaviour, SimPTPIPServer, SimResponder
@@ -239,3 +244,73 @@ def test_hdrcap_calibrate_end_to_end(transport, tmp_path, plug_usb, capsys):
     assert code == EXIT_OK, out.err
     assert len(resp.captured) == 5 and len(resp.deleted) == 5
     assert (tmp_path / "store").exists()  # the curve went into the store
+
+
+def _dng_writer(tmp_path):
+    """RAW files for a RAW+JPEG body, as DNG bytes (tests/dng_writer.py: product code writes no RAW)."""
+    from tests.dng_writer import write_frame_dng
+
+    count = itertools.count()
+
+    def write(frame):
+        path = tmp_path / f"raw{next(count)}.dng"
+        write_frame_dng(path, frame)
+        return path.read_bytes()
+
+    return write
+
+
+def _pictures(resp: SimResponder) -> list[str]:
+    """Files still on the card / in the camera's RAM (the DCIM folder left out)."""
+    return [info.filename for info, blob in resp.objects.values() if blob]
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+def test_raw_plus_jpeg_takes_the_raw_and_frees_every_file(personality, tmp_path):
+    resp = SimResponder(personality=personality, raw_writer=_dng_writer(tmp_path))
+    dev = FakeUSBDevice(resp)
+    with open_ptp_usb("ptp-usb://", devices=[dev]) as cam:
+        for t in (1 / 250, 1 / 60, 1 / 15, 1 / 4, 1.0):  # more shots than an EOS RAM (4 files) holds if one leaks
+            cam.set_exposure(t)
+            frame = cam.capture()
+            assert _pictures(resp) == []  # both files deleted (generic) / released from RAM (EOS)
+            assert frame.meta.bit_depth == 16 and frame.pixels.dtype == np.uint16  # the RAW: linear data
+            assert frame.meta.true_exposure_s == pytest.approx(resp.captured[-1][1], rel=1e-3)
+        if personality == "eos":
+            assert resp.ops.count(C.OC_EOS_TransferComplete) == 10
+        else:
+            assert len(cam.deleted) == 10 and len(resp.deleted) == 10
+
+
+def test_raw_plus_jpeg_can_prefer_the_jpeg(tmp_path):
+    resp = SimResponder(raw_writer=_dng_writer(tmp_path))
+    with open_ptp_usb("ptp-usb://?prefer=jpeg", devices=[FakeUSBDevice(resp)]) as cam:
+        for t in (1 / 250, 1 / 60):
+            cam.set_exposure(t)
+            frame = cam.capture()
+            assert _pictures(resp) == []
+            assert frame.meta.bit_depth == 8 and frame.pixels.dtype == np.uint8
+
+
+def test_a_file_announced_after_its_shot_is_deleted_with_the_next(tmp_path):
+    writer = _dng_writer(tmp_path)
+    resp = SimResponder(raw_writer=writer)
+    resp.raw_writer = None  # JPEG only at first …
+    with open_ptp_usb("ptp-usb://", devices=[FakeUSBDevice(resp)]) as cam:
+        cam.set_exposure(1 / 60)
+        assert cam.capture().meta.bit_depth == 8  # one file per shot learnt
+        resp.raw_writer = writer  # … then the body is switched to RAW+JPEG
+        assert cam.capture().meta.bit_depth == 8  # done at its one file; its RAW is announced later
+        time.sleep(0.3)  # the next shot of the run comes a while later
+        assert _pictures(resp) == ["IMG_1002.DNG"]
+        assert cam.capture().meta.bit_depth == 16
+        assert _pictures(resp) == []  # the late RAW was found among the stale events and deleted
+
+
+def test_eos_in_its_mtp_personality_takes_the_eos_path(plug_usb):
+    resp = SimResponder(personality="eos", mtp=True)
+    plug_usb(FakeUSBDevice(resp, vendor=0x04A9, product=0x32B4))
+    with open_camera("ptp-usb://04a9:32b4") as cam:
+        assert isinstance(cam.driver, EOSDriver)
+        plan, br = _bracket(cam, 2)
+        assert resp.remote_mode == 1 and resp.capture_dest == 4 and len(br) == 2

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from capture.ptp import codes as C
-from capture.ptp.canon import parse_eos_events, s_to_shutter_code, shutter_code_to_s
+from capture.ptp.canon import is_eos, parse_eos_events, s_to_shutter_code, shutter_code_to_s
 from capture.ptp.container import parse_container, parse_header
 from capture.ptp.datasets import FORM_ENUM, FORM_RANGE, DeviceInfo, DevicePropDesc, ObjectInfo, Reader
 from capture.ptp.errors import PTPProtocolError
@@ -80,3 +80,17 @@ def test_eos_shutter_codes_match_libgphoto2_table():
         assert shutter_code_to_s(code) == pytest.approx(t)
         assert s_to_shutter_code(t) == code
     assert shutter_code_to_s(0x63) == pytest.approx(1 / 40)  # third stop between 1/30 and 1/60
+
+
+def test_eos_is_recognised_by_vendor_extension_or_as_a_canon_mtp_device():
+    eos_ops = (C.OC_GetDeviceInfo, C.OC_EOS_GetEvent, C.OC_EOS_RemoteReleaseOn)
+
+    def info(vendor: int, make: str, ops=eos_ops) -> DeviceInfo:
+        return DeviceInfo(100, vendor, 100, "", 0, ops, (), (), (), (), make, "Canon EOS R6", "1.0", "SN")
+
+    assert is_eos(info(C.VENDOR_CANON, "Canon Inc."))
+    assert is_eos(info(C.VENDOR_MICROSOFT, "Canon Inc."))  # newer bodies in their MTP personality
+    assert is_eos(info(C.VENDOR_MICROSOFT, ""), usb_vendor=C.USB_VENDOR_CANON)
+    assert not is_eos(info(C.VENDOR_MICROSOFT, ""), usb_vendor=0x045E)  # an MTP device that is no Canon
+    assert not is_eos(info(C.VENDOR_MICROSOFT, "Canon Inc.", ops=(C.OC_GetDeviceInfo,)))  # no EOS operations
+    assert not is_eos(info(C.VENDOR_NIKON, "Canon Inc."))

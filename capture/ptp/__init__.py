@@ -40,20 +40,20 @@ from .errors import (PTPDeviceBusy, PTPDeviceHeld, PTPDisconnected, PTPError, PT
 __all__ = ["open_ptpip", "open_ptp_usb", "PTPError", "PTPProtocolError", "PTPResponseError", "PTPDeviceBusy",
            "PTPTimeout", "PTPDisconnected", "PTPDeviceHeld"]
 
-_OPTIONS = {"iso": float, "delete": lambda v: v.strip() not in ("0", "false", "no"), "timeout": float}
+_OPTIONS = {"iso": float, "delete": lambda v: v.strip() not in ("0", "false", "no"), "timeout": float,
+            "prefer": lambda v: v.strip().lower()}
 
 
 def _camera_kwargs(opts: dict) -> tuple[dict, float]:
     kw = {}
-    if "iso" in opts:
-        kw["iso"] = opts["iso"]
-    if "delete" in opts:
-        kw["delete"] = opts["delete"]
+    for key in ("iso", "delete", "prefer"):
+        if key in opts:
+            kw[key] = opts[key]
     return kw, float(opts.get("timeout", 20.0))
 
 
 def open_ptpip(uri: str):
-    """``ptpip://HOST[:PORT][?iso=N&delete=0&timeout=S]`` → :class:`~capture.ptp.camera.PTPCamera`."""
+    """``ptpip://HOST[:PORT][?iso=N&delete=0&timeout=S&prefer=raw|jpeg]`` → :class:`~capture.ptp.camera.PTPCamera`."""
     from capture.camera import CameraError
 
     from .camera import PTPCamera, parse_options

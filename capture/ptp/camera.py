@@ -11,19 +11,34 @@ either order, GetObjectInfo, GetObject (GetPartialObject in 1 MiB chunks for
 objects over 1 MiB when offered), DeleteObject.  Canon EOS bodies take the
 :mod:`capture.ptp.canon` path instead.
 
+RAW+JPEG (two ObjectAdded per shot, python-gphoto2's "two FILE_ADDED"; some
+Nikons send one after CaptureComplete): every file's ObjectAdded is
+collected until :data:`~capture.ptp.canon.GRACE_S` after CaptureComplete or
+the latest file, whichever is later, or until CaptureComplete and as many
+files as the last shot had.  The preferred file is downloaded — a RAW one
+(:func:`~capture.ptp.datasets.is_raw_object`), which decodes to linear
+data, unless ``prefer=jpeg``; among equals the last to come, as an earlier
+one may be a late file of the previous shot — and with deletion on, every
+file of the shot is deleted.  A file whose ObjectAdded comes later still is
+found among the stale events before the next shot and deleted with that
+shot's files.
+
 The exposure the frame really had is read back from its EXIF ExposureTime
 (cameras silently round the commanded value); ``FrameMeta.nominal_exposure_s``
 is the value the camera's property reported.
 
-Recovery (documented): a lost connection, a timeout or a malformed
-container during a capture makes the camera reconnect once (transport reset,
-new session, exposure re-applied) and finish that frame — re-downloading the
-object when its handle was already known, else capturing again; a second
-failure raises.  DeviceBusy is retried inside :class:`~capture.ptp.session.PTPSession`.
+Recovery (documented): a lost connection, a timeout, a malformed
+container or SessionNotOpen (the camera dropped the session, e.g. after the
+Device Reset Request that clears a broken transfer) during a capture makes
+the camera reconnect once (transport reset, new session, exposure
+re-applied) and finish that frame — re-downloading the object when its
+handle was already known, else capturing again; a second failure raises.
+DeviceBusy is retried inside :class:`~capture.ptp.session.PTPSession`.
 
 URI options: ``iso=N`` (nearest ExposureIndex the camera offers),
 ``delete=0`` keeps the pictures on the card (default: delete after download),
-``timeout=S`` (seconds, default 20).
+``timeout=S`` (seconds, default 20), ``prefer=raw|jpeg`` (which file of a
+RAW+JPEG shot becomes the frame; default raw).
 """
 
 from __future__ import annotations
@@ -33,7 +48,7 @@ import logging
 import math
 import time
 from datetime import datetime, timezone
-from typing import Callable
+from typing import Callable, Sequence
 from urllib.parse import parse_qsl
 
 import cv2
@@ -42,9 +57,10 @@ import numpy as np
 from capture.camera import CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
 
 from . import codes as C
-from .datasets import DevicePropDesc
-from .errors import PTPDisconnected, PTPError, PTPProtocolError, PTPTimeout
-from .session import PTPSession, Transport
+from .canon import GRACE_S
+from .datasets import DevicePropDesc, ObjectInfo, is_raw_object
+from .errors import PTPDisconnected, PTPError, PTPProtocolError, PTPResponseError, PTPTimeout
+from .session import Event, PTPSession, Transport
 
 log = logging.getLogger("hdrcap.ptp")
 
@@ -54,6 +70,12 @@ CHUNK = 1 << 20  # 1 MiB partial-object reads ("the EOS R does not like 5MB", li
 MAX_OBJECT = 1 << 30
 _SPECIAL_TIMES = (0, 0xFFFFFFFF, 0xFFFFFFFD)
 _RECOVERABLE = (PTPDisconnected, PTPTimeout, PTPProtocolError)
+
+
+def _recoverable(exc: PTPError) -> bool:
+    """Worth one reconnect: a lost link, a timeout, a malformed container, or SessionNotOpen (the camera dropped
+    the session: a Device Reset Request after a failed transfer, an auto power-off)."""
+    return isinstance(exc, _RECOVERABLE) or (isinstance(exc, PTPResponseError) and exc.code == C.RC_SessionNotOpen)
 
 
 def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | str | None], int]:
@@ -118,10 +140,13 @@ class PTPCamera(CameraBase):
     """A camera driven over a PTP :class:`~capture.ptp.session.Transport` (see the module docstring)."""
 
     def __init__(self, uri: str, connect: Callable[[], Transport], iso: float | None = None, delete: bool = True,
-                 capture_timeout_s: float = 100.0, busy_retries: int = 10) -> None:
+                 capture_timeout_s: float = 100.0, busy_retries: int = 10, prefer: str = "raw") -> None:
+        if prefer not in ("raw", "jpeg"):
+            raise CameraError(f"{uri}: prefer must be raw or jpeg, got {prefer!r}")
         self.uri = uri
         self._connect = connect
         self.delete = bool(delete)
+        self.prefer_raw = prefer == "raw"
         self.capture_timeout_s = float(capture_timeout_s)
         self.busy_retries = int(busy_retries)
         self._iso = iso
@@ -141,7 +166,8 @@ class PTPCamera(CameraBase):
                                            info.serial_number or "unknown")
             from .canon import EOSDriver, is_eos
 
-            self.driver = EOSDriver(self.session, self.uri) if is_eos(info) else GenericDriver(self.session, self.uri)
+            driver = EOSDriver if is_eos(info, getattr(self.session.t, "usb_vendor", None)) else GenericDriver
+            self.driver = driver(self.session, self.uri, prefer_raw=self.prefer_raw)
             self.driver.prepare(self._iso)
             if self._code is not None:
                 self.driver.set_code(self._code)
@@ -170,7 +196,9 @@ class PTPCamera(CameraBase):
         t, code = min(self.driver.speeds, key=lambda tc: abs(math.log2(tc[0]) - target))
         try:
             self.driver.set_code(code)
-        except _RECOVERABLE as exc:
+        except PTPError as exc:
+            if not _recoverable(exc):
+                raise
             self._recover(exc)
             self.driver.set_code(code)
         self._code, self._nominal = code, t
@@ -181,22 +209,23 @@ class PTPCamera(CameraBase):
         if self._code is None:
             self.set_exposure(self.driver.speeds[len(self.driver.speeds) // 2][0])
         handle: int | None = None
+        others: list[int] = []
         for attempt in (0, 1):
             try:
                 if handle is None:
                     handle = self.driver.trigger(self.capture_timeout_s)
+                    others = list(self.driver.others)  # the shot's other files (RAW+JPEG), kept across a reconnect
                 data, name = self.driver.download(handle)
                 break
-            except _RECOVERABLE as exc:
-                if attempt == 1:
+            except PTPError as exc:
+                if attempt == 1 or not _recoverable(exc):
                     raise
                 self._recover(exc)
                 if not self.driver.handles_survive_reconnect:
                     handle = None
         pixels, exif, bits = decode_image(data, name)
         if self.delete:
-            self.driver.dispose(handle)
-            self.deleted.append(handle)
+            self.deleted += self.driver.dispose(handle, others)
         seq = self._sequence
         self._sequence += 1
         meta = FrameMeta(
@@ -222,9 +251,12 @@ class GenericDriver:
 
     handles_survive_reconnect = True
 
-    def __init__(self, session: PTPSession, uri: str) -> None:
+    def __init__(self, session: PTPSession, uri: str, prefer_raw: bool = True) -> None:
         self.s, self.uri = session, uri
+        self.prefer_raw = bool(prefer_raw)
         self.speeds: list[tuple[float, int]] = []
+        self.files_per_shot: int | None = None  # learnt from the last shot; None: wait GRACE_S after CaptureComplete
+        self.others: list[int] = []  # the last shot's files that were not chosen (deleted with it)
 
     def prepare(self, iso: float | None) -> None:
         s = self.s
@@ -261,28 +293,55 @@ class GenericDriver:
     def set_code(self, code: int) -> None:
         self.s.set_prop_value(C.DPC_ExposureTime, self.desc.datatype, code)
 
+    def _file_added(self, ev: Event) -> tuple[int, ObjectInfo] | None:
+        """``(handle, ObjectInfo)`` when ``ev`` is ObjectAdded for a file; None otherwise (an Association is a
+        new DCIM folder, not a picture)."""
+        if ev.code != C.EC_ObjectAdded or not ev.params:
+            return None
+        info = self.s.object_info(ev.params[0])
+        return None if info.object_format == C.OFC_Association else (ev.params[0], info)
+
+    def _stale_files(self) -> list[int]:
+        """Drop stale events; the files among them came late from the last shot (the count is learnt anew)."""
+        late = []
+        while (ev := self.s.t.event(0.0)) is not None:
+            added = self._file_added(ev)
+            if added is not None:
+                late.append(added[0])
+        if late:
+            log.info("%s: %d file(s) of the last shot announced late", self.uri, len(late))
+            self.files_per_shot = None
+        return late
+
     def trigger(self, timeout_s: float) -> int:
+        """InitiateCapture, collect the shot's files (module docstring), return the preferred one's handle."""
         t = self.s.t
-        while t.event(0.0) is not None:  # drop stale events
-            pass
+        late = self._stale_files()
         self.s.initiate_capture()
         deadline = time.monotonic() + timeout_s
-        handle: int | None = None
-        complete = False
-        while time.monotonic() < deadline and not (handle is not None and complete):
-            ev = t.event(min(0.5, max(deadline - time.monotonic(), 0.0)))
+        files: list[tuple[int, ObjectInfo]] = []
+        complete, last = False, 0.0  # last: when CaptureComplete or the latest file came
+        while True:
+            now = time.monotonic()
+            settled = bool(complete and files) and (len(files) >= (self.files_per_shot or math.inf)
+                                                    or now >= last + GRACE_S)
+            if settled or now >= deadline:
+                break
+            ev = t.event(max(min(0.5, deadline - now, last + GRACE_S - now if complete and files else 0.5), 0.0))
             if ev is None:
                 continue
-            if ev.code == C.EC_ObjectAdded and ev.params:
-                info = self.s.object_info(ev.params[0])
-                if info.object_format == C.OFC_Association:
-                    continue  # a new DCIM folder, not the picture
-                handle = ev.params[0]
-            elif ev.code == C.EC_CaptureComplete:
-                complete = True
-        if handle is None:
+            if ev.code == C.EC_CaptureComplete:
+                complete, last = True, time.monotonic()
+            elif (added := self._file_added(ev)) is not None:
+                files.append(added)
+                last = time.monotonic()
+        if not files:
             raise PTPTimeout(f"{self.uri}: no ObjectAdded event within {timeout_s:g} s of InitiateCapture")
-        return handle
+        files.reverse()  # among equals the latest: an earlier one may be a late file of the last shot
+        files.sort(key=lambda f: is_raw_object(f[1].object_format, f[1].filename) != self.prefer_raw)
+        self.files_per_shot = len(files)
+        self.others = [h for h, _ in files[1:]] + late
+        return files[0][0]
 
     def download(self, handle: int) -> tuple[bytes, str]:
         info = self.s.object_info(handle)
@@ -301,5 +360,14 @@ class GenericDriver:
             return bytes(data), info.filename or f"object-{handle:08X}"
         return self.s.get_object(handle, size), info.filename or f"object-{handle:08X}"
 
-    def dispose(self, handle: int) -> None:
+    def dispose(self, handle: int, others: Sequence[int] = ()) -> list[int]:
+        """DeleteObject for the frame's file, then for the shot's other files; the handles deleted."""
         self.s.delete_object(handle)
+        done = [handle]
+        for other in others:
+            try:
+                self.s.delete_object(other)
+                done.append(other)
+            except PTPResponseError as exc:  # already gone (deleted on the camera, or a duplicate event)
+                log.info("%s: deleting object 0x%08X: %s", self.uri, other, exc)
+        return done

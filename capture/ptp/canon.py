@@ -1,5 +1,10 @@
 """Canon EOS PTP extension (VendorExtensionID 0xB; libgphoto2 ``ptp.h`` L366-556, ``config.c``, ``library.c``).
 
+Detection (:func:`is_eos`): VendorExtensionID Canon (0xB), or Microsoft (6)
+— newer bodies in their MTP personality — when the manufacturer string
+names Canon or the USB vendor id is 0x04A9 (libgphoto2 rewrites that to
+Canon), and in both cases GetEvent and RemoteReleaseOn among the operations.
+
 Sequence (libgphoto2 ``camera_prepare_canon_eos_capture``, config.c L373-500):
 SetRemoteMode(1), SetEventMode(1), poll GetEvent (0x9116) until the property
 snapshot (PropValueChanged 0xC189 / AvailListChanged 0xC18A records) arrives;
@@ -15,6 +20,15 @@ name); download with GetPartialObject (0x9107) in 1 MiB chunks, then
 TransferComplete(handle), which frees the camera's RAM.  KeepDeviceOn
 (0x911D) is sent before an operation when the camera was idle for 10 s.
 
+RAW+JPEG: one release gives a RequestObjectTransfer per file.  Every one
+is collected (polling goes on until :data:`GRACE_S` after the latest, or
+until as many files as the last shot had have come); the preferred one (a
+RAW file unless ``prefer_raw`` is off; among equals the last to come) is
+downloaded and every other one is released with TransferComplete unread, so
+the camera's RAM does not fill (a full RAM answers the release with
+DeviceBusy).  A transfer request that comes later still is released before
+the next release.
+
 EOS GetEvent data is a list of records ``u32 size, u32 type, payload``
 terminated by a record of size 8 and type 0 (``ptp_unpack_EOS_events``,
 ptp-pack.c L1860-2110).  Every size and count is checked against the bytes
@@ -23,31 +37,41 @@ present.
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from capture.bracket import nominal_shutter_speeds, snap_to_supported
 from capture.camera import CameraError
 
 from . import codes as C
-from .datasets import DeviceInfo
-from .errors import PTPProtocolError, PTPTimeout
+from .datasets import DeviceInfo, is_raw_object
+from .errors import PTPProtocolError, PTPResponseError, PTPTimeout
 from .session import PTPSession
 
-__all__ = ["is_eos", "shutter_code_to_s", "s_to_shutter_code", "iso_code_to_iso", "iso_to_code",
+__all__ = ["is_eos", "GRACE_S", "shutter_code_to_s", "s_to_shutter_code", "iso_code_to_iso", "iso_to_code",
            "EOSRecord", "parse_eos_events", "pack_eos_record", "EOSDriver", "KEEPALIVE_S"]
 
+log = logging.getLogger("hdrcap.ptp")
+
 KEEPALIVE_S = 10.0
+#: How long further files of one shot (RAW+JPEG) are awaited after the latest one (on the generic path: and after
+#: CaptureComplete) while the number of files per shot is not known yet.
+GRACE_S = 1.0
 _FRACTION = {0: 0.0, 3: 1 / 3, 4: 0.5, 5: 2 / 3}
 _BULB_OR_AUTO = (0x00, 0x04, 0x0C)
 _MARKS = nominal_shutter_speeds(1 / 8000, 30.0, 3) + [m for m in nominal_shutter_speeds(1 / 8000, 30.0, 2)]
 
 
-def is_eos(info: DeviceInfo) -> bool:
-    return info.vendor_extension_id == C.VENDOR_CANON and C.OC_EOS_GetEvent in info.operations \
-        and C.OC_EOS_RemoteReleaseOn in info.operations
+def is_eos(info: DeviceInfo, usb_vendor: int | None = None) -> bool:
+    """A Canon EOS body (see the module docstring); ``usb_vendor`` is the USB idVendor where known."""
+    vendor = info.vendor_extension_id
+    canon = vendor == C.VENDOR_CANON or (vendor == C.VENDOR_MICROSOFT and (
+        "canon" in (info.manufacturer or "").lower() or usb_vendor == C.USB_VENDOR_CANON))
+    return canon and C.OC_EOS_GetEvent in info.operations and C.OC_EOS_RemoteReleaseOn in info.operations
 
 
 def shutter_code_to_s(code: int) -> float:
@@ -82,6 +106,7 @@ class EOSRecord:
     handle: int = 0
     size: int = 0
     name: str = ""
+    format: int = 0
 
 
 def pack_eos_record(rtype: int, body: bytes) -> bytes:
@@ -110,10 +135,10 @@ def parse_eos_events(data: bytes) -> list[EOSRecord]:
                                        f"{size - 20} bytes")
             out.append(EOSRecord(rtype, prop=prop, values=struct.unpack_from(f"<{n}I", rec, 20)))
         elif rtype == C.EOS_EC_RequestObjectTransfer and size >= 0x1C:
-            handle, _ofc = struct.unpack_from("<II", rec, 8)
+            handle, ofc = struct.unpack_from("<II", rec, 8)
             osize = struct.unpack_from("<I", rec, 0x14)[0]
             name = rec[0x1C:].split(b"\x00", 1)[0].decode("ascii", errors="replace")
-            out.append(EOSRecord(rtype, handle=handle, size=osize, name=name))
+            out.append(EOSRecord(rtype, handle=handle, size=osize, name=name, format=ofc & 0xFFFF))
         else:
             out.append(EOSRecord(rtype))
         pos += size
@@ -127,12 +152,15 @@ class EOSDriver:
 
     handles_survive_reconnect = False  # a RAM capture is gone once the session is
 
-    def __init__(self, session: PTPSession, uri: str) -> None:
+    def __init__(self, session: PTPSession, uri: str, prefer_raw: bool = True) -> None:
         self.s, self.uri = session, uri
+        self.prefer_raw = bool(prefer_raw)
         self.speeds: list[tuple[float, int]] = []
         self.props: dict[int, int] = {}
         self.avail: dict[int, tuple[int, ...]] = {}
         self.pending: list[EOSRecord] = []
+        self.files_per_shot: int | None = None  # learnt from the last shot; None: wait GRACE_S
+        self.others: list[int] = []  # the last shot's files that were not chosen (released unread)
         self.last_io = time.monotonic()
         self.keepalives = 0
 
@@ -188,18 +216,45 @@ class EOSDriver:
         self.poll()  # lets the camera's cached values update (libgphoto2 does the same)
 
     def trigger(self, timeout_s: float) -> int:
-        self.pending.clear()
+        """Release, collect the shot's RequestObjectTransfers (module docstring), return the preferred handle."""
+        self._release_stragglers()
         self._op(C.OC_EOS_RemoteReleaseOn, 3, 1)
         self._op(C.OC_EOS_RemoteReleaseOff, 3)
         deadline = time.monotonic() + timeout_s
-        while not self.pending:
-            if time.monotonic() > deadline:
+        seen, last = 0, 0.0  # last: when the latest transfer request came
+        while True:
+            now = time.monotonic()
+            if len(self.pending) != seen:
+                seen, last = len(self.pending), now
+            if seen and (seen >= (self.files_per_shot or math.inf) or now >= last + GRACE_S):
+                break
+            if not seen and now > deadline:
                 raise PTPTimeout(f"{self.uri}: no RequestObjectTransfer within {timeout_s:g} s of the release")
             if not self.poll():
                 time.sleep(0.02)
-        rec = self.pending[0]
+        # among equals the latest: an earlier one may be a late request of the last shot
+        files = sorted(reversed(self.pending), key=lambda r: is_raw_object(r.format, r.name) != self.prefer_raw)
+        self.pending = []
+        self.files_per_shot = len(files)
+        rec, self.others = files[0], [r.handle for r in files[1:]]
         self._sizes = {rec.handle: (rec.size, rec.name)}
         return rec.handle
+
+    def _release(self, handle: int) -> None:
+        """TransferComplete for a RAM capture that is not downloaded (it frees the camera's RAM)."""
+        try:
+            self._op(C.OC_EOS_TransferComplete, handle)
+        except PTPResponseError as exc:  # already gone: nothing left to free
+            log.info("%s: releasing object 0x%08X: %s", self.uri, handle, exc)
+
+    def _release_stragglers(self) -> None:
+        """Release transfer requests that came after the last shot was collected; the count is learnt anew."""
+        if self.pending:
+            log.info("%s: %d late RequestObjectTransfer(s); releasing them", self.uri, len(self.pending))
+            self.files_per_shot = None
+        for rec in self.pending:
+            self._release(rec.handle)
+        self.pending = []
 
     def download(self, handle: int) -> tuple[bytes, str]:
         size, name = self._sizes[handle]
@@ -215,7 +270,10 @@ class EOSDriver:
         if len(data) != size:
             raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: {len(data)} bytes, expected {size}")
         self._op(C.OC_EOS_TransferComplete, handle)
+        for other in self.others:
+            self._release(other)
         return bytes(data), name or f"IMG_{handle:04X}.JPG"
 
-    def dispose(self, handle: int) -> None:
-        """Nothing left to delete: TransferComplete released the RAM capture."""
+    def dispose(self, handle: int, others: Sequence[int] = ()) -> list[int]:
+        """Nothing left to delete: TransferComplete released the RAM captures (all of them are returned)."""
+        return [handle, *others]

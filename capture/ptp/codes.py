@@ -68,6 +68,7 @@ RESPONSE_NAMES = {
 }
 
 # Events
+EC_CancelTransaction = 0x4001
 EC_ObjectAdded = 0x4002
 EC_DevicePropChanged = 0x4006
 EC_CaptureComplete = 0x400D
@@ -110,10 +111,15 @@ OFC_DNG = 0x3811
 OFC_CANON_CR2 = 0xB103
 OFC_CANON_CR3 = 0xB108
 
+#: Formats whose objects are RAW files (DNG; Canon CR2 and CR3 — libgphoto2 ``ptp.h`` object formats).
+RAW_FORMATS = frozenset({OFC_DNG, OFC_CANON_CR2, OFC_CANON_CR3})
+
 # Vendor extension IDs
+VENDOR_MICROSOFT = 0x6  # MTP; newer Canon EOS bodies report it (libgphoto2 rewrites it to Canon for USB 0x04A9)
 VENDOR_NIKON = 0xA
 VENDOR_CANON = 0xB
 VENDOR_SONY = 0x11
+USB_VENDOR_CANON = 0x04A9
 
 
 def response_name(code: int) -> str:

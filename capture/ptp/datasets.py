@@ -19,7 +19,7 @@ from . import codes as C
 from .errors import PTPProtocolError
 
 __all__ = ["Reader", "pack_string", "pack_array", "pack_value", "DeviceInfo", "ObjectInfo", "DevicePropDesc",
-           "INT_FORMATS"]
+           "INT_FORMATS", "is_raw_object"]
 
 #: struct format of every integer data type up to 64 bits.
 INT_FORMATS: dict[int, str] = {
@@ -217,6 +217,14 @@ class ObjectInfo:
             self.sequence_number,
         ) + b"".join(pack_string(s) for s in (self.filename, self.capture_date, self.modification_date,
                                               self.keywords))
+
+
+def is_raw_object(object_format: int, filename: str) -> bool:
+    """Whether an object is a RAW file: a RAW format code (:data:`~capture.ptp.codes.RAW_FORMATS`) or, for the
+    vendor and Undefined codes other bodies use, a RAW file name (:data:`capture.raw.RAW_SUFFIXES`)."""
+    from capture.raw import RAW_SUFFIXES
+
+    return object_format in C.RAW_FORMATS or filename.lower().endswith(RAW_SUFFIXES)
 
 
 FORM_NONE, FORM_RANGE, FORM_ENUM = 0, 1, 2

@@ -15,6 +15,13 @@ Recovery policy (the documented behaviour):
   InvalidTransactionID makes it try session ids 2…4, then ask the transport
   for a device reset (USB class request 0x66 + port reset; PTP/IP reconnect)
   and try once more.
+* **Close**: no CloseSession is sent into a transport whose ``dirty``
+  attribute says a failed transaction left bytes in its pipe (the command
+  would be answered by those bytes); the transport is closed either way.
+* **GetObject**: the data container's own length is trusted (as libgphoto2
+  ``ptp_getobject`` does); the ObjectInfo size only caps it, with slack
+  (:func:`object_limit`), so an ObjectInfo a few bytes off does not fail a
+  download half-way through its data phase.
 """
 
 from __future__ import annotations
@@ -26,12 +33,18 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from . import codes as C
+from .container import MAX_CONTAINER
 from .datasets import DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
 from .errors import PTPDeviceBusy, PTPError, PTPResponseError
 
 log = logging.getLogger("hdrcap.ptp")
 
-__all__ = ["Transport", "Response", "Event", "PTPSession"]
+__all__ = ["Transport", "Response", "Event", "PTPSession", "object_limit"]
+
+
+def object_limit(size: int) -> int:
+    """Largest GetObject data phase accepted for an ObjectInfo size: ``size`` + max(25 %, 1 MiB), ≤ 1 GiB."""
+    return min(max(int(size), 0) + max(int(size) // 4, 1 << 20), MAX_CONTAINER)
 
 
 @dataclass(frozen=True)
@@ -49,7 +62,12 @@ class Event:
 
 
 class Transport(Protocol):
-    """What :class:`PTPSession` needs from USB or PTP/IP."""
+    """What :class:`PTPSession` needs from USB or PTP/IP.
+
+    A transport may also have ``dirty`` (bool): True when a failed transaction
+    left bytes in its pipe that could not be cleared, so that no further
+    request (CloseSession included) should go through it.
+    """
 
     description: str
 
@@ -133,7 +151,7 @@ class PTPSession:
 
     def close(self) -> None:
         try:
-            if self.session_id:
+            if self.session_id and not getattr(self.t, "dirty", False):
                 self.request(C.OC_CloseSession)
         except PTPError:
             pass
@@ -165,10 +183,13 @@ class PTPSession:
         return ObjectInfo.unpack(self.request(C.OC_GetObjectInfo, handle, max_data=1 << 16).data)
 
     def get_object(self, handle: int, size: int) -> bytes:
-        data = self.request(C.OC_GetObject, handle, max_data=max(size, 0)).data
+        """GetObject; the data container's length decides, ``size`` (ObjectInfo) caps it with :func:`object_limit`."""
+        data = self.request(C.OC_GetObject, handle, max_data=object_limit(size)).data
+        if not data:
+            raise PTPError(f"{self.t.description}: object 0x{handle:08X}: empty data phase, ObjectInfo said {size}")
         if len(data) != size:
-            raise PTPError(f"{self.t.description}: object 0x{handle:08X}: got {len(data)} bytes, "
-                           f"ObjectInfo said {size}")
+            log.info("%s: object 0x%08X: %d bytes, ObjectInfo said %d; keeping what the camera sent",
+                     self.t.description, handle, len(data), size)
         return data
 
     def get_partial_object(self, op: int, handle: int, offset: int, count: int) -> bytes:

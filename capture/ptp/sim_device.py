@@ -8,11 +8,25 @@ ExposureProgramMode properties, InitiateCapture producing an Association
 GetObjectInfo / GetObject / GetPartialObject / DeleteObject.  With
 ``personality="eos"`` it is a Canon EOS body instead (remote/event mode,
 GetEvent records, SetDevicePropValueEx with APEX×8 codes, capture to PC RAM,
-RemoteReleaseOn/Off, 1 MiB partial reads, TransferComplete, KeepDeviceOn).
+RemoteReleaseOn/Off, 1 MiB partial reads, TransferComplete, KeepDeviceOn);
+``mtp=True`` gives it the MTP personality of newer bodies (VendorExtensionID
+6, Microsoft, with ``canon.com/EOS`` in the extension description).
 Each picture is rendered by :class:`capture.sim.SimCamera` at the commanded
 speed (the marked speed nearest to the property value, shot at its true
 power-of-two time), JPEG-encoded by ``cv2.imencode`` with an EXIF block from
 Pillow whose ExposureTime is the time the shutter really ran.
+
+RAW+JPEG mode (``raw_writer``): every shot also stores a RAW file (format
+DNG, the JPEG's name with ``.DNG``) rendered by a raw-mode (12-bit) twin of
+the sim camera and encoded by ``raw_writer(frame) -> bytes`` — product code
+writes no RAW, so tests pass a DNG writer.  Its ObjectAdded comes
+:data:`RAW_LATE_S` after the JPEG's ObjectAdded and CaptureComplete (the
+larger file reaches the card later, as on bodies that send ObjectAdded
+after CaptureComplete); on an EOS its RequestObjectTransfer shows in the
+GetEvent polled :data:`RAW_LATE_S` or more after the release.  An EOS holds
+its captures in RAM (``ram_slots`` files) until TransferComplete; a release
+that would not fit is answered DeviceBusy, and a new session starts with an
+empty RAM.
 
 :class:`Misbehaviour` switches, each a count of occurrences left: ``busy``
 (answer DeviceBusy), ``disconnect`` (drop the link half-way through the next
@@ -24,7 +38,20 @@ length), ``stall`` (USB: halt the bulk-IN endpoint once), ``stuck_session``
 Transports: :class:`SimPTPIPServer` (127.0.0.1, an ephemeral port, threads
 with socket timeouts; it stops by itself after ``idle_s`` without a client)
 and :class:`FakeUSBDevice` (the subset of ``usb.core.Device`` the USB
-transport calls, with bulk-IN/OUT and interrupt endpoints and ZLPs).
+transport calls, with bulk-IN/OUT and interrupt endpoints and ZLPs).  Its
+bulk-IN reads follow libusb: a read ends when its buffer is full or a short
+packet arrives, and a ZLP that ends a short read is consumed by it — a ZLP
+is a read of its own only after a read that exactly filled its buffer.  It
+answers the Still Image class requests: Cancel (0x64; the camera stops the
+data phase, what its FIFO already holds still arrives, the response is
+dropped, bulk-IN stalls, and Get Device Status says DeviceBusy twice, then
+TransactionCanceled naming the stalled endpoint until its halt is cleared,
+then OK), Device Reset (0x66; pipes flushed, session closed) and Get Device
+Status (0x67); any other control request stalls (``class_cancel=False``: the
+Cancel Request too, as on a camera that does not offer it).
+``unknown_length=True`` sends every data-in container with length
+0xFFFFFFFF (read until a short packet), as some bodies do; ``vendor`` and
+``product`` are the USB ids.
 """
 
 from __future__ import annotations
@@ -38,16 +65,18 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from fractions import Fraction
+from typing import Callable
 
 import cv2
 import numpy as np
 
 from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
+from capture.camera import Frame
 from capture.sim.camera import SimCamera
 
 from . import codes as C
 from .canon import iso_code_to_iso, pack_eos_record, s_to_shutter_code, shutter_code_to_s
-from .container import HEADER, pack_container, params_of, parse_container, unpack_params
+from .container import HEADER, UNKNOWN_LENGTH, pack_container, params_of, parse_container, unpack_params
 from .datasets import FORM_ENUM, DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
 from .errors import PTPDisconnected
 from .ip import PKT, decode_name, encode_name, read_packet, send_packet
@@ -55,6 +84,8 @@ from .ip import PKT, decode_name, encode_name, read_packet, send_packet
 __all__ = ["Misbehaviour", "SimResponder", "SimPTPIPServer", "FakeUSBDevice", "jpeg_with_exif"]
 
 STORAGE_ID = 0x00010001
+#: How long after the JPEG the RAW of a RAW+JPEG shot is announced.
+RAW_LATE_S = 0.1
 _DATA_OUT_OPS = {C.OC_SetDevicePropValue, C.OC_EOS_SetDevicePropValueEx}
 
 
@@ -101,12 +132,18 @@ class SimResponder:
 
     def __init__(self, personality: str = "generic", misbehave: Misbehaviour | None = None, width: int = 160,
                  height: int = 120, scene: str = "window", curve: str = "filmic", seed: int = 0,
-                 serial: str = "SIMPTP-0001") -> None:
+                 serial: str = "SIMPTP-0001", raw_writer: Callable[[Frame], bytes] | None = None,
+                 ram_slots: int = 4, mtp: bool = False) -> None:
         if personality not in ("generic", "eos"):
             raise ValueError(f"unknown personality {personality!r}")
         self.personality = personality
         self.mis = misbehave or Misbehaviour()
         self.sim = SimCamera(scene=scene, width=width, height=height, curve=curve, seed=seed)
+        self.raw_writer = raw_writer
+        self.raw_sim = SimCamera(scene=scene, width=width, height=height, curve=curve, seed=seed,
+                                 raw_bits=12) if raw_writer else None
+        self.ram_slots = int(ram_slots)
+        self.mtp = bool(mtp)
         self.serial = serial
         self.marks = nominal_shutter_speeds(1 / 2000, 30.0, 3)
         self.exp_values = [int(round(m * 1e4)) for m in self.marks]
@@ -120,6 +157,7 @@ class SimResponder:
         self.next_handle = 0x1000
         self.events: queue.Queue[tuple[int, tuple[int, ...]]] = queue.Queue()
         self.eos_queue: list[bytes] = []
+        self.eos_later: list[tuple[float, bytes]] = []  # (due time, GetEvent record)
         self.folder_made = False
         self.deleted: list[int] = []
         self.captured: list[tuple[float, float]] = []  # (commanded marked speed, true time) per picture
@@ -138,12 +176,17 @@ class SimResponder:
             ops += [C.OC_EOS_GetPartialObject, C.OC_EOS_SetDevicePropValueEx, C.OC_EOS_SetRemoteMode,
                     C.OC_EOS_SetEventMode, C.OC_EOS_GetEvent, C.OC_EOS_TransferComplete, C.OC_EOS_PCHDDCapacity,
                     C.OC_EOS_KeepDeviceOn, C.OC_EOS_RemoteReleaseOn, C.OC_EOS_RemoteReleaseOff]
-            return DeviceInfo(100, C.VENDOR_CANON, 100, "", 0, tuple(ops), (), (), (C.OFC_EXIF_JPEG,),
-                              (C.OFC_EXIF_JPEG,), "Canon Inc.", "Canon EOS SimPTP", "1.0", self.serial)
+            vendor, desc = ((C.VENDOR_MICROSOFT, "microsoft.com: 1.0; microsoft.com/WMPPD: 11.0; canon.com/EOS: 1.0")
+                            if self.mtp else (C.VENDOR_CANON, ""))
+            return DeviceInfo(100, vendor, 100, desc, 0, tuple(ops), (), (), (C.OFC_EXIF_JPEG,),
+                              self._formats(), "Canon Inc.", "Canon EOS SimPTP", "1.0", self.serial)
         props = (C.DPC_FNumber, C.DPC_ExposureTime, C.DPC_ExposureProgramMode, C.DPC_ExposureIndex)
         return DeviceInfo(100, 0, 0, "", 0, tuple(ops), (C.EC_ObjectAdded, C.EC_CaptureComplete), props,
-                          (C.OFC_EXIF_JPEG,), (C.OFC_EXIF_JPEG, C.OFC_Association), "hdrcap", "SimPTP",
+                          (C.OFC_EXIF_JPEG,), self._formats() + (C.OFC_Association,), "hdrcap", "SimPTP",
                           "1.0", self.serial)
+
+    def _formats(self) -> tuple[int, ...]:
+        return (C.OFC_EXIF_JPEG, C.OFC_DNG) if self.raw_writer else (C.OFC_EXIF_JPEG,)
 
     def prop_desc(self, prop: int) -> DevicePropDesc | None:
         if prop == C.DPC_ExposureTime:
@@ -158,21 +201,37 @@ class SimResponder:
         return None
 
     # -- capture ------------------------------------------------------------------------
-    def _shoot(self, nominal_s: float, iso: float) -> int:
+    def _shoot(self, nominal_s: float, iso: float) -> list[int]:
+        """Take one picture: the handles of its files (the JPEG, then in RAW+JPEG mode the RAW)."""
         marked = snap_to_supported(nominal_s, self.marks)
         self.sim.set_exposure(marked)
         frame = self.sim.capture()
         t_true = true_time_for_nominal(marked)
         data = jpeg_with_exif(frame.pixels, t_true, iso, self.fnumber / 100, "hdrcap", "SimPTP", self.serial)
         self.captured.append((marked, t_true))
+        handle = self._store(C.OFC_EXIF_JPEG, "JPG", data, frame, 24)
+        if self.raw_sim is None or self.raw_writer is None:
+            return [handle]
+        self.raw_sim.set_exposure(marked)
+        raw = self.raw_sim.capture()
+        return [handle, self._store(C.OFC_DNG, "DNG", self.raw_writer(raw), raw, self.raw_sim.raw_bits,
+                                    name=f"IMG_{handle:04X}")]
+
+    def _store(self, fmt: int, ext: str, data: bytes, frame: Frame, bits: int, name: str = "") -> int:
         handle = self.next_handle
         self.next_handle += 1
         h, w = frame.pixels.shape[:2]
-        info = ObjectInfo(STORAGE_ID, C.OFC_EXIF_JPEG, 0, len(data), image_width=w, image_height=h,
-                          image_bit_depth=24, parent_object=0x100, filename=f"IMG_{handle:04X}.JPG",
+        info = ObjectInfo(STORAGE_ID, fmt, 0, len(data), image_width=w, image_height=h,
+                          image_bit_depth=bits, parent_object=0x100, filename=f"{name or f'IMG_{handle:04X}'}.{ext}",
                           capture_date=datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S"))
         self.objects[handle] = (info, data)
         return handle
+
+    def _post_later(self, code: int, params: tuple[int, ...]) -> None:
+        """Queue an event :data:`RAW_LATE_S` from now."""
+        timer = threading.Timer(RAW_LATE_S, self.events.put, args=((code, params),))
+        timer.daemon = True
+        timer.start()
 
     def _eos_snapshot(self) -> None:
         rec = lambda prop, v: pack_eos_record(C.EOS_EC_PropValueChanged, struct.pack("<II", prop, v))  # noqa: E731
@@ -202,6 +261,9 @@ class SimResponder:
             if not p or p[0] == 0:
                 return C.RC_InvalidParameter, (), None
             self.session = p[0]
+            if self.personality == "eos":  # captures in RAM do not outlive the session
+                self.objects.clear()
+                self.eos_later.clear()
             return OK, (), None
         if not self.session:
             return C.RC_SessionNotOpen, (), None
@@ -237,9 +299,11 @@ class SimResponder:
                 self.next_handle += 1
                 self.objects[fh] = (ObjectInfo(STORAGE_ID, C.OFC_Association, filename="100SIMPT"), b"")
                 self.events.put((C.EC_ObjectAdded, (fh,)))
-            h = self._shoot(self.exposure * 1e-4, self.iso)
-            self.events.put((C.EC_ObjectAdded, (h,)))
+            first, *later = self._shoot(self.exposure * 1e-4, self.iso)
+            self.events.put((C.EC_ObjectAdded, (first,)))
             self.events.put((C.EC_CaptureComplete, ()))
+            for h in later:
+                self._post_later(C.EC_ObjectAdded, (h,))
             return OK, (), None
         if op in (C.OC_GetObjectInfo, C.OC_GetObject, C.OC_DeleteObject, C.OC_GetPartialObject,
                   C.OC_EOS_GetPartialObject, C.OC_EOS_TransferComplete):
@@ -272,6 +336,9 @@ class SimResponder:
             self._eos_snapshot()
             return OK, (), None
         if op == C.OC_EOS_GetEvent:
+            now = time.monotonic()
+            self.eos_queue += [rec for due, rec in self.eos_later if due <= now]
+            self.eos_later = [(due, rec) for due, rec in self.eos_later if due > now]
             out = b"".join(self.eos_queue) + struct.pack("<II", 8, 0)
             self.eos_queue.clear()
             return OK, (), out
@@ -301,16 +368,22 @@ class SimResponder:
         if op == C.OC_EOS_RemoteReleaseOn:
             if self.remote_mode != 1 or self.capture_dest != C.EOS_CAPTUREDEST_PC:
                 return C.RC_GeneralError, (), None
-            h = self._shoot(shutter_code_to_s(self.eos_shutter), iso_code_to_iso(self.eos_iso))
-            info = self.objects[h][0]
-            name = info.filename.encode("ascii") + b"\x00"
-            body = struct.pack("<IIIIII", h, C.OFC_EXIF_JPEG, 0, info.compressed_size, 0, 0)[:0x14] + \
-                struct.pack("<II", info.compressed_size, 0) + name
-            self.eos_queue.append(pack_eos_record(C.EOS_EC_RequestObjectTransfer, body))
+            if len(self.objects) + (2 if self.raw_writer else 1) > self.ram_slots:
+                return C.RC_DeviceBusy, (), None  # RAM full: captures not yet released by TransferComplete
+            first, *later = self._shoot(shutter_code_to_s(self.eos_shutter), iso_code_to_iso(self.eos_iso))
+            self.eos_queue.append(self._transfer_request(first))
+            self.eos_later += [(time.monotonic() + RAW_LATE_S, self._transfer_request(h)) for h in later]
             return OK, (), None
         if op == C.OC_EOS_RemoteReleaseOff:
             return OK, (), None
         return C.RC_OperationNotSupported, (), None
+
+    def _transfer_request(self, h: int) -> bytes:
+        """RequestObjectTransfer record: @8 handle, @0x0C format, @0x14 size, @0x1C name."""
+        info = self.objects[h][0]
+        name = info.filename.encode("ascii") + b"\x00"
+        body = struct.pack("<IIIII", h, info.object_format, 0, info.compressed_size, 0) + name
+        return pack_eos_record(C.EOS_EC_RequestObjectTransfer, body)
 
     def take_event(self, timeout_s: float) -> tuple[int, tuple[int, ...]] | None:
         try:
@@ -536,12 +609,17 @@ class FakeUSBDevice:
     """Stands where a ``usb.core.Device`` would: class-6 interface, EP 0x81 bulk-IN, 0x02 bulk-OUT, 0x83 interrupt."""
 
     EP_IN, EP_OUT, EP_INT = 0x81, 0x02, 0x83
+    #: Bytes of a data phase already in the camera's USB FIFO when a Cancel Request comes (they still arrive).
+    FIFO = 16 * 1024
 
     def __init__(self, responder: SimResponder, packet: int = 512, bus: int = 1, address: int = 7,
-                 kernel_driver: bool = True) -> None:
+                 kernel_driver: bool = True, vendor: int = 0x1D6B, product: int = 0x0104,
+                 unknown_length: bool = False, class_cancel: bool = True) -> None:
         self.r = responder
         self.packet = packet
-        self.bus, self.address, self.idVendor, self.idProduct = bus, address, 0x1D6B, 0x0104
+        self.bus, self.address, self.idVendor, self.idProduct = bus, address, vendor, product
+        self.unknown_length = unknown_length  # data-in containers say length 0xFFFFFFFF (read to a short packet)
+        self.class_cancel = class_cancel  # False: the camera stalls the Cancel Request (offers no cancel)
         self.iManufacturer = self.iProduct = 0
         self.cfg = [_Interface(0, 6, [_Endpoint(self.EP_IN, 2, packet), _Endpoint(self.EP_OUT, 2, packet),
                                       _Endpoint(self.EP_INT, 3, 64)])]
@@ -554,6 +632,9 @@ class FakeUSBDevice:
         self.halts_cleared = 0
         self.resets = 0
         self.class_resets = 0
+        self.cancelled: list[int] = []  # TransactionIDs of the Cancel Requests received
+        self.cancel_polls = 0  # Get Device Status answers of DeviceBusy still to give after a cancel
+        self.cancel_stall = False  # bulk-IN stalled by a cancel (Get Device Status names it)
         self.out_buf = bytearray()
         self.pending_cmd: tuple[int, tuple, int] | None = None
         self.in_q: list[bytes] = []
@@ -576,11 +657,49 @@ class FakeUSBDevice:
     def detach_kernel_driver(self, n: int) -> None:
         self.detached = True
 
-    # control
+    # control: the Still Image class requests (see the module docstring)
     def ctrl_transfer(self, bm, req, value, index, data=None, timeout=None):
+        from usb.core import USBError
+
+        if bm == 0x21 and req == 0x64 and self.class_cancel and data is not None and len(data) == 6 \
+                and struct.unpack_from("<H", bytes(data))[0] == C.EC_CancelTransaction:
+            self.cancelled.append(struct.unpack_from("<I", bytes(data), 2)[0])
+            self._cancel()
+            return 6
         if bm == 0x21 and req == 0x66:
             self.class_resets += 1
-        return 0
+            self._flush()
+            self.r.reset()
+            return 0
+        if bm == 0xA1 and req == 0x67:
+            return bytearray(self._device_status())
+        raise USBError("Pipe error", errno=errno.EPIPE)  # a request the camera does not know stalls ep 0
+
+    def _cancel(self) -> None:
+        """The camera stops the data phase: its FIFO still drains, the rest and the response are dropped."""
+        head = self.in_q[0] if self.in_q and self.in_q[0] else b""
+        self._flush()
+        if head:
+            self.in_q.append(head[: self.FIFO])
+        self.cancel_polls = 2
+        self.halted = self.cancel_stall = True
+
+    def _device_status(self) -> bytes:
+        """Get Device Status data: u16 wLength, u16 code, u32 stalled endpoint addresses."""
+        if self.cancel_polls:
+            self.cancel_polls -= 1
+            return struct.pack("<HH", 4, C.RC_DeviceBusy)
+        if self.cancel_stall and self.halted:
+            return struct.pack("<HHI", 8, C.RC_TransactionCanceled, self.EP_IN)
+        self.cancel_stall = False
+        return struct.pack("<HH", 4, C.RC_OK)
+
+    def _flush(self) -> None:
+        self.in_q.clear()
+        self.out_buf.clear()
+        self.pending_cmd = None
+        self.halted = self.cancel_stall = False
+        self.cancel_polls = 0
 
     def clear_halt(self, ep: int) -> None:
         self.halted = False
@@ -589,9 +708,7 @@ class FakeUSBDevice:
     def reset(self) -> None:
         self.resets += 1
         self.dead = False
-        self.in_q.clear()
-        self.out_buf.clear()
-        self.pending_cmd = None
+        self._flush()
         self.r.reset()
 
     # bulk/interrupt
@@ -632,6 +749,8 @@ class FakeUSBDevice:
         m = self.r.mis
         if out is not None:
             blob = pack_container(C.CT_DATA, op, tid, out)
+            if self.unknown_length:
+                blob = struct.pack("<I", UNKNOWN_LENGTH) + blob[4:]
             if m.wrong_length and self.r.is_download(op):
                 m.wrong_length -= 1
                 blob = struct.pack("<I", len(blob) + 100) + blob[4:]  # claims 100 bytes that never come
@@ -676,6 +795,8 @@ class FakeUSBDevice:
             self.in_q[0] = rest
         else:
             self.in_q.pop(0)
+            if head and n < size and self.in_q and self.in_q[0] == b"":
+                self.in_q.pop(0)  # libusb: the ZLP that ends a short read belongs to that read
         return bytearray(out)
 
 

@@ -7,15 +7,32 @@ interface is detached before claiming.  Containers are
 :mod:`capture.ptp.container`; a data phase whose length is a multiple of
 wMaxPacketSize is terminated by a zero-length packet, and a stray ZLP at the
 start of a read is skipped (libgphoto2 ``usb.c`` L189-191, L216-219).  A
-data container with length 0xFFFFFFFF is read until a short packet.
+data container with length 0xFFFFFFFF is read until a short packet.  Reads
+follow libusb: a bulk read ends when its buffer is full or a short packet
+(a ZLP included) arrives, and the ZLP that ends a short read is consumed by
+it, so a read that returns less than it asked for ended the transfer; a ZLP
+is only seen as a read of its own after a read that exactly filled its
+buffer.
 
 Recovery (documented behaviour): a stalled endpoint (EPIPE) is cleared with
 CLEAR_FEATURE(HALT) and the transfer retried once (``usb.c`` L87-93,
 L224-230); :meth:`USBTransport.reset` sends the class Device Reset Request
 (0x66) and resets the port — :class:`~capture.ptp.session.PTPSession` uses it
-when OpenSession keeps failing.  When another process has claimed the
-interface (EBUSY), :class:`~capture.ptp.errors.PTPDeviceHeld` names it, found
-by scanning ``/proc/*/fd`` for the device node ``/dev/bus/usb/BBB/DDD``.
+when OpenSession keeps failing.  A transaction that fails half-way (a
+protocol error or a timeout) leaves the rest of its data phase and its
+response in the pipe; :meth:`USBTransport.transaction` then follows the Still
+Image class's cancellation (USB Still Image Capture Device Definition §5.2.1,
+§5.2.4; libgphoto2 ``usb.c`` L628-688): Cancel Request (0x64, data u16 0x4001
+CancelTransaction + u32 TransactionID), Get Device Status (0x67) polled until
+OK (clearing the endpoints it reports as stalled), then the bulk-IN pipe
+drained until a read times out.  A camera that refuses the cancel or stays
+busy gets the Device Reset Request (0x66) and a second drain; a pipe that is
+still not quiet after that is marked :attr:`USBTransport.dirty`, and
+:meth:`~capture.ptp.session.PTPSession.close` then sends no CloseSession into
+it.  Claiming the interface drains the pipe the same way (until a read times
+out, not a fixed count).  When another process has claimed the interface
+(EBUSY), :class:`~capture.ptp.errors.PTPDeviceHeld` names it, found by
+scanning ``/proc/*/fd`` for the device node ``/dev/bus/usb/BBB/DDD``.
 
 URIs: ``ptp-usb://`` (the first PTP device), ``ptp-usb://VVVV:PPPP`` (USB
 vendor:product in hex), ``ptp-usb://BUS/ADDRESS`` (decimal).
@@ -24,7 +41,10 @@ vendor:product in hex), ``ptp-usb://BUS/ADDRESS`` (decimal).
 from __future__ import annotations
 
 import errno
+import logging
 import os
+import struct
+import time
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +53,8 @@ from .container import HEADER, UNKNOWN_LENGTH, pack_container, params_of, parse_
 from .errors import PTPDeviceHeld, PTPDisconnected, PTPError, PTPProtocolError, PTPTimeout
 from .session import Event, Response
 
+log = logging.getLogger("hdrcap.ptp")
+
 __all__ = ["USBTransport", "find_ptp_devices", "processes_holding", "device_node", "select_device",
            "PTP_INTERFACE_CLASS"]
 
@@ -40,8 +62,11 @@ PTP_INTERFACE_CLASS = 6
 READLEN = 512 * 1024  # bulk read size (libgphoto2 usb.c L239)
 NORMAL_TIMEOUT_MS = 20_000  # library.c L56
 CAPTURE_TIMEOUT_MS = 100_000  # library.c L58
-REQ_CANCEL, REQ_DEVICE_RESET = 0x64, 0x66
-_CLASS_INTERFACE_OUT = 0x21
+REQ_CANCEL, REQ_DEVICE_RESET, REQ_GET_DEVICE_STATUS = 0x64, 0x66, 0x67
+DRAIN_QUIET_MS = 100  # a drain ends at the first read that waits this long for nothing
+DRAIN_BUDGET_S = 10.0  # … or gives up after this long (a camera that keeps sending)
+STATUS_WAIT_S = 3.0  # Get Device Status is polled this long for OK after a cancel or reset
+_CLASS_INTERFACE_OUT, _CLASS_INTERFACE_IN = 0x21, 0xA1
 _SLOW_OPS = {C.OC_InitiateCapture, C.OC_GetObject, C.OC_GetPartialObject, C.OC_EOS_GetPartialObject,
              C.OC_EOS_RemoteReleaseOn}
 
@@ -134,8 +159,12 @@ class USBTransport:
         self.dev = dev
         self.timeout_ms, self.capture_timeout_ms = int(timeout_ms), int(capture_timeout_ms)
         self.description = f"ptp-usb://{int(dev.bus)}/{int(dev.address)}"
+        self.usb_vendor = int(getattr(dev, "idVendor", 0) or 0)
         self.halts_cleared = 0
         self.resets = 0
+        self.cancels = 0
+        #: True when a failed transaction left bytes in the pipe that neither a cancel nor a reset cleared.
+        self.dirty = False
         self._setup()
 
     # -- setup ---------------------------------------------------------------
@@ -175,16 +204,100 @@ class USBTransport:
             u.claim_interface(self.dev, self.intf)
         except self.usb.core.USBError as exc:
             self._raise_claim(exc)
-        self._drain()
+        if not self._drain():
+            log.warning("%s: bulk-IN pipe still busy after %g s of draining; sending Device Reset Request",
+                        self.description, DRAIN_BUDGET_S)
+            self._class_out(REQ_DEVICE_RESET)
+            if not (self._wait_idle() and self._drain()):
+                raise PTPDisconnected(f"{self.description}: the camera stays busy or keeps sending on bulk-IN after "
+                                      "a Device Reset Request (unplug it or switch it off and on)")
 
-    def _drain(self) -> None:
-        """Drop whatever a previous, broken transaction left in the bulk-IN pipe (bounded)."""
-        for _ in range(16):
+    def _drain(self) -> bool:
+        """Read and drop bulk-IN until a read times out (True), or False after :data:`DRAIN_BUDGET_S`.
+
+        What a broken transaction left behind (the rest of a data phase, its
+        response) is dropped; a stall is cleared on the way; other USB errors
+        raise :class:`PTPDisconnected`.
+        """
+        deadline = time.monotonic() + DRAIN_BUDGET_S
+        dropped = 0
+        while time.monotonic() < deadline:
             try:
-                if not len(self.dev.read(self.ep_in.bEndpointAddress, READLEN, 50)):
-                    continue
-            except self.usb.core.USBError:
+                dropped += len(self.dev.read(self.ep_in.bEndpointAddress, READLEN, DRAIN_QUIET_MS))
+            except self.usb.core.USBTimeoutError:
+                if dropped:
+                    log.info("%s: dropped %d stale bytes from bulk-IN", self.description, dropped)
+                return True
+            except self.usb.core.USBError as exc:
+                if exc.errno != errno.EPIPE:
+                    raise PTPDisconnected(f"{self.description}: USB transfer failed while draining: {exc}") from None
+                self.dev.clear_halt(self.ep_in.bEndpointAddress)
+                self.halts_cleared += 1
+        return False
+
+    # -- class requests (USB Still Image Capture Device Definition §5.2) -----------
+    def _class_out(self, request: int, data: bytes | None = None) -> bool:
+        """A class request to the interface (Cancel 0x64, Device Reset 0x66); False where the camera refuses it."""
+        try:
+            self.dev.ctrl_transfer(_CLASS_INTERFACE_OUT, request, 0, self.intf, data, self.timeout_ms)
+            return True
+        except self.usb.core.USBError:
+            return False
+
+    def device_status(self) -> tuple[int, tuple[int, ...]] | None:
+        """Get Device Status (0x67): ``(code, stalled endpoint addresses)``, None where it is not offered.
+
+        Data: u16 wLength, u16 Code (a PTP response code: OK, DeviceBusy …),
+        then u32 endpoint addresses the host must clear a halt on (§5.2.4).
+        """
+        try:
+            raw = bytes(self.dev.ctrl_transfer(_CLASS_INTERFACE_IN, REQ_GET_DEVICE_STATUS, 0, self.intf, 64,
+                                               self.timeout_ms))
+        except self.usb.core.USBError:
+            return None
+        if len(raw) < 4:
+            return None
+        length, code = struct.unpack_from("<HH", raw)
+        n = max(min(length, len(raw)) - 4, 0) // 4
+        return code, struct.unpack_from(f"<{n}I", raw, 4)
+
+    def _wait_idle(self) -> bool:
+        """Poll Get Device Status until OK with no stalled endpoint (clearing those it names); False on timeout."""
+        deadline = time.monotonic() + STATUS_WAIT_S
+        while True:
+            status = self.device_status()
+            if status is None:  # not offered: the drain alone has to tell
+                return True
+            code, stalled = status
+            for ep in stalled:
+                try:
+                    self.dev.clear_halt(ep & 0xFF)
+                    self.halts_cleared += 1
+                except self.usb.core.USBError:
+                    return False
+            if code == C.RC_OK and not stalled:
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+
+    def _abort(self, tid: int, exc: Exception) -> None:
+        """Return the pipes to idle after transaction ``tid`` failed half-way (module docstring, Recovery).
+
+        Never raises: the error that led here is the one to report.
+        """
+        self.cancels += 1
+        log.warning("%s: %s; cancelling transaction %d", self.description, exc, tid)
+        try:
+            if (self._class_out(REQ_CANCEL, struct.pack("<HI", C.EC_CancelTransaction, tid))
+                    and self._wait_idle() and self._drain()):
+                self.dirty = False
                 return
+            log.warning("%s: cancel did not clear the pipe; sending Device Reset Request", self.description)
+            self._class_out(REQ_DEVICE_RESET)
+            self.dirty = not (self._wait_idle() and self._drain())
+        except Exception:  # a camera that drops off the bus now: the next call reports that
+            self.dirty = True
 
     def _raise_claim(self, exc: Exception) -> None:
         if getattr(exc, "errno", None) in (errno.EBUSY, errno.EACCES, errno.EPERM):
@@ -227,28 +340,28 @@ class USBTransport:
         return bytes(self._io(self.dev.read, self.ep_in, size, timeout_ms))
 
     def _read_container(self, max_data: int, timeout_ms: int) -> tuple[int, int, int, bytes]:
+        """One container from bulk-IN; a read that returns less than it asked for ended the transfer (libusb)."""
         buf = self._read(READLEN, timeout_ms)
-        if not buf:  # stray ZLP from the previous transfer
+        if not buf:  # the ZLP after a previous transfer that exactly filled its last read
             buf = self._read(READLEN, timeout_ms)
         length, ctype, code, tid = parse_header(buf, max_length=max_data + HEADER.size)
         out = bytearray(buf)
+        ended = len(buf) < READLEN
         if length == UNKNOWN_LENGTH:
-            last = len(buf)
-            while last == READLEN or (last and last % self.packet == 0):
+            while not ended:
                 chunk = self._read(READLEN, timeout_ms)
-                last = len(chunk)
+                ended = len(chunk) < READLEN
                 out += chunk
                 if len(out) > max_data + HEADER.size:
                     raise PTPProtocolError(f"{self.description}: open-ended data phase exceeds {max_data} bytes")
         else:
-            short = len(buf) % self.packet != 0  # a short packet ends the transfer
             while len(out) < length:
-                want = min(READLEN, length - len(out))
-                chunk = b"" if short else self._read(-(-want // self.packet) * self.packet, timeout_ms)
-                short = len(chunk) % self.packet != 0
-                if not chunk:
+                if ended:
                     raise PTPProtocolError(f"{self.description}: container announced {length} bytes, transfer "
                                            f"ended after {len(out)}")
+                want = -(-min(READLEN, length - len(out)) // self.packet) * self.packet
+                chunk = self._read(want, timeout_ms)
+                ended = len(chunk) < want
                 out += chunk
             if len(out) != length:
                 raise PTPProtocolError(f"{self.description}: container length field {length}, "
@@ -258,6 +371,15 @@ class USBTransport:
     # -- Transport -------------------------------------------------------------
     def transaction(self, op: int, params: tuple[int, ...], tid: int, data_out: bytes | None,
                     max_data: int) -> Response:
+        """One transaction; a protocol error or timeout half-way cancels it (:meth:`_abort`) before it is raised."""
+        try:
+            return self._transaction(op, params, tid, data_out, max_data)
+        except (PTPProtocolError, PTPTimeout) as exc:
+            self._abort(tid, exc)
+            raise
+
+    def _transaction(self, op: int, params: tuple[int, ...], tid: int, data_out: bytes | None,
+                     max_data: int) -> Response:
         timeout = self.capture_timeout_ms if op in _SLOW_OPS else self.timeout_ms
         self._write(pack_container(C.CT_COMMAND, op, tid, params_of(*params)), timeout)
         if data_out is not None:
@@ -301,10 +423,8 @@ class USBTransport:
     def reset(self) -> None:
         """Class Device Reset Request (0x66), then a USB port reset and a fresh claim."""
         self.resets += 1
-        try:
-            self.dev.ctrl_transfer(_CLASS_INTERFACE_OUT, REQ_DEVICE_RESET, 0, self.intf, None, self.timeout_ms)
-        except self.usb.core.USBError:
-            pass
+        self._class_out(REQ_DEVICE_RESET)
+        self.dirty = False
         try:
             self.dev.reset()
         except self.usb.core.USBError as exc:
