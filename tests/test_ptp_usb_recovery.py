@@ -1,39 +1,47 @@
-"""PTP over USB: libusb read semantics (ZLPs, open-ended data phases) and recovery from a data phase broken half-way."""
+"""PTP over USB: libusb read semantics (ZLPs, open-ended data phases), recovery from a data phase broken half-way,
+and downloads (GetObject, GetPartialObject, EOS 0x9107) of objects whose announced size is wrong."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import pytest
 
+from capture.camera import open_camera
 from capture.ptp import codes as C
 from capture.ptp import open_ptp_usb
 from capture.ptp.errors import PTPProtocolError
 from capture.ptp.session import PTPSession, Response
-from capture.ptp.sim_device import FakeUSBDevice, SimResponder
+from capture.ptp.sim_device import FakeUSBDevice, SimPTPIPServer, SimResponder
 from capture.ptp.usb import USBTransport
 
 BIG = 20 * 1024 * 1024  # a RAW-sized object: more than the 16 × 512 KiB the old re-claim drain could drop
 
 
 class BigObjects(SimResponder):
-    """A body whose pictures are ``BIG`` bytes (the JPEG plus trailing data) and whose ObjectInfo CompressedSize
-    is ``understate`` bytes short of that; it offers no GetPartialObject, so downloads are one GetObject."""
+    """A body whose pictures are ``size`` bytes (the JPEG plus trailing data, ``files[handle]``) and whose ObjectInfo
+    CompressedSize (and EOS RequestObjectTransfer size) is ``understate`` bytes short of that (negative: too large);
+    without ``partial`` it offers no GetPartialObject, so downloads are one GetObject."""
 
-    def __init__(self, understate: int, **kw) -> None:
+    def __init__(self, understate: int, size: int = BIG, partial: bool = False, **kw) -> None:
         super().__init__(**kw)
-        self.understate = understate
+        self.understate, self.size, self.partial = understate, size, partial
+        self.files: dict[int, bytes] = {}
 
     def _shoot(self, nominal_s: float, iso: float) -> list[int]:
         handles = super()._shoot(nominal_s, iso)
         for h in handles:
             info, blob = self.objects[h]
-            big = blob + bytes(BIG - len(blob))
+            big = blob + bytes(self.size - len(blob))
             self.objects[h] = (replace(info, compressed_size=len(big) - self.understate), big)
+            self.files[h] = big
         return handles
 
     def device_info(self):
         info = super().device_info()
+        if self.partial:
+            return info
         return replace(info, operations=tuple(op for op in info.operations if op != C.OC_GetPartialObject))
 
 
@@ -151,3 +159,102 @@ def test_close_sends_no_close_session_into_a_dirty_pipe():
     s.session_id = 1
     s.close()
     assert t.ops == [C.OC_CloseSession]
+
+
+# -- GetPartialObject (generic 0x101B, EOS 0x9107) with a wrong object size --------------------------------------------
+ODD = (5 << 20) + 777  # not a whole number of 1 MiB chunks
+_PARTIAL_OP = {"generic": C.OC_GetPartialObject, "eos": C.OC_EOS_GetPartialObject}
+
+
+def _recording(cam) -> list[tuple[int, bytes]]:
+    """Wrap the driver's download: every ``(handle, bytes)`` it hands on."""
+    got: list[tuple[int, bytes]] = []
+    real = cam.driver.download
+
+    def download(handle: int):
+        data, name = real(handle)
+        got.append((handle, data))
+        return data, name
+    cam.driver.download = download
+    return got
+
+
+def _capture_one(resp: BigObjects, uri: str = "ptp-usb://?timeout=0.5", dev: FakeUSBDevice | None = None):
+    cam = open_ptp_usb(uri, devices=[dev or FakeUSBDevice(resp)])
+    try:
+        got = _recording(cam)
+        cam.set_exposure(1 / 60)
+        assert cam.capture().pixels.shape == (120, 160, 3)
+        assert cam.recoveries == 0
+        return got
+    finally:
+        cam.close()
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+@pytest.mark.parametrize("understate", [16, -16, -(3 << 20)], ids=["16-short", "16-long", "3MiB-long"])
+def test_partial_download_with_a_wrong_object_size_is_the_whole_file(personality, understate, caplog):
+    # too small: reading goes on past the size until a chunk comes back short (before: 16 bytes silently cut off);
+    # too large: the first short chunk ends it (before: an "empty partial read" error, a reconnect, a failed capture)
+    resp = BigObjects(understate=understate, size=ODD, partial=True, personality=personality)
+    with caplog.at_level(logging.WARNING, logger="hdrcap.ptp"):
+        [(handle, data)] = _capture_one(resp)
+    assert data == resp.files[handle]
+    assert resp.ops.count(_PARTIAL_OP[personality]) == 6  # five whole chunks, then the short one: no looping
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING and r.name == "hdrcap.ptp"]
+    assert len(warned) == 1 and f"{ODD} bytes" in warned[0].getMessage()
+    assert str(ODD - understate) in warned[0].getMessage()
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+def test_partial_download_of_a_correct_size_warns_of_nothing(personality, caplog):
+    resp = BigObjects(understate=0, size=ODD, partial=True, personality=personality)
+    with caplog.at_level(logging.WARNING, logger="hdrcap.ptp"):
+        [(handle, data)] = _capture_one(resp)
+    assert data == resp.files[handle]
+    assert resp.ops.count(_PARTIAL_OP[personality]) == 6  # the short last chunk ends it: no extra read
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING and r.name == "hdrcap.ptp"]
+
+
+class RejectsReadAtEnd(BigObjects):
+    """GetPartialObject at or past the end of the object is answered InvalidParameter (not an empty data phase)."""
+
+    def _handle(self, op, p, data):
+        if op in (C.OC_GetPartialObject, C.OC_EOS_GetPartialObject) and len(p) >= 3 and p[0] in self.objects:
+            if p[1] >= len(self.objects[p[0]][1]):
+                return C.RC_InvalidParameter, (), None
+        return super()._handle(op, p, data)
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+@pytest.mark.parametrize("responder", [BigObjects, RejectsReadAtEnd])
+def test_partial_download_of_whole_chunks_ends_at_the_size(personality, responder):
+    # 4 MiB exactly: every chunk is whole, so one more read (at the size) must show nothing follows; a camera
+    # that answers it with an error instead of an empty data phase has given the whole object all the same
+    resp = responder(understate=0, size=4 << 20, partial=True, personality=personality)
+    [(handle, data)] = _capture_one(resp)
+    assert data == resp.files[handle]
+    assert resp.ops.count(_PARTIAL_OP[personality]) == 5
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+def test_partial_download_far_beyond_the_size_is_refused(personality):
+    # the size says 2 MiB, the camera goes on sending: refused at object_limit (2 + 1 MiB), as the GetObject path
+    resp = BigObjects(understate=ODD - (2 << 20), size=ODD, partial=True, personality=personality)
+    cam = open_ptp_usb("ptp-usb://?timeout=0.5", devices=[FakeUSBDevice(resp)])
+    try:
+        cam.set_exposure(1 / 60)
+        with pytest.raises(PTPProtocolError, match="exceeds"):
+            cam.capture()
+        assert resp.ops.count(_PARTIAL_OP[personality]) == 2 * 4  # 3 whole chunks + 1 byte, twice (one reconnect)
+    finally:
+        cam.close()
+
+
+def test_partial_download_over_ptpip_with_a_short_object_info():
+    resp = BigObjects(understate=16, size=ODD, partial=True)
+    with SimPTPIPServer(resp) as srv, open_camera(srv.uri) as cam:
+        got = _recording(cam)
+        assert cam.capture().pixels.shape == (120, 160, 3)
+        [(handle, data)] = got
+        assert data == resp.files[handle] and cam.recoveries == 0

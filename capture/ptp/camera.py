@@ -8,8 +8,10 @@ enumeration (or small range) is the list of supported shutter speeds (Bulb
 SetDevicePropValue, InitiateCapture(0, 0), wait for ObjectAdded (an
 Association, i.e. a new DCIM folder, is skipped) and CaptureComplete in
 either order, GetObjectInfo, GetObject (GetPartialObject in 1 MiB chunks for
-objects over 1 MiB when offered), DeleteObject.  Canon EOS bodies take the
-:mod:`capture.ptp.canon` path instead.
+objects over 1 MiB when offered), DeleteObject.  Either way the camera's data
+phases decide how long the file is; the ObjectInfo size only caps it
+(:mod:`capture.ptp.session`), as cameras report wrong sizes.  Canon EOS
+bodies take the :mod:`capture.ptp.canon` path instead.
 
 RAW+JPEG (two ObjectAdded per shot, python-gphoto2's "two FILE_ADDED"; some
 Nikons send one after CaptureComplete): every file's ObjectAdded is
@@ -349,16 +351,10 @@ class GenericDriver:
         if size <= 0 or size > MAX_OBJECT:
             raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X} has implausible size {size}")
         if size > CHUNK and self.s.supports(C.OC_GetPartialObject):
-            data = bytearray()
-            while len(data) < size:
-                part = self.s.get_partial_object(C.OC_GetPartialObject, handle, len(data), min(CHUNK, size - len(data)))
-                if not part:
-                    raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: empty partial read at {len(data)}")
-                data += part
-            if len(data) != size:
-                raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: {len(data)} bytes, expected {size}")
-            return bytes(data), info.filename or f"object-{handle:08X}"
-        return self.s.get_object(handle, size), info.filename or f"object-{handle:08X}"
+            data = self.s.get_partial_chunks(C.OC_GetPartialObject, handle, size, CHUNK)
+        else:
+            data = self.s.get_object(handle, size)
+        return data, info.filename or f"object-{handle:08X}"
 
     def dispose(self, handle: int, others: Sequence[int] = ()) -> list[int]:
         """DeleteObject for the frame's file, then for the shot's other files; the handles deleted."""

@@ -16,8 +16,10 @@ and poll until AvailableShots (0xD11B) > 0.  Shutter (0xD102) and ISO
 code 0x48 = 100, +8 per stop.  Release: RemoteReleaseOn(3, 1) (full press,
 manual focus), RemoteReleaseOff(3); poll GetEvent for
 RequestObjectTransfer (0xC186: @8 handle, @0x0C format, @0x14 size, @0x1C
-name); download with GetPartialObject (0x9107) in 1 MiB chunks, then
-TransferComplete(handle), which frees the camera's RAM.  KeepDeviceOn
+name); download with GetPartialObject (0x9107) in 1 MiB chunks until one
+comes back short (the record's size only caps it, as the ObjectInfo size
+does on the generic path: :meth:`~capture.ptp.session.PTPSession.get_partial_chunks`),
+then TransferComplete(handle), which frees the camera's RAM.  KeepDeviceOn
 (0x911D) is sent before an operation when the camera was idle for 10 s.
 
 RAW+JPEG: one release gives a RequestObjectTransfer per file.  Every one
@@ -58,6 +60,7 @@ __all__ = ["is_eos", "GRACE_S", "shutter_code_to_s", "s_to_shutter_code", "iso_c
 log = logging.getLogger("hdrcap.ptp")
 
 KEEPALIVE_S = 10.0
+CHUNK = 1 << 20  # 0x9107 reads ("the EOS R does not like 5MB", library.c L4600-4623)
 #: How long further files of one shot (RAW+JPEG) are awaited after the latest one (on the generic path: and after
 #: CaptureComplete) while the number of files per shot is not known yet.
 GRACE_S = 1.0
@@ -260,19 +263,12 @@ class EOSDriver:
         size, name = self._sizes[handle]
         if size <= 0 or size > (1 << 30):
             raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X} has implausible size {size}")
-        data = bytearray()
-        while len(data) < size:
-            n = min(1 << 20, size - len(data))
-            part = self._op(C.OC_EOS_GetPartialObject, handle, len(data), n, max_data=n).data
-            if not part:
-                raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: empty partial read at {len(data)}")
-            data += part
-        if len(data) != size:
-            raise PTPProtocolError(f"{self.uri}: object 0x{handle:08X}: {len(data)} bytes, expected {size}")
+        data = self.s.get_partial_chunks(C.OC_EOS_GetPartialObject, handle, size, CHUNK,
+                                         source="RequestObjectTransfer", request=self._op)
         self._op(C.OC_EOS_TransferComplete, handle)
         for other in self.others:
             self._release(other)
-        return bytes(data), name or f"IMG_{handle:04X}.JPG"
+        return data, name or f"IMG_{handle:04X}.JPG"
 
     def dispose(self, handle: int, others: Sequence[int] = ()) -> list[int]:
         """Nothing left to delete: TransferComplete released the RAM captures (all of them are returned)."""

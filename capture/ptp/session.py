@@ -22,6 +22,17 @@ Recovery policy (the documented behaviour):
   ``ptp_getobject`` does); the ObjectInfo size only caps it, with slack
   (:func:`object_limit`), so an ObjectInfo a few bytes off does not fail a
   download half-way through its data phase.
+* **GetPartialObject** (0x101B; Canon EOS 0x9107) in chunks
+  (:meth:`PTPSession.get_partial_chunks`): each data phase's own length
+  decides, as for GetObject — a full chunk is asked for every time, and the
+  first one that comes back short (an empty one included) ends the object,
+  so an ObjectInfo size that is too small does not cut the file short and
+  one that is too large does not make it read on.  The same
+  :func:`object_limit` caps the total; an object that ends exactly on a chunk
+  boundary costs one more read at its end, and an error answer to that read
+  (some bodies refuse an offset at the end instead of sending nothing) is
+  taken as the end once the announced size has arrived.  A total that
+  differs from the announced size is logged as a warning.
 """
 
 from __future__ import annotations
@@ -30,12 +41,12 @@ import logging
 import struct
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Protocol
 
 from . import codes as C
 from .container import MAX_CONTAINER
 from .datasets import DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
-from .errors import PTPDeviceBusy, PTPError, PTPResponseError
+from .errors import PTPDeviceBusy, PTPError, PTPProtocolError, PTPResponseError
 
 log = logging.getLogger("hdrcap.ptp")
 
@@ -194,6 +205,47 @@ class PTPSession:
 
     def get_partial_object(self, op: int, handle: int, offset: int, count: int) -> bytes:
         return self.request(op, handle, offset, count, max_data=count).data
+
+    def get_partial_chunks(self, op: int, handle: int, size: int, chunk: int, source: str = "ObjectInfo",
+                           request: Callable[..., Response] | None = None) -> bytes:
+        """A whole object by GetPartialObject-style reads (``op`` 0x101B or EOS 0x9107; params handle, offset,
+        max bytes) of ``chunk`` bytes, until one comes back short (module docstring).
+
+        ``size`` is what ``source`` (ObjectInfo, an EOS RequestObjectTransfer) announced; it only caps the total,
+        with :func:`object_limit`.  ``request`` replaces :meth:`request` (the EOS driver's keep-alive wrapper).
+        """
+        req = request or self.request
+        where = f"{self.t.description}: object 0x{handle:08X}"
+        limit = object_limit(size)
+        data = bytearray()
+        while True:
+            offset = len(data)
+            n = min(int(chunk), limit + 1 - offset)  # one byte past the cap: more than the cap is an error
+            try:
+                resp = req(op, handle, offset, n, max_data=n)
+            except PTPResponseError as exc:
+                # the read at the end of an object of whole chunks, refused rather than answered empty
+                if offset == 0 or offset != size or exc.code in (C.RC_SessionNotOpen, C.RC_DeviceBusy):
+                    raise
+                log.info("%s: read at its end (offset %d) answered %s; taking the %d bytes as the object",
+                         where, offset, C.response_name(exc.code), offset)
+                break
+            part = resp.data
+            if len(part) > n:  # the transports refuse this already; never accept more than was asked for
+                raise PTPProtocolError(f"{where}: partial read at {offset} gave {len(part)} bytes, asked for {n}")
+            if resp.params and resp.params[0] != len(part):  # param 1: the bytes the camera says it sent
+                log.info("%s: partial read at %d: response says %d bytes, data phase has %d; keeping the data",
+                         where, offset, resp.params[0], len(part))
+            data += part
+            if len(data) > limit:
+                raise PTPProtocolError(f"{where}: the partial reads' data exceeds {limit} bytes, {source} said {size}")
+            if len(part) < n:
+                break
+        if not data:
+            raise PTPProtocolError(f"{where}: empty partial read at offset 0, {source} said {size}")
+        if len(data) != size:
+            log.warning("%s: %d bytes, %s said %d; keeping what the camera sent", where, len(data), source, size)
+        return bytes(data)
 
     def delete_object(self, handle: int) -> None:
         self.request(C.OC_DeleteObject, handle, 0)
