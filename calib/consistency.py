@@ -95,8 +95,9 @@ def bracket_consistency(
 
     ``frames`` uint8 ``H x W x 3`` (or grey), ``times_s`` seconds,
     ``inverse_response`` ``(3, 256)``, ``offsets`` per-frame ``(dx, dy)`` or
-    None.  Raises ``ValueError`` for bad input or when no pair has a
-    well-exposed co-located pixel.
+    None; ``max_pixels`` (an integer >= 1) the most pixels visited per frame
+    (a regular stride grid beyond).  Raises ``ValueError`` for bad input or
+    when no pair has a well-exposed co-located pixel.
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
@@ -109,6 +110,8 @@ def bracket_consistency(
             raise ValueError(f"got {len(flist)} frames but {len(offs)} offsets")
     if not 0 < lo < hi < 255:
         raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
+        raise ValueError(f"max_pixels must be an integer >= 1, got {max_pixels!r}")
     log_inv = np.log2(inv)
     h, w = flist[0].shape[:2]
     stride = max(1, int(np.ceil(np.sqrt(h * w / max_pixels))))

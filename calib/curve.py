@@ -17,9 +17,10 @@ Files
 * CSV with header ``code,r,g,b`` and 256 rows ``z, inv_r(z), inv_g(z),
   inv_b(z)`` for ``z = 0..255`` (written with Python's shortest round-trip
   ``repr``, so a save/load round trip is bit-exact).
-* ``.npy`` of shape ``(3, 256)`` (RGB, this package's layout) or
-  ``(256, 1, 3)`` (OpenCV's ``CalibrateDebevec`` output, **BGR** channel
-  order; converted to RGB on load).
+* ``.npy`` of shape ``(3, 256)`` (RGB, this package's layout, what
+  :func:`save_curve` writes for a ``.npy`` name) or ``(256, 1, 3)`` (OpenCV's
+  ``CalibrateDebevec`` output, **BGR** channel order; converted to RGB on
+  load); real numbers only.
 
 Loaded curves are re-normalised at code 128 (a no-op for curves this package
 wrote).
@@ -46,6 +47,9 @@ CSV_HEADER = ("code", "r", "g", "b")
 __all__ = [
     "NORM_CODE",
     "ResponseCurve",
+    "atomic_write_bytes",
+    "curve_csv_text",
+    "curve_npy_bytes",
     "load_curve",
     "normalise_inverse",
     "save_curve",
@@ -146,12 +150,28 @@ class ResponseCurve:
         return np.log(self.inverse)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same directory + os.replace."""
+def _read_umask() -> int:
+    # read once at import: os.umask is process-wide, so toggling it later could race other threads
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same directory + ``os.replace``.
+
+    ``path`` either keeps its old content or gets all of ``data``; on any error the temp file is
+    removed and the error (``OSError`` for the file system's) propagates. The file gets the
+    permissions a plain ``open()`` would give (0666 less the umask), not ``mkstemp``'s owner-only 0600.
+    """
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
+        os.fchmod(fd, 0o666 & ~_UMASK)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -163,19 +183,34 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def save_curve(curve: ResponseCurve, path: str | os.PathLike[str]) -> None:
-    """Save ``curve.inverse`` as CSV ``code,r,g,b`` (256 rows), atomically.
-
-    Only the curve itself is stored; ``method``/``residual``/``summary`` are not.
-    """
-    p = Path(path)
+def curve_csv_text(curve: ResponseCurve) -> str:
+    """The CSV form: header ``code,r,g,b`` and 256 rows, shortest round-trip ``repr`` (bit-exact)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_HEADER)
     inv = curve.inverse
     for z in range(N_CODES):
         w.writerow([z] + [repr(float(inv[c, z])) for c in range(N_CHANNELS)])
-    _atomic_write_text(p, buf.getvalue())
+    return buf.getvalue()
+
+
+def curve_npy_bytes(curve: ResponseCurve) -> bytes:
+    """The ``.npy`` form: ``(3, 256)`` float64 RGB, this package's layout (bit-exact round trip)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(curve.inverse, dtype=np.float64), allow_pickle=False)
+    return buf.getvalue()
+
+
+def save_curve(curve: ResponseCurve, path: str | os.PathLike[str]) -> None:
+    """Save ``curve.inverse`` atomically: ``.npy`` → ``(3, 256)`` float64 RGB, any other name → CSV ``code,r,g,b``.
+
+    Only the curve itself is stored; ``method``/``residual``/``summary`` are not.
+    """
+    p = Path(path)
+    if p.suffix.lower() == ".npy":
+        atomic_write_bytes(p, curve_npy_bytes(curve))
+    else:
+        atomic_write_bytes(p, curve_csv_text(curve).encode("utf-8"))
 
 
 def _read_csv(p: Path) -> NDArray[np.float64]:
@@ -183,7 +218,10 @@ def _read_csv(p: Path) -> NDArray[np.float64]:
         text = p.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"{p}: cannot read curve file: {exc}") from exc
-    rows = [r for r in csv.reader(io.StringIO(text)) if r and any(x.strip() for x in r)]
+    try:
+        rows = [r for r in csv.reader(io.StringIO(text)) if r and any(x.strip() for x in r)]
+    except csv.Error as exc:
+        raise ValueError(f"{p}: not a CSV curve file ({exc})") from None
     if not rows:
         raise ValueError(f"{p}: empty curve file, expected header 'code,r,g,b'")
     header = tuple(x.strip().lower() for x in rows[0])
@@ -209,10 +247,23 @@ def _read_csv(p: Path) -> NDArray[np.float64]:
 
 
 def _read_npy(p: Path) -> NDArray[np.float64]:
+    """The ``.npy`` array as ``(3, 256)`` float64 RGB; every failure is a ``ValueError`` naming ``p``.
+
+    ``np.load`` fails in many ways on a bad file (``EOFError`` on an empty one, ``BadZipFile`` on a
+    broken zip, ``tokenize.TokenError`` on a truncated header, an ``NpzFile`` instead of an array for
+    an ``.npz`` saved as ``.npy``), so any exception it raises is this file's error; and a string or
+    complex array would convert (or silently drop its imaginary part): only real numbers are read.
+    """
     try:
         a = np.load(p, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{p}: cannot read .npy curve: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 - whatever numpy's parser raises, the file is unreadable
+        raise ValueError(f"{p}: cannot read .npy curve: {str(exc) or type(exc).__name__}") from None
+    if not isinstance(a, np.ndarray):
+        if hasattr(a, "close"):
+            a.close()
+        raise ValueError(f"{p}: is an .npz archive, not a .npy array (save the curve with numpy.save)")
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{p}: .npy curve must hold real numbers, got dtype {a.dtype}")
     if a.shape == (N_CHANNELS, N_CODES):
         return np.asarray(a, dtype=np.float64)
     if a.shape == (N_CODES, 1, N_CHANNELS):
@@ -230,7 +281,9 @@ def load_curve(path: str | os.PathLike[str]) -> ResponseCurve:
     The result is validated (:func:`validate_inverse_response`) and normalised
     so that code 128 is 1.0 per channel.  ``method`` is ``"file:csv"`` or
     ``"file:npy"``, ``residual`` is ``nan``, the unconstrained mask is all
-    False (the file carries no such information).  Errors name the file.
+    False (the file carries no such information).  Every failure (missing,
+    unreadable, empty, malformed, wrong type or shape, not a valid curve) is a
+    one-line ``ValueError`` naming the file.
     """
     p = Path(path)
     suffix = p.suffix.lower()

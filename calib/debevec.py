@@ -31,9 +31,19 @@ deliberate:
 * **Sparse solve**: the ``(N P + 254) x (256 + N)`` system is sparse; the
   constraint ``g(128) = 0`` is imposed by eliminating that unknown, and the
   normal equations are solved with ``scipy.sparse.linalg.spsolve``.
+* **Overlap**: only a scene point unclipped (code in 1..254) in at least two
+  frames says anything about ``g``: a row with one unclipped code is fitted
+  exactly by its own ``ln E_i`` whatever ``g`` is.  A bracket whose frames do
+  not overlap in brightness (e.g. two frames 10 stops apart) therefore leaves
+  ``g`` to the smoothness prior alone, and the solve returns a flat curve with
+  residual ~0.  So the guards count only such rows: a channel needs
+  ``sum_i (k_i - 1) >= 255`` independent code differences, ``k_i >= 2`` the
+  unclipped codes of row ``i`` (the rule ``N (P - 1) >= 255`` of a bracket
+  whose rows are all unclipped), else ``ValueError`` naming the channel; and
+  a code counts as constrained only if it occurs unclipped in such a row.
 * **Censored ends and extrapolation**: clipped codes 0 and 255 only bound the
   exposure, so they never count as constrained.  Codes below the first / above
-  the last code hit by an unclipped sample are replaced by a linear
+  the last constrained code are replaced by a linear
   extrapolation of ``g`` (i.e. a power law in exposure) whose slope is the
   least-squares slope of the ``extrapolation_span`` nearest constrained codes
   (at least ``min_slope``).  Interior codes that no sample hit keep the
@@ -58,7 +68,7 @@ from scipy.sparse.linalg import spsolve
 from .curve import N_CODES, NORM_CODE, ResponseCurve
 from .sampling import as_frame_list, sample_grossberg
 
-__all__ = ["calibrate_debevec", "hat_weights", "solve_debevec_channel"]
+__all__ = ["calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
 METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
 _STRICT_EPS = 1e-9
@@ -141,6 +151,44 @@ def solve_debevec_channel(
     return g, x[N_CODES - 1 :]
 
 
+def _channel_label(c: int, n_channels: int) -> str:
+    """``"channel 1 (green)"`` for RGB, ``"channel 0"`` for grey."""
+    return f"channel {c} ({('red', 'green', 'blue')[c]})" if n_channels == 3 else f"channel {c}"
+
+
+def overlap_rows(
+    codes: NDArray[np.uint8], uncensored: NDArray[np.bool_], channel: str, code_range: str
+) -> NDArray[np.bool_]:
+    """The sample rows that tie codes together: those with ``>= 2`` uncensored codes.
+
+    ``codes`` ``(N, P)``, ``uncensored`` ``(256,)`` (True where a code's data
+    row has weight > 0).  A row with a single uncensored code is matched
+    exactly by its own exposure unknown, whatever the curve (Debevec & Malik
+    1997, eq. 3, has one ``ln E_i`` per row), so only rows with ``k_i >= 2``
+    constrain it, with ``k_i - 1`` independent code differences each.  Raises
+    ``ValueError`` naming ``channel`` when there is no such row, or when their
+    differences are fewer than the 255 free values of ``g`` (the
+    ``N (P - 1) >= 255`` rule of fully unclipped rows).
+    """
+    k = uncensored[codes].sum(axis=1)
+    rows = k >= 2
+    n_rows = int(rows.sum())
+    n_diff = int((k[rows] - 1).sum())
+    if n_rows == 0:
+        raise ValueError(
+            f"{channel}: no scene point is unclipped in two frames (no sample has codes in {code_range} in "
+            "two or more frames), so nothing ties one frame's codes to another's and the bracket carries no "
+            "response information; use exposures closer together, so that the frames overlap in brightness"
+        )
+    if n_diff < N_CODES - 1:
+        raise ValueError(
+            f"{channel}: under-determined response fit: too few scene points are unclipped in two frames "
+            f"({n_rows} of {codes.shape[0]} samples have codes in {code_range} in two or more frames, giving "
+            f"{n_diff} code differences < 255); use exposures closer together, more frames or a more varied scene"
+        )
+    return rows
+
+
 def _extrapolate_ends(
     g: NDArray[np.float64], constrained: NDArray[np.bool_], span: int, min_slope: float
 ) -> NDArray[np.float64]:
@@ -216,7 +264,9 @@ def calibrate_debevec(
     ValueError
         Bad frames or times, or an under-determined system
         ``N * (P - 1) < 255`` (too few distinct samples for the 255 free
-        values of ``g``).
+        values of ``g``), or a channel whose samples unclipped in two frames
+        or more give fewer than 255 code differences (no overlap between the
+        frames' brightness ranges; see :func:`overlap_rows`).
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
@@ -247,10 +297,14 @@ def calibrate_debevec(
     unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
     sq_res = 0.0
     sq_w = 0.0
+    uncensored = np.ones(N_CODES, dtype=bool)
+    uncensored[[0, N_CODES - 1]] = False
     for c in range(n_ch):
         codes = samples[c]
+        tied = overlap_rows(codes, uncensored, _channel_label(c, n_ch), "1..254")
         g, _ = solve_debevec_channel(codes, log_t, smoothness, weights)
-        hits = np.bincount(codes.ravel(), minlength=N_CODES).astype(np.float64)
+        # Only rows unclipped in two frames constrain a code (module docstring, "Overlap").
+        hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
         constrained = hits > 0
         constrained[0] = constrained[255] = False
         if constrained.sum() < 2:

@@ -75,7 +75,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
-from .debevec import _extrapolate_ends, _monotone, _validate_times
+from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times
 from .robertson import _fill_log
 from .sampling import as_frame_list, quantile_tuples
 
@@ -188,8 +188,9 @@ def calibrate_mitsunaga_nayar(
     whose ``summary`` adds ``ratios_nominal``, ``ratios_estimated`` and
     ``times_s_estimated`` (in the frames' given order) and whose ``params``
     hold the chosen ``order``, the coefficients per channel and the error of
-    every order tried.  Raises ``ValueError`` for bad input or a bracket with
-    no usable pair of frames.
+    every order tried.  Raises ``ValueError`` for bad input, a bracket with
+    no usable pair of frames, or a channel with no pair of codes in ``lo..hi``
+    in any two consecutive frames (naming the channel).
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
@@ -211,6 +212,13 @@ def calibrate_mitsunaga_nayar(
             raise ValueError(
                 f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
                 f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
+            )
+    for c, pairs in enumerate(all_pairs):
+        if sum(a.size for a, _, _ in pairs) == 0:
+            raise ValueError(
+                f"{_channel_label(c, len(all_pairs))}: no scene point has codes in {lo}..{hi} in two consecutive "
+                "frames, so its polynomial cannot be fitted (every pixel clipped or near-clipped in all but one "
+                "frame); use exposures closer together"
             )
     ratios0 = ts[:-1] / ts[1:]
 

@@ -66,7 +66,15 @@ implementation differs, all deliberate:
   while the objective has stopped improving (relative decrease < 1e-4 after
   5 rounds on the simulated PNG bracket) and the curve's error does not
   change.  A capped run still returns its current estimate.
-* **Unconstrained codes**: codes no unclipped tuple hit get ``ln I``
+* **Overlap**: a tuple with a single code in ``lo..hi`` is reproduced
+  exactly by its own ``E_i`` whatever ``I`` is (``t_j E_i = I(z_ij)``), so it
+  carries no information and, kept in the ``I(m)`` update, only pulls ``I(m)``
+  towards its previous value.  Only tuples with two or more codes in
+  ``lo..hi`` enter the update and make a code constrained; a channel whose
+  such tuples give fewer than 255 code differences (frames that do not overlap
+  in brightness: the iteration would return a flat curve with residual ~0)
+  is refused with ``ValueError`` (:func:`calib.debevec.overlap_rows`).
+* **Unconstrained codes**: codes no such tuple hit get ``ln I``
   interpolated linearly between the neighbouring constrained codes; below the
   first / above the last constrained code ``ln I`` is extrapolated linearly
   (shared with :mod:`calib.debevec`); all are flagged in
@@ -88,7 +96,7 @@ from numpy.typing import NDArray
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
-from .debevec import calibrate_debevec, _extrapolate_ends, _monotone, _validate_times
+from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times, calibrate_debevec, overlap_rows
 from .sampling import as_frame_list, bracket_cdfs, quantile_tuples
 
 __all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
@@ -123,7 +131,9 @@ def solve_robertson_channel(
     censored codes.  Returns ``(I, constrained, iterations, converged)``:
     ``I`` ``(256,)`` with ``I[128] == 1`` (values at unconstrained codes are
     not meaningful yet), ``constrained`` the codes with positive weight that
-    occur in the data.  Stops when a round lowers the normalised objective
+    occur in a row with at least two such codes (only those rows enter the
+    update; a row with one weighted code is fitted exactly by its own
+    ``E_i``).  Stops when a round lowers the normalised objective
     ``sum n w (I(z) - t E)^2 / sum n w I(z)^2`` by less than the share ``tol``
     of its value (or raises it), or after ``max_iter`` rounds.
     """
@@ -131,7 +141,7 @@ def solve_robertson_channel(
     w = weights[z]  # (T, P)
     t = times_s[None, :]
     n = np.broadcast_to(counts[:, None], z.shape)
-    use = w > 0
+    use = (w > 0) & ((w > 0).sum(axis=1) >= 2)[:, None]
     zu, nu = z[use], n[use]
     mass = np.bincount(zu, weights=nu, minlength=N_CODES)
     constrained = mass > 0
@@ -248,8 +258,9 @@ def calibrate_robertson(
     Raises
     ------
     ValueError
-        Bad frames, times or parameters, or a bracket with fewer than 2
-        unclipped codes in a channel.
+        Bad frames, times or parameters, or a channel whose tuples with two or
+        more codes in ``lo..hi`` give fewer than 255 code differences (no
+        overlap between the frames' brightness ranges).
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
@@ -270,17 +281,20 @@ def calibrate_robertson(
 
     cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
     tuples = quantile_tuples(flist, mask, cdfs)
-    start = calibrate_debevec(flist, times, mask=mask, cdfs=cdfs).inverse if init == "debevec" else None
     weights = robertson_weights(int(lo), int(hi))
     n_ch = len(tuples)
+    ties = []  # checked before the Debevec start, so the refusal names this solver's censoring lo..hi
+    for c, (codes, _) in enumerate(tuples):
+        if codes.shape[0] == 0:
+            raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
+        ties.append(overlap_rows(codes, weights > 0, _channel_label(c, n_ch), f"{int(lo)}..{int(hi)}"))
+    start = calibrate_debevec(flist, times, mask=mask, cdfs=cdfs).inverse if init == "debevec" else None
     g_all = np.empty((n_ch, N_CODES))
     unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
     iterations: list[int] = []
     converged: list[bool] = []
     sq_res = sq_w = 0.0
-    for c, (codes, widths) in enumerate(tuples):
-        if codes.shape[0] == 0:
-            raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
+    for c, ((codes, widths), tied) in enumerate(zip(tuples, ties)):
         inv, constrained, it, conv = solve_robertson_channel(
             codes, widths, times, weights, tol, int(max_iter), float(smoothness),
             None if start is None else start[min(c, start.shape[0] - 1)],
@@ -292,7 +306,7 @@ def calibrate_robertson(
             )
         g = _fill_log(np.log(np.where(constrained, inv, 1.0)), constrained)
         g = _extrapolate_ends(g, constrained, int(extrapolation_span), float(min_slope))
-        hits = np.bincount(codes.ravel(), minlength=N_CODES).astype(np.float64)
+        hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
         g = _monotone(g, 1.0 + hits)
         g_all[c] = g
         unconstrained[c] = ~constrained

@@ -24,6 +24,18 @@ Kim & Pollefeys, PAMI 2008, reduced to the case of a known-uniform target):
      beyond the outermost cell centres (``scipy.interpolate.interp1d`` applied
      separably: V = A_y · G · A_xᵀ).
 
+**Positive gain over the whole frame.**  A gain V ≤ 0 anywhere makes the
+correction meaningless (division by ≤ 0: negative or exploding radiance), and
+it is what an even polynomial fitted to a flat field that leaves the corners
+out (clipped, masked) can extrapolate to: a strong cos⁴ falloff fitted on
+ρ < 0.85 reached V = −0.025 at the corners.  Physically V is positive (and
+non-increasing in ρ for the radial model).  So every model is checked over the
+full image — the radial polynomial exactly over the ρ range of the frame
+(its minimum over ρ² is at an end or a root of the derivative), the map at
+the knots of its piecewise-bilinear interpolation, which hold its extremes —
+in :class:`VignettingModel` itself, and :func:`calibrate_vignetting` refuses
+a fit that fails, saying which ρ is not constrained, rather than clamping.
+
 Choices where the issue is silent: ``kind="auto"`` takes the map from
 :data:`MAP_MIN_FRAMES` frames on (the map has ~100× more free parameters, so
 with few frames the 4-parameter polynomial is the better estimator), else the
@@ -54,6 +66,8 @@ __all__ = [
     "calibrate_vignetting",
     "correct_vignetting",
     "fit_radial",
+    "map_min_gain",
+    "radial_min_gain",
 ]
 
 KINDS = ("auto", "radial", "map")
@@ -91,14 +105,25 @@ class VignettingModel:
             raise ValueError(f"vignetting model: kind must be 'radial' or 'map', got {self.kind!r}")
         if self.width < 2 or self.height < 2:
             raise ValueError(f"vignetting model: size {self.width}x{self.height} is too small")
-        if self.kind == "radial" and len(self.coeffs) != _N_COEFFS:
-            raise ValueError(f"vignetting model: radial needs {_N_COEFFS} coefficients, got {len(self.coeffs)}")
+        if self.kind == "radial":
+            if len(self.coeffs) != _N_COEFFS:
+                raise ValueError(f"vignetting model: radial needs {_N_COEFFS} coefficients, got {len(self.coeffs)}")
+            if not all(math.isfinite(v) for v in (*self.centre, *self.coeffs)):
+                raise ValueError("vignetting model: radial centre and coefficients must be finite")
+            vmin, rho = radial_min_gain(self.centre, self.coeffs, self.width, self.height)
+            if not vmin > 0:
+                raise ValueError(f"vignetting model: radial gain reaches {vmin:.3g} <= 0 at rho={rho:.3f} "
+                                 f"inside the {self.width}x{self.height} frame")
         if self.kind == "map":
             g = None if self.grid is None else np.asarray(self.grid)
             if g is None or g.ndim != 3 or g.shape[0] != 3 or min(g.shape[1:]) < 2:
                 raise ValueError("vignetting model: map needs a 3×gh×gw grid (gh, gw >= 2)")
             if not np.all(np.isfinite(g)) or np.any(g <= 0):
                 raise ValueError("vignetting model: map gains must be finite and > 0")
+            vmin, x, y = map_min_gain(g, self.width, self.height)
+            if not vmin > 0:
+                raise ValueError(f"vignetting model: map gain extrapolates to {vmin:.3g} <= 0 at pixel "
+                                 f"({x:.0f}, {y:.0f}) of the {self.width}x{self.height} frame")
 
     @property
     def half_diagonal(self) -> float:
@@ -111,11 +136,7 @@ class VignettingModel:
     def _gain_planes(self) -> np.ndarray:
         """H×W×1 (radial) or H×W×3 (map) float32, broadcastable against an image."""
         if self.kind == "radial":
-            cx, cy = self.centre
-            xs = ((np.arange(self.width) - cx) / self.half_diagonal).astype(np.float32)
-            ys = ((np.arange(self.height) - cy) / self.half_diagonal).astype(np.float32)
-            rho2 = xs[None, :] ** 2 + ys[:, None] ** 2
-            return _poly(rho2, [np.float32(a) for a in self.coeffs])[..., None]
+            return _poly_gain(self.centre, self.coeffs, self.width, self.height)
         grid = np.asarray(self.grid, dtype=np.float64)
         _, gh, gw = grid.shape
         ay = _interp_matrix(self.height, gh)  # H×gh
@@ -181,13 +202,66 @@ def _poly(rho2: np.ndarray, coeffs: Sequence[float]) -> np.ndarray:
     return out
 
 
-def _interp_matrix(n: int, cells: int) -> np.ndarray:
-    """n×cells weights that interpolate values at the cell centres of an n-pixel axis (linear, extrapolated)."""
-    centres = (np.arange(cells) + 0.5) * (n / cells) - 0.5  # cv2 INTER_AREA / pixel-centre convention
+def _cell_centres(n: int, cells: int) -> np.ndarray:
+    """Pixel coordinates of the cell centres of an n-pixel axis (cv2 INTER_AREA / pixel-centre convention)."""
+    return (np.arange(cells) + 0.5) * (n / cells) - 0.5
+
+
+def _interp_matrix(n: int, cells: int, at: np.ndarray | None = None) -> np.ndarray:
+    """len(at)×cells weights that interpolate values at the cell centres of an n-pixel axis at the
+    coordinates ``at`` (default every pixel 0..n-1); linear, extrapolated beyond the outermost centres."""
     from scipy.interpolate import interp1d  # on use (see fit_radial)
 
-    f = interp1d(centres, np.eye(cells), kind="linear", axis=0, fill_value="extrapolate", assume_sorted=True)
-    return f(np.arange(n, dtype=np.float64))
+    f = interp1d(_cell_centres(n, cells), np.eye(cells), kind="linear", axis=0, fill_value="extrapolate",
+                 assume_sorted=True)
+    return f(np.arange(n, dtype=np.float64) if at is None else np.asarray(at, dtype=np.float64))
+
+
+def _rho2_range(centre: tuple[float, float], width: int, height: int) -> tuple[float, float]:
+    """Smallest and largest ρ² = r² / half-diagonal² over the pixel rectangle [0, W-1]×[0, H-1]."""
+    cx, cy = centre
+    hd2 = (0.5 * math.hypot(width - 1, height - 1)) ** 2
+    near_x, near_y = cx - min(max(cx, 0.0), width - 1.0), cy - min(max(cy, 0.0), height - 1.0)
+    far_x, far_y = max(abs(cx), abs(width - 1.0 - cx)), max(abs(cy), abs(height - 1.0 - cy))
+    return (near_x**2 + near_y**2) / hd2, (far_x**2 + far_y**2) / hd2
+
+
+def radial_min_gain(centre: tuple[float, float], coeffs: Sequence[float], width: int,
+                    height: int) -> tuple[float, float]:
+    """Exact minimum of V = 1 + Σ aₖ ρ²ᵏ over the frame, and the ρ where it is reached.
+
+    V is a cubic in u = ρ² on the frame's range [u₀, u₁] (:func:`_rho2_range`), so its minimum is at
+    an end or at a real root of dV/du = a₁ + 2a₂u + 3a₃u² inside the range.
+    """
+    u0, u1 = _rho2_range(centre, width, height)
+    a = [float(c) for c in coeffs]
+    crit = np.roots([3.0 * a[2], 2.0 * a[1], a[0]]) if any(a[1:]) else np.empty(0)
+    crit = crit[np.isreal(crit)].real if crit.size else crit
+    u = np.concatenate(([u0, u1], crit[(crit > u0) & (crit < u1)]))
+    v = _poly(u, a)
+    k = int(np.argmin(v))
+    return float(v[k]), float(math.sqrt(u[k]))
+
+
+def map_min_gain(grid: np.ndarray, width: int, height: int) -> tuple[float, float, float]:
+    """Minimum of the map's interpolated gain over the frame, and the pixel (x, y) where it is reached.
+
+    The separable linear interpolation/extrapolation is bilinear between neighbouring knots (the cell
+    centres and the frame edges 0 and n-1), so its extremes over the frame rectangle lie on those knots
+    (no pixel reads lower).
+    """
+    g = np.asarray(grid, dtype=np.float64)
+    _, gh, gw = g.shape
+
+    def knots(n: int, cells: int) -> np.ndarray:
+        c = _cell_centres(n, cells)
+        return np.unique(np.concatenate(([0.0, n - 1.0], c[(c > 0) & (c < n - 1)])))
+
+    kx, ky = knots(width, gw), knots(height, gh)
+    ax, ay = _interp_matrix(width, gw, kx), _interp_matrix(height, gh, ky)
+    vals = np.stack([ay @ g[c] @ ax.T for c in range(g.shape[0])])  # 3×len(ky)×len(kx)
+    _, iy, ix = np.unravel_index(int(np.argmin(vals)), vals.shape)
+    return float(vals.min()), float(kx[ix]), float(ky[iy])
 
 
 def _grid_shape(width: int, height: int, columns: int) -> tuple[int, int]:
@@ -287,19 +361,51 @@ def calibrate_vignetting(
     centre, coeffs, rms = fit_radial(fit_grid.mean(axis=2), fit_w, w, h)
     info = {"centre_fit_px": [centre[0], centre[1]], "radial_coeffs": list(coeffs), "radial_residual": rms}
     if kind == "radial":
+        _check_radial_fit(centre, coeffs, ok)
         return VignettingModel("radial", w, h, centre, coeffs, None, len(frames), rms, info)
     gh, gw = _grid_shape(w, h, int(grid_columns))
     grid, gwt = _block_mean(mean, ok, gh, gw)
     holes = ~(gwt > 0.5) | ~np.all(np.isfinite(grid), axis=2)
     if holes.any():  # cells without enough valid pixels: take the radial fit there
-        radial = VignettingModel("radial", w, h, centre, coeffs).gain()
+        _check_radial_fit(centre, coeffs, ok)
+        radial = _poly_gain(centre, coeffs, w, h)
         rgrid, _ = _block_mean(radial, np.ones((h, w), bool), gh, gw)
         scale = np.nanmedian(grid[~holes] / rgrid[~holes], axis=0)
         grid[holes] = rgrid[holes] * scale
     grid = np.moveaxis(grid, 2, 0)
     grid = grid / grid.reshape(3, -1).max(axis=1)[:, None, None]
+    vmin, x, y = map_min_gain(grid, w, h)
+    if not vmin > 0:
+        raise ValueError(f"the flat field does not constrain the frame's edges: the gain map extrapolates to "
+                         f"{vmin:.3g} <= 0 at pixel ({x:.0f}, {y:.0f}); cover more of the frame with the "
+                         "uniform target (fewer clipped or masked pixels near the edges)")
     model = VignettingModel("map", w, h, centre, coeffs, grid, len(frames), float("nan"), info)
     return VignettingModel("map", w, h, centre, coeffs, grid, len(frames), _residual(model, fit_grid, fit_w), info)
+
+
+def _poly_gain(centre: tuple[float, float], coeffs: Sequence[float], width: int, height: int) -> np.ndarray:
+    """H×W×1 float32 radial polynomial (no positivity check: the hole fill checks its cells itself)."""
+    hd = 0.5 * math.hypot(width - 1, height - 1)
+    xs = ((np.arange(width) - centre[0]) / hd).astype(np.float32)
+    ys = ((np.arange(height) - centre[1]) / hd).astype(np.float32)
+    return _poly(xs[None, :] ** 2 + ys[:, None] ** 2, [np.float32(a) for a in coeffs])[..., None]
+
+
+def _check_radial_fit(centre: tuple[float, float], coeffs: Sequence[float], ok: np.ndarray) -> None:
+    """Refuse a radial fit whose gain is ≤ 0 somewhere in the frame (it extrapolated past the usable pixels)."""
+    h, w = ok.shape
+    vmin, rho = radial_min_gain(centre, coeffs, w, h)
+    if vmin > 0:
+        return
+    yy, xx = np.nonzero(ok)
+    hd = 0.5 * math.hypot(w - 1, h - 1)
+    reach = float(np.sqrt(((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2).max())) / hd if xx.size else 0.0
+    corner = math.sqrt(_rho2_range(centre, w, h)[1])
+    raise ValueError(
+        f"the flat field does not constrain the corners: the radial fit reaches gain {vmin:.3g} <= 0 at "
+        f"rho={rho:.3f} (the usable pixels reach rho={reach:.3f}, the frame's corners rho={corner:.3f}); "
+        "cover more of the frame with the uniform target (fewer clipped or masked pixels in the corners)"
+    )
 
 
 def _residual(model: VignettingModel, fit_grid: np.ndarray, fit_w: np.ndarray) -> float:
@@ -312,7 +418,10 @@ def _residual(model: VignettingModel, fit_grid: np.ndarray, fit_w: np.ndarray) -
 
 
 def correct_vignetting(radiance: np.ndarray, model: VignettingModel) -> np.ndarray:
-    """Radiance divided by the model's gain (H×W×3 float32, a new array); ValueError on a size mismatch."""
+    """Radiance divided by the model's gain (H×W×3 float32, a new array); ValueError on a size mismatch.
+
+    The gain is > 0 over the whole frame (checked when the model is made, see the module docstring).
+    """
     r = np.asarray(radiance)
     if r.ndim != 3 or r.shape[2] != 3:
         raise ValueError(f"radiance must be H×W×3, got {r.shape}")

@@ -239,3 +239,87 @@ def test_consistency_equals_a_pixel_by_pixel_sum(max_pixels):
         want_n += d.size
     assert got.n_samples == want_n and got.rms_stops == pytest.approx(np.sqrt(want_sq / want_n), rel=1e-10)
     assert (stride > 1) == (max_pixels == 5000)
+
+
+# -- refusals: a bracket without overlap between its frames carries no response information -------------
+
+
+def _no_overlap_frames(blue_only: bool = False) -> tuple[list[np.ndarray], np.ndarray]:
+    """Two frames of a 6-decade ramp, 9.2 stops apart, linear 8-bit: no pixel is unclipped in both.
+
+    With ``blue_only``, red and green follow a steep power curve (x^(1/4)) whose 8-bit range is wide
+    enough for the frames to overlap, so only the blue channel lacks overlap.
+    """
+    e = np.logspace(-3, 3, 128 * 128).reshape(128, 128)
+    times = np.array([1e-3, 0.6])
+    frames = []
+    for t in times:
+        x = np.clip(e * t, 0.0, 1.0)
+        rg = x ** 0.25 if blue_only else x
+        frames.append(np.stack([np.round(255 * rg), np.round(255 * rg), np.round(255 * x)], -1).astype(np.uint8))
+    lin = [f[..., 2] for f in frames]
+    assert not (((lin[0] > 0) & (lin[0] < 255)) & ((lin[1] > 0) & (lin[1] < 255))).any()  # the premise
+    return frames, times
+
+
+@pytest.mark.parametrize("solver", ["debevec", "robertson", "robertson-linear"])
+def test_bracket_without_overlap_is_refused_not_flat(solver):
+    """Before: both solvers returned a flat curve (residual ~0): nothing ties one frame's codes to
+    another's, so the fit was the smoothness prior alone.  Now refused, naming the channel."""
+    frames, times = _no_overlap_frames()
+    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
+          "robertson-linear": lambda f, t: calibrate_robertson(f, t, init="linear")}[solver]
+    with pytest.raises(ValueError, match=r"channel 0 \(red\): no scene point is unclipped in two frames"):
+        fn(frames, times)
+
+
+def test_only_the_channel_without_overlap_is_named():
+    frames, times = _no_overlap_frames(blue_only=True)
+    with pytest.raises(ValueError, match=r"channel 2 \(blue\): no scene point is unclipped in two frames"):
+        calibrate_debevec(frames, times)
+    with pytest.raises(ValueError, match=r"channel 2 \(blue\): no scene point is unclipped in two frames .*1\.\.254"):
+        calibrate_robertson(frames, times, init="linear", lo=1, hi=254)
+    # Mitsunaga-Nayar gave numpy's bare "need at least one array to concatenate".
+    with pytest.raises(ValueError, match=r"channel 2 \(blue\): no scene point has codes in 5\.\.250 in two"):
+        calibrate_mitsunaga_nayar(frames, times)
+    for f in frames:
+        f[..., 2] = 255  # blue clipped everywhere: no tuple at all
+    with pytest.raises(ValueError, match=r"channel 2 \(blue\): no scene point has codes in 5\.\.250 in two"):
+        calibrate_mitsunaga_nayar(frames, times)
+
+
+@pytest.mark.parametrize(("step", "match"), [(10.0, "no scene point is unclipped in two frames"),
+                                             (8.0, r"under-determined .*unclipped in two frames .*< 255")])
+def test_simulated_bracket_too_wide_is_refused(sim_bracket, step, match):
+    """The simulated linear camera, 2 frames 10 stops apart (no overlap: a flat curve before) or 8 stops
+    apart (125 overlapping samples: a curve 0.74 stops RMS off the truth before)."""
+    _, br = sim_bracket(center_s=1 / 250, ev_step=step, count=2, curve="linear", width=320, height=240)
+    with pytest.raises(ValueError, match=r"channel \d \(\w+\): " + match):
+        calibrate_debevec(br.pixels, br.times_s)
+    with pytest.raises(ValueError, match=r"channel \d \(\w+\): .*unclipped in two frames"):
+        calibrate_robertson(br.pixels, br.times_s)  # its censoring 3..238 leaves no overlap even at 8 stops
+
+
+def test_codes_seen_only_without_overlap_are_unconstrained(sim_bracket):
+    """A code counts as constrained only where it occurs in a row unclipped in two frames."""
+    from calib.debevec import overlap_rows
+    from calib.sampling import sample_grossberg
+
+    _, br = sim_bracket(curve="filmic", shake=4)
+    curve = calibrate_debevec(br.pixels, br.times_s)
+    s = sample_grossberg(br.pixels, 512)
+    unc = np.ones(256, bool)
+    unc[[0, 255]] = False
+    for c in range(3):
+        rows = overlap_rows(s[c], unc, f"channel {c}", "1..254")
+        seen = np.zeros(256, bool)
+        seen[s[c][rows].ravel()] = True
+        seen[[0, 255]] = False
+        np.testing.assert_array_equal(~curve.unconstrained[c], seen)
+
+
+@pytest.mark.parametrize("bad", [0, -5, 2.5, True])
+def test_consistency_max_pixels_must_be_a_positive_integer(bad):
+    f = [np.full((8, 8, 3), 100, np.uint8), np.full((8, 8, 3), 150, np.uint8)]
+    with pytest.raises(ValueError, match="max_pixels must be an integer >= 1"):
+        bracket_consistency(f, [1, 2], np.tile(np.linspace(0.1, 2, 256), (3, 1)), max_pixels=bad)

@@ -144,7 +144,9 @@ def test_curve_invariants(scene):
     np.testing.assert_array_equal(inv[:, 128], 1.0)
     # Clipped codes are censored, never constrained; the bulk is constrained.
     assert curve.unconstrained[:, 0].all() and curve.unconstrained[:, 255].all()
-    assert not curve.unconstrained[:, 3:253].any()
+    # Codes only the shortest frame reaches, on scene points clipped in every longer frame, are tied
+    # to nothing (one unclipped code per row): flagged unconstrained (here one code of blue).
+    assert curve.unconstrained[:, 3:253].sum() <= 3
     assert 0.0 < curve.residual < 0.1
     s = curve.summary
     assert s["n_frames"] == 7 and s["image_size"] == (H, H)

@@ -330,6 +330,21 @@ def test_json_with_a_decreasing_curve_is_refused(tmp_path):
         read_curve_file(out)
 
 
+def test_exported_files_get_the_umask_permissions_not_owner_only(tmp_path):
+    """An exported curve is written through a temp file (mkstemp: 0600); the result must carry what a
+    plain open() gives (0666 less the umask), so curves can be shared or served."""
+    import os
+    import stat
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    with CalibrationStore(tmp_path / "s.sqlite") as st:
+        s = st.get_curve(st.add_curve(CAM, make_curve(2.0)))
+    for name in ("c.json", "c.csv", "c.npy"):
+        export_curve(s, tmp_path / name)
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~mask, name
+
+
 def test_export_is_atomic(tmp_path, monkeypatch):
     with CalibrationStore(tmp_path / "s.sqlite") as st:
         s = st.get_curve(st.add_curve(CAM, make_curve(2.0)))
@@ -341,8 +356,8 @@ def test_export_is_atomic(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(store_mod.os, "replace", boom)
-    with pytest.raises(OSError):
-        export_curve(s, target)
+    with pytest.raises(StoreError, match=rf"{target}: cannot write the curve file \(disk full\)"):
+        export_curve(s, target)  # the CLI prints StoreError as one line; a bare OSError was a traceback
     assert target.read_text() == "previous"  # untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "s.sqlite", "s.sqlite-shm", "s.sqlite-wal"] or \
         sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "s.sqlite"]  # no temp file left

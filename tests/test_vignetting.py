@@ -86,6 +86,48 @@ def test_record_round_trip(kind):
     np.testing.assert_array_equal(back.gain(), model.gain())
 
 
+def _cos4_flat(h: int = 120, w: int = 160, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A strong natural falloff V = cos⁴(atan(1.2 ρ)) (corner gain 0.17) and ρ of every pixel."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    rho = np.hypot(xx - (w - 1) / 2, yy - (h - 1) / 2) / (0.5 * np.hypot(w - 1, h - 1))
+    v = np.cos(np.arctan(1.2 * rho)) ** 4
+    noise = 1 + 0.01 * np.random.default_rng(seed).standard_normal((h, w, 3))
+    return (v[..., None] * noise).astype(np.float32), rho
+
+
+@pytest.mark.parametrize("kind, n", [("radial", 1), ("map", 4)])
+def test_fit_that_extrapolates_to_non_positive_gain_is_refused(kind, n):
+    """Corners left out of the flat field (ρ < 0.85): the even polynomial reached V = −0.025 in the
+    corners and the corrected field ran from −73 to 2830.  Now refused, naming ρ, instead of clamped."""
+    frame, rho = _cos4_flat()
+    with pytest.raises(ValueError, match=r"does not constrain the corners: the radial fit reaches gain "
+                                         r"-?[\d.e-]+ <= 0 at rho=1\.000 \(the usable pixels reach rho=0\.8"):
+        calibrate_vignetting([frame] * n, valid=rho < 0.85, kind=kind)
+    # The whole frame usable: accepted, and the gain is positive everywhere.
+    model = calibrate_vignetting([frame] * n, kind=kind)
+    assert model.gain().min() > 0.1
+    assert np.isfinite(correct_vignetting(frame, model)).all()
+
+
+def test_models_with_non_positive_gain_in_the_frame_cannot_be_made():
+    """__post_init__ checks the gain over the whole frame, not only the map's cells (a stored record
+    with such a model is refused when read, so correct_vignetting never divides by ≤ 0)."""
+    with pytest.raises(ValueError, match=r"radial gain reaches -?[\d.]+ <= 0 at rho=1\.000 inside the 100x60 frame"):
+        VignettingModel("radial", 100, 60, (49.5, 29.5), (-0.5, -0.6, 0.0))
+    ok = VignettingModel("radial", 100, 60, (49.5, 29.5), (-0.5, -0.4, 0.0))  # 0.1 in the corners
+    assert ok.gain().min() == pytest.approx(0.1, abs=1e-6)
+    grid = np.ones((3, 2, 2))
+    grid[:, :, 1] = 0.05  # linear extrapolation beyond the right cell centres goes below 0
+    with pytest.raises(ValueError, match=r"map gain extrapolates to -[\d.]+ <= 0 at pixel \(99, 0\)"):
+        VignettingModel("map", 100, 60, (49.5, 29.5), (0.0, 0.0, 0.0), grid)
+    grid[:, :, 1] = 0.8
+    assert VignettingModel("map", 100, 60, (49.5, 29.5), (0.0, 0.0, 0.0), grid).gain().min() > 0
+    params, data = ok.to_record()
+    params["coeffs"] = [-0.5, -0.6, 0.0]
+    with pytest.raises(ValueError, match="radial gain reaches"):
+        VignettingModel.from_record(params, data)
+
+
 # -- store (schema v3) ------------------------------------------------------
 
 KEY = CameraKey("hdrcap", "SimCam", "SIM-0001")
