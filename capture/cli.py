@@ -4,13 +4,15 @@ Each subcommand lives in :mod:`capture.commands` (``register`` adds its
 parser, ``run`` does the work). Exit codes (:mod:`capture.errors`): 0 success;
 1 an unexpected internal failure; 2 bad input or configuration (a one-line
 message, no traceback); 3 a camera that cannot be opened; 4 no usable OpenCL
-device.
+device. A message names the file, frame or option concerned; OpenCV's own log lines are kept off
+stderr unless ``-v`` is given (the daemon keeps them).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -35,11 +37,39 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(exc: BaseException) -> str:
+    """The exception's message on one line (a message that spans lines is joined)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``PATH: reason`` for an OSError that escaped a command (it names the file when it knows it)."""
+    reason = exc.strerror or _one_line(exc)
+    if exc.filename is not None:
+        return f"{exc.filename}: {reason}"
+    return reason
+
+
+def _quiet_opencv() -> None:
+    """Keep OpenCV's own log lines (libtiff errors on a bad TIFF, …) off stderr: every failure they report
+    reaches the user as hdrcap's one-line message. ``-v`` or ``$OPENCV_LOG_LEVEL`` keep them."""
+    if "OPENCV_LOG_LEVEL" in os.environ:
+        return
+    try:
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except (ImportError, AttributeError):  # pragma: no cover - an OpenCV without the logging API
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="hdrcap: %(levelname)s: %(message)s")
+    if not args.verbose and args.command != "daemon":
+        _quiet_opencv()
 
     from merge_cl.context import OpenCLUnavailableError, select_device
 
@@ -52,13 +82,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         select_device(args.cl_device)
         return int(args.func(args))
     except OpenCLUnavailableError as exc:
-        print(f"hdrcap: error: {exc}", file=sys.stderr)
+        print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_OPENCL
     except CameraError as exc:
-        print(f"hdrcap: error: {exc}", file=sys.stderr)
+        print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_CAMERA
     except (UserError, FrameReadError, RadianceFileError, StoreError, ValueError) as exc:
-        print(f"hdrcap: error: {exc}", file=sys.stderr)
+        print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # a file the command could not read or write (the commands name most themselves)
+        print(f"hdrcap: error: {_os_error_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         return EXIT_OK

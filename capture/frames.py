@@ -7,12 +7,17 @@ Exif IFD, CIPA DC-008 / JEITA CP-3451), read with Pillow.
 RAW files (:data:`capture.raw.RAW_SUFFIXES`, chosen by the file name) are
 decoded by :func:`capture.raw.decode_raw` to linear 16-bit camera RGB, with
 the exposure time, ISO, f-number and camera from their TIFF/EXIF tags or LibRaw.
+
+Truncated files (:func:`image_complete`) are refused before they are decoded, and a bracket must not
+mix grey and colour frames, sizes or bit depths; every error names the frame.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
+import struct
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -36,6 +41,159 @@ class FrameReadError(Exception):
     """A frame file cannot be used; the message names the file and the problem."""
 
 
+_JPEG_SOI = b"\xff\xd8"
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+_TIFF_TYPE_SIZES = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8, 13: 4, 16: 8, 17: 8, 18: 8}
+_TIFF_STRIPS = ((273, 279), (324, 325))  # (StripOffsets, StripByteCounts), (TileOffsets, TileByteCounts)
+# In entropy-coded JPEG data a 0xFF byte is followed by 0x00 (stuffing), 0xD0-0xD7 (restart) or more 0xFF
+# (fill); anything else is the next marker.
+_JPEG_NEXT_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+
+
+def image_complete(path: str | os.PathLike[str]) -> bool:
+    """Whether an image file is whole: it exists, is not empty, and is not cut off before its end.
+
+    * JPEG (starts ``FF D8``): the marker segments and entropy-coded scans are followed from the start
+      up to the end-of-image marker ``FF D9``; a file that ends before it is incomplete. Bytes after the
+      marker (zero padding, maker trailers, the video of a "motion photo", a second MPO image) are allowed.
+      libjpeg decodes a cut-off JPEG with only a warning and grey fill, so this check is what refuses it.
+    * PNG (the 8-byte signature): the chunks are followed (lengths only, no decoding) up to ``IEND``.
+    * TIFF (``II*\0``/``MM\0*``, also TIFF-based RAW such as DNG, CR2, NEF): the first image directory,
+      the tag values it points to and every strip or tile it lists must lie inside the file.
+    * A file shorter than one of these signatures but matching its start is incomplete too.
+    * Anything else (other RAW formats, unknown data): only "a regular file, readable, not empty" is checked.
+
+    Never raises: a missing, unreadable or malformed file is not complete. Cost: reading the file's
+    structure (a JPEG is read once through, a PNG only its chunk headers), no pixel decoding.
+    :func:`read_frame` uses it to refuse truncated frames; a folder watcher can use it to tell a file that
+    is still being written from a finished one.
+    """
+    return _incomplete_reason(Path(path)) is None
+
+
+def _incomplete_reason(path: Path) -> str | None:
+    """Why ``path`` is not a complete image (see :func:`image_complete`), or None when it is."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                return "empty file"
+            head = f.read(16)
+            for magic, kind in ((_JPEG_SOI + b"\xff", "JPEG"), (_PNG_SIGNATURE, "PNG"), (b"II*\x00", "TIFF"),
+                                (b"MM\x00*", "TIFF")):
+                if len(head) < len(magic) and magic.startswith(head):
+                    return f"truncated {kind} (only {size} bytes)"
+            if head.startswith(_JPEG_SOI):
+                f.seek(0)
+                return _jpeg_incomplete(f.read())
+            if head.startswith(_PNG_SIGNATURE):
+                return _png_incomplete(f, size)
+            if head[:4] in _TIFF_MAGIC:
+                return _tiff_incomplete(f, size, "<" if head[:2] == b"II" else ">")
+            return None
+    except (OSError, struct.error) as exc:
+        return f"cannot read: {getattr(exc, 'strerror', None) or exc}"
+
+
+def _jpeg_incomplete(data: bytes) -> str | None:
+    size, pos = len(data), 2
+    truncated = f"truncated JPEG (it ends at byte {size} before the end-of-image marker FF D9)"
+    while True:
+        if pos + 2 > size:
+            return truncated
+        if data[pos] != 0xFF:
+            return f"not a readable image (corrupt JPEG: no marker at byte {pos})"
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+            continue
+        if marker == 0xD9:  # EOI
+            return None
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # TEM, RSTn: no length
+            pos += 2
+            continue
+        if pos + 4 > size:
+            return truncated
+        seg_end = pos + 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+        if seg_end > size:
+            return truncated
+        if marker == 0xDA:  # SOS: entropy-coded data up to the next marker
+            m = _JPEG_NEXT_MARKER.search(data, seg_end)
+            if m is None:
+                return truncated
+            pos = m.start()
+        else:
+            pos = seg_end
+
+
+def _png_incomplete(f, size: int) -> str | None:
+    pos = 8
+    while True:
+        if pos + 8 > size:
+            return f"truncated PNG (it ends at byte {size} before the IEND chunk)"
+        f.seek(pos)
+        length, ctype = struct.unpack(">I4s", f.read(8))
+        if not ctype.isalpha():
+            return f"not a readable image (corrupt PNG: no chunk type at byte {pos + 4})"
+        end = pos + 12 + length
+        if end > size:
+            return f"truncated PNG (its {ctype.decode('latin-1')!r} chunk at byte {pos} runs past the end, {size} bytes)"
+        if ctype == b"IEND":
+            return None
+        pos = end
+
+
+def _tiff_incomplete(f, size: int, bo: str) -> str | None:
+    """The first IFD of a classic TIFF and the strips/tiles it lists must lie inside the file."""
+    f.seek(4)
+    (ifd,) = struct.unpack(bo + "I", f.read(4))
+    if ifd < 8 or ifd + 2 > size:
+        return f"truncated TIFF (its image directory at byte {ifd} is beyond the end, {size} bytes)"
+    f.seek(ifd)
+    (count,) = struct.unpack(bo + "H", f.read(2))
+    if ifd + 2 + 12 * count + 4 > size:
+        return f"truncated TIFF (its image directory at byte {ifd} runs past the end, {size} bytes)"
+    entries = {}
+    for _ in range(count):
+        tag, typ, n, value = struct.unpack(bo + "HHI4s", f.read(12))
+        entries[tag] = (typ, n, value)
+        width = _TIFF_TYPE_SIZES.get(typ, 0) * n
+        if width > 4:  # the values lie elsewhere in the file
+            (off,) = struct.unpack(bo + "I", value)
+            if off + width > size:
+                return f"truncated TIFF (the values of its tag {tag} end at byte {off + width}, the file has {size})"
+
+    def values(tag: int) -> list[int] | None:
+        if tag not in entries:
+            return None
+        typ, n, raw = entries[tag]
+        fmt = {3: "H", 4: "I", 16: "Q"}.get(typ)
+        if fmt is None:
+            return None
+        width = struct.calcsize(fmt)
+        if n * width <= 4:
+            data = raw[: n * width]
+        else:
+            (off,) = struct.unpack(bo + "I", raw)
+            if off + n * width > size:
+                return [size + 1]  # the array itself lies past the end
+            here = f.tell()
+            f.seek(off)
+            data = f.read(n * width)
+            f.seek(here)
+        return list(struct.unpack(bo + fmt * n, data))
+
+    for off_tag, len_tag in _TIFF_STRIPS:
+        offsets, lengths = values(off_tag), values(len_tag)
+        if offsets is None or lengths is None:
+            continue
+        end = max((o + n for o, n in zip(offsets, lengths)), default=0)
+        if max(offsets, default=0) > size or end > size:
+            return f"truncated TIFF (its image data ends at byte {max(end, max(offsets))}, the file has {size})"
+    return None
+
+
 @dataclass(frozen=True)
 class FileFrame:
     """A frame read from a file."""
@@ -48,6 +206,7 @@ class FileFrame:
     serial: str | None = None
     iso: float | None = None
     f_number: float | None = None
+    grey: bool = False  # the file holds one grey channel (replicated to RGB in ``pixels``)
 
 
 def _exif(path: Path) -> dict[str, object]:
@@ -89,14 +248,21 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     """Read one frame (PNG/TIFF/JPEG, 8 or 16 bit, or RAW → linear 16 bit) as RGB with its EXIF exposure."""
     path = Path(path)
     if not path.is_file():
-        raise FrameReadError(f"{path}: no such file")
-    if is_raw_path(path):
+        raise FrameReadError(f"{path}: no such file" if not path.exists() else f"{path}: not a regular file")
+    if is_raw_path(path):  # LibRaw refuses damaged files itself (capture.raw names them)
         return _read_raw_frame(path)
+    # libjpeg decodes a cut-off JPEG with a warning on stderr and grey fill: refuse it before decoding
+    reason = _incomplete_reason(path)
+    if reason is not None:
+        raise FrameReadError(f"{path}: {reason}")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
     if img.dtype not in (np.uint8, np.uint16):
         raise FrameReadError(f"{path}: {img.dtype} pixels; frames must be 8- or 16-bit integers")
+    grey = img.ndim == 2 or img.shape[2] == 1
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
     if img.ndim == 2:
         rgb = np.repeat(img[:, :, None], 3, axis=2)
     elif img.shape[2] == 3:
@@ -115,6 +281,7 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         serial=ex.get("serial"),  # type: ignore[arg-type]
         iso=ex.get("iso"),  # type: ignore[arg-type]
         f_number=ex.get("fnumber"),  # type: ignore[arg-type]
+        grey=grey,
     )
 
 
@@ -145,6 +312,16 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
     else:
         frames = [read_frame(p) for p in paths]
     first = frames[0]
+    if any(f.grey for f in frames) and not all(f.grey for f in frames):
+        # name the frame of the minority kind (the first frame's kind wins a tie)
+        n_grey = sum(f.grey for f in frames)
+        odd_grey = n_grey < len(frames) - n_grey or (2 * n_grey == len(frames) and not first.grey)
+        odd = next(f for f in frames if f.grey == odd_grey)
+        other = next(f for f in frames if f.grey != odd_grey)
+        raise FrameReadError(
+            f"{odd.path}: {'greyscale' if odd.grey else 'colour'}, but {other.path.name} is "
+            f"{'greyscale' if other.grey else 'colour'}; all frames of a bracket must have the same channels"
+        )
     for f in frames[1:]:
         if f.pixels.shape != first.pixels.shape:
             h0, w0 = first.pixels.shape[:2]
@@ -158,17 +335,47 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
     return frames
 
 
-def check_times(times_s: Sequence[float], names: Sequence[str]) -> np.ndarray:
-    """Validate exposure times: positive, finite, no duplicates; errors name the frame."""
+#: Exposure times a float32 merge can take (seconds): the merge divides relative exposures (which a
+#: recovered response spreads over about the bracket's span) by the time, and the map must stay within
+#: float32's range with room to spare -- with these bounds and :data:`MAX_SPAN_STOPS` every value lies
+#: within 1e±20 (float32: 1.2e-38 .. 3.4e38).
+MIN_EXPOSURE_S = 1e-8
+MAX_EXPOSURE_S = 1e8
+#: Widest bracket (longest / shortest time, in stops) that is merged.
+MAX_SPAN_STOPS = 40
+
+
+def check_times(times_s: Sequence[float], names: Sequence[str], source: str | None = None) -> np.ndarray:
+    """Validate exposure times: positive, finite, no duplicates, within what a float32 merge can hold.
+
+    Errors name the frame, and ``source`` (e.g. ``"--times"`` or ``"EXIF"``) where the times came from.
+    Times outside :data:`MIN_EXPOSURE_S` .. :data:`MAX_EXPOSURE_S`, or a bracket wider than
+    :data:`MAX_SPAN_STOPS`, are refused: their merge would under- or overflow float32 (a map of zeros
+    or infinities).
+    """
     times = np.asarray(times_s, dtype=np.float64)
+    src = f" (from {source})" if source else ""
     for t, n in zip(times, names):
         if not math.isfinite(t) or t <= 0:
-            raise FrameReadError(f"{n}: exposure time {t} s is not positive")
+            raise FrameReadError(f"{n}: exposure time {t} s{src} is not positive")
+        if not MIN_EXPOSURE_S <= t <= MAX_EXPOSURE_S:
+            raise FrameReadError(
+                f"{n}: exposure time {t:g} s{src} is outside {MIN_EXPOSURE_S:g} .. {MAX_EXPOSURE_S:g} s, "
+                "beyond what a float32 radiance map can hold"
+            )
     order = np.argsort(times)
     for a, b in zip(order[:-1], order[1:]):
         if math.isclose(times[a], times[b], rel_tol=1e-6):
             raise FrameReadError(
-                f"{names[b]}: exposure time {times[b]:g} s duplicates {names[a]}'s; "
+                f"{names[b]}: exposure time {times[b]:g} s{src} duplicates {names[a]}'s; "
                 "a bracket needs distinct exposures"
             )
+    lo, hi = (int(order[0]), int(order[-1])) if len(order) else (0, 0)
+    stops = math.log2(times[hi] / times[lo]) if len(order) else 0.0
+    if stops > MAX_SPAN_STOPS:
+        raise FrameReadError(
+            f"{names[hi]}: exposure time {times[hi]:g} s{src} is {stops:.1f} stops longer than "
+            f"{names[lo]}'s {times[lo]:g} s; a bracket may span at most {MAX_SPAN_STOPS} stops "
+            "(a float32 radiance map cannot hold a wider merge)"
+        )
     return times

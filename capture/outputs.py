@@ -4,11 +4,16 @@ Layout: ``OUT/YYYY-MM-DD/<camera slug>_<YYYYmmddTHHMMSSfffZ>.exr`` (and ``.jpg``
 preview), dated by the capture time in UTC. The camera slug comes from
 :meth:`capture.camera.CameraIdentity.slug`, which keeps only ``[A-Za-z0-9._-]``,
 so camera-supplied strings can never form a path.
+
+:func:`check_outputs` is the one check every command runs on its output paths (``-o``, ``--preview``,
+``--plot`` …) before doing any work: a writable kind of file, in an existing writable folder, not a
+folder itself, and never one of the command's inputs or the calibration store.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -16,7 +21,99 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .radiance_io import RadianceFileError, atomic_temp, unlink_quietly
+from .errors import UserError
+from .radiance_io import RadianceFileError, atomic_temp, commit_staged, os_reason, unlink_quietly
+
+#: Extensions of the 8-bit previews (``hdrcap tonemap -o``, ``hdrcap merge --preview``).
+PREVIEW_FORMATS = (".jpg", ".jpeg", ".png")
+#: Files beside an SQLite store that belong to it (write-ahead log, shared memory, rollback journal).
+STORE_SIDE_FILES = ("-wal", "-shm", "-journal")
+
+PathLike = str | os.PathLike[str]
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` name one file: the same inode when both exist, else the same resolved path."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+
+def _either(options: Sequence[str]) -> str:
+    """``.a``, ``.a or .b``, ``.a, .b or .c``."""
+    return options[0] if len(options) == 1 else f"{', '.join(options[:-1])} or {options[-1]}"
+
+
+def _store_files(store: Path) -> list[Path]:
+    return [store] + [store.with_name(store.name + side) for side in STORE_SIDE_FILES]
+
+
+def check_outputs(
+    outputs: Iterable[tuple[str, PathLike | None, Sequence[str] | None]],
+    inputs: Iterable[tuple[str, PathLike | None]] = (),
+    store: PathLike | None = None,
+    store_written: bool = False,
+) -> list[Path | None]:
+    """Refuse, before any work is done, output paths that cannot be written or would destroy data.
+
+    ``outputs``: ``(option, path, extensions)`` per output (``path`` None: not asked for, skipped;
+    ``extensions`` None: any). ``inputs``: ``(what, path)`` per input file (``("frame", "a.png")``,
+    ``("--curve", …)``). ``store``: the calibration store the command reads or writes; an output may
+    not be it nor its ``-wal``/``-shm``/``-journal`` files. ``store_written``: the command writes the
+    store, so the store may not be one of the inputs either.
+
+    Each output must have one of ``extensions``, must not be an existing folder or other non-regular
+    file, its folder must exist and be writable, and it must differ from every input, from the store
+    and from the other outputs (compared by inode, so links and ``..`` paths count).
+
+    Returns the outputs as Paths (None where not asked for). Raises :class:`UserError` with one line
+    naming the option and the path.
+    """
+    ins = [(what, Path(p)) for what, p in inputs if p is not None]
+    store_path = Path(store) if store is not None else None
+    if store_path is not None and store_written:
+        for what, p in ins:
+            for sp in _store_files(store_path):
+                if _same_file(sp, p):
+                    raise UserError(f"--store {store_path}: is the input {what} {p}; "
+                                    "the calibration store must be a file of its own")
+    seen: list[tuple[str, Path]] = []
+    result: list[Path | None] = []
+    for option, raw, extensions in outputs:
+        if raw is None:
+            result.append(None)
+            continue
+        path = Path(raw)
+        where = f"{option} {path}"
+        if extensions is not None and path.suffix.lower() not in extensions:
+            raise UserError(f"{where}: unsupported output format '{path.suffix}' (use {_either(extensions)})")
+        if path.is_dir():
+            raise UserError(f"{where}: is a folder; give a file name")
+        if path.exists() and not path.is_file():
+            raise UserError(f"{where}: exists and is not a regular file")
+        parent = path.parent
+        if not parent.exists():
+            raise UserError(f"{where}: folder {parent} does not exist")
+        if not parent.is_dir():
+            raise UserError(f"{where}: {parent} is not a folder")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise UserError(f"{where}: folder {parent} is not writable")
+        for what, p in ins:
+            if _same_file(path, p):
+                raise UserError(f"{where}: is the input {what} {p}; refusing to overwrite it")
+        if store_path is not None:
+            for sp in _store_files(store_path):
+                if _same_file(path, sp):
+                    raise UserError(f"{where}: is the calibration store {sp}; refusing to overwrite it")
+        for other_option, other in seen:
+            if _same_file(path, other):
+                raise UserError(f"{where}: is also the {other_option} output; give two different files")
+        seen.append((option, path))
+        result.append(path)
+    return result
 
 
 @dataclass(frozen=True)
@@ -43,19 +140,44 @@ def bracket_paths(out_dir: Path, camera_slug: str, captured_at: datetime, fmt: s
         n += 1
 
 
-def write_preview(path: str | os.PathLike[str], rgb8: np.ndarray, quality: int = 92) -> Path:
-    """Write an 8-bit RGB preview JPEG (or PNG by extension) atomically."""
+def stage_preview(path: PathLike, rgb8: np.ndarray, quality: int = 92) -> str:
+    """Encode an 8-bit RGB preview (JPEG, or PNG by extension) into a temporary file beside ``path``.
+
+    Returns the temporary's name, for :func:`capture.radiance_io.commit_staged`; on an error
+    (RadianceFileError naming ``path``) nothing is left behind.
+    """
     path = Path(path)
     if rgb8.dtype != np.uint8 or rgb8.ndim != 3 or rgb8.shape[2] != 3:
         raise RadianceFileError(f"{path}: preview must be H×W×3 uint8, got {rgb8.dtype} {rgb8.shape}")
-    fd, tmp = atomic_temp(path)
-    os.close(fd)
+    if path.suffix.lower() not in PREVIEW_FORMATS:
+        raise RadianceFileError(f"{path}: unsupported preview format '{path.suffix}' (use {_either(PREVIEW_FORMATS)})")
+    tmp: str | None = None
     try:
-        ok = cv2.imwrite(tmp, cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        fd, tmp = atomic_temp(path)
+        os.close(fd)
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if path.suffix.lower() in (".jpg", ".jpeg") else []
+        ok = cv2.imwrite(tmp, cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise RadianceFileError(f"{path}: OpenCV could not write the preview")
-        os.replace(tmp, path)
-    except Exception:
-        unlink_quietly(tmp)
+        done, tmp = tmp, None
+        return done
+    except RadianceFileError:
         raise
+    except OSError as exc:
+        raise RadianceFileError(f"{path}: cannot write ({os_reason(exc)})") from exc
+    except cv2.error as exc:
+        raise RadianceFileError(f"{path}: cannot write the preview: {str(exc).strip().splitlines()[-1]}") from exc
+    finally:
+        if tmp is not None:
+            unlink_quietly(tmp)
+
+
+def write_preview(path: PathLike, rgb8: np.ndarray, quality: int = 92) -> Path:
+    """Write an 8-bit RGB preview JPEG (or PNG by extension) atomically.
+
+    Errors raise :class:`RadianceFileError` naming ``path`` (an OSError as its cause); no file is left.
+    """
+    path = Path(path)
+    tmp = stage_preview(path, rgb8, quality)
+    commit_staged([(tmp, path)])
     return path

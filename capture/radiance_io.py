@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -28,6 +28,7 @@ import OpenEXR
 
 FORMATS = (".exr", ".hdr", ".pfm")
 _HALF_MAX = 65504.0
+_HALF_MIN_NORMAL = 2.0**-14
 
 
 class RadianceFileError(Exception):
@@ -41,9 +42,15 @@ def atomic_temp(path: Path) -> tuple[int, str]:
     permissions an ordinary ``open()`` would give (0666 less the umask), so
     outputs can be served or shared as usual.
     """
+    path = Path(path)
     # Keep the extension last: OpenCV chooses the codec from it.
     fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.fchmod(fd, 0o666 & ~_UMASK)
+    try:
+        os.fchmod(fd, 0o666 & ~_UMASK)
+    except BaseException:
+        os.close(fd)
+        unlink_quietly(name)
+        raise
     return fd, name
 
 
@@ -91,21 +98,36 @@ def _to_half(rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-def write_radiance(
+def os_reason(exc: BaseException) -> str:
+    """The OS's words for an OSError ("Permission denied"), else the exception's text."""
+    return (getattr(exc, "strerror", None) or str(exc)) if isinstance(exc, OSError) else str(exc)
+
+
+def _fits_half(rgb: np.ndarray) -> bool:
+    """Whether half float holds the map: its maximum at most 65504, and (on a sample of the pixels) at most
+    1 % of the positive values below half's smallest normal number, 2^-14, where it keeps fewer bits and
+    from 2^-25 on nothing (a map of long exposures, or of times given in the wrong unit)."""
+    if not float(np.nanmax(rgb)) <= _HALF_MAX:
+        return False
+    flat = rgb.reshape(-1)
+    sample = flat[:: max(1, flat.size // 100_000)]
+    positive = np.count_nonzero(sample > 0)
+    tiny = np.count_nonzero((sample > 0) & (sample < _HALF_MIN_NORMAL))
+    return tiny <= 0.01 * positive
+
+
+def stage_radiance(
     path: str | os.PathLike[str],
     radiance: np.ndarray,
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
     exr_attributes: Mapping[str, object] | None = None,
-) -> Path:
-    """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+) -> str:
+    """Encode a radiance map into a temporary file beside ``path``; returns the temporary's name.
 
-    ``exr_attributes`` are standard OpenEXR header attributes written under
-    their own names (e.g. ``whiteLuminance``: float, the luminance in cd/m² of
-    RGB (1, 1, 1); ``chromaticities``: 8 floats); ignored for .hdr/.pfm.
-
-    Half-float EXR cannot hold values above 65504: such maps are written as
-    float32 automatically rather than clipped.
+    :func:`commit_staged` renames it into place (:func:`discard_staged` removes it), so several
+    outputs of one command can be written first and then put in place together. Arguments and errors as
+    :func:`write_radiance`; on an error nothing is left behind.
     """
     path = Path(path)
     ext = path.suffix.lower()
@@ -116,11 +138,12 @@ def write_radiance(
     if not path.parent.is_dir():
         raise RadianceFileError(f"{path}: folder {path.parent} does not exist")
     rgb = np.ascontiguousarray(radiance, dtype=np.float32)
-    fd, tmp = atomic_temp(path)
-    os.close(fd)
+    tmp: str | None = None
     try:
+        fd, tmp = atomic_temp(path)
+        os.close(fd)
         if ext == ".exr":
-            use_half = not float32 and float(np.nanmax(rgb)) <= _HALF_MAX
+            use_half = not float32 and _fits_half(rgb)
             header: dict[str, object] = {
                 "compression": OpenEXR.PIZ_COMPRESSION,
                 "type": OpenEXR.scanlineimage,
@@ -136,13 +159,62 @@ def write_radiance(
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
             if not cv2.imwrite(tmp, bgr):
                 raise RadianceFileError(f"{path}: OpenCV could not write the {ext} file")
-        os.replace(tmp, path)
+        done, tmp = tmp, None
+        return done
     except RadianceFileError:
-        unlink_quietly(tmp)
         raise
-    except Exception as exc:  # codec or disk errors: report, leave nothing behind
-        unlink_quietly(tmp)
+    except OSError as exc:  # no permission, full disk ...: report, leave nothing behind
+        raise RadianceFileError(f"{path}: cannot write ({os_reason(exc)})") from exc
+    except Exception as exc:  # codec errors
         raise RadianceFileError(f"{path}: cannot write: {exc}") from exc
+    finally:
+        if tmp is not None:
+            unlink_quietly(tmp)
+
+
+def commit_staged(staged: Sequence[tuple[str, str | os.PathLike[str]]]) -> None:
+    """Rename staged temporaries ``(temporary, final path)`` into place, in order.
+
+    On a failure the temporaries not yet renamed are removed and a RadianceFileError names the final
+    path and the OS's reason (files renamed before it stay: a rename within one folder fails only in
+    rare cases, such as the folder being removed meanwhile).
+    """
+    for k, (tmp, final) in enumerate(staged):
+        try:
+            os.replace(tmp, final)
+        except OSError as exc:
+            discard_staged(staged[k:])
+            raise RadianceFileError(f"{final}: cannot write ({os_reason(exc)})") from exc
+
+
+def discard_staged(staged: Sequence[tuple[str, str | os.PathLike[str]]]) -> None:
+    """Remove staged temporaries (see :func:`commit_staged`)."""
+    for tmp, _ in staged:
+        unlink_quietly(tmp)
+
+
+def write_radiance(
+    path: str | os.PathLike[str],
+    radiance: np.ndarray,
+    metadata: Mapping[str, object] | None = None,
+    float32: bool = False,
+    exr_attributes: Mapping[str, object] | None = None,
+) -> Path:
+    """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+
+    ``exr_attributes`` are standard OpenEXR header attributes written under
+    their own names (e.g. ``whiteLuminance``: float, the luminance in cd/m² of
+    RGB (1, 1, 1); ``chromaticities``: 8 floats); ignored for .hdr/.pfm.
+
+    Half-float EXR cannot hold values above 65504, and keeps little of values below 2^-14 (nothing
+    below 2^-25): such maps are written as float32 automatically rather than clipped or zeroed.
+
+    Errors (unsupported extension, missing folder, no permission, full disk, codec) raise
+    :class:`RadianceFileError` naming ``path`` (the OSError, if any, as its cause); no file is left.
+    """
+    path = Path(path)
+    tmp = stage_radiance(path, radiance, metadata, float32=float32, exr_attributes=exr_attributes)
+    commit_staged([(tmp, path)])
     return path
 
 
@@ -212,7 +284,8 @@ def _read_rgbe_with_leading_lines(path: Path) -> np.ndarray | None:
 
 
 def unlink_quietly(p: str) -> None:
+    """Remove a file; a file already gone, or one that cannot be removed, is no error."""
     try:
         os.unlink(p)
-    except FileNotFoundError:
+    except OSError:
         pass

@@ -161,7 +161,7 @@ def test_merge_picks_the_stored_curve(tmp_path, capsys):
         (["calibrate", "--from", "{f0}", "{f1}", "--camera-id", "x", "--times", "1/60"], "--times gives 1 values"),
         (["calibrate", "--from", "{f0}", "{nope}", "--camera-id", "x"], "nope.png: no such file"),
         (["calibrate", "--camera", SIM, "--frames", "1"], "--frames 1"),
-        (["calibrate", "--camera", SIM, "--plot", "{tmp}/c.jpg"], "must be a .png"),
+        (["calibrate", "--camera", SIM, "--plot", "{tmp}/c.jpg"], "c.jpg: unsupported output format '.jpg' (use .png)"),
         (["curves", "show", "99"], "no curve with id 99"),
         (["curves", "pin", "99"], "no curve with id 99"),
         (["curves", "export", "1", "-o", "{tmp}/no/dir/c.json"], "does not exist"),

@@ -67,6 +67,52 @@ def test_failed_write_leaves_old_file_intact(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["m.exr"]
 
 
+@pytest.mark.parametrize("ext", [".exr", ".hdr"])
+def test_os_error_creating_the_temporary_names_the_output(tmp_path, monkeypatch, ext):
+    """An unwritable folder or a full disk: RadianceFileError naming the path and the OS's reason, the
+    OSError kept as the cause (the daemon tells a full disk by it), nothing left behind."""
+    import errno
+    import tempfile
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "mkstemp", full)
+    with pytest.raises(RadianceFileError, match=rf"m\{ext}: cannot write \(No space left on device\)") as info:
+        write_radiance(tmp_path / f"m{ext}", _map())
+    assert isinstance(info.value.__cause__, OSError) and info.value.__cause__.errno == errno.ENOSPC
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_rename_removes_every_staged_temporary(tmp_path, monkeypatch):
+    from capture.radiance_io import commit_staged, stage_radiance
+
+    a = stage_radiance(tmp_path / "a.exr", _map())
+    b = stage_radiance(tmp_path / "b.pfm", _map())
+    real = os.replace
+
+    def second_fails(src, dst):
+        if str(dst).endswith("b.pfm"):
+            raise PermissionError(13, "Permission denied")
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", second_fails)
+    with pytest.raises(RadianceFileError, match=r"b\.pfm: cannot write \(Permission denied\)"):
+        commit_staged([(a, tmp_path / "a.exr"), (b, tmp_path / "b.pfm")])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr"]
+
+
+def test_exr_values_below_half_range_are_not_flushed_to_zero(tmp_path):
+    """A map of very long exposures (or times in the wrong unit) is far below half's smallest normal
+    number, 2^-14: it is written as float32, not as zeros and subnormals."""
+    rad = _map() * np.float32(1e-12)
+    write_radiance(tmp_path / "tiny.exr", rad)
+    back, _ = read_radiance(tmp_path / "tiny.exr")
+    np.testing.assert_array_equal(back, rad)
+    write_radiance(tmp_path / "ok.exr", _map())  # an ordinary map stays half
+    assert (tmp_path / "ok.exr").stat().st_size < (tmp_path / "tiny.exr").stat().st_size
+
+
 def test_unreadable_file_named(tmp_path):
     p = tmp_path / "junk.exr"
     p.write_bytes(b"not an exr")

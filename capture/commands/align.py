@@ -22,7 +22,11 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
     times = [f.exif_exposure_s for f in frames]
     times_arg = None if any(t is None for t in times) else np.asarray(times, dtype=np.float64)
-    res = align_mtb(frames_for_alignment([f.pixels for f in frames]), reference=args.reference, times=times_arg)
+    try:
+        res = align_mtb(frames_for_alignment([f.pixels for f in frames]), reference=args.reference, times=times_arg)
+    except ValueError as exc:  # what these frames cannot give; the message names them
+        names = ", ".join(f.path.name for f in frames)
+        raise UserError(f"{names}: cannot align: {' '.join(str(exc).split())}") from None
     rows = [
         {"frame": str(f.path), "dx": int(dx), "dy": int(dy), "confidence": round(float(c), 4),
          "disagreement": round(float(d), 4), "reference": i == res.reference}

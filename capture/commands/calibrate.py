@@ -92,40 +92,57 @@ def build_mask(pixels, mask_file: str | None, colours: list[str] | None):
     return keep
 
 
-def plot_curve(curve, path: Path, pixels=None) -> None:
-    """Log2 relative exposure against code per channel, constrained codes as dots (matplotlib, Agg)."""
+def stage_plot(curve, path: Path) -> str:
+    """Render the curve plot (:func:`plot_curve`) into a temporary PNG beside ``path``; returns its name.
+
+    Rename it into place with :func:`capture.radiance_io.commit_staged`; on an error (UserError naming
+    ``--plot`` and the path) nothing is left behind.
+    """
+    import os
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from capture.radiance_io import atomic_temp
+    from capture.radiance_io import atomic_temp, os_reason, unlink_quietly
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    z = np.arange(256)
-    for c, col in enumerate(("red", "green", "blue")):
-        g = np.log2(curve.inverse[c])
-        ax.plot(z, g, color=col, lw=1.2, label=col)
-        hit = ~curve.unconstrained[c]
-        ax.plot(z[hit], g[hit], ".", color=col, ms=2)
-    ax.set_xlabel("pixel code z")
-    ax.set_ylabel("log2 relative exposure")
-    ax.set_title(curve.method, fontsize=8)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    path = Path(path)
     if not path.parent.is_dir():
         raise UserError(f"--plot {path}: folder {path.parent} does not exist")
-    fd, tmp = atomic_temp(path)
-    import os
-
-    os.close(fd)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    tmp: str | None = None
     try:
+        z = np.arange(256)
+        for c, col in enumerate(("red", "green", "blue")):
+            g = np.log2(curve.inverse[c])
+            ax.plot(z, g, color=col, lw=1.2, label=col)
+            hit = ~curve.unconstrained[c]
+            ax.plot(z[hit], g[hit], ".", color=col, ms=2)
+        ax.set_xlabel("pixel code z")
+        ax.set_ylabel("log2 relative exposure")
+        ax.set_title(curve.method, fontsize=8)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fd, tmp = atomic_temp(path)
+        os.close(fd)
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
+        done, tmp = tmp, None
+        return done
+    except OSError as exc:
+        raise UserError(f"--plot {path}: cannot write ({os_reason(exc)})") from exc
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
+        if tmp is not None:
+            unlink_quietly(tmp)
+
+
+def plot_curve(curve, path: Path, pixels=None) -> None:
+    """Log2 relative exposure against code per channel, constrained codes as dots (matplotlib, Agg), atomically."""
+    from capture.radiance_io import commit_staged
+
+    commit_staged([(stage_plot(curve, Path(path)), Path(path))])
 
 
 def _sensor_noise(pixels, times, inverse):
@@ -146,18 +163,24 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.store import CalibrationStore, CameraKey
 
-    if args.plot is not None and Path(args.plot).suffix.lower() != ".png":
-        raise UserError(f"--plot {args.plot}: must be a .png file")
+    from ..outputs import check_outputs
+    from ..radiance_io import commit_staged, discard_staged
+    from .merge import store_path
+
+    inputs = [("frame", f) for f in args.from_files or []] + [("--mask", args.mask)]
+    check_outputs([("--plot", args.plot, (".png",))], inputs, store_path(args), store_written=True)
     settings: dict[str, str] = {}
     if args.from_files:
         from ..frames import check_times, read_bracket_files
         from .merge import _frame_times, _parse_times
 
         key = files_camera_key(args)
+        parsed_times = _parse_times(args.times)
         frames = read_bracket_files(args.from_files)
         if frames[0].pixels.dtype != np.uint8:
             raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
-        times = check_times(_frame_times(frames, _parse_times(args.times)), [f.path.name for f in frames])
+        times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
+                            source="--times" if parsed_times is not None else "EXIF")
         pixels = [f.pixels for f in frames]
         if frames[0].iso:
             settings["iso"] = f"{frames[0].iso:g}"
@@ -196,10 +219,19 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"calibration ({args.method}): {exc}") from None
     fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
     noise = fit.model
-    with CalibrationStore(args.store) as store:
-        cid = store.add_curve(key, curve, settings)
-        nid = store.add_noise_model(key, noise, settings) if fit.describes_data else None
-        where = store.path
+    # the plot is rendered before the store is written and renamed into place after it: a plot that
+    # cannot be written stores nothing (a retry does not add a second curve), a failed store write leaves
+    # no plot
+    staged = [(stage_plot(curve, Path(args.plot)), Path(args.plot))] if args.plot is not None else []
+    try:
+        with CalibrationStore(args.store) as store:
+            cid = store.add_curve(key, curve, settings)
+            nid = store.add_noise_model(key, noise, settings) if fit.describes_data else None
+            where = store.path
+    except BaseException:
+        discard_staged(staged)
+        raise
+    commit_staged(staged)
     print(f"stored curve {cid} for {key} in {where} (method {args.method}, residual {curve.residual:.4g})")
     if nid is not None:
         print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
@@ -210,8 +242,7 @@ def run(args: argparse.Namespace) -> int:
     if "ratios_estimated" in curve.summary:
         for q, (n, e) in enumerate(zip(curve.summary["ratios_nominal"], curve.summary["ratios_estimated"])):
             print(f"  exposure ratio {q}->{q + 1}: nominal {n:.4f} estimated {e:.4f}")
-    if args.plot is not None:
-        plot_curve(curve, Path(args.plot))
+    if staged:
         print(f"wrote {args.plot}")
     return EXIT_OK
 

@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 from pathlib import Path
+
+import numpy as np
 
 from ..errors import EXIT_OK, UserError
 from .calibrate_flat import _store_path, camera_key, settings_from
@@ -50,18 +53,39 @@ def check_provenance(rec, curve: str, flat_field: bool) -> None:
         log.warning("absolute scale %d was measured with curve %s, this merge uses %s", rec.id, info["curve"], curve)
 
 
+#: Largest and smallest value a map in cd/m² may reach: float32's range with 1000× to spare on either
+#: side, so that brighter scenes or other exposures of the camera stay representable.
+_MAX_SCALED = float(np.finfo(np.float32).max) / 1000.0
+_MIN_SCALE = float(np.finfo(np.float32).tiny) * 1000.0
+
+
+def _check_scale(factor: float, radiance, reference: float, option: str) -> None:
+    """Refuse a scale that would make ``hdrcap merge --units cd/m2`` write infinities or zeros."""
+    peak = float(np.nanmax(radiance)) if radiance.size else 0.0
+    peak = peak if math.isfinite(peak) and peak > 0 else 1.0
+    if not (math.isfinite(factor) and _MIN_SCALE <= factor and factor * peak <= _MAX_SCALED):
+        raise UserError(
+            f"{option}: a reference of {reference:g} cd/m² gives a scale of {factor:g} cd/m² per unit, "
+            f"which would take this map's brightest value {peak:g} to {factor * peak:g} cd/m², beyond what a "
+            "float32 map can hold; check the reading and its units"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     from calib.absolute import UNITS_CD_M2, calibrate_absolute, grey_card_luminance, parse_region
     from calib.store import CalibrationStore, CameraKey
 
     from ..radiance_io import read_radiance
 
+    from ..outputs import check_outputs
+
+    check_outputs([], [("map", args.from_file)], _store_path(args), store_written=True)
     settings = settings_from(args, iso=True)
     if args.luminance is not None and (args.reflectance is not None or args.illuminance is not None):
         raise UserError("give either --luminance or --reflectance with --illuminance, not both")
     if args.luminance is not None:
         reference, method = float(args.luminance), "meter"
-        if not reference > 0 or reference == float("inf"):
+        if not (math.isfinite(reference) and reference > 0):
             raise UserError(f"--luminance {args.luminance}: must be a positive number of cd/m²")
     elif args.reflectance is not None and args.illuminance is not None:
         try:
@@ -87,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
         scale = calibrate_absolute(radiance, region, reference, method=method, info=info)
     except ValueError as exc:
         raise UserError(f"{src}: --region {args.region}: {exc}") from None
+    _check_scale(scale.factor, radiance, reference, "--luminance" if method == "meter" else "--reflectance/--illuminance")
     with CalibrationStore(args.store) as store:
         sid = store.add_absolute_scale(key, scale, settings)
         where = store.path

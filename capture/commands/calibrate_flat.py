@@ -99,12 +99,12 @@ def linearise(pixels: np.ndarray, inverse: np.ndarray | None) -> np.ndarray:
     return np.stack([np.take(inverse[c], pixels[..., c]) for c in range(3)], axis=-1)
 
 
-def _curve_for(args: argparse.Namespace, key) -> np.ndarray:
-    from calib.curve import load_curve
+def _curve_for(args: argparse.Namespace, key, given: np.ndarray | None = None) -> np.ndarray:
+    """``given`` (the ``--curve`` read up front), else the camera's current stored curve."""
     from calib.store import CalibrationStore
 
-    if args.curve:
-        return load_curve(args.curve).inverse
+    if given is not None:
+        return given
     path = _store_path(args)
     stored = None
     if path.is_file():
@@ -120,6 +120,13 @@ def run(args: argparse.Namespace) -> int:
     from calib.store import CalibrationStore, CameraKey
     from calib.vignetting import calibrate_vignetting
 
+    from ..outputs import check_outputs
+
+    from .merge import read_curve_option
+
+    check_outputs([], [("frame", f) for f in args.from_files or []] + [("--curve", args.curve)],
+                  _store_path(args), store_written=True)
+    given = read_curve_option(args.curve).inverse if args.curve else None  # a bad file is refused before capturing
     settings = settings_from(args)
     if args.count < 1:
         raise UserError(f"--count {args.count}: need at least 1 frame")
@@ -157,8 +164,11 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"{name}: {bad:.1%} of the pixels are clipped or black; "
                             "expose the uniform target between black and white")
         valid &= ok
-    inverse = _curve_for(args, key) if pixels[0].dtype == np.uint8 else None
-    model = calibrate_vignetting([linearise(p, inverse) for p in pixels], valid=valid, kind=args.model)
+    inverse = _curve_for(args, key, given) if pixels[0].dtype == np.uint8 else None
+    try:
+        model = calibrate_vignetting([linearise(p, inverse) for p in pixels], valid=valid, kind=args.model)
+    except ValueError as exc:  # what these frames cannot give; the message names them
+        raise UserError(f"{', '.join(names)}: cannot calibrate vignetting: {' '.join(str(exc).split())}") from None
     with CalibrationStore(args.store) as store:
         mid = store.add_vignetting(key, model, settings)
         where = store.path
@@ -176,7 +186,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--aperture", type=float, metavar="F", help="f-number stored with the model")
     c.add_argument("--exposure", default="1/60", metavar="T", help="exposure for --camera (default 1/60)")
     c.add_argument("--count", type=int, default=8, metavar="N", help="frames to capture with --camera (default 8)")
-    c.add_argument("--curve", metavar="FILE", help="inverse response for 8-bit frames (default: the stored curve)")
+    c.add_argument("--curve", metavar="FILE", help="inverse response for 8-bit frames: JSON from hdrcap curves export, "
+                                                   ".csv or .npy (default: the stored curve)")
     c.add_argument("--model", choices=("auto", "radial", "map"), default="auto",
                    help="radial polynomial, per-channel gain map, or auto (map from 4 frames on)")
     c.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")

@@ -7,6 +7,11 @@ import json
 
 from ..errors import EXIT_OK, UserError
 
+try:  # the formats calib.store writes (a newer store also writes .npy)
+    from calib.store import EXPORT_FORMATS
+except ImportError:  # pragma: no cover - an older calib.store
+    EXPORT_FORMATS = ("json", "csv")
+
 
 def _line(s) -> str:
     settings = ",".join(f"{k}={v}" for k, v in sorted(s.settings.items())) or "-"
@@ -17,12 +22,19 @@ def _line(s) -> str:
 def run(args: argparse.Namespace) -> int:
     from calib.store import CalibrationStore, CameraKey, export_curve, read_curve_file
 
+    from ..outputs import check_outputs
+    from ..radiance_io import os_reason
+    from .merge import store_path
+
     act = args.action
+    store_file = store_path(args)
     if act == "import":
+        check_outputs([], [("curve file", args.file)], store_file, store_written=True)
         try:
             curve, cam, settings = read_curve_file(args.file)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
+        except Exception as exc:  # the reader's ValueErrors, and whatever numpy/json raise on odd files
+            msg = " ".join(str(exc).split()) or type(exc).__name__
+            raise UserError(msg if msg.startswith(str(args.file)) else f"{args.file}: {msg}") from None
         key = CameraKey.parse(args.camera_id) if args.camera_id else cam
         if key is None:
             raise UserError(f"{args.file}: carries no camera identity; give --camera-id NAME")
@@ -30,6 +42,11 @@ def run(args: argparse.Namespace) -> int:
             cid = store.add_curve(key, curve, settings or {})
         print(f"imported {args.file} as curve {cid} for {key}")
         return EXIT_OK
+    if act == "export":
+        # before the store is opened: the output may not be the store (or its -wal/-shm), nor a folder
+        # or a file in a folder that does not exist or cannot be written
+        check_outputs([("-o", args.output, None if args.format else tuple(f".{f}" for f in EXPORT_FORMATS))],
+                      store=store_file)
     readonly = act in ("list", "show", "export")
     with CalibrationStore(args.store, readonly=readonly) as store:
         if act == "list":
@@ -41,7 +58,10 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps({"summary": s.curve.summary, "params": s.curve.params}, indent=1, default=str))
         elif act == "export":
             s = store.get_curve(args.id)
-            out = export_curve(s, args.output, args.format)
+            try:
+                out = export_curve(s, args.output, args.format)
+            except OSError as exc:  # calib.store writes it through a temporary file it removes on failure
+                raise UserError(f"-o {args.output}: cannot write ({os_reason(exc)})") from None
             print(f"wrote {out}")
         elif act == "pin":
             store.pin(args.id)
@@ -58,8 +78,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sh.add_argument("id", type=int)
     ex = s.add_parser("export", help="write a curve to a file")
     ex.add_argument("id", type=int)
-    ex.add_argument("-o", "--output", required=True, metavar="FILE")
-    ex.add_argument("--format", choices=("json", "csv"), help="default: from the extension (.csv, else json)")
+    exts = ", ".join(f".{f}" for f in EXPORT_FORMATS)
+    ex.add_argument("-o", "--output", required=True, metavar="FILE", help=f"{exts} (other names with --format)")
+    ex.add_argument("--format", choices=EXPORT_FORMATS, help=f"default: from the extension ({exts})")
     im = s.add_parser("import", help="add a curve from JSON, CSV or .npy (OpenCV 256x1x3 allowed)")
     im.add_argument("file")
     im.add_argument("--camera-id", metavar="NAME", help="MAKE/MODEL/SERIAL or a free name (JSON carries its own)")

@@ -7,6 +7,7 @@ each maps to one config key (shown in ``--help``), validated by the same rules.
 from __future__ import annotations
 
 import argparse
+import codecs
 import os
 import sys
 import threading
@@ -19,6 +20,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.brackets is not None and args.brackets < 1:
         raise UserError(f"--brackets {args.brackets}: must be at least 1")
+    if args.config is not None:
+        _check_config_text(args.config)
     overrides: dict[str, object] = {}
     for opt, key in (("camera", "camera.uri"), ("out", "output.dir"), ("center", "bracket.center"),
                      ("ev_step", "bracket.ev_step"), ("frames", "bracket.frames"), ("format", "output.format"),
@@ -45,6 +48,25 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.flush()
         os._exit(code)
     return code
+
+
+def _check_config_text(path: str) -> None:
+    """A --config that is not UTF-8 text (an image given by mistake) is refused naming the file.
+
+    TOML is UTF-8 by definition; the config loader reports what else is wrong (missing file, syntax,
+    keys) with the file and key in the message.
+    """
+    limit = 16 << 20  # a config is a few KB; a huge file is still told apart by its first 16 MiB
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit)
+    except OSError:
+        return  # missing or unreadable: the loader's message says which
+    try:
+        codecs.getincrementaldecoder("utf-8")().decode(data, final=len(data) < limit)
+    except UnicodeDecodeError as exc:
+        raise UserError(f"--config {path}: not a TOML file (not UTF-8 text: byte 0x{data[exc.start]:02x} at "
+                        f"offset {exc.start})") from None
 
 
 def _int_arg(text: str) -> int:

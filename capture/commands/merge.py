@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -40,6 +41,39 @@ def _frame_times(frames, times: list[float] | None) -> list[float]:
             "(seconds, fractions allowed: --times 1/60 1/15 1/4)"
         )
     return [float(f.exif_exposure_s) for f in frames]
+
+
+def read_curve_option(path: str, option: str = "--curve"):
+    """The ResponseCurve of a ``--curve FILE``: JSON from ``hdrcap curves export``, CSV or ``.npy``.
+
+    Any failure to read or validate it becomes a one-line UserError naming the option and the file.
+    """
+    import numpy as np
+
+    from calib.store import read_curve_file
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{option} {p}: " + ("no such file" if not p.exists() else "not a regular file"))
+    try:
+        with warnings.catch_warnings():
+            # numpy's casts of odd files (complex values, overflow) warn; here they mean the file is bad
+            warnings.simplefilter("error", getattr(np, "exceptions", np).ComplexWarning)
+            warnings.simplefilter("error", RuntimeWarning)
+            curve, _, _ = read_curve_file(p)
+    except Exception as exc:  # the readers' ValueErrors, and whatever numpy/json raise on odd files
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        if not msg.startswith(str(p)):
+            msg = f"{p}: cannot use it as a response curve: {msg}"
+        raise UserError(f"{option} {msg}") from None
+    return curve
+
+
+def store_path(args: argparse.Namespace) -> Path:
+    """``--store``, else the default calibration store."""
+    from calib.store import default_store_path
+
+    return Path(args.store) if getattr(args, "store", None) else default_store_path()
 
 
 def _stored_curve(args: argparse.Namespace, frames):
@@ -96,17 +130,21 @@ def _stored_noise(args: argparse.Namespace, frames):
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from calib.curve import load_curve
-
     from ..frames import check_times, read_bracket_files
+    from ..outputs import PREVIEW_FORMATS, check_outputs, stage_preview
     from ..pipeline import process_bracket
-    from ..radiance_io import FORMATS, write_radiance
+    from ..radiance_io import FORMATS, commit_staged, discard_staged, stage_radiance
 
-    out = Path(args.output)
-    if out.suffix.lower() not in FORMATS:
-        raise UserError(f"{out}: unsupported output format '{out.suffix}' (use .exr, .hdr or .pfm)")
+    inputs = [("frame", f) for f in args.frames] + [("--curve", args.curve)]
+    out, preview_path = check_outputs(
+        [("-o", args.output, FORMATS), ("--preview", args.preview, PREVIEW_FORMATS)], inputs, store_path(args))
+    if args.units == "cd/m2" and out.suffix.lower() != ".exr":
+        raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
+    parsed_times = _parse_times(args.times)
+    inv = read_curve_option(args.curve).inverse if args.curve else None
     frames = read_bracket_files(args.frames)
-    times = check_times(_frame_times(frames, _parse_times(args.times)), [f.path.name for f in frames])
+    times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
+                        source="--times" if parsed_times is not None else "EXIF")
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
     if args.registration != "mtb":
@@ -115,32 +153,33 @@ def run(args: argparse.Namespace) -> int:
         if frames[0].pixels.dtype != np.uint8:
             raise UserError(f"{frames[0].path}: --registration {args.registration} needs 8-bit frames "
                             "(16-bit frames are aligned with integer MTB offsets)")
-    if args.units == "cd/m2" and out.suffix.lower() != ".exr":
-        raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     from .calibrate_absolute import check_provenance, stored_absolute_scale
     from .calibrate_flat import stored_vignetting
 
     flat = stored_vignetting(args, frames) if args.flat_field else None
     absolute = stored_absolute_scale(args, frames) if args.units == "cd/m2" else None
-    inv = load_curve(args.curve).inverse if args.curve else None
     if inv is None:
         inv, args.curve = _stored_curve(args, frames)
     noise, noise_source = _stored_noise(args, frames) if args.weighting == "noise" else (None, None)
-    result = process_bracket(
-        [f.pixels for f in frames],
-        times,
-        inverse_response=inv,
-        align=not args.no_align,
-        reference=args.reference,
-        weighting=args.weighting,
-        preview=args.preview is not None,
-        deghost=args.deghost,
-        exposure_source="pixels" if args.trust_pixels else "metadata",
-        verify=True,
-        flat_field=None if flat is None else flat.value,
-        noise=noise,
-        registration=args.registration,
-    )
+    try:
+        result = process_bracket(
+            [f.pixels for f in frames],
+            times,
+            inverse_response=inv,
+            align=not args.no_align,
+            reference=args.reference,
+            weighting=args.weighting,
+            preview=preview_path is not None,
+            deghost=args.deghost,
+            exposure_source="pixels" if args.trust_pixels else "metadata",
+            verify=True,
+            flat_field=None if flat is None else flat.value,
+            noise=noise,
+            registration=args.registration,
+        )
+    except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
+        names = ", ".join(f.path.name for f in frames)
+        raise UserError(f"{names}: cannot merge: {' '.join(str(exc).split())}") from None
     first = frames[0]
     meta = {
         "exposure_times_s": ",".join(repr(float(t)) for t in result.times_used),
@@ -183,11 +222,17 @@ def run(args: argparse.Namespace) -> int:
         meta["units"] = f"{UNITS_CD_M2} (linear sRGB/Rec.709 primaries; luminance Y = 0.2126R + 0.7152G + 0.0722B)"
         meta["absolute_scale"] = f"{absolute.value.factor!r} (store#{absolute.id})"
         exr_attributes = {"whiteLuminance": 1.0, "chromaticities": REC709_CHROMATICITIES}
-    write_radiance(out, radiance, meta, float32=args.float32, exr_attributes=exr_attributes)
-    if args.preview is not None and result.preview is not None:
-        from ..outputs import write_preview
-
-        write_preview(args.preview, result.preview)
+    # both files are encoded under temporary names first and renamed together: a failure leaves neither
+    staged: list[tuple[str, Path]] = []
+    try:
+        staged.append((stage_radiance(out, radiance, meta, float32=args.float32, exr_attributes=exr_attributes),
+                       out))
+        if preview_path is not None and result.preview is not None:
+            staged.append((stage_preview(preview_path, result.preview), preview_path))
+    except BaseException:
+        discard_staged(staged)
+        raise
+    commit_staged(staged)
     n_clip = int(np.count_nonzero(result.clipped))
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {meta['curve']}, "
           f"{n_clip} pixel(s) clipped in every frame)")
@@ -206,7 +251,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m = sub.add_parser("merge", help="merge bracket frames into a radiance map")
     m.add_argument("frames", nargs="+", metavar="FRAME", help="8/16-bit PNG, TIFF or JPEG frames")
     m.add_argument("--times", nargs="+", metavar="T", help="exposure times in seconds (1/60 allowed); default: EXIF")
-    m.add_argument("--curve", metavar="FILE", help="inverse response (.csv code,r,g,b or .npy); default: recovered from the frames")
+    m.add_argument("--curve", metavar="FILE", help="inverse response (JSON from hdrcap curves export, .csv code,r,g,b "
+                                                   "or .npy); default: stored, else recovered from the frames")
     m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve (MAKE/MODEL/SERIAL or a name)")
     m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
     m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
@@ -227,6 +273,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
     m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
     m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")
-    m.add_argument("--preview", metavar="JPG", help="also write a tone-mapped preview")
+    m.add_argument("--preview", metavar="JPG", help="also write a tone-mapped preview (.jpg, .jpeg or .png)")
     m.add_argument("-o", "--output", required=True, metavar="OUT", help="output .exr, .hdr or .pfm")
     m.set_defaults(func=run)

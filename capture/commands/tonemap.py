@@ -11,11 +11,30 @@ option that the chosen operator does not take is refused.
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from ..errors import EXIT_OK, UserError
 
-PREVIEW_FORMATS = (".jpg", ".jpeg", ".png")
+from ..outputs import PREVIEW_FORMATS  # noqa: F401  (re-exported: .jpg, .jpeg, .png)
+
+# CLI option -> the open interval its value must lie in (and every value must be finite)
+_RANGES = {
+    "key": (0.0, math.inf), "white": (0.0, math.inf), "phi": (0.0, math.inf), "epsilon": (0.0, math.inf),
+    "bias": (0.0, 1.0), "contrast": (1.0, math.inf), "sigma_space": (0.0, math.inf), "sigma_range": (0.0, math.inf),
+}
+
+
+def _check_option(src: Path, opt: str, value: float) -> None:
+    """UserError, in the operators' own wording plus the option, for a value outside its range."""
+    lo, hi = _RANGES[opt]
+    flag = "--" + opt.replace("_", "-")
+    if not math.isfinite(value):
+        raise UserError(f"{src}: {opt} must be a finite number, got {value} ({flag})")
+    if not lo < value < hi:
+        want = f"between {lo:g} and {hi:g} (exclusive)" if math.isfinite(hi) else f"> {lo:g}"
+        raise UserError(f"{src}: {opt} must be {want}, got {value:g} ({flag})")
+
 
 # CLI option -> the operator keyword it sets
 _OPTIONS = {
@@ -27,19 +46,21 @@ _OPTIONS = {
 def run(args: argparse.Namespace) -> int:
     from merge_cl.tonemap import OPERATORS, tonemap
 
-    from ..outputs import write_preview
+    from calib.store import default_store_path
+
+    from ..outputs import check_outputs, write_preview
     from ..radiance_io import read_radiance
 
-    src, out = Path(args.input), Path(args.output)
-    if out.suffix.lower() not in PREVIEW_FORMATS:
-        raise UserError(f"{out}: unsupported output format '{out.suffix}' (use .jpg or .png)")
-    if not out.parent.is_dir():
-        raise UserError(f"{out}: folder {out.parent} does not exist")
+    src = Path(args.input)
+    (out,) = check_outputs([("-o", args.output, PREVIEW_FORMATS)], [("input", src)], default_store_path())
     if args.operator not in OPERATORS:
         raise UserError(f"--operator {args.operator}: unknown (use {', '.join(OPERATORS)})")
     if not 1 <= args.quality <= 100:
         raise UserError(f"--quality {args.quality}: must be between 1 and 100")
     params = {kw: getattr(args, opt) for opt, kw in _OPTIONS.items() if getattr(args, opt) is not None}
+    for opt in _OPTIONS:
+        if getattr(args, opt) is not None:
+            _check_option(src, opt, getattr(args, opt))
     radiance, _ = read_radiance(src)
     try:
         image = tonemap(radiance, args.operator, **params)
@@ -53,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("tonemap", help="tone-map a radiance map to an 8-bit JPEG or PNG")
     t.add_argument("input", metavar="IN", help="radiance map: .exr, .hdr or .pfm")
-    t.add_argument("-o", "--output", required=True, metavar="OUT", help="output .jpg or .png")
+    t.add_argument("-o", "--output", required=True, metavar="OUT", help="output .jpg, .jpeg or .png")
     t.add_argument("--operator", default="reinhard", metavar="NAME",
                    help="reinhard (2002 global, default), reinhard-local (dodging and burning), "
                         "drago (2003), durand (2002 bilateral)")
