@@ -132,3 +132,55 @@ def test_reload_to_another_weighting_overrides_the_noise_fallback(tmp_path):
     rows = sorted((r for r in catalog_rows(d.out) if r["status"] == "written"), key=lambda r: r["captured_at"])
     weights = [read_radiance(r["radiance_path"])[1]["weighting"] for r in rows]
     assert weights[0] == "hat_dt" and weights[-1] == "hat"
+
+
+def test_raw_plus_jpeg_shots_are_one_raw_bracket_and_all_files_move(tmp_path):
+    """A camera in RAW+JPEG mode: IMG_n.DNG + IMG_n.JPG per shot → one 16-bit bracket; the JPEGs go with it."""
+    from dng_writer import write_frame_dng
+
+    src = tmp_path / "tether"
+    src.mkdir()
+    raw_cam, jpg_cam = SimCamera(raw_bits=12, width=64, height=48), SimCamera(width=64, height=48)
+    rb = capture_bracket(raw_cam, plan_bracket(1 / 60, 2.0, 3, raw_cam.supported_exposures_s()))
+    jb = capture_bracket(jpg_cam, plan_bracket(1 / 60, 2.0, 3, jpg_cam.supported_exposures_s()))
+    start, old = datetime(2024, 5, 1, 12, 0, 0), time.time() - 30
+    for i, (fr, fj) in enumerate(zip(rb.frames, jb.frames)):
+        when = start + timedelta(seconds=i)
+        write_frame_dng(src / f"IMG_{i:04d}.DNG", fr, black_level=256, captured_at=when)
+        (src / f"IMG_{i:04d}.JPG").write_bytes(
+            jpeg_with_exif(fj.pixels, fr.meta.exposure_s, 100, 4, "hdrcap", "Sim", "1", when))
+    for p in src.iterdir():
+        os.utime(p, (old, old))
+    d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1", "--brackets", "1")
+    assert d.proc.wait(40) == 0, d.events[-5:]
+    (row,) = catalog_rows(d.out)
+    assert row["status"] == "written", row
+    np.testing.assert_allclose(sorted(json.loads(row["nominal_s"])), sorted(rb.times_s), rtol=1e-4)
+    assert not any(e.get("event") == "bracket_discarded" for e in d.events)
+    assert sorted(p.name for p in (src / "processed").iterdir()) == sorted(
+        f"IMG_{i:04d}.{e}" for i in range(3) for e in ("DNG", "JPG"))
+    assert not [p for p in src.iterdir() if p.is_file()]
+
+
+def test_a_truncated_jpeg_is_reported_once_and_its_bracket_merged_without_it(tmp_path):
+    """A stalled upload leaves IMG_0002.JPG cut off: the bracket waits, then the file is a bad frame (once)."""
+    src = tmp_path / "tether"
+    src.mkdir()
+    _drop(src, n_brackets=1)
+    p = src / "IMG_0002.JPG"
+    data = p.read_bytes()
+    st = p.stat()
+    p.write_bytes(data[: len(data) * 6 // 10])
+    os.utime(p, (st.st_atime, st.st_mtime))
+    d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1&stuck=1.5")
+    d.wait_for(lambda d: d.written() >= 1, what="the bracket without the truncated frame")
+    time.sleep(1.0)  # many scans later
+    rc, _ = d.stop()
+    assert rc == 0
+    rows = catalog_rows(d.out)
+    assert [(r["status"], r["reason"]) for r in rows] == [("discarded", "camera_bad_frame"), ("written", None)], rows
+    assert "IMG_0002.JPG" in rows[0]["error"] and "incomplete image file" in rows[0]["error"], rows[0]["error"]
+    assert len(json.loads(rows[1]["nominal_s"])) == 2
+    bad = [e for e in d.events if e.get("event") == "folder_bad_file"]
+    assert len(bad) == 1 and "incomplete" in bad[0]["msg"]
+    assert sorted(q.name for q in (src / "processed").iterdir()) == [f"IMG_{k:04d}.JPG" for k in range(3)]

@@ -129,6 +129,9 @@ class FolderBracketSource:
             return None
         g = groups[0]
         self.folder.claim(g)
+        if g.error:  # a file the folder gave up on (e.g. a JPEG that never finished): reported with its reason
+            self.folder.processed(g)
+            raise BadFrame(g.error)
         try:
             files = read_bracket_files(g.paths)
             when = datetime.fromtimestamp(capture_time(g.paths[len(g.paths) // 2]), timezone.utc)
