@@ -24,8 +24,14 @@ z at Δt = f⁻¹(z)/E. So
 
 Times are then clamped to [min_exposure, max_exposure] ∩ the camera's range
 and snapped to its marked speeds (:func:`capture.bracket.snap_to_supported`);
-duplicates after snapping are dropped. Percentiles use at most ~512×512
-sampled pixels, so a 12 MP map costs a few milliseconds.
+duplicates after snapping are dropped. A scene whose range about fits one
+exposure can snap to fewer than ``max(min_frames, 2)`` speeds (a one-frame
+"bracket" cannot be merged); the plan is then widened with neighbouring
+supported speeds — alternately one longer and one shorter, each the allowed
+speed nearest to ``auto_max_ev_step`` stops beyond the plan's end, the next
+one beyond it at the limits — until it has enough (or the allowed speeds run
+out). Percentiles use at most ~512×512 sampled pixels, so a 12 MP map costs a
+few milliseconds.
 """
 
 from __future__ import annotations
@@ -102,4 +108,24 @@ def plan_auto_bracket(
     else:
         logs = [math.log2(t_min) + span * i / (n - 1) for i in range(n)]
     allowed = [s for s in sup if lo_lim * 0.99 <= s <= hi_lim * 1.01] or sup
-    return sorted({snap_to_supported(2.0 ** v, allowed) for v in logs})
+    plan = sorted({snap_to_supported(2.0 ** v, allowed) for v in logs})
+    return widen(plan, allowed, max(min_frames, 2), max_ev_step)
+
+
+def widen(plan: Sequence[float], allowed: Sequence[float], need: int, max_ev_step: float) -> list[float]:
+    """``plan`` plus neighbouring ``allowed`` speeds until it has ``need`` (see the module docstring)."""
+    out = sorted(set(float(t) for t in plan))
+    speeds = sorted(set(float(s) for s in allowed))
+    longer = True
+    stuck = 0
+    while out and len(out) < need and stuck < 2:
+        end = out[-1] if longer else out[0]
+        beyond = [s for s in speeds if (s > end * 1.001 if longer else s < end / 1.001)]
+        if beyond:
+            target = math.log2(end) + (max_ev_step if longer else -max_ev_step)
+            out = sorted(set(out) | {min(beyond, key=lambda s: abs(math.log2(s) - target))})
+            stuck = 0
+        else:
+            stuck += 1  # this side is at the limit: the other side only
+        longer = not longer
+    return out

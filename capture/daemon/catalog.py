@@ -17,6 +17,16 @@ NULL) and ``curve_source`` (``store`` | ``recovered`` | ``linear``),
 ``lum_p50``, ``lum_p99``, ``lum_max``, ``clipped_share``, ``consistency_rms``
 (stops, calibration check), ``stage_s`` (JSON per-stage seconds), ``error``,
 ``pruned_at`` (set when retention deleted the files).
+
+Paths are absolute (since the daemon resolves ``output.dir``); catalogs from
+older versions may hold paths relative to the directory that run was started
+in — :class:`~.retention.Retention` reads those as ``<output.dir>/<date>/<file>``.
+
+Schema changes are made on open, idempotently (``CREATE … IF NOT EXISTS``), so
+a catalog of any earlier version keeps working: ``brackets_live`` is a partial
+index on the rows retention looks for (written, not pruned), so its queries
+cost O(live rows) however many pruned or discarded rows months of operation
+have left.
 """
 
 from __future__ import annotations
@@ -56,6 +66,7 @@ CREATE TABLE IF NOT EXISTS brackets (
     pruned_at TEXT
 );
 CREATE INDEX IF NOT EXISTS brackets_time ON brackets (captured_at);
+CREATE INDEX IF NOT EXISTS brackets_live ON brackets (captured_at, id) WHERE status = 'written' AND pruned_at IS NULL;
 """
 _COLUMNS = ("captured_at", "camera", "status", "reason", "nominal_s", "true_s", "curve_id", "curve_source",
             "offsets", "confidence", "radiance_path", "preview_path", "frame_paths", "lum_min", "lum_p01",
@@ -106,18 +117,35 @@ class Catalog:
         except sqlite3.Error as exc:
             raise CatalogError(f"{self.path}: cannot record the bracket: {exc}") from None
 
-    def oldest_outputs(self, before: datetime | None = None, limit: int = 64) -> list[CatalogRow]:
-        """Written, not yet pruned brackets, oldest first (optionally captured before ``before``)."""
+    @staticmethod
+    def oldest_query(before: datetime | None = None, limit: int = 64,
+                     under: str | Path | None = None) -> tuple[str, list[Any]]:
+        """The SQL (and its arguments) of :meth:`oldest_outputs`; it is answered from ``brackets_live``."""
         q = "SELECT id, captured_at, radiance_path, preview_path, frame_paths FROM brackets " \
             "WHERE status = 'written' AND pruned_at IS NULL"
         args: list[Any] = []
         if before is not None:
             q += " AND captured_at < ?"
             args.append(before.astimezone(timezone.utc).isoformat())
+        if under is not None:
+            # inside the folder: an exact (binary) prefix range; or a relative path (older catalogs)
+            prefix = str(under).rstrip("/") + "/"
+            q += " AND ((radiance_path >= ? AND radiance_path < ?) OR substr(radiance_path, 1, 1) <> '/')"
+            args += [prefix, prefix[:-1] + "0"]  # "0" is the character after "/"
         q += " ORDER BY captured_at, id LIMIT ?"
         args.append(limit)
-        with self._lock:
-            rows = self._db.execute(q, args).fetchall()
+        return q, args
+
+    def oldest_outputs(self, before: datetime | None = None, limit: int = 64,
+                       under: str | Path | None = None) -> list[CatalogRow]:
+        """Written, not yet pruned brackets, oldest first (optionally captured before ``before``; with
+        ``under`` only those whose radiance file is inside that absolute folder, or is a relative path)."""
+        q, args = self.oldest_query(before, limit, under)
+        try:
+            with self._lock:
+                rows = self._db.execute(q, args).fetchall()
+        except sqlite3.Error as exc:
+            raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
         return [CatalogRow(r[0], r[1], r[2], r[3], json.loads(r[4]) if r[4] else []) for r in rows]
 
     def mark_pruned(self, row_id: int) -> None:
@@ -129,8 +157,11 @@ class Catalog:
             raise CatalogError(f"{self.path}: cannot mark bracket {row_id} pruned: {exc}") from None
 
     def counts(self) -> dict[str, int]:
-        with self._lock:
-            return {s: n for s, n in self._db.execute("SELECT status, COUNT(*) FROM brackets GROUP BY status")}
+        try:
+            with self._lock:
+                return {s: n for s, n in self._db.execute("SELECT status, COUNT(*) FROM brackets GROUP BY status")}
+        except sqlite3.Error as exc:
+            raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
 
     def close(self) -> None:
         with self._lock:

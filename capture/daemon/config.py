@@ -126,6 +126,18 @@ class DaemonConfig:
     def catalog_file(self) -> Path:
         return self.catalog_path if self.catalog_path is not None else self.out_dir / "catalog.sqlite"
 
+    def resolved(self) -> "DaemonConfig":
+        """This config with ``output.dir`` and ``catalog.path`` made absolute (symlinks resolved).
+
+        A relative ``output.dir`` (the default ``out``) is relative to the directory the daemon was
+        started in; the running daemon works with, and catalogs, absolute paths only, so a later run
+        from another directory (a systemd unit) finds the same files.
+        """
+        from dataclasses import replace
+
+        return replace(self, out_dir=Path(self.out_dir).resolve(),
+                       catalog_path=None if self.catalog_path is None else Path(self.catalog_path).resolve())
+
 
 # -- value checkers: each returns the parsed value or raises ValueError(reason) ------------------
 
@@ -183,6 +195,8 @@ def _path(v: Any) -> Path:
     s = _str(v)
     if not s.strip():
         raise ValueError("must not be empty")
+    if "\0" in s:
+        raise ValueError(f"must not contain a NUL character, got {s!r}")
     return Path(s).expanduser()
 
 
@@ -201,7 +215,8 @@ def _tz(v: Any) -> str:
     s = _str(v)
     try:
         ZoneInfo(s)
-    except (ZoneInfoNotFoundError, ValueError):
+    except (ZoneInfoNotFoundError, ValueError, OSError):
+        # OSError: a name that is a folder of the zone database ("Europe": IsADirectoryError) or unreadable
         raise ValueError(f"unknown time zone {s!r} (use an IANA name such as 'Europe/Berlin' or 'UTC')") from None
     return s
 
@@ -379,6 +394,9 @@ def load_config(path: str | Path | None, overrides: Mapping[str, Any] | None = N
             raise ConfigError(f"{p}: cannot read config: {exc.strerror}") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{p}: not a UTF-8 text file (TOML config expected): byte 0x{exc.object[exc.start]:02x} "
+                              f"at offset {exc.start}") from None
         for section, table in data.items():
             if section not in _SCHEMA:
                 raise ConfigError(f"{where}{section}: unknown section (known: {', '.join(_SCHEMA)})")

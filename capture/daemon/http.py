@@ -12,6 +12,10 @@ otherwise); when a token is set every request must carry
   counters, per-stage durations, disk, calibration, active warnings.
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
 * ``/latest.jpg`` — the newest preview (404 before the first).
+
+Each connection is served by its own thread; a client that sends nothing (or
+stalls mid-request) for :data:`REQUEST_TIMEOUT_S` seconds is disconnected, so
+idle connections cannot pile up threads.
 """
 
 from __future__ import annotations
@@ -29,14 +33,18 @@ from .logs import event
 if TYPE_CHECKING:
     from .pipeline import Pipeline
 
-__all__ = ["HttpServer", "status_document", "health"]
+__all__ = ["HttpServer", "status_document", "health", "REQUEST_TIMEOUT_S"]
 
 log = logging.getLogger("hdrcap.daemon.http")
+#: Socket timeout of one connection (read or write), seconds.
+REQUEST_TIMEOUT_S = 10.0
 
 
 def health(p: "Pipeline") -> tuple[int, str]:
     if p.stalled:
         return 503, "stalled: " + ", ".join(sorted(p.stalled))
+    if p.died:
+        return 503, "a pipeline stage has died: " + ", ".join(sorted(p.died))
     if p.threads and not p.stages_alive() and not p.stop.is_set():
         return 503, "a pipeline stage has died"
     if p.paused.is_set():
@@ -56,7 +64,7 @@ def status_document(p: "Pipeline") -> dict[str, Any]:
         "state": p.state, "state_reason": p.state_reason,
         "last_bracket": p.last_bracket,
         "queues": {name: len(q) for name, q in p.queues.items()},
-        "queue_size": p.cfg.queue_size, "on_full": p.cfg.on_full,
+        "queue_size": p.queues["align"].maxsize, "on_full": p.queues["align"].policy,
         "rates": {"brackets_per_min": round(m.rate_per_min(), 3)},
         "counters": {
             "captured": int(m.total("hdrcap_brackets_captured_total")),
@@ -102,6 +110,7 @@ def _make_handler(p: "Pipeline", token: str):
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "hdrcap"
+        timeout = REQUEST_TIMEOUT_S  # StreamRequestHandler: settimeout() on the connection
 
         def log_message(self, fmt: str, *args: Any) -> None:  # route to our logs at debug level
             log.debug("http %s " + fmt, self.client_address[0], *args)

@@ -3,7 +3,9 @@
 Events are logged with :func:`event` (a short snake-case name plus fields);
 the JSON form is ``{"ts": ISO-8601 UTC, "level": "warning", "logger": …,
 "event": "camera_reopened", "msg": …, <fields>}``, one object per line on
-stderr, so ``journalctl -o cat | jq`` works.
+stderr, so ``journalctl -o cat | jq`` works. An event logged with an exception
+(``stage_died``, ``capture_failed``) carries its ``exception`` (last line) and
+``traceback`` as fields; in text form the traceback follows the event's line.
 """
 
 from __future__ import annotations
@@ -17,9 +19,10 @@ from typing import Any
 __all__ = ["event", "setup_logging"]
 
 
-def event(log: logging.Logger, level: int, name: str, msg: str, **fields: Any) -> None:
-    """Log event ``name`` with a human message and structured ``fields``."""
-    log.log(level, msg, extra={"event": name, "fields": fields})
+def event(log: logging.Logger, level: int, name: str, msg: str, exc_info: BaseException | None = None,
+          **fields: Any) -> None:
+    """Log event ``name`` with a human message and structured ``fields`` (``exc_info``: its traceback too)."""
+    log.log(level, msg, exc_info=exc_info, extra={"event": name, "fields": fields})
 
 
 class JsonFormatter(logging.Formatter):
@@ -34,7 +37,9 @@ class JsonFormatter(logging.Formatter):
         for k, v in (getattr(record, "fields", None) or {}).items():
             out.setdefault(k, v)
         if record.exc_info:
-            out["exception"] = self.formatException(record.exc_info).splitlines()[-1]
+            tb = self.formatException(record.exc_info)
+            out["exception"] = tb.splitlines()[-1]
+            out["traceback"] = tb
         return json.dumps(out, default=str)
 
 
@@ -43,7 +48,10 @@ class TextFormatter(logging.Formatter):
         ts = datetime.fromtimestamp(record.created, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
         ev = getattr(record, "event", None)
         head = f"{ts[:-4]}Z hdrcap {record.levelname.lower()}"
-        return f"{head} [{ev}] {record.getMessage()}" if ev else f"{head} {record.getMessage()}"
+        line = f"{head} [{ev}] {record.getMessage()}" if ev else f"{head} {record.getMessage()}"
+        if record.exc_info:
+            line += "\n" + self.formatException(record.exc_info)
+        return line
 
 
 def setup_logging(fmt: str, level: str) -> None:

@@ -26,6 +26,7 @@ METRIC_HELP: dict[str, tuple[str, str]] = {
     "hdrcap_write_errors_total": ("counter", "Output writes that failed"),
     "hdrcap_exposure_mismatch_total": ("counter", "Frames whose pixels disagree with their exposure metadata"),
     "hdrcap_pruned_brackets_total": ("counter", "Brackets whose outputs retention deleted"),
+    "hdrcap_pruned_bytes_total": ("counter", "Bytes retention freed by deleting outputs"),
     "hdrcap_stage_seconds": ("summary", "Time a stage spent per bracket"),
     "hdrcap_stage_last_seconds": ("gauge", "Time the stage spent on its last bracket"),
     "hdrcap_stage_stalled": ("gauge", "1 while the watchdog sees the stage busy on one bracket longer than stall_s"),

@@ -13,11 +13,20 @@ Faults. A camera error discards the bracket in flight — a bracket is never
 merged from a partial set of frames — and is counted by kind;
 :class:`~capture.camera.CameraDisconnected` (or ``max_consecutive_errors``
 errors in a row) closes the camera and re-opens it with exponential backoff
-(``reopen_backoff_s`` doubling up to ``reopen_backoff_max_s``). Frames are
+(``reopen_backoff_s`` doubling up to ``reopen_backoff_max_s``, for as long as it
+takes: the exponent is capped, so days unplugged cannot overflow it). Any other
+exception while taking a bracket is handled like a camera error (kind
+``other``; logged with its traceback). Frames are
 checked before they count: all frames of a bracket, and of consecutive
 brackets, must have one shape, dtype and bit depth (a truncated transfer is a
 :class:`~capture.camera.BadFrame`). A watchdog thread flags a stage busy on one
 bracket for more than ``stall_s`` (log, metric, ``/healthz`` 503).
+
+A stage thread (or the watchdog) that dies of an unexpected exception is
+logged (``stage_died``, with the traceback), capture stops, downstream stages
+finish what is queued (each stage closes the queue it feeds however it ends),
+and the runner exits 1 so a supervisor restarts the daemon
+(:data:`.runner.EXIT_FAILURE`).
 
 Disk. Before each write and every ``retention.check_interval_s`` the
 retention policy runs (:mod:`.retention`); if free space stays under the
@@ -47,9 +56,18 @@ attributes as ``hdrcap merge --flat-field --units cd/m2``.
 Sources (:mod:`.sources`): a camera the capture stage drives, or a watched
 folder (``folder://``) whose brackets arrive as grouped.
 
+``--brackets N``: a new bracket starts only while fewer than N are written
+or in flight; capture ends once N are *written* (a bracket discarded on the
+way is replaced), so exit 0 means N brackets written.
+
+Reporting a written bracket (the stdout line, the log event) happens after its
+catalog row is committed and can never undo it: a closed stdout (``| head``)
+is logged once and further lines go to /dev/null.
+
 Stop. SIGTERM/SIGINT: capture stops at once (a partly captured bracket is
 discarded: ``shutdown``); the later stages finish what is queued for up to
-``shutdown_grace_s`` seconds, then discard the rest; the process exits 0.
+``shutdown_grace_s`` seconds, then discard the rest; the process exits 0
+(1 with ``--brackets N`` when fewer than N were written: see :mod:`.runner`).
 """
 
 from __future__ import annotations
@@ -58,9 +76,10 @@ import errno
 import json
 import logging
 import os
+import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -95,6 +114,8 @@ log = logging.getLogger("hdrcap.daemon")
 STAGES = ("capture", "align", "merge", "write")
 #: Pixels kept of a radiance map for auto-bracketing (strided subsample).
 SUBSAMPLE_PIXELS = 1 << 20
+#: Largest exponent of the re-open backoff (2**64 · reopen_backoff_s is far beyond any cap).
+_MAX_BACKOFF_EXPONENT = 64
 
 
 def subsample(a: np.ndarray, max_pixels: int = SUBSAMPLE_PIXELS) -> np.ndarray:
@@ -127,6 +148,13 @@ class BufferPool:
                 self._cond.wait(0.2)
             self._out += 1
             return self._free.pop() if self._free else np.empty((h, w, 3), np.float32)
+
+    def resize(self, size: int) -> None:
+        """A new number of buffers (SIGHUP ``pipeline.queue_size``); buffers above it are freed as they return."""
+        with self._cond:
+            self.size = int(size)
+            del self._free[max(0, self.size - self._out):]
+            self._cond.notify_all()
 
     def release(self, buf: np.ndarray | None) -> None:
         if buf is None:
@@ -188,6 +216,7 @@ class Pipeline:
 
     def __init__(self, cfg: DaemonConfig, camera: BracketSource, curve: CurveChoice, catalog: Catalog,
                  drift_check: bool) -> None:
+        cfg = cfg.resolved()  # absolute output folder: the catalog stores absolute paths
         self.cfg = cfg
         self.camera: BracketSource | None = camera
         self.pool = BufferPool(cfg.queue_size + 2)
@@ -205,7 +234,8 @@ class Pipeline:
         self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics) if drift_check else None
         self.retention = Retention(cfg.out_dir, catalog, cfg.max_age_days, cfg.min_free_gb, cfg.min_free_percent,
                                    disk_usage=disk_usage,
-                                   on_prune=lambda n: self.metrics.inc("hdrcap_pruned_brackets_total", n))
+                                   on_prune=lambda n: self.metrics.inc("hdrcap_pruned_brackets_total", n),
+                                   on_freed=lambda b: self.metrics.inc("hdrcap_pruned_bytes_total", b))
         self.stop = threading.Event()  # stop capturing
         self.abandon = threading.Event()  # stop finishing queued brackets
         self.paused = threading.Event()  # disk full
@@ -228,19 +258,27 @@ class Pipeline:
         self.state_reason = ""
         self.disk_state: DiskState | None = None
         self.threads: list[threading.Thread] = []
+        self.died: dict[str, str] = {}  # thread name → the exception that ended it
+        self._stdout_ok = True
+        self._plan_warned = False
         self.metrics.set("hdrcap_camera_connected", 1)
         self.metrics.set("hdrcap_capture_paused", 0)
 
     # -- configuration ---------------------------------------------------------
     def _fixed_plan(self, cfg: DaemonConfig) -> list[float]:
         allowed = [s for s in self.supported if cfg.min_exposure_s * 0.99 <= s <= cfg.max_exposure_s * 1.01]
-        plan = plan_bracket(cfg.center_s, cfg.ev_step, cfg.frames, allowed or self.supported)
+        try:
+            plan = plan_bracket(cfg.center_s, cfg.ev_step, cfg.frames, allowed or self.supported)
+        except ValueError as exc:
+            raise ValueError(f"bracket: cannot plan {cfg.frames} frames {cfg.ev_step:g} stops apart around "
+                             f"{cfg.center_s:g} s: {exc}") from None
         if len(plan) < 2:
             raise ValueError(f"bracket: the plan collapsed to {len(plan)} exposure(s) within the camera's limits")
         return plan
 
     def apply_config(self, cfg: DaemonConfig) -> None:
         """Take over the settings a running pipeline can change (SIGHUP)."""
+        cfg = cfg.resolved()
         plan = self._fixed_plan(cfg)
         cfg = self._pin_corrections(cfg)
         with self._lock:
@@ -249,6 +287,8 @@ class Pipeline:
             self.schedule = Schedule(cfg)
             for q in self.queues.values():
                 q.policy = cfg.on_full
+                q.resize(cfg.queue_size)  # a smaller queue drains to its new size before taking more
+            self.pool.resize(cfg.queue_size + 2)
             if self.drift is not None:
                 self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics)
             self.retention.max_age_days = cfg.max_age_days
@@ -256,8 +296,6 @@ class Pipeline:
 
     def _pin_corrections(self, cfg: DaemonConfig) -> DaemonConfig:
         """Keep the start's flat-field / units settings (looked up once, like the curve; a restart applies them)."""
-        from dataclasses import replace
-
         keys = {"flat_field": "calibration.flat_field", "calib_lens": "calibration.lens",
                 "calib_aperture": "calibration.aperture", "units": "output.units"}
         changed = [dotted for name, dotted in keys.items() if getattr(cfg, name) != getattr(self.cfg, name)]
@@ -270,13 +308,29 @@ class Pipeline:
         return replace(cfg, **{name: getattr(self.cfg, name) for name in keys})
 
     def current_plan(self) -> list[float]:
+        """The next bracket's nominal times: auto-bracketed from the last map, else (and whenever the
+        auto plan fails or has fewer than two exposures, which cannot be merged) the fixed plan."""
         with self._lock:
-            if self.cfg.bracket_mode == "auto" and self._last_radiance is not None:
-                rad, inv, clipped = self._last_radiance
-                return plan_auto_bracket(rad, inv, self.supported, clipped, self.cfg.auto_max_ev_step,
-                                         self.cfg.auto_min_frames, self.cfg.auto_max_frames,
-                                         self.cfg.min_exposure_s, self.cfg.max_exposure_s, true_time_for_nominal)
-            return list(self._plan)
+            fixed = list(self._plan)
+            if self.cfg.bracket_mode != "auto" or self._last_radiance is None:
+                return fixed
+            rad, inv, clipped = self._last_radiance
+            cfg = self.cfg
+        try:
+            plan = plan_auto_bracket(rad, inv, self.supported, clipped, cfg.auto_max_ev_step, cfg.auto_min_frames,
+                                     cfg.auto_max_frames, cfg.min_exposure_s, cfg.max_exposure_s,
+                                     true_time_for_nominal)
+            why = "" if len(plan) >= 2 else f"it has {len(plan)} exposure(s)"
+        except ValueError as exc:
+            plan, why = [], str(exc)
+        if why:
+            if not self._plan_warned:
+                self._plan_warned = True
+                event(log, logging.WARNING, "auto_plan_fallback",
+                      f"auto-bracketing: plan unusable ({why}); using the fixed plan", reason=why)
+            return fixed
+        self._plan_warned = False
+        return plan
 
     # -- bookkeeping -----------------------------------------------------------
     def _warn(self, key: str, message: str | None) -> None:
@@ -286,10 +340,16 @@ class Pipeline:
             else:
                 self.warnings[key] = message
 
-    def _target_reached(self) -> bool:
+    def _budget(self) -> str:
+        """``--brackets N``: "done" once N are written, "wait" while written + in flight reach N
+        (one may still be discarded and need replacing), else "go"."""
         n = self.cfg.brackets
+        if n is None:
+            return "go"
         with self._lock:
-            return n is not None and self._written + self._in_flight >= n
+            if self._written >= n:
+                return "done"
+            return "wait" if self._written + self._in_flight >= n else "go"
 
     def finished(self) -> bool:
         n = self.cfg.brackets
@@ -334,11 +394,7 @@ class Pipeline:
         job.radiance = None
         self.pool.release(buf)
         taken, job.taken = job.taken, None
-        if taken is not None and self.camera is not None:
-            try:
-                self.camera.done(taken, outcome)
-            except OSError as exc:
-                event(log, logging.WARNING, "source_done_failed", f"cannot finish the source's files: {exc}")
+        self._source_done(taken, outcome)
 
     def _busy(self, stage: str, on: bool) -> None:
         with self._lock:
@@ -381,17 +437,19 @@ class Pipeline:
                                "(truncated or damaged)")
         self._frame_shape = ref
 
-    def _reopen(self, attempt: int) -> Camera | None:
-        delay = min(self.cfg.reopen_backoff_s * 2.0 ** attempt, self.cfg.reopen_backoff_max_s)
+    def _reopen(self, attempt: int) -> BracketSource | None:
+        delay = min(self.cfg.reopen_backoff_s * 2.0 ** min(attempt, _MAX_BACKOFF_EXPONENT),
+                    self.cfg.reopen_backoff_max_s)
         self.state, self.state_reason = "camera_down", f"re-opening the camera in {delay:.1f} s"
         if self.stop.wait(delay):
             return None
         try:
             cam = open_source(self.cfg.camera_uri)
-        except CameraError as exc:
+        except Exception as exc:  # CameraError, or whatever else a driver raises: retried with backoff
             self.metrics.inc("hdrcap_camera_errors_total", kind="open_failed")
+            text = str(exc) if isinstance(exc, CameraError) else f"{type(exc).__name__}: {exc}"
             event(log, logging.WARNING, "camera_open_failed", f"cannot re-open the camera (attempt {attempt + 1}): "
-                  f"{exc}", attempt=attempt + 1, error=str(exc))
+                  f"{text}", attempt=attempt + 1, error=text)
             return None
         self.metrics.inc("hdrcap_camera_reopens_total")
         self.metrics.set("hdrcap_camera_connected", 1)
@@ -410,13 +468,35 @@ class Pipeline:
             except Exception as exc:  # a dead device may fail to close; it is dropped either way
                 event(log, logging.DEBUG, "camera_close_failed", str(exc))
 
+    def _source_done(self, taken: Taken | None, outcome: str) -> None:
+        """Tell the source how a bracket ended; a failure to do so (a folder's file move) is only logged."""
+        if taken is None or self.camera is None:
+            return
+        try:
+            self.camera.done(taken, outcome)
+        except Exception as exc:
+            event(log, logging.WARNING, "source_done_failed", f"cannot finish the source's files: "
+                  f"{type(exc).__name__}: {exc}")
+
     def capture_loop(self) -> None:
+        try:
+            self._capture()
+        finally:  # however capture ends, align sees the end of its input (and then closes merge's, …)
+            self.queues["align"].close()
+
+    def _capture(self) -> None:
         consecutive = 0
         attempts = 0
         last_start: datetime | None = None
+        last_start_mono: float | None = None
         while not self.stop.is_set():
-            if self._target_reached():
+            budget = self._budget()
+            if budget == "done":
                 break
+            if budget == "wait":  # N written or in flight: wait for them, replace any that is discarded
+                self.state, self.state_reason = "running", "finishing the last brackets"
+                self.stop.wait(0.05)
+                continue
             if self.paused.is_set():
                 self.state, self.state_reason = "paused", "disk full"
                 self.stop.wait(0.2)
@@ -425,7 +505,8 @@ class Pipeline:
                 self.camera = self._reopen(attempts)
                 attempts = 0 if self.camera is not None else attempts + 1
                 continue
-            d = self.schedule.decide(datetime.now(timezone.utc), last_start)
+            since = None if last_start_mono is None else time.monotonic() - last_start_mono
+            d = self.schedule.decide(datetime.now(timezone.utc), last_start, since)
             if d.wait_s > 0:
                 self.state, self.state_reason = "idle", d.reason
                 self.stop.wait(min(d.wait_s, 0.5))
@@ -452,23 +533,30 @@ class Pipeline:
             except Interrupted:
                 self._discard(None, "shutdown", "stopped mid-bracket", plan, frames)
                 break
-            except CameraError as exc:
-                if taken is not None:
-                    self.camera.done(taken, "failed")
-                kind = {CameraDisconnected: "disconnected", CameraTimeout: "timeout", BadFrame: "bad_frame"}.get(
-                    type(exc), "other")
+            except Exception as exc:
+                # A camera error, or anything else a driver raised: this bracket is lost, the camera is kept
+                # (or, when lost or failing repeatedly, re-opened with backoff) and capture goes on.
+                self._source_done(taken, "failed")
+                if isinstance(exc, CameraError):
+                    kind = {CameraDisconnected: "disconnected", CameraTimeout: "timeout", BadFrame: "bad_frame"}.get(
+                        type(exc), "other")
+                    text = str(exc)
+                else:
+                    kind, text = "other", f"{type(exc).__name__}: {exc}"
+                    event(log, logging.ERROR, "capture_failed", f"unexpected error taking a bracket: {text}",
+                          exc_info=exc, error=text)
                 self.metrics.inc("hdrcap_camera_errors_total", kind=kind)
-                self._discard(None, f"camera_{kind}", str(exc), plan, frames)
+                self._discard(None, f"camera_{kind}", text, plan, frames)
                 consecutive += 1
                 if isinstance(exc, CameraDisconnected) or consecutive >= self.cfg.max_consecutive_errors:
-                    self._warn("camera", f"camera lost: {exc}")
+                    self._warn("camera", f"camera lost: {text}")
                     self._close_camera()
                     consecutive = 0
                 continue
             finally:
                 self._busy("capture", False)
             consecutive = 0
-            last_start = started
+            last_start, last_start_mono = started, t0
             dt = time.monotonic() - t0
             self.metrics.observe("capture", dt)
             self.metrics.inc("hdrcap_brackets_captured_total")
@@ -479,10 +567,16 @@ class Pipeline:
             job = Job(n, list(plan), frames, frames[len(frames) // 2].meta.captured_at, {"capture": dt},
                       taken=taken)
             self._put("capture", "align", job)
-        self.queues["align"].close()
 
     # -- processing stages -------------------------------------------------------
     def _stage_loop(self, stage: str, inq: str, outq: str | None, work) -> None:
+        try:
+            self._stage(stage, inq, outq, work)
+        finally:  # however this stage ends, the next one sees the end of its input
+            if outq is not None:
+                self.queues[outq].close()
+
+    def _stage(self, stage: str, inq: str, outq: str | None, work) -> None:
         q = self.queues[inq]
         while True:
             try:
@@ -510,8 +604,6 @@ class Pipeline:
             self.metrics.observe(stage, dt)
             if ok and outq is not None:
                 self._put(stage, outq, job)
-        if outq is not None:
-            self.queues[outq].close()
 
     def align_loop(self) -> None:
         self._stage_loop("align", "align", "merge", self._align)
@@ -725,6 +817,19 @@ class Pipeline:
             self._in_flight -= 1
             self._written += 1
             done = self._written
+        # The bracket is committed (files renamed into place, catalog row written, counted). Nothing below
+        # may undo that: a failure to report it is logged, never turned into a discard.
+        try:
+            self._report_written(job, paths, done, stats)
+        except Exception as exc:
+            event(log, logging.WARNING, "report_failed", f"bracket {done} written, but reporting it failed: "
+                  f"{type(exc).__name__}: {exc}", error=f"{type(exc).__name__}: {exc}")
+        self._finish(job, "written")
+        job.frames = []  # release memory early
+        job.preview = None
+        return True
+
+    def _report_written(self, job: Job, paths: BracketPaths, done: int, stats: dict[str, float]) -> None:
         self.metrics.inc("hdrcap_brackets_written_total")
         self.latest_preview = paths.preview
         self.last_bracket = {
@@ -735,19 +840,27 @@ class Pipeline:
             "consistency_rms": job.consistency_rms,
         }
         hi = np.count_nonzero(job.clipped & CLIPPED_HIGH) / job.clipped.size if job.clipped is not None else 0.0
-        print(f"bracket {done}: wrote {paths.radiance} and {paths.preview} "
-              f"(luminance {stats.get('min', 0):.3g}..{stats.get('max', 0):.3g}, clipped "
-              f"{job.clipped_share or 0:.2%} ({hi:.2%} high), offsets {job.offsets or []})", flush=True)
+        self.say(f"bracket {done}: wrote {paths.radiance} and {paths.preview} "
+                 f"(luminance {stats.get('min', 0):.3g}..{stats.get('max', 0):.3g}, clipped "
+                 f"{job.clipped_share or 0:.2%} ({hi:.2%} high), offsets {job.offsets or []})")
         event(log, logging.INFO, "bracket_written", f"bracket {done} written: {paths.radiance}",
               radiance=str(paths.radiance), stage_s=json.dumps({k: round(v, 4) for k, v in job.stage_s.items()}))
-        self._finish(job, "written")
-        job.frames = []  # release memory early
-        job.preview = None
-        return True
+
+    def say(self, line: str) -> None:
+        """One line on stdout; once stdout is gone (a closed pipe) logged once, and later lines dropped."""
+        if not self._stdout_ok:
+            return
+        try:
+            print(line, flush=True)
+        except (OSError, ValueError) as exc:  # BrokenPipeError, EIO; ValueError: stdout closed
+            self._stdout_ok = False
+            _silence_stdout()
+            event(log, logging.WARNING, "stdout_unavailable", f"stdout cannot be written ({type(exc).__name__}: "
+                  f"{exc}); bracket lines are no longer printed (the log and the catalog still record them)")
 
     # -- watchdog ------------------------------------------------------------------
     def watchdog_loop(self) -> None:
-        next_disk = 0.0
+        last_disk = -1e18
         while not self.abandon.is_set():
             now = time.monotonic()
             with self._lock:
@@ -764,16 +877,17 @@ class Pipeline:
                     self._stalled.discard(stage)
                     self._warn(f"stalled_{stage}", None)
                     event(log, logging.INFO, "stage_recovered", f"watchdog: stage {stage} is moving again")
-            if now >= next_disk:
+            # while paused the probe runs every ≤ 2 s from the moment of the pause on, not one full interval later
+            if now - last_disk >= (min(self.cfg.check_interval_s, 2.0) if self.paused.is_set()
+                                   else self.cfg.check_interval_s):
+                last_disk = now
                 try:
                     if self.paused.is_set():
                         self.probe_resume()
                     else:
                         self.check_disk()
-                except (OSError, CatalogError) as exc:
-                    event(log, logging.WARNING, "disk_check_failed", str(exc))
-                next_disk = now + (min(self.cfg.check_interval_s, 2.0) if self.paused.is_set()
-                                   else self.cfg.check_interval_s)
+                except Exception as exc:  # OSError, CatalogError, …: checked again next time
+                    event(log, logging.WARNING, "disk_check_failed", f"{type(exc).__name__}: {exc}")
             for name, q in self.queues.items():
                 self.metrics.set("hdrcap_queue_depth", len(q), queue=name)
             self.abandon.wait(0.25)
@@ -786,9 +900,36 @@ class Pipeline:
         for name, target in (("capture", self.capture_loop), ("align", self.align_loop),
                              ("merge", self.merge_loop), ("write", self.write_loop),
                              ("watchdog", self.watchdog_loop)):
-            t = threading.Thread(target=target, name=f"hdrcap-{name}", daemon=True)
+            t = threading.Thread(target=self._guarded, args=(name, target), name=f"hdrcap-{name}", daemon=True)
             t.start()
             self.threads.append(t)
 
+    def _guarded(self, name: str, target) -> None:
+        """Run a thread's loop; an exception escaping it is logged, recorded in :attr:`died` and stops capture
+        (the runner then exits non-zero so that a supervisor restarts the daemon)."""
+        try:
+            target()
+        except BaseException as exc:
+            text = f"{type(exc).__name__}: {exc}"
+            with self._lock:
+                self.died[name] = text
+            self._warn(f"died_{name}", f"stage {name} died: {text}")
+            event(log, logging.CRITICAL, "stage_died", f"stage {name} died: {text}; stopping (exit 1)",
+                  exc_info=exc, stage=name, error=text)
+            self.stop.set()
+
     def stages_alive(self) -> bool:
-        return all(t.is_alive() for t in self.threads[:4])
+        return not self.died and all(t.is_alive() for t in self.threads[:4])
+
+
+def _silence_stdout() -> None:
+    """Point file descriptor 1 at /dev/null, so that the interpreter's final flush cannot fail either."""
+    try:
+        fd = sys.stdout.fileno()
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, fd)
+        finally:
+            os.close(null)
+    except (OSError, ValueError, AttributeError):
+        pass

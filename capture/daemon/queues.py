@@ -68,6 +68,12 @@ class StageQueue(Generic[T]):
             self._cond.notify_all()
             return item
 
+    def resize(self, maxsize: int) -> None:
+        """A new bound (SIGHUP ``pipeline.queue_size``); a queue above it takes no more until drained below it."""
+        with self._cond:
+            self.maxsize = int(maxsize)
+            self._cond.notify_all()
+
     def drain(self) -> list[T]:
         with self._cond:
             items = list(self._items)

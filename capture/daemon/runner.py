@@ -1,15 +1,28 @@
 """Start, run and stop the daemon: config → camera → curve → catalog → pipeline → HTTP; signals.
 
-Exit codes (:mod:`capture.errors`): 0 after a clean stop (SIGTERM/SIGINT or
-``--brackets N`` done); 2 configuration error (raised as
-:class:`~.config.ConfigError` before anything is captured); 3 the camera
-cannot be opened at start (:class:`~capture.camera.CameraError` propagates to
-the CLI). Once running, camera failures are retried, never fatal.
+Exit codes (:mod:`capture.errors`):
 
-SIGHUP re-reads the config file: schedule, bracket plan, queue policy,
-retention, drift, ``merge.*``, ``preview.*`` and log settings apply to the
-next bracket; a bad file is
-logged and the running config kept; changes to ``camera.uri``,
+* 0 — a clean stop: SIGTERM/SIGINT, or ``--brackets N`` with N brackets
+  *written*;
+* 1 (:data:`EXIT_FAILURE`) — the daemon stopped on a failure of its own once
+  running: a pipeline thread died of an unexpected exception (``stage_died``
+  event with the traceback; the other stages finish what is queued, as on
+  SIGTERM), so that a supervisor (``Restart=on-failure``) restarts it; or a
+  ``--brackets N`` run was stopped (signal) before N brackets were written.
+  Either way the last log line is an ``exit_failure`` error event, one line
+  naming the cause and how many brackets were written;
+* 2 — configuration error (raised as :class:`~.config.ConfigError` before
+  anything is captured);
+* 3 — the camera cannot be opened at start
+  (:class:`~capture.camera.CameraError` propagates to the CLI).
+
+Once running, camera failures are retried (with capped backoff), never fatal.
+
+SIGHUP re-reads the config file: schedule, bracket plan, queue policy and
+size, retention, drift, ``merge.*``, ``preview.*`` and log settings apply to
+the next bracket; a file that cannot be used — for any reason, a
+:class:`~.config.ConfigError` or anything else — is logged
+(``reload_failed``) and the running config kept; changes to ``camera.uri``,
 ``output.dir``, ``catalog.path``, ``calibration.*`` store settings or
 ``http.*`` need a restart (logged).
 """
@@ -25,6 +38,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from ..errors import EXIT_INTERNAL, EXIT_OK
 from .calibration import CurveChoice, choose_curve
 from .catalog import Catalog, CatalogError
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
@@ -33,7 +47,10 @@ from .logs import event, setup_logging
 from .pipeline import Pipeline
 from .sources import open_source
 
-__all__ = ["run_daemon"]
+__all__ = ["run_daemon", "EXIT_FAILURE"]
+
+#: Exit code of a run that stopped on a failure once running (a dead stage; ``--brackets N`` not reached).
+EXIT_FAILURE = EXIT_INTERNAL
 
 log = logging.getLogger("hdrcap.daemon")
 _RESTART_FIELDS = ("camera_uri", "out_dir", "catalog_path", "store_path", "on_missing_curve", "listen", "token", "fmt")
@@ -71,8 +88,8 @@ def _curve(cfg: DaemonConfig, identity) -> tuple[CurveChoice, bool]:
 
 def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | None = None,
                brackets: int | None = None) -> int:
-    """Run until stopped or ``brackets`` are written; returns the exit code (0)."""
-    cfg = replace(load_config(config_path, overrides), brackets=brackets)
+    """Run until stopped or ``brackets`` are written; returns the exit code (see the module docstring)."""
+    cfg = replace(load_config(config_path, overrides), brackets=brackets).resolved()
     setup_logging(cfg.log_format, cfg.log_level)
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
@@ -101,7 +118,7 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
         auto = " (first bracket; auto-bracketing after it)" if cfg.bracket_mode == "auto" else ""
         if not camera.commands_exposure:
             plan, auto = "as grouped from the folder", ""
-        print(f"camera {ident.make} {ident.model} {ident.serial}: bracket {plan}{auto}", flush=True)
+        pipe.say(f"camera {ident.make} {ident.model} {ident.serial}: bracket {plan}{auto}")
         return _drive(pipe, server, config_path, overrides)
     finally:
         if server is not None:
@@ -114,7 +131,11 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
     previous: dict[int, Any] = {}
     in_main = threading.current_thread() is threading.main_thread()
 
+    stopped_by: list[str] = []
+
     def on_stop(signum, _frame) -> None:
+        if not stopped_by:
+            stopped_by.append(f"signal {signal.Signals(signum).name}")
         if not pipe.stop.is_set():
             event(log, logging.WARNING, "stopping", f"signal {signal.Signals(signum).name}: stopping "
                   f"(finishing queued brackets for up to {pipe.cfg.shutdown_grace_s:g} s)")
@@ -133,6 +154,8 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
             if reload.is_set():
                 reload.clear()
                 _reload(pipe, config_path, overrides)
+            if pipe.died:
+                break
             if not pipe.threads[0].is_alive() and not any(t.is_alive() for t in pipe.threads[1:4]):
                 break
             pipe.stop.wait(0.1)
@@ -159,7 +182,7 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
             "stages": pipe.metrics.stage_summary(),
         }
         event(log, logging.INFO, "stopped", "daemon stopped", **summary)
-        return 0
+        return _exit_code(pipe, summary["written"], stopped_by[0] if stopped_by else "")
     finally:
         pipe.stop.set()
         pipe.abandon.set()
@@ -173,19 +196,36 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
                 pass
 
 
+def _exit_code(pipe: Pipeline, written: int, stopped_by: str) -> int:
+    """0, or :data:`EXIT_FAILURE` with one ``exit_failure`` line naming why (see the module docstring)."""
+    n = pipe.cfg.brackets
+    target = f" of {n}" if n is not None else ""
+    if pipe.died:
+        why = "; ".join(f"stage {name} died ({err})" for name, err in sorted(pipe.died.items()))
+    elif n is not None and written < n:
+        why = f"--brackets {n}: stopped by {stopped_by or 'the pipeline'} before {n} were written"
+    else:
+        return EXIT_OK
+    event(log, logging.ERROR, "exit_failure", f"exit {EXIT_FAILURE}: {why}; {written}{target} bracket(s) written",
+          code=EXIT_FAILURE, written=written, reason=why)
+    return EXIT_FAILURE
+
+
 def _reload(pipe: Pipeline, config_path, overrides) -> None:
     if config_path is None:
         event(log, logging.WARNING, "reload_skipped", "SIGHUP: no config file to reload (started without --config)")
         return
     old = pipe.cfg
     try:
-        new = replace(load_config(config_path, overrides), brackets=old.brackets)
+        new = replace(load_config(config_path, overrides), brackets=old.brackets).resolved()
         # Settings that only a restart can change keep their running values.
         changed = [f for f in _RESTART_FIELDS if getattr(old, f) != getattr(new, f)]
         new = replace(new, **{f: getattr(old, f) for f in changed})
         pipe.apply_config(new)
-    except (ConfigError, ValueError) as exc:
-        event(log, logging.ERROR, "reload_failed", f"SIGHUP: config not reloaded, keeping the running one: {exc}")
+    except Exception as exc:  # whatever is wrong with the new file, the running daemon keeps going
+        text = str(exc) if isinstance(exc, (ConfigError, ValueError)) else f"{type(exc).__name__}: {exc}"
+        event(log, logging.ERROR, "reload_failed", f"SIGHUP: config not reloaded, keeping the running one: {text}",
+              error=text)
         return
     setup_logging(new.log_format, new.log_level)
     if changed:

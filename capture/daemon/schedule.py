@@ -3,13 +3,22 @@
 * ``continuous`` — the next bracket starts as soon as the capture stage is free.
 * ``interval`` — bracket *starts* are ``interval_s`` apart (a slow bracket is
   not followed by a burst: the next start is ``max(now, last + interval)``).
+  The pipeline measures the time since the last start on the monotonic clock,
+  so a step of the wall clock (NTP, RTC correction) never stretches the wait;
+  measured on the wall clock the wait is clamped to ``interval_s``.
 * ``windows`` — like ``interval`` (``interval_s = 0``: continuous) but only
   inside one of the daily windows. A window edge is a local clock time in
   ``schedule.timezone`` or ``sunrise``/``sunset`` (:mod:`.solar`, NOAA) at
   ``schedule.latitude``/``longitude``, each plus its offset in minutes. A
-  window whose end is before its start wraps past midnight (22:00–04:00). In
-  polar day a sunrise–sunset window lasts the whole day; in polar night it is
-  empty. Windows are evaluated on the local calendar date.
+  window whose end is before its start wraps past midnight (22:00–04:00).
+  Windows are evaluated on the local calendar date.
+
+Polar day and night (the Sun does not set or rise that date). A *night*
+window — one that starts at ``sunset`` or ends at ``sunrise`` (sunset→sunrise,
+sunset→04:00, 22:00→sunrise) — lasts the whole day in polar night and is empty
+in polar day; every other window with a solar edge (sunrise→sunset,
+sunrise→12:00, 12:00→sunset) lasts the whole day in polar day and is empty in
+polar night. Offsets do not apply on polar dates.
 """
 
 from __future__ import annotations
@@ -55,13 +64,15 @@ class Schedule:
         return t + timedelta(minutes=offset_min)
 
     def intervals(self, day: date, w: Window) -> list[tuple[datetime, datetime]]:
-        """The window on local date ``day`` as UTC-aware (start, end) pairs (empty in polar night)."""
+        """The window on local date ``day`` as aware (start, end) pairs; see the module docstring for polar dates."""
         s, e = self._edge(day, w.start, w.start_offset_min), self._edge(day, w.end, w.end_offset_min)
         day_start = datetime.combine(day, datetime.min.time(), tzinfo=self.tz)
-        if "night" in (s, e):
-            return []
-        if s == "day" or e == "day":
-            return [(day_start, day_start + timedelta(days=1))]
+        polar = s if isinstance(s, str) else e if isinstance(e, str) else None
+        if polar is not None:
+            night_window = w.start == "sunset" or w.end == "sunrise"
+            # a night window is open while the Sun is down: all of a polar night, none of a polar day
+            open_all_day = (polar == "night") if night_window else (polar == "day")
+            return [(day_start, day_start + timedelta(days=1))] if open_all_day else []
         assert isinstance(s, datetime) and isinstance(e, datetime)
         if e <= s:
             e = e + timedelta(days=1)
@@ -81,16 +92,26 @@ class Schedule:
                         nxt = s
         return False, nxt
 
-    def decide(self, now: datetime, last_start: datetime | None) -> Decision:
-        """How long to wait before the next bracket may start."""
+    def decide(self, now: datetime, last_start: datetime | None, since_last_s: float | None = None) -> Decision:
+        """How long to wait before the next bracket may start.
+
+        ``since_last_s``: seconds since the last start on a monotonic clock (the pipeline passes it);
+        when given it is used for the interval instead of ``now - last_start``.
+        """
         if self.mode == "windows":
             inside, nxt = self._window_at(now)
             if not inside:
                 if nxt is None:
                     return Decision(3600.0, "outside window (none in the next 2 days)")
                 return Decision(max(0.0, (nxt - now).total_seconds()), f"outside window (next at {nxt.isoformat()})")
-        if self.mode in ("interval", "windows") and last_start is not None and self.interval_s > 0:
-            wait = (last_start + timedelta(seconds=self.interval_s) - now).total_seconds()
+        if self.mode in ("interval", "windows") and (last_start is not None or since_last_s is not None) \
+                and self.interval_s > 0:
+            if since_last_s is not None:
+                wait = self.interval_s - since_last_s
+            else:
+                assert last_start is not None
+                wait = (last_start + timedelta(seconds=self.interval_s) - now).total_seconds()
+            wait = min(wait, self.interval_s)  # the wall clock stepped back: never more than one interval
             if wait > 0:
                 return Decision(wait, "interval")
         return Decision(0.0, "now")
