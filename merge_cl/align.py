@@ -130,6 +130,8 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import Sequence
 
+import math
+
 import numpy as np
 import pyopencl as cl
 
@@ -649,8 +651,11 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
         times = [float(t) for t in times]
         if len(times) != n:
             raise ValueError(f"{len(times)} exposure times for {n} frames")
-    if reference is not None and not 0 <= int(reference) < n:
-        raise ValueError(f"reference index {reference} out of range for {n} frames")
+        if not all(0 < t < math.inf for t in times):
+            raise ValueError(f"exposure times must be positive and finite, got {times}")
+    if reference is not None and (isinstance(reference, bool) or reference != int(reference)
+                                  or not 0 <= int(reference) < n):
+        raise ValueError(f"reference index {reference!r} is not a frame index (0..{n - 1})")
     dims = pyramid_dims(fr[0].shape[0], fr[0].shape[1], int(max_bits))
     with _lock:
         br = _Bracket(fr, dims, int(exclude_range))

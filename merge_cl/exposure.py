@@ -104,6 +104,12 @@ def verify_exposures(
         log_t[k] = log_t[j] + r
         done.add(k)
         pairs.append((j, k, float(times[k] / times[j]), float(np.exp(r)), int(d.size)))
+    missing = sorted(set(range(len(frames))) - done)
+    if missing:  # frames whose neighbours share no area (offsets beyond the frame, 1-pixel-wide frames)
+        raise ValueError(
+            f"frame(s) {', '.join(map(str, missing))}: no area shared with the neighbouring exposure "
+            "(alignment offsets leave no overlap); cannot verify their exposure ratio"
+        )
     scale = float(np.median(np.log(times) - log_t))
     t_pix = np.exp(log_t + scale)
     dev = np.log2(t_pix / times)

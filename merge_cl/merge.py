@@ -90,6 +90,8 @@ from .noise import (
 NOISE_PASSES = 2
 
 MAX_FRAMES = 32
+FLOAT32_MIN_NORMAL = float(np.finfo(np.float32).tiny)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 WEIGHTINGS = ("noise", "hat", "hat_dt")
 DEFAULT_WEIGHTING = "noise"
 
@@ -282,13 +284,21 @@ def _check_inputs(
         raise ValueError(f"inverse response must be 3×256 (channel × code), got {inv.shape}")
     if not np.all(np.isfinite(inv)) or np.any(inv <= 0):
         raise ValueError("inverse response must be positive and finite at every code")
+    # the kernels work in float32: every radiance g(z) / dt must be a normal float32 number
+    lo, hi = float(inv.min() / times.max()), float(inv.max() / times.min())
+    if not (FLOAT32_MIN_NORMAL <= lo and hi <= FLOAT32_MAX):
+        raise ValueError(f"exposure times {times.min():.3g}..{times.max():.3g} s with the inverse response's range "
+                         f"{inv.min():.3g}..{inv.max():.3g} give radiances {lo:.3g}..{hi:.3g}, outside float32's "
+                         "normal range: rescale the times or the curve")
     if offsets is None:
         offs = np.zeros((len(frames), 2), dtype=np.int32)
     else:
         offs = np.asarray(offsets, dtype=np.int64).reshape(-1, 2)
         if offs.shape[0] != len(frames):
             raise ValueError(f"{len(frames)} frames but {offs.shape[0]} offsets")
-        offs = offs.astype(np.int32)
+        # an offset beyond the frame covers nothing, however large: clip (int32 would wrap 2**32 + 1 to 1)
+        h, w = shape[:2]
+        offs = np.clip(offs, [-w, -h], [w, h]).astype(np.int32)
     return times, inv, offs
 
 

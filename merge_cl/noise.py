@@ -157,10 +157,10 @@ def detect_white_levels(frames: Sequence[np.ndarray], min_share: float = 1e-3) -
             # a frame whose top is below vmax has none at vmax: no pile-up there
             if top == vmax and at >= 4.0 * below:  # a peak at the top, not the tail of a distribution
                 pile = max(pile, at / size)
-        if pile >= min_share and vmax > 0:
+        if pile >= min_share and vmax >= 2:  # a pile-up at code 1 is a dark frame, not clipping
             white[c] = vmax
         elif is16:
-            white[c] = (1 << max(1, int(vmax).bit_length())) - 1
+            white[c] = (1 << max(2, int(vmax).bit_length())) - 1  # >= 3: an all-dark channel still merges
         else:
             white[c] = 255
     return white

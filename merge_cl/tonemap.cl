@@ -10,6 +10,9 @@
  */
 
 #define LUM(r, g, b) (0.2126f * (r) + 0.7152f * (g) + 0.0722f * (b))
+/* negative values count as 0 (as luminance709 and the other operators take them) */
+#define POS16(x) ((x) > 0.0f ? (x) : (float16)(0.0f))
+#define POS1(x) ((x) > 0.0f ? (x) : 0.0f)
 
 #include "fastmath.cl"
 
@@ -47,19 +50,19 @@ kernel void log_lum_partial(global const float *restrict rgb, const int npix,
         const float16 gg = __builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
         const float16 bt = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1, -1, -1, -1, -1);
         const float16 bb = __builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
-        const float16 l = LUM(rr, gg, bb);
-        s += tm_log2_16(delta + (l > 0.0f ? l : (float16)(0.0f)));
-        m = l > m ? l : m;
         bad -= (as_uint16(rr) & 0x7f800000u) == 0x7f800000u;   /* -1 per non-finite value */
         bad -= (as_uint16(gg) & 0x7f800000u) == 0x7f800000u;
         bad -= (as_uint16(bb) & 0x7f800000u) == 0x7f800000u;
+        const float16 l = LUM(POS16(rr), POS16(gg), POS16(bb));  /* negative channels count as 0 */
+        s += tm_log2_16(delta + l);
+        m = l > m ? l : m;
     }
     float st = 0.0f, mt = 0.0f;
     uint badt = 0u;
     for (; q < p1; ++q) {
         const float r = rgb[3 * q], g = rgb[3 * q + 1], b = rgb[3 * q + 2];
-        const float l = LUM(r, g, b);
-        st += tm_log2(delta + (l > 0.0f ? l : 0.0f));
+        const float l = LUM(POS1(r), POS1(g), POS1(b));
+        st += tm_log2(delta + l);
         mt = l > mt ? l : mt;
         badt += (NONFINITE(r) ? 1u : 0u) + (NONFINITE(g) ? 1u : 0u) + (NONFINITE(b) ? 1u : 0u);
     }
@@ -122,11 +125,11 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
         global const float16u *v = (global const float16u *)(rgb + 3 * (size_t)p0);
         const float16 a = v[0], b = v[1], c = v[2];
         const float16 rt = __builtin_shufflevector(a, b, 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, -1, -1, -1, -1, -1);
-        const float16 rr = __builtin_shufflevector(rt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29);
+        const float16 rr = POS16(__builtin_shufflevector(rt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29));
         const float16 gt = __builtin_shufflevector(a, b, 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, -1, -1, -1, -1, -1);
-        const float16 gg = __builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
+        const float16 gg = POS16(__builtin_shufflevector(gt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30));
         const float16 bt = __builtin_shufflevector(a, b, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, -1, -1, -1, -1, -1, -1);
-        const float16 bb = __builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
+        const float16 bb = POS16(__builtin_shufflevector(bt, c, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31));
         const float16 lw = LUM(rr, gg, bb), lm = scale * lw;
         const float16 k = lw > 0.0f ? REINHARD_LD(lm, inv_white2) / lw : (float16)(0.0f);
         const float16 r2 = k * rr, g2 = k * gg, b2 = k * bb;
@@ -146,7 +149,7 @@ kernel void reinhard_global(global const float *restrict rgb, const int npix,
         return;
     }
     for (int i = p0; i < npix; ++i) {
-        const float r = rgb[3 * i], g = rgb[3 * i + 1], b = rgb[3 * i + 2];
+        const float r = POS1(rgb[3 * i]), g = POS1(rgb[3 * i + 1]), b = POS1(rgb[3 * i + 2]);
         const float lw = LUM(r, g, b), lm = scale * lw;
         const float k = lw > 0.0f ? REINHARD_LD(lm, inv_white2) / lw : 0.0f;
         out[3 * i] = srgb8(k * r, lut, thresholds);

@@ -47,8 +47,8 @@ def reinhard_global(
     ``white`` is the smallest luminance mapped to pure white, in the map's own
     units; ``None`` uses the map's maximum.
     """
-    if not key > 0:
-        raise ValueError(f"key must be > 0, got {key}")
+    if not 0 < key < math.inf:
+        raise ValueError(f"key must be finite and > 0, got {key}")
     if white is not None and not white > 0:
         raise ValueError(f"white must be > 0, got {white}")
     rgb = check_radiance(radiance, finite=False)  # log_average_luminance checks in its pass

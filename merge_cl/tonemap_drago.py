@@ -37,9 +37,10 @@ def drago(radiance: np.ndarray, bias: float = 0.85, ld_max: float = 100.0, delta
     rgb_buf = in_buffer(rgb)
     lwa, ymax = log_average_luminance_buf(rgb_buf, npix, delta)
     lwmax = ymax / max(lwa, 1e-30)
-    if not lwmax > 0:  # an all-black map stays black
+    den = math.log1p(lwmax) / math.log(10.0)  # log10(1 + Lwmax), exact for tiny Lwmax
+    if not (lwmax > 0 and den > 0):  # an all-black map stays black
         return np.zeros((h, w, 3), np.uint8)
-    norm = (ld_max / 100.0) / math.log10(lwmax + 1.0)
+    norm = (ld_max / 100.0) / den
     k = device_buffer(4 * npix)
     launch("tonemap_drago.cl", "drago_scale", (npix,), rgb_buf, np.int32(npix), np.float32(1.0 / lwa),
            np.float32(1.0 / lwmax), np.float32(norm), np.float32(math.log(bias) / math.log(0.5)), k)

@@ -47,6 +47,10 @@ def grid_steps(shape: tuple[int, int], sigma_space: float | None, sigma_range: f
     return ss, max(1, int(round(ss / 2.0))), sigma_range / 2.0
 
 
+#: The bilateral grid's size limit (two grids of this many bytes are allocated).
+MAX_GRID_BYTES = 1 << 30
+
+
 def _check_sigmas(sigma_space: float | None, sigma_range: float) -> None:
     if sigma_space is not None and not sigma_space > 0:
         raise ValueError(f"sigma_space must be > 0 pixels, got {sigma_space}")
@@ -62,6 +66,10 @@ def _bilateral_grid_buf(v: cl.Buffer, shape: tuple[int, int], sigma_space: float
     vmin, vmax = minmax(v, npix)
     nx, ny, nz = (w - 1) // cell + 2, (h - 1) // cell + 2, int(math.floor((vmax - vmin) / cr)) + 2
     ncell = nx * ny * nz
+    if 8 * ncell > MAX_GRID_BYTES:
+        raise ValueError(f"bilateral grid of {nx}×{ny}×{nz} cells ({8 * ncell / 2**30:.1f} GiB) for sigma_space "
+                         f"{sigma_space:g} px, sigma_range {sigma_range:g}: the range step is too fine for this map's "
+                         f"log range {vmax - vmin:.3g} (at most {MAX_GRID_BYTES // 2**20} MiB)")
     grid, tmp = device_buffer(8 * ncell), device_buffer(8 * ncell)
     inv_cr = np.float32(1.0 / cr)
     launch(_CL, "grid_splat", (nx, ny), v, np.int32(w), np.int32(h), np.int32(cell), np.int32(nx),

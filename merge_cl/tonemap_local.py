@@ -19,6 +19,8 @@ Ld / Lw) and are sRGB encoded, as in the global operator.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pyopencl as cl
 
@@ -40,6 +42,11 @@ def _run(name: str, radius: int, size: tuple[int, int], *args) -> None:
     cl.enqueue_nd_range_kernel(runtime().queue, knl, size, None)
 
 
+#: The widest surround Gaussian allowed (sigma in pixels): 1.6**8 / 4 = 10.7 px is the paper's; a few thousand
+#: covers any frame, and beyond it the taps alone would take gigabytes.
+MAX_SIGMA_PX = 2048.0
+
+
 def reinhard_local(
     radiance: np.ndarray, key: float = 0.18, phi: float = 8.0, epsilon: float = 0.05,
     scales: int = 8, ratio: float = 1.6, delta: float = 1e-6,
@@ -50,12 +57,15 @@ def reinhard_local(
     row blur and a column blur fused with the scale choice (``scales + 1``
     Gaussians in all, each built for its radius), the colour scale and the encoder.
     """
-    if not key > 0:
-        raise ValueError(f"key must be > 0, got {key}")
+    if not 0 < key < math.inf:
+        raise ValueError(f"key must be finite and > 0, got {key}")
     if not epsilon > 0:
         raise ValueError(f"epsilon must be > 0, got {epsilon}")
     if int(scales) < 1 or not ratio > 1:
         raise ValueError(f"need scales >= 1 and ratio > 1, got scales={scales}, ratio={ratio}")
+    if not ratio ** int(scales) / 4.0 <= MAX_SIGMA_PX:  # each scale is a Gaussian of sigma ratio**i / 4
+        raise ValueError(f"scales={scales} with ratio={ratio} gives a largest Gaussian of sigma "
+                         f"{ratio ** int(scales) / 4.0:.3g} px; at most {MAX_SIGMA_PX} px (the paper: 8 scales, 1.6)")
     rgb = check_radiance(radiance, finite=False)  # log_average_luminance checks in its pass
     h, w = rgb.shape[:2]
     npix = h * w

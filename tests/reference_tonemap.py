@@ -93,7 +93,7 @@ def drago(rgb: np.ndarray, bias: float = 0.85, ld_max: float = 100.0, delta: flo
     lw = y / lwa
     lwmax = lw.max()
     p = math.log(bias) / math.log(0.5)
-    ld = (ld_max / 100.0) / math.log10(lwmax + 1.0) * np.log1p(lw) / np.log(2.0 + 8.0 * np.power(lw / lwmax, p))
+    ld = (ld_max / 100.0) / (math.log1p(lwmax) / math.log(10.0)) * np.log1p(lw) / np.log(2.0 + 8.0 * np.power(lw / lwmax, p))
     return _apply_ratio(rgb, y, ld)
 
 

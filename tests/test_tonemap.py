@@ -78,6 +78,18 @@ def test_kernels_match_reference_at_an_odd_size(scene, operator):
     _assert_matches(tonemap(crop, operator), ref.encode_srgb8(REFERENCES[operator](crop.astype(np.float64))))
 
 
+@pytest.mark.parametrize("operator", list(OPERATORS))
+def test_negative_channels_count_as_zero_as_in_the_reference(scene, operator):
+    """EXR maps from other tools carry negative values (ringing, colour conversions): every operator takes a
+    negative channel as 0, in its luminance and in its output, as the reference does (the global operator's
+    log-average and pixel kernels once used the raw values: the pixel below went black, the log-average
+    of every operator that shares it moved)."""
+    m = scene.copy()
+    m[::7, ::5, 1] = -0.5 * m[::7, ::5, 0]  # green negative on a grid of pixels
+    m[10, 10] = (2.0, -1.0, 0.5)
+    _assert_matches(tonemap(m, operator), ref.encode_srgb8(REFERENCES[operator](m.astype(np.float64))))
+
+
 @pytest.mark.parametrize("h, w", [(1, 1), (3, 17), (16, 1), (7, 129), (130, 64)])
 def test_reinhard_local_tiny_and_thin_maps(scene, h, w):
     """Maps narrower than one 16-column vector, single rows and columns, exact multiples of 16."""
