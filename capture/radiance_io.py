@@ -9,13 +9,35 @@ partial file under the final name.
   map 35.8 MB in 0.42 s against ZIP's 42.0 MB in 1.02 s), half float by default
   (``float32=True`` for full precision). Metadata goes into string attributes
   prefixed ``hdrcap:`` plus OpenEXR's standard ``owner``/``comments``.
+  Reading opens the file with ``separate_channels=True`` (channels of
+  different pixel types, e.g. half R/B and float G, cannot be coalesced into
+  one array) and stacks R, G, B as float32, ignoring A; a file with only a
+  Y channel reads as grey (Y in all three). Luminance/chroma files (Y, RY, BY,
+  written by OpenEXR's RgbaOutputFile in its YC modes) are refused with an
+  error: the Python binding does not decode them and no reference file from
+  the library's own writer was at hand to check a conversion against.
 * ``.hdr``: Radiance RGBE (Ward, "Real Pixels", Graphics Gems II 1991), run-length
   encoded by OpenCV; RGBE keeps 8-bit mantissas, about 1 % relative precision.
-* ``.pfm``: Portable Float Map, 32-bit float, written by OpenCV.
+  OpenCV decodes the pixels but ignores the header's ``EXPOSURE=`` and
+  ``COLORCORR=`` lines; the reader parses the header text (up to the blank
+  line before the resolution string) and divides by them, as the Radiance
+  file format specifies: both are cumulative, true radiance = stored /
+  (product of all EXPOSURE= values) / (per-channel product of all COLORCORR=
+  values). The writer writes neither (OpenCV's header has no EXPOSURE= line),
+  so stored = true.
+* ``.pfm``: Portable Float Map, 32-bit float, written by OpenCV (scale line
+  ``-1``: little endian, |scale| = 1). Grey ``Pf`` files read as grey in all
+  three channels. The |scale| of the third header line has no authoritative
+  definition (Netpbm's pfm(5) calls it the "scale factor" and notes that none
+  of the PFM variants is authoritatively documented); hdrcap keeps OpenCV's
+  reading, which *divides* the stored values by |scale| (a file with scale
+  -2.0 reads at half its stored values), and its own files use |scale| = 1, so
+  the question never arises for them.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -226,34 +248,109 @@ def read_radiance(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, s
         raise RadianceFileError(f"{path}: no such file")
     if ext == ".exr":
         try:
-            with OpenEXR.File(str(path)) as f:
+            with OpenEXR.File(str(path), separate_channels=True) as f:
                 header = f.header()
                 meta = {k[len("hdrcap:"):]: str(v) for k, v in header.items() if k.startswith("hdrcap:")}
-                channels = f.channels()
-                if "RGB" in channels:
-                    rgb = np.asarray(channels["RGB"].pixels, dtype=np.float32)
-                elif "RGBA" in channels:
-                    rgb = np.asarray(channels["RGBA"].pixels, dtype=np.float32)[..., :3]
-                elif all(c in channels for c in "RGB"):
-                    rgb = np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], axis=-1)
-                elif "Y" in channels:
-                    y = np.asarray(channels["Y"].pixels, dtype=np.float32)
-                    rgb = np.repeat(y[..., None], 3, axis=2)
-                else:
-                    raise RadianceFileError(f"{path}: no R, G, B or Y channels ({', '.join(channels)})")
+                rgb = _exr_rgb(path, f.channels())
         except RadianceFileError:
             raise
         except Exception as exc:
             raise RadianceFileError(f"{path}: not a readable OpenEXR file: {exc}") from exc
-        return np.ascontiguousarray(rgb), meta
-    if ext in (".hdr", ".pfm"):
+        return rgb, meta
+    if ext == ".pfm":
+        # IMREAD_UNCHANGED: with IMREAD_COLOR OpenCV 5.1 fails on grey "Pf" files ("Internal imread issue").
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
+            raise RadianceFileError(f"{path}: not a readable .pfm file")
+        img = img.astype(np.float32, copy=False)
+        if img.ndim == 2:
+            return np.ascontiguousarray(np.repeat(img[..., None], 3, axis=2)), {}
+        return np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)), {}
+    if ext == ".hdr":
         img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR)
-        if img is None and ext == ".hdr":
+        if img is None:
             img = _read_rgbe_with_leading_lines(path)
         if img is None:
-            raise RadianceFileError(f"{path}: not a readable {ext} file")
-        return np.ascontiguousarray(cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)), {}
+            raise RadianceFileError(f"{path}: not a readable .hdr file")
+        rgb = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_BGR2RGB)
+        divisor = _rgbe_header_divisor(path)
+        if np.any(divisor != 1.0):
+            rgb /= divisor
+        return np.ascontiguousarray(rgb), {}
     raise RadianceFileError(f"{path}: unsupported radiance format '{ext}' (use .exr, .hdr or .pfm)")
+
+
+def _exr_rgb(path: Path, channels: Mapping[str, object]) -> np.ndarray:
+    """H×W×3 float32 RGB from an OpenEXR file's channels (separate R, G, B; A ignored; Y as grey).
+
+    Coalesced "RGB"/"RGBA" entries (what the binding returns without ``separate_channels``) are
+    accepted too.
+    """
+    names = set(channels)
+    if "RY" in names or "BY" in names:
+        raise RadianceFileError(
+            f"{path}: luminance/chroma EXR (Y, RY, BY channels) not supported; convert it to RGB first"
+        )
+
+    def pixels(name: str) -> np.ndarray:
+        return np.asarray(channels[name].pixels)  # type: ignore[attr-defined]
+
+    if {"R", "G", "B"} <= names:
+        planes = [pixels(c) for c in "RGB"]
+        if not all(p.ndim == 2 and p.shape == planes[0].shape for p in planes):
+            raise RadianceFileError(
+                f"{path}: R, G, B channels differ in size ({', '.join(str(p.shape) for p in planes)})"
+            )
+        rgb = np.empty((*planes[0].shape, 3), np.float32)
+        for i, plane in enumerate(planes):
+            rgb[..., i] = plane
+        return rgb
+    for packed in ("RGB", "RGBA"):
+        if packed in names:
+            return np.ascontiguousarray(pixels(packed)[..., :3], dtype=np.float32)
+    if "Y" in names:
+        y = pixels("Y").astype(np.float32)
+        return np.ascontiguousarray(np.repeat(y[..., None], 3, axis=2))
+    raise RadianceFileError(f"{path}: no R, G, B or Y channels ({', '.join(sorted(names))})")
+
+
+_RGBE_HEADER_LIMIT = 1 << 20
+
+
+def _rgbe_header_divisor(path: Path) -> np.ndarray:
+    """Per-channel (R, G, B) product of a Radiance header's EXPOSURE= and COLORCORR= values.
+
+    The header is the text from the file's start (lines before ``#?RADIANCE`` included, see
+    :func:`_read_rgbe_with_leading_lines`) to the first empty line; both variables are cumulative
+    (Radiance file format, "Radiance Picture Format"). A value that is not a positive finite number
+    is an error naming the file.
+    """
+    divisor = np.ones(3, np.float32)
+    size = 0
+    with open(path, "rb") as f:
+        while size < _RGBE_HEADER_LIMIT:
+            raw = f.readline(_RGBE_HEADER_LIMIT - size)
+            size += len(raw)
+            line = raw.rstrip(b"\r\n")
+            if not line:
+                break
+            if line.startswith(b"EXPOSURE="):
+                values = _header_numbers(path, line, 1)
+                divisor *= np.float32(values[0])
+            elif line.startswith(b"COLORCORR="):
+                divisor *= np.asarray(_header_numbers(path, line, 3), np.float32)
+    return divisor
+
+
+def _header_numbers(path: Path, line: bytes, count: int) -> list[float]:
+    text = line.decode("latin-1")
+    try:
+        values = [float(v) for v in text.split("=", 1)[1].split()]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(math.isfinite(v) and v > 0 for v in values):
+        raise RadianceFileError(f"{path}: bad Radiance header line {text!r} (want {count} positive number(s))")
+    return values
 
 
 def _read_rgbe_with_leading_lines(path: Path) -> np.ndarray | None:

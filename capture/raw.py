@@ -8,10 +8,17 @@ and :func:`capture.pipeline.linear_inverse_response` expect (no tone curve).
 
 Choices:
 
-- White balance is *not* applied (unit multipliers; the file's AsShotNeutral
-  or camera WB is ignored): every channel is scaled by the same
-  65535 / (white − black), so a merged map is in camera RGB and a later
-  per-channel scale (or colour calibration) stays possible.
+- White balance is *not* applied (the file's AsShotNeutral or camera WB is
+  ignored): channel c is scaled by 65535 / (white − black_c), so a merged map
+  is in camera RGB and a later per-channel scale (or colour calibration) stays
+  possible.
+- Per-channel black levels (DNG BlackLevelRepeatDim, most Canon/Nikon
+  bodies): LibRaw subtracts each channel's black but scales every channel by
+  65535 / (white − min black), so a channel with a higher black would top out
+  below 65535. The multipliers passed as ``user_wb`` (R, G, B, G2, applied by
+  LibRaw before demosaicing) are (white − min black) / (white − black_c),
+  which makes the white level 65535 in every channel; with one black level
+  they are all 1.
 - ``adjust_maximum_thr=0``: LibRaw's default (0.75) lowers the white level to
   a frame's brightest pixel when that lies between 75 % and 100 % of white,
   which scales each frame of a bracket differently and breaks the linear
@@ -117,7 +124,7 @@ class RawMetadata:
 
 @dataclass(frozen=True)
 class RawFrame:
-    pixels: np.ndarray  # H×W×3 uint16, linear, black subtracted, white level → 65535
+    pixels: np.ndarray  # H×W×3 uint16, linear, black subtracted, white level → 65535 in every channel
     bit_depth: int
     black_level: tuple[int, ...]
     white_level: int
@@ -223,6 +230,18 @@ def read_raw_metadata(source: bytes | str | os.PathLike[str], name: str | None =
         raise RawDecodeError(f"{label}: not a decodable RAW file ({type(exc).__name__})") from None
 
 
+def _black_compensation(black: tuple[int, ...], white: int) -> list[float]:
+    """LibRaw multipliers (R, G, B, G2) that map ``white`` to 65535 in every channel (module docstring).
+
+    Unit multipliers when the channels share one black level, or when the levels make no sense
+    (white at or below a black, not four channels): LibRaw's own scaling is left as it is then.
+    """
+    if len(black) != 4 or len(set(black)) == 1 or white <= max(black):
+        return [1.0, 1.0, 1.0, 1.0]
+    low = min(black)
+    return [(white - low) / (white - b) for b in black]
+
+
 def decode_raw(source: bytes | str | os.PathLike[str], name: str | None = None) -> RawFrame:
     """Decode RAW bytes or a RAW file to linear camera RGB (see the module docstring)."""
     import rawpy
@@ -234,7 +253,7 @@ def decode_raw(source: bytes | str | os.PathLike[str], name: str | None = None) 
             black = tuple(int(b) for b in raw.black_level_per_channel)
             white = int(raw.white_level)
             rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=False,
-                                  use_auto_wb=False, user_wb=[1.0, 1.0, 1.0, 1.0],
+                                  use_auto_wb=False, user_wb=_black_compensation(black, white),
                                   output_color=rawpy.ColorSpace.raw, user_flip=0, adjust_maximum_thr=0.0)
     except (rawpy.LibRawError, OSError, ValueError) as exc:
         raise RawDecodeError(f"{label}: not a decodable RAW file ({type(exc).__name__})") from None

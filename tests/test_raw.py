@@ -255,3 +255,48 @@ def test_raw_brackets_align_exactly(sim_bracket):
     mapped = frames_for_alignment(br.pixels)
     assert len(mapped) == len(grey) and all(np.array_equal(a, b) for a, b in zip(mapped, grey))
     assert frames_for_alignment(grey)[2] is grey[2]  # 8-bit frames pass through
+
+
+def test_per_channel_black_levels_put_white_at_65535_in_every_channel(tmp_path, monkeypatch):
+    """A 2×2 BlackLevelRepeatDim DNG: each channel is scaled by 65535 / (white − its own black).
+
+    LibRaw alone scales every channel by 65535 / (white − min black), so the channels with a
+    higher black topped out below 65535 (B at 0.9768·65535 here).
+    """
+    import tests.dng_writer as dng_writer
+
+    blacks = (200, 260, 240, 300)  # at R, G1 / G2, B of the RGGB tile
+    white = 4095 + 300
+    h, w = 64, 96
+    codes = np.empty((h, w, 3), np.uint32)
+    codes[..., 0], codes[..., 1], codes[..., 2] = 819, 1638, 410
+    cfa = mosaic_rggb(codes) + np.tile(np.array([[blacks[0], blacks[1]], [blacks[2], blacks[3]]]), (h // 2, w // 2))
+    cfa[:, w // 2:] = white  # right half at the white level in every channel
+    real_imwrite = dng_writer.tifffile.imwrite
+
+    def with_black_pattern(path, data, **kw):
+        kw["extratags"] = [t for t in kw["extratags"] if t[0] != 50714] + [
+            (50713, "H", 2, (2, 2), True),  # BlackLevelRepeatDim
+            (50714, "I", 4, blacks, True),  # BlackLevel, row by row
+        ]
+        return real_imwrite(path, data, **kw)
+
+    monkeypatch.setattr(dng_writer.tifffile, "imwrite", with_black_pattern)
+    p = tmp_path / "pattern.dng"
+    dng_writer.write_dng(p, cfa.astype(np.uint16), black_level=0, white_level=white, exposure_s=1 / 64)
+    monkeypatch.undo()
+    frame = decode_raw(p)
+    assert sorted(frame.black_level) == sorted(blacks) and frame.white_level == white
+    assert np.all(frame.pixels[4:-4, w // 2 + 4:-4] == 65535)  # white → 65535 in R, G and B
+    got = frame.pixels[8:-8, 8:w // 2 - 8].reshape(-1, 3).mean(axis=0) / 65535
+    g = 0.5 * (1638 / (white - blacks[1]) + 1638 / (white - blacks[2]))  # G1 and G2 averaged by the demosaic
+    np.testing.assert_allclose(got, [819 / (white - blacks[0]), g, 410 / (white - blacks[3])], rtol=2e-4)
+
+
+def test_one_black_level_keeps_unit_multipliers():
+    from capture.raw import _black_compensation
+
+    assert _black_compensation((256, 256, 256, 256), 4351) == [1.0, 1.0, 1.0, 1.0]
+    assert _black_compensation((200, 300, 200, 300), 300) == [1.0, 1.0, 1.0, 1.0]  # nonsense levels: LibRaw's own
+    np.testing.assert_allclose(_black_compensation((200, 260, 300, 240), 4395),
+                               [1.0, 4195 / 4135, 4195 / 4095, 4195 / 4155])

@@ -303,6 +303,60 @@ def test_hdr_scene_is_converted_to_rgb(tmp_path):
     np.testing.assert_allclose(np.median(ratios), 4.0, rtol=0.03)
 
 
+@pytest.mark.parametrize("layout", ["rgba_packed", "rgba_separate", "mixed_types", "y_only"])
+def test_exr_scene_layouts_read_as_radiance_io_reads_them(tmp_path, layout):
+    """RGBA (alpha ignored), R/G/B of different pixel types and Y-only (grey) EXR scenes load."""
+    import OpenEXR
+
+    from capture.radiance_io import read_radiance
+    from capture.sim.scenes import load_radiance_map
+
+    img = _radiance_map()
+    planes = [np.ascontiguousarray(img[..., i]) for i in range(3)]
+    alpha = np.full(img.shape[:2], 0.5, np.float32)
+    channels = {
+        "rgba_packed": {"RGBA": np.dstack([img, alpha])},
+        "rgba_separate": {"R": planes[0], "G": planes[1], "B": planes[2], "A": alpha},
+        "mixed_types": {"R": planes[0].astype(np.float16), "G": planes[1], "B": planes[2].astype(np.float16)},
+        "y_only": {"Y": planes[1]},
+    }[layout]
+    path = tmp_path / f"{layout}.exr"
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels) as f:
+        f.write(str(path))
+    loaded = load_radiance_map(path)
+    np.testing.assert_array_equal(loaded, read_radiance(path)[0])
+    want = np.repeat(img[..., 1:2], 3, axis=2) if layout == "y_only" else img
+    np.testing.assert_allclose(loaded, want, rtol=1e-3)
+    cam = SimCamera(scene=str(path))
+    assert (cam.width, cam.height) == (60, 40)
+    np.testing.assert_allclose(cam.truth.radiance(0), want, rtol=1e-3)
+
+
+def test_hdr_scene_exposure_header_is_applied(tmp_path):
+    img = _radiance_map()
+    plain = tmp_path / "plain.hdr"
+    assert cv2.imwrite(str(plain), img[..., ::-1].copy())
+    magic, rest = plain.read_bytes().split(b"\n", 1)
+    exposed = tmp_path / "exposed.hdr"
+    exposed.write_bytes(magic + b"\nEXPOSURE=4\n" + rest)
+    from capture.sim.scenes import load_radiance_map
+
+    np.testing.assert_allclose(load_radiance_map(exposed), load_radiance_map(plain) / 4, rtol=1e-6)
+
+
+def test_luminance_chroma_exr_scene_is_a_camera_error_naming_the_file(tmp_path):
+    import OpenEXR
+
+    ones = np.ones((8, 8), np.float16)
+    path = tmp_path / "ryby.exr"
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                      {"Y": ones, "RY": ones * 0.1, "BY": ones * -0.1}) as f:
+        f.write(str(path))
+    with pytest.raises(CameraError, match=r"ryby\.exr.*luminance/chroma") as info:
+        SimCamera(scene=str(path))
+    assert "\n" not in str(info.value)
+
+
 # -- sensor ---------------------------------------------------------------------------------
 
 def test_sensor_low_light_is_poisson_and_clips():

@@ -311,31 +311,25 @@ def scene_names() -> list[str]:
 
 
 def load_radiance_map(path: str | Path) -> np.ndarray:
-    """Read an ``.exr`` (OpenEXR package) or ``.hdr`` (cv2, IMREAD_ANYDEPTH) as H×W×3 RGB float32."""
+    """Read an ``.exr`` or ``.hdr`` radiance map as H×W×3 RGB float32.
+
+    Decoding is :func:`capture.radiance_io.read_radiance`'s (one code path for the files hdrcap
+    reads and writes: EXR R/G/B stacked whatever their pixel types, A ignored, Y-only as grey;
+    Radiance EXPOSURE=/COLORCORR= applied). Its errors are re-raised as ValueError (a missing
+    file as FileNotFoundError), the message naming the file.
+    """
+    from capture.radiance_io import RadianceFileError, read_radiance
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"radiance map {str(p)!r} does not exist")
     suffix = p.suffix.lower()
-    if suffix == ".exr":
-        import OpenEXR
-
-        with OpenEXR.File(str(p)) as f:
-            channels = f.channels()
-            if "RGB" in channels:
-                img = np.asarray(channels["RGB"].pixels)
-            elif all(c in channels for c in "RGB"):
-                img = np.stack([np.asarray(channels[c].pixels) for c in "RGB"], axis=-1)
-            else:
-                raise ValueError(f"{str(p)!r} has no R, G, B channels (found {', '.join(channels)})")
-    elif suffix == ".hdr":
-        import cv2
-
-        bgr = cv2.imread(str(p), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"cannot decode Radiance HDR file {str(p)!r}")
-        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    else:
+    if suffix not in (".exr", ".hdr"):
         raise ValueError(f"unsupported radiance map {str(p)!r}: expected .exr or .hdr")
+    try:
+        img, _ = read_radiance(p)
+    except RadianceFileError as exc:
+        raise ValueError(str(exc)) from None
     img = np.asarray(img, dtype=np.float32)
     if img.ndim != 3 or img.shape[2] != 3 or img.size == 0:
         raise ValueError(f"radiance map {str(p)!r} is not an H×W×3 image (shape {img.shape})")
