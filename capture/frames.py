@@ -102,8 +102,12 @@ def _jpeg_incomplete(data: bytes) -> str | None:
     while True:
         if pos + 2 > size:
             return truncated
-        if data[pos] != 0xFF:
-            return f"not a readable image (corrupt JPEG: no marker at byte {pos})"
+        if data[pos] != 0xFF:  # stray bytes between segments: libjpeg skips them to the next marker (a warning)
+            nxt = data.find(b"\xff", pos)
+            if nxt < 0:
+                return truncated
+            pos = nxt
+            continue
         marker = data[pos + 1]
         if marker == 0xFF:  # fill byte before a marker
             pos += 1
@@ -144,16 +148,37 @@ def _png_incomplete(f, size: int) -> str | None:
         pos = end
 
 
+_TIFF_MAX_IFDS = 64  # directories followed per file (IFD chain and SubIFDs), against loops in a corrupt file
+_TIFF_SUBIFDS = 330
+
+
 def _tiff_incomplete(f, size: int, bo: str) -> str | None:
-    """The first IFD of a classic TIFF and the strips/tiles it lists must lie inside the file."""
+    """Every image directory of a classic TIFF -- the IFD chain from IFD0 and the SubIFDs (tag 330) where
+    camera RAW files (DNG, NEF, CR2) keep the full image behind a thumbnail -- and the tag values, strips
+    and tiles they list must lie inside the file (at most :data:`_TIFF_MAX_IFDS` directories)."""
     f.seek(4)
-    (ifd,) = struct.unpack(bo + "I", f.read(4))
+    (first,) = struct.unpack(bo + "I", f.read(4))
+    todo, seen = [first], set()
+    while todo and len(seen) < _TIFF_MAX_IFDS:
+        ifd = todo.pop(0)
+        if ifd == 0 or ifd in seen:
+            continue
+        seen.add(ifd)
+        why, nxt, subs = _tiff_ifd_incomplete(f, size, bo, ifd)
+        if why:
+            return why
+        todo += [nxt, *subs]
+    return None
+
+
+def _tiff_ifd_incomplete(f, size: int, bo: str, ifd: int) -> tuple[str | None, int, list[int]]:
+    """(why one IFD is incomplete or None, the next IFD's offset, its SubIFD offsets)."""
     if ifd < 8 or ifd + 2 > size:
-        return f"truncated TIFF (its image directory at byte {ifd} is beyond the end, {size} bytes)"
+        return f"truncated TIFF (its image directory at byte {ifd} is beyond the end, {size} bytes)", 0, []
     f.seek(ifd)
     (count,) = struct.unpack(bo + "H", f.read(2))
     if ifd + 2 + 12 * count + 4 > size:
-        return f"truncated TIFF (its image directory at byte {ifd} runs past the end, {size} bytes)"
+        return f"truncated TIFF (its image directory at byte {ifd} runs past the end, {size} bytes)", 0, []
     entries = {}
     for _ in range(count):
         tag, typ, n, value = struct.unpack(bo + "HHI4s", f.read(12))
@@ -162,13 +187,15 @@ def _tiff_incomplete(f, size: int, bo: str) -> str | None:
         if width > 4:  # the values lie elsewhere in the file
             (off,) = struct.unpack(bo + "I", value)
             if off + width > size:
-                return f"truncated TIFF (the values of its tag {tag} end at byte {off + width}, the file has {size})"
+                return (f"truncated TIFF (the values of its tag {tag} end at byte {off + width}, the file has {size})",
+                        0, [])
+    (nxt,) = struct.unpack(bo + "I", f.read(4))
 
     def values(tag: int) -> list[int] | None:
         if tag not in entries:
             return None
         typ, n, raw = entries[tag]
-        fmt = {3: "H", 4: "I", 16: "Q"}.get(typ)
+        fmt = {3: "H", 4: "I", 13: "I", 16: "Q"}.get(typ)
         if fmt is None:
             return None
         width = struct.calcsize(fmt)
@@ -178,10 +205,8 @@ def _tiff_incomplete(f, size: int, bo: str) -> str | None:
             (off,) = struct.unpack(bo + "I", raw)
             if off + n * width > size:
                 return [size + 1]  # the array itself lies past the end
-            here = f.tell()
             f.seek(off)
             data = f.read(n * width)
-            f.seek(here)
         return list(struct.unpack(bo + fmt * n, data))
 
     for off_tag, len_tag in _TIFF_STRIPS:
@@ -190,8 +215,8 @@ def _tiff_incomplete(f, size: int, bo: str) -> str | None:
             continue
         end = max((o + n for o, n in zip(offsets, lengths)), default=0)
         if max(offsets, default=0) > size or end > size:
-            return f"truncated TIFF (its image data ends at byte {max(end, max(offsets))}, the file has {size})"
-    return None
+            return f"truncated TIFF (its image data ends at byte {max(end, max(offsets))}, the file has {size})", 0, []
+    return None, nxt, values(_TIFF_SUBIFDS) or []
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,9 @@ def test_unreadable_and_bad_extension(tmp_path, capsys, frames):
     junk = tmp_path / "junk.jpg"
     junk.write_bytes(b"\xff\xd8 not really")
     code, err = run(capsys, ["merge", paths[0], str(junk), "--times", *times[:2], "-o", str(tmp_path / "o.exr")])
-    assert code == EXIT_USAGE and "junk.jpg: not a readable image" in err
+    # a JPEG start marker and then no marker up to the end: stray bytes are skipped (as libjpeg does), the end
+    # of the file comes before the end-of-image marker
+    assert code == EXIT_USAGE and "junk.jpg: truncated JPEG" in err
     code, err = run(capsys, ["merge", *paths, "--times", *times, "-o", str(tmp_path / "o.tif")])
     assert code == EXIT_USAGE and "unsupported output format" in err
 

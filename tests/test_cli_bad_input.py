@@ -226,6 +226,39 @@ def _png(pixels) -> bytes:
     return buf.tobytes()
 
 
+def test_image_complete_skips_stray_bytes_between_jpeg_segments(tmp_path):
+    """libjpeg decodes a JPEG with extraneous bytes before a marker (a warning): it is complete, not refused;
+    cut before its end it is still incomplete."""
+    from capture.frames import image_complete
+
+    px = np.random.default_rng(2).integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    data = cv2.imencode(".jpg", px)[1].tobytes()
+    seg = 4 + int.from_bytes(data[4:6], "big")  # end of the first segment after SOI (APP0)
+    odd = data[:seg] + b"\x00\x00" + data[seg:]
+    (tmp_path / "odd.jpg").write_bytes(odd)
+    (tmp_path / "cut.jpg").write_bytes(odd[: len(odd) * 2 // 3])
+    assert cv2.imread(str(tmp_path / "odd.jpg")) is not None
+    assert image_complete(tmp_path / "odd.jpg")
+    assert not image_complete(tmp_path / "cut.jpg")
+
+
+def test_image_complete_follows_subifds_of_raw_like_tiffs(tmp_path):
+    """Camera RAW files keep a thumbnail in IFD0 and the full image in a SubIFD (tag 330): a file cut in the
+    full image's data is incomplete although IFD0's own strips are whole."""
+    import tifffile
+
+    from capture.frames import image_complete
+
+    p = tmp_path / "sub.tif"
+    with tifffile.TiffWriter(p) as tw:
+        tw.write(np.zeros((8, 8, 3), np.uint8), subifds=1, subfiletype=1)  # IFD0: the thumbnail
+        tw.write(np.random.default_rng(3).integers(0, 4095, (200, 300), dtype=np.uint16), subfiletype=0)
+    data = p.read_bytes()
+    (tmp_path / "cut.tif").write_bytes(data[: len(data) // 2])
+    assert image_complete(p)
+    assert not image_complete(tmp_path / "cut.tif")
+
+
 def test_image_complete(tmp_path):
     from capture.frames import image_complete
 

@@ -375,6 +375,28 @@ def test_retention_finds_relative_paths_of_older_catalogs_from_another_cwd(tmp_p
     cat.close()
 
 
+def test_retention_through_a_symlinked_output_dir_prunes_the_oldest_first(tmp_path):
+    """output.dir reached through a symlink: older catalogs stored the configured path, and the daemon keeps
+    it as configured (DaemonConfig.resolved: abspath, not resolve), so the old rows still match and are
+    pruned first (resolving the link had left them behind and deleted the newest brackets instead)."""
+    from capture.daemon.config import DaemonConfig
+
+    real = tmp_path / "disk" / "hdr"
+    real.mkdir(parents=True)
+    link = tmp_path / "hdr"
+    link.symlink_to(real)
+    files = _bracket_files(link / "2024-01-01", [f"b{i}.exr" for i in range(3)])
+    cat = Catalog(tmp_path / "cat.sqlite")
+    for i, f in enumerate(files):
+        _add(cat, i, str(f))
+    out = DaemonConfig(out_dir=link).resolved().out_dir
+    assert out == link  # kept as configured
+    r = Retention(out, cat, 0.0, 0.0, 20.0, disk_usage=lambda _p: (10_000, 0, 1000 * sum(not f.exists() for f in files)))
+    r.enforce()
+    assert [f.exists() for f in files] == [False, False, True]
+    cat.close()
+
+
 def test_retention_leaves_an_earlier_output_dir_alone(tmp_path):
     old = _bracket_files(tmp_path / "oldisk" / "2024-01-01", ["a.exr", "a.jpg"])
     new = _bracket_files(tmp_path / "newdisk" / "2024-01-02", ["b.exr", "b.jpg"])

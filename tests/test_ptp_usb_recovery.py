@@ -27,6 +27,7 @@ class BigObjects(SimResponder):
     def __init__(self, understate: int, size: int = BIG, partial: bool = False, **kw) -> None:
         super().__init__(**kw)
         self.understate, self.size, self.partial = understate, size, partial
+        self.chunk_cap = 0  # > 0: GetPartialObject answers at most this many bytes, whatever was asked
         self.files: dict[int, bytes] = {}
 
     def _shoot(self, nominal_s: float, iso: float) -> list[int]:
@@ -37,6 +38,11 @@ class BigObjects(SimResponder):
             self.objects[h] = (replace(info, compressed_size=len(big) - self.understate), big)
             self.files[h] = big
         return handles
+
+    def handle(self, op, params, tid, data):
+        if self.chunk_cap and op in (C.OC_GetPartialObject, C.OC_EOS_GetPartialObject) and len(params) >= 3:
+            params = (*params[:2], min(params[2], self.chunk_cap), *params[3:])  # a camera that sends less
+        return super().handle(op, params, tid, data)
 
     def device_info(self):
         info = super().device_info()
@@ -200,10 +206,24 @@ def test_partial_download_with_a_wrong_object_size_is_the_whole_file(personality
     with caplog.at_level(logging.WARNING, logger="hdrcap.ptp"):
         [(handle, data)] = _capture_one(resp)
     assert data == resp.files[handle]
-    assert resp.ops.count(_PARTIAL_OP[personality]) == 6  # five whole chunks, then the short one: no looping
+    # five whole chunks, then the short one; where the size said more, one more read, answered empty, confirms
+    # the end (a short chunk before the announced size may be a camera that caps its chunks): no looping
+    assert resp.ops.count(_PARTIAL_OP[personality]) == (6 if understate > 0 else 7)
     warned = [r for r in caplog.records if r.levelno == logging.WARNING and r.name == "hdrcap.ptp"]
     assert len(warned) == 1 and f"{ODD} bytes" in warned[0].getMessage()
     assert str(ODD - understate) in warned[0].getMessage()
+
+
+@pytest.mark.parametrize("personality", ["generic", "eos"])
+def test_partial_download_from_a_camera_that_caps_its_chunks_is_the_whole_file(personality, caplog):
+    """A camera answering at most 512 KiB per GetPartialObject: each short chunk before the announced size is
+    followed by the next read, so the file is whole (stopping at the first short chunk had halved it)."""
+    resp = BigObjects(understate=0, size=ODD, partial=True, personality=personality)
+    resp.chunk_cap = 512 * 1024
+    with caplog.at_level(logging.WARNING, logger="hdrcap.ptp"):
+        [(handle, data)] = _capture_one(resp)
+    assert data == resp.files[handle]
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING and r.name == "hdrcap.ptp"]
 
 
 @pytest.mark.parametrize("personality", ["generic", "eos"])

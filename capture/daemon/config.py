@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import os
 import re
 import tomllib
 from collections.abc import Mapping
@@ -127,16 +128,18 @@ class DaemonConfig:
         return self.catalog_path if self.catalog_path is not None else self.out_dir / "catalog.sqlite"
 
     def resolved(self) -> "DaemonConfig":
-        """This config with ``output.dir`` and ``catalog.path`` made absolute (symlinks resolved).
+        """This config with ``output.dir`` and ``catalog.path`` made absolute and normalised.
 
         A relative ``output.dir`` (the default ``out``) is relative to the directory the daemon was
         started in; the running daemon works with, and catalogs, absolute paths only, so a later run
-        from another directory (a systemd unit) finds the same files.
+        from another directory (a systemd unit) finds the same files. Symlinks are kept as configured
+        (``os.path.abspath``, not ``resolve``): catalogs of earlier versions stored the configured
+        absolute path, and retention matches catalogued paths against this folder by prefix.
         """
         from dataclasses import replace
 
-        return replace(self, out_dir=Path(self.out_dir).resolve(),
-                       catalog_path=None if self.catalog_path is None else Path(self.catalog_path).resolve())
+        return replace(self, out_dir=Path(os.path.abspath(self.out_dir)),
+                       catalog_path=None if self.catalog_path is None else Path(os.path.abspath(self.catalog_path)))
 
 
 # -- value checkers: each returns the parsed value or raises ValueError(reason) ------------------

@@ -75,7 +75,7 @@ class Retention:
     def __init__(self, out_dir: Path, catalog: Catalog, max_age_days: float, min_free_gb: float,
                  min_free_percent: float, disk_usage: Callable[[Path], tuple[int, int, int]] = shutil.disk_usage,
                  on_prune: Callable[[int], None] | None = None, on_freed: Callable[[int], None] | None = None) -> None:
-        self.out_dir, self.catalog = Path(out_dir).resolve(), catalog
+        self.out_dir, self.catalog = Path(os.path.abspath(out_dir)), catalog  # as config.resolved(): symlinks kept
         self.max_age_days, self.min_free_gb, self.min_free_percent = max_age_days, min_free_gb, min_free_percent
         self._usage = disk_usage
         self._on_prune = on_prune

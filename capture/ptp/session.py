@@ -24,10 +24,11 @@ Recovery policy (the documented behaviour):
   download half-way through its data phase.
 * **GetPartialObject** (0x101B; Canon EOS 0x9107) in chunks
   (:meth:`PTPSession.get_partial_chunks`): each data phase's own length
-  decides, as for GetObject — a full chunk is asked for every time, and the
-  first one that comes back short (an empty one included) ends the object,
-  so an ObjectInfo size that is too small does not cut the file short and
-  one that is too large does not make it read on.  The same
+  decides, as for GetObject — a full chunk is asked for every time; a chunk
+  that comes back short ends the object once the announced size has arrived,
+  before that the next read decides (a camera may cap its chunks) and an
+  empty one ends it, so an ObjectInfo size that is too small does not cut the
+  file short and one that is too large costs one read, not a failure.  The same
   :func:`object_limit` caps the total; an object that ends exactly on a chunk
   boundary costs one more read at its end, and an error answer to that read
   (some bodies refuse an offset at the end instead of sending nothing) is
@@ -209,7 +210,8 @@ class PTPSession:
     def get_partial_chunks(self, op: int, handle: int, size: int, chunk: int, source: str = "ObjectInfo",
                            request: Callable[..., Response] | None = None) -> bytes:
         """A whole object by GetPartialObject-style reads (``op`` 0x101B or EOS 0x9107; params handle, offset,
-        max bytes) of ``chunk`` bytes, until one comes back short (module docstring).
+        max bytes) of ``chunk`` bytes, until one comes back short once the announced size is reached, or
+        empty (a camera may cap its chunks below ``chunk``; module docstring).
 
         ``size`` is what ``source`` (ObjectInfo, an EOS RequestObjectTransfer) announced; it only caps the total,
         with :func:`object_limit`.  ``request`` replaces :meth:`request` (the EOS driver's keep-alive wrapper).
@@ -239,7 +241,9 @@ class PTPSession:
             data += part
             if len(data) > limit:
                 raise PTPProtocolError(f"{where}: the partial reads' data exceeds {limit} bytes, {source} said {size}")
-            if len(part) < n:
+            # a short chunk ends the object once the announced size is reached; before that it may be a
+            # camera that caps its chunks, so the next read decides (an empty one ends it)
+            if not part or (len(part) < n and len(data) >= size):
                 break
         if not data:
             raise PTPProtocolError(f"{where}: empty partial read at offset 0, {source} said {size}")
