@@ -562,3 +562,25 @@ def test_cli_joins_a_message_that_spans_lines(capfd, monkeypatch):
     monkeypatch.setattr(cameras_cmd, "list_cameras", boom)
     code, _, err = run(capfd, ["cameras"])
     assert_user_error(code, err, "first line second line")
+
+
+def test_merge_refuses_options_that_would_be_ignored(tmp_path, capfd, bracket):
+    """--reference without alignment, and --lens/--aperture/--iso without --flat-field or --units, used to be
+    accepted and do nothing: the user asked for something the file does not have."""
+    paths, times = bracket
+    out = tmp_path / "o.exr"
+    code, _, err = run(capfd, ["merge", *paths, "--times", *times, "--no-align", "--reference", "0", "-o", out])
+    assert code == EXIT_USAGE and "--reference 0" in err and "--no-align" in err and not out.exists()
+    code, _, err = run(capfd, ["merge", *paths, "--times", *times, "--lens", "50mm", "--iso", "400", "-o", out])
+    assert code == EXIT_USAGE and "--lens --iso" in err and "--flat-field" in err and not out.exists()
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_merge_records_the_camera_id_whose_calibration_it_used(tmp_path, capfd, bracket, store_with_curve):
+    """PNG frames carry no EXIF identity: the map's camera attribute names the --camera-id (it said 'unknown')."""
+    paths, times = bracket
+    out = tmp_path / "o.exr"
+    code, _, err = run(capfd, ["merge", *paths, "--times", *times, "--camera-id", "P", "--store", store_with_curve,
+                               "-o", out])
+    assert code == EXIT_OK, err
+    assert read_radiance(out)[1]["camera"] == "P"

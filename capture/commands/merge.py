@@ -147,6 +147,13 @@ def run(args: argparse.Namespace) -> int:
                         source="--times" if parsed_times is not None else "EXIF")
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
+    if args.reference is not None and args.no_align:
+        raise UserError(f"--reference {args.reference} picks the alignment's reference frame: drop --no-align "
+                        "(without alignment every frame stays where it is)")
+    unused = [f"--{name}" for name in ("lens", "aperture", "iso") if getattr(args, name, None) is not None]
+    if unused and not args.flat_field and args.units != "cd/m2":
+        raise UserError(f"{' '.join(unused)} only choose the stored flat field or absolute scale: add --flat-field "
+                        "or --units cd/m2, or drop them")
     if args.registration != "mtb":
         if args.no_align:
             raise UserError(f"--registration {args.registration} refines the alignment: drop --no-align")
@@ -184,7 +191,8 @@ def run(args: argparse.Namespace) -> int:
     meta = {
         "exposure_times_s": ",".join(repr(float(t)) for t in result.times_used),
         "frames": ",".join(f.path.name for f in frames),
-        "camera": " ".join(x for x in (first.make, first.model, first.serial) if x) or "unknown",
+        # the frames' own identity, else the --camera-id whose calibration was used
+        "camera": " ".join(x for x in (first.make, first.model, first.serial) if x) or args.camera_id or "unknown",
         "curve": str(args.curve) if args.curve else result.curve_source,
         "weighting": result.weighting or args.weighting,
         "units": "relative radiance (inverse response / exposure time)",
