@@ -57,6 +57,7 @@ calibration store and output names; default ``folder``, the folder's name,
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import itertools
 import logging
@@ -71,6 +72,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 from capture.frames import FrameReadError, image_complete, read_frame
+from capture.radiance_io import unlink_quietly
 from capture.raw import RAW_SUFFIXES, RawDecodeError, is_raw_path, read_raw_metadata
 
 __all__ = ["FolderSource", "FolderBracket", "capture_time", "file_kind", "KINDS"]
@@ -182,10 +184,7 @@ def _unique_move(src: Path, dest_dir: Path) -> Path:
                 try:
                     os.unlink(src)
                 except OSError:
-                    try:
-                        os.unlink(cand)
-                    except OSError:
-                        pass
+                    unlink_quietly(str(cand))  # the link, so the file is not in both places
                     raise
                 return cand
         try:
@@ -202,10 +201,7 @@ def _unique_move(src: Path, dest_dir: Path) -> Path:
                 shutil.copy2(src, cand)
                 os.unlink(src)
         except BaseException:
-            try:
-                os.unlink(cand)
-            except OSError:
-                pass
+            unlink_quietly(str(cand))  # our placeholder (or a partial copy)
             raise
         return cand
     raise AssertionError("unreachable")  # pragma: no cover
@@ -286,9 +282,8 @@ class FolderSource:
                         self._done.add(k)
                     continue
                 try:
-                    _unique_move(p, self.folder / "processed")
-                except FileNotFoundError:
-                    pass  # gone already
+                    with contextlib.suppress(FileNotFoundError):  # gone already: forgotten as if moved
+                        _unique_move(p, self.folder / "processed")
                 except OSError as exc:
                     if k is not None:
                         self._done.add(k)

@@ -14,6 +14,7 @@ mix grey and colour frames, sizes or bit depths; every error names the frame.
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
@@ -22,6 +23,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import cv2
 import numpy as np
@@ -76,22 +78,29 @@ def _incomplete_reason(path: Path) -> str | None:
     """Why ``path`` is not a complete image (see :func:`image_complete`), or None when it is."""
     try:
         with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size == 0:
-                return "empty file"
-            head = f.read(16)
-            for magic, kind in ((_JPEG_SOI + b"\xff", "JPEG"), (_PNG_SIGNATURE, "PNG"), (b"II*\x00", "TIFF"),
-                                (b"MM\x00*", "TIFF")):
-                if len(head) < len(magic) and magic.startswith(head):
-                    return f"truncated {kind} (only {size} bytes)"
-            if head.startswith(_JPEG_SOI):
-                f.seek(0)
-                return _jpeg_incomplete(f.read())
-            if head.startswith(_PNG_SIGNATURE):
-                return _png_incomplete(f, size)
-            if head[:4] in _TIFF_MAGIC:
-                return _tiff_incomplete(f, size, "<" if head[:2] == b"II" else ">")
-            return None
+            return _stream_incomplete(f, os.fstat(f.fileno()).st_size)
+    except OSError as exc:
+        return f"cannot read: {exc.strerror or exc}"
+
+
+def _stream_incomplete(f: BinaryIO, size: int) -> str | None:
+    """:func:`_incomplete_reason` of an open file (or the bytes already read, as ``io.BytesIO``)."""
+    try:
+        if size == 0:
+            return "empty file"
+        head = f.read(16)
+        for magic, kind in ((_JPEG_SOI + b"\xff", "JPEG"), (_PNG_SIGNATURE, "PNG"), (b"II*\x00", "TIFF"),
+                            (b"MM\x00*", "TIFF")):
+            if len(head) < len(magic) and magic.startswith(head):
+                return f"truncated {kind} (only {size} bytes)"
+        if head.startswith(_JPEG_SOI):
+            f.seek(0)
+            return _jpeg_incomplete(f.read())
+        if head.startswith(_PNG_SIGNATURE):
+            return _png_incomplete(f, size)
+        if head[:4] in _TIFF_MAGIC:
+            return _tiff_incomplete(f, size, "<" if head[:2] == b"II" else ">")
+        return None
     except (OSError, struct.error) as exc:
         return f"cannot read: {getattr(exc, 'strerror', None) or exc}"
 
@@ -277,10 +286,16 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     if is_raw_path(path):  # LibRaw refuses damaged files itself (capture.raw names them)
         return _read_raw_frame(path)
     # libjpeg decodes a cut-off JPEG with a warning on stderr and grey fill: refuse it before decoding
-    reason = _incomplete_reason(path)
+    # (the file is read once: checked and decoded from the same bytes)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FrameReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    reason = _stream_incomplete(io.BytesIO(data), len(data))
     if reason is not None:
         raise FrameReadError(f"{path}: {reason}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    del data
     if img is None:
         raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
     if img.dtype not in (np.uint8, np.uint16):

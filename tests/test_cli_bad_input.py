@@ -29,16 +29,22 @@ def _scratch_default_store(tmp_path, monkeypatch):
     monkeypatch.setenv("HDRCAP_STORE", str(tmp_path / "default.sqlite"))
 
 
-@pytest.fixture()
-def bracket(tmp_path, sim_bracket):
-    """Three 8-bit PNG frames of a simulated bracket, and their times."""
+def _written_bracket(tmp_path, sim_bracket, name: str, encode) -> tuple[list[Path], list[str]]:
+    """Three frames of a simulated bracket written as ``name.format(i)`` by ``encode(pixels) -> bytes``, and their times."""
     _, br = sim_bracket(count=3, ev_step=2.0, width=W, height=H)
     paths = []
     for i, f in enumerate(br.frames):
-        p = tmp_path / f"f{i}.png"
-        cv2.imwrite(str(p), cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR))
+        p = tmp_path / name.format(i)
+        p.write_bytes(encode(f.pixels))
         paths.append(p)
     return paths, [repr(float(t)) for t in br.times_s]
+
+
+@pytest.fixture()
+def bracket(tmp_path, sim_bracket):
+    """Three 8-bit PNG frames of a simulated bracket, and their times."""
+    return _written_bracket(tmp_path, sim_bracket, "f{}.png",
+                            lambda px: cv2.imencode(".png", cv2.cvtColor(px, cv2.COLOR_RGB2BGR))[1].tobytes())
 
 
 @pytest.fixture()
@@ -180,13 +186,7 @@ def _jpeg(pixels, **params) -> bytes:
 
 @pytest.fixture()
 def jpeg_bracket(tmp_path, sim_bracket):
-    _, br = sim_bracket(count=3, ev_step=2.0, width=W, height=H)
-    paths = []
-    for i, f in enumerate(br.frames):
-        p = tmp_path / f"j{i}.jpg"
-        p.write_bytes(_jpeg(f.pixels))
-        paths.append(p)
-    return paths, [repr(float(t)) for t in br.times_s]
+    return _written_bracket(tmp_path, sim_bracket, "j{}.jpg", _jpeg)
 
 
 @pytest.mark.parametrize("command", ["merge", "align", "calibrate"])

@@ -40,6 +40,7 @@ vendor:product in hex), ``ptp-usb://BUS/ADDRESS`` (decimal).
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
@@ -194,10 +195,9 @@ class USBTransport:
             raise PTPError(f"{self.description}: PTP interface lacks the {', '.join(missing)} endpoint")
         self.packet = int(self.ep_in.wMaxPacketSize) or 512
         try:
-            if self.dev.is_kernel_driver_active(self.intf):
-                self.dev.detach_kernel_driver(self.intf)
-        except NotImplementedError:  # backends without the call (not Linux)
-            pass
+            with contextlib.suppress(NotImplementedError):  # backends without the call (not Linux)
+                if self.dev.is_kernel_driver_active(self.intf):
+                    self.dev.detach_kernel_driver(self.intf)
         except self.usb.core.USBError as exc:
             self._raise_claim(exc)
         try:
