@@ -22,6 +22,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyopencl as cl
 
 ENV_DEVICE = "HDRCAP_CL_DEVICE"
@@ -184,3 +185,36 @@ def kernel(cl_file: str, name: str, options: str = "") -> cl.Kernel:
     if knl is None:
         knl = cache[key] = cl.Kernel(program(cl_file, options), name)
     return knl
+
+
+def in_buffer(a: np.ndarray) -> cl.Buffer:
+    """Read-only device view of a frame: zero-copy on CPU devices when the array allows it.
+
+    A read-only or non-contiguous array (e.g. a cached test fixture) cannot
+    back a USE_HOST_PTR buffer, so it is copied.
+    """
+    rt = runtime()
+    mf = cl.mem_flags
+    if rt.is_cpu and a.flags.c_contiguous and a.flags.writeable:
+        return cl.Buffer(rt.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
+    return cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
+
+
+def out_buffer(host: np.ndarray) -> cl.Buffer:
+    """Write-only buffer of ``host``: the host memory itself on CPU devices (zero-copy)."""
+    rt = runtime()
+    mf = cl.mem_flags
+    if rt.is_cpu:
+        return cl.Buffer(rt.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=host)
+    return cl.Buffer(rt.context, mf.WRITE_ONLY, host.nbytes)
+
+
+def read_back(buf: cl.Buffer, host: np.ndarray) -> None:
+    """Make ``host`` hold the buffer's contents (a map/unmap on CPU devices, else a copy)."""
+    rt = runtime()
+    if rt.is_cpu:
+        mapped, mevt = cl.enqueue_map_buffer(rt.queue, buf, cl.map_flags.READ, 0, host.shape, host.dtype)
+        mevt.wait()
+        mapped.base.release()
+    else:
+        cl.enqueue_copy(rt.queue, host, buf).wait()

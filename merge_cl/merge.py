@@ -74,7 +74,7 @@ import cv2
 import numpy as np
 import pyopencl as cl
 
-from .context import kernel, runtime
+from .context import in_buffer, kernel, out_buffer, read_back, runtime
 from .noise import (
     DEFAULT_NOISE,
     NoiseModel,
@@ -332,10 +332,10 @@ class _Merger:
 
         mf = cl.mem_flags
         ctx = rt.context
-        fbufs = [_in_buffer(f) for f in frames]
+        fbufs = [in_buffer(f) for f in frames]
         args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
-        obuf = _out_buffer(out)
-        gbuf = _out_buffer(flags)
+        obuf = out_buffer(out)
+        gbuf = out_buffer(flags)
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         offbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(offs))
         tbuf = cl.Buffer(ctx, ro, hostbuf=np.ascontiguousarray(tab))
@@ -374,7 +374,7 @@ class _Merger:
             evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
             evt.wait()
             for buf, host in ((obuf, out), (gbuf, flags)):
-                _read_back(buf, host)
+                read_back(buf, host)
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
         return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
                            None, plan.weighting, plan.noise_misfit)
@@ -400,7 +400,7 @@ class _Merger:
         flags = np.empty((h, w), dtype=np.uint8)
         order = plan.order
         longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
-        fbufs = [_in_buffer(frames[k]) for k in order]
+        fbufs = [in_buffer(frames[k]) for k in order]
         args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
         opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
         if plan.is16:
@@ -414,8 +414,8 @@ class _Merger:
         # kept referenced until the kernel has run (clSetKernelArg does not retain buffers)
         small = [cl.Buffer(rt.context, ro, hostbuf=np.ascontiguousarray(offs[order], dtype=np.int32))]
         small += [cl.Buffer(rt.context, ro, hostbuf=np.ascontiguousarray(t, dtype=np.float32)) for t in tables]
-        obuf = _out_buffer(out)
-        gbuf = _out_buffer(flags)
+        obuf = out_buffer(out)
+        gbuf = out_buffer(flags)
         knl.set_args(*args, np.int32(w), np.int32(h), *small, np.int32(1 if guard else 0), obuf, gbuf)
         items = (w + MERGE8_LANES - 1) // MERGE8_LANES
         lx = min(MERGE8_LOCAL, items)
@@ -424,7 +424,7 @@ class _Merger:
             evt = cl.enqueue_nd_range_kernel(rt.queue, knl, (gx, h), (lx, 1))
             evt.wait()
             for buf, host in ((obuf, out), (gbuf, flags)):
-                _read_back(buf, host)
+                read_back(buf, host)
         kernel_s = (evt.profile.end - evt.profile.start) * 1e-9
         return MergeResult(out, flags, kernel_s, plan.white, plan.cutoff, plan.noise[int(np.argmax(times))],
                            None, plan.weighting, plan.noise_misfit)
@@ -504,39 +504,6 @@ def _check_out(out: np.ndarray | None, h: int, w: int) -> np.ndarray:
     if out.shape != (h, w, 3) or out.dtype != np.float32 or not out.flags.c_contiguous or not out.flags.writeable:
         raise ValueError(f"out must be a writable C-contiguous {h}×{w}×3 float32 array")
     return out
-
-
-def _in_buffer(a: np.ndarray) -> cl.Buffer:
-    """Read-only device view of a frame: zero-copy on CPU devices when the array allows it.
-
-    A read-only or non-contiguous array (e.g. a cached test fixture) cannot
-    back a USE_HOST_PTR buffer, so it is copied.
-    """
-    rt = runtime()
-    mf = cl.mem_flags
-    if rt.is_cpu and a.flags.c_contiguous and a.flags.writeable:
-        return cl.Buffer(rt.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
-    return cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a))
-
-
-def _out_buffer(host: np.ndarray) -> cl.Buffer:
-    """Write-only buffer of ``host``: the host memory itself on CPU devices (zero-copy)."""
-    rt = runtime()
-    mf = cl.mem_flags
-    if rt.is_cpu:
-        return cl.Buffer(rt.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=host)
-    return cl.Buffer(rt.context, mf.WRITE_ONLY, host.nbytes)
-
-
-def _read_back(buf: cl.Buffer, host: np.ndarray) -> None:
-    """Make ``host`` hold the buffer's contents (a map/unmap on CPU devices, else a copy)."""
-    rt = runtime()
-    if rt.is_cpu:
-        mapped, mevt = cl.enqueue_map_buffer(rt.queue, buf, cl.map_flags.READ, 0, host.shape, host.dtype)
-        mevt.wait()
-        mapped.base.release()
-    else:
-        cl.enqueue_copy(rt.queue, host, buf).wait()
 
 
 _merger = _Merger()
