@@ -14,7 +14,8 @@ Checked in the same run: every curve's error against the camera's true
 inverse response (RMS stops over codes 10..245 after one scale per channel).
 Every pixel is counted (no spatial subsampling: under hand shake it would
 break the correspondence-free histogram matching — it moved the curves by up
-to 0.06 stops here).
+to 0.06 stops here), by ``merge_cl.histogram``'s OpenCL kernel; its time and
+``cv2.calcHist``'s for the same counts are printed too.
 
 ``.venv/bin/python bench/bench_calib.py [--width 4000 --height 3000 --frames 5 --repeats 3]``
 """
@@ -36,6 +37,7 @@ from calib.debevec import calibrate_debevec  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
 from capture.sim.camera import SimCamera  # noqa: E402
+from merge_cl.histogram import code_histograms  # noqa: E402
 from timing import best_of  # noqa: E402
 
 
@@ -73,6 +75,10 @@ def main() -> int:
 
     t_rob, rob = best_of(lambda: calibrate_robertson(px, times), args.repeats)
     t_deb, deb = best_of(lambda: calibrate_debevec(px, times), args.repeats)
+    t_hist, hist = best_of(lambda: code_histograms(px), args.repeats)
+    t_calchist, calchist = best_of(lambda: np.stack([[cv2.calcHist([f], [c], None, [256], [0, 256]).ravel()
+                                                       for c in range(3)] for f in px]), args.repeats)
+    assert np.array_equal(hist, calchist.astype(np.int64)), "histogram kernel disagrees with calcHist"
     t_cv_deb, cv_deb = best_of(lambda: cv2.createCalibrateDebevec().process(bgr, t32), args.repeats)
     t0 = time.perf_counter()
     cv_rob = cv2.createCalibrateRobertson().process(bgr, t32)
@@ -87,6 +93,8 @@ def main() -> int:
           f"{rob.summary['n_samples']}+ histogram tuples (pixel-share weighted); OpenCV Debevec 70, "
           f"Robertson every pixel ({args.width * args.height})")
     print(f"Robertson rounds {rob.params['iterations']} converged {rob.params['converged']}")
+    print(f"the {len(px) * 3} channel histograms both of ours start from: OpenCL kernel {t_hist * 1e3:.0f} ms, "
+          f"cv2.calcHist {t_calchist * 1e3:.0f} ms ({t_calchist / t_hist:.1f}x; counts equal)")
     return 0
 
 
