@@ -28,9 +28,15 @@ deliberate:
   (``N`` samples, ``P`` frames), the mean number of data rows per code, so the
   balance between data and smoothness does not depend on ``n_samples`` or on
   the number of frames.
-* **Sparse solve**: the ``(N P + 254) x (256 + N)`` system is sparse; the
-  constraint ``g(128) = 0`` is imposed by eliminating that unknown, and the
-  normal equations are solved with ``scipy.sparse.linalg.spsolve``.
+* **Solve**: the constraint ``g(128) = 0`` is imposed by eliminating that
+  unknown.  In the normal equations of the ``(N P + 254) x (256 + N)`` system
+  the ``ln E_i`` block is diagonal (each ``ln E_i`` appears in its own rows
+  only), so it is eliminated exactly (Schur complement) and the remaining
+  255-unknown system for ``g`` (sparse: codes couple only where one scene
+  point hits both) is solved with ``scipy.sparse.linalg.spsolve``;
+  ``ln E_i`` is then the weighted mean of ``g(Z_ij) - ln dt_j``.  The same
+  solution as a sparse solve of the full normal equations, at a cost that does
+  not grow with ``N``.
 * **Overlap**: only a scene point unclipped (code in 1..254) in at least two
   frames says anything about ``g``: a row with one unclipped code is fitted
   exactly by its own ``ln E_i`` whatever ``g`` is.  A bracket whose frames do
@@ -60,8 +66,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
+import scipy.sparse as sp
 from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
@@ -110,45 +116,55 @@ def solve_debevec_channel(
     ``weights`` ``(256,)`` (data rows of clipped codes 0 and 255 get weight
     0, they are censored; the smoothness rows use ``weights`` as is).
     Returns ``(g, ln_E)`` with ``g`` of shape ``(256,)``, ``g[128] == 0``, and
-    ``ln_E`` of shape ``(N,)``.  The sparse normal equations are solved
-    directly (``spsolve``).  Every sample row needs a code in 1..254.
+    ``ln_E`` of shape ``(N,)``.  The ``ln E`` unknowns are eliminated from the
+    normal equations in closed form (their block is diagonal), leaving a sparse
+    255-unknown system for ``g`` whatever ``N`` is: the same solution as the
+    ``(256 + N)``-unknown one, several times faster.  Every sample row needs a
+    code in 1..254.
     """
     n, p = codes.shape
     if not ((codes > 0) & (codes < N_CODES - 1)).any(axis=1).all():
         raise ValueError("every sample row needs at least one unclipped code (1..254)")
-    z = codes.astype(np.intp).ravel()
-    w = weights[z]
-    w[(z == 0) | (z == N_CODES - 1)] = 0.0  # censored: clipped codes only bound E
-    rows = np.arange(n * p)
-    sample = np.repeat(np.arange(n), p)
-    # Unknowns: g(0..255) at columns 0..255 (column 128 removed below),
-    # ln E_i at columns 256 + i.
-    data = sp.csr_matrix(
-        (
-            np.concatenate((w, -w)),
-            (np.concatenate((rows, rows)), np.concatenate((z, N_CODES + sample))),
-        ),
-        shape=(n * p, N_CODES + n),
-    )
-    b_data = w * np.tile(log_times, n)
+    z = codes.astype(np.intp)
+    w2 = weights[z] ** 2
+    w2[(z == 0) | (z == N_CODES - 1)] = 0.0  # censored: clipped codes only bound E
+    # Normal equations [[G, B], [B^T, D]] [g; ln E] = [r_g; r_E] of the data rows
+    # w_ij (g(z_ij) - ln E_i) = w_ij ln dt_j and the smoothness rows. D is diagonal
+    # (each ln E_i sits in its own rows only), so ln E is eliminated in closed form:
+    # (G - B D^-1 B^T) g = r_g - B D^-1 r_E, a dense 256 x 256 system whatever N is.
+    d = w2.sum(axis=1)  # D_ii > 0: every row has an uncensored code
+    wt = w2 * log_times[None, :]
+    r_e = -wt.sum(axis=1)
+    flat = z.ravel()
+    r_g = np.bincount(flat, weights=wt.ravel(), minlength=N_CODES)
+    # - B D^-1 r_E: B[z_ij, i] = -w_ij^2
+    rhs = r_g + np.bincount(flat, weights=(w2 * (r_e / d)[:, None]).ravel(), minlength=N_CODES)
+    # The matrix as one weighted count over (row code, column code) pairs: G's data diagonal,
+    # minus B D^-1 B^T (per row the outer product of w_ij^2 at z_ij, over D_ii), plus the
+    # smoothness rows' L^T L (row z: lam w(z) (1, -2, 1) at z-1, z, z+1).
     lam = float(smoothness) * np.sqrt(n * p / N_CODES)
     zc = np.arange(1, N_CODES - 1)
-    sw = lam * weights[zc]
-    srows = np.repeat(np.arange(zc.size), 3)
-    scols = (zc[:, None] + np.array([-1, 0, 1])[None, :]).ravel()
-    svals = (sw[:, None] * np.array([1.0, -2.0, 1.0])[None, :]).ravel()
-    smooth = sp.csr_matrix((svals, (srows, scols)), shape=(zc.size, N_CODES + n))
-    a = sp.vstack((data, smooth), format="csc")
-    b = np.concatenate((b_data, np.zeros(zc.size)))
-    keep = np.r_[0:NORM_CODE, NORM_CODE + 1 : N_CODES + n]
-    a = a[:, keep]
-    normal = (a.T @ a).tocsc()
-    x = spsolve(normal, a.T @ b)
-    g = np.empty(N_CODES)
-    g[:NORM_CODE] = x[:NORM_CODE]
-    g[NORM_CODE] = 0.0
-    g[NORM_CODE + 1 :] = x[NORM_CODE : N_CODES - 1]
-    return g, x[N_CODES - 1 :]
+    band = zc[:, None] + np.array([-1, 0, 1])[None, :]
+    stencil = np.array([1.0, -2.0, 1.0])
+    pair = np.concatenate((
+        flat * (N_CODES + 1),
+        (z[:, :, None] * N_CODES + z[:, None, :]).ravel(),
+        (band[:, :, None] * N_CODES + band[:, None, :]).ravel(),
+    ))
+    value = np.concatenate((
+        w2.ravel(),
+        -(w2[:, :, None] * w2[:, None, :] / d[:, None, None]).ravel(),
+        ((lam * weights[zc])[:, None, None] ** 2 * (stencil[:, None] * stencil[None, :])[None]).ravel(),
+    ))
+    schur = np.bincount(pair, weights=value, minlength=N_CODES * N_CODES).reshape(N_CODES, N_CODES)
+    keep = np.r_[0:NORM_CODE, NORM_CODE + 1 : N_CODES]  # g(128) = 0: drop its row and column
+    # Solved as a sparse system (codes couple only where one scene point hits both: ~5 % of
+    # the pairs) without LAPACK: a threaded BLAS solve leaves its threads spinning for tens of
+    # ms, which halves the speed of the OpenCL kernels that run next (bench/NOTES.md item 39).
+    g = np.zeros(N_CODES)
+    g[keep] = spsolve(sp.csc_matrix(schur[np.ix_(keep, keep)]), rhs[keep])
+    ln_e = (w2 * (g[z] - log_times[None, :])).sum(axis=1) / d
+    return g, ln_e
 
 
 def _channel_label(c: int, n_channels: int) -> str:
@@ -199,7 +215,9 @@ def _extrapolate_ends(
     for end, sign in ((lo, 1), (hi, -1)):
         ref = idx[:span] if sign == 1 else idx[-span:]
         if ref.size >= 2:
-            slope = float(np.polyfit(ref.astype(np.float64), g[ref], 1)[0])
+            # least-squares slope in closed form (np.polyfit's LAPACK call wakes BLAS threads)
+            x = ref.astype(np.float64) - ref.mean()
+            slope = float(np.dot(x, g[ref] - g[ref].mean()) / np.dot(x, x))
         else:
             slope = min_slope
         slope = max(slope, min_slope)
@@ -348,6 +366,6 @@ def calibrate_debevec(
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
             "sampling": "grossberg-nayar-2003-histogram",
-            "solver": "scipy.sparse.linalg.spsolve(normal equations)",
+            "solver": "normal equations, ln E eliminated (Schur complement), scipy.sparse.linalg.spsolve",
         },
     )

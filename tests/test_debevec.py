@@ -221,13 +221,18 @@ def test_monotonicity_is_enforced_when_the_raw_solve_is_not_monotone():
     np.testing.assert_array_equal(curve.inverse[:, 128], 1.0)
 
 
-def test_solver_matches_dense_least_squares():
-    """The sparse normal-equation solve equals a dense lstsq of the same system."""
+@pytest.mark.parametrize(
+    ("times", "n", "floor"), [((0.01, 0.04, 0.16), 120, 1.0), ((0.002, 0.008, 0.03, 0.12, 0.5, 2.0), 400, 0.25)]
+)
+def test_solver_matches_dense_least_squares(times, n, floor):
+    """The solve (ln E eliminated from the normal equations) equals a dense lstsq of the whole system."""
     rng = np.random.default_rng(2)
-    log_t = np.log([0.01, 0.04, 0.16])
-    ln_e = rng.uniform(-1.0, 3.0, 120)
+    log_t = np.log(times)
+    ln_e = rng.uniform(-4.0, 4.5, n) - log_t.mean() - 3.2
     codes = np.clip(np.round(255 * (1 - np.exp(-np.exp(ln_e[:, None] + log_t)))), 0, 255).astype(np.uint8)
-    w = hat_weights()
+    codes = codes[((codes > 0) & (codes < 255)).any(axis=1)]
+    assert ((codes == 0) | (codes == 255)).any()  # censored readings are part of the case
+    w = hat_weights(floor)
     lam = 3.0
     g, e = solve_debevec_channel(codes, log_t, lam, w)
     n, p = codes.shape
