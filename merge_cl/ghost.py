@@ -6,11 +6,18 @@
    detection"), as a reduced χ²: each sample's variance is the noise model's
    (shot, read, quantisation; :mod:`merge_cl.noise`) plus ``floor²`` for
    curve and alignment error, so a static pixel scores about 1.
-2. Mask: χ²/dof above ``threshold``; a 3×3 opening removes isolated noise
+2. Scale: where the noise model under-describes the data (JPEG artefacts, a
+   curve a few per cent off, film grain: the real brackets' static pixels
+   score a median of 6–15, not ~1), the statistic is divided by its own
+   median over the frame relative to a static bracket's (:data:`STATIC_MEDIAN`)
+   — a robust estimate of the variance the model misses, valid while ghosts
+   cover less than half of the pixels; never below 1, so a model that holds
+   is used as it is.
+3. Mask: χ²/dof above ``threshold``; a 3×3 opening removes isolated noise
    hits, a dilation by ``dilate`` px closes the object and covers its edges;
    connected regions (``cv2.connectedComponentsWithStats``) smaller than
    ``min_area`` px are dropped.
-3. Fill: each region takes the radiance of the single best-exposed frame —
+4. Fill: each region takes the radiance of the single best-exposed frame —
    among the frames usable (unclipped, covering) on at least 98 % of the
    region, the one with the most noise-model information summed over it —
    blended into the merge in the log domain with a Gaussian feather of
@@ -28,6 +35,8 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import logging
+
 import cv2
 import numpy as np
 import pyopencl as cl
@@ -35,18 +44,42 @@ import pyopencl as cl
 from .context import kernel, runtime
 from .noise import NoiseModel, noise_weight_tables
 
+log = logging.getLogger("hdrcap.ghost")
+
 MAX_FRAMES = 32
+
+STATIC_MEDIAN = 1.5
+"""Median of the statistic over a static bracket whose noise model holds: 1.3–1.5 on the simulated camera
+(7 frames, true or recovered curve; ``tests/test_ghost.py``), the max over three channels of a reduced χ²."""
 
 
 @dataclass(frozen=True)
 class GhostResult:
     """radiance: H×W×3 float32 with ghosts replaced; mask: H×W bool (the filled regions);
-    stat: H×W float32 reduced χ²; sources: per region (label 1…), the frame index used."""
+    stat: H×W float32 reduced χ²; sources: per region (label 1…), the frame index used;
+    variance_scale: the factor the statistic was divided by (:func:`variance_scale`, 1 when the
+    noise model describes the bracket)."""
 
     radiance: np.ndarray
     mask: np.ndarray
     stat: np.ndarray
     sources: list[int]
+    variance_scale: float = 1.0
+
+
+def variance_scale(stat: np.ndarray) -> float:
+    """How much more the frames of a bracket disagree than its noise model allows, ``>= 1``.
+
+    The median of ``stat`` over the pixels that have one (two usable frames or more; the kernel
+    writes 0 elsewhere) divided by :data:`STATIC_MEDIAN`, at least 1. A robust scale estimate
+    (the median ignores a minority of moving pixels), as for a noise level read off the data
+    when the camera is not calibrated (Hanji et al., "Noise-aware merging of high dynamic range
+    image stacks without camera calibration", ECCV W 2020).
+    """
+    pos = stat[stat > 0]
+    if pos.size == 0:
+        return 1.0
+    return max(1.0, float(np.median(pos)) / STATIC_MEDIAN)
 
 
 def _weight_tables(frames, inv, white, cutoff, noise) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +191,11 @@ def remove_ghosts(
     inv = np.asarray(inv, np.float64)
     offs = np.asarray(offsets, np.int64).reshape(-1, 2)
     stat = ghost_statistic(frames, times, inv, offs, white, cutoff, noise, floor)
-    raw = (stat > threshold).astype(np.uint8)
+    scale = variance_scale(stat)
+    if scale > 1.0:
+        log.info("ghost detection: the frames disagree %.1fx more than the noise model allows on static "
+                 "pixels (median); threshold scaled to match", scale)
+    raw = (stat > threshold * scale).astype(np.uint8)
     raw = cv2.morphologyEx(raw, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     if dilate > 0:
         raw = cv2.dilate(raw, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate + 1, 2 * dilate + 1)))
@@ -200,4 +237,4 @@ def remove_ghosts(
         out[ys, xs] = blended.astype(np.float32)
         mask[ys, xs] |= region
         sources.append(best_k)
-    return GhostResult(out, mask, stat, sources)
+    return GhostResult(out, mask, stat, sources, scale)

@@ -94,3 +94,56 @@ def test_cli_deghost_writes_the_ghost_count(moving, tmp_path, capsys):
     _, meta = read_radiance(out)
     assert int(meta["ghost_pixels"]) >= 0.5 * np.count_nonzero(path)
     assert "ghost removal" in capsys.readouterr().out
+
+
+def _beyond_the_model(frames, inv, sigma, seed):
+    """Each reading's exposure times exp(N(0, sigma)), back through the true curve: the excess
+    disagreement of real frames (JPEG artefacts, film grain, a curve a few per cent off) that no
+    fitted sensor model carries. Clipped codes stay clipped."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in frames:
+        g = np.stack([inv[c][f[..., c]] for c in range(3)], -1) * np.exp(rng.normal(0.0, sigma, f.shape))
+        z = np.stack([np.searchsorted(inv[c], g[..., c]) for c in range(3)], -1).clip(0, 255)
+        out.append(np.where((f == 0) | (f == 255), f, z).astype(np.uint8))
+    return out
+
+
+def test_static_frames_that_disagree_beyond_the_noise_model_are_not_ghosts(sim_bracket):
+    """On ../shared/data the static pixels' statistic has a median of 6–15, not ~1, and 13–54 % of the
+    pixels were filled from single frames. Here the same state on the simulated camera: the threshold
+    follows the data's own scale, and the mask stays (nearly) empty."""
+    from merge_cl.ghost import ghost_statistic, variance_scale
+
+    cam, br = sim_bracket(mover=False, **OPTS)
+    inv = cam.truth.inverse_response
+    model = merge_debevec(br.pixels, br.times_s, inv).noise  # fitted to the clean frames
+    frames = _beyond_the_model(br.pixels, inv, 0.2, seed=1)
+    r = merge_debevec(frames, br.times_s, inv, noise=model, deghost=True)
+    stat = ghost_statistic(frames, br.times_s, inv, np.zeros((7, 2), np.int64), r.white, r.cutoff, [model] * 7)
+    assert np.mean(stat > 16.0) > 0.5  # precondition: unscaled, most pixels pass the threshold (59 % were filled)
+    assert variance_scale(stat) > 8.0
+    assert np.count_nonzero(r.ghost) <= 0.005 * r.ghost.size
+
+
+def test_the_mover_is_still_found_in_frames_that_disagree_beyond_the_model(moving):
+    cam, br, inv, path, plain, clean = moving
+    frames = _beyond_the_model(br.pixels, inv, 0.1, seed=2)
+    r = merge_debevec(frames, br.times_s, inv, noise=clean.noise, deghost=True)
+    assert np.count_nonzero(r.ghost & path) >= 0.6 * np.count_nonzero(path)  # 0.81 without the extra noise
+    assert np.count_nonzero(r.ghost & ~path) <= 0.01 * r.ghost.size
+
+
+def test_variance_scale_is_one_when_the_model_holds_and_ignores_pixels_without_a_statistic():
+    from merge_cl.ghost import STATIC_MEDIAN, variance_scale
+
+    rng = np.random.default_rng(0)
+    stat = (rng.chisquare(4, (200, 300)) / 4).astype(np.float32)  # a reduced chi-square, median ~0.84
+    assert variance_scale(stat) == 1.0
+    stat[:, :200] = 0.0  # two thirds of the pixels without two usable frames
+    assert variance_scale(stat) == 1.0
+    assert variance_scale(np.zeros((4, 4), np.float32)) == 1.0
+    scaled = stat * 20.0
+    assert variance_scale(scaled) == pytest.approx(20.0 * np.median(stat[stat > 0]) / STATIC_MEDIAN, rel=1e-6)
+    scaled[:30, 200:] = 1e4  # a moving object on 10 % of the pixels barely moves the scale
+    assert variance_scale(scaled) < 1.2 * 20.0 * np.median(stat[stat > 0]) / STATIC_MEDIAN

@@ -195,3 +195,21 @@ def test_piccante_handheld_registration_refinement(tmp_path):
     rad, meta = read_radiance(out)
     assert meta["registration"] == "homography" and len(json.loads(meta["registration_warps"])) == 3
     assert np.all(np.isfinite(rad)) and np.all(rad > 0)
+
+
+def test_deghost_leaves_static_real_brackets_mostly_alone():
+    """Real frames disagree more than any fitted sensor model allows (JPEG, film grain, curve error):
+    the ghost statistic of their static pixels has a median of 6–15, not ~1. Ghost detection scales its
+    threshold by that, so --deghost fills a few per cent of pixels, not 13 % (memorial) and 54 % (room)."""
+    for name in ("memorial", "piccante_room"):
+        folder, frames, times = _load(name)
+        px = [f.pixels for f in frames]
+        keep = np.ones(px[0].shape[:2], bool)
+        if name == "memorial":
+            for p in px:
+                keep &= ~np.all(p == (0, 0, 255), axis=2)
+        g = calibrate_debevec(px, times, mask=keep).inverse
+        r = merge_debevec(px, times, g, deghost=True)
+        share = float(np.mean(r.ghost[keep]))
+        print(f"\n[deghost {name}] {share:.2%} of the pixels filled from single frames")
+        assert share < 0.05, (name, share)
