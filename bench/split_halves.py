@@ -16,7 +16,9 @@ curve, compare the two radiance maps. Printed per bracket and pipeline:
 
 Pipelines: hdrcap (Debevec or Robertson curve, the default merge, MTB
 offsets; for the hand-held bracket also the offsets refined into a Euclidean
-or perspective warp, merge_cl.registration), OpenCV's curve through hdrcap's
+or perspective warp, merge_cl.registration), the same over the pixels that
+the whole bracket's ghost detection finds static (the halves' frames saw
+a different scene where something moved), OpenCV's curve through hdrcap's
 merge, and OpenCV end to end (CalibrateX + MergeDebevec, AlignMTB for the
 hand-held bracket).
 
@@ -124,6 +126,10 @@ def run_set(name: str) -> list[tuple[str, dict]]:
             valid = measured(frames, halves, keep) & np.repeat(
                 ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
             rows.append((f"{kind:9s} {label}", stats(res[0].radiance, res[1].radiance, valid, frames)))
+            if label == "hdrcap":  # the same, over the pixels the whole bracket's ghost detection finds static
+                ghost = merge_debevec(frames, times, inv, offsets, deghost=True).ghost
+                rows.append((f"{kind:9s} hdrcap, static ({ghost.mean():.1%} ghost)",
+                             stats(res[0].radiance, res[1].radiance, valid & ~ghost[..., None], frames)))
         src = opencv_shifted(frames) if name == "piccante_handheld" else frames
         cal = opencv_curve(frames, times, kind)
         crv = np.ascontiguousarray(cal.T[:, None, ::-1]).astype(np.float32)
