@@ -161,7 +161,7 @@ def resolve_exposures(
                 raise
             warn(f"exposure check skipped: {exc}")
     if check is not None:
-        for msg in check.messages():
+        for msg in check.messages() + check.unverified_messages():
             warn(msg)
         if exposure_source == "pixels":
             times = check.times_pixels

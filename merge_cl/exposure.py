@@ -9,7 +9,9 @@ motion and misalignment). Chained, the ratios give every frame's exposure up
 to one common factor, fixed so that the median frame agrees with its
 metadata (a single wrong frame cannot move it). A frame whose estimate is
 more than ``threshold_stops`` (default 1/6 stop) off its metadata is
-reported.
+reported. A neighbouring pair with too few such samples (the darkest frames
+of a long bracket) cuts the chain: the longest run of measured ratios is
+verified and the frames outside it are reported as unverified.
 
 This is the photometric consistency check of Debevec & Malik 1997 (their
 eq. 2 holds only with the true exposures) turned around: with the curve
@@ -20,7 +22,7 @@ who estimate the ratios jointly with the curve).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -39,6 +41,10 @@ class ExposureCheck:
     deviation_stops : log2(pixels / metadata) per frame.
     flagged : indices of frames off by more than ``threshold_stops``.
     pair_ratios : per neighbour pair (j, k) in exposure order: (j, k, metadata ratio, pixel ratio, samples).
+    unverified : frames not tied to the verified ones by measured ratios (a neighbouring pair with too
+        few co-located well-exposed samples, e.g. the darkest frames of a long bracket): their
+        ``times_pixels`` are the metadata's and their ``deviation_stops`` NaN.
+    unverified_reasons : per unverified frame, why the chain of ratios stops before it.
     """
 
     times_metadata: np.ndarray
@@ -47,6 +53,8 @@ class ExposureCheck:
     flagged: list[int]
     threshold_stops: float
     pair_ratios: list[tuple[int, int, float, float, int]]
+    unverified: list[int] = field(default_factory=list)
+    unverified_reasons: dict[int, str] = field(default_factory=dict)
 
     def messages(self, names: Sequence[str] | None = None) -> list[str]:
         """One line per flagged frame."""
@@ -59,6 +67,14 @@ class ExposureCheck:
             )
         return out
 
+    def unverified_messages(self, names: Sequence[str] | None = None) -> list[str]:
+        """One line per frame the pixels could not verify (its metadata time is used as it is)."""
+        return [
+            f"{names[i] if names is not None else f'frame {i}'}: exposure not verified from the pixels "
+            f"(metadata {self.times_metadata[i]:.6g} s kept): {self.unverified_reasons.get(i, 'no measured ratio')}"
+            for i in self.unverified
+        ]
+
 
 def verify_exposures(
     frames: Sequence[np.ndarray],
@@ -70,9 +86,13 @@ def verify_exposures(
 ) -> ExposureCheck:
     """Estimate each frame's exposure from the pixels and compare with ``times_s``.
 
-    Raises ValueError naming the pair when two neighbouring frames share fewer
-    than ``min_samples`` well-exposed samples (the bracket's steps are too wide
-    or the scene too flat to measure the ratio).
+    Neighbouring frames that share fewer than ``min_samples`` well-exposed
+    samples (a step too wide, a scene too flat, the darkest frames of a long
+    bracket) give no ratio, which cuts the chain: the longest run of frames
+    tied by measured ratios is verified (ties: the run with the median
+    exposure), the frames outside it are listed in ``unverified`` with the
+    reason. Raises ValueError naming the pair when no two neighbouring frames
+    can be measured.
     """
     times = np.asarray(times_s, dtype=np.float64).reshape(-1)
     if times.size != len(frames) or len(frames) < 2:
@@ -82,11 +102,15 @@ def verify_exposures(
     inv = np.asarray(inverse_response, dtype=np.float64)
     white = detect_white_levels(frames)
     cutoff = white_cutoff(white, DEFAULT_NOISE, None if frames[0].dtype == np.uint16 else inv)
-    log_t = np.zeros(len(frames))
+    n = len(frames)
+    log_t = np.zeros(n)
     pairs = []
-    order = np.argsort(times, kind="stable")
-    done = {int(order[0])}
+    order = [int(i) for i in np.argsort(times, kind="stable")]
+    measured: dict[int, tuple[int, float, int]] = {}  # k -> (j, log ratio, samples) for pair (j, k)
+    problems: dict[int, str] = {}  # k -> why the pair (j, k) gave no ratio
+    yielded = set()
     for j, k, a, b in colocated_pairs(frames, times, offsets):
+        yielded.add(k)
         diffs = []
         for c in range(3):
             za, zb = a[..., c].ravel(), b[..., c].ravel()
@@ -96,22 +120,39 @@ def verify_exposures(
             diffs.append(np.log(sb[ok]) - np.log(sa[ok]))
         d = np.concatenate(diffs)
         if d.size < min_samples:
-            raise ValueError(
-                f"frames {j} and {k}: only {d.size} co-located well-exposed samples (need {min_samples}); "
-                "cannot verify their exposure ratio"
-            )
-        r = float(np.median(d))
-        log_t[k] = log_t[j] + r
-        done.add(k)
-        pairs.append((j, k, float(times[k] / times[j]), float(np.exp(r)), int(d.size)))
-    missing = sorted(set(range(len(frames))) - done)
-    if missing:  # frames whose neighbours share no area (offsets beyond the frame, 1-pixel-wide frames)
-        raise ValueError(
-            f"frame(s) {', '.join(map(str, missing))}: no area shared with the neighbouring exposure "
-            "(alignment offsets leave no overlap); cannot verify their exposure ratio"
-        )
-    scale = float(np.median(np.log(times) - log_t))
-    t_pix = np.exp(log_t + scale)
-    dev = np.log2(t_pix / times)
-    flagged = [int(i) for i in np.flatnonzero(np.abs(dev) > threshold_stops)]
-    return ExposureCheck(times, t_pix, dev, flagged, float(threshold_stops), pairs)
+            problems[k] = (f"frames {j} and {k}: only {d.size} co-located well-exposed samples "
+                           f"(need {min_samples}); cannot verify their exposure ratio")
+            continue
+        measured[k] = (j, float(np.median(d)), int(d.size))
+    for j, k in zip(order[:-1], order[1:]):
+        if k not in yielded:  # neighbours that share no area (offsets beyond the frame, 1-pixel-wide frames)
+            problems[k] = (f"frame(s) {j}, {k}: no area shared between these neighbouring exposures "
+                           "(alignment offsets leave no overlap); cannot verify their exposure ratio")
+    # Runs of frames tied by measured ratios, in exposure order; the longest is verified (ties: the
+    # one holding the median exposure), the others cannot be tied to it and keep their metadata.
+    runs: list[list[int]] = [[order[0]]]
+    for k in order[1:]:
+        if k in measured:
+            j, r, size = measured[k]
+            log_t[k] = log_t[j] + r
+            pairs.append((j, k, float(times[k] / times[j]), float(np.exp(r)), size))
+            runs[-1].append(k)
+        else:
+            runs.append([k])
+    middle = order[(n - 1) // 2]
+    main = max(runs, key=lambda run: (len(run), middle in run))
+    if len(main) < 2:
+        first = min(problems, key=order.index)
+        raise ValueError(problems[first] if len(problems) == 1 or n == 2 else
+                         f"{problems[first]} (and no other neighbouring pair could be measured)")
+    idx = np.asarray(main)
+    scale = float(np.median(np.log(times[idx]) - log_t[idx]))
+    t_pix = times.copy()
+    t_pix[idx] = np.exp(log_t[idx] + scale)
+    dev = np.full(n, np.nan)
+    dev[idx] = np.log2(t_pix[idx] / times[idx])
+    flagged = [int(i) for i in np.flatnonzero(np.abs(np.nan_to_num(dev)) > threshold_stops)]
+    unverified = sorted(set(range(n)) - set(main))
+    lo, hi = order.index(main[0]), order.index(main[-1])
+    reasons = {i: problems[main[0]] if order.index(i) < lo else problems[order[hi + 1]] for i in unverified}
+    return ExposureCheck(times, t_pix, dev, flagged, float(threshold_stops), pairs, unverified, reasons)

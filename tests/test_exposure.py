@@ -78,3 +78,61 @@ def test_cli_reports_the_frame_and_trust_pixels_merges_with_the_measured_ratios(
     assert meta["exposure_source"] == "pixels"
     assert e_wrong > 1.3 * e_true
     assert e_trust <= 1.1 * e_true, (e_true, e_wrong, e_trust)
+
+
+def _linear_bracket(times, seed=0, h=96, w=128, e_max=30.0):
+    """Frames of a linear camera (code = E * t * 128, clipped): with times from 1 ms the darkest
+    frame stays below 2 % of white everywhere, as the darkest frames of a long real bracket do."""
+    rng = np.random.default_rng(seed)
+    e = rng.uniform(0.5, e_max, (h, w, 3))
+    frames = [np.clip(np.round(e * t * 128.0), 0, 255).astype(np.uint8) for t in times]
+    curve = np.tile(np.maximum(np.arange(256.0), 0.5) / 128.0, (3, 1))
+    return frames, curve
+
+
+def test_a_pair_too_dark_to_measure_leaves_those_frames_unverified_and_checks_the_rest():
+    """memorial's two darkest frames (1/512, 1/1024 s) share ~400 well-exposed samples: the check used to be
+    skipped for the whole 16-frame bracket. Now the frames tied by measured ratios are verified (a wrong one
+    among them is caught) and the others are listed as unverified, their metadata kept."""
+    times = np.array([0.001, 0.004, 0.016, 0.064, 0.25])
+    frames, curve = _linear_bracket(times)
+    wrong = times.copy()
+    wrong[2] *= OFF
+    chk = verify_exposures(frames, wrong, curve)
+    assert chk.unverified == [0]
+    assert "frames 0 and 1" in chk.unverified_reasons[0] and "co-located well-exposed samples" in chk.unverified_reasons[0]
+    assert np.isnan(chk.deviation_stops[0]) and chk.times_pixels[0] == wrong[0]
+    assert chk.flagged == [2]
+    assert chk.deviation_stops[2] == pytest.approx(-1.0 / 3.0, abs=0.03)
+    assert np.all(np.abs(chk.deviation_stops[[1, 3, 4]]) < 0.03)
+    assert "frame 0: exposure not verified" in chk.unverified_messages()[0]
+    assert [p[:2] for p in chk.pair_ratios] == [(1, 2), (2, 3), (3, 4)]
+    # given out of exposure order, the same frames are named
+    perm = [3, 0, 4, 2, 1]
+    chk2 = verify_exposures([frames[i] for i in perm], wrong[perm], curve)
+    assert chk2.unverified == [perm.index(0)] and chk2.flagged == [perm.index(2)]
+
+
+def test_the_longest_measured_run_is_the_verified_one():
+    """A black frame in the middle cuts the chain twice: the 3-frame run above it is verified, the
+    2-frame run below it (whose wrong time cannot be told from a wrong run) is listed unverified."""
+    times = np.array([0.002, 0.004, 0.008, 0.016, 0.032, 0.064])
+    frames, curve = _linear_bracket(times)
+    frames[2] = np.zeros_like(frames[2])
+    wrong = times.copy()
+    wrong[[0, 4]] *= OFF
+    perm = [4, 1, 5, 0, 3, 2]  # any input order
+    chk = verify_exposures([frames[i] for i in perm], wrong[perm], curve)
+    back = {i: perm.index(i) for i in range(6)}
+    assert sorted(chk.unverified) == sorted(back[i] for i in (0, 1, 2))
+    assert chk.flagged == [back[4]]
+    assert np.all(np.isnan(chk.deviation_stops[[back[i] for i in (0, 1, 2)]]))
+    assert np.all(np.abs(chk.deviation_stops[[back[3], back[5]]]) < 0.03)
+    np.testing.assert_array_equal(chk.times_pixels[[back[i] for i in (0, 1, 2)]], wrong[[0, 1, 2]])
+    assert f"frames {back[2]} and {back[3]}" in chk.unverified_reasons[back[0]]
+
+
+def test_no_measurable_pair_is_an_error():
+    frames, curve = _linear_bracket(np.array([0.001, 0.0011]))
+    with pytest.raises(ValueError, match=r"frames 0 and 1: only \d+ co-located well-exposed samples"):
+        verify_exposures(frames, [0.001, 0.0011], curve)

@@ -247,6 +247,8 @@ def run(args: argparse.Namespace) -> int:
     if result.exposure_check is not None:
         for line in result.exposure_check.messages([f.path.name for f in frames]):
             print(f"  warning: {line}" + ("" if args.trust_pixels else " (use --trust-pixels to merge with it)"))
+        for line in result.exposure_check.unverified_messages([f.path.name for f in frames]):
+            print(f"  note: {line}")
     if result.ghost is not None:
         print(f"  ghost removal: {int(np.count_nonzero(result.ghost))} pixel(s) filled from single frames")
     if result.alignment is not None:
