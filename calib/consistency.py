@@ -6,9 +6,23 @@ pixel gives the same radiance estimate ``E = I(z) / t`` in every frame
 co-located estimates between frames, in stops, therefore measures how far the
 curve (or the times) is from the camera that took the bracket.
 
+Two figures: ``rms_stops``, the RMS of all co-located log ratios (noise,
+registration and JPEG edges included), and ``systematic_stops``, the RMS of
+the mean log ratio per half-stop band of exposure level (the mean of the two
+frames' estimates) — noise, film grain and edges are zero-mean at each level
+and average out, while a wrong curve or a wrong time shifts whole levels. The
+systematic figure is what a drift check should watch: on the real brackets of
+``../shared/data`` with their own fresh curves it is 0.08–0.13 stops where the
+RMS is 0.21–0.25, and a wrong curve moves both alike.
+
 Choices: pairs are frames adjacent in exposure time (they overlap most);
-"well exposed" means codes ``lo..hi`` (default 10..245) in both frames of the
-pair, per channel; co-location uses the alignment offsets (OpenCV's
+"well exposed" means codes ``lo..hi`` in both frames of the pair, per
+channel, with ``hi`` 245 and ``lo`` by default the first code (at least 10)
+whose relative exposure through the curve reaches ``LOW_SIGNAL`` (2 %) of
+that at ``hi`` — the toe, where a step of one code is a large ratio (and a
+film scan's fog sits), says more about noise than about the curve (codes from
+10 on gave memorial 1.66 stops RMS with its own curve; from the 2 % code on,
+0.21); co-location uses the alignment offsets (OpenCV's
 convention, as :func:`merge_cl.align.align_mtb` returns them: the translation
 that lines a frame up with the reference); frames larger than ``max_pixels``
 are visited on a regular stride grid.  Every pixel with the same pair of codes
@@ -31,7 +45,7 @@ from .curve import validate_inverse_response
 from .debevec import _validate_times
 from .sampling import as_frame_list
 
-__all__ = ["ConsistencyReport", "PairConsistency", "bracket_consistency"]
+__all__ = ["ConsistencyReport", "PairConsistency", "bracket_consistency", "default_lo"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +64,26 @@ class ConsistencyReport:
     rms_stops: float  # RMS over all pairs' samples together
     pairs: list[PairConsistency]
     n_samples: int
+    systematic_stops: float = float("nan")  # RMS of the per-level mean log ratios (module docstring)
+    lo: tuple[int, ...] = ()  # the lowest code counted, per channel
+
+
+LOW_SIGNAL = 0.02
+"""Default ``lo``: codes whose relative exposure is below this share of the exposure at ``hi`` are left out."""
+
+LEVEL_BAND_STOPS = 0.5
+"""Width of the exposure-level bands whose mean log ratios make the systematic figure."""
+
+
+def default_lo(inverse_response: NDArray[np.float64], hi: int = 245, low_signal: float = LOW_SIGNAL) -> tuple[int, ...]:
+    """Per channel, the first code (at least 10) whose exposure ``inverse[c, z]`` reaches
+    ``low_signal * inverse[c, hi]``."""
+    inv = np.asarray(inverse_response, dtype=np.float64)
+    out = []
+    for row in inv:
+        above = np.flatnonzero(row[: hi] >= low_signal * row[hi])
+        out.append(int(max(10, above[0])) if above.size else 10)
+    return tuple(out)
 
 
 def _overlap(h: int, w: int, oa: tuple[int, int], ob: tuple[int, int]):
@@ -87,17 +121,18 @@ def bracket_consistency(
     inverse_response: NDArray[np.float64],
     offsets: Sequence[tuple[int, int]] | None = None,
     *,
-    lo: int = 10,
+    lo: int | None = None,
     hi: int = 245,
     max_pixels: int = 1 << 20,
 ) -> ConsistencyReport:
-    """RMS disagreement (stops) of exposure-normalised radiance between adjacent frames.
+    """Disagreement (stops) of exposure-normalised radiance between adjacent frames: RMS and systematic.
 
     ``frames`` uint8 ``H x W x 3`` (or grey), ``times_s`` seconds,
     ``inverse_response`` ``(3, 256)``, ``offsets`` per-frame ``(dx, dy)`` or
-    None; ``max_pixels`` (an integer >= 1) the most pixels visited per frame
-    (a regular stride grid beyond).  Raises ``ValueError`` for bad input or
-    when no pair has a well-exposed co-located pixel.
+    None; ``lo`` the lowest code counted (``None``: :func:`default_lo` per
+    channel); ``max_pixels`` (an integer >= 1) the most pixels visited per
+    frame (a regular stride grid beyond).  Raises ``ValueError`` for bad input
+    or when no pair has a well-exposed co-located pixel.
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
@@ -108,8 +143,14 @@ def bracket_consistency(
         offs = [(int(o[0]), int(o[1])) for o in offsets]
         if len(offs) != len(flist):
             raise ValueError(f"got {len(flist)} frames but {len(offs)} offsets")
-    if not 0 < lo < hi < 255:
+    if not 0 < hi < 255:
+        raise ValueError(f"need 0 < hi < 255, got hi={hi}")
+    if lo is None:
+        los = default_lo(inv, hi)
+    elif not 0 < lo < hi:
         raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
+    else:
+        los = (int(lo),) * 3
     if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
         raise ValueError(f"max_pixels must be an integer >= 1, got {max_pixels!r}")
     log_inv = np.log2(inv)
@@ -119,7 +160,7 @@ def bracket_consistency(
     pairs: list[PairConsistency] = []
     total_sq = 0.0
     total_n = 0
-    codes = slice(lo, hi + 1)
+    sys_sq = 0.0  # per pair, channel and level band: n * (mean log ratio)^2, summed
     for a, b in zip(order[:-1], order[1:]):
         sl = _overlap(h, w, offs[a], offs[b])
         if sl is None:
@@ -132,12 +173,21 @@ def bracket_consistency(
             # the pair's co-located codes as a joint histogram: the disagreement of code i in frame a
             # against code j in frame b is the same for every pixel with that pair of codes
             joint = cv2.calcHist([za, zb], [c, n_ch + c], None, [256, 256], [0, 256, 0, 256])
+            codes = slice(los[c], hi + 1)
             hist = joint[codes, codes].astype(np.float64)
-            d = ((log_inv[c, codes] - np.log2(times[a]))[:, None]
-                 - (log_inv[c, codes] - np.log2(times[b]))[None, :])
+            ea = log_inv[c, codes] - np.log2(times[a])
+            eb = log_inv[c, codes] - np.log2(times[b])
+            d = ea[:, None] - eb[None, :]
             n += int(round(hist.sum()))
             s1 += float(np.sum(hist * d))
             s2 += float(np.sum(hist * d * d))
+            # per half-stop band of the level both estimates share (their mean): the band's mean ratio
+            band = np.floor((ea[:, None] + eb[None, :]) / (2.0 * LEVEL_BAND_STOPS)).astype(np.int64).ravel()
+            band -= band.min()
+            bn = np.bincount(band, weights=hist.ravel())
+            bs = np.bincount(band, weights=(hist * d).ravel())
+            used = bn > 0
+            sys_sq += float(np.sum(bs[used] ** 2 / bn[used]))  # sum over the bands of n * mean^2
         if n == 0:
             pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
             continue
@@ -145,5 +195,6 @@ def bracket_consistency(
         total_sq += s2
         total_n += n
     if total_n == 0:
-        raise ValueError(f"no frame pair has co-located pixels with codes {lo}..{hi}; nothing to compare")
-    return ConsistencyReport(rms_stops=float(np.sqrt(total_sq / total_n)), pairs=pairs, n_samples=total_n)
+        raise ValueError(f"no frame pair has co-located pixels with codes {min(los)}..{hi}; nothing to compare")
+    return ConsistencyReport(rms_stops=float(np.sqrt(total_sq / total_n)), pairs=pairs, n_samples=total_n,
+                             systematic_stops=float(np.sqrt(sys_sq / total_n)), lo=tuple(los[:n_ch]))

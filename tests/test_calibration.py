@@ -122,12 +122,17 @@ def test_consistency_detects_a_wrong_curve(sim_bracket):
     good = bracket_consistency(br.pixels, br.times_s, cam.truth.inverse_response)
     wrong = bracket_consistency(br.pixels, br.times_s, inverse_response("gamma"))
     assert good.n_samples > 10000 and len(good.pairs) == 6
-    assert good.rms_stops < 0.1 and wrong.rms_stops > 2 * good.rms_stops  # noise alone: 0.075
+    assert good.rms_stops < 0.1 and wrong.rms_stops > 2 * good.rms_stops  # noise alone: 0.06
+    # the systematic part: noise averages out of it (0.006 with the true curve), a wrong curve does not
+    assert good.systematic_stops < 0.02 and good.rms_stops > 5 * good.systematic_stops
+    assert wrong.systematic_stops > 0.5
+    assert good.lo == (18, 18, 18)  # the filmic curve reaches 2 % of its code-245 exposure at code 18
     # Wrong times show up as the pair's mean offset.
     t = br.times_s.copy()
     t[3] *= 1.5
     bad_t = bracket_consistency(br.pixels, t, cam.truth.inverse_response)
     assert max(abs(p.mean_stops) for p in bad_t.pairs) > 0.5
+    assert bad_t.systematic_stops > 0.15  # 0.20: two of the six pairs off by 0.58 stop
 
 
 def test_consistency_uses_offsets(sim_bracket):
@@ -217,7 +222,9 @@ def test_consistency_equals_a_pixel_by_pixel_sum(max_pixels):
     stride = max(1, int(np.ceil(np.sqrt(h * w / max_pixels))))
     order = np.argsort(times)
     want_sq, want_n = 0.0, 0
-    for (a, b), p in zip(zip(order[:-1], order[1:]), got.pairs):
+    bands: dict[tuple[int, int, int], list[float]] = {}
+    assert got.lo == (10, 10, 10)  # this curve reaches 2 % of its code-245 exposure below code 10
+    for pi, ((a, b), p) in enumerate(zip(zip(order[:-1], order[1:]), got.pairs)):
         (dxa, dya), (dxb, dyb) = offs[a], offs[b]
         x0, x1 = max(0, dxa, dxb), min(w, w + dxa, w + dxb)
         y0, y1 = max(0, dya, dyb), min(h, h + dya, h + dyb)
@@ -230,7 +237,10 @@ def test_consistency_equals_a_pixel_by_pixel_sum(max_pixels):
         for c in range(3):
             ca, cb = za[..., c].ravel(), zb[..., c].ravel()
             ok = (ca >= 10) & (ca <= 245) & (cb >= 10) & (cb <= 245)
-            d.append(np.log2(inv[c, ca[ok]] / times[a]) - np.log2(inv[c, cb[ok]] / times[b]))
+            ea, eb = np.log2(inv[c, ca[ok]] / times[a]), np.log2(inv[c, cb[ok]] / times[b])
+            d.append(ea - eb)
+            for key, v in zip(np.floor((ea + eb) / 2 / 0.5).astype(int), ea - eb):
+                bands.setdefault((pi, c, int(key)), []).append(float(v))
         d = np.concatenate(d)
         assert (p.frame_a, p.frame_b, p.n_samples) == (a, b, d.size)
         assert p.rms_stops == pytest.approx(np.sqrt(np.mean(d**2)), rel=1e-10)
@@ -238,6 +248,9 @@ def test_consistency_equals_a_pixel_by_pixel_sum(max_pixels):
         want_sq += float(np.sum(d**2))
         want_n += d.size
     assert got.n_samples == want_n and got.rms_stops == pytest.approx(np.sqrt(want_sq / want_n), rel=1e-10)
+    # the systematic figure: per pair, channel and half-stop band of the mean level, n * mean^2, summed
+    want_sys = np.sqrt(sum(len(v) * np.mean(v) ** 2 for v in bands.values()) / want_n)
+    assert got.systematic_stops == pytest.approx(want_sys, rel=1e-9)
     assert (stride > 1) == (max_pixels == 5000)
 
 

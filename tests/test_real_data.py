@@ -213,3 +213,42 @@ def test_deghost_leaves_static_real_brackets_mostly_alone():
         share = float(np.mean(r.ghost[keep]))
         print(f"\n[deghost {name}] {share:.2%} of the pixels filled from single frames")
         assert share < 0.05, (name, share)
+
+
+def test_drift_figure_of_real_brackets_with_their_own_curve_is_below_the_threshold():
+    """The daemon's drift check watches the systematic disagreement: noise, film grain and JPEG edges
+    average out of it, so a fresh curve stays below the default 0.15 (memorial 0.08, room 0.13), where
+    the RMS (0.21, 0.25) would report drift on every bracket; a wrong curve is still caught. Codes in
+    the toe are left out by default: from code 10 memorial's film fog gave 1.66 stops RMS."""
+    from calib.consistency import bracket_consistency
+    from capture.daemon.config import DaemonConfig
+    from capture.sim.response import inverse_response
+
+    threshold = DaemonConfig.drift_threshold_stops  # the default
+    for name in ("memorial", "piccante_room"):
+        folder, frames, times = _load(name)
+        px = [f.pixels for f in frames]
+        keep = np.ones(px[0].shape[:2], bool)
+        if name == "memorial":
+            for p in px:
+                keep &= ~np.all(p == (0, 0, 255), axis=2)
+        g = calibrate_debevec(px, times, mask=keep).inverse
+        own = bracket_consistency(px, times, g)
+        print(f"\n[drift {name}] own curve: systematic {own.systematic_stops:.3f} RMS {own.rms_stops:.3f} "
+              f"(lo {own.lo})")
+        assert own.systematic_stops < threshold < own.rms_stops
+        assert own.rms_stops < 0.3
+        if name == "piccante_room":
+            wrong = bracket_consistency(px, times, inverse_response("gamma"))
+            assert wrong.systematic_stops > 3 * threshold
+    toe = bracket_consistency(*_memorial_pixels(), lo=10)
+    assert toe.rms_stops > 1.0
+
+
+def _memorial_pixels():
+    folder, frames, times = _load("memorial")
+    px = [f.pixels for f in frames]
+    keep = np.ones(px[0].shape[:2], bool)
+    for p in px:
+        keep &= ~np.all(p == (0, 0, 255), axis=2)
+    return px, times, calibrate_debevec(px, times, mask=keep).inverse

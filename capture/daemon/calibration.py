@@ -10,12 +10,17 @@ written to the store, that is the calibration command's job — or refuses to
 start (exit code 2). 16-bit (raw) frames are linear and need no curve.
 
 Drift: every merged bracket is checked with
-:func:`calib.consistency.bracket_consistency` (RMS disagreement, in stops,
+:func:`calib.consistency.bracket_consistency` (disagreement, in stops,
 between exposure-normalised radiance estimates of co-located well-exposed
-pixels across frame pairs). When the last ``drift_window`` brackets all
-exceed ``drift_threshold_stops`` a "calibration drift" warning is logged once
-and the ``hdrcap_calibration_drift`` gauge goes to 1, back to 0 (with a log
-line) when a bracket agrees again.
+pixels across frame pairs). The drift figure is its *systematic* part (the
+RMS of the mean disagreement per half-stop exposure level), not the RMS of
+every sample: noise, film grain and JPEG edges average out of it, a changed
+curve or a wrong shutter does not — on real brackets with fresh curves the
+RMS is 0.21–0.25 stops, above any useful threshold, the systematic part
+0.08–0.13. When the last ``drift_window`` brackets all exceed
+``drift_threshold_stops`` a "calibration drift" warning is logged once and
+the ``hdrcap_calibration_drift`` gauge goes to 1, back to 0 (with a log line)
+when a bracket agrees again. The catalog keeps the RMS (``consistency_rms``).
 
 Flat field and absolute luminance (issue 6, as ``hdrcap merge --flat-field
 --units cd/m2``): with ``calibration.flat_field = true`` the radiance is
@@ -209,7 +214,8 @@ class DriftMonitor:
 
     def check(self, frames: Sequence[np.ndarray], times_s: np.ndarray, inverse: np.ndarray,
               offsets: Sequence[tuple[int, int]] | None) -> float | None:
-        """RMS disagreement (stops) of this bracket with ``inverse``; updates the drift state."""
+        """RMS disagreement (stops) of this bracket with ``inverse`` (for the catalog); updates the
+        drift state from its systematic part."""
         from calib.consistency import bracket_consistency
 
         if frames[0].dtype != np.uint8:
@@ -219,19 +225,21 @@ class DriftMonitor:
         except ValueError as exc:  # e.g. no well-exposed co-located pixels in any pair
             event(log, logging.DEBUG, "consistency_skipped", f"calibration check skipped: {exc}")
             return None
-        rms = float(rep.rms_stops)
-        if not np.isfinite(rms) or rep.n_samples == 0:
+        rms, sys_ = float(rep.rms_stops), float(rep.systematic_stops)
+        if not (np.isfinite(rms) and np.isfinite(sys_)) or rep.n_samples == 0:
             return None
         self.metrics.set("hdrcap_calibration_rms_stops", rms)
-        self._recent.append(rms)
+        self.metrics.set("hdrcap_calibration_systematic_stops", sys_)
+        self._recent.append(sys_)
         sustained = len(self._recent) == self.window and min(self._recent) > self.threshold
         if sustained and not self.drifting:
             event(log, logging.WARNING, "calibration_drift",
                   f"calibration drift: the last {self.window} brackets disagree with the curve by "
-                  f">{self.threshold:g} stops RMS (latest {rms:.3f}); recalibrate the camera",
-                  rms_stops=rms, window=self.window)
-        elif self.drifting and rms <= self.threshold:
-            event(log, logging.INFO, "calibration_drift_cleared", f"bracket agrees with the curve again ({rms:.3f} stops)")
-        self.drifting = sustained or (self.drifting and rms > self.threshold)
+                  f">{self.threshold:g} stops (systematic part; latest {sys_:.3f}, RMS {rms:.3f}); "
+                  "recalibrate the camera", systematic_stops=sys_, rms_stops=rms, window=self.window)
+        elif self.drifting and sys_ <= self.threshold:
+            event(log, logging.INFO, "calibration_drift_cleared",
+                  f"bracket agrees with the curve again ({sys_:.3f} stops systematic)")
+        self.drifting = sustained or (self.drifting and sys_ > self.threshold)
         self.metrics.set("hdrcap_calibration_drift", 1.0 if self.drifting else 0.0)
         return rms

@@ -81,7 +81,9 @@ def status_document(p: "Pipeline") -> dict[str, Any]:
                                                    "paused": p.paused.is_set()},
         "calibration": {"curve_source": p.curve.source, "curve_id": p.curve.curve_id,
                         "drift": bool(p.drift.drifting) if p.drift is not None else None,
-                        "rms_stops": m.get("hdrcap_calibration_rms_stops") if p.drift is not None else None},
+                        "rms_stops": m.get("hdrcap_calibration_rms_stops") if p.drift is not None else None,
+                        "systematic_stops": (m.get("hdrcap_calibration_systematic_stops")
+                                             if p.drift is not None else None)},
         "warnings": sorted(p.warnings.values()),
     }
 

@@ -34,6 +34,8 @@ METRIC_HELP: dict[str, tuple[str, str]] = {
     "hdrcap_disk_free_bytes": ("gauge", "Free bytes on the output filesystem"),
     "hdrcap_capture_paused": ("gauge", "1 while capture is paused (disk full)"),
     "hdrcap_calibration_rms_stops": ("gauge", "Last bracket's RMS disagreement with the curve, in stops"),
+    "hdrcap_calibration_systematic_stops": ("gauge", "Last bracket's systematic disagreement with the curve "
+                                            "(per exposure level; what the drift check watches), in stops"),
     "hdrcap_calibration_drift": ("gauge", "1 while a sustained calibration disagreement is detected"),
     "hdrcap_camera_connected": ("gauge", "1 while the camera is open"),
     "hdrcap_up_seconds": ("gauge", "Seconds since the daemon started"),
