@@ -31,7 +31,11 @@ released and moved with it, never offered in another bracket.  A bracket is
 held back while it is younger than ``gap_s`` (the newest one) or while an image
 file that is not ready yet (being written, too fresh, incomplete) has an mtime
 from ``gap_s`` before its first file on (the newest bracket) or within ``gap_s``
-of its files (older ones): a bracket still arriving is not cut short.
+of its files (older ones): a bracket still arriving is not cut short. Settled
+files that form no bracket (a single exposure with no other shot within
+``gap_s``, e.g. a manual bracket whose shots are 15 s apart under the default
+2 s) are logged once (``folder_lone_shot``, with the distance to the nearest
+shot) and left where they are, so a restart with a larger ``gap=`` takes them.
 
 *Handled files* are known by (path, size, mtime_ns, inode), so a new file
 reusing a name (camera counter wrapped, card swapped) is a new file.  With
@@ -67,7 +71,7 @@ import stat
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -433,4 +437,23 @@ class FolderSource:
                 b = self._bracket(g)
                 if b is not None:
                     out.append(b)
+                elif not newest:
+                    near = [g[0][0].captured - groups[i - 1][-1][0].captured] if i > 0 else []
+                    near.append(groups[i + 1][0][0].captured - g[-1][0].captured)
+                    self._report_lone(g, min(near))
             return bad + out
+
+    def _report_lone(self, group: list[list[_File]], nearest_s: float) -> None:
+        """Log once that these settled files form no bracket: no other exposure within ``gap_s``
+        of their capture time (they stay where they are; a larger ``gap=`` takes them)."""
+        keys = [f.key for shot in group for f in shot]
+        if all(k in self._reported for k in keys):
+            return
+        self._reported.update(keys)
+        names = ", ".join(f.path.name for shot in group for f in shot)
+        after = min((shot[0].captured for shot in group), default=0.0)
+        msg = (f"{names}: a single exposure, no other shot captured within gap={self.gap_s:g} s of it "
+               f"(captured {datetime.fromtimestamp(after, timezone.utc):%Y-%m-%d %H:%M:%S} UTC, the nearest other "
+               f"shot {nearest_s:.0f} s away), so no bracket; left in the folder (raise gap= if the camera takes "
+               "longer between the shots of a bracket)")
+        log.warning(msg, extra={"event": "folder_lone_shot", "fields": {"paths": names}})

@@ -327,3 +327,23 @@ def test_files_with_mtimes_in_the_future_settle_from_when_they_were_seen(tmp_pat
     fs.brackets(now=now)
     assert fs.brackets(now=now + 1) == []
     assert _names(fs.brackets(now=now + 6)) == [["IMG_0000.JPG", "IMG_0001.JPG", "IMG_0002.JPG"]]
+
+
+def test_shots_further_apart_than_gap_are_reported_once_and_left_in_place(tmp_path, caplog):
+    """A manual bracket 15 s a shot (piccante_room: 13-22 s) under the default gap of 2 s is three lone
+    shots, not a bracket: the settled older ones are logged once, with the distance to the nearest shot,
+    and stay in the folder (nothing moved); the same files with gap=30 are one bracket."""
+    old = time.time() - 100
+    for i, f in enumerate(_sim_frames()):
+        _jpeg(tmp_path, f"IMG_{i:04d}.JPG", f, START + timedelta(seconds=15 * i), old)
+    fs = FolderSource(tmp_path, move=True, settle_s=2.0, gap_s=2.0)
+    assert fs.brackets() == []  # first scan: not yet known stable
+    with caplog.at_level(logging.WARNING, logger="hdrcap.folder"):
+        assert fs.brackets() == [] and fs.brackets() == []
+    lone = [r for r in caplog.records if getattr(r, "event", None) == "folder_lone_shot"]
+    assert [r.getMessage().split(":")[0] for r in lone] == ["IMG_0000.JPG", "IMG_0001.JPG"]  # the newest may get company
+    assert all("gap=2 s" in r.getMessage() and "nearest other shot 15 s away" in r.getMessage() for r in lone)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["IMG_0000.JPG", "IMG_0001.JPG", "IMG_0002.JPG"]
+    wide = FolderSource(tmp_path, move=True, settle_s=2.0, gap_s=30.0)
+    wide.brackets()
+    assert _names(wide.brackets()) == [["IMG_0000.JPG", "IMG_0001.JPG", "IMG_0002.JPG"]]
