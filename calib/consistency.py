@@ -147,6 +147,8 @@ def bracket_consistency(
         raise ValueError(f"need 0 < hi < 255, got hi={hi}")
     if lo is None:
         los = default_lo(inv, hi)
+        if max(los) >= hi:
+            raise ValueError(f"need 0 < lo < hi < 255: the default lo ({max(los)}) is not below hi={hi}")
     elif not 0 < lo < hi:
         raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
     else:

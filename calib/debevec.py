@@ -132,7 +132,11 @@ def solve_debevec_channel(
     # w_ij (g(z_ij) - ln E_i) = w_ij ln dt_j and the smoothness rows. D is diagonal
     # (each ln E_i sits in its own rows only), so ln E is eliminated in closed form:
     # (G - B D^-1 B^T) g = r_g - B D^-1 r_E, a dense 256 x 256 system whatever N is.
-    d = w2.sum(axis=1)  # D_ii > 0: every row has an uncensored code
+    d = w2.sum(axis=1)
+    # a row whose every weight is 0 (possible with caller-given weights) ties nothing: it adds
+    # nothing to g's system, and its ln E is undetermined (NaN)
+    empty = d <= 0
+    d = np.where(empty, 1.0, d)
     wt = w2 * log_times[None, :]
     r_e = -wt.sum(axis=1)
     flat = z.ravel()
@@ -164,6 +168,7 @@ def solve_debevec_channel(
     g = np.zeros(N_CODES)
     g[keep] = spsolve(sp.csc_matrix(schur[np.ix_(keep, keep)]), rhs[keep])
     ln_e = (w2 * (g[z] - log_times[None, :])).sum(axis=1) / d
+    ln_e[empty] = np.nan
     return g, ln_e
 
 

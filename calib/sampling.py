@@ -84,6 +84,7 @@ def channel_histograms(frame: NDArray[np.uint8], mask: NDArray[np.bool_] | None 
     """
     if mask is None:
         return code_histograms([frame])[0]
+    as_frame_list([frame, frame])  # the same shapes as without a mask (HxW or HxWx3 uint8)
     f = frame if frame.ndim == 3 else frame[:, :, None]
     f = np.ascontiguousarray(f)
     m = None if mask is None else np.ascontiguousarray(mask, dtype=np.uint8)

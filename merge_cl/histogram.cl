@@ -23,9 +23,7 @@ __kernel void code_histogram(__global const uchar *img, const uint npix, const u
 {
     const uint i = get_global_id(0);
     const uint p0 = i * chunk;
-    uint p1 = p0 + chunk;
-    if (p1 > npix)
-        p1 = npix;
+    const uint p1 = (npix - p0 < chunk) ? npix : p0 + chunk; /* p0 + chunk may pass 2^32 */
     uint h[4 * NB];
     for (int k = 0; k < 4 * NB; ++k)
         h[k] = 0u;

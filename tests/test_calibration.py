@@ -336,3 +336,9 @@ def test_consistency_max_pixels_must_be_a_positive_integer(bad):
     f = [np.full((8, 8, 3), 100, np.uint8), np.full((8, 8, 3), 150, np.uint8)]
     with pytest.raises(ValueError, match="max_pixels must be an integer >= 1"):
         bracket_consistency(f, [1, 2], np.tile(np.linspace(0.1, 2, 256), (3, 1)), max_pixels=bad)
+
+
+def test_consistency_default_lo_not_below_hi_is_a_clear_error():
+    f = [np.full((8, 8, 3), 3, np.uint8), np.full((8, 8, 3), 4, np.uint8)]
+    with pytest.raises(ValueError, match="need 0 < lo < hi < 255: the default lo"):
+        bracket_consistency(f, [1, 2], np.tile(np.linspace(0.1, 2, 256), (3, 1)), hi=5)

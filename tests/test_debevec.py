@@ -494,3 +494,21 @@ def test_precomputed_cdfs_give_the_same_samples_and_curve(sim_bracket):
     assert np.array_equal(a.inverse, b.inverse)
     with pytest.raises(ValueError, match="cdfs has shape"):
         sample_grossberg(frames[:3], cdfs=cdfs)
+
+
+def test_a_row_with_only_zero_weight_codes_ties_nothing():
+    """Caller-given weights may be 0 at some codes: a row that has only those contributes nothing to g
+    (the solution is the one without it) and its ln E is undetermined (NaN), not all of g NaN."""
+    rng = np.random.default_rng(4)
+    log_t = np.log([0.01, 0.04, 0.16, 0.64])
+    ln_e = rng.uniform(-1.0, 3.0, 300)
+    codes = np.clip(np.round(255 * (1 - np.exp(-np.exp(ln_e[:, None] + log_t)))), 1, 254).astype(np.uint8)
+    w = hat_weights()
+    w[5] = 0.0
+    lone = np.array([[5, 5, 5, 5]], np.uint8)
+    g, e = solve_debevec_channel(np.vstack((codes, lone)), log_t, 3.0, w)
+    g0, e0 = solve_debevec_channel(codes, log_t, 3.0, w)
+    # the same up to lambda's scaling by the row count (sqrt(301 / 300))
+    np.testing.assert_allclose(g, g0, atol=1e-3)
+    np.testing.assert_allclose(e[:-1], e0, atol=1e-3)
+    assert np.isnan(e[-1]) and np.isfinite(g).all()
