@@ -71,7 +71,7 @@ import stat
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import datetime
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -444,16 +444,29 @@ class FolderSource:
             return bad + out
 
     def _report_lone(self, group: list[list[_File]], nearest_s: float) -> None:
-        """Log once that these settled files form no bracket: no other exposure within ``gap_s``
-        of their capture time (they stay where they are; a larger ``gap=`` takes them)."""
+        """Log once that these settled files form no bracket, and why; they stay where they are.
+
+        One shot with no other within ``gap_s``: a larger ``gap=`` takes it. One shot with another
+        within ``gap_s``: that one repeats an exposure time, which starts a new bracket (a retake).
+        Several shots: no two of them have a file of one kind.
+        """
         keys = [f.key for shot in group for f in shot]
         if all(k in self._reported for k in keys):
             return
         self._reported.update(keys)
         names = ", ".join(f.path.name for shot in group for f in shot)
-        after = min((shot[0].captured for shot in group), default=0.0)
-        msg = (f"{names}: a single exposure, no other shot captured within gap={self.gap_s:g} s of it "
-               f"(captured {datetime.fromtimestamp(after, timezone.utc):%Y-%m-%d %H:%M:%S} UTC, the nearest other "
-               f"shot {nearest_s:.0f} s away), so no bracket; left in the folder (raise gap= if the camera takes "
-               "longer between the shots of a bracket)")
+        # capture_time reads EXIF's zone-less camera clock as local time: shown back as such
+        when = f"captured {datetime.fromtimestamp(group[0][0].captured):%Y-%m-%d %H:%M:%S} camera clock"
+        if len(group) > 1:
+            kinds = ", ".join(sorted({f.kind for shot in group for f in shot}))
+            msg = (f"{names}: {len(group)} exposures ({when}) but no two with a file of one kind ({kinds}), so no "
+                   "bracket; left in the folder")
+        elif nearest_s > self.gap_s:
+            msg = (f"{names}: a single exposure, no other shot captured within gap={self.gap_s:g} s of it ({when}, "
+                   f"the nearest other shot {nearest_s:.0f} s away), so no bracket; left in the folder (raise gap= "
+                   "if the camera takes longer between the shots of a bracket)")
+        else:
+            msg = (f"{names}: a single exposure ({when}); the shots {nearest_s:.0f} s from it are another bracket "
+                   "because an exposure time repeats (a retake, or a new bracket sequence), so no bracket; left in "
+                   "the folder")
         log.warning(msg, extra={"event": "folder_lone_shot", "fields": {"paths": names}})

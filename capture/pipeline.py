@@ -188,6 +188,7 @@ def process_bracket(
     flat_field: VignettingModel | None = None,
     noise: NoiseModel | None = None,
     registration: str = "mtb",
+    warn: Callable[[str], None] | None = None,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -205,7 +206,8 @@ def process_bracket(
     ``registration`` other than ``"mtb"`` refines the MTB offsets into that
     motion model (:mod:`merge_cl.registration`: ``translation``, ``euclidean``,
     ``affine``, ``homography``; 8-bit frames) and merges the frames resampled
-    onto the reference grid.
+    onto the reference grid. ``warn`` receives the exposure check's warning lines (default: this
+    module's logger; see :func:`resolve_exposures`).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
@@ -219,7 +221,7 @@ def process_bracket(
     else:
         inv, source = linear_inverse_response(), "linear"
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                          recalibrate=source == "recovered")
+                                          recalibrate=source == "recovered", warn=warn)
     reg = None
     if registration != "mtb":
         if not align:

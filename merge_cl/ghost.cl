@@ -9,6 +9,9 @@
  *
  *     chi2 = sum_k (l_k - m)^2 / v_k,   stat = max_c chi2_c / (n_c - 1)
  *
+ * over the channels with n_c >= 2 usable frames; -1 where there is none
+ * (frames that agree exactly score 0, which is a statistic).
+ *
  * A static pixel has stat ~ 1; a moving object makes the frames disagree.
  *
  * Tables: tab as in merge.cl (8-bit ln E; 16-bit g/dt, interpolated at v/257);
@@ -36,7 +39,7 @@ kernel void ghost_stat(
         return;
     global const pix_t *frames[MAX_FRAMES] = FRAME_POINTERS;
     const float us[3] = {us0, us1, us2};
-    float best = 0.0f;
+    float best = -1.0f;  /* no channel with two usable frames: no statistic */
     for (int c = 0; c < 3; ++c) {
         float s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, lref = 0.0f;
         int cnt = 0;

@@ -8,11 +8,12 @@
    curve and alignment error, so a static pixel scores about 1.
 2. Scale: where the noise model under-describes the data (JPEG artefacts, a
    curve a few per cent off, film grain: the real brackets' static pixels
-   score a median of 6–15, not ~1), the statistic is divided by its own
-   median over the frame relative to a static bracket's (:data:`STATIC_MEDIAN`)
-   — a robust estimate of the variance the model misses, valid while ghosts
-   cover less than half of the pixels; never below 1, so a model that holds
-   is used as it is.
+   score a median of 6–15, not ~1), the statistic is divided by its own lower
+   quartile over the frame relative to a static bracket's
+   (:data:`STATIC_QUARTILE`) — a robust estimate of the variance the model
+   misses, valid while ghosts cover less than three quarters of the pixels
+   that have a statistic; never below 1, so a model that holds is used as it
+   is.
 3. Mask: χ²/dof above ``threshold``; a 3×3 opening removes isolated noise
    hits, a dilation by ``dilate`` px closes the object and covers its edges;
    connected regions (``cv2.connectedComponentsWithStats``) smaller than
@@ -48,15 +49,16 @@ log = logging.getLogger("hdrcap.ghost")
 
 MAX_FRAMES = 32
 
-STATIC_MEDIAN = 1.5
-"""Median of the statistic over a static bracket whose noise model holds: 1.3–1.5 on the simulated camera
-(7 frames, true or recovered curve; ``tests/test_ghost.py``), the max over three channels of a reduced χ²."""
+STATIC_QUARTILE = 1.0
+"""Lower quartile of the statistic over a static bracket whose noise model holds: 0.35–1.02 on the simulated
+camera (filmic, srgb, gamma and linear curves; 3, 5 and 7 frames 4, 1 and 2 stops apart), the max over three
+channels of a reduced χ² (median 0.5–1.7)."""
 
 
 @dataclass(frozen=True)
 class GhostResult:
     """radiance: H×W×3 float32 with ghosts replaced; mask: H×W bool (the filled regions);
-    stat: H×W float32 reduced χ²; sources: per region (label 1…), the frame index used;
+    stat: H×W float32 reduced χ² (-1: no channel with two usable frames); sources: per region (label 1…), the frame index used;
     variance_scale: the factor the statistic was divided by (:func:`variance_scale`, 1 when the
     noise model describes the bracket)."""
 
@@ -70,16 +72,17 @@ class GhostResult:
 def variance_scale(stat: np.ndarray) -> float:
     """How much more the frames of a bracket disagree than its noise model allows, ``>= 1``.
 
-    The median of ``stat`` over the pixels that have one (two usable frames or more; the kernel
-    writes 0 elsewhere) divided by :data:`STATIC_MEDIAN`, at least 1. A robust scale estimate
-    (the median ignores a minority of moving pixels), as for a noise level read off the data
-    when the camera is not calibrated (Hanji et al., "Noise-aware merging of high dynamic range
-    image stacks without camera calibration", ECCV W 2020).
+    The lower quartile of ``stat`` over the pixels that have one (the kernel writes -1 where no
+    channel has two usable frames; frames that agree exactly score 0) divided by
+    :data:`STATIC_QUARTILE`, at least 1. A robust scale estimate: a moving object covering up to
+    three quarters of those pixels leaves the quartile on static ones (the median failed from 30 %
+    on), as for a noise level read off the data when the camera is not calibrated (Hanji et al.,
+    "Noise-aware merging of high dynamic range image stacks without camera calibration", ECCV W 2020).
     """
-    pos = stat[stat > 0]
-    if pos.size == 0:
+    have = stat[stat >= 0]
+    if have.size == 0:
         return 1.0
-    return max(1.0, float(np.median(pos)) / STATIC_MEDIAN)
+    return max(1.0, float(np.quantile(have, 0.25)) / STATIC_QUARTILE)
 
 
 def _weight_tables(frames, inv, white, cutoff, noise) -> tuple[np.ndarray, np.ndarray]:
@@ -193,8 +196,8 @@ def remove_ghosts(
     stat = ghost_statistic(frames, times, inv, offs, white, cutoff, noise, floor)
     scale = variance_scale(stat)
     if scale > 1.0:
-        log.info("ghost detection: the frames disagree %.1fx more than the noise model allows on static "
-                 "pixels (median); threshold scaled to match", scale)
+        log.info("ghost detection: the frames disagree %.1fx more than the noise model allows on the quietest "
+                 "pixels (lower quartile); threshold scaled to match", scale)
     raw = (stat > threshold * scale).astype(np.uint8)
     raw = cv2.morphologyEx(raw, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     if dilate > 0:

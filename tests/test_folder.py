@@ -347,3 +347,34 @@ def test_shots_further_apart_than_gap_are_reported_once_and_left_in_place(tmp_pa
     wide = FolderSource(tmp_path, move=True, settle_s=2.0, gap_s=30.0)
     wide.brackets()
     assert _names(wide.brackets()) == [["IMG_0000.JPG", "IMG_0001.JPG", "IMG_0002.JPG"]]
+
+
+def test_a_retake_and_mixed_kinds_are_reported_for_what_they_are(tmp_path, caplog):
+    """Not every group without a bracket is a lone shot far from the others: a retake (the same exposure 1 s
+    later starts the next bracket) and two shots without a file kind in common say so, not 'raise gap='."""
+    from dng_writer import write_frame_dng
+
+    old = time.time() - 100
+    jpg, raw = _sim_frames(), _sim_frames(raw_bits=12)
+    retake, mixed = tmp_path / "retake", tmp_path / "mixed"
+    retake.mkdir()
+    mixed.mkdir()
+    _jpeg(retake, "IMG_0000.JPG", jpg[0], START, old)
+    for i in range(3):
+        _jpeg(retake, f"IMG_{i + 1:04d}.JPG", jpg[i], START + timedelta(seconds=1 + i), old)
+    write_frame_dng(mixed / "IMG_0000.DNG", raw[0], black_level=256, captured_at=START)
+    os.utime(mixed / "IMG_0000.DNG", (old, old))
+    _jpeg(mixed, "IMG_0001.JPG", jpg[1], START + timedelta(seconds=1), old)
+    for i in range(3):
+        _jpeg(mixed, f"IMG_{i + 2:04d}.JPG", jpg[i], START + timedelta(seconds=60 + i), old)
+    with caplog.at_level(logging.WARNING, logger="hdrcap.folder"):
+        for folder, want in ((retake, [["IMG_0001.JPG", "IMG_0002.JPG", "IMG_0003.JPG"]]),
+                             (mixed, [["IMG_0002.JPG", "IMG_0003.JPG", "IMG_0004.JPG"]])):
+            fs = FolderSource(folder, move=False, settle_s=1.0, gap_s=2.0)
+            fs.brackets()
+            assert _names(fs.brackets()) == want
+    lone = [r.getMessage() for r in caplog.records if getattr(r, "event", None) == "folder_lone_shot"]
+    assert len(lone) == 2
+    assert lone[0].startswith("IMG_0000.JPG: a single exposure") and "exposure time repeats" in lone[0]
+    assert lone[1].startswith("IMG_0000.DNG, IMG_0001.JPG: 2 exposures") and "(jpeg, raw)" in lone[1]
+    assert not any("raise gap=" in m for m in lone)

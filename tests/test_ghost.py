@@ -135,15 +135,44 @@ def test_the_mover_is_still_found_in_frames_that_disagree_beyond_the_model(movin
 
 
 def test_variance_scale_is_one_when_the_model_holds_and_ignores_pixels_without_a_statistic():
-    from merge_cl.ghost import STATIC_MEDIAN, variance_scale
+    from merge_cl.ghost import STATIC_QUARTILE, variance_scale
 
     rng = np.random.default_rng(0)
-    stat = (rng.chisquare(4, (200, 300)) / 4).astype(np.float32)  # a reduced chi-square, median ~0.84
+    stat = (rng.chisquare(4, (200, 300)) / 4).astype(np.float32)  # a reduced chi-square, quartile ~0.48
     assert variance_scale(stat) == 1.0
-    stat[:, :200] = 0.0  # two thirds of the pixels without two usable frames
+    stat[:, :200] = -1.0  # two thirds of the pixels without two usable frames
     assert variance_scale(stat) == 1.0
-    assert variance_scale(np.zeros((4, 4), np.float32)) == 1.0
-    scaled = stat * 20.0
-    assert variance_scale(scaled) == pytest.approx(20.0 * np.median(stat[stat > 0]) / STATIC_MEDIAN, rel=1e-6)
-    scaled[:30, 200:] = 1e4  # a moving object on 10 % of the pixels barely moves the scale
-    assert variance_scale(scaled) < 1.2 * 20.0 * np.median(stat[stat > 0]) / STATIC_MEDIAN
+    assert variance_scale(np.full((4, 4), -1.0, np.float32)) == 1.0
+    scaled = np.where(stat >= 0, stat * 20.0, -1.0)
+    want = 20.0 * np.quantile(stat[stat >= 0], 0.25) / STATIC_QUARTILE
+    assert variance_scale(scaled) == pytest.approx(want, rel=1e-5)
+    scaled[:120, 200:] = 1e4  # a moving object on 60 % of the pixels that have a statistic
+    assert variance_scale(scaled) < 2.5 * want  # the 62nd percentile of the static ones, not the object
+
+
+def test_a_mover_over_most_of_the_frame_is_still_found(sim_bracket):
+    """An object close to the camera covering 60 % of the frame in one exposure (a person walking past):
+    with the median as the scale it set the threshold above itself (2 % of it found)."""
+    cam, br = sim_bracket(mover=False, **OPTS)
+    inv = cam.truth.inverse_response
+    frames = [np.array(p) for p in br.pixels]
+    h, w = frames[0].shape[:2]
+    frames[3][:, : int(0.6 * w)] = 128
+    r = merge_debevec(frames, br.times_s, inv, deghost=True)
+    obj = np.zeros((h, w), bool)
+    obj[:, : int(0.6 * w)] = True
+    assert np.count_nonzero(r.ghost & obj) >= 0.9 * obj.sum()
+    assert np.count_nonzero(r.ghost & ~obj) <= 0.02 * r.ghost.size
+
+
+def test_a_noise_free_bracket_keeps_its_exact_agreement_as_a_statistic():
+    """Rendered frames agree exactly on static pixels (statistic 0): that is a statistic, not a missing one,
+    so an object on a quarter of the frame is found (the scale came from the object alone: 0 % found)."""
+    rng = np.random.default_rng(0)
+    times = np.array([1, 2, 4, 8]) / 64.0
+    base = rng.integers(2, 30, (120, 160, 3))
+    frames = [np.clip(base * 2**k, 0, 255).astype(np.uint8) for k in range(4)]
+    frames[2][:, :40] = 200
+    inv = np.tile(np.maximum(np.arange(256.0), 0.5) / 128.0, (3, 1))
+    r = merge_debevec(frames, times, inv, deghost=True)
+    assert r.ghost[:, :40].mean() >= 0.9 and r.ghost[:, 48:].mean() <= 0.01

@@ -200,7 +200,7 @@ def test_piccante_handheld_registration_refinement(tmp_path):
 def test_deghost_leaves_static_real_brackets_mostly_alone():
     """Real frames disagree more than any fitted sensor model allows (JPEG, film grain, curve error):
     the ghost statistic of their static pixels has a median of 6–15, not ~1. Ghost detection scales its
-    threshold by that, so --deghost fills a few per cent of pixels, not 13 % (memorial) and 54 % (room)."""
+    threshold by that, so --deghost fills a few per cent of pixels (2.8 %, 2.2 %), not 13 % and 54 %."""
     for name in ("memorial", "piccante_room"):
         folder, frames, times = _load(name)
         px = [f.pixels for f in frames]
@@ -252,3 +252,21 @@ def _memorial_pixels():
     for p in px:
         keep &= ~np.all(p == (0, 0, 255), axis=2)
     return px, times, calibrate_debevec(px, times, mask=keep).inverse
+
+
+def test_memorial_exposure_check_verifies_what_it_can_and_says_so_once(tmp_path, capsys):
+    """Its two darkest frames share too few well-exposed pixels to measure their ratio: the other 14 are
+    verified (1/256 s comes out 0.18 stop short), the two are named as unverified — once each, by file
+    name, on stdout (the check used to be skipped for all 16, with one line on stderr)."""
+    folder, frames, times = _load("memorial")
+    out = tmp_path / "m.exr"
+    args = ["merge", *(str(f.path) for f in frames), "--times", *(repr(float(t)) for t in times), "--no-align",
+            "-o", str(out)]
+    assert main(args) == 0
+    cap = capsys.readouterr()
+    assert "exposure" not in cap.err
+    lines = [line.strip() for line in cap.out.splitlines()]
+    warned = [line for line in lines if line.startswith("warning:")]
+    notes = [line for line in lines if line.startswith("note:") and "not verified" in line]
+    assert len(warned) == 1 and warned[0].startswith("warning: memorial0074.png") and "-0.18 stop" in warned[0]
+    assert [n.split(":")[1].strip() for n in notes] == ["memorial0075.png", "memorial0076.png"]

@@ -168,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
     if inv is None:
         inv, args.curve = _stored_curve(args, frames)
     noise, noise_source = _stored_noise(args, frames) if args.weighting == "noise" else (None, None)
+    exposure_lines: list[str] = []  # the check's lines: printed below, by file name, once
     try:
         result = process_bracket(
             [f.pixels for f in frames],
@@ -183,6 +184,7 @@ def run(args: argparse.Namespace) -> int:
             flat_field=None if flat is None else flat.value,
             noise=noise,
             registration=args.registration,
+            warn=exposure_lines.append,
         )
     except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
         names = ", ".join(f.path.name for f in frames)
@@ -244,7 +246,10 @@ def run(args: argparse.Namespace) -> int:
     n_clip = int(np.count_nonzero(result.clipped))
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {meta['curve']}, "
           f"{n_clip} pixel(s) clipped in every frame)")
-    if result.exposure_check is not None:
+    if result.exposure_check is None:
+        for line in exposure_lines:  # the check could not run (e.g. "exposure check skipped: ...")
+            print(f"  warning: {line}")
+    else:
         for line in result.exposure_check.messages([f.path.name for f in frames]):
             print(f"  warning: {line}" + ("" if args.trust_pixels else " (use --trust-pixels to merge with it)"))
         for line in result.exposure_check.unverified_messages([f.path.name for f in frames]):
