@@ -144,8 +144,8 @@ def resolve_exposures(
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
     ``verify`` checks the metadata against the pixels (flagged frames are
-    logged as warnings; a bracket too flat to measure is skipped with a
-    warning); ``exposure_source="pixels"`` merges with the estimated times
+    logged as warnings, frames it cannot tie to the others at INFO; a bracket
+    too flat to measure is skipped with a warning); ``exposure_source="pixels"`` merges with the estimated times
     (an unmeasurable bracket then raises ValueError) and, with
     ``recalibrate`` (a curve recovered from this very bracket), re-solves the
     curve with them. ``warn`` receives each warning line (default: this
@@ -161,8 +161,10 @@ def resolve_exposures(
                 raise
             warn(f"exposure check skipped: {exc}")
     if check is not None:
-        for msg in check.messages() + check.unverified_messages():
+        for msg in check.messages():
             warn(msg)
+        for msg in check.unverified_messages():  # what the pixels cannot tell: information, not a warning
+            log.info(msg)
         if exposure_source == "pixels":
             times = check.times_pixels
             if recalibrate:

@@ -264,7 +264,7 @@ def test_memorial_exposure_check_verifies_what_it_can_and_says_so_once(tmp_path,
             "-o", str(out)]
     assert main(args) == 0
     cap = capsys.readouterr()
-    assert "exposure" not in cap.err
+    assert "not verified" not in cap.err and "differs from the metadata" not in cap.err
     lines = [line.strip() for line in cap.out.splitlines()]
     warned = [line for line in lines if line.startswith("warning:")]
     notes = [line for line in lines if line.startswith("note:") and "not verified" in line]
