@@ -66,8 +66,25 @@ def _quiet_opencv() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="hdrcap: %(levelname)s: %(message)s")
+    root = logging.getLogger()
+    handler = logging.StreamHandler(sys.stderr)  # this call's stderr; removed on return (see _run)
+    handler.setFormatter(logging.Formatter("hdrcap: %(levelname)s: %(message)s"))
+    saved_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.INFO if args.verbose else logging.WARNING)
+    try:
+        return _run(args)
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(saved_level)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Run the parsed command, mapping user errors to one line on stderr and an exit code.
+
+    ``main`` installs its log handler around this call and takes it off again, so a process that calls
+    ``main`` more than once (the tests, an embedding application) never logs to an earlier call's stderr.
+    """
     if not args.verbose and args.command != "daemon":
         _quiet_opencv()
 

@@ -155,6 +155,13 @@ def _source(cl_file: str, _seen: frozenset[str] = frozenset()) -> str:
     return _INCLUDE.sub(lambda m: _source(m.group(1), _seen | {cl_file}), text)
 
 
+# Prepended to every program. Clang-based compilers (PoCL, ROCm, Intel) warn on a host without AVX-512 that a
+# 512-bit vector argument "changes the ABI" (-Wpsabi): true only across separately compiled units, and the
+# kernels' helper functions live in one unit, so the warning says nothing, yet pyopencl turns any build log
+# into a Python warning on stderr (which broke the daemon's one-JSON-object-per-line logs on an AVX2 host).
+_PRELUDE = "#ifdef __clang__\n#pragma clang diagnostic ignored \"-Wpsabi\"\n#endif\n"
+
+
 def program(cl_file: str, options: str = "") -> cl.Program:
     """The compiled program of ``merge_cl/<cl_file>``, built once per process."""
     key = (cl_file, options)
@@ -162,7 +169,7 @@ def program(cl_file: str, options: str = "") -> cl.Program:
         prg = _programs.get(key)
         if prg is None:
             rt = runtime()
-            src = _source(cl_file)
+            src = _PRELUDE + _source(cl_file)
             prg = cl.Program(rt.context, src).build(options=options.split() if options else [])
             _programs[key] = prg
         return prg

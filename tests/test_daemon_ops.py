@@ -138,3 +138,29 @@ def test_merge_and_preview_options_reach_the_outputs(tmp_path):
     err_drago = np.abs(shown - tonemap(rad, "drago")).mean()
     err_reinhard = np.abs(shown - tonemap(rad, "reinhard")).mean()
     assert err_drago < 3.0 and err_drago < err_reinhard / 2
+
+
+def test_python_warnings_in_json_logs_are_json_and_the_handlers_go_when_the_daemon_returns(capsys):
+    """A library's ``warnings.warn`` (pyopencl turns a kernel build log into one; an AVX2 host's -Wpsabi
+    notes did) reaches the daemon's log as one JSON object, not as two raw lines on stderr; teardown
+    leaves the process's logging as it found it."""
+    import logging
+    import warnings
+
+    from capture.daemon.logs import setup_logging, teardown_logging
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        setup_logging("json", "info")
+        try:
+            warnings.warn("kernel build said:\nwarning: something", UserWarning)
+        finally:
+            teardown_logging()
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1, lines
+        rec = json.loads(lines[0])
+        assert rec["event"] == "python_warning" and rec["level"] == "warning" and "something" in rec["msg"]
+        assert "\n" not in rec["msg"]
+        assert logging.getLogger("hdrcap").propagate and logging.getLogger("py.warnings").propagate
+        assert not [h for n in ("hdrcap", "py.warnings") for h in logging.getLogger(n).handlers
+                    if getattr(h, "_hdrcap_daemon", False)]

@@ -242,7 +242,8 @@ def test_jpeg_brackets_fall_back_to_hat_dt_and_that_is_more_accurate(sim_bracket
 
 def test_level_stats_from_the_joint_histogram_equal_the_per_sample_ones():
     """fit_noise's 8-bit statistics come from the (za, zb) code-pair histogram: bin counts, the
-    medians' MADs exactly as per sample (np.median's value, odd and even counts), means to rounding."""
+    medians' MADs as per sample (np.median's value, odd and even counts; equal to the last bits, which
+    numpy's SIMD paths differ in from one CPU to another: an AVX2 host gave 1 ulp), means to rounding."""
     from merge_cl.noise import _level_stats, _level_stats_8bit, quantisation_variance, signal_of_codes
 
     rng = np.random.default_rng(4)
@@ -259,8 +260,9 @@ def test_level_stats_from_the_joint_histogram_equal_the_per_sample_ones():
         sa, sb = s[za], s[zb]
         want = _level_stats(sb - r * sa, bin_of_code[zb], sb + r * r * sa, q[zb] + r * r * q[za])
         got = _level_stats_8bit(za, zb, r, s, q, bin_of_code)
-        for w_, g_ in zip(want[:3], got[:3]):  # bins, counts, MADs: exact
+        for w_, g_ in zip(want[:2], got[:2]):  # bins, counts: exact
             np.testing.assert_array_equal(g_, w_, err_msg=f"trial {trial}")
+        np.testing.assert_allclose(got[2], want[2], rtol=1e-14, atol=0, err_msg=f"trial {trial}")  # MADs
         for w_, g_ in zip(want[3:], got[3:]):
             np.testing.assert_allclose(g_, w_, rtol=1e-12, err_msg=f"trial {trial}")
 

@@ -16,7 +16,7 @@ import sys
 from datetime import datetime, timezone
 from typing import Any
 
-__all__ = ["event", "setup_logging"]
+__all__ = ["event", "setup_logging", "teardown_logging"]
 
 
 def event(log: logging.Logger, level: int, name: str, msg: str, exc_info: BaseException | None = None,
@@ -54,15 +54,46 @@ class TextFormatter(logging.Formatter):
         return line
 
 
+class _PythonWarning(logging.Filter):
+    """Names a Python warning's record (``warnings.warn`` from a library, e.g. pyopencl's compiler log)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.event = "python_warning"
+        record.msg = " ".join(str(record.msg).split())  # warnings.formatwarning spans lines
+        return True
+
+
 def setup_logging(fmt: str, level: str) -> None:
-    """(Re)configure the ``hdrcap`` logger tree; called at start and on SIGHUP."""
-    root = logging.getLogger("hdrcap")
-    for h in list(root.handlers):
-        if getattr(h, "_hdrcap_daemon", False):
-            root.removeHandler(h)
+    """(Re)configure the ``hdrcap`` logger tree; called at start and on SIGHUP.
+
+    Python warnings are routed into the same handler (``logging.captureWarnings``), so
+    with ``format = "json"`` every stderr line stays one JSON object.
+    """
     handler = logging.StreamHandler(sys.stderr)
     handler._hdrcap_daemon = True  # type: ignore[attr-defined]
     handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
-    root.addHandler(handler)
-    root.setLevel(getattr(logging, level.upper()))
-    root.propagate = False
+    for name in ("hdrcap", "py.warnings"):
+        log = logging.getLogger(name)
+        for h in list(log.handlers):
+            if getattr(h, "_hdrcap_daemon", False):
+                log.removeHandler(h)
+        log.addHandler(handler)
+        log.propagate = False
+    logging.getLogger("hdrcap").setLevel(getattr(logging, level.upper()))
+    warn_log = logging.getLogger("py.warnings")
+    if not any(isinstance(f, _PythonWarning) for f in warn_log.filters):
+        warn_log.addFilter(_PythonWarning())
+    logging.captureWarnings(True)
+
+
+def teardown_logging() -> None:
+    """Undo :func:`setup_logging` when the daemon returns (a process that goes on, e.g. one that called
+    ``hdrcap daemon --brackets N`` in-process, logs as before, not to the daemon's stderr)."""
+    logging.captureWarnings(False)
+    for name in ("hdrcap", "py.warnings"):
+        log = logging.getLogger(name)
+        for h in list(log.handlers):
+            if getattr(h, "_hdrcap_daemon", False):
+                log.removeHandler(h)
+        log.propagate = True
+    logging.getLogger("hdrcap").setLevel(logging.NOTSET)

@@ -43,7 +43,7 @@ from .calibration import CurveChoice, choose_curve
 from .catalog import Catalog, CatalogError
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
-from .logs import event, setup_logging
+from .logs import event, setup_logging, teardown_logging
 from .pipeline import Pipeline
 from .sources import open_source
 
@@ -91,6 +91,13 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
     """Run until stopped or ``brackets`` are written; returns the exit code (see the module docstring)."""
     cfg = replace(load_config(config_path, overrides), brackets=brackets).resolved()
     setup_logging(cfg.log_format, cfg.log_level)
+    try:
+        return _run(cfg, config_path, overrides)
+    finally:
+        teardown_logging()
+
+
+def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[str, Any] | None) -> int:
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
