@@ -45,7 +45,7 @@ from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
 from capture.sim.camera import SimCamera  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
-from merge_cl.merge import merge_debevec  # noqa: E402
+from merge_cl.merge import merge_debevec, vector_lanes  # noqa: E402
 from timing import interleaved  # noqa: E402
 
 
@@ -85,7 +85,9 @@ def main() -> int:
     args = ap.parse_args()
 
     rt = runtime()
-    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs; OpenCL: {rt.description}; OpenCV {cv2.__version__}")
+    print(f"machine: {cpu_name()}, {os.cpu_count()} CPUs; OpenCL: {rt.description} "
+          f"(native float vector {rt.device.native_vector_width_float}, merge kernels {vector_lanes()} lanes); "
+          f"OpenCV {cv2.__version__}")
     t0 = time.perf_counter()
     cam, br = make_bracket(args.width, args.height, args.frames)
     frames = br.pixels

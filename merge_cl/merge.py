@@ -392,7 +392,7 @@ class _Merger:
         out: np.ndarray | None,
     ) -> MergeResult:
         """Launch ``merge8`` or ``merge16`` (merge.cl): frames, offsets and ``tables`` in time order,
-        16 pixels of a row per work-item, one build per frame count and weighting."""
+        :func:`vector_lanes` pixels of a row per work-item, one build per frame count and weighting."""
         rt = runtime()
         h, w = frames[0].shape[:2]
         n = len(frames)
@@ -402,7 +402,8 @@ class _Merger:
         longest = int(np.flatnonzero(order == int(np.argmax(times)))[0])
         fbufs = [in_buffer(frames[k]) for k in order]
         args = fbufs + [fbufs[0]] * (MAX_FRAMES - n)
-        opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={MERGE8_LANES}"
+        lanes = vector_lanes()
+        opts = f"-DMAX_FRAMES={MAX_FRAMES} -DNFRAMES={n} -DLONGEST={longest} -DVW={lanes}"
         if plan.is16:
             opts += " -DIS16"
             if is_linear_curve(plan.tab):
@@ -417,7 +418,7 @@ class _Merger:
         obuf = out_buffer(out)
         gbuf = out_buffer(flags)
         knl.set_args(*args, np.int32(w), np.int32(h), *small, np.int32(1 if guard else 0), obuf, gbuf)
-        items = (w + MERGE8_LANES - 1) // MERGE8_LANES
+        items = (w + lanes - 1) // lanes
         lx = min(MERGE8_LOCAL, items)
         gx = (items + lx - 1) // lx * lx
         with self._lock:
@@ -434,8 +435,22 @@ class _Merger:
 #: compare the two).
 _MERGE16 = True
 
-#: Pixels per work-item of ``merge8`` (its vector width: 8 or 16; the CPU's AVX-512 takes 16 floats).
-MERGE8_LANES = 16
+#: Pixels per work-item of ``merge8`` and ``merge16`` (their vector width, 8 or 16); None: from the device
+#: (:func:`vector_lanes`).
+MERGE8_LANES: int | None = None
+
+
+def vector_lanes() -> int:
+    """Pixels per work-item of the vector merge kernels on the current device.
+
+    16 where the device's native float vector holds 16 (a CPU with AVX-512), else 8: on an AVX2 CPU
+    (Zen 3, 8-float vectors, 16 registers) 16 lanes cost 1.3-1.5x the time of 8 (bench/NOTES.md item 41)
+    — the kernel keeps 30 vectors per pixel group for the second noise pass, and 16-float vectors there
+    are register pairs that spill. ``MERGE8_LANES`` overrides it (the tests run both).
+    """
+    if MERGE8_LANES is not None:
+        return MERGE8_LANES
+    return 16 if runtime().device.native_vector_width_float >= 16 else 8
 #: Work-items per work-group of ``merge8`` along a row.
 MERGE8_LOCAL = 16
 

@@ -28,10 +28,16 @@ def _frames(rng, shape=(67, 91), n=5, dtype=np.uint8):
     return frames
 
 
+@pytest.mark.parametrize("lanes", [8, 16])
 @pytest.mark.parametrize("guard", [True, False])
 @pytest.mark.parametrize("weighting", ["noise", "hat", "hat_dt"])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
-def test_matches_float64_reference(weighting, dtype, guard):
+def test_matches_float64_reference(monkeypatch, weighting, dtype, guard, lanes):
+    """The vector kernels at both widths (8 lanes on AVX2, 16 on AVX-512; whichever the device has is
+    the default) against the float64 reference: shifts, both clipped ends, the guard, every weighting."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("merge_cl.merge"), "MERGE8_LANES", lanes)
     rng = np.random.default_rng(7)
     frames = _frames(rng, dtype=dtype)
     offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
@@ -161,12 +167,17 @@ def test_read_only_frames_and_reused_output():
         merge_debevec(frames, TIMES, _curve(), noise=noise, out=np.empty((3, 3, 3), np.float32))
 
 
+@pytest.mark.parametrize("lanes", [8, 16])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("width", [5, 16, 33])
-def test_fast_path_row_tails_and_narrow_frames(width, dtype):
-    """``merge8`` merges 16 pixels per work-item: frames narrower than one vector, an exact multiple
-    and a partial last vector (lanes past the row computed but not stored), with shifts that put
-    lanes outside the frame, all match the float64 reference; nothing is written past the row."""
+def test_fast_path_row_tails_and_narrow_frames(monkeypatch, width, dtype, lanes):
+    """``merge8`` / ``merge16`` merge 8 or 16 pixels per work-item (by the device's vector width; both
+    built here): frames narrower than one vector, an exact multiple and a partial last vector (lanes
+    past the row computed but not stored), with shifts that put lanes outside the frame, all match the
+    float64 reference; nothing is written past the row."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("merge_cl.merge"), "MERGE8_LANES", lanes)
     rng = np.random.default_rng(20 + width)
     frames = _frames(rng, shape=(23, width), n=3, dtype=dtype)
     offsets = [(2, 1), (0, 0), (-3, -2)]
@@ -182,13 +193,15 @@ def test_fast_path_row_tails_and_narrow_frames(width, dtype):
     assert np.all(backing[h * width * 3 :] == -7.0)
 
 
+@pytest.mark.parametrize("lanes", [8, 16])
 @pytest.mark.parametrize("weighting", ["noise", "hat_dt"])
-def test_merge16_equals_the_scalar_16bit_kernel(monkeypatch, weighting):
-    """merge16 (the 16-bit vector path) gives the scalar merge_debevec kernel's map and flags:
-    shifts, clipping high and low, the guard, 12-bit data in 16-bit words."""
+def test_merge16_equals_the_scalar_16bit_kernel(monkeypatch, weighting, lanes):
+    """merge16 (the 16-bit vector path, 8 and 16 lanes) gives the scalar merge_debevec kernel's map and
+    flags: shifts, clipping high and low, the guard, 12-bit data in 16-bit words."""
     import importlib
 
     mod = importlib.import_module("merge_cl.merge")
+    monkeypatch.setattr(mod, "MERGE8_LANES", lanes)
     rng = np.random.default_rng(31)
     frames = [(f >> 4) for f in _frames(rng, shape=(57, 83), dtype=np.uint16)]  # 12-bit values
     offsets = [(3, -2), (0, 0), (-5, 4), (1, 1), (11, -7)]
