@@ -53,9 +53,9 @@
 
 /* ln, exp and mix from operators only: PoCL's log, exp, mix, min and fmin
  * are out-of-line calls (a 16-bit 12 MP x 5 merge spent 54 % of its time in
- * SLEEF's logf); fastmath.cl's log2/exp2 are within 1e-7 relative. */
+ * SLEEF's logf); fastmath.cl's log2 is within 1e-7 relative, its exp 1.7e-7. */
 #define LOG_F(x) (tm_log2(x) * 0.693147181f)
-#define EXP_F(x) tm_exp2((x) * 1.44269504f)
+#define EXP_F(x) tm_exp(x)
 #define MIX_F(a, b, t) ((a) + ((b) - (a)) * (t))
 
 #define GUARD_FACTOR 1e-4f
@@ -302,28 +302,30 @@ typedef int8 vi;
 typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
 typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
 
-/* exp with operators only: 2^t = 2^n * 2^f, n = floor(t + 1/2), f in [-1/2, 1/2],
- * 2^f by its Taylor series to degree 7 (truncation error < 6e-9 relative,
- * below float32 rounding; tests/test_merge.py checks the kernel against the
- * float64 reference at <= 1e-5 relative). t is clamped to the normal range. */
+/* exp on vectors: e^x = 2^n * e^r, n = rint(x / ln 2), r = x - n ln 2 in
+ * [-ln2/2, ln2/2] by Cody and Waite's two-part ln 2 (its high part has 12
+ * significant bits, so n * LN2_HI is exact), e^r by its Taylor series to
+ * degree 7 (truncation error < 6e-9 relative) in Estrin's scheme (depth 4
+ * multiply-adds instead of Horner's 7). Max relative error 1.7e-7 over
+ * |x| <= 20 (the former 2^(x log2 e) form: 9.9e-7, from rounding x log2 e);
+ * tests/test_merge.py checks the kernel against the float64 reference at
+ * <= 1e-5 relative. x is clamped to the normal range. The merge's two exps per
+ * pixel sit on its critical path, which an AVX2 core's 16 registers do not let
+ * other work hide: the short chain is what bench/NOTES.md item 41 measured. */
 inline vf exp_v(const vf x)
 {
-    vf t = x * 1.44269504088896341f;
-    t = t < -126.0f ? (vf)(-126.0f) : t;
-    t = t > 127.0f ? (vf)(127.0f) : t;
-    const vf u = t + 0.5f;
-    vi n = convert_vi(u);                       /* truncation toward 0 */
-    n -= (convert_vf(n) > u) ? (vi)(1) : (vi)(0); /* floor */
-    const vf f = (t - convert_vf(n)) * 0.69314718055994531f;
-    vf p = (vf)(1.0f / 5040.0f);
-    p = p * f + 1.0f / 720.0f;
-    p = p * f + 1.0f / 120.0f;
-    p = p * f + 1.0f / 24.0f;
-    p = p * f + 1.0f / 6.0f;
-    p = p * f + 0.5f;
-    p = p * f + 1.0f;
-    p = p * f + 1.0f;
-    return p * as_vf((n + 127) << 23);
+    vf xc = x < -87.33654f ? (vf)(-87.33654f) : x;
+    xc = xc > 88.0f ? (vf)(88.0f) : xc;
+    const vf n = rint(xc * 1.44269504088896341f);
+    const vf r = (xc - n * 0.693145751953125f) - n * 1.4286068202862268e-6f;
+    const vf r2 = r * r;
+    const vf r4 = r2 * r2;
+    const vf p01 = 1.0f + r;
+    const vf p23 = 0.5f + r * (1.0f / 6.0f);
+    const vf p45 = (1.0f / 24.0f) + r * (1.0f / 120.0f);
+    const vf p67 = (1.0f / 720.0f) + r * (1.0f / 5040.0f);
+    const vf p = (p01 + r2 * p23) + r4 * (p45 + r2 * p67);
+    return p * as_vf((convert_vi(n) + 127) << 23);
 }
 
 /* Whether work-item (x0, y) is interior: every frame covers all VW lanes without
@@ -401,6 +403,28 @@ inline void store_merged(vf r, vf g, vf b, const vi flag, const vi nhigh,
     FOR_LANES(STORE_LANE)
 #undef STORE_LANE
 }
+
+/* Eight table entries {w, l, v, bits} (lanes 0..7) into the four 8-lane fields: pairs of
+ * entries concatenated (lanes i, i + 4: one 256-bit register), then a 4x4 transpose within each
+ * 128-bit half -- two unpack steps, as _MM_TRANSPOSE4_PS does -- instead of 32 lane inserts. */
+#define TRANSPOSE8(E0, E1, E2, E3, E4, E5, E6, E7) { \
+    const float8 A_ = __builtin_shufflevector((float4)(E0), (float4)(E4), 0, 1, 2, 3, 4, 5, 6, 7); \
+    const float8 B_ = __builtin_shufflevector((float4)(E1), (float4)(E5), 0, 1, 2, 3, 4, 5, 6, 7); \
+    const float8 C_ = __builtin_shufflevector((float4)(E2), (float4)(E6), 0, 1, 2, 3, 4, 5, 6, 7); \
+    const float8 D_ = __builtin_shufflevector((float4)(E3), (float4)(E7), 0, 1, 2, 3, 4, 5, 6, 7); \
+    const float8 T0_ = __builtin_shufflevector(A_, B_, 0, 8, 1, 9, 4, 12, 5, 13); \
+    const float8 T1_ = __builtin_shufflevector(A_, B_, 2, 10, 3, 11, 6, 14, 7, 15); \
+    const float8 T2_ = __builtin_shufflevector(C_, D_, 0, 8, 1, 9, 4, 12, 5, 13); \
+    const float8 T3_ = __builtin_shufflevector(C_, D_, 2, 10, 3, 11, 6, 14, 7, 15); \
+    w = __builtin_shufflevector(T0_, T2_, 0, 1, 8, 9, 4, 5, 12, 13); \
+    l = __builtin_shufflevector(T0_, T2_, 2, 3, 10, 11, 6, 7, 14, 15); \
+    SET_V8(__builtin_shufflevector(T1_, T3_, 0, 1, 8, 9, 4, 5, 12, 13)); \
+    bits = __builtin_shufflevector(T1_, T3_, 2, 3, 10, 11, 6, 7, 14, 15); }
+#ifdef NOISE_W
+#define SET_V8(x) v = (x)
+#else
+#define SET_V8(x) (void)0
+#endif
 
 #ifndef IS16
 kernel void merge8(
@@ -488,19 +512,18 @@ kernel void merge8(
 #endif
                 bits = __builtin_shufflevector(b1, b3, 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31);
 #else
-#define GATHER_I(L, I) { const float4 e = t[rowi[3 * I + c]]; \
-                w.s##L = e.x; l.s##L = e.y; bits.s##L = e.w; SET_V(L, e) }
-#ifdef NOISE_W
-#define SET_V(L, e) v.s##L = e.z;
-#else
-#define SET_V(L, e)
-#endif
-                FOR_LANES(GATHER_I)
-#undef GATHER_I
-#undef SET_V
+#define TE(I) t[rowi[3 * I + c]]
+                TRANSPOSE8(TE(0), TE(1), TE(2), TE(3), TE(4), TE(5), TE(6), TE(7));
+#undef TE
 #endif
             } else {
+#if VW == 8
+#define TE(L) t[row[px.s##L + c]]
+                TRANSPOSE8(TE(0), TE(1), TE(2), TE(3), TE(4), TE(5), TE(6), TE(7));
+#undef TE
+#else
                 FOR_LANES(GATHER)
+#endif
             }
 #undef GATHER
             const vi b = as_vi(bits);
