@@ -49,7 +49,8 @@ one clipped high in all three channels is made neutral (each channel gets the
 largest of the three): a white light source stays white.
 
 Kernels: 8-bit frames go through ``merge8`` and 16-bit frames through ``merge16``,
-explicit vector code with 16 pixels per work-item (``merge.cl``, bench/NOTES.md);
+explicit vector code with 8 or 16 pixels per work-item (:func:`vector_lanes`, by the
+device's float vector width; ``merge.cl``, bench/NOTES.md);
 ``merge_debevec``, the one-pixel-per-item kernel, states the rules plainly and is
 what the tests compare ``merge16`` with (bit-identical maps and flags on the
 benchmarks; 16-bit 12 MP × 5: 0.41-0.50 s against its 3.8-7.0 s).
