@@ -55,6 +55,25 @@ inline float tm_exp(float x)
     return p * as_float(((int)n + 127) << 23);
 }
 
+/* tm_exp on vectors (the same operations lane by lane): tm_exp_8, tm_exp_16 -- the
+ * merge kernels' exp; the short chain matters there: their two exps per pixel sit
+ * on the critical path (bench/NOTES.md item 41). */
+#define TM_EXP_VEC(N) \
+inline float##N tm_exp_##N(const float##N x) \
+{ \
+    float##N xc = x < -87.33654f ? (float##N)(-87.33654f) : x; \
+    xc = xc > 88.0f ? (float##N)(88.0f) : xc; \
+    const float##N n = rint(xc * 1.44269504088896341f); \
+    const float##N r = (xc - n * 0.693145751953125f) - n * 1.4286068202862268e-6f; \
+    const float##N r2 = r * r; \
+    const float##N p = ((1.0f + r) + r2 * (0.5f + r * (1.0f / 6.0f))) \
+                       + (r2 * r2) * (((1.0f / 24.0f) + r * (1.0f / 120.0f)) + r2 * ((1.0f / 720.0f) + r * (1.0f / 5040.0f))); \
+    return p * as_float##N((convert_int##N(n) + 127) << 23); \
+}
+TM_EXP_VEC(8)
+TM_EXP_VEC(16)
+#undef TM_EXP_VEC
+
 /* tm_log2 on vectors (the same operations lane by lane): tm_log2_8, tm_log2_16 */
 #define TM_LOG2_VEC(N) \
 inline float##N tm_log2_##N(const float##N x) \

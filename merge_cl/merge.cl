@@ -302,31 +302,14 @@ typedef int8 vi;
 typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
 typedef uchar uchar16u __attribute__((ext_vector_type(16), aligned(1)));
 
-/* exp on vectors: e^x = 2^n * e^r, n = rint(x / ln 2), r = x - n ln 2 in
- * [-ln2/2, ln2/2] by Cody and Waite's two-part ln 2 (its high part has 12
- * significant bits, so n * LN2_HI is exact), e^r by its Taylor series to
- * degree 7 (truncation error < 6e-9 relative) in Estrin's scheme (depth 4
- * multiply-adds instead of Horner's 7). Max relative error 1.7e-7 over
- * |x| <= 20 (the former 2^(x log2 e) form: 9.9e-7, from rounding x log2 e);
- * tests/test_merge.py checks the kernel against the float64 reference at
- * <= 1e-5 relative. x is clamped to the normal range. The merge's two exps per
- * pixel sit on its critical path, which an AVX2 core's 16 registers do not let
- * other work hide: the short chain is what bench/NOTES.md item 41 measured. */
-inline vf exp_v(const vf x)
-{
-    vf xc = x < -87.33654f ? (vf)(-87.33654f) : x;
-    xc = xc > 88.0f ? (vf)(88.0f) : xc;
-    const vf n = rint(xc * 1.44269504088896341f);
-    const vf r = (xc - n * 0.693145751953125f) - n * 1.4286068202862268e-6f;
-    const vf r2 = r * r;
-    const vf r4 = r2 * r2;
-    const vf p01 = 1.0f + r;
-    const vf p23 = 0.5f + r * (1.0f / 6.0f);
-    const vf p45 = (1.0f / 24.0f) + r * (1.0f / 120.0f);
-    const vf p67 = (1.0f / 720.0f) + r * (1.0f / 5040.0f);
-    const vf p = (p01 + r2 * p23) + r4 * (p45 + r2 * p67);
-    return p * as_vf((convert_vi(n) + 127) << 23);
-}
+/* exp on vectors: fastmath.cl's tm_exp lane by lane (Cody-Waite reduction, degree-7
+ * Taylor polynomial in Estrin's scheme; max relative error 1.7e-7; tests/test_merge.py
+ * checks the kernel against the float64 reference at <= 1e-5 relative) */
+#if VW == 16
+#define exp_v(x) tm_exp_16(x)
+#else
+#define exp_v(x) tm_exp_8(x)
+#endif
 
 /* Whether work-item (x0, y) is interior: every frame covers all VW lanes without
  * clamping (merge8 and merge16 then read the codes at constant offsets / as vectors). */

@@ -452,6 +452,8 @@ def vector_lanes() -> int:
     if MERGE8_LANES is not None:
         return MERGE8_LANES
     return 16 if runtime().device.native_vector_width_float >= 16 else 8
+
+
 #: Work-items per work-group of ``merge8`` along a row.
 MERGE8_LOCAL = 16
 

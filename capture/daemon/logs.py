@@ -63,6 +63,16 @@ class _PythonWarning(logging.Filter):
         return True
 
 
+#: The loggers the daemon's handler serves: its own tree, and Python warnings (``logging.captureWarnings``).
+_LOGGERS = ("hdrcap", "py.warnings")
+
+
+def _remove_daemon_handlers(log: logging.Logger) -> None:
+    for h in list(log.handlers):
+        if getattr(h, "_hdrcap_daemon", False):
+            log.removeHandler(h)
+
+
 def setup_logging(fmt: str, level: str) -> None:
     """(Re)configure the ``hdrcap`` logger tree; called at start and on SIGHUP.
 
@@ -72,11 +82,9 @@ def setup_logging(fmt: str, level: str) -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler._hdrcap_daemon = True  # type: ignore[attr-defined]
     handler.setFormatter(JsonFormatter() if fmt == "json" else TextFormatter())
-    for name in ("hdrcap", "py.warnings"):
+    for name in _LOGGERS:
         log = logging.getLogger(name)
-        for h in list(log.handlers):
-            if getattr(h, "_hdrcap_daemon", False):
-                log.removeHandler(h)
+        _remove_daemon_handlers(log)
         log.addHandler(handler)
         log.propagate = False
     logging.getLogger("hdrcap").setLevel(getattr(logging, level.upper()))
@@ -90,10 +98,8 @@ def teardown_logging() -> None:
     """Undo :func:`setup_logging` when the daemon returns (a process that goes on, e.g. one that called
     ``hdrcap daemon --brackets N`` in-process, logs as before, not to the daemon's stderr)."""
     logging.captureWarnings(False)
-    for name in ("hdrcap", "py.warnings"):
+    for name in _LOGGERS:
         log = logging.getLogger(name)
-        for h in list(log.handlers):
-            if getattr(h, "_hdrcap_daemon", False):
-                log.removeHandler(h)
+        _remove_daemon_handlers(log)
         log.propagate = True
     logging.getLogger("hdrcap").setLevel(logging.NOTSET)
