@@ -14,6 +14,18 @@ curve, compare the two radiance maps. Printed per bracket and pipeline:
   the strongest local contrast (registration, JPEG ringing and chroma
   subsampling act there, not the curve).
 
+Row "best any curve could do": a lower bound on what a better calibration
+could reach under this protocol. With the merge's per-sample weights held
+fixed (hat × Δt, the white-level cut-off and the saturation guard, as the
+kernel applies them; these brackets' noise misfits the sensor model, so the
+merge takes hat × Δt), each half's ``ln E`` is linear in ``ln g``, so the
+log disagreement is ``A ln g - b`` and the 3 × 256 values of ``ln g`` that
+minimise it are a sparse least-squares problem (``scipy.sparse.linalg.lsqr``).
+That curve is fitted to the very disagreement it is judged by, with no
+smoothness or monotonicity, so no calibrated curve can do better; the row also
+prints the same weights with the bracket's own curve (it must equal the
+``hdrcap`` row: a check of the weights).
+
 Pipelines: hdrcap (Debevec or Robertson curve, the default merge, MTB
 offsets; for the hand-held bracket also the offsets refined into a Euclidean
 or perspective warp, merge_cl.registration), the same over the pixels that
@@ -34,6 +46,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import lsqr
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT)]
@@ -42,12 +56,13 @@ from calib.debevec import calibrate_debevec  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.frames import read_frame  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
-from merge_cl.merge import merge_debevec  # noqa: E402
+from merge_cl.merge import DEFAULT_WEIGHTING, merge_debevec, plan_merge  # noqa: E402
 from merge_cl.registration import refine_registration, warp_frames  # noqa: E402
 
 DATA = Path(os.environ.get("HDRCAP_TEST_DATA", ROOT / ".." / "shared" / "data"))
 SETS = ("memorial", "piccante_room", "piccante_handheld")
 LO, HI = 10, 245
+GUARD_FACTOR = 1e-4  # merge.cl's GUARD_FACTOR: a guarded sample's weight factor
 
 
 def load(name: str):
@@ -97,6 +112,64 @@ def measured(frames, halves, keep):
     return m
 
 
+def _shifted(frame: np.ndarray, offset) -> tuple[np.ndarray, np.ndarray]:
+    """``frame`` at (x - dx, y - dy), as the merge reads a shifted frame, and where that lies inside it."""
+    h, w = frame.shape[:2]
+    dx, dy = (0, 0) if offset is None else (int(offset[0]), int(offset[1]))
+    ys, xs = np.arange(h)[:, None] - dy, np.arange(w)[None, :] - dx
+    inside = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+    return frame[np.clip(ys, 0, h - 1), np.clip(xs, 0, w - 1)], inside
+
+
+def _sample_weights(frames, times, inv, offsets):
+    """Per frame: the shifted codes and the weight the merge gives each sample (H×W×3), guard included."""
+    plan = plan_merge(frames, times, inv, None if offsets is None else np.asarray(offsets), DEFAULT_WEIGHTING,
+                      None, None)
+    if plan.weighting == "noise" and len(frames) > 1:  # (one frame: its weight cancels)
+        raise SystemExit("split halves: the bound holds the merge's weights fixed, but this half is merged with "
+                         "the two-pass noise weights, which depend on the curve")
+    ch = np.arange(3)
+    codes, weights, prev = [None] * len(frames), [None] * len(frames), None
+    for k in plan.order:
+        z, inside = _shifted(frames[k], None if offsets is None else offsets[k])
+        z = z.astype(np.intp)
+        wk = plan.wtab[k][ch, z] * inside[..., None]
+        if prev is not None:  # the saturation guard, as merge.cl applies it (any channel, all channels)
+            pz, pin, pk = prev
+            reach = (pz >= plan.cutoff) | ((pz > 0) & (plan.tab[pk][ch, pz] >= plan.guard[k]))
+            wk = wk * np.where(np.any(reach, axis=2) & pin, GUARD_FACTOR, 1.0)[..., None]
+        codes[k], weights[k], prev = z, wk, (z, inside, k)
+    return codes, weights
+
+
+def best_curve_bound(frames, times, halves, inv, offsets, valid) -> tuple[float, float]:
+    """(RMS with ``inv``, RMS with the curve that minimises the disagreement itself), stops; see the docstring."""
+    per_half = [_sample_weights([frames[i] for i in h], times[h], inv, None if offsets is None else
+                                [offsets[i] for i in h]) for h in halves]
+    sq_now = sq_best = 0.0
+    n = 0
+    for c in range(3):
+        v = valid[..., c]
+        m = int(v.sum())
+        rows, cols, vals, rhs, now = [], [], [], np.zeros(m), np.zeros(m)
+        for sign, h, (codes, weights) in zip((1.0, -1.0), halves, per_half):
+            w = np.stack([wk[..., c][v] for wk in weights])
+            w /= w.sum(axis=0)
+            for j, i in enumerate(h):
+                z = codes[j][..., c][v]
+                rows.append(np.arange(m))
+                cols.append(z)
+                vals.append(sign * w[j])
+                rhs += sign * w[j] * np.log(times[i])
+                now += sign * w[j] * (np.log(inv[c][z]) - np.log(times[i]))
+        a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, 256))
+        x = lsqr(a, rhs, atol=1e-14, btol=1e-14, iter_lim=20000)[0]
+        sq_now += float(np.sum(now**2))
+        sq_best += float(np.sum((a @ x - rhs) ** 2))
+        n += m
+    return float(np.sqrt(sq_now / n) / np.log(2)), float(np.sqrt(sq_best / n) / np.log(2))
+
+
 def run_set(name: str) -> list[tuple[str, dict]]:
     frames, times = load(name)
     keep = np.ones(frames[0].shape[:2], bool)
@@ -117,6 +190,9 @@ def run_set(name: str) -> list[tuple[str, dict]]:
                 ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
             rows.append((f"debevec   hdrcap, {model} registration", stats(res[0].radiance, res[1].radiance, valid,
                                                                            frames)))
+            if model == "homography":
+                now, best = best_curve_bound(warped, times, halves, inv, None, valid)
+                rows.append(("debevec   best any curve, homography", {"rms": best, "check": now}))
     for kind, solver in (("debevec", calibrate_debevec), ("robertson", calibrate_robertson)):
         curves = {"hdrcap": solver(frames, times, mask=keep).inverse,
                   "opencv curve, hdrcap merge": opencv_curve(frames, times, kind)}
@@ -126,7 +202,9 @@ def run_set(name: str) -> list[tuple[str, dict]]:
             valid = measured(frames, halves, keep) & np.repeat(
                 ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
             rows.append((f"{kind:9s} {label}", stats(res[0].radiance, res[1].radiance, valid, frames)))
-            if label == "hdrcap":  # the same, over the pixels the whole bracket's ghost detection finds static
+            if label == "hdrcap":
+                now, best = best_curve_bound(frames, times, halves, inv, offsets, valid)
+                rows.append((f"{kind:9s} best any curve could do", {"rms": best, "check": now}))  # the same, over the pixels the whole bracket's ghost detection finds static
                 ghost = merge_debevec(frames, times, inv, offsets, deghost=True).ghost
                 rows.append((f"{kind:9s} hdrcap, static ({ghost.mean():.1%} ghost)",
                              stats(res[0].radiance, res[1].radiance, valid & ~ghost[..., None], frames)))
@@ -154,6 +232,9 @@ def main() -> int:
             print(f"{name:18s} not found, skipped")
             continue
         for label, s in run_set(name):
+            if "check" in s:
+                print(f"{name:18s} {label:40s} {s['rms']:6.3f}   (same weights, this curve: {s['check']:.3f})")
+                continue
             print(f"{name:18s} {label:40s} {s['rms']:6.3f} {s['median']:7.3f} {s['p99']:6.3f} "
                   f"{s['sys']:6.3f} {s['edges']:6.2f}")
     return 0
