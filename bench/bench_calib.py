@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from calib.debevec import calibrate_debevec  # noqa: E402
+from merge_cl.align import align_mtb  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
 from capture.sim.camera import SimCamera  # noqa: E402
@@ -75,6 +76,10 @@ def main() -> int:
 
     t_rob, rob = best_of(lambda: calibrate_robertson(px, times), args.repeats)
     t_deb, deb = best_of(lambda: calibrate_debevec(px, times), args.repeats)
+    offsets = align_mtb(px, times=times).offsets  # hdrcap calibrate --sampling pairs registers by MTB first
+    t_pairs, pairs = best_of(lambda: calibrate_debevec(px, times, sampling="pairs", offsets=offsets), args.repeats)
+    t_rpairs, rpairs = best_of(lambda: calibrate_robertson(px, times, sampling="pairs", offsets=offsets),
+                               args.repeats)
     t_hist, hist = best_of(lambda: code_histograms(px), args.repeats)
     t_calchist, calchist = best_of(lambda: np.stack([[cv2.calcHist([f], [c], None, [256], [0, 256]).ravel()
                                                        for c in range(3)] for f in px]), args.repeats)
@@ -89,6 +94,11 @@ def main() -> int:
           f"{curve_error(rob.inverse, truth):.4f} / {curve_error(opencv_inverse(cv_rob), truth):.4f}")
     print(f"{'Debevec':28s} {t_deb * 1e3:12.0f} {t_cv_deb * 1e3:12.0f} {t_cv_deb / t_deb:13.1f}x  "
           f"{curve_error(deb.inverse, truth):.4f} / {curve_error(opencv_inverse(cv_deb), truth):.4f}")
+    print(f"{'Robertson, pairs sampling':28s} {t_rpairs * 1e3:12.0f} {t_cv_rob * 1e3:12.0f} {t_cv_rob / t_rpairs:13.1f}x  "
+          f"{curve_error(rpairs.inverse, truth):.4f} / {curve_error(opencv_inverse(cv_rob), truth):.4f}")
+    print(f"{'Debevec, pairs sampling':28s} {t_pairs * 1e3:12.0f} {t_cv_deb * 1e3:12.0f} {t_cv_deb / t_pairs:13.1f}x  "
+          f"{curve_error(pairs.inverse, truth):.4f} / {curve_error(opencv_inverse(cv_deb), truth):.4f}"
+          f"  (pairs: the MTB offsets given, not timed)")
     print(f"samples per channel: hdrcap Debevec {deb.summary['n_samples']}, Robertson "
           f"{rob.summary['n_samples']}+ histogram tuples (pixel-share weighted); OpenCV Debevec 70, "
           f"Robertson every pixel ({args.width * args.height})")

@@ -27,7 +27,8 @@ prints the same weights with the bracket's own curve (it must equal the
 ``hdrcap`` row: a check of the weights).
 
 Pipelines: hdrcap (Debevec or Robertson curve, the default merge, MTB
-offsets; for the hand-held bracket also the offsets refined into a Euclidean
+offsets for the hand-held bracket; also with ``sampling="pairs"`` on
+MTB-registered frames, as ``hdrcap calibrate`` does for JPEG files; for the hand-held bracket also the offsets refined into a Euclidean
 or perspective warp, merge_cl.registration), the same over the pixels that
 the whole bracket's ghost detection finds static (the halves' frames saw
 a different scene where something moved), OpenCV's curve through hdrcap's
@@ -202,6 +203,15 @@ def run_set(name: str) -> list[tuple[str, dict]]:
             valid = measured(frames, halves, keep) & np.repeat(
                 ((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
             rows.append((f"{kind:9s} {label}", stats(res[0].radiance, res[1].radiance, valid, frames)))
+            if label == "hdrcap":  # hdrcap calibrate --sampling pairs (MTB-registered)
+                pinv = solver(frames, times, mask=keep, sampling="pairs",
+                              offsets=align_mtb(frames, times=times).offsets).inverse
+                res_p = [merge_debevec([frames[i] for i in h], times[h], pinv,
+                                       None if offsets is None else [offsets[i] for i in h]) for h in halves]
+                valid_p = measured(frames, halves, keep) & np.repeat(
+                    ((res_p[0].clipped == 0) & (res_p[1].clipped == 0))[..., None], 3, axis=2)
+                rows.append((f"{kind:9s} hdrcap, pairs sampling", stats(res_p[0].radiance, res_p[1].radiance,
+                                                                         valid_p, frames)))
             if label == "hdrcap":
                 now, best = best_curve_bound(frames, times, halves, inv, offsets, valid)
                 rows.append((f"{kind:9s} best any curve could do", {"rms": best, "check": now}))  # the same, over the pixels the whole bracket's ghost detection finds static

@@ -72,7 +72,7 @@ from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
-from .sampling import as_frame_list, sample_grossberg
+from .sampling import as_frame_list, sample_grossberg, sample_pairs
 
 __all__ = ["calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
@@ -253,6 +253,9 @@ def calibrate_debevec(
     min_slope: float = 1e-4,
     mask: NDArray[np.bool_] | None = None,
     cdfs: NDArray[np.float64] | None = None,
+    sampling: str = "bracket",
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
 ) -> ResponseCurve:
     """Recover the inverse camera response of a bracket (Debevec & Malik 1997).
 
@@ -276,6 +279,17 @@ def calibrate_debevec(
         Optional H×W bool of the pixels to use (see :func:`calib.sampling.sample_grossberg`).
     cdfs:
         Optional :func:`calib.sampling.bracket_cdfs` of these frames and mask, to reuse them.
+    sampling:
+        ``"bracket"``: tuples across all frames from the whole bracket's
+        histograms (:func:`calib.sampling.sample_grossberg`; correspondence-free,
+        for hand-held or shaken frames). ``"pairs"``: tuples per pair of
+        neighbouring exposures without the longer frame's clipped surroundings
+        (:func:`calib.sampling.sample_pairs`; ``n_samples`` per pair): right at
+        the top of the curve for JPEG frames, but the frames must be registered
+        (a tripod, or ``offsets``).
+    offsets, clip_radius:
+        For ``"pairs"``: per-frame ``(dx, dy)`` from :func:`merge_cl.align.align_mtb`
+        (``None``: registered) and the radius in pixels left out around clipped pixels.
 
     Returns
     -------
@@ -303,9 +317,23 @@ def calibrate_debevec(
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
     n_frames = len(flist)
-    samples = sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs)  # (C, N, P)
+    if sampling == "bracket":
+        samples = sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs)  # (C, N, P)
+        ties = n_frames - 1  # code differences one row can carry
+        solve_smoothness = smoothness
+    elif sampling == "pairs":
+        if cdfs is not None:
+            raise ValueError("cdfs are the whole bracket's histograms: they do not apply to sampling='pairs'")
+        samples = sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
+                               clip_radius=clip_radius)
+        ties = 1
+        # λ is scaled by the mean number of data rows per code (module docstring), sqrt(N P / 256) for rows
+        # across the bracket; a pair's row has 2 data codes, not P
+        solve_smoothness = smoothness * np.sqrt(2.0 / n_frames)
+    else:
+        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
     n = samples.shape[1]
-    if n * (n_frames - 1) < N_CODES - 1:
+    if n * ties < N_CODES - 1:
         raise ValueError(
             f"under-determined response fit: N={n} samples x (P-1)={n_frames - 1} "
             f"= {n * (n_frames - 1)} < 255 (requested n_samples={n_samples}, "
@@ -325,7 +353,7 @@ def calibrate_debevec(
     for c in range(n_ch):
         codes = samples[c]
         tied = overlap_rows(codes, uncensored, _channel_label(c, n_ch), "1..254")
-        g, _ = solve_debevec_channel(codes, log_t, smoothness, weights)
+        g, _ = solve_debevec_channel(codes, log_t, solve_smoothness, weights)
         # Only rows unclipped in two frames constrain a code (module docstring, "Overlap").
         hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
         constrained = hits > 0
@@ -370,7 +398,8 @@ def calibrate_debevec(
             "weight_floor": float(weight_floor),
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
-            "sampling": "grossberg-nayar-2003-histogram",
+            "sampling": ("grossberg-nayar-2003-histogram" if sampling == "bracket"
+                         else f"grossberg-nayar-2003-histogram-pairs/clip-radius-{int(clip_radius)}"),
             "solver": "normal equations, ln E eliminated (Schur complement), scipy.sparse.linalg.spsolve",
         },
     )

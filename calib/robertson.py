@@ -97,7 +97,7 @@ from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times, calibrate_debevec, overlap_rows
-from .sampling import as_frame_list, bracket_cdfs, quantile_tuples
+from .sampling import as_frame_list, bracket_cdfs, pair_quantile_tuples, quantile_tuples
 
 __all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
 
@@ -226,6 +226,9 @@ def calibrate_robertson(
     extrapolation_span: int = 8,
     min_slope: float = 1e-4,
     mask: NDArray[np.bool_] | None = None,
+    sampling: str = "bracket",
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
 ) -> ResponseCurve:
     """Recover the inverse camera response of a bracket (Robertson et al. 2003).
 
@@ -249,6 +252,12 @@ def calibrate_robertson(
         Linear extrapolation of ``ln I`` at unconstrained end codes.
     mask:
         Optional H×W bool of the pixels to use.
+    sampling, offsets, clip_radius:
+        ``"bracket"``: the whole bracket's histogram tuples (correspondence-free).
+        ``"pairs"``: the tuples of each pair of neighbouring exposures without
+        the longer frame's clipped surroundings, for JPEG frames; the frames
+        must be registered (``offsets`` from :func:`merge_cl.align.align_mtb`,
+        ``None`` for a tripod). See :func:`calib.debevec.calibrate_debevec`.
 
     Returns
     -------
@@ -279,8 +288,15 @@ def calibrate_robertson(
     if not (np.isfinite(min_slope) and min_slope > 0):
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
-    cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
-    tuples = quantile_tuples(flist, mask, cdfs)
+    if sampling == "bracket":
+        cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
+        tuples = quantile_tuples(flist, mask, cdfs)
+        start_kw: dict = {"cdfs": cdfs}
+    elif sampling == "pairs":
+        tuples = pair_quantile_tuples(flist, times, mask, offsets, clip_radius)
+        start_kw = {"sampling": "pairs", "offsets": offsets, "clip_radius": clip_radius}
+    else:
+        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
     weights = robertson_weights(int(lo), int(hi))
     n_ch = len(tuples)
     ties = []  # checked before the Debevec start, so the refusal names this solver's censoring lo..hi
@@ -288,7 +304,7 @@ def calibrate_robertson(
         if codes.shape[0] == 0:
             raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
         ties.append(overlap_rows(codes, weights > 0, _channel_label(c, n_ch), f"{int(lo)}..{int(hi)}"))
-    start = calibrate_debevec(flist, times, mask=mask, cdfs=cdfs).inverse if init == "debevec" else None
+    start = calibrate_debevec(flist, times, mask=mask, **start_kw).inverse if init == "debevec" else None
     g_all = np.empty((n_ch, N_CODES))
     unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
     iterations: list[int] = []
@@ -352,6 +368,8 @@ def calibrate_robertson(
             "hi": int(hi),
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
-            "sampling": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",
+            "sampling": ("grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)" if sampling == "bracket"
+                         else f"grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
+                              f"{int(clip_radius)}"),
         },
     )

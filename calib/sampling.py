@@ -36,8 +36,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from merge_cl.histogram import code_histograms
+from merge_cl.noise import subsample
 
-__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "quantile_tuples", "sample_grossberg"]
+__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "pair_quantile_tuples", "quantile_tuples",
+           "sample_grossberg", "sample_pairs"]
+
+#: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
+PAIR_PIXEL_BUDGET = 3_000_000
 
 
 
@@ -213,4 +218,161 @@ def sample_grossberg(
     for c, t in enumerate(tuples):
         idx = np.round(np.linspace(0, t.shape[0] - 1, n)).astype(np.intp)
         out[c] = t[idx]
+    return out
+
+
+def _overlap_views(
+    frames: Sequence[NDArray[np.uint8]], offsets: Sequence[tuple[int, int]] | None,
+) -> tuple[list[NDArray[np.uint8]], tuple[slice, slice]]:
+    """Each frame's view of the region every frame covers, and that region in the reference's coordinates.
+
+    ``offsets[k] = (dx, dy)`` as :func:`merge_cl.align.align_mtb` gives them (frame k read at
+    ``(x - dx, y - dy)`` lines up with the reference); ``None``: the frames are registered.
+    """
+    h, w = frames[0].shape[:2]
+    if offsets is None:
+        return list(frames), (slice(0, h), slice(0, w))
+    if len(offsets) != len(frames):
+        raise ValueError(f"{len(frames)} frames but {len(offsets)} offsets")
+    dx = [int(o[0]) for o in offsets]
+    dy = [int(o[1]) for o in offsets]
+    x0, x1 = max(0, *dx), min(w, *(w + d for d in dx))  # reference columns every frame covers
+    y0, y1 = max(0, *dy), min(h, *(h + d for d in dy))
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        raise ValueError(f"the offsets leave no common region of the frames (x {x0}..{x1}, y {y0}..{y1})")
+    views = [f[y0 - oy : y1 - oy, x0 - ox : x1 - ox] for f, ox, oy in zip(frames, dx, dy)]
+    return views, (slice(y0, y1), slice(x0, x1))
+
+
+def _pair_tuples(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    mask: NDArray[np.bool_] | None,
+    offsets: Sequence[tuple[int, int]] | None,
+    clip_radius: int,
+):
+    """Per pair ``(a, b)`` of neighbouring exposures (``a`` the shorter): per channel the ``(T, 2)`` codes
+    and ``(T,)`` pixel shares of its histogram tuples, both codes in 1..254 (see :func:`sample_pairs`)."""
+    if isinstance(clip_radius, bool) or not isinstance(clip_radius, (int, np.integer)) or clip_radius < 0:
+        raise ValueError(f"clip_radius must be an integer >= 0, got {clip_radius!r}")
+    flist = as_frame_list(frames)
+    times = np.asarray(times_s, dtype=np.float64)
+    if times.shape != (len(flist),):
+        raise ValueError(f"{len(flist)} frames but {times.size} exposure times")
+    h, w = flist[0].shape[:2]
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (h, w):
+            raise ValueError(f"mask has shape {mask.shape}, frames are {(h, w)}")
+    views, window = _overlap_views(flist, offsets)  # a mask is in the reference's coordinates
+    step = max(1, int(np.ceil(np.sqrt(views[0].shape[0] * views[0].shape[1] / PAIR_PIXEL_BUDGET))))
+    views = [subsample(v, step) for v in views]  # = v[::step, ::step], contiguous
+    if views[0].ndim == 2:
+        views = [v[:, :, None] for v in views]
+    n_ch = views[0].shape[2]
+    base = np.full(views[0].shape[:2], 255, np.uint8) if mask is None else \
+        np.ascontiguousarray(mask[window][::step, ::step]).astype(np.uint8) * np.uint8(255)
+    kernel = np.ones((2 * clip_radius + 1, 2 * clip_radius + 1), np.uint8)
+    order = np.argsort(times, kind="stable")
+    for a, b in zip(order[:-1], order[1:]):
+        planes = [np.ascontiguousarray(views[b][..., 0])] if n_ch == 1 else cv2.split(views[b])
+        top = planes[0] if n_ch == 1 else cv2.max(cv2.max(planes[0], planes[1]), planes[2])
+        clipped = cv2.compare(top, 255, cv2.CMP_EQ)  # any channel at 255
+        if clip_radius:
+            clipped = cv2.dilate(clipped, kernel)
+        keep = cv2.bitwise_and(base, cv2.bitwise_not(clipped))
+        if not cv2.countNonZero(keep):
+            continue
+        cdf = []
+        for k in (a, b):
+            hst = np.stack([cv2.calcHist([views[k]], [c], keep, [256], [0, 256]).ravel() for c in range(n_ch)])
+            cdf.append(np.cumsum(hst, axis=1) / hst.sum(axis=1, keepdims=True))
+        per_channel = []
+        for c in range(n_ch):
+            t, share = _channel_tuples_weighted(np.stack([cdf[0][c], cdf[1][c]]))
+            both = ((t > 0) & (t < 255)).all(axis=1)  # both codes informative: a row that ties the pair
+            per_channel.append((t[both], share[both]))
+        yield int(a), int(b), per_channel
+
+
+def _embed(t: NDArray[np.uint8], a: int, b: int, n_frames: int) -> NDArray[np.uint8]:
+    """Pair tuples as bracket rows: the pair's codes in columns ``a`` and ``b``, 0 (censored) elsewhere."""
+    full = np.zeros((t.shape[0], n_frames), np.uint8)
+    full[:, a], full[:, b] = t[:, 0], t[:, 1]
+    return full
+
+
+def pair_quantile_tuples(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    mask: NDArray[np.bool_] | None = None,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
+) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
+    """Every tuple of :func:`sample_pairs` with its share of the pair's pixels, as :func:`quantile_tuples`
+    gives them for the whole bracket: per channel ``(codes (T, P), widths (T,))``, each pair's widths
+    summing to at most 1 (a solver weighting by width then sees every pair as many pixels as it kept)."""
+    n_frames = len(as_frame_list(frames))
+    rows: list[list[tuple[NDArray[np.uint8], NDArray[np.float64]]]] | None = None
+    for a, b, per_channel in _pair_tuples(frames, times_s, mask, offsets, clip_radius):
+        if rows is None:
+            rows = [[] for _ in per_channel]
+        for c, (t, share) in enumerate(per_channel):
+            rows[c].append((_embed(t, a, b, n_frames), share))
+    if rows is None:
+        channels = 1 if np.asarray(frames[0]).ndim == 2 else 3
+        return [(np.zeros((0, n_frames), np.uint8), np.zeros(0)) for _ in range(channels)]
+    return [(np.concatenate([r[0] for r in rc]), np.concatenate([r[1] for r in rc])) for rc in rows]
+
+
+def sample_pairs(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    n_samples: int = 512,
+    mask: NDArray[np.bool_] | None = None,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
+) -> NDArray[np.uint8]:
+    """Histogram tuples per pair of neighbouring exposures, without the longer frame's clipped surroundings.
+
+    Grossberg & Nayar 2003 read the brightness transfer between two
+    exposures off their histograms; this applies it to each pair of frames
+    neighbouring in exposure time, over the pixels that are neither clipped
+    (any channel at 255) in the pair's longer frame nor within
+    ``clip_radius`` pixels of such a pixel. A camera's JPEG blurs and rings
+    around clipped areas (chroma subsampling and the 8×8 transform): pixels
+    that the scene would have clipped read 230–254, and in a histogram they
+    are indistinguishable from real highlights, so the quantile
+    correspondence of :func:`sample_grossberg` is wrong at the top of every
+    frame that clips (bench/NOTES.md item 43: 0.12 stops RMS on a simulated
+    JPEG bracket, the top of the curve 0.6–0.9 stops high). Leaving those
+    pixels out of both frames of the pair keeps the two histograms over one
+    pixel set, so it needs the frames registered (``offsets`` from
+    :func:`merge_cl.align.align_mtb`, or ``None`` for a tripod bracket): it is
+    not correspondence-free.
+
+    Above :data:`PAIR_PIXEL_BUDGET` pixels a regular subsample of rows and
+    columns is counted (the same positions in every frame, so registered
+    frames stay comparable).
+
+    Returns ``(C, N, P)`` uint8 like :func:`sample_grossberg`: each row holds
+    one tuple of a pair, the other frames' codes 0 (censored: no
+    information), up to ``n_samples`` rows per pair and channel, spread evenly
+    in tuple index, every channel the same ``N``.
+    """
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    n_frames = len(as_frame_list(frames))
+    n_ch = 1 if np.asarray(frames[0]).ndim == 2 else 3
+    rows: list[list[NDArray[np.uint8]]] = [[] for _ in range(n_ch)]
+    for a, b, per_channel in _pair_tuples(frames, times_s, mask, offsets, clip_radius):
+        for c, (t, _) in enumerate(per_channel):
+            if t.shape[0]:
+                pick = np.round(np.linspace(0, t.shape[0] - 1, min(int(n_samples), t.shape[0]))).astype(np.intp)
+                rows[c].append(_embed(t[pick], a, b, n_frames))
+    per_channel_rows = [np.concatenate(r) if r else np.zeros((0, n_frames), np.uint8) for r in rows]
+    n = min(r.shape[0] for r in per_channel_rows)
+    out = np.empty((n_ch, n, n_frames), np.uint8)
+    for c, r in enumerate(per_channel_rows):
+        out[c] = r[np.round(np.linspace(0, r.shape[0] - 1, n)).astype(np.intp)] if n else r[:0]
     return out

@@ -241,6 +241,7 @@ class FileFrame:
     iso: float | None = None
     f_number: float | None = None
     grey: bool = False  # the file holds one grey channel (replicated to RGB in ``pixels``)
+    jpeg: bool = False  # lossy JPEG coding (blur and ringing around clipped areas: calib.sampling.sample_pairs)
 
 
 def _exif(path: Path) -> dict[str, object]:
@@ -295,6 +296,7 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     if reason is not None:
         raise FrameReadError(f"{path}: {reason}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    jpeg = data.startswith(_JPEG_SOI)
     del data
     if img is None:
         raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
@@ -322,6 +324,7 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         iso=ex.get("iso"),  # type: ignore[arg-type]
         f_number=ex.get("fnumber"),  # type: ignore[arg-type]
         grey=grey,
+        jpeg=jpeg,
     )
 
 

@@ -244,10 +244,10 @@ def _marked_bracket(sim_bracket, tmp_path):
     return paths, times
 
 
-def _stored_error(store: Path, name: str) -> float:
+def _stored_error(store: Path, name: str, curve: str = "gamma") -> float:
     with CalibrationStore(store, readonly=True) as st:
         inv = st.current_curve(CameraKey.parse(name)).curve.inverse
-    d = np.log2(inv[:, 10:246]) - np.log2(inverse_response("gamma")[:, 10:246])
+    d = np.log2(inv[:, 10:246]) - np.log2(inverse_response(curve)[:, 10:246])
     d -= d.mean(axis=1, keepdims=True)
     return float(np.sqrt(np.mean(d**2)))
 
@@ -294,3 +294,38 @@ def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
         assert rc == 2 and msg in err and "Traceback" not in err, (extra, err)
         assert len(err.strip().splitlines()) == 1
     assert not store.exists() or store_dump(store) == []
+
+
+def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
+    """PNG frames: the correspondence-free bracket histograms; the same frames as JPEG files: pairs
+    (with MTB registration), and a curve closer to the truth than the bracket histograms give there.
+    Robertson takes the same choice; Mitsunaga–Nayar has no histogram samples, so `--sampling` with it is a
+    one-line error and nothing is stored."""
+    _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
+    times = [f"{t:.10g}" for t in br.times_s]
+    store = tmp_path / "s.sqlite"
+    for ext in ("png", "jpg"):
+        paths = []
+        for k, p in enumerate(br.pixels):
+            path = tmp_path / f"f{k}.{ext}"
+            cv2.imwrite(str(path), p[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+            paths.append(path)
+        for sampling in (None, "bracket"):
+            name = f"{ext}-{sampling or 'default'}"
+            args = ["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", name]
+            rc, out, _ = run_cli(args + ([] if sampling is None else ["--sampling", sampling]), capsys)
+            assert rc == 0
+            used = sampling or ("pairs" if ext == "jpg" else "bracket")
+            assert f"(method debevec, {used} sampling," in out
+    rc, out, _ = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id",
+                          "jpg-robertson", "--method", "robertson"], capsys)
+    assert rc == 0 and "(method robertson, pairs sampling," in out
+    err = {n: _stored_error(store, n, "srgb") for n in ("png-default", "jpg-default", "jpg-bracket", "jpg-robertson")}
+    assert err["jpg-robertson"] < 0.03
+    assert err["png-default"] < 0.01 and err["jpg-default"] < 0.03 and err["jpg-bracket"] > 3 * err["jpg-default"]
+    before = store_dump(store)
+    rc, out, e = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", "x",
+                          "--method", "mitsunaga-nayar", "--sampling", "pairs"], capsys)
+    assert rc == 2 and "--sampling" in e and "mitsunaga-nayar" in e and len(e.strip().splitlines()) == 1
+    assert store_dump(store) == before
+

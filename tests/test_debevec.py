@@ -512,3 +512,125 @@ def test_a_row_with_only_zero_weight_codes_ties_nothing():
     np.testing.assert_allclose(g, g0, atol=1e-3)
     np.testing.assert_allclose(e[:-1], e0, atol=1e-3)
     assert np.isnan(e[-1]) and np.isfinite(g).all()
+
+
+# --------------------------------------------------------------------------
+# sampling="pairs": per pair of neighbouring exposures, clipped surroundings left out
+# --------------------------------------------------------------------------
+
+
+def _jpeg_q90(frames):
+    return [cv2.imdecode(cv2.imencode(".jpg", f[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])[1], 1)[..., ::-1].copy()
+            for f in frames]
+
+
+def _sim_error(sim_bracket, curve_name, jpeg, shake=0, **kw):
+    """Curve error (stops RMS over codes 10..245 after one scale per channel) against the simulated truth."""
+    from capture.sim import inverse_response
+    from merge_cl.align import align_mtb
+
+    _, br = sim_bracket(curve=curve_name, scene="window", seed=5, width=640, height=480, shake=shake)
+    frames = _jpeg_q90(br.pixels) if jpeg else list(br.pixels)
+    if kw.get("sampling") == "pairs" and shake:
+        kw["offsets"] = align_mtb(frames, times=br.times_s).offsets
+    curve = calibrate_debevec(frames, br.times_s, **kw)
+    assert (np.diff(curve.inverse, axis=1) > 0).all()
+    truth = np.log2(inverse_response(curve_name))
+    d = (np.log2(curve.inverse) - truth)[:, 10:246]
+    d -= d.mean(axis=1, keepdims=True)
+    return float(np.sqrt(np.mean(d**2)))
+
+
+@pytest.mark.parametrize("curve_name", ["srgb", "filmic", "gamma"])
+def test_pairs_sampling_recovers_the_curve_from_jpeg_frames(sim_bracket, curve_name):
+    """JPEG blur and ringing around clipped areas put pixels the scene would have clipped at 230–254:
+    the whole bracket's histograms then match the wrong quantiles at the top of every clipping frame
+    (measured 0.09–0.12 stops RMS on this bracket). Per pair without the longer frame's clipped surroundings
+    the curve is within 0.03 here (0.008–0.031 over 18 simulated JPEG brackets, bench/NOTES.md item 43);
+    and on the PNG frames it stays within 0.015."""
+    bracket = _sim_error(sim_bracket, curve_name, jpeg=True)
+    pairs = _sim_error(sim_bracket, curve_name, jpeg=True, sampling="pairs")
+    print(f"\n[jpeg q90 {curve_name} window] bracket sampling {bracket:.4f}, pairs {pairs:.4f} stops RMS", end="")
+    assert bracket > 0.08  # the failure is real on this bracket
+    assert pairs < 0.03
+    assert _sim_error(sim_bracket, curve_name, jpeg=False, sampling="pairs") < 0.015
+
+
+def test_pairs_sampling_needs_the_offsets_of_a_shaken_bracket(sim_bracket):
+    """Not correspondence-free: the left-out pixels must be the same scene points in both frames. With the
+    MTB offsets an 8 px shake costs nothing; without them the top of the curve is wrong."""
+    from capture.sim import inverse_response
+
+    with_offsets = _sim_error(sim_bracket, "srgb", jpeg=False, shake=8, sampling="pairs")
+
+    _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480, shake=8)
+    unregistered = calibrate_debevec(list(br.pixels), br.times_s, sampling="pairs")
+    truth = np.log2(inverse_response("srgb"))
+    d = (np.log2(unregistered.inverse) - truth)[:, 10:246]
+    without = float(np.sqrt(np.mean((d - d.mean(axis=1, keepdims=True)) ** 2)))
+    assert with_offsets < 0.015
+    assert without > 5 * with_offsets
+
+
+def test_sample_pairs_rows_tie_neighbouring_exposures(scene):
+    from calib.sampling import sample_pairs
+
+    frames = scene["frames"]
+    shuffled = [3, 0, 6, 1, 5, 2, 4]
+    times = TIMES[shuffled]
+    s = sample_pairs([frames[i] for i in shuffled], times, n_samples=100)
+    assert s.shape[0] == 3 and s.shape[2] == 7 and s.dtype == np.uint8
+    rank = np.argsort(np.argsort(times))
+    for c in range(3):
+        nz = s[c] > 0
+        assert (nz.sum(axis=1) == 2).all()  # one pair per row, every other frame censored
+        cols = np.nonzero(nz)[1].reshape(-1, 2)
+        assert (np.abs(rank[cols[:, 0]] - rank[cols[:, 1]]) == 1).all()  # neighbours in exposure time
+        assert (s[c][nz] < 255).all()
+        lo, hi = cols.min(axis=1), cols.max(axis=1)
+        # the longer frame of a pair reads the higher code (a brightness transfer is increasing)
+        longer = np.where(times[lo] > times[hi], lo, hi)
+        shorter = np.where(longer == lo, hi, lo)
+        rows = np.arange(s.shape[1])
+        assert (s[c][rows, longer] >= s[c][rows, shorter]).all()
+    assert s.shape[1] <= 6 * 100
+
+
+def test_pairs_sampling_refuses_bad_arguments(scene):
+    frames = scene["frames"]
+    with pytest.raises(ValueError, match="sampling must be"):
+        calibrate_debevec(frames, TIMES, sampling="pixels")
+    with pytest.raises(ValueError, match="7 frames but 2 offsets"):
+        calibrate_debevec(frames, TIMES, sampling="pairs", offsets=[(0, 0), (1, 1)])
+    with pytest.raises(ValueError, match="no common region"):
+        calibrate_debevec(frames, TIMES, sampling="pairs", offsets=[(0, 0)] * 6 + [(H, 0)])
+    with pytest.raises(ValueError, match="clip_radius"):
+        calibrate_debevec(frames, TIMES, sampling="pairs", clip_radius=-1)
+    with pytest.raises(ValueError, match="cdfs"):
+        from calib.sampling import bracket_cdfs
+
+        calibrate_debevec(frames, TIMES, sampling="pairs", cdfs=bracket_cdfs(frames))
+
+
+def test_robertson_pairs_sampling_on_jpeg_frames(sim_bracket):
+    """Robertson on the pair tuples (pixel-share weighted, as its bracket tuples): on the JPEG bracket where
+    the whole bracket's tuples leave 0.05 stops, within 0.02; the PNG frames stay within 0.015."""
+    from calib.robertson import calibrate_robertson
+    from capture.sim import inverse_response
+
+    _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
+    truth = np.log2(inverse_response("srgb"))
+
+    def error(frames, **kw):
+        curve = calibrate_robertson(frames, br.times_s, **kw)
+        assert (np.diff(curve.inverse, axis=1) > 0).all()
+        d = (np.log2(curve.inverse) - truth)[:, 10:246]
+        return float(np.sqrt(np.mean((d - d.mean(axis=1, keepdims=True)) ** 2)))
+
+    jp = _jpeg_q90(br.pixels)
+    bracket, pairs = error(jp), error(jp, sampling="pairs")
+    print(f"\n[robertson jpeg q90 srgb window] bracket {bracket:.4f}, pairs {pairs:.4f} stops RMS", end="")
+    assert bracket > 0.04 and pairs < 0.02
+    assert error(list(br.pixels), sampling="pairs") < 0.015
+    with pytest.raises(ValueError, match="sampling must be"):
+        calibrate_robertson(jp, br.times_s, sampling="pixels")

@@ -270,3 +270,43 @@ def test_memorial_exposure_check_verifies_what_it_can_and_says_so_once(tmp_path,
     notes = [line for line in lines if line.startswith("note:") and "not verified" in line]
     assert len(warned) == 1 and warned[0].startswith("warning: memorial0074.png") and "-0.18 stop" in warned[0]
     assert [n.split(":")[1].strip() for n in notes] == ["memorial0075.png", "memorial0076.png"]
+
+
+def _split_rms(px, times, g):
+    """The split-halves figure of bench/split_halves.py: stops RMS over the pixel-channels both halves
+    measured between codes 10 and 245 and neither half left clipped (frames in exposure order, unaligned)."""
+    halves = (list(range(0, len(px), 2)), list(range(1, len(px), 2)))
+    res = [merge_debevec([px[i] for i in h], times[h], g) for h in halves]
+    valid = np.repeat(((res[0].clipped == 0) & (res[1].clipped == 0))[..., None], 3, axis=2)
+    for h in halves:
+        valid &= np.any([(px[i] >= 10) & (px[i] <= 245) for i in h], axis=0)
+    d = np.log2(res[0].radiance[valid] / res[1].radiance[valid])
+    return float(np.sqrt(np.mean(d**2)))
+
+
+def test_piccante_room_calibrated_with_pairs_sampling_agrees_better(tmp_path, capsys):
+    """`hdrcap calibrate --sampling pairs` on the room's camera JPEGs: the top of the curve no longer
+    follows the JPEG's blur around clipped areas (bench/NOTES.md item 43), and the split halves merged
+    with the stored curve agree clearly better than with the whole-bracket histograms' curve."""
+    from calib.store import CalibrationStore, CameraKey
+
+    _, frames, times = _load("piccante_room")
+    order = np.argsort(times)
+    frames, times = [frames[i] for i in order], times[order]
+    store = tmp_path / "s.sqlite"
+    rms = {}
+    for sampling in ("bracket", "pairs", None):  # None: the default, pairs for JPEG files
+        args = ["calibrate", "--from", *(str(f.path) for f in frames), "--camera-id", f"room-{sampling}",
+                "--store", str(store)] + ([] if sampling is None else ["--sampling", sampling])
+        assert main(args) == 0
+        assert f"debevec, {sampling or 'pairs'} sampling" in capsys.readouterr().out
+        with CalibrationStore(store, readonly=True) as st:
+            stored = st.current_curve(CameraKey.parse(f"room-{sampling}")).curve
+        assert stored.params["sampling"].startswith("grossberg-nayar-2003-histogram")
+        assert ("pairs" in stored.params["sampling"]) == (sampling != "bracket")
+        rms[sampling] = _split_rms([f.pixels for f in frames], times, stored.inverse)
+    assert rms[None] == rms["pairs"]
+    with capsys.disabled():
+        print(f"\n[piccante_room split halves] bracket sampling {rms['bracket']:.3f}, "
+              f"pairs {rms['pairs']:.3f} stops RMS", end="")
+    assert rms["pairs"] < rms["bracket"] - 0.03 and rms["pairs"] < 0.25

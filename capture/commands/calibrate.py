@@ -17,14 +17,31 @@ from ..errors import EXIT_OK, UserError
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
 
-def solve(method: str, pixels, times, mask=None):
+SAMPLINGS = ("bracket", "pairs")
+
+
+def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
+    """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
+    histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
+    clipped surroundings left out, frames registered by MTB first: JPEG frames); see
+    :func:`calib.sampling.sample_pairs`."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
 
-    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
-          "mitsunaga-nayar": calibrate_mitsunaga_nayar}[method]
-    return fn(pixels, times, mask=mask)
+    if method == "mitsunaga-nayar":
+        return calibrate_mitsunaga_nayar(pixels, times, mask=mask)
+    fn = calibrate_debevec if method == "debevec" else calibrate_robertson
+    if sampling == "bracket":
+        return fn(pixels, times, mask=mask)
+    # a mask marks pixels in the frames' own coordinates, which only means something for registered
+    # frames (memorial's scans); without one the frames are registered by MTB first
+    offsets = None
+    if mask is None:
+        from merge_cl.align import align_mtb
+
+        offsets = align_mtb(pixels, times=times).offsets
+    return fn(pixels, times, mask=mask, sampling="pairs", offsets=offsets)
 
 
 def files_camera_key(args: argparse.Namespace):
@@ -213,8 +230,13 @@ def run(args: argparse.Namespace) -> int:
         if bracket.frames[0].meta.iso:
             settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
     mask = build_mask(pixels, args.mask, args.mask_colour)
+    if args.sampling is not None and args.method == "mitsunaga-nayar":
+        raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
+    # JPEG frames: pairs (the whole bracket's histograms are wrong at the top of the curve there); lossless
+    # frames: the correspondence-free bracket histograms (bench/NOTES.md item 43)
+    sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
     try:
-        curve = solve(args.method, pixels, times, mask)
+        curve = solve(args.method, pixels, times, mask, sampling)
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
     fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
@@ -232,7 +254,8 @@ def run(args: argparse.Namespace) -> int:
         discard_staged(staged)
         raise
     commit_staged(staged)
-    print(f"stored curve {cid} for {key} in {where} (method {args.method}, residual {curve.residual:.4g})")
+    how = args.method if args.method == "mitsunaga-nayar" else f"{args.method}, {sampling} sampling"
+    print(f"stored curve {cid} for {key} in {where} (method {how}, residual {curve.residual:.4g})")
     if nid is not None:
         print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
               f"read noise {noise.read:.3g} of white")
@@ -254,6 +277,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--times", nargs="+", metavar="T", help="exposure times for --from (default: EXIF)")
     c.add_argument("--camera-id", metavar="NAME", help="identity for --from: MAKE/MODEL/SERIAL or a free name")
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
+    c.add_argument("--sampling", choices=SAMPLINGS, default=None,
+                   help="Debevec's and Robertson's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
+                        "surroundings, frames registered by MTB; the default for JPEG files) or bracket (the whole "
+                        "bracket's histograms, correspondence-free; the default otherwise)")
     c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
     c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")
     c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")
