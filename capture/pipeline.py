@@ -131,6 +131,22 @@ def align_frames(
     return alignment, offsets, ref
 
 
+def recover_response(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    jpeg: bool = False,
+    offsets: Sequence[tuple[int, int]] | None = None,
+) -> np.ndarray:
+    """A bracket's own inverse response (Debevec & Malik 1997): for JPEG frames from the histograms of each
+    exposure pair without the clipped areas' surroundings, on the frames as ``offsets`` register them
+    (:func:`calib.sampling.sample_pairs`), else from the whole bracket's histograms (correspondence-free)."""
+    from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
+
+    if jpeg:
+        return calibrate_debevec(list(frames), times, sampling="pairs", offsets=offsets).inverse
+    return calibrate_debevec(list(frames), times).inverse
+
+
 def resolve_exposures(
     frames: Sequence[np.ndarray],
     times: np.ndarray,
@@ -140,6 +156,7 @@ def resolve_exposures(
     verify: bool = False,
     recalibrate: bool = False,
     warn: Callable[[str], None] | None = None,
+    jpeg: bool = False,
 ) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray]:
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
@@ -168,9 +185,7 @@ def resolve_exposures(
         if exposure_source == "pixels":
             times = check.times_pixels
             if recalibrate:
-                from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
-
-                inv = calibrate_debevec(list(frames), times).inverse
+                inv = recover_response(frames, times, jpeg, offsets)
                 times = verify_exposures(frames, times, inv, offsets).times_pixels
     return check, times, inv
 
@@ -191,6 +206,7 @@ def process_bracket(
     noise: NoiseModel | None = None,
     registration: str = "mtb",
     warn: Callable[[str], None] | None = None,
+    jpeg: bool = False,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -209,7 +225,8 @@ def process_bracket(
     motion model (:mod:`merge_cl.registration`: ``translation``, ``euclidean``,
     ``affine``, ``homography``; 8-bit frames) and merges the frames resampled
     onto the reference grid. ``warn`` receives the exposure check's warning lines (default: this
-    module's logger; see :func:`resolve_exposures`).
+    module's logger; see :func:`resolve_exposures`). ``jpeg``: the frames were JPEG files, so a
+    recovered response samples them per exposure pair (:func:`recover_response`).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
@@ -217,13 +234,11 @@ def process_bracket(
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
-        from calib.debevec import calibrate_debevec  # on use (as above)
-
-        inv, source = calibrate_debevec(list(frames), times).inverse, "recovered"
+        inv, source = recover_response(frames, times, jpeg, offsets), "recovered"
     else:
         inv, source = linear_inverse_response(), "linear"
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                          recalibrate=source == "recovered", warn=warn)
+                                          recalibrate=source == "recovered", warn=warn, jpeg=jpeg)
     reg = None
     if registration != "mtb":
         if not align:

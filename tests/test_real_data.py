@@ -310,3 +310,28 @@ def test_piccante_room_calibrated_with_pairs_sampling_agrees_better(tmp_path, ca
         print(f"\n[piccante_room split halves] bracket sampling {rms['bracket']:.3f}, "
               f"pairs {rms['pairs']:.3f} stops RMS", end="")
     assert rms["pairs"] < rms["bracket"] - 0.03 and rms["pairs"] < 0.25
+
+
+def test_piccante_room_merge_without_a_curve_recovers_it_from_pairs(tmp_path):
+    """`hdrcap merge` of JPEG files with no stored curve recovers the response per exposure pair (on the
+    MTB offsets): the same curve as calibrate_debevec(..., sampling="pairs", offsets=MTB) gives."""
+    from capture.pipeline import recover_response
+
+    _, frames, times = _load("piccante_room")
+    px = [f.pixels for f in frames]
+    assert all(f.jpeg for f in frames)
+    offsets = align_mtb(px, times=times).offsets
+    pairs = calibrate_debevec(px, times, sampling="pairs", offsets=offsets).inverse
+    np.testing.assert_array_equal(recover_response(px, times, jpeg=True, offsets=offsets), pairs)
+    np.testing.assert_array_equal(recover_response(px, times), calibrate_debevec(px, times).inverse)
+    out = tmp_path / "room.exr"
+    store = tmp_path / "empty.sqlite"
+    assert main(["merge", *(str(f.path) for f in frames), "--store", str(store), "-o", str(out)]) == 0
+    rad, meta = read_radiance(out)
+    assert meta["curve"] == "recovered"
+    from capture.pipeline import process_bracket
+
+    ref = process_bracket(px, times, preview=False, verify=True, jpeg=True).radiance
+    np.testing.assert_allclose(rad, ref, rtol=1e-3)
+    whole = process_bracket(px, times, preview=False, verify=True).radiance  # whole-bracket histograms
+    assert np.quantile(np.abs(np.log2(rad / whole)), 0.99) > 0.05  # a different curve: the check can fail

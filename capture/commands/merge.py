@@ -185,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
             noise=noise,
             registration=args.registration,
             warn=exposure_lines.append,
+            jpeg=all(f.jpeg for f in frames),
         )
     except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
         names = ", ".join(f.path.name for f in frames)

@@ -71,11 +71,13 @@ def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray) -> np.ndarr
     """The inverse response recovered from a run's first (8-bit) bracket (Debevec & Malik 1997,
     :func:`calib.debevec.calibrate_debevec`), from every pixel of every frame.
 
-    Not from a strided subsample: every 2nd or 4th pixel keeps one colour-filter phase of the
-    sensor's mosaic and a shaken frame another, so the frames' histograms stop describing the same
-    scene points (12 MP, shake ±8 px: 0.10–0.13 stops RMS off the true curve at steps 2 and 4,
-    against 0.005 from every pixel; bench/NOTES.md item 29). Every pixel costs ~0.16 s at
-    12 MP × 5, once per run.
+    Not from a strided subsample: in a shaken bracket each frame's subsample sees other scene points,
+    and where the scene has structure at the step's period the frames' histograms stop describing
+    the same scene (12 MP, shake ±8 px: 0.06–0.13 stops RMS off the true curve at steps 2 and 4,
+    against 0.005 from every pixel; bench/NOTES.md item 37, which corrects item 29's explanation).
+    Every pixel costs ~40–70 ms at 12 MP × 5 (the OpenCL histograms), once per run. The daemon's
+    frames arrive decoded, without their file kind, so this is the whole-bracket sampling; a JPEG
+    camera is better calibrated once with ``hdrcap calibrate`` (per-pair sampling for JPEG files).
     """
     from calib.debevec import calibrate_debevec
 
