@@ -335,8 +335,9 @@ def calibrate_debevec(
     n = samples.shape[1]
     if n * ties < N_CODES - 1:
         raise ValueError(
-            f"under-determined response fit: N={n} samples x (P-1)={n_frames - 1} "
-            f"= {n * (n_frames - 1)} < 255 (requested n_samples={n_samples}, "
+            f"under-determined response fit: N={n} samples x "
+            + (f"(P-1)={ties}" if sampling == "bracket" else "1 (one pair per row)")
+            + f" = {n * ties} < 255 (requested n_samples={n_samples}, "
             f"P={n_frames} frames); use more samples, more frames or a more "
             "varied scene"
         )

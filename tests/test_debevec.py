@@ -276,6 +276,9 @@ def test_refuses_under_determined_system(scene):
     flat[1][0, 0] = 91
     with pytest.raises(ValueError, match="under-determined"):
         calibrate_debevec(flat, [1.0, 2.0])
+    # per pair a row ties two frames: 2 pairs of at most 100 rows each give fewer than 255
+    with pytest.raises(ValueError, match=r"under-determined.*samples x 1 \(one pair per row\) = \d+ < 255"):
+        calibrate_debevec(frames, TIMES[:3], n_samples=100, sampling="pairs")
 
 
 def _ok_frames() -> list[np.ndarray]:
