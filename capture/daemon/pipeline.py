@@ -46,8 +46,8 @@ of ``queue_size + 2`` (one being merged, a full write queue, one being
 written), returned when the bracket is written or discarded, so the largest
 per-bracket array is never reallocated. A response curve recovered from the
 first bracket (no stored curve) is solved from every pixel
-(:func:`.calibration.recover_curve`; a strided subsample picks one
-colour-filter phase) and reused.
+(:func:`.calibration.recover_curve`; a strided subsample of a shaken bracket
+sees other scene points in each frame) and reused.
 With ``calibration.flat_field`` / ``output.units = "cd/m2"`` the merged
 buffer is multiplied in place by k / V (:class:`.calibration.Corrections`)
 before the statistics and the preview, and the EXR carries the same
