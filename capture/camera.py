@@ -98,6 +98,7 @@ class FrameMeta:
     captured_at: datetime
     sequence: int
     bit_depth: int
+    jpeg: bool = False  # decoded from a JPEG (a recovered curve then samples per exposure pair)
 
     @property
     def exposure_s(self) -> float:

@@ -100,7 +100,9 @@ class V4L2Camera(CameraBase):
         rgb = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         seq = self._sequence
         self._sequence += 1
-        meta = FrameMeta(self.identity, self._nominal, self._actual, None, None, datetime.now(timezone.utc), seq, 8)
+        mjpeg = int(self.cap.get(cv2.CAP_PROP_FOURCC)) == cv2.VideoWriter_fourcc(*"MJPG")  # the stream's coding
+        meta = FrameMeta(self.identity, self._nominal, self._actual, None, None, datetime.now(timezone.utc), seq, 8,
+                         jpeg=mjpeg)
         return Frame(rgb, meta)
 
     def close(self) -> None:

@@ -329,3 +329,20 @@ def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_
     assert rc == 2 and "--sampling" in e and "mitsunaga-nayar" in e and len(e.strip().splitlines()) == 1
     assert store_dump(store) == before
 
+
+
+def test_calibrate_jpeg_files_too_small_for_pairs_take_the_whole_bracket(sim_bracket, tmp_path, capsys):
+    """JPEG files choose the pair sampling, but two small frames mostly clipped around leave it too few
+    samples: the command then solves from the whole bracket's histograms and says so in its line; asked
+    for explicitly, `--sampling pairs` is a one-line error instead."""
+    _, br = sim_bracket(width=96, height=72, count=2, ev_step=2.0)
+    paths = []
+    for k, p in enumerate(br.pixels):
+        paths.append(tmp_path / f"f{k}.jpg")
+        cv2.imwrite(str(paths[-1]), p[..., ::-1])
+    times = [f"{t:.10g}" for t in br.times_s]
+    base = ["calibrate", "--from", *paths, "--times", *times, "--store", tmp_path / "s.sqlite"]
+    rc, out, _ = run_cli([*base, "--camera-id", "small"], capsys)
+    assert rc == 0 and "(method debevec, bracket sampling," in out
+    rc, _, err = run_cli([*base, "--camera-id", "small2", "--sampling", "pairs"], capsys)
+    assert rc == 2 and "under-determined" in err and len(err.strip().splitlines()) == 1

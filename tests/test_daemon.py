@@ -7,6 +7,7 @@ the file runs in well under a minute on two cores.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import sqlite3
@@ -457,3 +458,59 @@ def test_curve_recovered_from_the_first_bracket_is_accurate_above_a_megapixel(si
     d -= d.mean(axis=1, keepdims=True)
     assert float(np.sqrt(np.mean(d**2))) < 0.03
     assert np.all(np.diff(inv, axis=1) >= 0)
+
+
+def test_a_jpeg_bracket_recovers_its_curve_per_exposure_pair(sim_bracket, tmp_path):
+    """Frames decoded from JPEG files (a watched folder's) carry ``meta.jpeg``; the daemon's first-bracket
+    recovery then samples per exposure pair on the bracket's MTB offsets, which on a JPEG bracket is
+    within 0.03 stops of the true curve where the whole-bracket histograms are off by more than 0.08."""
+    from capture.daemon.calibration import recover_curve
+    from capture.daemon.sources import open_source
+    from capture.ptp.sim_device import jpeg_with_exif
+    from merge_cl.align import align_mtb
+
+    cam, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
+    for k, f in enumerate(br.frames):
+        p = tmp_path / f"IMG_{k:04d}.JPG"
+        p.write_bytes(jpeg_with_exif(f.pixels, f.meta.exposure_s, 100, 8, "hdrcap", "Sim", "1",
+                                     datetime(2024, 5, 1, 12, 0, k), quality=90))
+        os.utime(p, (time.time() - 60, time.time() - 60))
+    src = open_source(f"folder://{tmp_path}?move=0&settle=0.1&gap=5")
+    frames: list = []
+    taken = None
+    for _ in range(20):
+        taken = src.take([], threading.Event(), frames)
+        if taken is not None:
+            break
+        time.sleep(0.05)
+    assert taken is not None and len(frames) == len(br.frames)
+    assert all(f.meta.jpeg for f in frames)
+    px = [f.pixels for f in frames]
+    times = np.asarray(taken.nominal_s)  # the folder's times (EXIF): what the daemon merges with
+    truth = np.log2(cam.truth.inverse_response[:, 10:246])
+
+    def error(inv):
+        d = np.log2(inv[:, 10:246]) - truth
+        return float(np.sqrt(np.mean((d - d.mean(axis=1, keepdims=True)) ** 2)))
+
+    offsets = align_mtb(px, times=times).offsets
+    assert error(recover_curve(px, times, jpeg=True, offsets=offsets)) < 0.03
+    assert error(recover_curve(px, times)) > 0.08
+    src.close()
+
+
+def test_recovery_from_a_small_jpeg_bracket_falls_back_to_the_whole_bracket(sim_bracket, caplog):
+    """Two small JPEG frames whose clipped surroundings cover most of them leave the per-pair sampling fewer
+    tuples than the curve's 255 unknowns: the recovery takes the whole bracket's histograms (logged) instead
+    of failing the merge, as the watched-folder daemon met with a 96×72 two-frame bracket."""
+    from calib.debevec import calibrate_debevec
+    from capture.daemon.calibration import recover_curve
+
+    _, br = sim_bracket(width=96, height=72, count=2, ev_step=2.0)
+    px = [cv2.imdecode(cv2.imencode(".jpg", p[..., ::-1])[1], 1)[..., ::-1].copy() for p in br.pixels]
+    with pytest.raises(ValueError, match="under-determined"):
+        calibrate_debevec(px, br.times_s, sampling="pairs")
+    with caplog.at_level(logging.INFO, logger="hdrcap.pipeline"):
+        inv = recover_curve(px, br.times_s, jpeg=True)
+    np.testing.assert_array_equal(inv, calibrate_debevec(px, br.times_s).inverse)
+    assert any("per-pair samples do not determine" in r.getMessage() for r in caplog.records)

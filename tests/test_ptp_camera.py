@@ -275,6 +275,7 @@ def test_raw_plus_jpeg_takes_the_raw_and_frees_every_file(personality, tmp_path)
             frame = cam.capture()
             assert _pictures(resp) == []  # both files deleted (generic) / released from RAM (EOS)
             assert frame.meta.bit_depth == 16 and frame.pixels.dtype == np.uint16  # the RAW: linear data
+            assert not frame.meta.jpeg
             assert frame.meta.true_exposure_s == pytest.approx(resp.captured[-1][1], rel=1e-3)
         if personality == "eos":
             assert resp.ops.count(C.OC_EOS_TransferComplete) == 10
@@ -290,6 +291,7 @@ def test_raw_plus_jpeg_can_prefer_the_jpeg(tmp_path):
             frame = cam.capture()
             assert _pictures(resp) == []
             assert frame.meta.bit_depth == 8 and frame.pixels.dtype == np.uint8
+            assert frame.meta.jpeg  # decoded from the camera's JPEG: a recovered curve samples it per pair
 
 
 def test_a_file_announced_after_its_shot_is_deleted_with_the_next(tmp_path):

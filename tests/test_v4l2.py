@@ -74,3 +74,16 @@ def test_refused_manual_mode_is_a_camera_error():
         V4L2Camera("/dev/video0", capture_factory=lambda d: FakeCapture(d, refuse_manual=True))
     with pytest.raises(CameraError, match="expected v4l2:///dev/videoN"):
         V4L2Camera.from_uri("v4l2://video0")
+
+
+def test_an_mjpeg_stream_marks_its_frames_as_jpeg():
+    """A webcam streaming MJPEG delivers decoded JPEGs (a recovered curve then samples per exposure pair);
+    YUYV or any other coding does not."""
+    fake = {}
+    cam = V4L2Camera.from_uri("v4l2:///dev/video0", capture_factory=lambda d: fake.setdefault("c", FakeCapture(d)))
+    cam.set_exposure(1 / 100)
+    assert not cam.capture().meta.jpeg
+    fake["c"].props[cv2.CAP_PROP_FOURCC] = float(cv2.VideoWriter_fourcc(*"MJPG"))
+    assert cam.capture().meta.jpeg
+    fake["c"].props[cv2.CAP_PROP_FOURCC] = float(cv2.VideoWriter_fourcc(*"YUYV"))
+    assert not cam.capture().meta.jpeg

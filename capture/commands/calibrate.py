@@ -236,7 +236,15 @@ def run(args: argparse.Namespace) -> int:
     # frames: the correspondence-free bracket histograms (bench/NOTES.md item 43)
     sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
     try:
-        curve = solve(args.method, pixels, times, mask, sampling)
+        try:
+            curve = solve(args.method, pixels, times, mask, sampling)
+        except ValueError:
+            if args.sampling is not None or sampling == "bracket":
+                raise
+            # chosen for JPEG files, but the pairs leave too few samples (small frames mostly clipped
+            # around): the whole bracket's histograms, and the output line says so
+            sampling = "bracket"
+            curve = solve(args.method, pixels, times, mask, sampling)
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
     fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)

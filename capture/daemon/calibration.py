@@ -67,7 +67,8 @@ class CurveChoice:
     noise: object | None = None  # merge_cl.noise.NoiseModel stored by `hdrcap calibrate`, else fitted per bracket
 
 
-def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray) -> np.ndarray:
+def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool = False,
+                  offsets: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     """The inverse response recovered from a run's first (8-bit) bracket (Debevec & Malik 1997,
     :func:`calib.debevec.calibrate_debevec`), from every pixel of every frame.
 
@@ -75,13 +76,14 @@ def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray) -> np.ndarr
     and where the scene has structure at the step's period the frames' histograms stop describing
     the same scene (12 MP, shake ±8 px: 0.06–0.13 stops RMS off the true curve at steps 2 and 4,
     against 0.005 from every pixel; bench/NOTES.md item 37, which corrects item 29's explanation).
-    Every pixel costs ~40–70 ms at 12 MP × 5 (the OpenCL histograms), once per run. The daemon's
-    frames arrive decoded, without their file kind, so this is the whole-bracket sampling; a JPEG
-    camera is better calibrated once with ``hdrcap calibrate`` (per-pair sampling for JPEG files).
+    Every pixel costs ~40–70 ms at 12 MP × 5 (the OpenCL histograms), once per run. Frames decoded
+    from JPEG (``FrameMeta.jpeg``: a folder's JPEG files, a PTP camera's JPEGs, an MJPEG webcam) are
+    sampled per exposure pair on the bracket's MTB ``offsets`` instead
+    (:func:`capture.pipeline.recover_response`, bench/NOTES.md item 43).
     """
-    from calib.debevec import calibrate_debevec
+    from ..pipeline import recover_response
 
-    return calibrate_debevec(list(pixels), times_s).inverse
+    return recover_response(pixels, times_s, jpeg, offsets)
 
 
 def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: str) -> CurveChoice:

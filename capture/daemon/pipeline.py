@@ -621,6 +621,11 @@ class Pipeline:
             job.confidence = [float(c) for c in alignment.confidence]
         return True
 
+    @staticmethod
+    def _jpeg(job: Job) -> bool:
+        """Whether every frame of the bracket was decoded from a JPEG (how a recovered curve samples them)."""
+        return all(f.meta.jpeg for f in job.frames)
+
     def _curve_for(self, job: Job, pixels: list[np.ndarray], times: np.ndarray) -> tuple[np.ndarray, str, bool]:
         """(inverse response, source, recovered from this very bracket)."""
         if pixels[0].dtype != np.uint8:
@@ -630,7 +635,7 @@ class Pipeline:
             return self.curve.inverse, "store", False
         if self._recovered is not None:
             return self._recovered, "recovered", False
-        inv = recover_curve(pixels, times)
+        inv = recover_curve(pixels, times, self._jpeg(job), job.offsets)
         self._recovered = inv
         event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
         return inv, "recovered", True
@@ -642,7 +647,8 @@ class Pipeline:
         inv, source, fresh = self._curve_for(job, pixels, times)
         check, times, inv = resolve_exposures(pixels, times, inv, job.offsets, cfg.exposure_source,
                                               cfg.verify_exposures, recalibrate=fresh,
-                                              warn=lambda m: event(log, logging.WARNING, "exposure_check", m))
+                                              warn=lambda m: event(log, logging.WARNING, "exposure_check", m),
+                                              jpeg=self._jpeg(job))
         if fresh and cfg.exposure_source == "pixels":
             self._recovered = inv  # the curve re-solved with the measured times
         if check is not None and check.flagged:

@@ -140,7 +140,7 @@ class FolderBracketSource:
             raise BadFrame(f"folder bracket {', '.join(p.name for p in g.paths)}: {exc}") from None
         for f, t in zip(files, g.times_s):
             depth = 8 if f.pixels.dtype == np.uint8 else 16
-            meta = FrameMeta(self.identity, float(t), None, f.iso, f.f_number, when, self._seq, depth)
+            meta = FrameMeta(self.identity, float(t), None, f.iso, f.f_number, when, self._seq, depth, jpeg=f.jpeg)
             self._seq += 1
             frames.append(Frame(f.pixels, meta))
         return Taken([float(t) for t in g.times_s], list(frames), g)

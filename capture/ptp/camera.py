@@ -235,6 +235,7 @@ class PTPCamera(CameraBase):
             true_exposure_s=exif.get("exposure"),  # type: ignore[arg-type]
             iso=exif.get("iso"), f_number=exif.get("fnumber"),  # type: ignore[arg-type]
             captured_at=datetime.now(timezone.utc), sequence=seq, bit_depth=bits,
+            jpeg=bytes(data[:2]) == b"\xff\xd8",
         )
         return Frame(pixels=pixels, meta=meta)
 
