@@ -256,6 +256,7 @@ def calibrate_debevec(
     sampling: str = "bracket",
     offsets: Sequence[tuple[int, int]] | None = None,
     clip_radius: int = 8,
+    pairs: list | None = None,
 ) -> ResponseCurve:
     """Recover the inverse camera response of a bracket (Debevec & Malik 1997).
 
@@ -290,6 +291,9 @@ def calibrate_debevec(
     offsets, clip_radius:
         For ``"pairs"``: per-frame ``(dx, dy)`` from :func:`merge_cl.align.align_mtb`
         (``None``: registered) and the radius in pixels left out around clipped pixels.
+    pairs:
+        For ``"pairs"``: optional :func:`calib.sampling.pair_histograms` of these frames and
+        options, to reuse them.
 
     Returns
     -------
@@ -325,7 +329,7 @@ def calibrate_debevec(
         if cdfs is not None:
             raise ValueError("cdfs are the whole bracket's histograms: they do not apply to sampling='pairs'")
         samples = sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
-                               clip_radius=clip_radius)
+                               clip_radius=clip_radius, pairs=pairs)
         ties = 1
         # λ is scaled by the mean number of data rows per code (module docstring), sqrt(N P / 256) for rows
         # across the bracket; a pair's row has 2 data codes, not P

@@ -97,7 +97,7 @@ from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times, calibrate_debevec, overlap_rows
-from .sampling import as_frame_list, bracket_cdfs, pair_quantile_tuples, quantile_tuples
+from .sampling import as_frame_list, bracket_cdfs, pair_histograms, pair_quantile_tuples, quantile_tuples
 
 __all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
 
@@ -293,8 +293,9 @@ def calibrate_robertson(
         tuples = quantile_tuples(flist, mask, cdfs)
         start_kw: dict = {"cdfs": cdfs}
     elif sampling == "pairs":
-        tuples = pair_quantile_tuples(flist, times, mask, offsets, clip_radius)
-        start_kw = {"sampling": "pairs", "offsets": offsets, "clip_radius": clip_radius}
+        pairs = pair_histograms(flist, times, mask, offsets, clip_radius)  # once: the Debevec start reads them too
+        tuples = pair_quantile_tuples(flist, times, pairs=pairs)
+        start_kw = {"sampling": "pairs", "offsets": offsets, "clip_radius": clip_radius, "pairs": pairs}
     else:
         raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
     weights = robertson_weights(int(lo), int(hi))

@@ -38,8 +38,8 @@ from numpy.typing import NDArray
 from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
-__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "pair_quantile_tuples", "quantile_tuples",
-           "sample_grossberg", "sample_pairs"]
+__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
+           "quantile_tuples", "sample_grossberg", "sample_pairs"]
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
 PAIR_PIXEL_BUDGET = 3_000_000
@@ -244,6 +244,24 @@ def _overlap_views(
     return views, (slice(y0, y1), slice(x0, x1))
 
 
+#: One pair of neighbouring exposures: ``(a, b, per_channel)``, ``a`` the shorter frame's index, per channel
+#: the ``(T, 2)`` codes and ``(T,)`` pixel shares of its histogram tuples (:func:`pair_histograms`).
+PairTuples = tuple[int, int, list[tuple[NDArray[np.uint8], NDArray[np.float64]]]]
+
+
+def pair_histograms(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    mask: NDArray[np.bool_] | None = None,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
+) -> list[PairTuples]:
+    """The histogram tuples of every pair of neighbouring exposures (see :func:`sample_pairs`), both codes
+    in 1..254: all that :func:`sample_pairs` and :func:`pair_quantile_tuples` read from the frames. Computed
+    once, it can be passed to both (``pairs=``), as :func:`bracket_cdfs` is for the whole bracket."""
+    return list(_pair_tuples(frames, times_s, mask, offsets, clip_radius))
+
+
 def _pair_tuples(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -251,8 +269,7 @@ def _pair_tuples(
     offsets: Sequence[tuple[int, int]] | None,
     clip_radius: int,
 ):
-    """Per pair ``(a, b)`` of neighbouring exposures (``a`` the shorter): per channel the ``(T, 2)`` codes
-    and ``(T,)`` pixel shares of its histogram tuples, both codes in 1..254 (see :func:`sample_pairs`)."""
+    """:func:`pair_histograms`, one pair at a time."""
     if isinstance(clip_radius, bool) or not isinstance(clip_radius, (int, np.integer)) or clip_radius < 0:
         raise ValueError(f"clip_radius must be an integer >= 0, got {clip_radius!r}")
     flist = as_frame_list(frames)
@@ -308,13 +325,16 @@ def pair_quantile_tuples(
     mask: NDArray[np.bool_] | None = None,
     offsets: Sequence[tuple[int, int]] | None = None,
     clip_radius: int = 8,
+    pairs: list[PairTuples] | None = None,
 ) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
     """Every tuple of :func:`sample_pairs` with its share of the pair's pixels, as :func:`quantile_tuples`
     gives them for the whole bracket: per channel ``(codes (T, P), widths (T,))``, each pair's widths
-    summing to at most 1 (a solver weighting by width then sees every pair as many pixels as it kept)."""
+    summing to at most 1 (a solver weighting by width then sees every pair as many pixels as it kept).
+    ``pairs``: :func:`pair_histograms` of these frames and options, to reuse them."""
     n_frames = len(as_frame_list(frames))
     rows: list[list[tuple[NDArray[np.uint8], NDArray[np.float64]]]] | None = None
-    for a, b, per_channel in _pair_tuples(frames, times_s, mask, offsets, clip_radius):
+    for a, b, per_channel in (pairs if pairs is not None else
+                              _pair_tuples(frames, times_s, mask, offsets, clip_radius)):
         if rows is None:
             rows = [[] for _ in per_channel]
         for c, (t, share) in enumerate(per_channel):
@@ -332,6 +352,7 @@ def sample_pairs(
     mask: NDArray[np.bool_] | None = None,
     offsets: Sequence[tuple[int, int]] | None = None,
     clip_radius: int = 8,
+    pairs: list[PairTuples] | None = None,
 ) -> NDArray[np.uint8]:
     """Histogram tuples per pair of neighbouring exposures, without the longer frame's clipped surroundings.
 
@@ -358,14 +379,16 @@ def sample_pairs(
     Returns ``(C, N, P)`` uint8 like :func:`sample_grossberg`: each row holds
     one tuple of a pair, the other frames' codes 0 (censored: no
     information), up to ``n_samples`` rows per pair and channel, spread evenly
-    in tuple index, every channel the same ``N``.
+    in tuple index, every channel the same ``N``. ``pairs``: :func:`pair_histograms` of these frames and
+    options, to reuse them.
     """
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
     n_frames = len(as_frame_list(frames))
     n_ch = 1 if np.asarray(frames[0]).ndim == 2 else 3
     rows: list[list[NDArray[np.uint8]]] = [[] for _ in range(n_ch)]
-    for a, b, per_channel in _pair_tuples(frames, times_s, mask, offsets, clip_radius):
+    for a, b, per_channel in (pairs if pairs is not None else
+                              _pair_tuples(frames, times_s, mask, offsets, clip_radius)):
         for c, (t, _) in enumerate(per_channel):
             if t.shape[0]:
                 pick = np.round(np.linspace(0, t.shape[0] - 1, min(int(n_samples), t.shape[0]))).astype(np.intp)
