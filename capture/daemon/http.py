@@ -12,6 +12,8 @@ otherwise); when a token is set every request must carry
   counters, per-stage durations, disk, calibration, active warnings.
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
 * ``/latest.jpg`` — the newest preview (404 before the first).
+* ``/`` and ``/ui/…`` — the web page (:mod:`.dashboard`); its login form's session
+  cookie is accepted in place of the bearer header.
 
 Each connection is served by its own thread; a client that sends nothing (or
 stalls mid-request) for :data:`REQUEST_TIMEOUT_S` seconds is disconnected, so
@@ -27,6 +29,7 @@ import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 
+from . import dashboard
 from .config import split_listen
 from .logs import event
 
@@ -131,14 +134,21 @@ def _make_handler(p: "Pipeline", token: str):
         def do_HEAD(self) -> None:
             self.do_GET()
 
+        def do_POST(self) -> None:  # only the web page's login form (dashboard)
+            dashboard.handle_post(self, self.path.split("?", 1)[0], token)
+
         def do_GET(self) -> None:
-            if expected is not None:
-                got = (self.headers.get("Authorization") or "").encode()
-                if not hmac.compare_digest(got, expected):
-                    self._send(401, b"unauthorized\n", "text/plain; charset=utf-8",
-                               {"WWW-Authenticate": 'Bearer realm="hdrcap"'})
-                    return
-            path = self.path.split("?", 1)[0]
+            path, _, query = self.path.partition("?")
+            authorized = expected is None or hmac.compare_digest(
+                (self.headers.get("Authorization") or "").encode(), expected) or \
+                dashboard.cookie_authorized(self.headers.get("Cookie"), token)  # the web page's login cookie
+            if dashboard.owns(path):  # "/" and "/ui/...": the web page (it sends a login form, not a 401)
+                dashboard.handle_get(self, p, path, query, authorized)
+                return
+            if not authorized:
+                self._send(401, b"unauthorized\n", "text/plain; charset=utf-8",
+                           {"WWW-Authenticate": 'Bearer realm="hdrcap"'})
+                return
             if path == "/healthz":
                 code, text = health(p)
                 self._send(code, (text + "\n").encode(), "text/plain; charset=utf-8")
@@ -157,6 +167,6 @@ def _make_handler(p: "Pipeline", token: str):
                 else:
                     self._send(200, data, "image/jpeg")
             else:
-                self._send(404, b"not found (try /healthz /status /metrics /latest.jpg)\n", "text/plain; charset=utf-8")
+                self._send(404, b"not found (try / /healthz /status /metrics /latest.jpg)\n", "text/plain; charset=utf-8")
 
     return Handler
