@@ -10,6 +10,7 @@ let lastBracket = null;     // last_bracket.n of the previous poll
 let pageStack = [];         // "before" ids of the pages above the one shown ([] = newest page)
 let pageBefore = null;      // the page shown (null = newest)
 let nextBefore = null;      // the "before" of the next older page
+let drawn = null;           // the last map, curve and drift documents, redrawn when the window resizes
 
 function $(id) { return document.getElementById(id); }
 
@@ -136,12 +137,17 @@ async function loadBrackets() {
 }
 
 function canvasFrame(c) {
+  // Draw in CSS pixels at the screen's resolution: the canvas keeps the aspect of its width/height attributes.
+  if (!c.dataset.aspect) c.dataset.aspect = String(c.height / c.width);
+  const dpr = window.devicePixelRatio || 1, w = c.clientWidth || 600, h = Math.round(w * Number(c.dataset.aspect));
+  c.width = Math.round(w * dpr); c.height = Math.round(h * dpr);
   const ctx = c.getContext("2d");
-  ctx.clearRect(0, 0, c.width, c.height);
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.clearRect(0, 0, w, h);
   ctx.font = "13px system-ui, sans-serif";
   ctx.fillStyle = "#9aa0a6";
   ctx.strokeStyle = "#3c4043";
-  return {ctx, l: 44, r: c.width - 10, t: 10, b: c.height - 26};
+  return {ctx, l: 44, r: w - 10, t: 10, b: h - 26};
 }
 
 function axes(f, xs, ys, xfmt, yfmt) {
@@ -224,6 +230,7 @@ function drawDrift(d) {
 async function refreshBracketViews(state) {
   if (state.last_bracket) renderPreview(state.last_bracket);
   const [m, cv, d] = await Promise.all([getJSON("/ui/map.json"), getJSON("/ui/curve.json"), getJSON("/ui/drift.json")]);
+  drawn = [m, cv, d];
   renderMap(m);
   drawCurve(cv);
   $("curve-caption").textContent = "log2 relative exposure per code (red, green, blue); curve from " + cv.source +
@@ -258,6 +265,9 @@ document.addEventListener("DOMContentLoaded", () => {
   });
   $("newer").addEventListener("click", () => {
     pageBefore = pageStack.length ? pageStack.pop() : null; loadBrackets();
+  });
+  window.addEventListener("resize", () => {
+    if (drawn) { drawHistogram(drawn[0]); drawCurve(drawn[1]); drawDrift(drawn[2]); }
   });
   poll();
 });
