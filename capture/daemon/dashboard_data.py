@@ -174,7 +174,9 @@ def curve_document(p: "Pipeline") -> dict[str, Any]:
     to 1 at code 128) per channel; the last merge's curve, else the stored one, else none yet."""
     small = _last_map(p)
     inverse = small[1] if small is not None else p.curve.inverse
-    doc: dict[str, Any] = {"source": p.curve.source, "curve_id": p.curve.curve_id, "log2_inverse": None}
+    last = p.last_bracket
+    source = last.get("curve_source") if last is not None and small is not None else p.curve.source
+    doc: dict[str, Any] = {"source": source, "curve_id": p.curve.curve_id, "log2_inverse": None}
     if inverse is not None:
         inv = np.asarray(inverse, dtype=np.float64)
         doc["log2_inverse"] = np.round(np.log2(np.maximum(inv, 1e-30)), 4).tolist()

@@ -147,7 +147,7 @@ function canvasFrame(c) {
   ctx.font = "13px system-ui, sans-serif";
   ctx.fillStyle = "#9aa0a6";
   ctx.strokeStyle = "#3c4043";
-  return {ctx, l: 44, r: w - 10, t: 10, b: h - 26};
+  return {ctx, l: 44, r: w - 28, t: 10, b: h - 26};
 }
 
 function axes(f, xs, ys, xfmt, yfmt) {
@@ -233,8 +233,10 @@ async function refreshBracketViews(state) {
   drawn = [m, cv, d];
   renderMap(m);
   drawCurve(cv);
-  $("curve-caption").textContent = "log2 relative exposure per code (red, green, blue); curve from " + cv.source +
-    (cv.curve_id !== null ? " #" + cv.curve_id : "");
+  const from = {store: "the calibration store", recover: "recovered from this run's first bracket",
+                recovered: "recovered from this run's first bracket", linear: "linear (no curve)"};
+  $("curve-caption").textContent = "log2 relative exposure per code (red, green, blue); " +
+    (from[cv.source] || cv.source) + (cv.curve_id !== null ? " #" + cv.curve_id : "");
   drawDrift(d);
   $("drift-caption").textContent = "each bracket's RMS disagreement with the curve (stops); dashed: drift threshold " +
     d.threshold_stops + " (on the systematic part)";
