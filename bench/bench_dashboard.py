@@ -2,6 +2,7 @@
 
 Runs ``hdrcap daemon`` (simulated camera) as a subprocess, waits for its first bracket, then:
 
+* the first load's requests served one after another (the daemon's part of a first load);
 * first load in headless Chromium: bytes of every response (Resource Timing ``transferSize``, W3C)
   and the time to the ``load`` event (Navigation Timing), over a few fresh loads;
 * the daemon's CPU share (``/proc/<pid>/stat`` utime + stime over wall time) for ``--seconds``
@@ -15,6 +16,7 @@ Usage: ``python bench/bench_dashboard.py [--interval S] [--seconds S]``.
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import os
 import subprocess
@@ -38,6 +40,25 @@ def _share(pid: int, seconds: float) -> float:
     c0, t0 = _cpu_s(pid), time.monotonic()
     time.sleep(seconds)
     return (_cpu_s(pid) - c0) / (time.monotonic() - t0)
+
+
+_FIRST_LOAD = ("/", "/ui/static/dashboard.js", "/ui/static/dashboard.css", "/ui/static/icon.svg", "/ui/state.json",
+               "/ui/map.json", "/ui/curve.json", "/ui/drift.json", "/ui/brackets.json?limit=20", "/latest.jpg")
+
+
+def _server_ms(address: str) -> float:
+    """Wall time of the first load's requests one after another on one connection, ms: the
+    daemon's part of a first load, without the browser's own work."""
+    host, port = address.rsplit(":", 1)
+    c = http.client.HTTPConnection(host, int(port), timeout=10)
+    t0 = time.perf_counter()
+    for path in _FIRST_LOAD:
+        c.request("GET", path)
+        r = c.getresponse()
+        r.read()
+        assert r.status == 200, (path, r.status)
+    c.close()
+    return 1000 * (time.perf_counter() - t0)
 
 
 def _browser() -> webdriver.Chrome:
@@ -76,6 +97,8 @@ def main() -> int:
             if ev.get("event") == "bracket_written":
                 break
         assert url, "the daemon did not listen"
+        served = sorted(_server_ms(url[len("http://"):-1]) for _ in range(5))
+        print(f"first load's {len(_FIRST_LOAD)} requests served in {[round(x, 1) for x in served]} ms (5 runs)")
         drv = _browser()
         try:
             loads = []
@@ -84,11 +107,18 @@ def main() -> int:
                 drv.get(url)
                 time.sleep(1.5)  # the first poll and its documents
                 loads.append(drv.execute_script(_LOAD))
+            floor = []  # the same browser loading the daemon's one-line /healthz: its own cost on this machine
+            for _ in range(5):
+                drv.get("about:blank")
+                drv.get(url + "healthz")
+                floor.append(drv.execute_script("const n = performance.getEntriesByType('navigation')[0];"
+                                                "return n.loadEventEnd - n.startTime;"))
+            print(f"peer: load event of /healthz (one line of text) {sorted(round(x) for x in floor)} ms (5 loads)")
             for ld in loads:
                 ld["bytes"] = ld["html"] + sum(n for _, n in ld["resources"])
             best = min(loads, key=lambda x: x["load_ms"])
             print(f"first load: {best['bytes'] / 1000:.1f} kB in {len(best['resources']) + 1} responses; "
-                  f"load event {sorted(x['load_ms'] for x in loads)} ms (5 loads)")
+                  f"load event {sorted(round(x['load_ms']) for x in loads)} ms (5 loads)")
             for name, n in sorted(best["resources"], key=lambda r: -r[1]):
                 print(f"  {n:7d} B  {name}")
             drv.get("about:blank")
