@@ -224,3 +224,15 @@ def test_without_a_token_loopback_needs_no_login(pipe):
         assert json.loads(_req(s, "/ui/map.json")[2])["histogram"] is None  # nothing merged yet
     finally:
         s.close()
+
+
+def test_an_unreadable_catalog_is_a_503_naming_the_file_and_the_server_goes_on(pipe, tmp_path):
+    pipe.catalog.path = tmp_path / "gone" / "catalog.sqlite"  # the daemon's own connection stays open
+    s = _serve(pipe)
+    try:
+        for path in ("/ui/state.json", "/ui/brackets.json", "/ui/drift.json", "/ui/file/1/map"):
+            code, _, body = _req(s, path)
+            assert code == 503 and str(pipe.catalog.path).encode() in body and body.count(b"\n") == 1, path
+        assert _req(s, "/healthz")[0] == 200 and _req(s, "/ui/map.json")[0] == 200
+    finally:
+        s.close()

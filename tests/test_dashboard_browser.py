@@ -208,6 +208,20 @@ def test_a_camera_name_with_markup_is_shown_as_text(browser, daemon):
     assert _errors(browser) == []
 
 
+def test_the_page_fits_a_phone_screen(browser, daemon):
+    size = browser.get_window_size()
+    try:
+        browser.set_window_size(390, 844)
+        browser.get(daemon.url + "/")
+        _wait(browser, lambda: _newest_row(browser) and "bracket" in _text(browser, "preview-caption"), "the page")
+        width = browser.execute_script("return [document.documentElement.scrollWidth, window.innerWidth]")
+        assert width[0] <= width[1], width  # nothing wider than the screen but the scrolling catalog table
+        assert browser.execute_script("return document.getElementById('preview').getBoundingClientRect().width") \
+            <= width[1]
+    finally:
+        browser.set_window_size(size["width"], size["height"])
+
+
 def test_status_shows_the_camera_fault_and_the_recovery(browser, daemon):
     browser.get(daemon.url + "/")
     _wait(browser, lambda: _text(browser, "camera-state") == "connected", "a connected camera")

@@ -36,6 +36,7 @@ import hmac
 import json
 import logging
 import shutil
+import sqlite3
 from http.cookies import CookieError, SimpleCookie
 from importlib import resources
 from pathlib import Path
@@ -182,6 +183,9 @@ def handle_get(h: "BaseHTTPRequestHandler", p: "Pipeline", path: str, query_stri
         _authorized_get(h, p, path, query)
     except ValueError as exc:
         _text(h, 400, f"bad request: {exc}")
+    except sqlite3.Error as exc:  # the daemon goes on; the page says so and retries
+        log.warning("dashboard: cannot read the catalog %s: %s", p.catalog.path, exc)
+        _text(h, 503, f"cannot read the catalog {p.catalog.path}: {exc}")
 
 
 def _authorized_get(h: "BaseHTTPRequestHandler", p: "Pipeline", path: str, query: dict[str, list[str]]) -> None:
