@@ -10,7 +10,7 @@ The login test configures ``http.token`` on the loopback address: with a token, 
 every request for it, loopback included (the API's rule), so no non-loopback interface is needed.
 
 Needs ``chromium`` and ``chromium-driver`` (Debian) and the ``selenium`` package; skipped, with the
-reason, where they are missing. A screenshot of the page is saved to ``$HDRCAP_TEST_ARTIFACTS``
+reason, where they are missing; ``HDRCAP_CHROMIUM`` and ``HDRCAP_CHROMEDRIVER`` name other binaries. A screenshot of the page is saved to ``$HDRCAP_TEST_ARTIFACTS``
 (default: the test's temporary folder) as ``dashboard.png``.
 """
 
@@ -29,8 +29,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+CHROMIUM = os.environ.get("HDRCAP_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = os.environ.get("HDRCAP_CHROMEDRIVER") or shutil.which("chromedriver") or "/usr/bin/chromedriver"
 try:
     import selenium  # noqa: F401
     _missing = None if os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK) else \
