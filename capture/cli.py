@@ -16,13 +16,14 @@ import os
 import sys
 from collections.abc import Sequence
 
-from .commands import align, calibrate, calibrate_absolute, calibrate_flat, cameras, curves, daemon, merge, tonemap
+from .commands import (align, calibrate, calibrate_absolute, calibrate_flat, cameras, curves, daemon, merge,
+                       reprocess, tonemap)
 from .errors import EXIT_CAMERA, EXIT_INTERNAL, EXIT_OK, EXIT_OPENCL, EXIT_USAGE, UserError
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_USAGE", "EXIT_CAMERA", "EXIT_OPENCL", "EXIT_INTERNAL"]
 
 # Subcommand modules, in the order `hdrcap --help` lists them.
-COMMANDS = [merge, align, daemon, tonemap, cameras, calibrate, curves, calibrate_flat, calibrate_absolute]
+COMMANDS = [merge, align, daemon, tonemap, cameras, calibrate, curves, calibrate_flat, calibrate_absolute, reprocess]
 
 
 def build_parser() -> argparse.ArgumentParser:

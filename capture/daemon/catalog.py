@@ -40,7 +40,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Catalog", "CatalogError", "CatalogRow"]
+__all__ = ["Catalog", "CatalogError", "CatalogRow", "SavedBracket"]
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS brackets (
@@ -83,6 +83,19 @@ class CatalogRow:
     captured_at: str
     radiance_path: str | None
     preview_path: str | None
+    frame_paths: list[str]
+
+
+@dataclass(frozen=True)
+class SavedBracket:
+    """A written bracket as a re-merge needs it: its frames, the exposures the camera reported, when and by
+    which camera it was taken (:meth:`Catalog.saved_brackets`)."""
+
+    id: int
+    captured_at: str
+    camera: str
+    true_s: list[float]
+    radiance_path: str | None
     frame_paths: list[str]
 
 
@@ -162,6 +175,19 @@ class Catalog:
                 return {s: n for s, n in self._db.execute("SELECT status, COUNT(*) FROM brackets GROUP BY status")}
         except sqlite3.Error as exc:
             raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
+
+    def saved_brackets(self) -> list[SavedBracket]:
+        """Every written bracket whose files retention has not deleted, oldest first, with its saved frame
+        paths (empty unless the daemon ran with ``output.save_frames``)."""
+        q = ("SELECT id, captured_at, camera, true_s, radiance_path, frame_paths FROM brackets "
+             "WHERE status = 'written' AND pruned_at IS NULL ORDER BY captured_at, id")
+        try:
+            with self._lock:
+                rows = self._db.execute(q).fetchall()
+        except sqlite3.Error as exc:
+            raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
+        return [SavedBracket(r[0], r[1], r[2], json.loads(r[3]) if r[3] else [], r[4],
+                             json.loads(r[5]) if r[5] else []) for r in rows]
 
     def close(self) -> None:
         with self._lock:

@@ -1,0 +1,218 @@
+"""One bracket of a batch run, as a worker runs it: hash, skip or merge, write atomically.
+
+The output's name is its bracket's key under the run's output folder. Each output records
+``input_hash``: a BLAKE2b digest of the frames' bytes, their exposure times and every setting that
+changes the map (:meth:`MergeSettings.digest`), in the EXR header (``hdrcap:input_hash``) and in the
+run's catalog. A bracket whose output already records the same digest is skipped without decoding
+a frame, so a rerun writes nothing, a changed setting re-makes every map, and a task run twice (its
+worker killed after the rename, before it reported) writes once. The radiance map and its preview are
+encoded under temporary names and renamed into place together (:func:`capture.radiance_io.commit_staged`):
+a worker killed mid-write leaves a hidden ``.NAME.*.tmp`` file, never a partial output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .sources import BracketSpec
+
+__all__ = ["MergeSettings", "Outcome", "merge_bracket", "output_paths", "run_bracket"]
+
+#: Bumped when the merge itself changes what it makes of the same frames and settings.
+DIGEST_VERSION = "hdrcap-reprocess-1"
+
+
+@dataclass(frozen=True)
+class MergeSettings:
+    """The merge options of ``hdrcap merge`` that a batch run applies to every bracket."""
+
+    inverse_response: np.ndarray | None = None  # 3×256; None: each bracket's own (8-bit) or linear (16-bit)
+    curve_label: str | None = None  # where the curve came from (file, store:PATH#ID), recorded in the output
+    noise: dict | None = None  # stored NoiseModel fields (weighting "noise"), else estimated per bracket
+    noise_label: str | None = None
+    weighting: str = "noise"
+    deghost: bool = False
+    registration: str = "mtb"
+    align: bool = True
+    reference: int | None = None
+    trust_pixels: bool = False
+    float32: bool = False
+    fmt: str = ".exr"
+    preview: str | None = None  # ".jpg" / ".png" preview beside the map, or None
+    camera_id: str | None = None
+
+    def digest_fields(self) -> dict[str, object]:
+        d = asdict(self)
+        d.pop("inverse_response")
+        d["inverse_response_sha"] = (None if self.inverse_response is None else hashlib.blake2b(
+            np.ascontiguousarray(self.inverse_response, dtype=np.float64).tobytes(), digest_size=16).hexdigest())
+        return d
+
+    def digest(self, spec: BracketSpec) -> str:
+        """Digest of the bracket's frames (their bytes), its exposure times and these settings."""
+        h = hashlib.blake2b(digest_size=20)
+        h.update(json.dumps([DIGEST_VERSION, self.digest_fields(), spec.times_s], sort_keys=True).encode())
+        for p in spec.frames:
+            with open(p, "rb") as f:
+                for block in iter(lambda: f.read(1 << 22), b""):
+                    h.update(block)
+            h.update(b"\0")
+        return h.hexdigest()
+
+
+@dataclass
+class Outcome:
+    """What became of one bracket: ``written`` | ``skipped`` (its output matched) | ``failed`` (``reason``)."""
+
+    key: str
+    status: str
+    reason: str | None = None
+    input_hash: str | None = None
+    output: str | None = None
+    seconds: float = 0.0
+    worker: str = field(default_factory=lambda: f"pid {os.getpid()}")
+
+
+def output_paths(out_dir: Path, spec: BracketSpec, settings: MergeSettings) -> tuple[Path, Path | None]:
+    base = out_dir / spec.key
+    return base.with_name(base.name + settings.fmt), (
+        None if settings.preview is None else base.with_name(base.name + settings.preview))
+
+
+def recorded_hash(path: Path) -> str | None:
+    """The ``input_hash`` an EXR output records (header only), or None."""
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), header_only=True) as f:
+            value = f.header().get("hdrcap:input_hash")
+    except Exception:  # unreadable: re-made
+        return None
+    return None if value is None else str(value)
+
+
+def merge_bracket(frames, times: np.ndarray, settings: MergeSettings, warn):
+    """The one bracket path (:func:`capture.pipeline.process_bracket`) with ``hdrcap merge``'s options."""
+    from merge_cl.noise import NoiseModel
+
+    from ..pipeline import process_bracket
+
+    return process_bracket(
+        [f.pixels for f in frames], times,
+        inverse_response=settings.inverse_response,
+        align=settings.align,
+        reference=settings.reference,
+        weighting=settings.weighting,
+        preview=settings.preview is not None,
+        deghost=settings.deghost,
+        exposure_source="pixels" if settings.trust_pixels else "metadata",
+        verify=True,
+        noise=None if settings.noise is None else NoiseModel(**settings.noise),
+        registration=settings.registration,
+        warn=warn,
+        jpeg=all(f.jpeg for f in frames),
+    )
+
+
+def _metadata(spec: BracketSpec, frames, times, result, settings: MergeSettings, digest: str) -> dict[str, str]:
+    first = frames[0]
+    meta = {
+        "exposure_times_s": ",".join(repr(float(t)) for t in result.times_used),
+        "frames": ",".join(f.path.name for f in frames),
+        "camera": spec.camera or " ".join(x for x in (first.make, first.model, first.serial) if x)
+        or settings.camera_id or "unknown",
+        "curve": settings.curve_label or result.curve_source,
+        "weighting": result.weighting or settings.weighting,
+        "units": "relative radiance (inverse response / exposure time)",
+        "input_hash": digest,
+    }
+    if spec.captured_at:
+        meta["captured_at"] = spec.captured_at
+    if settings.noise_label is not None:
+        meta["noise_model"] = settings.noise_label
+    if settings.trust_pixels:
+        meta["exposure_source"] = "pixels"
+        meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
+    if result.ghost is not None:
+        meta["ghost_pixels"] = str(int(np.count_nonzero(result.ghost)))
+    if result.alignment is not None:
+        meta["offsets"] = json.dumps(result.alignment.offsets)
+        meta["reference_frame"] = frames[result.alignment.reference].path.name
+    if result.registration is not None:
+        meta["registration"] = result.registration.model
+    return meta
+
+
+def _frames_and_times(spec: BracketSpec):
+    from ..frames import check_times, read_bracket_files
+
+    frames = read_bracket_files(spec.frames)
+    names = [f.path.name for f in frames]
+    if spec.times_s is not None:
+        raw = list(spec.times_s)
+    else:
+        missing = [f.path.name for f in frames if f.exif_exposure_s is None]
+        if missing:
+            raise ValueError(f"{missing[0]}: no EXIF ExposureTime (give times= in a bracket list)")
+        raw = [float(f.exif_exposure_s) for f in frames]
+    return frames, check_times(raw, names, source="catalog" if spec.times_s is not None else "EXIF")
+
+
+def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previous_hash: str | None = None) -> Outcome:
+    """Process one bracket (the batch run's task). Never raises for a bad bracket: its Outcome says why.
+
+    ``previous_hash`` is what the run catalog recorded for this output (formats without header
+    attributes are matched by it)."""
+    from ..frames import FrameReadError
+    from ..radiance_io import RadianceFileError
+
+    t0 = time.perf_counter()
+    out, preview = output_paths(Path(out_dir), spec, settings)
+
+    def done(status: str, reason: str | None = None, digest: str | None = None) -> Outcome:
+        return Outcome(spec.key, status, reason, digest, str(out), time.perf_counter() - t0)
+
+    if spec.error:
+        return done("failed", spec.error)
+    try:
+        digest = settings.digest(spec)
+    except OSError as exc:
+        return done("failed", f"{exc.filename or spec.frames[0]}: {exc.strerror or exc}")
+    if out.is_file() and (preview is None or preview.is_file()):
+        recorded = recorded_hash(out) if settings.fmt == ".exr" else previous_hash
+        if recorded == digest:
+            return done("skipped", None, digest)
+    try:
+        frames, times = _frames_and_times(spec)
+        warnings: list[str] = []
+        result = merge_bracket(frames, times, settings, warnings.append)
+    except (FrameReadError, ValueError) as exc:
+        return done("failed", " ".join(str(exc).split()), digest)
+    try:
+        _write(out, preview, result, _metadata(spec, frames, times, result, settings, digest), settings)
+    except (RadianceFileError, OSError) as exc:
+        return done("failed", " ".join(str(exc).split()), digest)
+    return done("written", None, digest)
+
+
+def _write(out: Path, preview: Path | None, result, meta: dict[str, str], settings: MergeSettings) -> None:
+    from ..outputs import stage_preview
+    from ..radiance_io import commit_staged, discard_staged, stage_radiance
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staged: list[tuple[str, Path]] = []
+    try:
+        staged.append((stage_radiance(out, result.radiance, meta, float32=settings.float32), out))
+        if preview is not None and result.preview is not None:
+            staged.append((stage_preview(preview, result.preview), preview))
+    except BaseException:
+        discard_staged(staged)
+        raise
+    commit_staged(staged)

@@ -1,0 +1,131 @@
+"""`hdrcap reprocess`: re-merge an archive of brackets on a Dask cluster (:mod:`capture.batch`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import EXIT_OK, EXIT_USAGE, UserError
+
+PREVIEW_SUFFIXES = {"jpg": ".jpg", "png": ".png", "none": None}
+
+
+def settings_from_args(args: argparse.Namespace):
+    """The run's :class:`~capture.batch.task.MergeSettings`: ``hdrcap merge``'s options, the curve and noise
+    model read once here (``--curve``, else the ``--camera-id``'s current ones in the store)."""
+    from ..batch.task import MergeSettings
+    from .merge import read_curve_option, store_path
+
+    if args.registration != "mtb" and args.no_align:
+        raise UserError(f"--registration {args.registration} refines the alignment: drop --no-align")
+    inv = label = noise = noise_label = None
+    if args.curve:
+        inv, label = read_curve_option(args.curve).inverse, str(Path(args.curve).resolve())
+    if args.camera_id:
+        from calib.store import CalibrationStore, CameraKey
+
+        path = store_path(args)
+        if not path.is_file():
+            raise UserError(f"--camera-id {args.camera_id}: calibration store {path} does not exist")
+        key = CameraKey.parse(args.camera_id)
+        with CalibrationStore(path, readonly=True) as store:
+            if inv is None:
+                stored = store.current_curve(key)
+                if stored is None:
+                    raise UserError(f"--camera-id {args.camera_id}: no curve stored for {key} in {path}")
+                inv, label = stored.curve.inverse, f"store:{path}#{stored.id}"
+            model = store.current_noise_model(key) if args.weighting == "noise" else None
+            if model is not None:
+                noise = dict(model.value)
+                noise_label = f"store:{path}#{model.id} (gain {noise['gain']:.4g}, read {noise['read']:.4g})"
+    return MergeSettings(
+        inverse_response=inv, curve_label=label, noise=noise, noise_label=noise_label, weighting=args.weighting,
+        deghost=args.deghost, registration=args.registration, align=not args.no_align, reference=args.reference,
+        trust_pixels=args.trust_pixels, float32=args.float32, fmt="." + args.format,
+        preview=PREVIEW_SUFFIXES[args.preview], camera_id=args.camera_id)
+
+
+def prepare_out(out: str) -> Path:
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"--out {path}: exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot create the folder ({exc.strerror or exc})") from None
+    return path.resolve()
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..batch.engine import cluster_client, dashboard, run_batch
+    from ..batch.progress import Progress, closing_table
+    from ..batch.run_catalog import FILE_NAME, RunCatalog
+    from ..batch.sources import read_sources
+
+    settings = settings_from_args(args)
+    specs = read_sources(args.sources, gap_s=args.gap)
+    out = prepare_out(args.out)
+    catalog = RunCatalog(out / FILE_NAME)
+    try:
+        run_id = catalog.start("reprocess", args.sources, settings.digest_fields())
+        with cluster_client(args.workers, args.scheduler, args.cl_device) as client:
+            where = dashboard(client)
+            if not args.json:
+                n = len(client.scheduler_info(n_workers=-1)["workers"])
+                print(f"{len(specs)} bracket(s) on {n} worker(s); dashboard: "
+                      f"{where or 'not served (install bokeh for it)'}", file=sys.stderr)
+            progress = Progress(len(specs), enabled=not args.json)
+            try:
+                outcomes = run_batch(client, specs, settings, out, catalog, lambda o: progress.update(o.status))
+            finally:
+                progress.close()
+        counts = {s: sum(o.status == s for o in outcomes) for s in ("written", "skipped", "failed")}
+        catalog.finish(counts)
+    finally:
+        catalog.close()
+    if args.json:
+        print(json.dumps({"run_id": run_id, "out": str(out), "catalog": str(out / FILE_NAME), "dashboard": where,
+                          "counts": counts, "elapsed_s": round(progress.elapsed_s, 3),
+                          "brackets": [o.__dict__ for o in outcomes]}, indent=1))
+    else:
+        print(closing_table(outcomes, progress.elapsed_s))
+        print(f"run {run_id} recorded in {out / FILE_NAME}")
+    return EXIT_USAGE if counts["failed"] else EXIT_OK
+
+
+def add_engine_options(p: argparse.ArgumentParser) -> None:
+    """``--workers``/``--scheduler``/``--json`` and ``--gap``, shared with ``calibrate --from-archive``."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (default: one per core), each with its share of the cores")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="join this Dask scheduler (tcp://HOST:8786; default $DASK_SCHEDULER_ADDRESS)")
+    p.add_argument("--gap", type=float, default=2.0, metavar="S",
+                   help="loose-folder sources: shots further apart than this start a new bracket (default 2 s)")
+    p.add_argument("--json", action="store_true", help="print the run's result as JSON (no progress line)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    m = sub.add_parser("reprocess", help="re-merge an archive of brackets on a Dask cluster")
+    m.add_argument("sources", nargs="+", metavar="SOURCE",
+                   help="daemon output folder (saved frames + catalog), folder of loose brackets, or a "
+                        ".txt/.csv list (one bracket per row)")
+    m.add_argument("--out", required=True, metavar="DIR", help="output folder (the run catalog is kept there)")
+    add_engine_options(m)
+    m.add_argument("--curve", metavar="FILE", help="inverse response for every bracket (JSON, CSV or .npy)")
+    m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve and noise model")
+    m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
+    m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
+    m.add_argument("--registration", choices=("mtb", "translation", "euclidean", "affine", "homography"),
+                   default="mtb", help="refine the MTB offsets into this motion model (8-bit frames)")
+    m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame")
+    m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise", help="merge weights")
+    m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
+    m.add_argument("--trust-pixels", action="store_true", help="merge with the exposure ratios the pixels give")
+    m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
+    m.add_argument("--format", choices=("exr", "hdr", "pfm"), default="exr", help="output format (default exr)")
+    m.add_argument("--preview", choices=tuple(PREVIEW_SUFFIXES), default="none",
+                   help="also write a tone-mapped preview beside each map (default none)")
+    m.set_defaults(func=run)
