@@ -89,7 +89,7 @@ def map_brackets(client, func: Callable, specs: Sequence[BracketSpec], *args,
     worker) and yield ``(spec, result, error)`` as tasks finish, in completion order."""
     from distributed import as_completed
 
-    shared = [client.scatter(a, broadcast=True) if not isinstance(a, (str, int, float, type(None))) else a
+    shared = [a if isinstance(a, (str, int, float, type(None))) else client.scatter(a, broadcast=True, hash=False)
               for a in args]
     futures = {client.submit(func, spec, *shared, *extra(spec), key=_task_key(prefix, spec), pure=False): spec
                for spec in specs}

@@ -12,6 +12,7 @@ a worker killed mid-write leaves a hidden ``.NAME.*.tmp`` file, never a partial 
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -207,6 +208,10 @@ def _write(out: Path, preview: Path | None, result, meta: dict[str, str], settin
     from ..radiance_io import commit_staged, discard_staged, stage_radiance
 
     out.parent.mkdir(parents=True, exist_ok=True)
+    for p in (out, preview):  # what an attempt killed mid-write left (atomic_temp's names)
+        if p is not None:
+            for stale in p.parent.glob(f".{glob.escape(p.stem)}.*.tmp{glob.escape(p.suffix)}"):
+                stale.unlink(missing_ok=True)
     staged: list[tuple[str, Path]] = []
     try:
         staged.append((stage_radiance(out, result.radiance, meta, float32=settings.float32), out))

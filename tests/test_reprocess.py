@@ -1,0 +1,200 @@
+"""`hdrcap reprocess` on a 2-worker LocalCluster: a daemon archive with saved frames, loose JPEG brackets
+and a bracket list re-merged; the maps equal `hdrcap merge`'s, reruns write nothing, a changed option
+re-makes all, a corrupt bracket is reported while the rest are written, a killed worker loses and
+duplicates nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture.batch.engine import cluster_client, run_batch
+from capture.batch.run_catalog import FILE_NAME, RunCatalog
+from capture.batch.sources import BracketSpec, read_sources
+from capture.batch.task import MergeSettings, output_paths, recorded_hash
+from capture.cli import main
+from capture.radiance_io import read_radiance
+from capture.sim.response import inverse_response
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = "sim://?scene=window&seed=1&curve=filmic&shake=4&width=160&height=120"
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory) -> Path:
+    """A daemon output folder with saved frames: 4 brackets of 3 frames, 160×120."""
+    base = tmp_path_factory.mktemp("archive")
+    (base / "cfg.toml").write_text("[output]\nsave_frames = true\n")
+    subprocess.run([sys.executable, "-m", "capture.cli", "daemon", "--config", str(base / "cfg.toml"),
+                    "--camera", SIM, "--out", str(base / "out"), "--brackets", "4", "--frames", "3",
+                    "--listen", ""], check=True, env=_env(), cwd=base, capture_output=True, timeout=300)
+    return base / "out"
+
+
+@pytest.fixture(scope="module")
+def curve(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("curve") / "filmic.npy"
+    np.save(p, inverse_response("filmic"))
+    return p
+
+
+@pytest.fixture(scope="module")
+def client():
+    with cluster_client(workers=2) as c:
+        yield c
+
+
+def _loose_jpegs(folder: Path) -> None:
+    from capture.bracket import capture_bracket, plan_bracket
+    from capture.ptp.sim_device import jpeg_with_exif
+    from capture.sim import SimCamera
+
+    folder.mkdir()
+    cam = SimCamera(width=96, height=72, seed=5)
+    start = datetime(2024, 5, 1, 12, 0, 0)
+    k = 0
+    for b in range(2):
+        br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, 3, cam.supported_exposures_s()))
+        for i, f in enumerate(br.frames):
+            p = folder / f"IMG_{k:04d}.JPG"
+            p.write_bytes(jpeg_with_exif(f.pixels, f.meta.exposure_s, 100, 8, "hdrcap", "Sim", "1",
+                                         start + timedelta(seconds=60 * b + i)))
+            k += 1
+
+
+def _catalog_brackets(archive: Path) -> list[tuple[list[str], list[float]]]:
+    with sqlite3.connect(archive / "catalog.sqlite") as db:
+        rows = db.execute("SELECT frame_paths, true_s FROM brackets WHERE status = 'written' ORDER BY id").fetchall()
+    return [(json.loads(f), json.loads(t)) for f, t in rows]
+
+
+def test_reprocess_cli_matches_merge_and_reports_a_corrupt_bracket(archive, curve, tmp_path, capsys):
+    frames0, times0 = _catalog_brackets(archive)[0]
+    bad = tmp_path / "cut.png"
+    bad.write_bytes(Path(frames0[1]).read_bytes()[:300])  # a truncated PNG
+    listing = tmp_path / "list.csv"
+    times = " ".join(repr(t) for t in times0)
+    listing.write_text(f"# frames, times\n{frames0[0]},{bad},{frames0[2]},times={times}\n"
+                       f"{','.join(frames0)},times={times}\n")
+    loose = tmp_path / "loose"
+    _loose_jpegs(loose)
+    out = tmp_path / "re"
+    proc = subprocess.run([sys.executable, "-m", "capture.cli", "reprocess", str(archive), str(loose), str(listing),
+                           "--out", str(out), "--workers", "2", "--curve", str(curve), "--json"],
+                          env=_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2, proc.stderr  # a bracket failed: the exit code says so
+    doc = json.loads(proc.stdout)
+    by_key = {b["key"]: b for b in doc["brackets"]}
+    assert doc["counts"] == {"written": 4 + 2 + 1, "skipped": 0, "failed": 1}
+    failed = [b for b in doc["brackets"] if b["status"] == "failed"]
+    assert failed[0]["key"] == "list/" + Path(frames0[0]).stem and "cut.png" in failed[0]["reason"]
+    assert not output_paths(out, BracketSpec(failed[0]["key"], ()), MergeSettings())[0].exists()
+    # every archive bracket equals `hdrcap merge` of the same frames, times and curve
+    for frames, times in _catalog_brackets(archive):
+        key = f"out/{Path(frames[0]).parent.name}/{Path(frames[0]).name.rsplit('_f', 1)[0]}"
+        assert by_key[key]["status"] == "written"
+        ref = tmp_path / "merge.exr"
+        assert main(["merge", *frames, "--times", *map(repr, times), "--curve", str(curve), "-o", str(ref)]) == 0
+        a, meta = read_radiance(by_key[key]["output"])
+        b, _ = read_radiance(ref)
+        np.testing.assert_array_equal(a, b)
+        assert meta["input_hash"] == by_key[key]["input_hash"]
+    capsys.readouterr()
+    # the loose folder's two brackets were grouped by EXIF time, each of its 3 JPEGs
+    loose_keys = sorted(k for k in by_key if k.startswith("loose/"))
+    assert loose_keys == ["loose/IMG_0000", "loose/IMG_0003"]
+    with sqlite3.connect(out / FILE_NAME) as db:
+        rows = db.execute("SELECT key, status, reason FROM brackets").fetchall()
+    assert len(rows) == 8 and [r[0] for r in rows if r[1] == "failed"] == [failed[0]["key"]]
+
+
+def _mtimes(out: Path) -> dict[str, int]:
+    return {str(p): p.stat().st_mtime_ns for p in out.rglob("*.exr")}
+
+
+def test_rerun_writes_nothing_and_a_changed_option_remakes_all(archive, curve, tmp_path, client):
+    specs = read_sources([str(archive)])
+    settings = MergeSettings(inverse_response=np.load(curve), curve_label=str(curve))
+    out = tmp_path / "re"
+    out.mkdir()
+    catalog = RunCatalog(out / FILE_NAME)
+    catalog.start("reprocess", [str(archive)], settings.digest_fields())
+    first = run_batch(client, specs, settings, out, catalog)
+    assert sorted(o.status for o in first) == ["written"] * 4
+    before = _mtimes(out)
+    assert len(before) == 4
+    catalog.start("reprocess", [str(archive)], settings.digest_fields())
+    again = run_batch(client, specs, settings, out, catalog)
+    assert sorted(o.status for o in again) == ["skipped"] * 4
+    assert _mtimes(out) == before  # nothing rewritten
+    changed = replace(settings, weighting="hat")
+    catalog.start("reprocess", [str(archive)], changed.digest_fields())
+    remade = run_batch(client, specs, changed, out, catalog)
+    assert sorted(o.status for o in remade) == ["written"] * 4
+    for o in remade:
+        assert recorded_hash(Path(o.output)) == o.input_hash != next(p.input_hash for p in first if p.key == o.key)
+        assert read_radiance(o.output)[1]["weighting"] == "hat"
+    catalog.close()
+
+
+def test_interrupted_run_resumes(archive, curve, tmp_path, client):
+    """A run stopped part-way (here: two outputs never made) is finished by the next, which leaves the rest."""
+    specs = read_sources([str(archive)])
+    settings = MergeSettings(inverse_response=np.load(curve))
+    out = tmp_path / "re"
+    out.mkdir()
+    catalog = RunCatalog(out / FILE_NAME)
+    catalog.start("reprocess", [], {})
+    run_batch(client, specs[:2], settings, out, catalog)
+    kept = _mtimes(out)
+    catalog.start("reprocess", [], {})
+    outcomes = {o.key: o.status for o in run_batch(client, specs, settings, out, catalog)}
+    assert outcomes == {s.key: ("skipped" if s in specs[:2] else "written") for s in specs}
+    assert all(_mtimes(out)[p] == t for p, t in kept.items())
+    catalog.close()
+
+
+def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, client):
+    base = read_sources([str(archive)])
+    specs = [BracketSpec(f"copy{i}/{s.key}", s.frames, s.times_s) for i in range(3) for s in base]
+    settings = MergeSettings(inverse_response=np.load(curve))
+    out = tmp_path / "re"
+    out.mkdir()
+    catalog = RunCatalog(out / FILE_NAME)
+    catalog.start("reprocess", [], {})
+    killed: list[int] = []
+
+    def kill_a_busy_worker(outcome) -> None:
+        if killed:
+            return
+        busy = [w for w, keys in client.processing().items() if keys]
+        if busy:  # a worker with a bracket in hand; its pid, killed like an out-of-memory kill
+            pid = client.run(os.getpid, workers=[busy[0]])[busy[0]]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    outcomes = run_batch(client, specs, settings, out, catalog, kill_a_busy_worker)
+    assert killed, "no worker had a bracket in hand to kill"
+    assert sorted(o.key for o in outcomes) == sorted(s.key for s in specs)  # each exactly once
+    assert {o.status for o in outcomes} <= {"written", "skipped"}
+    for s in specs:
+        path = output_paths(out, s, settings)[0]
+        assert recorded_hash(path) == settings.digest(s)
+        assert read_radiance(path)[0].shape == (120, 160, 3)
+    assert not list(out.rglob("*.tmp*"))  # no half-written file left
+    catalog.close()
