@@ -72,9 +72,9 @@ from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve
-from .sampling import as_frame_list, sample_grossberg, sample_pairs
+from .sampling import as_frame_list, sample_grossberg, sample_pairs, samples_from_cdfs
 
-__all__ = ["calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
+__all__ = ["calibrate_debevec", "calibrate_debevec_histograms", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
 METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
 _STRICT_EPS = 1e-9
@@ -311,14 +311,7 @@ def calibrate_debevec(
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
-    if not (np.isfinite(smoothness) and smoothness > 0):
-        raise ValueError(f"smoothness must be finite and > 0, got {smoothness}")
-    if not (np.isfinite(weight_floor) and weight_floor > 0):
-        raise ValueError(f"weight_floor must be finite and > 0, got {weight_floor}")
-    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
-        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
-    if not (np.isfinite(min_slope) and min_slope > 0):
-        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+    _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
 
     n_frames = len(flist)
     if sampling == "bracket":
@@ -336,6 +329,59 @@ def calibrate_debevec(
         solve_smoothness = smoothness * np.sqrt(2.0 / n_frames)
     else:
         raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
+    return _fit_samples(samples, times, ties, sampling, solve_smoothness, smoothness, n_samples, weight_floor,
+                        extrapolation_span, min_slope, flist[0].shape, clip_radius)
+
+def calibrate_debevec_histograms(
+    histograms: NDArray[np.integer] | NDArray[np.floating],
+    times_s: Sequence[float] | NDArray[np.floating],
+    image_size: tuple[int, int],
+    smoothness: float = 4.0,
+    n_samples: int = 512,
+    *,
+    weight_floor: float = 1.0,
+    extrapolation_span: int = 8,
+    min_slope: float = 1e-4,
+) -> ResponseCurve:
+    """:func:`calibrate_debevec` (``sampling="bracket"``) from per-frame code histograms ``(C, P, 256)``.
+
+    The whole-bracket sampler reads nothing but the frames' histograms (Grossberg & Nayar 2003), so this
+    is the same fit as from the frames; and histograms of many brackets of one exposure series, summed,
+    fit one curve to all their scenes at once (:func:`calib.sampling.samples_from_cdfs`): a fleet's
+    calibration reduced to 3 × P × 256 counts per bracket. ``image_size`` is recorded in the summary.
+    """
+    h = np.asarray(histograms, dtype=np.float64)
+    if h.ndim != 3 or h.shape[2] != N_CODES or h.shape[0] not in (1, 3) or h.shape[1] < 2:
+        raise ValueError(f"histograms must be (C, P, 256) with C 1 or 3 and P >= 2 frames, got {h.shape}")
+    if not np.isfinite(h).all() or (h < 0).any() or (h.sum(axis=2) <= 0).any():
+        raise ValueError("histograms must be finite counts >= 0, every frame with some pixels")
+    times = _validate_times(times_s, h.shape[1])
+    _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
+    cdfs = np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True)
+    samples = samples_from_cdfs(cdfs, n_samples)
+    shape = (int(image_size[0]), int(image_size[1])) + (() if h.shape[0] == 1 else (3,))
+    return _fit_samples(samples, times, h.shape[1] - 1, "bracket", smoothness, smoothness, n_samples,
+                        weight_floor, extrapolation_span, min_slope, shape)
+
+
+def _check_params(smoothness: float, weight_floor: float, extrapolation_span: int, min_slope: float) -> None:
+    if not (np.isfinite(smoothness) and smoothness > 0):
+        raise ValueError(f"smoothness must be finite and > 0, got {smoothness}")
+    if not (np.isfinite(weight_floor) and weight_floor > 0):
+        raise ValueError(f"weight_floor must be finite and > 0, got {weight_floor}")
+    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
+        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
+    if not (np.isfinite(min_slope) and min_slope > 0):
+        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+
+
+def _fit_samples(
+    samples: NDArray[np.uint8], times: NDArray[np.float64], ties: int, sampling: str, solve_smoothness: float,
+    smoothness: float, n_samples: int, weight_floor: float, extrapolation_span: int, min_slope: float,
+    shape: tuple[int, ...], clip_radius: int = 8,
+) -> ResponseCurve:
+    """The solve of :func:`calibrate_debevec` on its samples ``(C, N, P)`` (``ties`` code differences per row)."""
+    n_frames = len(times)
     n = samples.shape[1]
     if n * ties < N_CODES - 1:
         raise ValueError(
@@ -384,7 +430,6 @@ def calibrate_debevec(
     if n_ch == 1:
         g_all = np.repeat(g_all, 3, axis=0)
         unconstrained = np.repeat(unconstrained, 3, axis=0)
-    shape = flist[0].shape
     return ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,

@@ -39,7 +39,7 @@ from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
 __all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
-           "quantile_tuples", "sample_grossberg", "sample_pairs"]
+           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs"]
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
 PAIR_PIXEL_BUDGET = 3_000_000
@@ -208,10 +208,22 @@ def sample_grossberg(
         raise ValueError(f"n_samples must be an integer, got {n_samples!r}")
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-    flist, cdfs = _checked_cdfs(frames, mask, cdfs)
+    _, cdfs = _checked_cdfs(frames, mask, cdfs)
+    return samples_from_cdfs(cdfs, n_samples)
+
+
+def samples_from_cdfs(cdfs: NDArray[np.float64], n_samples: int = 512) -> NDArray[np.uint8]:
+    """:func:`sample_grossberg` from the cumulative histograms ``(C, P, 256)`` alone.
+
+    The histograms are all the sampler reads, and the histograms of several brackets of one exposure
+    series add up to the histogram of one bracket of all their scenes side by side (each frame's
+    pixels are the union of theirs, every scene point keeps its codes): so many brackets, reduced to
+    their counts (:func:`merge_cl.histogram.code_histograms`) wherever they are, summed and
+    normalised here, give one sample set for one solve.
+    """
     tuples = [_channel_tuples(cdfs[c]) for c in range(cdfs.shape[0])]
     n = min(int(n_samples), min(t.shape[0] for t in tuples))
-    n_frames = len(flist)
+    n_frames = cdfs.shape[1]
     if n == 0:
         return np.zeros((len(tuples), 0, n_frames), dtype=np.uint8)
     out = np.empty((len(tuples), n, n_frames), dtype=np.uint8)

@@ -174,6 +174,10 @@ def _sensor_noise(pixels, times, inverse):
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.from_archive:
+        from ..batch.calibrate_archive import run_from_archive
+
+        return run_from_archive(args)
     import numpy as np
 
     from merge_cl.noise import MAX_NOISE_MISFIT
@@ -282,6 +286,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("calibrate", help="recover a camera's response curve and store it")
     c.add_argument("--camera", metavar="URI", help="camera to capture a calibration bracket from")
     c.add_argument("--from", dest="from_files", nargs="+", metavar="FRAME", help="calibrate from these frames")
+    c.add_argument("--from-archive", nargs="+", metavar="SOURCE",
+                   help="one curve from every bracket of these archives (as hdrcap reprocess reads them), "
+                        "reduced on a Dask cluster")
     c.add_argument("--times", nargs="+", metavar="T", help="exposure times for --from (default: EXIF)")
     c.add_argument("--camera-id", metavar="NAME", help="identity for --from: MAKE/MODEL/SERIAL or a free name")
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
@@ -297,4 +304,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--mask", metavar="FILE", help="image of the frames' size: only its non-zero pixels are used")
     c.add_argument("--mask-colour", action="append", metavar="R,G,B",
                    help="leave out pixels of exactly this colour in any frame (repeatable; memorial: 0,0,255)")
+    from .reprocess import add_engine_options
+
+    add_engine_options(c)  # --workers, --scheduler, --gap, --json: for --from-archive
     c.set_defaults(func=run)

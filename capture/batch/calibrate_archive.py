@@ -1,0 +1,77 @@
+"""``hdrcap calibrate --from-archive SOURCE… --camera-id ID``: one curve from an archive's brackets,
+reduced to histograms on the cluster (:mod:`.fleet`), solved once, stored with the archive's summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+
+from ..errors import EXIT_OK, UserError
+
+__all__ = ["run_from_archive"]
+
+
+def _check(args: argparse.Namespace) -> None:
+    if args.camera is not None or args.from_files:
+        raise UserError("give --from-archive, --from or --camera, only one of them")
+    if not args.camera_id:
+        raise UserError("--from-archive needs --camera-id NAME (the camera the archive's curve is stored for)")
+    if args.method != "debevec" or args.sampling not in (None, "bracket") or args.mask or args.mask_colour:
+        raise UserError("--from-archive solves Debevec & Malik from the brackets' histograms: --method debevec, "
+                        "bracket sampling, no --mask")
+
+
+def run_from_archive(args: argparse.Namespace) -> int:
+    from calib.store import CalibrationStore, CameraKey
+
+    from .engine import cluster_client, dashboard, map_brackets
+    from .fleet import bracket_histograms, solve_fleet
+    from .progress import Progress
+    from .sources import describe, read_sources
+
+    _check(args)
+    key = CameraKey.parse(args.camera_id)
+    specs = read_sources(args.from_archive, gap_s=args.gap)
+    reduced = []
+    with cluster_client(args.workers, args.scheduler, args.cl_device) as client:
+        where = dashboard(client)
+        if not args.json:
+            print(f"{len(specs)} bracket(s) to reduce; dashboard: {where or 'not served (install bokeh for it)'}",
+                  file=sys.stderr)
+        progress = Progress(len(specs), enabled=not args.json)
+        try:
+            for spec, r, error in map_brackets(client, bracket_histograms, specs, prefix="histograms"):
+                if r is None:
+                    from .fleet import BracketHistograms
+
+                    r = BracketHistograms(spec.key, "failed", error, worker="")
+                reduced.append(r)
+                progress.update(r.status)
+        finally:
+            progress.close()
+    try:
+        curve, used, skipped = solve_fleet(reduced)
+    except ValueError as exc:
+        failed = [r for r in reduced if r.status == "failed"]
+        first = f" (first: {failed[0].key}: {failed[0].reason})" if failed else ""
+        raise UserError(f"--from-archive: calibration (debevec): {' '.join(str(exc).split())}{first}") from None
+    failed = [r for r in reduced if r.status == "failed"]
+    curve.summary["archive"] = {"sources": list(args.from_archive), **describe(specs),
+                                "brackets_used": len(used), "brackets_skipped": len(skipped),
+                                "brackets_failed": len(failed)}
+    with CalibrationStore(args.store) as store:
+        cid = store.add_curve(key, curve, {})
+        where_store = store.path
+    if args.json:
+        print(json.dumps({"curve_id": cid, "camera": str(key), "store": str(where_store),
+                          "residual": curve.residual, "summary": curve.summary,
+                          "brackets": [{k: v for k, v in asdict(r).items() if k != "histograms"}
+                                       for r in reduced]}, indent=1, default=str))
+    else:
+        print(f"stored curve {cid} for {key} in {where_store} (method debevec, histograms of {len(used)} "
+              f"bracket(s) summed, residual {curve.residual:.4g})")
+        for r in skipped + failed:
+            print(f"  {r.status} {r.key}: {r.reason}")
+    return EXIT_OK
