@@ -16,6 +16,7 @@ import glob
 import hashlib
 import json
 import os
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,6 +29,11 @@ __all__ = ["MergeSettings", "Outcome", "merge_bracket", "output_paths", "run_bra
 
 #: Bumped when the merge itself changes what it makes of the same frames and settings.
 DIGEST_VERSION = "hdrcap-reprocess-1"
+
+#: One merge at a time per worker process: its tasks share the process's one OpenCL queue and kernel
+#: objects (:mod:`merge_cl.context`), whose arguments are set per launch. A worker with several threads
+#: still reads and hashes brackets concurrently.
+_MERGE_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -193,7 +199,8 @@ def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previo
     try:
         frames, times = _frames_and_times(spec)
         warnings: list[str] = []
-        result = merge_bracket(frames, times, settings, warnings.append)
+        with _MERGE_LOCK:
+            result = merge_bracket(frames, times, settings, warnings.append)
     except (FrameReadError, ValueError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
     try:

@@ -1,0 +1,151 @@
+"""`hdrcap reprocess` throughput: brackets/s with 1 and 2 local workers against a sequential loop of
+`hdrcap merge` (one process per bracket, as a shell loop runs it), in the same run; peak memory per
+worker; and the scheduler's overhead per task (no-op tasks through the same submission path).
+
+    python bench/reprocess.py                      # 12 MP × 5 frames, 8 brackets (the issue's figure)
+    python bench/reprocess.py --width 640 --height 480 --brackets 6   # a quick run
+
+The frames are one simulated bracket (``sim://…&cache=1``) saved as 8-bit PNG and linked under a name
+per bracket, so every bracket reads and decodes its own files. Every engine merges with the same
+curve (the simulator's true one), so the timings compare the same work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from capture.batch.engine import cluster_client, map_brackets, run_batch  # noqa: E402
+from capture.batch.run_catalog import FILE_NAME, RunCatalog  # noqa: E402
+from capture.batch.sources import BracketSpec, read_sources  # noqa: E402
+from capture.batch.task import MergeSettings  # noqa: E402
+
+
+def make_archive(folder: Path, width: int, height: int, frames: int, brackets: int) -> tuple[Path, Path]:
+    from capture.bracket import capture_bracket, plan_bracket
+    from capture.sim import SimCamera
+    from capture.sim.response import inverse_response
+
+    cam = SimCamera(width=width, height=height, curve="filmic", seed=1, cache=True)
+    br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, frames, cam.supported_exposures_s()))
+    src = []
+    for j, f in enumerate(br.frames):
+        p = folder / f"src_f{j}.png"
+        cv2.imwrite(str(p), cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        src.append(p)
+    times = " ".join(repr(float(t)) for t in br.times_s)
+    rows = []
+    for i in range(brackets):
+        names = []
+        for j, p in enumerate(src):
+            q = folder / f"b{i:03d}_f{j}.png"
+            os.link(p, q)
+            names.append(q.name)
+        rows.append(",".join(names) + f",times={times}")
+    listing = folder / "archive.csv"
+    listing.write_text("\n".join(rows) + "\n")
+    curve = folder / "curve.npy"
+    np.save(curve, inverse_response("filmic"))
+    return listing, curve
+
+
+def merge_loop(specs: list[BracketSpec], curve: Path, out: Path) -> float:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    t0 = time.perf_counter()
+    for s in specs:
+        subprocess.run([sys.executable, "-m", "capture.cli", "merge", *s.frames, "--times",
+                        *map(repr, s.times_s), "--curve", str(curve), "-o", str(out / f"{s.key}.exr")],
+                       check=True, env=env, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _noop(spec: BracketSpec) -> str:
+    return spec.key
+
+
+def reprocess(specs: list[BracketSpec], settings: MergeSettings, out: Path, workers: int) -> dict:
+    t0 = time.perf_counter()
+    with cluster_client(workers=workers) as client:
+        client.run(lambda: None)  # the workers are up and set up (plugin ran)
+        started = time.perf_counter() - t0
+        catalog = RunCatalog(out / FILE_NAME)
+        catalog.start("bench", [], {})
+        t1 = time.perf_counter()
+        outcomes = run_batch(client, specs, settings, out, catalog)
+        run_s = time.perf_counter() - t1
+        catalog.close()
+        rss = client.run(_peak_rss_mb)
+        noop = [BracketSpec(f"noop{i}", ()) for i in range(400)]
+        t2 = time.perf_counter()
+        for _ in map_brackets(client, _noop, noop, prefix="noop"):
+            pass
+        per_task_ms = (time.perf_counter() - t2) / len(noop) * 1e3
+    assert all(o.status == "written" for o in outcomes), [o.reason for o in outcomes if o.status != "written"]
+    return {"workers": workers, "startup_s": round(started, 2), "run_s": round(run_s, 2),
+            "brackets_per_s": round(len(specs) / run_s, 3), "peak_rss_mb_per_worker": sorted(rss.values()),
+            "scheduler_ms_per_task": round(per_task_ms, 2)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--width", type=int, default=4000)
+    ap.add_argument("--height", type=int, default=3000)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--brackets", type=int, default=8)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="hdrcap-bench-reprocess-"))
+    try:
+        listing, curve = make_archive(tmp, args.width, args.height, args.frames, args.brackets)
+        specs = read_sources([str(listing)])
+        settings = MergeSettings(inverse_response=np.load(curve), curve_label=str(curve))
+        results = {"size": f"{args.width}x{args.height}x{args.frames}", "brackets": len(specs),
+                   "cores": os.cpu_count()}
+        for name in ("loop", "w1", "w2"):  # fresh output folders: every engine writes every map
+            out = tmp / f"out_{name}"
+            out.mkdir()
+            if name == "loop":
+                s = merge_loop(specs, curve, out)
+                results["merge_loop"] = {"run_s": round(s, 2), "brackets_per_s": round(len(specs) / s, 3)}
+            else:
+                results[f"reprocess_{name[1]}"] = reprocess(specs, settings, out, int(name[1]))
+        loop = results["merge_loop"]["brackets_per_s"]
+        one, two = results["reprocess_1"]["brackets_per_s"], results["reprocess_2"]["brackets_per_s"]
+        results["ratio_2_over_1"] = round(two / one, 3)
+        results["ratio_1_over_loop"] = round(one / loop, 3)
+        if args.json:
+            print(json.dumps(results, indent=1))
+        else:
+            print(f"{results['size']}, {len(specs)} brackets, {results['cores']} cores")
+            print(f"  hdrcap merge loop : {loop:.3f} brackets/s")
+            for n in (1, 2):
+                r = results[f"reprocess_{n}"]
+                print(f"  reprocess {n} worker(s): {r['brackets_per_s']:.3f} brackets/s (start-up {r['startup_s']} s, "
+                      f"peak RSS per worker {', '.join(f'{m:.0f}' for m in r['peak_rss_mb_per_worker'])} MB, "
+                      f"scheduler {r['scheduler_ms_per_task']} ms/task)")
+            print(f"  2 workers / 1 worker: {results['ratio_2_over_1']:.2f}×; 1 worker / merge loop: "
+                  f"{results['ratio_1_over_loop']:.2f}×")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
