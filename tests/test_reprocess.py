@@ -198,3 +198,20 @@ def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, cl
         assert read_radiance(path)[0].shape == (120, 160, 3)
     assert not list(out.rglob("*.tmp*"))  # no half-written file left
     catalog.close()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["reprocess", "{tmp}/nowhere", "--out", "{tmp}/o"], "nowhere: no such folder or bracket list"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o"], "list.csv: bracket 1: a bracket needs at least 2 frames"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--workers", "0"], "--workers 0: must be at least 1"),
+    (["reprocess", "{tmp}", "--out", "{tmp}/o"], "no bracket found"),
+    (["calibrate", "--from-archive", "{tmp}/list.csv"], "--from-archive needs --camera-id"),
+    (["calibrate", "--from-archive", "{tmp}/list.csv", "--camera-id", "x", "--method", "robertson"],
+     "--method debevec"),
+])
+def test_bad_input_is_one_line_before_any_cluster_starts(tmp_path, capsys, argv, message):
+    (tmp_path / "list.csv").write_text("only_one.png\n")
+    assert main([a.format(tmp=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not (tmp_path / "o").exists()  # nothing made

@@ -14,6 +14,9 @@ __all__ = ["run_from_archive"]
 
 
 def _check(args: argparse.Namespace) -> None:
+    from ..commands.reprocess import check_engine_options
+
+    check_engine_options(args)
     if args.camera is not None or args.from_files:
         raise UserError("give --from-archive, --from or --camera, only one of them")
     if not args.camera_id:

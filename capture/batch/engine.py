@@ -52,9 +52,7 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_
             raise UserError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
         cores = None
     else:
-        n = workers or os.cpu_count() or 1
-        if n < 1:
-            raise UserError(f"--workers {n}: must be at least 1")
+        n = workers if workers is not None else os.cpu_count() or 1
         cores = max(1, (os.cpu_count() or 1) // n)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0" if _dashboard_available() else None,

@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from ..batch.run_catalog import FILE_NAME, RunCatalog
     from ..batch.sources import read_sources
 
+    check_engine_options(args)
     settings = settings_from_args(args)
     specs = read_sources(args.sources, gap_s=args.gap)
     out = prepare_out(args.out)
@@ -93,6 +94,13 @@ def run(args: argparse.Namespace) -> int:
         print(closing_table(outcomes, progress.elapsed_s))
         print(f"run {run_id} recorded in {out / FILE_NAME}")
     return EXIT_USAGE if counts["failed"] else EXIT_OK
+
+
+def check_engine_options(args: argparse.Namespace) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers {args.workers}: must be at least 1")
+    if args.gap <= 0:
+        raise UserError(f"--gap {args.gap:g}: must be positive")
 
 
 def add_engine_options(p: argparse.ArgumentParser) -> None:
