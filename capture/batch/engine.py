@@ -64,6 +64,8 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_
     finally:
         client.close()
         if cluster is not None:
+            # a worker slow to exit (a loaded machine) is killed by its nanny: nothing is lost by then
+            logging.getLogger("distributed.nanny").setLevel(logging.ERROR)
             cluster.close()
 
 
