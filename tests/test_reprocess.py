@@ -169,6 +169,21 @@ def test_interrupted_run_resumes(archive, curve, tmp_path, client):
     catalog.close()
 
 
+def test_scheduler_option_joins_an_existing_cluster_with_progress_and_table(archive, curve, tmp_path, client,
+                                                                           capsys):
+    out = tmp_path / "re"
+    argv = ["reprocess", str(archive), "--out", str(out), "--scheduler", client.scheduler.address,
+            "--curve", str(curve), "--format", "hdr"]
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    assert "4 bracket(s) on 2 worker(s)" in cap.err and "4/4 brackets (4 written)" in cap.err
+    assert "written            4" in cap.out and "failed             0" in cap.out
+    assert len(list(out.rglob("*.hdr"))) == 4
+    # .hdr has no header attributes: the run catalog's digests tell the rerun the maps are current
+    assert main(argv) == 0
+    assert "skipped            4" in capsys.readouterr().out
+
+
 def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, client):
     base = read_sources([str(archive)])
     specs = [BracketSpec(f"copy{i}/{s.key}", s.frames, s.times_s) for i in range(3) for s in base]
