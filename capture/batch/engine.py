@@ -27,6 +27,14 @@ __all__ = ["cluster_client", "map_brackets", "run_batch"]
 log = logging.getLogger("hdrcap.batch")
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: ``taskset``, a batch job's allocation)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no affinity API (macOS)
+        return os.cpu_count() or 1
+
+
 def _dashboard_available() -> bool:
     import importlib.util
 
@@ -52,8 +60,8 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_
             raise UserError(f"--scheduler {address}: cannot reach the Dask scheduler ({exc})") from None
         cores = None
     else:
-        n = workers if workers is not None else os.cpu_count() or 1
-        cores = max(1, (os.cpu_count() or 1) // n)
+        n = workers if workers is not None else usable_cores()
+        cores = max(1, usable_cores() // n)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                dashboard_address=":0" if _dashboard_available() else None,
                                env=core_environment(cores), silence_logs=logging.ERROR)
