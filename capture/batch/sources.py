@@ -17,7 +17,6 @@ Only descriptions (paths, times) are made here; the frames are read by the worke
 from __future__ import annotations
 
 import csv
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -174,6 +173,3 @@ def describe(specs: list[BracketSpec]) -> dict[str, object]:
             "first": times[0] if times else None, "last": times[-1] if times else None,
             "cameras": sorted({s.camera for s in specs if s.camera})}
 
-
-def spec_json(spec: BracketSpec) -> str:
-    return json.dumps({"frames": list(spec.frames), "times_s": spec.times_s})
