@@ -218,4 +218,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from report import exit_published  # writes this run's tables into docs/benchmarks.md
+
+    exit_published("scaling", main)
