@@ -20,9 +20,9 @@ Choices: pairs are frames adjacent in exposure time (they overlap most);
 channel, with ``hi`` 245 and ``lo`` by default the first code (at least 10)
 whose relative exposure through the curve reaches ``LOW_SIGNAL`` (2 %) of
 that at ``hi`` — the toe, where a step of one code is a large ratio (and a
-film scan's fog sits), says more about noise than about the curve (codes from
-10 on gave memorial 1.66 stops RMS with its own curve; from the 2 % code on,
-0.21); co-location uses the alignment offsets (OpenCV's
+film scan's fog sits), says more about noise than about the curve (a film
+scan checked from code 10 on disagrees with its own curve several times more
+than from the 2 % code on); co-location uses the alignment offsets (OpenCV's
 convention, as :func:`merge_cl.align.align_mtb` returns them: the translation
 that lines a frame up with the reference); frames larger than ``max_pixels``
 are visited on a regular stride grid.  Every pixel with the same pair of codes

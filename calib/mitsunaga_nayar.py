@@ -38,18 +38,17 @@ Choices where the paper is silent:
   (default ``1e-7``) or after ``max_iter`` rounds (default 100).
 * **Exponential ambiguity** (Grossberg & Nayar 2003): the data determine
   curve and ratios only up to ``I -> I^gamma, R -> R^gamma``; left free, the
-  iteration drifts along it (measured: all ratios 20–55 % off on the
-  simulated camera).  After every update the ratios are rescaled so that
+  iteration drifts along it, far from the true ratios.  After every update the ratios are rescaled so that
   their geometric mean equals the nominal ratios' one: the *relative* ratios
   are estimated, the total span of the bracket is taken from the nominal
-  times (off by 0.6 % per ratio for marked 1/4 … 1/1000 vs true 1/4 … 1/1024).
+  times (a camera's rounded marks are off by a fraction of a per cent per ratio).
 * **Times**: ``summary["times_s_estimated"]`` are the estimated ratios chained
   from the shortest frame, scaled so that their geometric mean equals the
   nominal one (only ratios are knowable).  ``summary["ratios_nominal"]`` and
   ``summary["ratios_estimated"]`` list ``t_{q+1} / t_q`` (> 1) per pair in
   increasing-exposure order.
-* **Where it cannot work** (measured, not fixed): on ``memorial`` (16 film
-  scans 1 stop apart) every order 1..10 is refused as not positive and
+* **Where it cannot work**: on film scans (Debevec's memorial, 16 scans
+  1 stop apart) every order 1..10 is refused as not positive and
   increasing over the constrained codes 5..250.  Cause: the fit minimises
   *absolute* errors of ``I`` in linear exposure, so codes whose exposure is a
   small fraction of ``I(1)`` (film's toe spans several stops below code 50)
@@ -59,8 +58,8 @@ Choices where the paper is silent:
 * **Curve**: ``I(z / 255)`` at the constrained codes, continued outwards with
   the polynomial itself while it stays positive and strictly increasing (the
   paper's model spans ``M`` in 0..1; a log-linear extrapolation from codes
-  5..12 instead put a linear camera's codes 1..4 up to 0.4 stop off, and
-  the merged radiance 0.10 stop RMS off the truth instead of 0.05);
+  5..12 instead puts a linear camera's lowest codes far off, and doubles the
+  merged radiance's error);
   beyond that, and at codes no sample constrains, filled / extrapolated in
   ``ln I`` as in :mod:`calib.debevec`, then made strictly increasing
   (isotonic regression); normalised so that code 128 is 1.  Codes outside the

@@ -35,21 +35,16 @@ implementation differs, all deliberate:
   longest unclipped exposure — the one whose code is nearest clipping —
   dominates every estimate.  On JPEG frames the codes next to a clipped area
   (ringing, 4:2:0 chroma bleeding from saturated neighbours) are not the
-  scene's: measured on the simulated camera (sRGB, JPEG quality 90), with
-  only 0/255 censored the normalised objective is 1000× that of the PNG
-  frames and the ML rounds *follow* that data to 0.40 stops RMS off the true
-  curve (green 0.38); censoring 239..254 and 1..2 brings the objective back
-  to the PNG level and the green channel to 0.013 stops (blue stays as far
-  off as Debevec's, 4:2:0 chroma).  On PNG frames the margin changes nothing
-  measurable.
+  scene's: with only 0/255 censored the ML rounds *follow* that data far
+  off the true curve; censoring 239..254 and 1..2 brings the objective back
+  to the level of lossless frames (blue stays as far off as Debevec's,
+  4:2:0 chroma).  On lossless frames the margin changes nothing measurable.
 * **Start**: the Debevec–Malik curve of the same bracket (``init="debevec"``,
   default) or the paper's linear ``I(z) = z / 128`` (``init="linear"``).
-  Measured on the simulated camera (tests/test_calibration.py): brackets 2
-  stops apart split the codes into chains ``m, 4m, 16m …`` that the ML
-  objective couples only through sub-code overlaps, so the plain iteration's
-  leading eigenvalue gap is ~2e-5 — from a linear start 2000 rounds leave it
-  0.05–0.08 stops RMS off the truth, and its exact fixed point is 0.1–0.2
-  stops off.  A good start plus the prior below makes the rounds refinements.
+  Brackets 2 stops apart split the codes into chains ``m, 4m, 16m …`` that
+  the ML objective couples only through sub-code overlaps, so the plain
+  iteration's leading eigenvalue gap is tiny: from a linear start thousands
+  of rounds leave it visibly off the truth, and so is its exact fixed point.  A good start plus the prior below makes the rounds refinements.
 * **Smoothness prior** (a deviation from the paper, like Debevec's lambda):
   after each ``I(m)`` update, ``ln I`` is replaced by the minimiser of
   ``sum_m c_m (g_m - ln I_m)^2 + smoothness^2 sum (second differences of g)^2``
@@ -61,11 +56,9 @@ implementation differs, all deliberate:
   smoothness prior — also stops), or after ``max_iter`` rounds (default 100);
   the rounds and whether the threshold was reached are reported in
   ``params``.  A criterion on the change of ``ln I`` (the previous one) never
-  fired: the iteration has modes that contract by ~0.9995 per round
-  (measured), so ``ln I`` creeps by ~4e-5 per round for thousands of rounds
-  while the objective has stopped improving (relative decrease < 1e-4 after
-  5 rounds on the simulated PNG bracket) and the curve's error does not
-  change.  A capped run still returns its current estimate.
+  fired: the iteration has modes that contract very slowly, so ``ln I``
+  creeps for thousands of rounds while the objective has stopped improving
+  and the curve's error does not change.  A capped run still returns its current estimate.
 * **Overlap**: a tuple with a single code in ``lo..hi`` is reproduced
   exactly by its own ``E_i`` whatever ``I`` is (``t_j E_i = I(z_ij)``), so it
   carries no information and, kept in the ``I(m)`` update, only pulls ``I(m)``

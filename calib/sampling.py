@@ -84,7 +84,7 @@ def channel_histograms(frame: NDArray[np.uint8], mask: NDArray[np.bool_] | None 
     would break the correspondence-free property under hand shake (frames
     shifted against each other would sample different scene rows).  Without
     a mask the counts come from :func:`merge_cl.histogram.code_histograms`
-    (an OpenCL kernel, ~3× faster than OpenCV's ``calcHist`` on a CPU device); with one,
+    (an OpenCL kernel, faster than OpenCV's ``calcHist`` on a CPU device); with one,
     from ``calcHist`` with that mask.
     """
     if mask is None:
@@ -129,7 +129,7 @@ def bracket_cdfs(frames: Sequence[NDArray[np.uint8]], mask: NDArray[np.bool_] | 
     """Cumulative histogram of every frame and channel, ``(C, P, 256)``: ``F_j(z)`` of Grossberg &
     Nayar 2003, the only thing :func:`sample_grossberg` and :func:`quantile_tuples` read from the
     frames. Computed once, it can be passed to both (``cdfs=``): the histograms are nearly all of a
-    calibration's cost (12 MP × 5 frames: ~45 ms with the OpenCL kernel, ~150 ms with ``calcHist``).
+    calibration's cost.
     """
     return _checked_cdfs(frames, mask)[1]
 
@@ -365,8 +365,7 @@ def sample_pairs(
     that the scene would have clipped read 230–254, and in a histogram they
     are indistinguishable from real highlights, so the quantile
     correspondence of :func:`sample_grossberg` is wrong at the top of every
-    frame that clips (bench/NOTES.md item 43: 0.12 stops RMS on a simulated
-    JPEG bracket, the top of the curve 0.6–0.9 stops high). Leaving those
+    frame that clips (the top of the curve comes out too steep). Leaving those
     pixels out of both frames of the pair keeps the two histograms over one
     pixel set, so it needs the frames registered (``offsets`` from
     :func:`merge_cl.align.align_mtb`, or ``None`` for a tripod bracket): it is

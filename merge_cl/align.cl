@@ -14,8 +14,8 @@
  */
 
 /* Vector loads and stores.  PoCL lowers vload16 / vstore16 on an arbitrary
- * pointer to element-wise accesses (measured: three uchar16 vloads per 16 RGB
- * pixels 9 ms per 12 MP frame, the same loads through a uchar16 pointer 3 ms).
+ * pointer to element-wise accesses (three uchar16 vloads per 16 RGB pixels are
+ * several times slower than the same loads through a uchar16 pointer).
  * Built with -DALIGNED16 (the host does so only when every row these kernels
  * touch starts on a 16-byte boundary: width a multiple of 16 and an aligned
  * frame) the accesses go through vector pointers. */
@@ -113,7 +113,7 @@ inline void pack_row(__global const uchar *row, __global uint *bo, __global uint
  * with swizzles, grey computed on even/odd bytes as ushort8 (54+183+19 = 256,
  * so 54 R + 183 G + 19 B <= 65280 fits), even + odd grey of a row is the
  * horizontal half of the 2x2 sum.  Operators only besides vload/vstore
- * (PoCL's builtins are out-of-line calls, bench/NOTES.md).  Exact: the integer
+ * (PoCL's builtins are out-of-line calls).  Exact: the integer
  * formulas of grey_of and downsample (tests/test_align.py compares levels,
  * histograms and bitmaps with numpy). */
 #define RP 8
@@ -240,7 +240,7 @@ inline uchar64u grey64(__global const uchar *p, ushort32u *pair)
  * the frame.  Level 0 itself is not stored.  A one-level pyramid passes a
  * scratch g1.  Global size ceil(ceil(H/2) / RP), local size 1.  (Packing level
  * 1's row here too, from cache right after it is written, cost the pass as much
- * as the separate pack launch it saved: 2.4 ms per bracket both ways.) */
+ * as the separate pack launch it saved.) */
 __kernel void grey_pyr_pack(__global const uchar *rgb,
                             __global uchar *g1,
                             __global uint *bits, const ulong bstride,

@@ -2,124 +2,19 @@
 
 After G. Ward, "Fast, Robust Image Registration for Compositing High Dynamic
 Range Photographs from Hand-Held Exposures", J. Graphics Tools 8(2), 2003.
-Integer translations only.  ``tests/reference_mtb.py`` is a plain-numpy
-implementation of exactly this algorithm; the OpenCL path must give identical
-offsets.
+Integer translations only (sub-pixel and rotation refinement:
+:mod:`merge_cl.registration`). Two changes to Ward's algorithm: both frames of
+a pair are thresholded at one shared percentile chosen where neither is
+clipped (the median is meaningless for far exposures), and candidates are
+scored per valid bit (a raw XOR count favours large shifts). Every frame is
+aligned directly to the reference unless ``chain=True``.
 
-Algorithm
----------
-1. **Grey**: ``g = (54 R + 183 G + 19 B) >> 8`` (H x W uint8 input is taken as
-   grey already).
-2. **Pyramid**: ``L = max_bits`` levels (``max_bits=6`` -> offsets up to +-63 px,
-   as OpenCV's ``AlignMTB``), fewer if the coarsest level would have a side
-   under :data:`MIN_COARSE_SIDE` pixels.  Level ``l+1`` is the 2 x 2 box average
-   of level ``l``, ``(a+b+c+d+2) >> 2`` (rounded half up), size
-   ``(h // 2, w // 2)`` (an odd last row/column is dropped).  Ward, and OpenCV,
-   decimate instead; averaging keeps fine texture from aliasing.
-3. **Shared percentile (fix 1)**: Ward thresholds each frame at its own median,
-   which is meaningless when the median is clipped in one frame (the far
-   exposures of a bracket).  For each pair (reference ``a``, moving frame
-   ``b``) we take ``lo_f = P(g <= CLIP_LO)`` and ``hi_f = P(g >= CLIP_HI)``
-   per frame (on the statistics level, below); the percentiles unclipped in both are
-   the interval ``(lo, hi) = (max(lo_a, lo_b), 1 - max(hi_a, hi_b))`` and we use
-   ``p = clamp(0.5, lo + (hi-lo)/4, hi - (hi-lo)/4)``, i.e. the median pulled
-   into the middle half of that interval.  If the interval is empty
-   (``hi <= lo``, pairs ~8+ stops apart) ``p = 0.5`` (Ward's plain median,
-   which measured better there than any point of the empty interval) and a
-   warning is logged.
-   **Per level**, each frame's threshold is the p-th percentile of *that
-   level's* grey histogram: the smallest ``t`` with ``#(g <= t) >= p * n`` —
-   except levels 0 and 1, which take the *statistics sample*'s: every k-th row
-   of level 1 (level 0 for a one-level pyramid), ``k = max(1, rows //
-   STAT_ROWS)`` (:func:`stat_row_step`; every row below 256 rows of level 1,
-   every 11th at 12 MP: 137 rows, 274 k pixels); the clip fractions and the
-   mean grey come from it too. Level 1 is the 2×2 average of level 0, so its
-   percentiles are those of the same grey distribution; the rows are a sample
-   of it large enough that a percentile moves by well under one grey level.
-   What it buys: the statistics read only 1/(2k) of each RGB frame, so the
-   one full pass after them already knows every level-0 threshold and packs
-   the level-0 bitmaps straight from RGB — no level-0 grey image is written or
-   read back (12 MP × 5: the pass 21 → 13 ms and level-0 packing, 8.5 ms, gone).
-   Measured: offsets unchanged on the simulated and real brackets of the tests
-   (``bench/accuracy.py``).
-4. **Bitmaps**: threshold bit ``g > t``; valid bit ``|g - t| > exclude_range``
-   (outside the exclusion band), packed 32 pixels per uint32 word along rows.
-5. **Search**: at the coarsest level start from (0, 0); at each level double
-   the estimate from the coarser level and test the 9 candidates
-   ``(dx+i, dy+j)``, ``i, j`` in ``{-1, 0, 1}``.
-6. **Score (fix 2)**: a raw XOR count favours large shifts (less overlap), so
-   ``score = disagreeing / valid`` where *valid* bits are inside the overlap
-   of both bitmaps and outside both exclusion bands.  A candidate is
-   admissible if its valid count is > 0 and at least half the largest valid
-   count among the 9.  Best = lowest score (compared exactly as fractions),
-   then smaller ``|dx| + |dy|``, then candidate order (``j`` then ``i``,
-   each -1, 0, 1).  No admissible candidate keeps the doubled estimate.
-7. **Report**: offset ``(dx, dy)`` to apply to the frame, OpenCV's shiftMat
-   convention ``shifted(x+dx, y+dy) = frame(x, y)``; the reference gets
-   (0, 0).  ``disagreement`` = disagreeing / valid bits at the chosen offset at
-   level 0 (evaluated against the reference also in chain mode);
-   ``confidence = 1 - disagreement``.  A warning on the ``hdrcap.align``
-   logger when disagreement > :data:`POOR_DISAGREEMENT` (0.25; unrelated
-   images give ~0.5, a true match of far exposures 0.02 - 0.15) or when the
-   valid bits are fewer than :data:`MIN_VALID_FRACTION` of the pixels.
-
-Reference frame: ``reference`` if given, else the middle (index ``n // 2``) of
-the frames sorted by exposure time when ``times`` are given, else by mean grey
-level (stable sort, ties by input index).
-
-Direct vs chained
------------------
-``chain=False`` (default) aligns every frame directly to the reference;
-``chain=True`` aligns each frame to its neighbour one step closer to the
-reference in the exposure order and sums the offsets (disagreement is still
-measured directly against the reference).  Measured with
-``bench/bench_align.py:compare_chain`` on the synthetic brackets of
-``tests/test_align.py`` (7 frames, 1:1e5 scene, shifts up to +-12 px,
-640 x 480, seeds 100-119, 120 offsets per row):
-
-=============  ==========  ==========
-stops apart    direct      chained
-=============  ==========  ==========
-2              120 / 120   120 / 120
-3              119 / 120   120 / 120
-=============  ==========  ==========
-
-Direct stays the default: it is as good at the 2-stop spacing the daemon
-uses, and a chained link error propagates into every frame beyond it;
-chaining helps only when the far pairs are ~9 stops from the reference.
-
-Timing (this 2-core VM, PoCL CPU device, shared with other jobs): 4000 x 3000
-RGB, 5 frames, ``align_mtb`` 31-34 ms on its own and 43-47 ms in
-``bench/run.py``'s runs, interleaved with OpenCV's ``AlignMTB`` (cvtColor +
-calculateShift per frame: 683-742 ms there, 0.84-1.1 s in a fresh process);
-56 ms at session 7's start. Kernel time: grey_pyr_pack ~13 ms (5 launches),
-score9 ~5 ms (6), pack ~3 ms (5), stat_hist ~2 ms (5), histogram ~2 ms (4),
-downsample ~2 ms (4). See bench/NOTES.md.
-
-OpenCL layout
--------------
-``align.cl``: ``stat_hist`` (the statistics rows of an RGB frame: grey, the
-2x2 level 1 and its histogram; private per-item histograms, partial rows
-summed on the host), ``grey_pyr_pack`` (RGB -> grey -> the 2x2 level 1 and
-the level-0 bitmaps at the frame's thresholds in one read of the frame, 64
-pixels per step: the three channels gathered by byte shuffles, the bits by one
-multiply per 64 compare bytes), ``downsample`` (further levels, and level 1
-of grey input), ``histogram`` (those levels' histograms), ``pack`` (threshold
-and valid words of levels 1 and up, and of a grey frame's level 0),
-``score9`` (the 9 candidates of every pair of a level, per-row partial sums
-reduced on the host).  Each pyramid level of a bracket from 1 up is one
-device buffer (a 4096-byte-aligned slot per frame), so ``downsample``,
-``histogram``, ``pack`` and ``score9`` take one launch per level for all
-frames and pairs, and the pairs are searched in lockstep: 29 launches for
-five frames (117 before; PoCL's ~80 us between launches was ~10 ms of 57);
-``pack`` packs each frame row at all the thresholds the pairs need from one
-read (the reference has one per pair). Kernels use
-operators only besides vload/vstore: PoCL's ``abs_diff`` and ``popcount``
-are out-of-line calls, and replacing them (band test as two compares, SWAR
-popcount) made pack and score9 ~3-4x faster (bench/NOTES.md).  Frames are uploaded once as
-``USE_HOST_PTR`` buffers (zero-copy on PoCL's CPU device); only histograms
-and 18 counters per row and pair come back.  Device buffers are cached per frame size
-across calls (the daemon aligns a bracket every few seconds).
+Offsets follow OpenCV's shiftMat convention, ``shifted(x+dx, y+dy) =
+frame(x, y)``; the reference gets (0, 0). ``tests/reference_mtb.py`` is a
+plain-numpy implementation of exactly this algorithm, and the OpenCL path
+must give identical offsets. The algorithm step by step, the reference-frame
+rule, direct against chained alignment and the kernels' layout (``align.cl``)
+are in docs/design.md, "Alignment: median threshold bitmaps".
 """
 
 from __future__ import annotations
@@ -157,7 +52,7 @@ _LOCAL = 4  # work-group size of the one-item-per-row kernels
 _FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_pack work-item, rows per stat_hist work-item (RP in align.cl)
 STAT_ROWS = 128
 """The statistics level is sampled every ``max(1, rows // STAT_ROWS)``-th row (see :func:`stat_row_step`)."""
-_DS_LOCAL = 8  # work-group size of downsample along a row (PoCL's choice for 63 items: 1.46 ms, 8: 0.63)
+_DS_LOCAL = 8  # work-group size of downsample along a row (faster than PoCL's own choice for a row of 63 items)
 
 
 def _rows(h: int) -> tuple[int]:
@@ -298,7 +193,7 @@ class _Kernels:
         aligned = program("align.cl", "-DALIGNED16")
         i32, u32, u64 = np.int32, np.uint32, np.uint64
         # stat_hist per (rows aligned, statistics on level 0: a one-level pyramid), each build made on
-        # first use (a program load costs ~60 ms even from PoCL's cache)
+        # first use (a program load is costly even from PoCL's cache)
         self.stat_hist_for = _StatBuilds()
         self.grey_pyr_pack = {}
         for al, prog in ((False, prg), (True, aligned)):

@@ -7,7 +7,7 @@
 
 /* log2 and exp2 from arithmetic and bit operations only. PoCL's log2/exp2
  * are out-of-line library calls, and a call in the body stops the work-item
- * loop from being vectorised (bench/NOTES.md). x > 0 finite (normal or not):
+ * loop from being vectorised. x > 0 finite (normal or not):
  *   log2 x = e + log2 m, m in [sqrt(1/2), sqrt 2), ln m = 2 atanh t,
  *   t = (m - 1) / (m + 1), |t| < 0.1716, series to t^9 (truncation < 4e-10);
  *   2^x = 2^n 2^f, n = round(x), |f| <= 1/2, Taylor of e^(f ln 2) to degree 7
@@ -57,7 +57,7 @@ inline float tm_exp(float x)
 
 /* tm_exp on vectors (the same operations lane by lane): tm_exp_8, tm_exp_16 -- the
  * merge kernels' exp; the short chain matters there: their two exps per pixel sit
- * on the critical path (bench/NOTES.md item 41). */
+ * on the critical path. */
 #define TM_EXP_VEC(N) \
 inline float##N tm_exp_##N(const float##N x) \
 { \

@@ -8,8 +8,8 @@
  *
  * Speed: four pixels a step, each into its own sub-histogram, so that runs of
  * equal codes (flat sky, clipped areas) do not chain each increment to the
- * store of the one before (store-to-load forwarding, ~5 cycles) — about one
- * increment per cycle per core on PoCL's CPU device (bench/NOTES.md item 39).
+ * store of the one before (store-to-load forwarding) — close to one
+ * increment per cycle per core on PoCL's CPU device.
  * Bytes are read one by one: unpacking vector loads costs more than the loads. */
 
 #ifndef CH

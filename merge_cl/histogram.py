@@ -5,12 +5,11 @@ response recovery reads from a bracket (Grossberg & Nayar 2003, "Determining
 the camera response from images: what is knowable?", IEEE TPAMI 25(11): the
 brightness transfer function between two exposures is the composition of one
 frame's cumulative histogram with the other's inverse).  At 12 MP × 5 frames
-× 3 channels that is 180 M increments, nearly all of a calibration's cost:
-OpenCV's ``calcHist`` takes ~150 ms for them on two cores (one histogram per
-call, ~1.7 ns per increment per core: runs of equal codes chain each
-increment to the store before it), the kernel of ``histogram.cl`` ~40 ms
-(three channels from one read, four sub-histograms per channel;
-bench/NOTES.md item 39).
+× 3 channels that is 180 M increments, nearly all of a calibration's cost.
+OpenCV's ``calcHist`` counts one histogram per call, and runs of equal codes
+chain each increment to the store before it; the kernel of ``histogram.cl``
+counts three channels from one read into four sub-histograms per channel
+(docs/benchmarks.md compares the two).
 
 Arrays in, arrays out.  On a CPU device the frames are read in place
 (``USE_HOST_PTR``); elsewhere (a GPU, where 12 KB of private counters per

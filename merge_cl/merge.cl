@@ -52,8 +52,8 @@
 #include "fastmath.cl"
 
 /* ln, exp and mix from operators only: PoCL's log, exp, mix, min and fmin
- * are out-of-line calls (a 16-bit 12 MP x 5 merge spent 54 % of its time in
- * SLEEF's logf); fastmath.cl's log2 is within 1e-7 relative, its exp 1.7e-7. */
+ * are out-of-line calls (a 16-bit merge spent most of its time in SLEEF's
+ * logf); fastmath.cl's log2 is within 1e-7 relative, its exp 1.7e-7. */
 #define LOG_F(x) (tm_log2(x) * 0.693147181f)
 #define EXP_F(x) tm_exp(x)
 #define MIX_F(a, b, t) ((a) + ((b) - (a)) * (t))
@@ -239,8 +239,7 @@ kernel void merge_debevec(
 }
 
 /* ---- 8-bit fast path (merge8): same result as merge_debevec for 8-bit
- * frames, written as explicit vector code for PoCL's CPU device (see
- * bench/NOTES.md): each work-item merges VW (8 or 16) consecutive pixels of
+ * frames, written as explicit vector code for PoCL's CPU device: each work-item merges VW (8 or 16) consecutive pixels of
  * one row, one vector lane per pixel, so nothing depends on PoCL's implicit
  * work-item-loop vectoriser (which refused the scalar form: LLVM's SLP pass
  * packed the three channels first).

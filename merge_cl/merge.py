@@ -23,10 +23,9 @@ Weightings
     JPEG and film-scan brackets, whose processing is not shot + read +
     quantisation noise; the simulated camera's PNG frames fit within ×1.23)
     is not used for weights: that merge falls back to ``"hat_dt"`` and says
-    so in ``MergeResult.weighting``. Simulated JPEG brackets (quality 90)
-    then merge 0.05-0.06 instead of 0.07-0.16 stops RMS off the truth, and
-    the real brackets' split halves agree better (``bench/split_halves.py``:
-    memorial 0.186 → 0.176, piccante_room 0.326 → 0.285 stops RMS).
+    so in ``MergeResult.weighting``: on such brackets hat × Δt is closer to
+    the truth than weights from a model that does not hold (simulated JPEG
+    brackets, and the real brackets' split halves, ``bench/split_halves.py``).
 ``"hat"``
     The paper's triangle ``w(z) = z`` for ``z <= 127``, ``255 - z`` above;
     zero at both clip ends. Kept to compare with the peers (OpenCV, Luminance HDR).
@@ -50,7 +49,7 @@ largest of the three): a white light source stays white.
 
 Kernels: 8-bit frames go through ``merge8`` and 16-bit frames through ``merge16``,
 explicit vector code with 8 or 16 pixels per work-item (:func:`vector_lanes`, by the
-device's float vector width; ``merge.cl``, bench/NOTES.md);
+device's float vector width; ``merge.cl``);
 ``merge_debevec``, the one-pixel-per-item kernel, states the rules plainly and is
 what the tests compare ``merge16`` with (bit-identical maps and flags on the
 benchmarks; 16-bit 12 MP × 5: 0.41-0.50 s against its 3.8-7.0 s).
@@ -445,8 +444,7 @@ def vector_lanes() -> int:
     """Pixels per work-item of the vector merge kernels on the current device.
 
     16 where the device's native float vector holds 16 (a CPU with AVX-512), else 8: on an AVX2 CPU
-    (Zen 3, 8-float vectors, 16 registers) 16 lanes cost 1.3-1.5x the time of 8 (bench/NOTES.md item 41)
-    — the kernel keeps 30 vectors per pixel group for the second noise pass, and 16-float vectors there
+    (8-float vectors, 16 registers) 16 lanes are slower than 8 — the kernel keeps 30 vectors per pixel group for the second noise pass, and 16-float vectors there
     are register pairs that spill. ``MERGE8_LANES`` overrides it (the tests run both).
     """
     if MERGE8_LANES is not None:
@@ -601,7 +599,7 @@ def radiance_stats(radiance: np.ndarray) -> dict[str, float]:
     """Summary statistics of a radiance map's photometric luminance (Rec. 709 Y).
 
     Y in one multi-threaded pass (``cv2.transform``), its extremes by
-    ``cv2.minMaxLoc`` (12 MP: ~10 ms, where numpy's three temporaries took ~100),
+    ``cv2.minMaxLoc`` (numpy's three temporaries cost far more),
     the percentiles from every (H // 512)-th row and (W // 512)-th column.
     """
     y = cv2.transform(np.ascontiguousarray(radiance, dtype=np.float32), _REC709_Y).reshape(radiance.shape[:2])

@@ -391,12 +391,9 @@ def _level_stats_of_histogram(
 
 
 #: Largest median misfit (|ln(measured / predicted variance)| over the level bins the fit kept) at which
-#: a fitted model still describes a bracket: ×1.3. Measured (fit_noise on simulated brackets, 3-7 frames,
-#: five curves, 240×180 and 480×360, 20000 and 1000 e⁻): 0.06-0.21 over 94 brackets without a moving
-#: object; with one 0.09-1.4 (median 0.16) from 5 frames up, ~3.2 with 3 frames (two pairs cannot
-#: separate the object from the noise); the same frames JPEG-compressed at quality 90: 0.31-4.6 (there
-#: hat × Δt beats the fitted model's weights, 0.05-0.06 vs 0.07-0.16 stops RMS); the real brackets in
-#: ../shared/data: memorial 2.5, piccante_room 1.2, piccante_handheld 1.9.
+#: a fitted model still describes a bracket: ×1.3. It lies above what simulated sensor brackets reach with
+#: or without a moving object, and below what JPEG-compressed frames and film scans give, where hat × Δt
+#: beats the fitted model's weights (docs/design.md, "Design choices").
 MAX_NOISE_MISFIT = float(np.log(1.3))
 #: Fewer level bins than this are too little evidence to judge a fit.
 MIN_MISFIT_BINS = 6

@@ -3,10 +3,9 @@
 Ward's median threshold bitmaps (:mod:`merge_cl.align`) find integer
 translations. A hand-held bracket also rotates by a fraction of a degree and
 shifts by fractions of a pixel between frames, and both put every edge of the
-merged map out of register: on the piccante_handheld bracket the split halves
-(odd vs even frames merged separately) disagree by 0.43 stops RMS after MTB,
-0.29 after a Euclidean refinement and 0.28 after a homography
-(``bench/split_halves.py``).
+merged map out of register; the split halves of a real hand-held bracket
+(odd vs even frames merged separately, ``bench/split_halves.py``) agree much
+better after a Euclidean refinement or a homography than after MTB alone.
 
 Method: the enhanced correlation coefficient (ECC) maximisation of
 G. D. Evangelidis & E. Z. Psarakis, "Parametric Image Alignment Using

@@ -27,8 +27,8 @@ typedef float float16u __attribute__((ext_vector_type(16), aligned(4)));
  * luminance, log2(delta + max(Lw, 0)) summed, Lw's maximum, and the count of
  * non-finite values (the map is checked here, in the same read, instead of by
  * numpy). The last partial vector of the map goes pixel by pixel. The host
- * folds the partials in float64. (The one-pixel-per-item form read a
- * 12 MP map in 70 ms; see bench/NOTES.md.) */
+ * folds the partials in float64. (The one-pixel-per-item form was several
+ * times slower.) */
 #define LL_PIX 1024
 kernel void log_lum_partial(global const float *restrict rgb, const int npix,
                             const float delta, global float *restrict partial_sum,
@@ -90,8 +90,7 @@ kernel void log_lum_partial(global const float *restrict rgb, const int npix,
  * the code of the bucket's smallest value; the host checks that no bucket
  * holds more than one boundary, so one comparison gives the rounded code
  * exactly. Two table reads per channel and no data-dependent loop, so PoCL
- * vectorises the work-items (an 8-step binary search per channel did not:
- * 2.9 s at 12 MP; see bench/NOTES.md). */
+ * vectorises the work-items (an 8-step binary search per channel did not). */
 #define SRGB_SHIFT 15
 inline uchar srgb8(float v, global const uchar *restrict lut, global const float *restrict thresholds)
 {
@@ -184,9 +183,8 @@ kernel void luminance709(global const float *restrict rgb, const int npix, globa
 
 /* Per work-item minimum and maximum of a float image over LL_CHUNK values
  * i, i + G, ... (G the global size), folded on the host: the same unrolled,
- * select-only pattern as log_lum_partial, so PoCL vectorises it (the earlier
- * grid-stride loop with fmin/fmax calls and a local-memory tree: ~150 ms per
- * call at 12 MP). */
+ * select-only pattern as log_lum_partial, so PoCL vectorises it (a
+ * grid-stride loop with fmin/fmax calls and a local-memory tree does not). */
 kernel void minmax_partial(global const float *restrict x, const int n,
                            global float *restrict partial_min, global float *restrict partial_max)
 {

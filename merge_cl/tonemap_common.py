@@ -94,7 +94,7 @@ def log_average_luminance_buf(rgb_buf: cl.Buffer, npix: int, delta: float) -> tu
     bad = int(pbad.sum(dtype=np.int64))
     if bad:
         raise ValueError(f"radiance map has {bad} NaN or infinite value(s)")
-    # the kernel sums log2 (faster than log on PoCL, see bench/NOTES.md): back to ln here
+    # the kernel sums log2 (faster than log on PoCL): back to ln here
     return math.exp(math.log(2.0) * float(psum.sum(dtype=np.float64)) / npix), float(pmax.max())
 
 

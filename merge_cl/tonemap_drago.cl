@@ -4,7 +4,7 @@
  * with Lw the world luminance over its log-average (world adaptation) and
  * Lwmax its maximum. Writes k = Ld / Lw(unscaled) for tonemap.cl's encoder.
  *
- * Speed (bench/NOTES.md, "Tone mapping"): the luminance is computed here from
+ * Speed: the luminance is computed here from
  * the RGB map (no separate luminance pass and buffer); every logarithm is a
  * log2 (the ln 2 factors cancel in the ratio of the two logarithms); the
  * power is exp2(p log2 x); log2/exp2 are the call-free tm_log2/tm_exp2 below

@@ -10,7 +10,7 @@
  * y/CELL, (v - vmin)/CR), base = sum(w v) / sum(w), and writes the colour
  * scale k = I' / I = 10^((base - max base) * c - base) for tonemap.cl.
  *
- * Speed (bench/NOTES.md, "Tone mapping"): log10 and exp10 are written with the
+ * Speed: log10 and exp10 are written with the
  * call-free tm_log2 / tm_exp2 below (log10 x = log2 x * log10 2, 10^y = 2^(y log2 10))
  * and clamp/min/max/fmax/floor are selects, so PoCL vectorises the per-pixel
  * kernels.

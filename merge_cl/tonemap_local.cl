@@ -5,8 +5,8 @@
  * Layout: every plane (luminance blurs, the chosen V1, the done flags) has a
  * row stride WS = the width rounded up to 16, so each row starts on a 64-byte
  * boundary and 16 columns are one aligned float16 (PoCL lowers
- * vload16 / vstore16 on a plain pointer element by element: measured 3-4x
- * slower than a float16 pointer, bench/NOTES.md).  Columns w .. WS-1 are
+ * vload16 / vstore16 on a plain pointer element by element, several times
+ * slower than a float16 pointer).  Columns w .. WS-1 are
  * computed like the others (from clamped copies of the last pixel) and never
  * read back.
  *
@@ -20,7 +20,7 @@
  * shifted by j mod 16 (a compile-time swizzle once the tap loop is unrolled).
  * blur_cols: the same along the columns, edges clamped; one work-item per 16
  * columns x COL_ROWS rows walks down its strip, so the 2R + 1 rows it reads
- * stay in L1 (64-column strips, four sums per item, measured no faster).  The taps of every output are summed in order j = -R .. R.
+ * stay in L1 (64-column strips, four sums per item, were no faster).  The taps of every output are summed in order j = -R .. R.
  * blur_cols_step: the column pass of V1(s_{i+1}) fused with the scale choice:
  * V = (V1 - V2) / (2^phi a / s^2 + V1) with V2(s_i) = V1(s_{i+1}); while
  * |V| < epsilon a pixel keeps taking the larger scale's V1; at the first

@@ -233,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     if args.sampling is not None and args.method == "mitsunaga-nayar":
         raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
     # JPEG frames: pairs (the whole bracket's histograms are wrong at the top of the curve there); lossless
-    # frames: the correspondence-free bracket histograms (bench/NOTES.md item 43)
+    # frames: the correspondence-free bracket histograms (docs/design.md, "Design choices")
     sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
     try:
         try:

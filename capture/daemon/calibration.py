@@ -74,12 +74,11 @@ def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool 
 
     Not from a strided subsample: in a shaken bracket each frame's subsample sees other scene points,
     and where the scene has structure at the step's period the frames' histograms stop describing
-    the same scene (12 MP, shake ±8 px: 0.06–0.13 stops RMS off the true curve at steps 2 and 4,
-    against 0.005 from every pixel; bench/NOTES.md item 37, which corrects item 29's explanation).
-    Every pixel costs ~40–70 ms at 12 MP × 5 (the OpenCL histograms), once per run. Frames decoded
+    the same scene (the curve is then several times further off the truth than from every pixel).
+    Every pixel costs one pass of the OpenCL histograms per frame, once per run. Frames decoded
     from JPEG (``FrameMeta.jpeg``: a folder's JPEG files, a PTP camera's JPEGs, an MJPEG webcam) are
     sampled per exposure pair on the bracket's MTB ``offsets`` instead
-    (:func:`capture.pipeline.recover_response`, bench/NOTES.md item 43).
+    (:func:`capture.pipeline.recover_response`; :func:`calib.sampling.sample_pairs` says why).
     """
     from ..pipeline import recover_response
 
