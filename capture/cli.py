@@ -11,6 +11,7 @@ stderr unless ``-v`` is given (the daemon keeps them).
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import os
 import sys
@@ -31,10 +32,62 @@ def build_parser() -> argparse.ArgumentParser:
                    help="OpenCL device: PLATFORM[:DEVICE], platform index or name substring "
                         "(default: $HDRCAP_CL_DEVICE, else PoCL's CPU device)")
     p.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
+    p.add_argument("--store", dest=GLOBAL_STORE, metavar="PATH",
+                   help="calibration store, for the commands that use one (the same as their own --store)")
     sub = p.add_subparsers(dest="command", required=True)
     for command in COMMANDS:
         command.register(sub)
+    share_options(p, skip={GLOBAL_STORE})
     return p
+
+
+#: Where the top-level ``--store`` is parsed: a subcommand's own ``--store`` default would overwrite a
+#: value parsed into the same name before the subcommand (argparse copies the subparser's defaults back).
+GLOBAL_STORE = "global_store"
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """The parsers of ``parser``'s subcommands, once each (aliases share a parser)."""
+    found: dict[int, argparse.ArgumentParser] = {}
+    for action in parser._actions:  # argparse keeps no public list of a parser's actions
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                found.setdefault(id(child), child)
+    return list(found.values())
+
+
+def share_options(parser: argparse.ArgumentParser, skip: frozenset[str] | set[str] = frozenset()) -> None:
+    """Let every subcommand's parser, at every depth, accept the options of the parsers above it.
+
+    ``hdrcap merge … -v`` and ``hdrcap curves list --store S`` then mean what ``hdrcap -v merge …`` and
+    ``hdrcap curves --store S list`` mean. Each copy has the default ``SUPPRESS``, so an option left out
+    after the subcommand keeps the value parsed before it; an option the subcommand defines itself is
+    not copied (its own meaning wins). Options whose ``dest`` is in ``skip`` stay where they are.
+    """
+    inherited = [a for a in parser._actions
+                 if a.option_strings and a.dest not in skip
+                 and not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction))]
+    for child in _subparsers(parser):
+        for action in inherited:
+            if any(o in child._option_string_actions for o in action.option_strings):
+                continue
+            shared = copy.copy(action)
+            shared.default = argparse.SUPPRESS
+            child._add_action(shared)
+        share_options(child)
+
+
+def _apply_global_store(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Move a ``--store`` given before the subcommand to the command's own ``store``, or refuse it."""
+    given = getattr(args, GLOBAL_STORE, None)
+    delattr(args, GLOBAL_STORE)
+    if given is None:
+        return
+    if not hasattr(args, "store"):
+        parser.error(f"--store: hdrcap {args.command} uses no calibration store")
+    if args.store is not None and args.store != given:
+        parser.error(f"--store given twice with different paths: {given} and {args.store}")
+    args.store = given
 
 
 def _one_line(exc: BaseException) -> str:
@@ -66,6 +119,7 @@ def _quiet_opencv() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _apply_global_store(parser, args)
     root = logging.getLogger()
     handler = logging.StreamHandler(sys.stderr)  # this call's stderr; removed on return (see _run)
     handler.setFormatter(logging.Formatter("hdrcap: %(levelname)s: %(message)s"))
