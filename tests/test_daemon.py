@@ -378,7 +378,6 @@ def _store_with(tmp_path: Path, inverse: np.ndarray) -> Path:
 
 
 def test_stored_curve_used_and_drift_detected(tmp_path):
-    pytest.importorskip("calib.store")
     from capture.sim.response import inverse_response
 
     good = _store_with(tmp_path / "good", inverse_response("filmic"))

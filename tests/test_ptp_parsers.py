@@ -42,15 +42,73 @@ def test_prop_desc_enum_and_range_round_trip(values):
     assert back == r and back.allowed()[:2] == [100, 200] and back.allowed()[-1] == 6400
 
 
+def _eos_record_types(data: bytes) -> list[int]:
+    """The record types of an EOS GetEvent blob, walked by their size fields (the test's own reading)."""
+    types, pos = [], 0
+    while pos + 8 <= len(data):
+        size, rtype = struct.unpack_from("<II", data, pos)
+        if size == 8 and rtype == 0:
+            break
+        types.append(rtype)
+        pos += size
+    return types
+
+
+def _accepted_is_consistent(parser, data: bytes, result) -> None:
+    """What a parser accepts from hostile bytes must be what those bytes say, not an invention."""
+    if parser is parse_container:
+        length, ctype, code, tid = struct.unpack_from("<IHHI", data)
+        assert length == len(data)
+        assert (result.type, result.code, result.tid, result.payload) == (ctype, code, tid, data[12:])
+    elif parser is parse_eos_events:
+        assert [r.type for r in result] == _eos_record_types(data)
+    else:  # a dataset: it re-packs to bytes that parse to the same dataset, no longer than what was read
+        packed = result.pack()
+        assert type(result).unpack(packed) == result
+        assert len(packed) <= len(data)
+
+
 @pytest.mark.parametrize("parser", [DeviceInfo.unpack, ObjectInfo.unpack, DevicePropDesc.unpack, parse_eos_events,
                                     parse_container])
 @settings(max_examples=300, deadline=None)
 @given(data=st.binary(max_size=300))
 def test_hostile_bytes_raise_only_protocol_errors(parser, data):
+    """Arbitrary bytes either raise a one-line PTPProtocolError (anything else fails the test) or parse
+    into a result consistent with the bytes."""
     try:
-        parser(data)
+        result = parser(data)
     except PTPProtocolError as exc:
-        assert "\n" not in str(exc)
+        assert "\n" not in str(exc) and str(exc)
+        return
+    _accepted_is_consistent(parser, data, result)
+
+
+@pytest.mark.parametrize("parser", [DeviceInfo.unpack, ObjectInfo.unpack, DevicePropDesc.unpack, parse_container])
+@pytest.mark.parametrize("data", [b"", b"\x01", b"\xff" * 5, b"\x00" * 11])
+def test_too_short_input_is_refused(parser, data):
+    with pytest.raises(PTPProtocolError):
+        parser(data)
+
+
+def test_garbage_containers_are_refused():
+    good = struct.pack("<IHHI", 16, C.CT_RESPONSE, C.RC_OK, 7) + struct.pack("<I", 42)
+    c = parse_container(good)
+    assert (c.type, c.code, c.tid, c.payload) == (C.CT_RESPONSE, C.RC_OK, 7, struct.pack("<I", 42))
+    for bad, match in ((good[:-1], "length field 16"), (good + b"\0", "length field 16"),
+                       (struct.pack("<IHHI", 16, 9, C.RC_OK, 7) + b"\0" * 4, "unknown container type"),
+                       (struct.pack("<IHHI", 8, C.CT_DATA, 1, 1), "< 12")):
+        with pytest.raises(PTPProtocolError, match=match):
+            parse_container(bad)
+
+
+def test_eos_events_with_a_bad_record_size_are_refused():
+    prop = struct.pack("<IIII", 16, C.EOS_EC_PropValueChanged, C.DPC_ExposureTime, 0x60)
+    end = struct.pack("<II", 8, 0)
+    recs = parse_eos_events(prop + end)
+    assert [(r.type, r.prop, r.value) for r in recs] == [(C.EOS_EC_PropValueChanged, C.DPC_ExposureTime, 0x60)]
+    for bad in (struct.pack("<II", 4, 1) + end, struct.pack("<II", 400, 1) + end, prop + b"\0\0\0"):
+        with pytest.raises(PTPProtocolError, match="malformed EOS"):
+            parse_eos_events(bad)
 
 
 @settings(max_examples=100, deadline=None)

@@ -10,6 +10,7 @@ from capture.bracket import nominal_shutter_speeds, true_time_for_nominal
 from capture.camera import Camera, CameraError, CameraIdentity, open_camera
 from capture.sim import CURVES, SCENES, SimCamera, inverse_response
 from capture.sim.sensor import SensorModel, noise_rng
+from protocols import assert_implements
 
 SMALL = {"width": 160, "height": 120}
 
@@ -18,7 +19,7 @@ SMALL = {"width": 160, "height": 120}
 
 def test_open_camera_sim_identity_and_protocol():
     with open_camera("sim://?scene=sky&seed=3&width=64&height=48") as cam:
-        assert isinstance(cam, Camera)
+        assert_implements(cam, Camera)
         assert cam.identity == CameraIdentity("hdrcap", "SimCam", "SIM-0003")
         assert cam.identity.slug() == "hdrcap_SimCam_SIM-0003"
         assert cam.uri.startswith("sim://")
@@ -29,6 +30,33 @@ def test_open_camera_sim_identity_and_protocol():
             cam.set_exposure(0.0)
     with pytest.raises(CameraError, match="closed"):
         cam.capture()
+
+
+def test_protocol_check_catches_what_isinstance_lets_through():
+    """``isinstance`` against the runtime-checkable ``Camera`` passes a backend whose members only share the
+    names; ``assert_implements`` refuses it."""
+    class NamesOnly:
+        uri = "fake://"
+        identity = "make/model/serial"  # not a CameraIdentity
+
+        def supported_exposures_s(self):
+            return [1 / 60]
+
+        def set_exposure(self):  # takes no time
+            return 1 / 60
+
+        def capture(self):
+            return None
+
+        def close(self):
+            pass
+
+    assert isinstance(NamesOnly(), Camera)
+    with pytest.raises(AssertionError, match="identity"):
+        assert_implements(NamesOnly(), Camera)
+    NamesOnly.identity = CameraIdentity("m", "m", "s")
+    with pytest.raises(AssertionError, match="set_exposure"):
+        assert_implements(NamesOnly(), Camera)
 
 
 def test_frame_metadata_records_nominal_and_true_time():
