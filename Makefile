@@ -25,6 +25,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/run.py
 	$(PY) bench/bench_calib.py
+	$(PY) bench/calib_accuracy.py
 	$(PY) bench/bench_tonemap.py
 	$(PY) bench/accuracy.py
 	$(PY) bench/split_halves.py

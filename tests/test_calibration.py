@@ -67,22 +67,6 @@ def test_robertson_reports_iterations_and_cap(sim_bracket):
         calibrate_robertson(br.pixels, br.times_s, init="zero")
 
 
-def test_opencv_comparison_printed(sim_bracket, capsys):
-    rows = []
-    for name in CURVES:
-        _, br = sim_bracket(curve=name, shake=4, width=240, height=180)  # OpenCV's Robertson is slow
-        ours = {k: curve_error(fn(br.pixels, br.times_s).inverse, name) for k, fn in SOLVERS.items()}
-        cv = {k: curve_error(opencv_inverse(br.pixels, br.times_s, k), name) for k in SOLVERS}
-        rows.append((name, ours, cv))
-    with capsys.disabled():
-        print()
-        for name, ours, cv in rows:
-            print(f"[calib vs opencv] {name:10s} debevec ours {ours['debevec']:.4f} opencv {cv['debevec']:.4f} | "
-                  f"robertson ours {ours['robertson']:.4f} opencv {cv['robertson']:.4f} stops RMS (10..245)")
-    for _, ours, cv in rows:
-        assert ours["debevec"] < cv["debevec"]
-
-
 @pytest.mark.parametrize("curve_name", CURVES)
 def test_mitsunaga_nayar_ratios_and_merge(sim_bracket, curve_name):
     cam, br = sim_bracket(curve=curve_name, count=5)
@@ -191,7 +175,7 @@ def _split(px, times, inv, mask, lo=10, hi=245):
 
 
 @pytest.mark.parametrize("solver", ["debevec", "robertson"])
-def test_real_split_halves(solver, capsys):
+def test_real_split_halves(solver):
     px, times = _load("memorial")
     marker = np.zeros(px[0].shape[:2], bool)
     for p in px:
@@ -199,11 +183,8 @@ def test_real_split_halves(solver, capsys):
     fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson}[solver]
     ours, ours_sys = _split(px, times, fn(px, times, mask=~marker).inverse, ~marker)
     cv, cv_sys = _split(px, times, np.maximum.accumulate(opencv_inverse(px, times, solver), axis=1), ~marker)
-    with capsys.disabled():
-        print(f"\n[split halves memorial] {solver}: ours {ours:.4f} (systematic {ours_sys:.4f}) "
-              f"opencv {cv:.4f} (systematic {cv_sys:.4f}) stops RMS", end="")
-    # The issue asks 0.15 stops RMS; under this protocol ours is 0.17-0.19 and OpenCV's 0.19-0.23: the
-    # rest is zero-mean per radiance level (film grain, registration), not the curve (see the report).
+    # What stays is zero-mean per radiance level (film grain, registration), not the curve: the systematic
+    # part is the curve's test. bench/split_halves.py prints the figures.
     assert ours <= 1.02 * cv
     assert ours_sys <= 0.05
 

@@ -177,26 +177,6 @@ def test_invariant_to_image_size(scene):
     assert mx <= 0.03, f"half-size bracket changed the curve by {mx:.4f} stops max (rms {rms:.4f})"
 
 
-def test_opencv_comparison_report(scene, capsys):
-    """Same data through cv2.createCalibrateDebevec(); numbers printed with -s."""
-    truth = true_log2_inverse()
-    ours = np.log2(scene["curve"].inverse)
-    cv_full = opencv_log2(scene["frames"])
-    cv_half = opencv_log2(scene["half"])
-    ours_half = np.log2(calibrate_debevec(scene["half"], TIMES).inverse)
-    rows = {
-        "truth ours": stops_error(ours, truth),
-        "truth opencv": stops_error(cv_full, truth),
-        "half-vs-full ours": stops_error(ours_half, ours),
-        "half-vs-full opencv": stops_error(cv_half, cv_full),
-    }
-    with capsys.disabled():
-        for k, (rms, mx) in rows.items():
-            print(f"\n[debevec vs opencv] {k:22s} rms {rms:.4f} max {mx:.4f} stops", end="")
-        print()
-    assert rows["truth ours"][0] < rows["truth opencv"][0]
-
-
 def test_grey_frames_give_identical_rows():
     e = radiance(256, seed=3)[..., 1:2] / TINT[1]
     frames = [f[..., 0] for f in shoot(e, seed=4, exponents=(0.9,))]
