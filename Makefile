@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test bench bench-scaling bench-soak clean
+.PHONY: demo test test-fast bench bench-scaling bench-soak clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# The unit tests: no daemon runs, no real brackets, nothing marked slow (markers: pyproject.toml).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not daemon and not real_data and not browser"
 
 # On demand, never in CI: speed against OpenCV in the same run (merge, align, preview, memory),
 # calibration (OpenCV's Robertson alone takes minutes at 12 MP), tone mapping, radiance accuracy,

@@ -174,6 +174,7 @@ def _split(px, times, inv, mask, lo=10, hi=245):
     return float(np.sqrt(np.mean(d**2))), float(sys_part)
 
 
+@pytest.mark.real_data
 @pytest.mark.parametrize("solver", ["debevec", "robertson"])
 def test_real_split_halves(solver):
     px, times = _load("memorial")

@@ -38,6 +38,8 @@ from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
 
+pytestmark = pytest.mark.daemon
+
 ROOT = Path(__file__).resolve().parents[1]
 CAM = "sim://?scene=checker&width=160&height=120&shake=2"
 

@@ -29,6 +29,8 @@ from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
 
+pytestmark = pytest.mark.daemon
+
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 160, 120
 COLS, ROWS = 8, 6  # the checker scene's patch grid

@@ -15,10 +15,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from capture.radiance_io import read_radiance
 from merge_cl.tonemap import tonemap
 from test_daemon import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows
+
+pytestmark = pytest.mark.daemon
 
 
 def _written(rows):

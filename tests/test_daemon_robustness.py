@@ -49,6 +49,8 @@ from capture.daemon.sources import open_source
 from capture.sim.response import inverse_response
 from test_daemon import ROOT, Daemon, catalog_rows
 
+pytestmark = pytest.mark.daemon
+
 SMALL = "sim://?width=96&height=64"
 
 

@@ -9,12 +9,15 @@ from datetime import datetime, timedelta
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from capture.bracket import capture_bracket, plan_bracket
 from capture.ptp.sim_device import jpeg_with_exif
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
 from test_daemon import Daemon, catalog_rows
+
+pytestmark = pytest.mark.daemon
 
 W, H = 160, 120
 

@@ -120,6 +120,7 @@ def test_unreadable_file_named(tmp_path):
         read_radiance(p)
 
 
+@pytest.mark.real_data
 def test_reads_debevec_memorial_hdr_with_view_line_first():
     path = DATA / "memorial" / "memorial.hdr"
     if not path.is_file():

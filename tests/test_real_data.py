@@ -25,6 +25,8 @@ from capture.radiance_io import read_radiance
 from merge_cl.align import align_mtb
 from merge_cl.merge import merge_debevec
 
+pytestmark = pytest.mark.real_data
+
 DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
 
 

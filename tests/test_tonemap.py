@@ -281,6 +281,7 @@ def test_cli_bad_output_names_the_file(tmp_path, capsys, exr, target, message):
     assert code == EXIT_USAGE and message in cap.err and cap.err.count("\n") == 1
 
 
+@pytest.mark.real_data
 def test_cli_real_radiance_map(tmp_path, capsys):
     """Debevec's memorial.hdr (header with a VIEW= line first) through every operator."""
     src = DATA / "memorial" / "memorial.hdr"
