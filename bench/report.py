@@ -69,8 +69,10 @@ def replace_section(document: str, name: str, body: str) -> str:
     return document.rstrip("\n") + "\n\n" + block + "\n"
 
 
-def write_section(name: str, body: str, document: Path = DOCUMENT) -> None:
-    """Replace section ``name`` of ``document`` by ``body`` (atomically: temporary file, then rename)."""
+def write_section(name: str, body: str, document: Path | None = None) -> None:
+    """Replace section ``name`` of ``document`` (default :data:`DOCUMENT`) by ``body`` (atomically:
+    temporary file, then rename)."""
+    document = document or DOCUMENT
     text = document.read_text(encoding="utf-8") if document.exists() else "# Benchmarks\n"
     new = replace_section(text, name, body)
     tmp = document.with_name(f".{document.name}.tmp{os.getpid()}")
@@ -111,7 +113,7 @@ def published(name: str, command: str | None = None) -> Iterator[None]:
     if os.environ.get("HDRCAP_BENCH_NO_DOC") == "1":
         return
     write_section(name, host_line(command) + "\n\n" + tee.copy.getvalue())
-    print(f"(written to {DOCUMENT.relative_to(ROOT)}, section {name})")
+    print(f"(written to {DOCUMENT}, section {name})")
 
 
 def exit_published(name: str, main: Callable[[], int | None]) -> None:
