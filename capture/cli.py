@@ -6,6 +6,10 @@ parser, ``run`` does the work). Exit codes (:mod:`capture.errors`): 0 success;
 message, no traceback); 3 a camera that cannot be opened; 4 no usable OpenCL
 device. A message names the file, frame or option concerned; OpenCV's own log lines are kept off
 stderr unless ``-v`` is given (the daemon keeps them).
+
+Global options (``-v``, ``--cl-device``, ``--store``) and a command's options shared by its own subcommands
+(``curves --store``) are accepted before or after the subcommand (:func:`share_options`), as git and
+docker accept theirs.
 """
 
 from __future__ import annotations
