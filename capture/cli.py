@@ -8,8 +8,7 @@ device. A message names the file, frame or option concerned; OpenCV's own log li
 stderr unless ``-v`` is given (the daemon keeps them).
 
 Global options (``-v``, ``--cl-device``, ``--store``) and a command's options shared by its own subcommands
-(``curves --store``) are accepted before or after the subcommand (:func:`share_options`), as git and
-docker accept theirs.
+(``curves --store``) are accepted before or after the subcommand (:func:`share_options`).
 """
 
 from __future__ import annotations
