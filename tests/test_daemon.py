@@ -264,13 +264,13 @@ def test_config_errors_name_the_key(tmp_path, capsys):
 def test_example_config_is_valid_and_documented():
     cfg = load_config(ROOT / "hdrcap.example.toml")
     assert cfg.camera_uri.startswith("sim://")
-    readme = (ROOT / "README.md").read_text()
+    manual = (ROOT / "docs" / "daemon.md").read_text()
     import tomllib
 
     data = tomllib.loads((ROOT / "hdrcap.example.toml").read_text())
     for section, table in data.items():
         for key in table:
-            assert f"`{section}.{key}`" in readme, f"{section}.{key} not documented in README"
+            assert f"`{section}.{key}`" in manual, f"{section}.{key} not documented in docs/daemon.md"
 
 
 def test_sunrise_sunset_match_published_times():

@@ -1,6 +1,6 @@
 """The daemon's configuration: one TOML file (stdlib :mod:`tomllib`), validated up front.
 
-Every key, its type, default and meaning is documented in the README
+Every key, its type, default and meaning is documented in docs/daemon.md
 ("Daemon configuration") and in ``hdrcap.example.toml``. Unknown sections or
 keys and bad values raise :class:`ConfigError` naming the dotted key
 (``schedule.interval_s: must be >= 0, got -1``), which the CLI turns into exit
