@@ -58,6 +58,7 @@ def test_luminance_weights_and_grey_card():
             parse_region(bad)
 
 
+@pytest.mark.slow
 def test_calibrated_map_matches_true_luminance_within_1_percent(checker):
     cam, br, truth, patches = checker
     res = process_bracket(br.pixels, br.times_s, inverse_response=cam.truth.inverse_response, align=False,

@@ -76,6 +76,7 @@ def bracket_480():
     return hdr_bracket(480, 640, seed=3)
 
 
+@pytest.mark.slow
 def test_hdr_bracket_exact_recovery(bracket_480):
     frames, times, pos = bracket_480
     res = align_mtb(frames, times=times)
@@ -208,6 +209,7 @@ def test_confidence_high_on_match_low_with_warning_on_unrelated(bracket_480, cap
     assert any(r.name == "hdrcap.align" and "disagree" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.slow
 def test_medium_size_and_buffer_reuse_across_sizes():
     frames, times, pos = hdr_bracket(1200, 1600, n=5, seed=41)
     small, stimes, spos = hdr_bracket(120, 150, n=3, seed=42, max_shift=5)

@@ -35,6 +35,7 @@ def store_dump(path: Path):
     return rows
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["debevec", "robertson", "mitsunaga-nayar"])
 def test_calibrate_sim_camera_each_method(tmp_path, capsys, method):
     store = tmp_path / "s.sqlite"

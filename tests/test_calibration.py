@@ -67,6 +67,7 @@ def test_robertson_reports_iterations_and_cap(sim_bracket):
         calibrate_robertson(br.pixels, br.times_s, init="zero")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("curve_name", CURVES)
 def test_mitsunaga_nayar_ratios_and_merge(sim_bracket, curve_name):
     cam, br = sim_bracket(curve=curve_name, count=5)

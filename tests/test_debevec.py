@@ -204,6 +204,7 @@ def test_monotonicity_is_enforced_when_the_raw_solve_is_not_monotone():
 @pytest.mark.parametrize(
     ("times", "n", "floor"), [((0.01, 0.04, 0.16), 120, 1.0), ((0.002, 0.008, 0.03, 0.12, 0.5, 2.0), 400, 0.25)]
 )
+@pytest.mark.slow
 def test_solver_matches_dense_least_squares(times, n, floor):
     """The solve (ln E eliminated from the normal equations) equals a dense lstsq of the whole system."""
     rng = np.random.default_rng(2)
@@ -524,6 +525,7 @@ def _sim_error(sim_bracket, curve_name, jpeg, shake=0, **kw):
     return float(np.sqrt(np.mean(d**2)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("curve_name", ["srgb", "filmic", "gamma"])
 def test_pairs_sampling_recovers_the_curve_from_jpeg_frames(sim_bracket, curve_name):
     """JPEG blur and ringing around clipped areas put pixels the scene would have clipped at 230–254:

@@ -66,6 +66,7 @@ def test_align_json_recovers_true_shifts(png_bracket, capsys):
         assert 0.0 <= row["confidence"] <= 1.0
 
 
+@pytest.mark.slow
 def test_true_curve_hat_dt_beats_hat(sim_bracket):
     """With the true curve, hat×Δt weights beat the paper's hat, by more as shot noise grows.
 

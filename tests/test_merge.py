@@ -28,7 +28,7 @@ def _frames(rng, shape=(67, 91), n=5, dtype=np.uint8):
     return frames
 
 
-@pytest.mark.parametrize("lanes", [8, 16])
+@pytest.mark.parametrize("lanes", [8, pytest.param(16, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("guard", [True, False])
 @pytest.mark.parametrize("weighting", ["noise", "hat", "hat_dt"])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
@@ -133,7 +133,7 @@ def test_mismatched_frames_rejected():
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("weighting", ["noise", "hat"])
-@pytest.mark.parametrize("n", [2, 9])
+@pytest.mark.parametrize("n", [2, pytest.param(9, marks=pytest.mark.slow)])
 def test_fast_path_any_frame_order_and_count(weighting, n, dtype):
     """The vector kernels (merge8, merge16) take the frames sorted by time: unsorted input, tied
     longest times and other frame counts (one build per count) still match the float64 reference."""
@@ -167,7 +167,7 @@ def test_read_only_frames_and_reused_output():
         merge_debevec(frames, TIMES, _curve(), noise=noise, out=np.empty((3, 3, 3), np.float32))
 
 
-@pytest.mark.parametrize("lanes", [8, 16])
+@pytest.mark.parametrize("lanes", [8, pytest.param(16, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("width", [5, 16, 33])
 def test_fast_path_row_tails_and_narrow_frames(monkeypatch, width, dtype, lanes):
@@ -193,7 +193,7 @@ def test_fast_path_row_tails_and_narrow_frames(monkeypatch, width, dtype, lanes)
     assert np.all(backing[h * width * 3 :] == -7.0)
 
 
-@pytest.mark.parametrize("lanes", [8, 16])
+@pytest.mark.parametrize("lanes", [8, pytest.param(16, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("weighting", ["noise", "hat_dt"])
 def test_merge16_equals_the_scalar_16bit_kernel(monkeypatch, weighting, lanes):
     """merge16 (the 16-bit vector path, 8 and 16 lanes) gives the scalar merge_debevec kernel's map and
@@ -232,6 +232,7 @@ def test_radiance_stats_are_rec709_luminance(shape):
         assert got[key] == pytest.approx(np.percentile(sub, q), rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weighting", ["noise", "hat_dt"])
 def test_merge16_linear_sensor_closed_form(monkeypatch, weighting):
     """A linear curve (a RAW camera's: g(z) proportional to z from code 1 up) takes merge16's

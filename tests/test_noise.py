@@ -43,6 +43,7 @@ def _raw_seen(truth, times, bits):
     return seen
 
 
+@pytest.mark.slow
 def test_noise_optimal_raw12_within_15_percent_of_bound(sim_bracket):
     cam, br = sim_bracket(curve="linear", count=7, ev_step=2.0, scene="window", seed=5, raw_bits=12, **SIZE)
     truth = cam.truth.radiance(br.frames[0])
@@ -76,6 +77,7 @@ def test_white_level_detected_per_channel():
     assert detect_white_levels([g]).tolist() == [255, 255, 250]
 
 
+@pytest.mark.slow
 def test_12bit_raw_clipping_is_cut_off_not_averaged(sim_bracket):
     """4095 in a 12-bit raw frame is clipping: the merge does not average it in (white level, not 65535)."""
     cam, br = sim_bracket(curve="linear", count=5, ev_step=2.0, scene="window", seed=3, raw_bits=12, **SIZE)

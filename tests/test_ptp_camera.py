@@ -57,6 +57,7 @@ def _radiance_error(resp: SimResponder, br) -> float:
     return rms(log2_errors_after_scale(res.radiance, truth, mask))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("personality", ["generic", "eos"])
 def test_ptpip_bracket_is_set_captured_downloaded_deleted_and_merges(personality):
     resp = SimResponder(personality=personality)
@@ -99,6 +100,7 @@ def test_device_busy_is_retried_then_reported():
         resp.mis.busy = 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fault", ["disconnect", "malformed", "wrong_length"])
 @pytest.mark.parametrize("transport", ["ip", "usb"])
 def test_one_fault_is_recovered_by_reconnecting(fault, transport, plug_usb):
