@@ -38,6 +38,8 @@ from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
 
+pytestmark = pytest.mark.daemon
+
 ROOT = Path(__file__).resolve().parents[1]
 CAM = "sim://?scene=checker&width=160&height=120&shake=2"
 
@@ -262,13 +264,13 @@ def test_config_errors_name_the_key(tmp_path, capsys):
 def test_example_config_is_valid_and_documented():
     cfg = load_config(ROOT / "hdrcap.example.toml")
     assert cfg.camera_uri.startswith("sim://")
-    readme = (ROOT / "README.md").read_text()
+    manual = (ROOT / "docs" / "daemon.md").read_text()
     import tomllib
 
     data = tomllib.loads((ROOT / "hdrcap.example.toml").read_text())
     for section, table in data.items():
         for key in table:
-            assert f"`{section}.{key}`" in readme, f"{section}.{key} not documented in README"
+            assert f"`{section}.{key}`" in manual, f"{section}.{key} not documented in docs/daemon.md"
 
 
 def test_sunrise_sunset_match_published_times():
@@ -378,7 +380,6 @@ def _store_with(tmp_path: Path, inverse: np.ndarray) -> Path:
 
 
 def test_stored_curve_used_and_drift_detected(tmp_path):
-    pytest.importorskip("calib.store")
     from capture.sim.response import inverse_response
 
     good = _store_with(tmp_path / "good", inverse_response("filmic"))
