@@ -96,6 +96,10 @@ class Catalog:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA busy_timeout=10000")
+            # a bounded WAL (checkpoint every 100 pages, truncated back to 1 MB): on a nearly full disk the
+            # journal must not grow by megabytes between checkpoints (https://www.sqlite.org/wal.html)
+            self._db.execute("PRAGMA wal_autocheckpoint=100")
+            self._db.execute("PRAGMA journal_size_limit=1048576")
             self._db.executescript(_SCHEMA)
             ok = self._db.execute("PRAGMA quick_check").fetchone()[0]
         except (sqlite3.Error, OSError) as exc:

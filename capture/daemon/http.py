@@ -6,8 +6,9 @@ otherwise); when a token is set every request must carry
 ``Authorization: Bearer <token>`` (compared in constant time), else 401.
 
 * ``/healthz`` — 200 ``ok`` (or ``idle: …`` outside a schedule window);
-  503 with the reason while a stage is stalled or dead, capture is paused
-  (disk full) or the camera is down.
+  503 with the reason while a stage is stalled or dead, the latest write
+  failed (:class:`.disk.WriteHealth`), capture is paused (disk full) or the
+  camera is down.
 * ``/status`` — JSON: camera, state, last bracket, queue depths, rates,
   counters, per-stage durations, disk, calibration, active warnings.
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
@@ -47,6 +48,9 @@ def health(p: "Pipeline") -> tuple[int, str]:
         return 503, "a pipeline stage has died: " + ", ".join(sorted(p.died))
     if p.threads and not p.stages_alive() and not p.stop.is_set():
         return 503, "a pipeline stage has died"
+    failing = p.write_health.failing
+    if failing:
+        return 503, "writes failing: " + failing
     if p.paused.is_set():
         return 503, "paused: disk full"
     if not p.camera_connected:

@@ -72,7 +72,6 @@ discarded: ``shutdown``); the later stages finish what is queued for up to
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
@@ -100,6 +99,7 @@ from .autobracket import plan_auto_bracket
 from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_curve
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
+from .disk import RowBacklog, WriteHealth, out_of_space, room_for
 from .faults import check_write, disk_usage
 from .logs import event
 from .metrics import Metrics
@@ -203,12 +203,7 @@ class DiskFull(Exception):
     pass
 
 
-def _is_enospc(exc: BaseException | None) -> bool:
-    while exc is not None:
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
+_is_enospc = out_of_space  # errno, OpenEXR's message, SQLITE_FULL (.disk)
 
 
 class Pipeline:
@@ -239,6 +234,7 @@ class Pipeline:
         self.stop = threading.Event()  # stop capturing
         self.abandon = threading.Event()  # stop finishing queued brackets
         self.paused = threading.Event()  # disk full
+        self.write_health, self.backlog = WriteHealth(), RowBacklog()  # /healthz; rows a full disk refused
         self.queues = {name: StageQueue(name, cfg.queue_size, cfg.on_full) for name in ("align", "merge", "write")}
         self._lock = threading.Lock()
         self._busy_since: dict[str, float | None] = {s: None for s in STAGES}
@@ -366,9 +362,15 @@ class Pipeline:
         }
         row.update(extra or {})
         try:
+            if not self.backlog.flush(self.catalog.add):  # earlier rows first
+                raise CatalogError(f"{self.catalog.path}: {len(self.backlog)} row(s) held: database or disk is full")
             self.catalog.add(row)
         except CatalogError as exc:
             event(log, logging.ERROR, "catalog_error", str(exc))
+            self.backlog.keep(row)  # committed before the next row, or once there is room again (probe_resume)
+            self.write_health.failed(str(exc))
+            if out_of_space(exc):
+                self._pause(f"no space left on device writing the catalog ({len(self.backlog)} row(s) held)")
 
     def _discard(self, job: Job | None, reason: str, error: str = "", nominal: list[float] | None = None,
                  frames: list[Frame] | None = None, counted_in_flight: bool = True) -> None:
@@ -737,6 +739,9 @@ class Pipeline:
                 unlink_quietly(tmp)
         except OSError:
             return
+        if not self.backlog.flush(self.catalog.add):  # the held catalog rows go in before new brackets
+            return
+        self.write_health.ok()
         self.paused.clear()
         self.metrics.set("hdrcap_capture_paused", 0)
         self._warn("disk", None)
@@ -798,17 +803,22 @@ class Pipeline:
                         f"{state.floor_bytes / 1e9:.2f} GB) and nothing left to prune")
             self._discard(job, "disk_full", "free space below the retention floor")
             return False
-        paths = bracket_paths(self.cfg.out_dir, self.identity.slug(), job.captured_at, self.cfg.fmt)
-        try:
+        paths = None
+        try:  # the dated folder too: its mkdir fails on a full or read-only disk like any write
+            paths = bracket_paths(self.cfg.out_dir, self.identity.slug(), job.captured_at, self.cfg.fmt)
             files = self._write_files(job, paths)
         except Exception as exc:
             self.metrics.inc("hdrcap_write_errors_total")
+            self.write_health.failed(str(exc))
             if _is_enospc(exc):
-                self._pause(f"no space left on device writing {paths.radiance.name}")
+                self.retention.need_room(room_for(job.radiance, job.preview, *(f.pixels for f in job.frames
+                                                                              if self.cfg.save_frames)))
+                self._pause(f"no space left on device writing {paths.radiance.name if paths else self.cfg.out_dir}")
                 self._discard(job, "disk_full", str(exc))
             else:
                 self._discard(job, "write_failed", str(exc))
             return False
+        self.write_health.ok()
         stats = job.stats or {}
         frames = [str(p) for p in files[2:]]
         self._record("written", "", job.nominal_s, job.frames, job.captured_at, extra={

@@ -15,7 +15,9 @@ gone (deleted by hand) has its row marked pruned but frees nothing: it is
 logged (``prune_missing``), not counted as pruned, and pruning for space goes
 on to the next bracket.
 
-Free space must stay above ``max(min_free_gb·10⁹ bytes, min_free_percent·total)``.
+Free space must stay above ``max(min_free_gb·10⁹ bytes, min_free_percent·total)``, and once a write has
+failed for want of space (:meth:`Retention.need_room`) above the room one more such bracket needs, whatever
+the configured floor: a disk that is really full is pruned even with both settings at 0.
 :meth:`Retention.enforce` first prunes brackets older than ``max_age_days``
 (0 = never), then, while free space is below the floor, prunes the oldest
 brackets in batches. If the floor still cannot be met the caller pauses
@@ -80,6 +82,11 @@ class Retention:
         self._usage = disk_usage
         self._on_prune = on_prune
         self._on_freed = on_freed
+        self.headroom_bytes = 0  # learnt from a write that failed for want of space
+
+    def need_room(self, nbytes: int) -> None:
+        """Keep at least ``nbytes`` free from now on (a write failed for want of space: see the module)."""
+        self.headroom_bytes = max(self.headroom_bytes, int(nbytes))
 
     def locate(self, stored: str) -> Path:
         """Where a catalogued path is: absolute as stored; a relative one (older catalogs) in ``out_dir``."""
@@ -95,7 +102,7 @@ class Retention:
 
     def disk(self) -> DiskState:
         total, _used, free = self._usage(self.out_dir)
-        floor = int(max(self.min_free_gb * 1e9, self.min_free_percent / 100.0 * total))
+        floor = int(max(self.min_free_gb * 1e9, self.min_free_percent / 100.0 * total, self.headroom_bytes))
         return DiskState(int(free), int(total), floor)
 
     def _prune(self, rows) -> Pruned:

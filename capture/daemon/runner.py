@@ -179,6 +179,7 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
         for q in pipe.queues.values():
             for job in q.drain():
                 pipe._discard(job, "shutdown", "still queued at exit")
+        pipe.backlog.flush(pipe.catalog.add) or pipe.backlog.drop_all()  # rows a full disk refused (.disk)
         summary = {
             "written": int(pipe.metrics.total("hdrcap_brackets_written_total")),
             "captured": int(pipe.metrics.total("hdrcap_brackets_captured_total")),

@@ -1,0 +1,183 @@
+"""A disk that is really full, and writes that fail for other reasons (issue 16, cases 1 and 2).
+
+The daemon runs as a subprocess with its output (catalog included) on a small real tmpfs, filled by a file
+the daemon does not own; where the machine does not allow ``mount -t tmpfs`` (not root, a container
+without the capability) those tests skip. The classification itself is tested on the libraries' own
+errors: SQLite's ``SQLITE_FULL`` (``max_page_count``) and OpenEXR's message from a write to a full tmpfs.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import threading
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from capture.daemon.catalog import Catalog, CatalogError
+from capture.daemon.disk import RowBacklog, WriteHealth, out_of_space
+from capture.radiance_io import RadianceFileError, write_radiance
+from test_daemon import CAM, Daemon, catalog_rows
+
+CONFIG = ("[retention]\nmin_free_gb = 0.0\nmin_free_percent = 0.0\ncheck_interval_s = 0.2\n"
+          "[schedule]\nmode = \"interval\"\ninterval_s = 0.1\n")
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """A fresh 6 MB tmpfs (unmounted afterwards), or skip where mounting is not allowed."""
+    where = tmp_path / f"fs-{uuid.uuid4().hex[:8]}"
+    where.mkdir()
+    p = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(where)], capture_output=True, text=True)
+    if p.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {p.stderr.strip() or p.returncode}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def _fill(fs: Path, leave: int) -> Path:
+    """A file (not the daemon's) that leaves about ``leave`` bytes free on ``fs``."""
+    filler = fs / "filler"
+    free = os.statvfs(fs).f_bavail * os.statvfs(fs).f_frsize
+    with open(filler, "wb") as f:
+        f.write(b"\0" * max(0, free - leave))
+    return filler
+
+
+def test_sqlite_full_is_out_of_space_and_the_catalog_error_says_so(tmp_path):
+    cat = Catalog(tmp_path / "c.sqlite")
+    cat._db.execute("PRAGMA max_page_count = 12")  # SQLite's own SQLITE_FULL once the file would grow
+    with pytest.raises(CatalogError) as info:
+        for i in range(2000):
+            cat.add({"captured_at": f"t{i}", "camera": "c" * 2000, "status": "written"})
+    assert out_of_space(info.value)
+    db = sqlite3.connect(":memory:")
+    db.execute("CREATE TABLE t (x)")
+    db.execute("PRAGMA max_page_count = 2")
+    with pytest.raises(sqlite3.OperationalError) as raw:
+        for _ in range(100):
+            db.execute("INSERT INTO t VALUES (?)", (b"x" * 3000,))
+    assert out_of_space(raw.value)
+    assert not out_of_space(OSError(24, "Too many open files")) and not out_of_space(ValueError("bad pixels"))
+
+
+def test_openexr_out_of_space_on_a_full_tmpfs_is_classified(tmpfs):
+    _fill(tmpfs, 4096)
+    with pytest.raises(RadianceFileError) as info:
+        write_radiance(tmpfs / "x.exr", np.random.default_rng(0).random((300, 400, 3), np.float32))
+    assert not isinstance(info.value.__cause__, OSError)  # OpenEXR's own exception, errno only in its text
+    assert out_of_space(info.value)
+    assert not list(tmpfs.glob("*.exr")) and not list(tmpfs.glob(".*tmp*"))
+
+
+def test_write_health_is_failing_exactly_while_the_latest_write_failed():
+    h = WriteHealth(window=4)
+    assert h.failing is None
+    h.ok()
+    h.failed("x.exr: cannot write (Too many open files)\nsecond line")
+    assert h.failing == "1 of the last 2 writes failed; last: x.exr: cannot write (Too many open files)"
+    h.failed("y")
+    assert h.failing.startswith("2 of the last 3")
+    h.ok()
+    assert h.failing is None
+
+
+def test_row_backlog_commits_in_order_once_the_catalog_takes_rows(tmp_path):
+    cat = Catalog(tmp_path / "c.sqlite")
+    backlog = RowBacklog()
+    refused = []
+
+    def full(row):
+        refused.append(row["captured_at"])
+        raise CatalogError("database or disk is full")
+
+    for i in range(3):
+        backlog.keep({"captured_at": f"2026-01-01T00:00:0{i}", "camera": "c", "status": "discarded"})
+    assert not backlog.flush(full) and len(backlog) == 3 and refused == ["2026-01-01T00:00:00"]
+    assert backlog.flush(cat.add) and len(backlog) == 0
+    assert [r[0] for r in cat._db.execute("SELECT captured_at FROM brackets ORDER BY id")] == \
+        [f"2026-01-01T00:00:0{i}" for i in range(3)]
+
+
+class _HealthPoller:
+    """``/healthz`` codes of a running daemon, sampled until stopped."""
+
+    def __init__(self, d: Daemon) -> None:
+        self.d, self.codes, self.bodies = d, [], []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                code, body = self.d.get("/healthz")
+                self.codes.append(code)
+                self.bodies.append(body.decode())
+            except OSError:
+                pass
+            self._stop.wait(0.05)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(10)
+
+
+def _summary(d: Daemon) -> dict:
+    return next(e for e in d.events if e.get("event") == "stopped")
+
+
+def test_a_really_full_disk_pauses_prunes_resumes_and_loses_no_catalog_row(tmpfs):
+    out = tmpfs / "out"
+    d = Daemon(tmpfs, "--camera", CAM, "--frames", "3", config=CONFIG)
+    d.wait_for(lambda d: d.written() >= 3, timeout=60, what="three brackets")
+    poll = _HealthPoller(d)
+    _fill(tmpfs, 900_000)  # room for a few more brackets and the catalog's journal, then really full
+    d.wait_for(lambda d: any(e.get("event") == "capture_resumed" for e in d.events), timeout=60,
+               what="pause and resume")
+    n = d.written()
+    d.wait_for(lambda d: d.written() >= n + 5, timeout=60, what="brackets after resuming")
+    poll.stop()
+    rc, _ = d.stop()
+    assert rc == 0
+    names = [e.get("event") for e in d.events]
+    assert "capture_paused" in names and "pruned_for_space" in names
+    full = [e for e in d.events if e.get("event") == "bracket_discarded" and e["reason"] != "shutdown"]
+    assert full and all(e["reason"] == "disk_full" for e in full), [(e["reason"], e["error"]) for e in full]
+    assert 503 in poll.codes and poll.codes[-1] == 200
+    assert any(b.startswith(("writes failing", "paused")) for b in poll.bodies)
+    s = _summary(d)
+    rows = catalog_rows(out)
+    assert len(rows) == s["written"] + s["discarded"] + s["dropped"]  # every bracket has its row
+    live = {r["radiance_path"] for r in rows if r["status"] == "written" and r["pruned_at"] is None}
+    assert {str(p) for p in out.glob("*/*.exr")} == live
+    assert not list(out.rglob(".*tmp*"))
+
+
+def test_failed_writes_of_any_kind_reach_health(tmpfs):
+    out = tmpfs / "out"
+    d = Daemon(tmpfs, "--camera", CAM, "--frames", "3", config=CONFIG)
+    d.wait_for(lambda d: d.written() >= 2, timeout=60, what="two brackets")
+    assert d.get("/healthz")[0] == 200
+    subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)  # EROFS: not a full disk
+    try:
+        d.wait_for(lambda d: any(e.get("reason") == "write_failed" for e in d.events), timeout=30,
+                   what="a failed write")
+        code, body = d.get("/healthz")
+        assert code == 503 and body.startswith(b"writes failing") and b"Read-only file system" in body
+    finally:
+        subprocess.run(["mount", "-o", "remount,rw", str(tmpfs)], check=True)
+    n = d.written()
+    d.wait_for(lambda d: d.written() >= n + 2, timeout=60, what="brackets after the disk came back")
+    assert d.get("/healthz")[0] == 200
+    rc, _ = d.stop()
+    assert rc == 0
+    s = _summary(d)
+    assert len(catalog_rows(out)) == s["written"] + s["discarded"] + s["dropped"]  # refused rows were kept
+    assert not any(e.get("event") == "capture_paused" for e in d.events)
