@@ -13,6 +13,7 @@ import sqlite3
 import subprocess
 import threading
 import uuid
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import numpy as np
@@ -160,24 +161,27 @@ def test_a_really_full_disk_pauses_prunes_resumes_and_loses_no_catalog_row(tmpfs
     assert not list(out.rglob(".*tmp*"))
 
 
-def test_failed_writes_of_any_kind_reach_health(tmpfs):
-    out = tmpfs / "out"
-    d = Daemon(tmpfs, "--camera", CAM, "--frames", "3", config=CONFIG)
+def test_failed_writes_of_any_kind_reach_health(tmp_path):
+    d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=CONFIG)
     d.wait_for(lambda d: d.written() >= 2, timeout=60, what="two brackets")
     assert d.get("/healthz")[0] == 200
-    subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)  # EROFS: not a full disk
-    try:
-        d.wait_for(lambda d: any(e.get("reason") == "write_failed" for e in d.events), timeout=30,
-                   what="a failed write")
-        code, body = d.get("/healthz")
-        assert code == 503 and body.startswith(b"writes failing") and b"Read-only file system" in body
-    finally:
-        subprocess.run(["mount", "-o", "remount,rw", str(tmpfs)], check=True)
+    today = datetime.now(timezone.utc).date()
+    blocked = [d.out / str(day) for day in (today, today + timedelta(days=1))]
+    for folder in blocked:  # a file where the dated folder goes: every write fails, the disk is not full
+        if folder.is_dir():
+            folder.rename(folder.with_name(folder.name + ".moved"))
+        folder.write_text("not a folder")
+    d.wait_for(lambda d: any(e.get("reason") == "write_failed" for e in d.events), timeout=30,
+               what="a failed write")
+    code, body = d.get("/healthz")
+    assert code == 503 and body.startswith(b"writes failing"), body
+    for folder in blocked:
+        folder.unlink()
     n = d.written()
-    d.wait_for(lambda d: d.written() >= n + 2, timeout=60, what="brackets after the disk came back")
+    d.wait_for(lambda d: d.written() >= n + 2, timeout=60, what="brackets after the folder came back")
     assert d.get("/healthz")[0] == 200
     rc, _ = d.stop()
     assert rc == 0
     s = _summary(d)
-    assert len(catalog_rows(out)) == s["written"] + s["discarded"] + s["dropped"]  # refused rows were kept
+    assert len(catalog_rows(d.out)) == s["written"] + s["discarded"] + s["dropped"]
     assert not any(e.get("event") == "capture_paused" for e in d.events)
