@@ -28,7 +28,9 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.limits import pixels_refused
 from capture.raw import RawDecodeError, decode_raw, is_raw_path
+from merge_cl.merge import MAX_FRAMES
 
 EXIF_IFD = 0x8769
 EXIF_EXPOSURE_TIME = 0x829A
@@ -292,10 +294,13 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         data = path.read_bytes()
     except OSError as exc:
         raise FrameReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    reason = _stream_incomplete(io.BytesIO(data), len(data))
+    reason = _stream_incomplete(io.BytesIO(data), len(data)) or _refused(data)
     if reason is not None:
         raise FrameReadError(f"{path}: {reason}")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    except cv2.error as exc:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS) on a format without a header check
+        raise FrameReadError(f"{path}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
     jpeg = data.startswith(_JPEG_SOI)
     del data
     if img is None:
@@ -328,6 +333,14 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     )
 
 
+def _refused(data: bytes) -> str | None:
+    """Why :mod:`capture.limits` refuses to decode these bytes (a header claiming too many pixels), or None."""
+    try:
+        return pixels_refused(data)
+    except ValueError as exc:  # HDRCAP_MAX_PIXELS itself is bad
+        return str(exc)
+
+
 def _read_raw_frame(path: Path) -> FileFrame:
     try:
         raw = decode_raw(path, str(path))
@@ -338,8 +351,16 @@ def _read_raw_frame(path: Path) -> FileFrame:
                      serial=m.serial, iso=m.iso, f_number=m.f_number)
 
 
-def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2) -> list[FileFrame]:
-    """Read several frames and check they form a bracket (count, size, bit depth)."""
+def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                       max_frames: int = MAX_FRAMES) -> list[FileFrame]:
+    """Read several frames and check they form a bracket (count, size, bit depth).
+
+    At most ``max_frames`` (the merge's :data:`merge_cl.merge.MAX_FRAMES`): the count is checked before any
+    file is read, so a thousand frames cost nothing before they are refused.
+    """
+    if len(paths) > max_frames:
+        raise FrameReadError(f"{len(paths)} frames given; a bracket takes at most {max_frames} frames "
+                             f"(refused before reading any)")
     if len(paths) < min_frames:
         raise FrameReadError(
             f"{len(paths)} frame given; a bracket needs at least {min_frames} frames"

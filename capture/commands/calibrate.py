@@ -94,7 +94,13 @@ def build_mask(pixels, mask_file: str | None, colours: list[str] | None):
         path = Path(mask_file)
         if not path.is_file():
             raise UserError(f"--mask {path}: no such file")
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        from ..limits import pixels_refused
+
+        data = path.read_bytes()
+        refused = pixels_refused(data)
+        if refused is not None:
+            raise UserError(f"--mask {path}: {refused}")
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None:
             raise UserError(f"--mask {path}: not an image OpenCV can read")
         if img.shape[:2] != (h, w):

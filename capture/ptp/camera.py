@@ -56,7 +56,7 @@ from urllib.parse import parse_qsl
 import cv2
 import numpy as np
 
-from capture.camera import CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
+from capture.camera import BadFrame, CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
 
 from . import codes as C
 from .canon import GRACE_S
@@ -88,8 +88,16 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | 
     """
     from capture.frames import EXIF_EXPOSURE_TIME, EXIF_FNUMBER, EXIF_IFD, EXIF_ISO
 
+    from capture.limits import pixels_refused
+
+    refused = pixels_refused(data)  # a damaged header claiming a huge image: refused before decoding
+    if refused is not None:
+        raise BadFrame(f"{name}: {refused}")
     arr = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if len(arr) else None
+    try:
+        img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if len(arr) else None
+    except cv2.error as exc:  # OpenCV's own limits
+        raise BadFrame(f"{name}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
     exif: dict[str, float | str | None] = {"exposure": None, "iso": None, "fnumber": None}
     if img is None:
         from capture.raw import RawDecodeError, decode_raw

@@ -1,0 +1,148 @@
+"""Inputs that cannot eat memory (issue 16, case 4): image sizes read from the header and refused before
+decoding (``HDRCAP_MAX_PIXELS``), frame counts refused before any file is read.
+
+The commands run as subprocesses, so that the test sees their real stderr (no OpenCV traceback) and their
+own peak memory (``ru_maxrss`` of the child: a property of the work done, not of the machine's load).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from capture.limits import DEFAULT_MAX_PIXELS, header_size, max_pixels, pixels_refused
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+
+def _png_claiming(w: int, h: int) -> bytes:
+    """A well-formed PNG whose IHDR claims w×h (8-bit RGB) over a tiny compressed stream."""
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", zlib.compress(b"\0" * 64))
+            + _png_chunk(b"IEND", b""))
+
+
+def _jpeg_claiming(w: int, h: int) -> bytes:
+    """A real 64×48 JPEG whose SOF0 is rewritten to claim w×h."""
+    data = bytearray(cv2.imencode(".jpg", np.full((48, 64, 3), 128, np.uint8))[1].tobytes())
+    sof = data.find(b"\xff\xc0")
+    data[sof + 5:sof + 9] = struct.pack(">HH", h, w)
+    return bytes(data)
+
+
+_MEASURED = ("import resource, runpy, sys\n"
+             "out = sys.argv.pop()\n"
+             "try:\n"
+             "    sys.argv[0] = 'hdrcap'\n"
+             "    runpy.run_module('capture.cli', run_name='__main__')\n"
+             "finally:\n"
+             "    open(out, 'w').write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))\n")
+
+
+def _cli(*argv: object, env: dict[str, str] | None = None, rss_file: Path | None = None) -> tuple[int, str, int]:
+    """``hdrcap ARGV`` in a subprocess: (exit code, stderr, its own peak RSS in MB when ``rss_file`` is given)."""
+    e = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
+    cmd = [sys.executable, "-m", "capture.cli", *map(str, argv)] if rss_file is None else \
+        [sys.executable, "-c", _MEASURED, *map(str, argv), str(rss_file)]
+    p = subprocess.run(cmd, cwd=ROOT, env=e, capture_output=True, text=True, timeout=300)
+    peak = int(rss_file.read_text()) // 1024 if rss_file is not None else 0
+    return p.returncode, p.stderr, peak
+
+
+def _argv(command: str, paths: list[Path], tmp: Path) -> list[object]:
+    times = ["1/250", "1/60", "1/15", "1/4"][:len(paths)] if len(paths) <= 4 else \
+        [f"1/{2 ** (i % 12 + 1)}" for i in range(len(paths))]
+    store = tmp / "s.sqlite"
+    return {"merge": ["merge", *paths, "--times", *times, "-o", tmp / "o.exr"],
+            "align": ["align", *paths],
+            "calibrate": ["calibrate", "--from", *paths, "--times", *times, "--camera-id", "P", "--store", store],
+            "calibrate-flat": ["calibrate-flat", "--from", *paths, "--camera-id", "P", "--store", store]}[command]
+
+
+COMMANDS = ["merge", "align", "calibrate", "calibrate-flat"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("kind", ["png", "jpeg"])
+def test_a_header_claiming_a_huge_image_is_one_line_before_decoding(tmp_path, command, kind):
+    bomb = _png_claiming(100_000, 100_000) if kind == "png" else _jpeg_claiming(65_500, 65_500)
+    good = cv2.imencode(f".{'png' if kind == 'png' else 'jpg'}", np.full((48, 64, 3), 90, np.uint8))[1].tobytes()
+    paths = [tmp_path / f"f{i}.{kind}" for i in range(3)]
+    for i, p in enumerate(paths):
+        p.write_bytes(bomb if i == 1 else good)
+    code, err, _ = _cli(*_argv(command, paths, tmp_path))
+    assert code != 0
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and "cv2.error" not in err, err
+    assert str(paths[1]) in err and "HDRCAP_MAX_PIXELS" in err
+    assert not (tmp_path / "o.exr").exists() and not (tmp_path / "s.sqlite").exists()
+
+
+def test_a_small_file_that_decodes_large_is_refused_by_the_limit_before_decoding(tmp_path):
+    big = cv2.imencode(".png", np.zeros((3000, 4000, 3), np.uint8))[1].tobytes()  # 12 MP of zeros: ~35 kB
+    assert len(big) < 200_000
+    paths = [tmp_path / f"f{i}.png" for i in range(3)]
+    for p in paths:
+        p.write_bytes(big)
+    code, err, peak_mb = _cli(*_argv("merge", paths, tmp_path), env={"HDRCAP_MAX_PIXELS": "1000000"},
+                              rss_file=tmp_path / "rss")
+    assert code != 0 and "4000×3000" in err and "12.0 MP" in err and "Traceback" not in err, err
+    _, _, decoded_mb = _cli("align", paths[0], paths[0], rss_file=tmp_path / "rss")  # the same frames, decoded
+    assert peak_mb + 60 < decoded_mb, (peak_mb, decoded_mb)  # 36 MB a frame, 3 frames: never decoded
+
+
+def test_frame_counts_are_refused_before_any_frame_is_read(tmp_path):
+    frame = cv2.imencode(".png", np.random.default_rng(1).integers(0, 255, (48, 64, 3), np.uint8))[1].tobytes()
+    paths = []
+    for i in range(1000):
+        p = tmp_path / f"f{i:04d}.png"
+        p.write_bytes(frame)
+        paths.append(p)
+    for command in ("merge", "align", "calibrate"):
+        code, err, _ = _cli(*_argv(command, paths, tmp_path))
+        assert code != 0 and "at most 32 frames" in err and "before reading" in err, (command, err)
+        assert len(err.strip().splitlines()) == 1
+
+
+def test_max_pixels_setting():
+    assert DEFAULT_MAX_PIXELS > 100_000_000
+    os.environ.pop("HDRCAP_MAX_PIXELS", None)
+    assert max_pixels() == DEFAULT_MAX_PIXELS
+    for bad in ("many", "0", "-5"):
+        os.environ["HDRCAP_MAX_PIXELS"] = bad
+        try:
+            with pytest.raises(ValueError, match="HDRCAP_MAX_PIXELS"):
+                max_pixels()
+        finally:
+            del os.environ["HDRCAP_MAX_PIXELS"]
+    assert pixels_refused(_png_claiming(20_000, 20_000)) and pixels_refused(_png_claiming(10_000, 10_000)) is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(w=st.integers(1, 300), h=st.integers(1, 300), ext=st.sampled_from([".png", ".jpg", ".tiff"]),
+       grey=st.booleans())
+def test_header_size_agrees_with_the_decoder(w, h, ext, grey):
+    img = np.zeros((h, w) if grey else (h, w, 3), np.uint8)
+    data = cv2.imencode(ext, img)[1].tobytes()
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert header_size(data) == (decoded.shape[1], decoded.shape[0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=200))
+def test_header_size_never_raises_on_garbage(data):
+    for prefix in (b"", b"\xff\xd8", b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*"):
+        got = header_size(prefix + data)
+        assert got is None or (len(got) == 2 and all(isinstance(v, int) and v >= 0 for v in got))
