@@ -14,9 +14,10 @@ otherwise); when a token is set every request must carry
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
 * ``/latest.jpg`` — the newest preview (404 before the first).
 
-Each connection is served by its own thread; a client that sends nothing (or
-stalls mid-request) for :data:`REQUEST_TIMEOUT_S` seconds is disconnected, so
-idle connections cannot pile up threads.
+Connections are served by a fixed pool of threads with bounded request heads
+(:mod:`.http_server`); a client whose request head is not complete within
+:data:`REQUEST_TIMEOUT_S` seconds is disconnected, and a wrong token is refused
+as soon as its header arrives.
 """
 
 from __future__ import annotations
@@ -25,10 +26,10 @@ import hmac
 import json
 import logging
 import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 
 from .config import split_listen
+from .http_server import BoundedHTTPServer, LimitedRequestHandler
 from .logs import event
 
 if TYPE_CHECKING:
@@ -96,8 +97,7 @@ class HttpServer:
     def __init__(self, pipeline: "Pipeline", listen: str, token: str) -> None:
         host, port = split_listen(listen)
         handler = _make_handler(pipeline, token)
-        self.server = ThreadingHTTPServer((host, port), handler)  # OSError when the address is taken
-        self.server.daemon_threads = True
+        self.server = BoundedHTTPServer((host, port), handler)  # OSError when the address is taken
         self.address = f"{host}:{self.server.server_address[1]}" if ":" not in host else \
             f"[{host}]:{self.server.server_address[1]}"
         self._thread = threading.Thread(target=self.server.serve_forever, name="hdrcap-http", daemon=True)
@@ -114,9 +114,10 @@ class HttpServer:
 def _make_handler(p: "Pipeline", token: str):
     expected = f"Bearer {token}".encode() if token else None
 
-    class Handler(BaseHTTPRequestHandler):
+    class Handler(LimitedRequestHandler):
         server_version = "hdrcap"
-        timeout = REQUEST_TIMEOUT_S  # StreamRequestHandler: settimeout() on the connection
+        timeout = REQUEST_TIMEOUT_S  # the deadline of a request head, and settimeout() on the connection
+        expected_authorization = expected
 
         def log_message(self, fmt: str, *args: Any) -> None:  # route to our logs at debug level
             log.debug("http %s " + fmt, self.client_address[0], *args)
