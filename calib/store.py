@@ -98,6 +98,7 @@ __all__ = [
     "JSON_FORMAT",
     "MIGRATIONS",
     "SCHEMA_VERSION",
+    "StoreDamaged",
     "StoreError",
     "StoredCurve",
     "StoredModel",
@@ -157,6 +158,25 @@ SCHEMA_VERSION = len(MIGRATIONS)
 
 class StoreError(Exception):
     """A store problem; the one-line message names the store file and record."""
+
+
+class StoreDamaged(StoreError):
+    """The store file itself is damaged: it fails SQLite's ``PRAGMA quick_check`` or a read finds a malformed
+    page (``SQLITE_CORRUPT``, https://www.sqlite.org/rescode.html#corrupt). Not a missing record: nothing is
+    written into such a file, and what it still holds may be incomplete."""
+
+
+#: SQLite's primary result codes of a damaged file: SQLITE_CORRUPT, SQLITE_NOTADB.
+_DAMAGE_CODES = (11, 26)
+
+
+def _database_error(path: Path, what: str, exc: sqlite3.DatabaseError) -> StoreError:
+    """SQLite's error while ``what``: :class:`StoreDamaged` for a damaged file, else :class:`StoreError`."""
+    code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
+    if code in _DAMAGE_CODES or "malformed" in str(exc):
+        return StoreDamaged(f"{path}: calibration store is damaged ({exc}) while trying to {what}; "
+                            "restore it from a backup")
+    return StoreError(f"{path}: cannot {what} ({exc})")
 
 
 @dataclass(frozen=True)
@@ -302,10 +322,15 @@ def _model_checksum(kind: str, cam: CameraKey, settings: str, params: str, data:
 class CalibrationStore:
     """The calibration store (a context manager).  See the module docstring."""
 
-    def __init__(self, path: str | os.PathLike[str] | None = None, readonly: bool = False) -> None:
+    def __init__(self, path: str | os.PathLike[str] | None = None, readonly: bool = False,
+                 allow_damaged: bool = False) -> None:
+        """Open (or create) the store; :class:`StoreDamaged` when it fails ``PRAGMA quick_check``, unless
+        ``allow_damaged`` (read-only opens only): then :attr:`damage` says what is wrong and reads return what
+        is still readable."""
         self.path = Path(path) if path is not None else default_store_path()
         self.readonly = bool(readonly)
         self._db: sqlite3.Connection | None = None
+        self.damage: str | None = None
         try:
             if readonly:
                 if not self.path.is_file():
@@ -319,8 +344,15 @@ class CalibrationStore:
                 self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA foreign_keys=ON")
             self._migrate()
+            self.damage = self._quick_check()
+            if self.damage is not None and not (allow_damaged and readonly):
+                raise StoreDamaged(f"{self.path}: calibration store is damaged (SQLite quick_check: {self.damage}); "
+                                   "nothing is written into it: restore it from a backup")
         except sqlite3.DatabaseError as exc:
             self._abandon()
+            err = _database_error(self.path, "open it", exc)
+            if isinstance(err, StoreDamaged):
+                raise err from None
             raise StoreError(f"{self.path}: not a usable calibration store ({exc})") from None
         except OSError as exc:
             self._abandon()
@@ -328,6 +360,23 @@ class CalibrationStore:
         except BaseException:
             self._abandon()
             raise
+
+    def _quick_check(self) -> str | None:
+        """None when ``PRAGMA quick_check`` passes, else its first complaint (and how many there are)."""
+        rows = [str(r[0]) for r in self._db.execute("PRAGMA quick_check(20)").fetchall()]
+        if rows == ["ok"]:
+            return None
+        lines = [ln for r in rows for ln in r.splitlines() if ln.strip() and not ln.startswith("***")]
+        return (lines or rows)[0] + (f" (and {len(lines) - 1} more)" if len(lines) > 1 else "")
+
+    def dangling(self) -> list[str]:
+        """Records that name a row which is missing (a curve whose camera row is gone, a pin of a missing
+        curve): ``PRAGMA foreign_key_check``, one line each. They are never used; callers report them."""
+        try:
+            rows = self._db.execute("PRAGMA foreign_key_check").fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise _database_error(self.path, "check its references", exc) from None
+        return [f"{table} record {rowid} names a missing {parent} row" for table, rowid, parent, _ in rows]
 
     def _abandon(self) -> None:
         """Close a connection a failed ``__init__`` leaves behind."""
@@ -559,7 +608,10 @@ class CalibrationStore:
         try:
             rows = self._db.execute(q + " ORDER BY c.id", args).fetchall()
         except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path}: cannot list curves ({exc})") from None
+            raise _database_error(self.path, "list curves", exc) from None
+        if camera is None:
+            for text in self.dangling():
+                log.warning("%s: %s; not used", self.path, text)
         return [s for s in (self._decode_or_warn(r) for r in rows) if s is not None]
 
     def current_curve(self, camera: CameraKey, settings: Mapping[str, str] | None = None) -> StoredCurve | None:

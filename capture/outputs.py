@@ -80,6 +80,8 @@ def check_outputs(
                 if _same_file(sp, p):
                     raise UserError(f"--store {store_path}: is the input {what} {p}; "
                                     "the calibration store must be a file of its own")
+    if store_path is not None and store_written and store_path.is_file():
+        _refuse_damaged_store(store_path)
     seen: list[tuple[str, Path]] = []
     result: list[Path | None] = []
     for option, raw, extensions in outputs:
@@ -114,6 +116,18 @@ def check_outputs(
         seen.append((option, path))
         result.append(path)
     return result
+
+
+def _refuse_damaged_store(path: Path) -> None:
+    """:class:`calib.store.StoreDamaged` before any work when the store to be written is damaged."""
+    from calib.store import CalibrationStore, StoreDamaged, StoreError
+
+    try:
+        CalibrationStore(path, readonly=True).close()
+    except StoreDamaged:
+        raise
+    except StoreError:  # anything else (an older schema to migrate, ...) is the writer's to handle
+        pass
 
 
 @dataclass(frozen=True)

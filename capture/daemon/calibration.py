@@ -88,7 +88,7 @@ def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool 
 
 def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: str) -> CurveChoice:
     """Look the camera's current curve up in the store (read-only); apply ``on_missing`` without one."""
-    from calib.store import CalibrationStore, CameraKey, StoreError, default_store_path
+    from calib.store import CalibrationStore, CameraKey, StoreDamaged, StoreError, default_store_path
 
     path = Path(store_path) if store_path is not None else default_store_path()
     key = CameraKey(identity.make, identity.model, identity.serial)
@@ -97,9 +97,17 @@ def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: 
     stored = noise_record = None
     if path.exists():
         try:
-            with CalibrationStore(path, readonly=True) as store:
+            # a damaged store: the daemon runs on with what it can still read, and says so (store_damaged)
+            with CalibrationStore(path, readonly=True, allow_damaged=True) as store:
+                if store.damage is not None:
+                    event(log, logging.ERROR, "store_damaged", f"calibration store {path} is damaged "
+                          f"(quick_check: {store.damage}); using what it can still read", store=str(path))
+                for text in store.dangling():
+                    event(log, logging.WARNING, "store_dangling", f"{path}: {text}; not used", store=str(path))
                 stored = store.current_curve(key)
                 noise_record = store.current_noise_model(key)
+        except StoreDamaged as exc:
+            event(log, logging.ERROR, "store_damaged", f"{exc}; no curve could be read from it", store=str(path))
         except StoreError as exc:
             raise ConfigError(f"calibration.store: {exc}") from None
     who = f"{identity.make} {identity.model} {identity.serial}"
