@@ -28,6 +28,7 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.exif import ExifTypeError, exposure_time
 from capture.limits import pixels_refused
 from capture.raw import RawDecodeError, decode_raw, is_raw_path
 from merge_cl.merge import MAX_FRAMES
@@ -272,7 +273,7 @@ def _exif(path: Path) -> dict[str, object]:
     if isinstance(iso, (tuple, list)):
         iso = iso[0] if iso else None
     return {
-        "exposure": num(sub.get(EXIF_EXPOSURE_TIME)),
+        "exposure": exposure_time(sub.get(EXIF_EXPOSURE_TIME)),  # ExifTypeError: not one RATIONAL
         "iso": num(iso),
         "fnumber": num(sub.get(EXIF_FNUMBER)),
         "make": text(ex.get(TIFF_MAKE)),
@@ -318,7 +319,10 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
         raise FrameReadError(f"{path}: {img.shape[2]} channels; expected grey, RGB or RGBA")
-    ex = _exif(path)
+    try:
+        ex = _exif(path)
+    except ExifTypeError as exc:
+        raise FrameReadError(f"{path}: {exc}") from None
     return FileFrame(
         path=path,
         pixels=np.ascontiguousarray(rgb),

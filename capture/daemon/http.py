@@ -49,6 +49,8 @@ def health(p: "Pipeline") -> tuple[int, str]:
         return 503, "a pipeline stage has died: " + ", ".join(sorted(p.died))
     if p.threads and not p.stages_alive() and not p.stop.is_set():
         return 503, "a pipeline stage has died"
+    if p.streak.stuck:
+        return 503, p.streak.stuck
     failing = p.write_health.failing
     if failing:
         return 503, "writes failing: " + failing

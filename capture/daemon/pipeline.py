@@ -104,9 +104,11 @@ from .faults import check_write, disk_usage
 from .logs import event
 from .metrics import Metrics
 from .queues import Closed, StageQueue
+from .readback import readback_mismatch
 from .retention import DiskState, Retention
 from .schedule import Schedule
 from .sources import BracketSource, Interrupted, Taken, open_source
+from .streak import FailureStreak
 
 __all__ = ["Pipeline", "Job"]
 
@@ -235,6 +237,7 @@ class Pipeline:
         self.abandon = threading.Event()  # stop finishing queued brackets
         self.paused = threading.Event()  # disk full
         self.write_health, self.backlog = WriteHealth(), RowBacklog()  # /healthz; rows a full disk refused
+        self.streak = FailureStreak()  # the same failure again and again: stop retrying (.streak)
         self.queues = {name: StageQueue(name, cfg.queue_size, cfg.on_full) for name in ("align", "merge", "write")}
         self._lock = threading.Lock()
         self._busy_since: dict[str, float | None] = {s: None for s in STAGES}
@@ -288,6 +291,8 @@ class Pipeline:
             if self.drift is not None:
                 self.drift = DriftMonitor(cfg.drift_threshold_stops, cfg.drift_window, self.metrics)
             self.retention.max_age_days = cfg.max_age_days
+            self.streak.clear()  # SIGHUP retries what had stopped retrying
+            self.warnings.pop("retrying", None)
             self.retention.min_free_gb, self.retention.min_free_percent = cfg.min_free_gb, cfg.min_free_percent
 
     def _pin_corrections(self, cfg: DaemonConfig) -> DaemonConfig:
@@ -386,6 +391,7 @@ class Pipeline:
         event(log, logging.WARNING, f"bracket_{label}", f"bracket {label}: {reason}" + (f" ({error})" if error else ""),
               reason=reason, error=error)
         self._record(label, reason, nominal or [], frames, when, error)
+        self._warn("retrying", self.streak.failed(reason, error))
         if job is not None and counted_in_flight:
             with self._lock:
                 self._in_flight -= 1
@@ -438,6 +444,9 @@ class Pipeline:
                                f"{f.meta.bit_depth}-bit, expected {ref[0][1]}x{ref[0][0]} {ref[1]} {ref[2]}-bit "
                                "(truncated or damaged)")
         self._frame_shape = ref
+        mismatch = readback_mismatch(frames) if self.camera is not None and self.camera.commands_exposure else None
+        if mismatch:
+            raise BadFrame(mismatch)
 
     def _reopen(self, attempt: int) -> BracketSource | None:
         delay = min(self.cfg.reopen_backoff_s * 2.0 ** min(attempt, _MAX_BACKOFF_EXPONENT),
@@ -501,6 +510,10 @@ class Pipeline:
                 continue
             if self.paused.is_set():
                 self.state, self.state_reason = "paused", "disk full"
+                self.stop.wait(0.2)
+                continue
+            if self.streak.stuck:
+                self.state, self.state_reason = "stopped_retrying", self.streak.stuck
                 self.stop.wait(0.2)
                 continue
             if self.camera is None:
@@ -819,6 +832,7 @@ class Pipeline:
                 self._discard(job, "write_failed", str(exc))
             return False
         self.write_health.ok()
+        self.streak.succeeded()
         stats = job.stats or {}
         frames = [str(p) for p in files[2:]]
         self._record("written", "", job.nominal_s, job.frames, job.captured_at, extra={

@@ -86,6 +86,7 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | 
     JPEG/TIFF through OpenCV, RAW (DNG, CR2, NEF …) through :mod:`capture.raw`;
     EXIF ExposureTime/ISO/FNumber through Pillow.
     """
+    from capture.exif import ExifTypeError, exposure_time
     from capture.frames import EXIF_EXPOSURE_TIME, EXIF_FNUMBER, EXIF_IFD, EXIF_ISO
 
     from capture.limits import pixels_refused
@@ -116,7 +117,8 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | 
 
         with Image.open(io.BytesIO(data)) as im:
             sub = im.getexif().get_ifd(EXIF_IFD)
-        for key, tag in (("exposure", EXIF_EXPOSURE_TIME), ("iso", EXIF_ISO), ("fnumber", EXIF_FNUMBER)):
+        exif["exposure"] = exposure_time(sub.get(EXIF_EXPOSURE_TIME))  # ExifTypeError: not one RATIONAL
+        for key, tag in (("iso", EXIF_ISO), ("fnumber", EXIF_FNUMBER)):
             v = sub.get(tag)
             if isinstance(v, (tuple, list)):
                 v = v[0] if v else None
@@ -125,6 +127,8 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | 
             except (TypeError, ValueError, ZeroDivisionError):
                 f = None
             exif[key] = f if f is not None and math.isfinite(f) and f > 0 else None
+    except ExifTypeError as exc:  # metadata of the wrong type is an error, never a wrong number
+        raise BadFrame(f"{name}: {exc}") from None
     except Exception:  # no or unreadable EXIF: the nominal exposure is used
         pass
     return rgb, exif, 8 if rgb.dtype == np.uint8 else 16

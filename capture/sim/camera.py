@@ -40,7 +40,9 @@ whose pixel array lost its bottom half (a truncated transfer; the frame's
 metadata is unchanged, so only a size check notices); ``delay=S`` — each
 capture takes S extra seconds (a slow camera); ``timeout_every=N`` — every
 N-th capture raises :class:`~capture.camera.CameraTimeout` (the device stays
-usable, as a camera that missed one trigger).
+usable, as a camera that missed one trigger); ``misreport=F`` — each frame's
+metadata reports F times the exposure it really had (a camera whose EXIF
+ExposureTime is wrong; the pixels are right).
 
 Speed (soak runs): ``cache=1`` renders each marked exposure once and returns
 copies of those pixels afterwards (fresh metadata, the sequence still
@@ -186,6 +188,7 @@ class SimCamera(CameraBase):
         truncate_every: int = 0,
         delay: float = 0.0,
         timeout_every: int = 0,
+        misreport: float = 1.0,
         cache: bool = False,
         vignette: float = 0.0,
         vignette_cx: float = 0.5,
@@ -220,6 +223,9 @@ class SimCamera(CameraBase):
             raise CameraError(f"sim camera: delay must be 0..60 s, got {delay!r}")
         self.fail_every, self.truncate_every, self.delay = int(fail_every), int(truncate_every), float(delay)
         self.timeout_every, self.cache = int(timeout_every), bool(cache)
+        if not (math.isfinite(misreport) and misreport > 0):
+            raise CameraError(f"sim camera: misreport must be a positive factor, got {misreport!r}")
+        self.misreport = float(misreport)
         self._cached: dict[float, tuple[np.ndarray, int]] = {}
         for name, v, hi in (("vignette", vignette, 0.95), ("vignette_cx", vignette_cx, 1.0), ("vignette_cy", vignette_cy, 1.0)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= hi:
@@ -304,6 +310,7 @@ class SimCamera(CameraBase):
             "read_noise": ("read_noise", float), "iso": ("iso", float), "scale": ("scale", float),
             "fail_every": ("fail_every", int), "truncate_every": ("truncate_every", int), "delay": ("delay", float),
             "timeout_every": ("timeout_every", int), "cache": ("cache", _parse_bool),
+            "misreport": ("misreport", float),
             "vignette": ("vignette", float), "vignette_cx": ("vignette_cx", float), "vignette_cy": ("vignette_cy", float),
         }
         kwargs: dict[str, object] = {}
@@ -385,7 +392,7 @@ class SimCamera(CameraBase):
         if self.truncate_every and self._calls % self.truncate_every == 0:
             pixels = pixels[: pixels.shape[0] // 2]
         meta = FrameMeta(
-            camera=self.identity, nominal_exposure_s=float(self._nominal), true_exposure_s=t_true,
+            camera=self.identity, nominal_exposure_s=float(self._nominal), true_exposure_s=t_true * self.misreport,
             iso=float(self.sensor.iso), f_number=None, captured_at=datetime.now(timezone.utc),
             sequence=seq, bit_depth=bits,
         )
