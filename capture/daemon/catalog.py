@@ -152,6 +152,23 @@ class Catalog:
             raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
         return [CatalogRow(r[0], r[1], r[2], r[3], json.loads(r[4]) if r[4] else []) for r in rows]
 
+    def known_paths(self) -> set[str]:
+        """Every radiance, preview and frame path a row names (the startup sweep's reference: :mod:`.orphans`)."""
+        try:
+            with self._lock:
+                rows = self._db.execute("SELECT radiance_path, preview_path, frame_paths FROM brackets "
+                                        "WHERE radiance_path IS NOT NULL OR preview_path IS NOT NULL").fetchall()
+        except sqlite3.Error as exc:
+            raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
+        known: set[str] = set()
+        for radiance, preview, frames in rows:
+            known.update(p for p in (radiance, preview) if p)
+            try:
+                known.update(json.loads(frames) if frames else [])
+            except ValueError:
+                pass
+        return known
+
     def mark_pruned(self, row_id: int) -> None:
         try:
             with self._lock:

@@ -41,6 +41,7 @@ from typing import Any
 from ..errors import EXIT_INTERNAL, EXIT_OK
 from .calibration import CurveChoice, choose_curve
 from .catalog import Catalog, CatalogError
+from .orphans import sweep_orphans
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
 from .logs import event, setup_logging, teardown_logging
@@ -107,6 +108,7 @@ def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[s
         catalog = Catalog(cfg.catalog_file)
     except CatalogError as exc:
         raise ConfigError(f"catalog.path: {exc}") from None
+    sweep_orphans(cfg.out_dir, catalog)  # outputs no row names: adopted or removed (.orphans)
     camera = open_source(cfg.camera_uri)  # CameraError → exit 3 (a camera, or folder:// — see .sources)
     server: HttpServer | None = None
     try:
