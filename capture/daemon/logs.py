@@ -6,6 +6,12 @@ the JSON form is ``{"ts": ISO-8601 UTC, "level": "warning", "logger": …,
 stderr, so ``journalctl -o cat | jq`` works. An event logged with an exception
 (``stage_died``, ``capture_failed``) carries its ``exception`` (last line) and
 ``traceback`` as fields; in text form the traceback follows the event's line.
+
+Text lines escape control characters of the message (``\n`` → ``\\n``,
+ESC → ``\\x1b``, and the Unicode line and paragraph separators), so a string a
+camera supplies — a serial number, a file name — cannot end a line and forge
+the next one, nor move a terminal's cursor (CWE-117); the JSON form is
+escaped by JSON itself.
 """
 
 from __future__ import annotations
@@ -43,12 +49,22 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(out, default=str)
 
 
+_CONTROL = {c: f"\\x{c:02x}" for c in (*range(0x20), 0x7F)} | {0x0A: "\\n", 0x0D: "\\r", 0x09: "\\t",
+                                                            0x85: "\\x85", 0x2028: "\\u2028", 0x2029: "\\u2029"}
+
+
+def escape_text(text: str) -> str:
+    """``text`` with its control and line-separator characters written as escapes (one line, always)."""
+    return text.translate(_CONTROL)
+
+
 class TextFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         ts = datetime.fromtimestamp(record.created, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
         ev = getattr(record, "event", None)
         head = f"{ts[:-4]}Z hdrcap {record.levelname.lower()}"
-        line = f"{head} [{ev}] {record.getMessage()}" if ev else f"{head} {record.getMessage()}"
+        msg = escape_text(record.getMessage())
+        line = f"{head} [{ev}] {msg}" if ev else f"{head} {msg}"
         if record.exc_info:
             line += "\n" + self.formatException(record.exc_info)
         return line
