@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import sys
 from collections.abc import Sequence
 
@@ -25,6 +26,10 @@ __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_USAGE", "EXIT_CAMERA", "EXIT
 COMMANDS = [merge, align, daemon, tonemap, cameras, calibrate, curves, calibrate_flat, calibrate_absolute]
 
 
+#: What argparse reads as a negative number rather than an option: its own forms, and fractions (-1/250).
+_NEGATIVE_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$|^-\d+(?:\.\d*)?/\d+(?:\.\d*)?$")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hdrcap", description="Exposure brackets to calibrated HDR radiance maps.")
     p.add_argument("--cl-device", metavar="SPEC",
@@ -34,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for command in COMMANDS:
         command.register(sub)
+    for parser in (p, *sub.choices.values()):  # "--times -1/250": a value (refused by its check), not an option
+        if hasattr(parser, "_negative_number_matcher"):
+            parser._negative_number_matcher = _NEGATIVE_NUMBER
     return p
 
 

@@ -94,7 +94,9 @@ def test_retention_by_free_space_prunes_oldest_first(tmp_path):
     for r in written:
         assert Path(r["radiance_path"]).exists() == (r["pruned_at"] is None)
     free = int(disk.read_text()) - sum(p.stat().st_size for p in d.out.glob("*/*"))
-    assert free >= 200_000 - 60_000  # at most about one bracket below the floor, between checks
+    largest = max(sum(Path(p).stat().st_size for p in (r["radiance_path"], r["preview_path"]))
+                  for r in written if r["pruned_at"] is None)
+    assert free >= 200_000 - largest  # at most one bracket below the floor: retention runs before each write
     assert not any(e.get("event") == "capture_paused" for e in d.events)  # pruning sufficed
 
 

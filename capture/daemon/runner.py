@@ -99,6 +99,7 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
 
 
 def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[str, Any] | None) -> int:
+    camera = open_source(cfg.camera_uri)  # CameraError → exit 3, before anything is created in output.dir
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -109,7 +110,6 @@ def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[s
     except CatalogError as exc:
         raise ConfigError(f"catalog.path: {exc}") from None
     sweep_orphans(cfg.out_dir, catalog)  # outputs no row names: adopted or removed (.orphans)
-    camera = open_source(cfg.camera_uri)  # CameraError → exit 3 (a camera, or folder:// — see .sources)
     server: HttpServer | None = None
     try:
         curve, drift = _curve(cfg, camera.identity)

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..bracket import nominal_shutter_speeds
 from ..camera import BadFrame, Camera, CameraDisconnected, CameraError, CameraIdentity, Frame, FrameMeta, open_camera
+from ..camera import SUPPORTED_SCHEMES
 from ..frames import FrameReadError, read_bracket_files
 
 __all__ = ["Taken", "BracketSource", "CameraSource", "FolderBracketSource", "open_source", "Interrupted"]
@@ -169,4 +170,7 @@ def open_source(uri: str) -> BracketSource:
         scheme = ""
     if scheme == "folder":
         return FolderBracketSource(uri.strip())
+    if isinstance(uri, str) and uri.strip() and scheme not in SUPPORTED_SCHEMES:
+        raise CameraError(f"unsupported camera URI {uri!r}: unknown scheme {scheme or '(none)'!r} (supported: "
+                          f"{', '.join(s + '://' for s in (*SUPPORTED_SCHEMES, 'folder'))})")
     return CameraSource(open_camera(uri))
