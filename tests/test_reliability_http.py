@@ -23,7 +23,7 @@ import pytest
 
 from capture.daemon import http as daemon_http
 from capture.daemon.http import HttpServer
-from capture.daemon.http_server import MAX_HEAD_LINES, PENDING, PREAUTH_BYTES, WORKERS
+from capture.daemon.http_server import MAX_HEAD_LINES, PREAUTH_BYTES, WAITING, WORKERS
 from capture.daemon.logs import setup_logging, teardown_logging
 
 TOKEN = "s3cret-token"
@@ -109,23 +109,21 @@ def test_too_many_header_lines_after_the_token_is_431(server):
         assert _status_line(s).startswith(b"HTTP/1.0 431")
 
 
-def test_idle_connections_hold_a_bounded_number_of_threads_and_sockets(server, monkeypatch):
+def test_idle_connections_hold_no_threads_and_never_block_a_real_request(server):
     before = threading.active_count()
     socks = [socket.create_connection(server.host_port, timeout=30) for _ in range(300)]
     try:
         deadline = time.monotonic() + 30
-        while server.server._pending.qsize() < PENDING and time.monotonic() < deadline:
+        while server.server.waiting + server.server.evicted < 300 and time.monotonic() < deadline:
             time.sleep(0.05)  # the accept loop catches up with the connections
-        # more connections than the pool takes: the rest wait in the kernel's backlog, not in threads
-        assert threading.active_count() <= before
-        assert server.server._pending.qsize() <= PENDING
-        s = socks[-1]
-        s.sendall(b"GET /x HTTP/1.0\r\n\r\n")
+        assert server.server.waiting <= WAITING and server.server.evicted == 300 - WAITING
+        assert threading.active_count() <= before  # silent connections wait without a thread
+        with socket.create_connection(server.host_port, timeout=30) as s:  # while all of them stay open
+            s.sendall(b"GET /x HTTP/1.0\r\nAuthorization: Bearer " + TOKEN.encode() + b"\r\n\r\n")
+            assert _status_line(s).startswith(b"HTTP/1.0 404")
     finally:
-        for s in socks[:-1]:
+        for s in socks:
             s.close()
-    with socks[-1] as s:  # once the idle ones are gone, the last is served
-        assert _status_line(s).startswith(b"HTTP/1.0 401")
 
 
 def test_a_head_trickled_byte_by_byte_is_cut_off_at_the_deadline(monkeypatch):

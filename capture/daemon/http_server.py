@@ -4,12 +4,16 @@ What a stranger on the network can cost the daemon before (and without) the
 token, whatever they send:
 
 * **Threads and descriptors.** :class:`BoundedHTTPServer` serves connections on
-  :data:`WORKERS` threads; accepted connections wait in a queue of
-  :data:`PENDING`, and while it is full no more are accepted (they wait in the
-  kernel's listen backlog of :data:`BACKLOG`, enough for a few hundred clients
-  connecting at once; ``http_busy`` is logged at most once a minute). So the
-  daemon holds at most ``WORKERS + PENDING`` client sockets, far below
-  ``LimitNOFILE``, however many connect.
+  :data:`WORKERS` threads. An accepted connection first waits, without a
+  thread, until it sends something (one ``epoll`` for all of them); one
+  silent for the handler's ``timeout`` is closed, and at :data:`WAITING`
+  silent connections the oldest is closed for the new one (``http_busy``,
+  logged at most once a minute). Connections that have sent their request
+  queue for a worker (:data:`PENDING`; beyond it the server stops accepting
+  and the kernel's listen backlog of :data:`BACKLOG` holds them). So the
+  daemon holds at most ``WAITING + PENDING + WORKERS`` client sockets, far
+  below ``LimitNOFILE``, and idle connections, however many, never keep a
+  client with a request from being served.
 * **Memory.** :class:`LimitedRequestHandler` reads the request head itself,
   from the socket, before :mod:`http.server` sees it: at most
   :data:`MAX_HEAD_LINES` lines of at most :data:`MAX_LINE` bytes, and while a
@@ -36,22 +40,27 @@ import hmac
 import io
 import logging
 import queue
+import selectors
 import socket
+import sys
 import threading
 import time
+from collections import OrderedDict
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from typing import Any
 
 from .logs import event
 
-__all__ = ["BoundedHTTPServer", "LimitedRequestHandler", "WORKERS", "PENDING", "BACKLOG", "MAX_LINE",
+__all__ = ["BoundedHTTPServer", "LimitedRequestHandler", "WORKERS", "PENDING", "WAITING", "BACKLOG", "MAX_LINE",
            "MAX_HEAD_LINES", "MAX_HEAD_BYTES", "PREAUTH_BYTES"]
 
 log = logging.getLogger("hdrcap.daemon.http")
 #: Threads serving connections.
 WORKERS = 8
-#: Accepted connections waiting for a worker; more are closed at once.
+#: Connections with a request waiting for a worker.
 PENDING = 64
+#: Connections open without having sent anything; at this many the oldest is closed for a new one.
+WAITING = 256
 #: The listen backlog (``listen(2)``): connections the kernel holds before they are accepted.
 BACKLOG = 256
 #: Longest request line or header line, bytes.
@@ -80,37 +89,80 @@ class BoundedHTTPServer(HTTPServer):
     daemon_threads = True
 
     def __init__(self, address: tuple[str, int], handler: type[BaseHTTPRequestHandler],
-                 workers: int = WORKERS, pending: int = PENDING) -> None:
+                 workers: int = WORKERS, pending: int = PENDING, waiting: int = WAITING) -> None:
         super().__init__(address, handler)
         self._pending: queue.Queue = queue.Queue(maxsize=pending)
+        self._selector = selectors.DefaultSelector()
+        self._waiting: OrderedDict[int, tuple[socket.socket, Any, float]] = OrderedDict()
+        self._waiting_max = waiting
+        self._lock = threading.Lock()
         self._last_busy_log = -1e18
         self._closing = False
-        self.busy = 0
-        self._workers = [threading.Thread(target=self._work, name=f"hdrcap-http-{i}", daemon=True)
+        self.evicted = 0
+        self._threads = [threading.Thread(target=self._work, name=f"hdrcap-http-{i}", daemon=True)
                          for i in range(workers)]
-        for t in self._workers:
+        self._threads.append(threading.Thread(target=self._watch, name="hdrcap-http-waiting", daemon=True))
+        for t in self._threads:
             t.start()
 
+    @property
+    def waiting(self) -> int:
+        """Connections accepted that have sent nothing yet."""
+        with self._lock:
+            return len(self._waiting)
+
     def process_request(self, request: socket.socket, client_address: Any) -> None:
-        try:
-            self._pending.put_nowait((request, client_address))
-            return
-        except queue.Full:
-            pass
-        self.busy += 1
-        now = time.monotonic()
-        if now - self._last_busy_log >= _BUSY_LOG_INTERVAL_S:
-            self._last_busy_log = now
-            event(log, logging.WARNING, "http_busy", f"HTTP: {self._pending.maxsize} connections waiting for "
-                  f"{len(self._workers)} workers; accepting no more until one is served ({self.busy} times so far)",
-                  busy=self.busy)
-        while not self._closing:  # back-pressure: the kernel's backlog holds the next ones
+        """Into the waiting room until the client sends something (the oldest is closed when it is full)."""
+        evict = None
+        with self._lock:
+            if len(self._waiting) >= self._waiting_max:
+                _, evict = self._waiting.popitem(last=False)
+                self._selector.unregister(evict[0])
+                self.evicted += 1
+            self._waiting[request.fileno()] = (request, client_address, time.monotonic())
+            self._selector.register(request, selectors.EVENT_READ)
+        if evict is not None:
+            self.shutdown_request(evict[0])
+            now = time.monotonic()
+            if now - self._last_busy_log >= _BUSY_LOG_INTERVAL_S:
+                self._last_busy_log = now
+                event(log, logging.WARNING, "http_busy", f"HTTP: {self._waiting_max} connections open without a "
+                      f"request; closing the oldest ({self.evicted} so far)", evicted=self.evicted)
+
+    def _watch(self) -> None:
+        """Hand connections that have data to the workers; close those silent for the handler's timeout."""
+        timeout = float(getattr(self.RequestHandlerClass, "timeout", None) or 10.0)
+        while not self._closing:
             try:
-                self._pending.put((request, client_address), timeout=0.5)
-                return
-            except queue.Full:
-                continue
-        self.shutdown_request(request)
+                ready = self._selector.select(timeout=min(0.25, timeout))
+            except (OSError, ValueError):  # closed meanwhile
+                ready = []
+            handed, expired = [], []
+            now = time.monotonic()
+            with self._lock:
+                for key, _ in ready:
+                    item = self._waiting.pop(key.fd, None)
+                    if item is not None:
+                        self._selector.unregister(item[0])
+                        handed.append(item[:2])
+                while self._waiting:
+                    fd, item = next(iter(self._waiting.items()))
+                    if now - item[2] < timeout:
+                        break
+                    del self._waiting[fd]
+                    self._selector.unregister(item[0])
+                    expired.append(item[0])
+            for sock in expired:
+                self.shutdown_request(sock)
+            for item in handed:
+                while not self._closing:  # back-pressure: only connections with a request wait here
+                    try:
+                        self._pending.put(item, timeout=0.5)
+                        break
+                    except queue.Full:
+                        continue
+                else:
+                    self.shutdown_request(item[0])
 
     def _work(self) -> None:
         while True:
@@ -126,26 +178,24 @@ class BoundedHTTPServer(HTTPServer):
                 self.shutdown_request(request)
 
     def handle_error(self, request: Any, client_address: Any) -> None:
-        import sys
-
         exc = sys.exc_info()[1]
         text = f"{type(exc).__name__}: {exc}" if exc is not None else "unknown error"
         event(log, logging.INFO, "http_client_error", f"HTTP client {client_address[0]}: {text}",
               client=str(client_address[0]), error=text)
 
-    def shutdown(self) -> None:
-        self._closing = True  # an accept waiting for room gives up, so serve_forever can return
-        super().shutdown()
-
     def server_close(self) -> None:
         self._closing = True
         super().server_close()
-        for _ in self._workers:
+        with self._lock:
+            waiting, self._waiting = list(self._waiting.values()), OrderedDict()
+        for sock, _, _ in waiting:
+            self.shutdown_request(sock)
+        for _ in self._threads:
             try:
                 self._pending.put_nowait(None)
             except queue.Full:
                 break
-        while True:  # connections still waiting are closed
+        while True:  # connections still queued are closed
             try:
                 item = self._pending.get_nowait()
             except queue.Empty:
