@@ -208,6 +208,9 @@ def main() -> int:
           f"({counted} counted, {len(rows)} rows); write failures {len(failing)} while health saw 503 "
           f"{sum(1 for _, c, _ in health.samples if c == 503)} of {len(health.samples)} samples; "
           f"non-JSON stderr lines {len(raw_lines)}")
+    disk_503 = [round(t, 1) for t, c, b in health.samples if c == 503 and b.startswith(("writes failing", "paused"))]
+    print(f"/healthz samples 503 for the disk (writes failing / paused): {len(disk_503)} at {disk_503[:10]} s; "
+          f"disk_full discards at {[e['ts'][11:22] for e in failing]}")
     if real:
         subprocess.run(["umount", "-l", str(fs)], capture_output=True)
     return 0
