@@ -53,6 +53,8 @@ def _jpeg_with_exif(exif: bytes) -> bytes:
 
 RATIONAL_1_1000 = (0x829A, 5, 1, struct.pack("<II", 1, 1000))
 TWO_SHORTS_1_1000 = (0x829A, 3, 2, struct.pack("<HH", 1, 1000))
+ONE_LONG_1 = (0x829A, 4, 1, struct.pack("<I", 1))
+DOUBLE_1_1000 = (0x829A, 12, 1, struct.pack("<d", 0.001))
 
 
 def test_exposure_time_that_is_not_a_rational_is_an_error_naming_the_tag(tmp_path):
@@ -62,6 +64,13 @@ def test_exposure_time_that_is_not_a_rational_is_an_error_naming_the_tag(tmp_pat
     assert read_frame(good).exif_exposure_s == pytest.approx(0.001)
     with pytest.raises(FrameReadError, match=r"bad\.jpg: EXIF ExposureTime \(tag 0x829A\) is 2 value"):
         read_frame(bad)
+    bad.write_bytes(_jpeg_with_exif(_exif_blob([ONE_LONG_1])))
+    with pytest.raises(FrameReadError, match=r"is one value of type int \(1\), not one RATIONAL"):
+        read_frame(bad)
+    good.write_bytes(_jpeg_with_exif(_exif_blob([DOUBLE_1_1000])))  # a float cannot be misread
+    assert read_frame(good).exif_exposure_s == pytest.approx(0.001)
+    good.write_bytes(_jpeg_with_exif(_exif_blob([RATIONAL_1_1000])))
+    bad.write_bytes(_jpeg_with_exif(_exif_blob([TWO_SHORTS_1_1000])))
     assert decode_image(good.read_bytes(), "IMG_1.JPG")[1]["exposure"] == pytest.approx(0.001)
     with pytest.raises(BadFrame, match=r"IMG_2.JPG: EXIF ExposureTime \(tag 0x829A\).*not one RATIONAL"):
         decode_image(bad.read_bytes(), "IMG_2.JPG")
