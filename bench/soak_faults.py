@@ -109,14 +109,8 @@ def _hostile(host: str, port: int, n: int, stop: threading.Event) -> list[socket
     return idle
 
 
-def main() -> int:
-    seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 120.0
-    hostile = int(sys.argv[2]) if len(sys.argv) > 2 else 1000
-    tmp = Path(tempfile.mkdtemp(prefix="hdrcap-soak-faults-"))
-    fs = tmp / "fs"
-    fs.mkdir()
-    real = _mount(fs)
-    out = fs / "out"
+def _start(tmp: Path, out: Path, real: bool) -> tuple[subprocess.Popen, list[dict], list[str]]:
+    """The daemon under faults, and the lists its stderr's JSON events and other lines are read into."""
     cfg = tmp / "hdrcap.toml"
     cfg.write_text("[retention]\nmin_free_gb = 0.0\nmin_free_percent = 0.0\ncheck_interval_s = 0.5\n"
                    "[schedule]\nmode = \"interval\"\ninterval_s = 0.2\n[camera]\nmax_consecutive_errors = 3\n"
@@ -139,22 +133,14 @@ def main() -> int:
                 raw_lines.append(ln)
 
     threading.Thread(target=read, daemon=True).start()
-    while not any(e.get("event") == "http_listening" for e in events):
-        if proc.poll() is not None:
-            print("daemon exited early", raw_lines[-5:])
-            return 1
-        time.sleep(0.1)
-    address = next(e["address"] for e in events if e.get("event") == "http_listening")
-    host, port = address.rsplit(":", 1)
-    while sum(e.get("event") == "bracket_written" for e in events) < 3:
-        time.sleep(0.2)
-    idle_rss = _rss_mb(proc.pid, "VmRSS")
-    health = Health(f"http://{address}")
-    stop = threading.Event()
-    idle = _hostile(host, int(port), hostile, stop)
+    return proc, events, raw_lines
+
+
+def _cycle_disk(tmp: Path, fs: Path, real: bool, seconds: float) -> list[float]:
+    """For ``seconds``: every 20 s, take all free space for 6 s; returns when each full window began."""
     t0 = time.monotonic()
     filler = fs / "filler"
-    full_windows = []
+    windows = []
     while time.monotonic() - t0 < seconds:
         phase = (time.monotonic() - t0) % 20
         if 8 <= phase < 14 and not filler.exists():
@@ -168,7 +154,7 @@ def main() -> int:
             else:
                 filler.write_text("x")
                 (tmp / "disk").write_text("1")
-            full_windows.append(round(time.monotonic() - t0, 1))
+            windows.append(round(time.monotonic() - t0, 1))
         elif phase >= 14 and filler.exists():
             filler.unlink()
             if not real:
@@ -176,14 +162,11 @@ def main() -> int:
         time.sleep(0.2)
     if filler.exists():
         filler.unlink()
-    peak_rss = _rss_mb(proc.pid, "VmHWM")
-    stop.set()
-    health.stop.set()
-    for s in idle:
-        s.close()
-    proc.send_signal(signal.SIGTERM)
-    rc = proc.wait(60)
-    time.sleep(0.5)
+    return windows
+
+
+def _report(out: Path, events: list[dict], raw_lines: list[str], health: Health, windows: list[float],
+            rss: tuple[float, float], header: str) -> None:
     db = sqlite3.connect(f"file:{out / 'catalog.sqlite'}?mode=ro", uri=True)
     rows = db.execute("SELECT status, reason, radiance_path, pruned_at FROM brackets").fetchall()
     db.close()
@@ -195,22 +178,55 @@ def main() -> int:
     counted = stopped.get("written", 0) + stopped.get("discarded", 0) + stopped.get("dropped", 0)
     failing = [e for e in events if e.get("event") == "bracket_discarded" and e.get("reason") in
                ("disk_full", "write_failed")]
-    print(f"mode: {'real tmpfs 24 MB' if real else 'injected small disk (no mount allowed)'}; {seconds:g} s, "
-          f"{len(idle)} idle hostile connections + 12 header floods/s; exit {rc}")
+    disk_503 = [round(t, 1) for t, c, b in health.samples if c == 503 and b.startswith(("writes failing", "paused"))]
+    print(header)
     print(f"brackets: captured {stopped.get('captured')}, written {stopped.get('written')}, "
           f"pruned {sum(1 for r in rows if r[3])}; lost by reason {dict(lost)}")
-    print(f"disk full windows at {full_windows} s; capture_paused {sum(e.get('event') == 'capture_paused' for e in events)}, "
+    print(f"disk full windows at {windows} s; capture_paused {sum(e.get('event') == 'capture_paused' for e in events)}, "
           f"capture_resumed {sum(e.get('event') == 'capture_resumed' for e in events)}")
     print(f"health transitions {health.transitions}")
-    print(f"RSS idle {idle_rss:.0f} MB, peak {peak_rss:.0f} MB ({peak_rss / idle_rss:.2f}x)")
+    print(f"RSS idle {rss[0]:.0f} MB, peak {rss[1]:.0f} MB ({rss[1] / rss[0]:.2f}x)")
     print(f"checks: every output catalogued {on_disk == live} ({len(on_disk)} files, {len(live)} live rows); "
           f"temporary files {len(temps)}; every counted bracket has its row {counted == len(rows)} "
-          f"({counted} counted, {len(rows)} rows); write failures {len(failing)} while health saw 503 "
-          f"{sum(1 for _, c, _ in health.samples if c == 503)} of {len(health.samples)} samples; "
-          f"non-JSON stderr lines {len(raw_lines)}")
-    disk_503 = [round(t, 1) for t, c, b in health.samples if c == 503 and b.startswith(("writes failing", "paused"))]
-    print(f"/healthz samples 503 for the disk (writes failing / paused): {len(disk_503)} at {disk_503[:10]} s; "
-          f"disk_full discards at {[e['ts'][11:22] for e in failing]}")
+          f"({counted} counted, {len(rows)} rows); non-JSON stderr lines {len(raw_lines)}")
+    print(f"write failures {len(failing)} (at {[e['ts'][11:22] for e in failing]}); /healthz 503 for the disk "
+          f"(writes failing / paused) in {len(disk_503)} of {len(health.samples)} samples, at {disk_503[:10]} s")
+
+
+def main() -> int:
+    seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 120.0
+    hostile = int(sys.argv[2]) if len(sys.argv) > 2 else 1000
+    tmp = Path(tempfile.mkdtemp(prefix="hdrcap-soak-faults-"))
+    fs = tmp / "fs"
+    fs.mkdir()
+    real = _mount(fs)
+    out = fs / "out"
+    proc, events, raw_lines = _start(tmp, out, real)
+    while not any(e.get("event") == "http_listening" for e in events):
+        if proc.poll() is not None:
+            print("daemon exited early", raw_lines[-5:])
+            return 1
+        time.sleep(0.1)
+    address = next(e["address"] for e in events if e.get("event") == "http_listening")
+    host, port = address.rsplit(":", 1)
+    while sum(e.get("event") == "bracket_written" for e in events) < 3:
+        time.sleep(0.2)
+    idle_rss = _rss_mb(proc.pid, "VmRSS")
+    health = Health(f"http://{address}")
+    stop = threading.Event()
+    idle = _hostile(host, int(port), hostile, stop)
+    windows = _cycle_disk(tmp, fs, real, seconds)
+    peak_rss = _rss_mb(proc.pid, "VmHWM")
+    stop.set()
+    health.stop.set()
+    for s in idle:
+        s.close()
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(60)
+    time.sleep(0.5)
+    _report(out, events, raw_lines, health, windows, (idle_rss, peak_rss),
+            f"mode: {'real tmpfs 24 MB' if real else 'injected small disk (no mount allowed)'}; {seconds:g} s, "
+            f"{len(idle)} idle hostile connections + 12 header floods/s; exit {rc}")
     if real:
         subprocess.run(["umount", "-l", str(fs)], capture_output=True)
     return 0

@@ -11,7 +11,6 @@ import socket
 import struct
 from datetime import datetime, timezone
 
-import cv2
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
