@@ -200,6 +200,14 @@ def main() -> int:
     fs = tmp / "fs"
     fs.mkdir()
     real = _mount(fs)
+    try:
+        return _soak(tmp, fs, real, seconds, hostile)
+    finally:
+        if real:
+            subprocess.run(["umount", "-l", str(fs)], capture_output=True)
+
+
+def _soak(tmp: Path, fs: Path, real: bool, seconds: float, hostile: int) -> int:
     out = fs / "out"
     proc, events, raw_lines = _start(tmp, out, real)
     while not any(e.get("event") == "http_listening" for e in events):
@@ -227,8 +235,6 @@ def main() -> int:
     _report(out, events, raw_lines, health, windows, (idle_rss, peak_rss),
             f"mode: {'real tmpfs 24 MB' if real else 'injected small disk (no mount allowed)'}; {seconds:g} s, "
             f"{len(idle)} idle hostile connections + 12 header floods/s; exit {rc}")
-    if real:
-        subprocess.run(["umount", "-l", str(fs)], capture_output=True)
     return 0
 
 
