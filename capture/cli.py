@@ -17,6 +17,7 @@ import argparse
 import copy
 import logging
 import os
+import re
 import sys
 from collections.abc import Sequence
 
@@ -28,6 +29,10 @@ __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_USAGE", "EXIT_CAMERA", "EXIT
 
 # Subcommand modules, in the order `hdrcap --help` lists them.
 COMMANDS = [merge, align, daemon, tonemap, cameras, calibrate, curves, calibrate_flat, calibrate_absolute, reprocess]
+
+
+#: What argparse reads as a negative number rather than an option: its own forms, and fractions (-1/250).
+_NEGATIVE_NUMBER = re.compile(r"^-\d+$|^-\d*\.\d+$|^-\d+(?:\.\d*)?/\d+(?:\.\d*)?$")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     for command in COMMANDS:
         command.register(sub)
     share_options(p, skip={GLOBAL_STORE})
+    for parser in (p, *sub.choices.values()):  # "--times -1/250": a value (refused by its check), not an option
+        if hasattr(parser, "_negative_number_matcher"):
+            parser._negative_number_matcher = _NEGATIVE_NUMBER
     return p
 
 

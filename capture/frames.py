@@ -28,7 +28,10 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.exif import ExifTypeError, exposure_time
+from capture.limits import pixels_refused
 from capture.raw import RawDecodeError, decode_raw, is_raw_path
+from merge_cl.merge import MAX_FRAMES
 
 EXIF_IFD = 0x8769
 EXIF_EXPOSURE_TIME = 0x829A
@@ -270,7 +273,7 @@ def _exif(path: Path) -> dict[str, object]:
     if isinstance(iso, (tuple, list)):
         iso = iso[0] if iso else None
     return {
-        "exposure": num(sub.get(EXIF_EXPOSURE_TIME)),
+        "exposure": exposure_time(sub.get(EXIF_EXPOSURE_TIME)),  # ExifTypeError: not one RATIONAL
         "iso": num(iso),
         "fnumber": num(sub.get(EXIF_FNUMBER)),
         "make": text(ex.get(TIFF_MAKE)),
@@ -292,10 +295,13 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         data = path.read_bytes()
     except OSError as exc:
         raise FrameReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    reason = _stream_incomplete(io.BytesIO(data), len(data))
+    reason = _stream_incomplete(io.BytesIO(data), len(data)) or _refused(data)
     if reason is not None:
         raise FrameReadError(f"{path}: {reason}")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    except cv2.error as exc:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS) on a format without a header check
+        raise FrameReadError(f"{path}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
     jpeg = data.startswith(_JPEG_SOI)
     del data
     if img is None:
@@ -313,7 +319,10 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
         raise FrameReadError(f"{path}: {img.shape[2]} channels; expected grey, RGB or RGBA")
-    ex = _exif(path)
+    try:
+        ex = _exif(path)
+    except ExifTypeError as exc:
+        raise FrameReadError(f"{path}: {exc}") from None
     return FileFrame(
         path=path,
         pixels=np.ascontiguousarray(rgb),
@@ -328,6 +337,14 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     )
 
 
+def _refused(data: bytes) -> str | None:
+    """Why :mod:`capture.limits` refuses to decode these bytes (a header claiming too many pixels), or None."""
+    try:
+        return pixels_refused(data)
+    except ValueError as exc:  # HDRCAP_MAX_PIXELS itself is bad
+        return str(exc)
+
+
 def _read_raw_frame(path: Path) -> FileFrame:
     try:
         raw = decode_raw(path, str(path))
@@ -338,8 +355,16 @@ def _read_raw_frame(path: Path) -> FileFrame:
                      serial=m.serial, iso=m.iso, f_number=m.f_number)
 
 
-def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2) -> list[FileFrame]:
-    """Read several frames and check they form a bracket (count, size, bit depth)."""
+def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                       max_frames: int = MAX_FRAMES) -> list[FileFrame]:
+    """Read several frames and check they form a bracket (count, size, bit depth).
+
+    At most ``max_frames`` (the merge's :data:`merge_cl.merge.MAX_FRAMES`): the count is checked before any
+    file is read, so a thousand frames cost nothing before they are refused.
+    """
+    if len(paths) > max_frames:
+        raise FrameReadError(f"{len(paths)} frames given; a bracket takes at most {max_frames} frames "
+                             f"(refused before reading any)")
     if len(paths) < min_frames:
         raise FrameReadError(
             f"{len(paths)} frame given; a bracket needs at least {min_frames} frames"

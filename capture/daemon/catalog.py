@@ -109,6 +109,10 @@ class Catalog:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA busy_timeout=10000")
+            # a bounded WAL (checkpoint every 100 pages, truncated back to 1 MB): on a nearly full disk the
+            # journal must not grow by megabytes between checkpoints (https://www.sqlite.org/wal.html)
+            self._db.execute("PRAGMA wal_autocheckpoint=100")
+            self._db.execute("PRAGMA journal_size_limit=1048576")
             self._db.executescript(_SCHEMA)
             ok = self._db.execute("PRAGMA quick_check").fetchone()[0]
         except (sqlite3.Error, OSError) as exc:
@@ -160,6 +164,23 @@ class Catalog:
         except sqlite3.Error as exc:
             raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
         return [CatalogRow(r[0], r[1], r[2], r[3], json.loads(r[4]) if r[4] else []) for r in rows]
+
+    def known_paths(self) -> set[str]:
+        """Every radiance, preview and frame path a row names (the startup sweep's reference: :mod:`.orphans`)."""
+        try:
+            with self._lock:
+                rows = self._db.execute("SELECT radiance_path, preview_path, frame_paths FROM brackets "
+                                        "WHERE radiance_path IS NOT NULL OR preview_path IS NOT NULL").fetchall()
+        except sqlite3.Error as exc:
+            raise CatalogError(f"{self.path}: cannot read the catalog: {exc}") from None
+        known: set[str] = set()
+        for radiance, preview, frames in rows:
+            known.update(p for p in (radiance, preview) if p)
+            try:
+                known.update(json.loads(frames) if frames else [])
+            except ValueError:
+                pass
+        return known
 
     def mark_pruned(self, row_id: int) -> None:
         try:

@@ -6,8 +6,9 @@ otherwise); when a token is set every request must carry
 ``Authorization: Bearer <token>`` (compared in constant time), else 401.
 
 * ``/healthz`` — 200 ``ok`` (or ``idle: …`` outside a schedule window);
-  503 with the reason while a stage is stalled or dead, capture is paused
-  (disk full) or the camera is down.
+  503 with the reason while a stage is stalled or dead, the latest write
+  failed (:class:`.disk.WriteHealth`), capture is paused (disk full) or the
+  camera is down.
 * ``/status`` — JSON: camera, state, last bracket, queue depths, rates,
   counters, per-stage durations, disk, calibration, active warnings.
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
@@ -15,9 +16,10 @@ otherwise); when a token is set every request must carry
 * ``/`` and ``/ui/…`` — the web page (:mod:`.dashboard`); its login form's session
   cookie is accepted in place of the bearer header.
 
-Each connection is served by its own thread; a client that sends nothing (or
-stalls mid-request) for :data:`REQUEST_TIMEOUT_S` seconds is disconnected, so
-idle connections cannot pile up threads.
+Connections are served by a fixed pool of threads with bounded request heads
+(:mod:`.http_server`); a client whose request head is not complete within
+:data:`REQUEST_TIMEOUT_S` seconds is disconnected, and a wrong token is refused
+as soon as its header arrives.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ import hmac
 import json
 import logging
 import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 
 from . import dashboard
 from .config import split_listen
+from .http_server import BoundedHTTPServer, LimitedRequestHandler
 from .logs import event
 
 if TYPE_CHECKING:
@@ -50,6 +52,11 @@ def health(p: "Pipeline") -> tuple[int, str]:
         return 503, "a pipeline stage has died: " + ", ".join(sorted(p.died))
     if p.threads and not p.stages_alive() and not p.stop.is_set():
         return 503, "a pipeline stage has died"
+    if p.streak.stuck:
+        return 503, p.streak.stuck
+    failing = p.write_health.failing
+    if failing:
+        return 503, "writes failing: " + failing
     if p.paused.is_set():
         return 503, "paused: disk full"
     if not p.camera_connected:
@@ -95,8 +102,7 @@ class HttpServer:
     def __init__(self, pipeline: "Pipeline", listen: str, token: str) -> None:
         host, port = split_listen(listen)
         handler = _make_handler(pipeline, token)
-        self.server = ThreadingHTTPServer((host, port), handler)  # OSError when the address is taken
-        self.server.daemon_threads = True
+        self.server = BoundedHTTPServer((host, port), handler)  # OSError when the address is taken
         self.address = f"{host}:{self.server.server_address[1]}" if ":" not in host else \
             f"[{host}]:{self.server.server_address[1]}"
         self._thread = threading.Thread(target=self.server.serve_forever, name="hdrcap-http", daemon=True)
@@ -113,9 +119,10 @@ class HttpServer:
 def _make_handler(p: "Pipeline", token: str):
     expected = f"Bearer {token}".encode() if token else None
 
-    class Handler(BaseHTTPRequestHandler):
+    class Handler(LimitedRequestHandler):
         server_version = "hdrcap"
-        timeout = REQUEST_TIMEOUT_S  # StreamRequestHandler: settimeout() on the connection
+        timeout = REQUEST_TIMEOUT_S  # the deadline of a request head, and settimeout() on the connection
+        expected_authorization = expected
 
         def log_message(self, fmt: str, *args: Any) -> None:  # route to our logs at debug level
             log.debug("http %s " + fmt, self.client_address[0], *args)

@@ -41,6 +41,7 @@ from typing import Any
 from ..errors import EXIT_INTERNAL, EXIT_OK
 from .calibration import CurveChoice, choose_curve
 from .catalog import Catalog, CatalogError
+from .orphans import sweep_orphans
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
 from .logs import event, setup_logging, teardown_logging
@@ -98,6 +99,7 @@ def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | No
 
 
 def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[str, Any] | None) -> int:
+    camera = open_source(cfg.camera_uri)  # CameraError → exit 3, before anything is created in output.dir
     try:
         cfg.out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -107,7 +109,7 @@ def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[s
         catalog = Catalog(cfg.catalog_file)
     except CatalogError as exc:
         raise ConfigError(f"catalog.path: {exc}") from None
-    camera = open_source(cfg.camera_uri)  # CameraError → exit 3 (a camera, or folder:// — see .sources)
+    sweep_orphans(cfg.out_dir, catalog)  # outputs no row names: adopted or removed (.orphans)
     server: HttpServer | None = None
     try:
         curve, drift = _curve(cfg, camera.identity)
@@ -179,6 +181,7 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
         for q in pipe.queues.values():
             for job in q.drain():
                 pipe._discard(job, "shutdown", "still queued at exit")
+        pipe.backlog.flush(pipe.catalog.add) or pipe.backlog.drop_all()  # rows a full disk refused (.disk)
         summary = {
             "written": int(pipe.metrics.total("hdrcap_brackets_written_total")),
             "captured": int(pipe.metrics.total("hdrcap_brackets_captured_total")),
