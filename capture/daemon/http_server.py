@@ -74,6 +74,32 @@ PREAUTH_BYTES = 4096
 _BUSY_LOG_INTERVAL_S = 60.0
 
 
+class _Prefixed:
+    """A request body's stream: the bytes read with the head first, then the socket's."""
+
+    def __init__(self, prefix: bytes, stream: io.BufferedIOBase) -> None:
+        self._prefix = prefix
+        self._stream = stream
+
+    def read(self, n: int = -1) -> bytes:
+        if n is None or n < 0:
+            data, self._prefix = self._prefix + self._stream.read(), b""
+            return data
+        data, self._prefix = self._prefix[:n], self._prefix[n:]
+        return data + (self._stream.read(n - len(data)) if len(data) < n else b"")
+
+    def readline(self, limit: int = -1) -> bytes:
+        end = self._prefix.find(b"\n")
+        if end >= 0 and (limit < 0 or end < limit):
+            data, self._prefix = self._prefix[:end + 1], self._prefix[end + 1:]
+            return data
+        return self.read(limit) if limit >= 0 and len(self._prefix) >= limit else \
+            self.read(len(self._prefix)) + self._stream.readline(-1 if limit < 0 else limit - len(self._prefix))
+
+    def close(self) -> None:
+        self._stream.close()
+
+
 class _Refused(Exception):
     """The request head breaks a limit: answered with ``code`` and closed."""
 
@@ -212,6 +238,7 @@ class LimitedRequestHandler(BaseHTTPRequestHandler):
     """
 
     expected_authorization: bytes | None = None
+    _body_start: bytes = b""  # what arrived after the head in the head's last read
     timeout = 10.0
 
     def handle_one_request(self) -> None:
@@ -233,7 +260,7 @@ class LimitedRequestHandler(BaseHTTPRequestHandler):
         try:
             ok = self.parse_request()
         finally:
-            self.rfile = real
+            self.rfile = _Prefixed(self._body_start, real)  # a body sent with the head starts in the buffer
         if not ok:
             return
         method = getattr(self, "do_" + self.command, None)
@@ -257,6 +284,7 @@ class LimitedRequestHandler(BaseHTTPRequestHandler):
                 line = bytes(buf[checked:end]).rstrip(b"\r")
                 lines += 1
                 if not line and lines > 1:
+                    self._body_start = bytes(buf[end + 1:])
                     return bytes(buf[:end + 1])
                 if len(line) > MAX_LINE:
                     raise _Refused(431 if lines > 1 else 414, "line too long")
