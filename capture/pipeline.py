@@ -1,7 +1,9 @@
-"""One bracket from pixels to a radiance map: align → (self-calibrate) → merge → preview.
+"""The one bracket path: align → verify exposures → (self-calibrate) → merge → corrections → preview.
 
-The glue that ``hdrcap merge`` and the daemon share. Pure in the sense that it
-takes arrays and returns arrays; writing files is the caller's business.
+:func:`process_bracket` is the sequence ``hdrcap merge`` and the daemon share (docs/design.md);
+:class:`RunState` is what a run keeps between brackets. Pure in the sense that it takes arrays and
+returns arrays; writing files is the caller's business (:meth:`BracketResult.attributes` gives the
+file's attributes, docs/file-schema.md).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.camera_calibration import CameraCalibration
 from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
@@ -29,21 +32,76 @@ log = logging.getLogger("hdrcap.pipeline")
 EXPOSURE_SOURCES = ("metadata", "pixels")
 
 
+#: What :func:`align_frames` returns: ``(alignment, offsets relative to the reference, reference)``.
+Aligned = tuple[AlignResult | None, list[tuple[int, int]] | None, int]
+
+
 @dataclass(frozen=True)
 class BracketResult:
-    radiance: np.ndarray  # H×W×3 float32, reference frame's coordinates
+    """One merged bracket: the radiance map and everything its file's attributes record (:meth:`attributes`)."""
+
+    radiance: np.ndarray  # H×W×3 float32, reference frame's coordinates (corrected, when a calibration has corrections)
     clipped: np.ndarray  # H×W uint8 flags (see merge_cl.merge)
     alignment: AlignResult | None
     inverse_response: np.ndarray  # 3×256 used for the merge
-    curve_source: str  # "given" | "recovered" | "linear"
+    curve_source: str  # "given" | "store" | "recovered" | "linear"
     preview: np.ndarray | None  # H×W×3 uint8 sRGB
     merge_kernel_s: float
     ghost: np.ndarray | None = None  # H×W bool ghost mask (deghost=True)
     exposure_check: ExposureCheck | None = None  # metadata vs pixels (verify / exposure_source="pixels")
-    times_used: np.ndarray | None = None  # exposure times the merge used
+    exposure_times_s: np.ndarray | None = None  # exposure times the merge used
     registration: Registration | None = None  # sub-pixel / rotation refinement of the alignment, if asked for
     weighting: str | None = None  # the merge's weighting (noise falls back to hat_dt, see merge_cl.merge)
     noise_misfit: float | None = None  # median misfit of the bracket's fitted noise model, if one was fitted
+    exposure_times_metadata_s: np.ndarray | None = None  # the times the frames' metadata gave
+    exposure_source: str = "metadata"
+    offsets: list[tuple[int, int]] | None = None  # MTB offsets relative to the reference (None: not aligned)
+    reference: int = 0
+    weighting_requested: str | None = None
+    registration_fallback: str | None = None  # why a requested registration was not done (linear frames)
+    relative_subsample: np.ndarray | None = None  # strided copy of the map before the corrections (keep_relative)
+    calibration: CameraCalibration | None = None  # the stored records the merge used
+
+    @property
+    def times_used(self) -> np.ndarray | None:
+        """The exposure times the merge used (:attr:`exposure_times_s`)."""
+        return self.exposure_times_s
+
+    def attributes(self, camera: str, curve: str | None = None, frames: Sequence[str] | None = None,
+                   captured_at: str | None = None, exposure_times_nominal_s: Sequence[float] | None = None,
+                   ) -> tuple[dict[str, str], dict[str, object] | None]:
+        """The file's attributes: (``hdrcap:`` attributes, OpenEXR standard attributes), docs/file-schema.md.
+
+        ``camera``: who took it; ``curve``: the curve's provenance (default: the stored curve's
+        ``store:PATH#ID``, else :attr:`curve_source`); ``frames``: the input files' names;
+        ``captured_at``: ISO 8601 UTC; ``exposure_times_nominal_s``: the camera's nominal shutter speeds.
+        """
+        from .file_schema import bracket_attributes
+
+        return bracket_attributes(self, camera, curve, frames, captured_at, exposure_times_nominal_s)
+
+
+@dataclass
+class RunState:
+    """What a run keeps between brackets, so that every map of a run is on one radiometric scale.
+
+    ``inverse_response``: the curve recovered from the run's first 8-bit bracket (Debevec & Malik
+    1997), reused; ``noise``: the noise model fitted on the first bracket when none is stored, and
+    ``weighting`` that fit's verdict (``hat_dt`` when the frames do not follow the sensor model,
+    :mod:`merge_cl.merge`); ``buffers``: the run's pool of radiance buffers (the caller acquires one
+    and passes it as ``out``).
+    """
+
+    inverse_response: np.ndarray | None = None
+    noise: NoiseModel | None = None
+    weighting: str | None = None
+    buffers: object | None = None
+
+
+def subsample(a: np.ndarray, max_pixels: int) -> np.ndarray:
+    """A strided copy of ``a`` (H×W[×C]) with at most about ``max_pixels`` pixels."""
+    step = max(1, int(np.ceil(np.sqrt(a.shape[0] * a.shape[1] / max_pixels))))
+    return np.ascontiguousarray(a[::step, ::step])
 
 
 def linear_inverse_response() -> np.ndarray:
@@ -198,6 +256,61 @@ def resolve_exposures(
     return check, times, inv
 
 
+def _curve(frames: Sequence[np.ndarray], times: np.ndarray, given: np.ndarray | None,
+           calibration: CameraCalibration | None, state: RunState | None, jpeg: bool,
+           offsets: Sequence[tuple[int, int]] | None) -> tuple[np.ndarray, str, bool]:
+    """(inverse response, source, recovered from this very bracket): ``given``, else for 8-bit frames
+    the stored curve, the run's recovered one or one recovered now; 16-bit frames are linear."""
+    if given is not None:
+        return np.asarray(given, dtype=np.float64), "given", False
+    if frames[0].dtype != np.uint8:
+        return linear_inverse_response(), "linear", False
+    if calibration is not None and calibration.curve is not None:
+        return calibration.inverse_response, "store", False
+    if state is not None and state.inverse_response is not None:
+        return state.inverse_response, "recovered", False
+    inv = recover_response(frames, times, jpeg, offsets)
+    if state is not None:
+        state.inverse_response = inv
+    return inv, "recovered", True
+
+
+def _register(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
+              offsets: list[tuple[int, int]] | None, ref: int, registration: str,
+              ) -> tuple[Sequence[np.ndarray], list[tuple[int, int]] | None, Registration | None, str | None]:
+    """Refine the MTB offsets into ``registration``'s motion model and resample the frames onto the
+    reference (:mod:`merge_cl.registration`; 8-bit frames). Linear 16-bit frames keep their integer
+    MTB offsets: returned with the reason, for the caller to warn."""
+    if registration == "mtb":
+        return frames, offsets, None, None
+    if offsets is None:
+        raise ValueError(f"registration {registration!r} refines the alignment: it needs align=True")
+    if frames[0].dtype != np.uint8:
+        return frames, offsets, None, (f"registration {registration!r} needs 8-bit frames: these linear "
+                                       "frames are merged with the integer MTB offsets")
+    reg = refine_registration(frames, times, inv, offsets, ref, registration)
+    return warp_frames(frames, reg), None, reg, None
+
+
+def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
+           offsets: list[tuple[int, int]] | None, weighting: str, deghost: bool, noise: NoiseModel | None,
+           calibration: CameraCalibration | None, state: RunState | None, out: np.ndarray | None) -> MergeResult:
+    """The radiance merge with the noise model given, stored, or the run's, recording a first fit in ``state``.
+
+    The run's verdict on its noise model applies to noise weighting only (a later ``hat`` or
+    ``hat_dt`` is merged as asked)."""
+    if noise is None and calibration is not None:
+        noise = calibration.noise_model
+    if noise is None and state is not None:
+        noise = state.noise
+    if state is not None and weighting == "noise" and state.weighting:
+        weighting = state.weighting
+    result = merge_debevec(frames, times, inv, offsets, weighting=weighting, out=out, deghost=deghost, noise=noise)
+    if state is not None and noise is None and weighting == "noise":
+        state.noise, state.weighting = result.noise, result.weighting
+    return result
+
+
 def process_bracket(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -215,59 +328,69 @@ def process_bracket(
     registration: str = "mtb",
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
+    *,
+    aligned: Aligned | None = None,
+    calibration: CameraCalibration | None = None,
+    state: RunState | None = None,
+    out: np.ndarray | None = None,
+    keep_relative: int | None = None,
 ) -> BracketResult:
-    """Align, merge and tone-map one bracket.
+    """The one bracket path: align → verify exposures → calibrate if needed → merge → corrections → preview.
 
-    ``inverse_response=None`` recovers the response from the bracket itself
-    with Debevec & Malik's solver (8-bit frames) or assumes a linear sensor
-    (16-bit frames, e.g. developed RAW). ``tonemap_operator`` names the
-    preview's operator (``merge_cl.tonemap.OPERATORS``, default Reinhard global).
-    ``deghost`` removes ghosts (``merge_cl.ghost``). ``verify`` checks the
-    exposure times against the pixels (``merge_cl.exposure``; flagged frames
-    are logged); ``exposure_source="pixels"`` also merges with the estimated
-    times (a recovered curve is then recalibrated with them). ``flat_field``
-    (optional) divides the merged map by a vignetting model's gain
-    (:func:`calib.vignetting.correct_vignetting`; the reference frame's sensor
-    grid, so the small shifts of the other frames are ignored).
-    ``registration`` other than ``"mtb"`` refines the MTB offsets into that
-    motion model (:mod:`merge_cl.registration`: ``translation``, ``euclidean``,
-    ``affine``, ``homography``; 8-bit frames) and merges the frames resampled
-    onto the reference grid. ``warn`` receives the exposure check's warning lines (default: this
-    module's logger; see :func:`resolve_exposures`). ``jpeg``: the frames were JPEG files, so a
-    recovered response samples them per exposure pair (:func:`recover_response`).
+    ``hdrcap merge`` and the daemon both call it (docs/design.md, "Layers and the bracket path").
+    Alignment: MTB (Ward 2003) unless ``align=False``; ``aligned`` passes an :func:`align_frames`
+    result computed beforehand (the daemon's align stage). Curve: ``inverse_response``, else for
+    8-bit frames the ``calibration``'s stored curve, the run's (``state``) or one recovered from the
+    bracket (Debevec & Malik 1997; ``jpeg``: JPEG frames, sampled per exposure pair,
+    :func:`recover_response`); 16-bit frames are linear. ``verify`` checks the exposure times against
+    the pixels (``merge_cl.exposure``; ``warn`` receives the warning lines);
+    ``exposure_source="pixels"`` merges with the measured times (a recovered curve is then re-solved
+    with them). ``registration`` other than ``"mtb"`` refines the offsets into that motion model
+    (:mod:`merge_cl.registration`: ``translation``, ``euclidean``, ``affine``, ``homography``) for
+    8-bit frames; linear frames keep the MTB offsets and the result's ``registration_fallback`` says
+    so. Merge: ``weighting``, ``deghost``, ``noise`` (else the calibration's, else the run's, else
+    fitted; :func:`merge_cl.merge.merge_debevec`), into ``out`` when given. Corrections: the
+    ``calibration``'s flat field and absolute scale (k / V, in place), or ``flat_field`` alone
+    (:func:`calib.vignetting.correct_vignetting`); ``keep_relative`` keeps a strided copy of at most
+    that many pixels from before them. The preview is tone-mapped with ``tonemap_operator``
+    (``merge_cl.tonemap.OPERATORS``).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
-    alignment, offsets, ref = align_frames(frames, times, align, reference)
-    if inverse_response is not None:
-        inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
-    elif frames[0].dtype == np.uint8:
-        inv, source = recover_response(frames, times, jpeg, offsets), "recovered"
-    else:
-        inv, source = linear_inverse_response(), "linear"
-    check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                          recalibrate=source == "recovered", warn=warn, jpeg=jpeg)
-    reg = None
-    if registration != "mtb":
-        if not align:
-            raise ValueError(f"registration {registration!r} refines the alignment: it needs align=True")
-        reg = refine_registration(frames, times, inv, offsets, ref, registration)
-        frames, offsets = warp_frames(frames, reg), None
-    result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise)
-    radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
-    shown = tonemap(radiance, tonemap_operator) if preview else None
+    alignment, offsets, ref = aligned if aligned is not None else align_frames(frames, times, align, reference)
+    inv, source, fresh = _curve(frames, times, inverse_response, calibration, state, jpeg, offsets)
+    check, times_used, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
+                                               recalibrate=fresh, warn=warn, jpeg=jpeg)
+    if fresh and state is not None:
+        state.inverse_response = inv  # re-solved with the measured times when exposure_source = "pixels"
+    merged, merge_offsets, reg, fallback = _register(frames, times_used, inv, offsets, ref, registration)
+    result = _merge(merged, times_used, inv, merge_offsets, weighting, deghost, noise, calibration, state, out)
+    radiance = result.radiance
+    relative = None if keep_relative is None else np.array(subsample(radiance, keep_relative), copy=True)
+    if calibration is not None and calibration.has_corrections:
+        calibration.apply_corrections(radiance)
+    if flat_field is not None:
+        radiance = correct_vignetting(radiance, flat_field)
     return BracketResult(
         radiance=radiance,
         clipped=result.clipped,
         alignment=alignment,
         inverse_response=inv,
         curve_source=source,
-        preview=shown,
+        preview=tonemap(radiance, tonemap_operator) if preview else None,
         merge_kernel_s=result.kernel_s,
         ghost=result.ghost,
         exposure_check=check,
-        times_used=times,
+        exposure_times_s=times_used,
         registration=reg,
         weighting=result.weighting,
         noise_misfit=result.noise_misfit,
+        exposure_times_metadata_s=times,
+        exposure_source=exposure_source,
+        offsets=offsets,
+        reference=ref,
+        weighting_requested=weighting,
+        registration_fallback=fallback,
+        relative_subsample=relative,
+        calibration=calibration,
     )

@@ -450,10 +450,10 @@ def test_curve_recovered_from_the_first_bracket_is_accurate_above_a_megapixel(si
     0.03 stops of the true curve. (It used to solve from a strided subsample of the frames — every
     2nd pixel at this size — whose frames, shaken, sample other points of the scene's whole-pixel
     periodic stripes: 0.097 stops off here.)"""
-    from capture.daemon.calibration import recover_curve
+    from capture.pipeline import recover_response
 
     cam, br = sim_bracket(scene="window", seed=4, curve="filmic", width=1200, height=900, shake=8, count=5)
-    inv = recover_curve(br.pixels, br.times_s)
+    inv = recover_response(br.pixels, br.times_s)
     d = np.log2(inv[:, 10:246]) - np.log2(cam.truth.inverse_response[:, 10:246])
     d -= d.mean(axis=1, keepdims=True)
     assert float(np.sqrt(np.mean(d**2))) < 0.03
@@ -464,7 +464,7 @@ def test_a_jpeg_bracket_recovers_its_curve_per_exposure_pair(sim_bracket, tmp_pa
     """Frames decoded from JPEG files (a watched folder's) carry ``meta.jpeg``; the daemon's first-bracket
     recovery then samples per exposure pair on the bracket's MTB offsets, which on a JPEG bracket is
     within 0.03 stops of the true curve where the whole-bracket histograms are off by more than 0.08."""
-    from capture.daemon.calibration import recover_curve
+    from capture.pipeline import recover_response
     from capture.daemon.sources import open_source
     from capture.ptp.sim_device import jpeg_with_exif
     from merge_cl.align import align_mtb
@@ -494,8 +494,8 @@ def test_a_jpeg_bracket_recovers_its_curve_per_exposure_pair(sim_bracket, tmp_pa
         return float(np.sqrt(np.mean((d - d.mean(axis=1, keepdims=True)) ** 2)))
 
     offsets = align_mtb(px, times=times).offsets
-    assert error(recover_curve(px, times, jpeg=True, offsets=offsets)) < 0.03
-    assert error(recover_curve(px, times)) > 0.08
+    assert error(recover_response(px, times, jpeg=True, offsets=offsets)) < 0.03
+    assert error(recover_response(px, times)) > 0.08
     src.close()
 
 
@@ -504,13 +504,13 @@ def test_recovery_from_a_small_jpeg_bracket_falls_back_to_the_whole_bracket(sim_
     tuples than the curve's 255 unknowns: the recovery takes the whole bracket's histograms (logged) instead
     of failing the merge, as the watched-folder daemon met with a 96×72 two-frame bracket."""
     from calib.debevec import calibrate_debevec
-    from capture.daemon.calibration import recover_curve
+    from capture.pipeline import recover_response
 
     _, br = sim_bracket(width=96, height=72, count=2, ev_step=2.0)
     px = [cv2.imdecode(cv2.imencode(".jpg", p[..., ::-1])[1], 1)[..., ::-1].copy() for p in br.pixels]
     with pytest.raises(ValueError, match="under-determined"):
         calibrate_debevec(px, br.times_s, sampling="pairs")
     with caplog.at_level(logging.INFO, logger="hdrcap.pipeline"):
-        inv = recover_curve(px, br.times_s, jpeg=True)
+        inv = recover_response(px, br.times_s, jpeg=True)
     np.testing.assert_array_equal(inv, calibrate_debevec(px, br.times_s).inverse)
     assert any("per-pair samples do not determine" in r.getMessage() for r in caplog.records)

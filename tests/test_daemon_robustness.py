@@ -38,7 +38,7 @@ from capture.daemon import http as daemon_http
 from capture.daemon import pipeline as daemon_pipeline
 from capture.daemon import runner as daemon_runner
 from capture.daemon.autobracket import plan_auto_bracket
-from capture.daemon.calibration import CurveChoice
+from calib.camera_calibration import CameraCalibration
 from capture.daemon.catalog import Catalog, CatalogError
 from capture.daemon.config import ConfigError, load_config
 from capture.daemon.http import HttpServer, status_document
@@ -56,7 +56,7 @@ def _pipeline(tmp_path: Path, **overrides) -> Pipeline:
     cfg = load_config(None, {"camera.uri": SMALL, "output.dir": str(tmp_path / "out"), "http.listen": "",
                              **overrides})
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    return Pipeline(cfg, open_source(cfg.camera_uri), CurveChoice(None, None, "recover", None),
+    return Pipeline(cfg, open_source(cfg.camera_uri), CameraCalibration(),
                     Catalog(cfg.catalog_file), False)
 
 

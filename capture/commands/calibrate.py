@@ -13,6 +13,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import EXIT_OK, UserError
+from .options import files_camera_key, frame_times, parse_times, store_path
 
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
@@ -42,25 +43,6 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
 
         offsets = align_mtb(pixels, times=times).offsets
     return fn(pixels, times, mask=mask, sampling="pairs", offsets=offsets)
-
-
-def files_camera_key(args: argparse.Namespace):
-    """The source options of the calibration commands: ``--camera URI`` or ``--from FRAME... --camera-id NAME``.
-
-    Returns the :class:`calib.store.CameraKey` of ``--camera-id`` for ``--from`` (None for ``--camera``);
-    a one-line UserError for both, neither, or ``--from`` without an id.
-    """
-    from calib.store import CameraKey
-
-    if args.from_files:
-        if args.camera is not None:
-            raise UserError("give either --camera or --from, not both")
-        if not args.camera_id:
-            raise UserError("--from needs --camera-id NAME (MAKE/MODEL/SERIAL or a free name)")
-        return CameraKey.parse(args.camera_id)
-    if args.camera is None:
-        raise UserError("give --camera URI or --from FRAME...")
-    return None
 
 
 def parse_colour(text: str) -> tuple[int, int, int]:
@@ -182,21 +164,19 @@ def run(args: argparse.Namespace) -> int:
 
     from ..outputs import check_outputs
     from ..radiance_io import commit_staged, discard_staged
-    from .merge import store_path
 
     inputs = [("frame", f) for f in args.from_files or []] + [("--mask", args.mask)]
     check_outputs([("--plot", args.plot, (".png",))], inputs, store_path(args), store_written=True)
     settings: dict[str, str] = {}
     if args.from_files:
         from ..frames import check_times, read_bracket_files
-        from .merge import _frame_times, _parse_times
 
         key = files_camera_key(args)
-        parsed_times = _parse_times(args.times)
+        parsed_times = parse_times(args.times)
         frames = read_bracket_files(args.from_files)
         if frames[0].pixels.dtype != np.uint8:
             raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
-        times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
+        times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
                             source="--times" if parsed_times is not None else "EXIF")
         pixels = [f.pixels for f in frames]
         if frames[0].iso:

@@ -5,9 +5,9 @@ Choices: the input is a relative radiance map written by ``hdrcap merge``
 reference is ``--luminance`` (a luminance meter's cd/m² over ``--region``) or
 ``--reflectance`` with ``--illuminance`` (a grey card, L = ρ·E_v/π); settings
 stored: ``lens``, ``aperture``, ``iso`` when given.  The record keeps the map's
-curve and flat-field provenance; :func:`stored_absolute_scale` (used by
-``hdrcap merge --units cd/m2``) warns when the merge's differ, since the scale
-holds only for the same response curve and flat-field state.
+curve and flat-field provenance; ``hdrcap merge --units cd/m2`` and the daemon
+warn when theirs differ (:meth:`calib.camera_calibration.CameraCalibration.provenance_warnings`),
+since the scale holds only for the same response curve and flat-field state.
 """
 
 from __future__ import annotations
@@ -20,37 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import EXIT_OK, UserError
-from .calibrate_flat import _store_path, camera_key, settings_from
+from .options import settings_from, store_path
 
 log = logging.getLogger("hdrcap.calibrate_absolute")
-
-
-def stored_absolute_scale(args: argparse.Namespace, frames):
-    """The stored absolute scale for ``hdrcap merge --units cd/m2`` (a StoredModel); UserError if none."""
-    from calib.store import CalibrationStore
-
-    key = camera_key(args, frames, "--units cd/m2")
-    path = _store_path(args)
-    if not path.is_file():
-        raise UserError(f"--units cd/m2: calibration store {path} does not exist (run hdrcap calibrate-absolute)")
-    settings = settings_from(args, iso=True) or None
-    with CalibrationStore(path, readonly=True) as store:
-        rec = store.current_absolute_scale(key, settings)
-    if rec is None:
-        which = "" if settings is None else f" with {settings}"
-        raise UserError(f"--units cd/m2: no absolute scale stored for {key}{which} in {path} "
-                        "(run hdrcap calibrate-absolute)")
-    return rec
-
-
-def check_provenance(rec, curve: str, flat_field: bool) -> None:
-    """Log a warning when the merge's curve or flat-field state differs from the calibration's."""
-    info = rec.value.info
-    if info.get("flat_field") is not None and bool(info["flat_field"]) != flat_field:
-        log.warning("absolute scale %d was measured %s flat-field correction, this merge is %s it",
-                    rec.id, "with" if info["flat_field"] else "without", "with" if flat_field else "without")
-    if info.get("curve") and info["curve"] != curve:
-        log.warning("absolute scale %d was measured with curve %s, this merge uses %s", rec.id, info["curve"], curve)
 
 
 #: Largest and smallest value a map in cd/m² may reach: float32's range with 1000× to spare on either
@@ -79,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..outputs import check_outputs
 
-    check_outputs([], [("map", args.from_file)], _store_path(args), store_written=True)
+    check_outputs([], [("map", args.from_file)], store_path(args), store_written=True)
     settings = settings_from(args, iso=True)
     if args.luminance is not None and (args.reflectance is not None or args.illuminance is not None):
         raise UserError("give either --luminance or --reflectance with --illuminance, not both")

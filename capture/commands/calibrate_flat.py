@@ -8,77 +8,23 @@ its 8-bit code is ≤ 5 or ≥ 250, or a 16-bit value is 0 or at the white level
 (the frame's maximum when that is 4095, 16383 or 65535); a frame with more
 than :data:`MAX_UNUSABLE` of its pixels unusable is refused by name, and the
 rest are masked out of the fit.  Settings stored: ``lens`` and ``aperture``
-(f-number as ``%g``) when given.  :func:`stored_vignetting` is the lookup
-``hdrcap merge --flat-field`` uses: with neither ``--lens`` nor
+(f-number as ``%g``) when given.  ``hdrcap merge --flat-field`` looks the model up
+with :func:`calib.camera_calibration.load_calibration`: with neither ``--lens`` nor
 ``--aperture`` the camera's newest model of any settings, else the exact match.
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import EXIT_OK, UserError
-from .calibrate import files_camera_key
+from .options import files_camera_key, read_curve_option, settings_from, store_path
 
 #: Largest share of unusable (clipped or black) pixels a flat-field frame may have.
 MAX_UNUSABLE = 0.01
 _WHITE_LEVELS = (4095, 16383, 65535)
-
-
-def settings_from(args: argparse.Namespace, iso: bool = False) -> dict[str, str]:
-    """``lens``, ``aperture`` (and ``iso``) from the options that were given."""
-    out: dict[str, str] = {}
-    if getattr(args, "lens", None):
-        out["lens"] = str(args.lens).strip()
-    for name in ("aperture",) + (("iso",) if iso else ()):
-        v = getattr(args, name, None)
-        if v is not None:
-            if not (np.isfinite(v) and v > 0):
-                raise UserError(f"--{name} {v}: must be a positive number")
-            out[name] = f"{float(v):g}"
-    return out
-
-
-def camera_key(args: argparse.Namespace, frames, what: str):
-    """``--camera-id``, else the frames' EXIF identity; UserError naming ``what`` when neither exists."""
-    from calib.store import CameraKey
-
-    if getattr(args, "camera_id", None):
-        return CameraKey.parse(args.camera_id)
-    f = frames[0]
-    if f.make or f.model or f.serial:
-        return CameraKey(f.make or "", f.model or "", f.serial or "")
-    raise UserError(f"{what} needs --camera-id NAME ({f.path.name} has no camera identity in its EXIF)")
-
-
-def _store_path(args: argparse.Namespace) -> Path:
-    from calib.store import default_store_path
-
-    return Path(args.store) if getattr(args, "store", None) else default_store_path()
-
-
-def stored_vignetting(args: argparse.Namespace, frames):
-    """The stored vignetting model for ``hdrcap merge --flat-field`` (a StoredModel); UserError if none."""
-    from calib.store import CalibrationStore
-
-    key = camera_key(args, frames, "--flat-field")
-    path = _store_path(args)
-    if not path.is_file():
-        raise UserError(f"--flat-field: calibration store {path} does not exist (run hdrcap calibrate-flat)")
-    settings = settings_from(args) or None
-    with CalibrationStore(path, readonly=True) as store:
-        rec = store.current_vignetting(key, settings)
-    if rec is None:
-        which = "" if settings is None else f" with {settings}"
-        raise UserError(f"--flat-field: no vignetting model stored for {key}{which} in {path} (run hdrcap calibrate-flat)")
-    h, w = frames[0].pixels.shape[:2]
-    if (rec.value.width, rec.value.height) != (w, h):
-        raise UserError(f"--flat-field: vignetting record {rec.id} is for {rec.value.width}x{rec.value.height} "
-                        f"frames, {frames[0].path.name} is {w}x{h}")
-    return rec
 
 
 def _usable(pixels: np.ndarray) -> np.ndarray:
@@ -101,19 +47,15 @@ def linearise(pixels: np.ndarray, inverse: np.ndarray | None) -> np.ndarray:
 
 def _curve_for(args: argparse.Namespace, key, given: np.ndarray | None = None) -> np.ndarray:
     """``given`` (the ``--curve`` read up front), else the camera's current stored curve."""
-    from calib.store import CalibrationStore
+    from calib.camera_calibration import load_calibration
 
     if given is not None:
         return given
-    path = _store_path(args)
-    stored = None
-    if path.is_file():
-        with CalibrationStore(path, readonly=True) as store:
-            stored = store.current_curve(key)
+    stored = load_calibration(store_path(args), key, noise=False).inverse_response
     if stored is None:
         raise UserError(f"8-bit frames need a response curve: give --curve FILE or store one for {key} "
                         "with hdrcap calibrate")
-    return stored.curve.inverse
+    return stored
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,10 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     from ..outputs import check_outputs
 
-    from .merge import read_curve_option
-
     check_outputs([], [("frame", f) for f in args.from_files or []] + [("--curve", args.curve)],
-                  _store_path(args), store_written=True)
+                  store_path(args), store_written=True)
     given = read_curve_option(args.curve).inverse if args.curve else None  # a bad file is refused before capturing
     settings = settings_from(args)
     if args.count < 1:

@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ..errors import EXIT_OK, UserError
+from .options import store_path
 
 try:  # the formats calib.store writes (a newer store also writes .npy)
     from calib.store import EXPORT_FORMATS
@@ -24,7 +25,6 @@ def run(args: argparse.Namespace) -> int:
 
     from ..outputs import check_outputs
     from ..radiance_io import os_reason
-    from .merge import store_path
 
     act = args.action
     store_file = store_path(args)

@@ -79,7 +79,8 @@ def status_document(p: "Pipeline") -> dict[str, Any]:
         "disk": None if p.disk_state is None else {"free_bytes": p.disk_state.free_bytes,
                                                    "floor_bytes": p.disk_state.floor_bytes,
                                                    "paused": p.paused.is_set()},
-        "calibration": {"curve_source": p.curve.source, "curve_id": p.curve.curve_id,
+        "calibration": {"curve_source": "store" if p.calibration.curve is not None else "recover",
+                        "curve_id": p.calibration.curve.id if p.calibration.curve is not None else None,
                         "drift": bool(p.drift.drifting) if p.drift is not None else None,
                         "rms_stops": m.get("hdrcap_calibration_rms_stops") if p.drift is not None else None,
                         "systematic_stops": (m.get("hdrcap_calibration_systematic_stops")

@@ -35,23 +35,21 @@ outputs removed; files are written to temporary names and renamed, so none is
 ever broken), capture pauses with a warning, and resumes once retention or the
 operator has made room and a probe write succeeds.
 
-Stages. Align, merge and preview are :mod:`capture.pipeline`'s stage
-functions — the same code as ``hdrcap merge``: :func:`~capture.pipeline.align_frames`,
-:func:`~capture.pipeline.resolve_exposures` (``merge.exposure_source``,
-``merge.verify_exposures``: frames whose pixels disagree with their metadata
-are logged as ``exposure_check`` events), :func:`merge_cl.merge.merge_debevec`
-(``merge.weighting``, ``merge.deghost``) and :func:`merge_cl.tonemap.tonemap`
-(``preview.operator``). The merge writes into a radiance buffer from a pool
-of ``queue_size + 2`` (one being merged, a full write queue, one being
-written), returned when the bracket is written or discarded, so the largest
-per-bracket array is never reallocated. A response curve recovered from the
-first bracket (no stored curve) is solved from every pixel
-(:func:`.calibration.recover_curve`; a strided subsample of a shaken bracket
-sees other scene points in each frame) and reused.
-With ``calibration.flat_field`` / ``output.units = "cd/m2"`` the merged
-buffer is multiplied in place by k / V (:class:`.calibration.Corrections`)
-before the statistics and the preview, and the EXR carries the same
-attributes as ``hdrcap merge --flat-field --units cd/m2``.
+Stages. The align stage runs :func:`capture.pipeline.align_frames`; the merge stage runs the rest
+of the one bracket path, :func:`capture.pipeline.process_bracket` — the same code as ``hdrcap
+merge`` — on its offsets, with the camera's stored calibration (looked up once at start,
+:func:`.calibration.choose_calibration`) and the run's :class:`~capture.pipeline.RunState`: a curve
+recovered from the first bracket when none is stored, the noise model fitted on it and that fit's
+verdict, and the pool of ``queue_size + 2`` radiance buffers (one being merged, a full write queue,
+one being written) the merge writes into, returned when the bracket is written or discarded, so the
+largest per-bracket array is never reallocated. ``merge.exposure_source``, ``merge.verify_exposures``
+(frames whose pixels disagree with their metadata are logged as ``exposure_check`` events),
+``merge.weighting``, ``merge.deghost``, ``merge.registration`` (linear frames keep the integer MTB
+offsets, with one ``registration`` warning per run, as ``hdrcap merge`` warns) and
+``preview.operator`` are its options. With ``calibration.flat_field`` / ``output.units = "cd/m2"``
+the merged buffer is multiplied in place by k / V before the statistics and the preview; the file's
+attributes are :meth:`capture.pipeline.BracketResult.attributes`, one schema with ``hdrcap merge``
+(docs/file-schema.md).
 
 Sources (:mod:`.sources`): a camera the capture stage drives, or a watched
 folder (``folder://``) whose brackets arrive as grouped.
@@ -87,17 +85,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
-from merge_cl.registration import refine_registration, warp_frames
-from merge_cl.tonemap import tonemap
+from calib.camera_calibration import CameraCalibration
+from merge_cl.merge import CLIPPED_HIGH, radiance_stats
 
 from ..bracket import plan_bracket, true_time_for_nominal
 from ..camera import BadFrame, CameraDisconnected, CameraError, CameraTimeout, Frame
 from ..outputs import BracketPaths, bracket_paths, write_preview
-from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
+from ..pipeline import Aligned, BracketResult, RunState, align_frames, process_bracket, subsample as _subsample
 from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
 from .autobracket import plan_auto_bracket
-from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_curve
+from .calibration import DriftMonitor
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
 from .faults import check_write, disk_usage
@@ -120,8 +117,7 @@ _MAX_BACKOFF_EXPONENT = 64
 
 def subsample(a: np.ndarray, max_pixels: int = SUBSAMPLE_PIXELS) -> np.ndarray:
     """A strided copy of ``a`` (H×W[×C]) with at most about ``max_pixels`` pixels."""
-    step = max(1, int(np.ceil(np.sqrt(a.shape[0] * a.shape[1] / max_pixels))))
-    return np.ascontiguousarray(a[::step, ::step])
+    return _subsample(a, max_pixels)
 
 
 class BufferPool:
@@ -189,9 +185,8 @@ class Job:
     consistency_rms: float | None = None
     taken: Taken | None = None
     buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
-    times_used: np.ndarray | None = None  # what the merge used (exposure_source = "pixels": from the pixels)
-    weighting: str = ""  # the merge's weighting (merge.weighting, or hat_dt when the noise model misfits)
-    registration: list | None = None  # 3×3 warps per frame when merge.registration refined the offsets
+    aligned: Aligned | None = None  # the align stage's result, for the merge stage
+    result: BracketResult | None = None  # the merge stage's result (its radiance is the buffer)
     exposure_flagged: list[int] | None = None
 
     @property
@@ -214,20 +209,17 @@ def _is_enospc(exc: BaseException | None) -> bool:
 class Pipeline:
     """The running daemon's stages and shared state; built and driven by :mod:`.runner`."""
 
-    def __init__(self, cfg: DaemonConfig, camera: BracketSource, curve: CurveChoice, catalog: Catalog,
+    def __init__(self, cfg: DaemonConfig, camera: BracketSource, calibration: CameraCalibration, catalog: Catalog,
                  drift_check: bool) -> None:
         cfg = cfg.resolved()  # absolute output folder: the catalog stores absolute paths
         self.cfg = cfg
         self.camera: BracketSource | None = camera
         self.pool = BufferPool(cfg.queue_size + 2)
+        self.run = RunState(buffers=self.pool)  # the curve and noise model of the run's first bracket, the buffers
         self.identity = camera.identity
         self.supported = camera.supported_exposures_s()
-        self.curve = curve
-        # Flat field / absolute scale (calibration.flat_field, output.units): looked up once, like the curve.
-        self.corrections = choose_corrections(camera.identity, cfg.store_path, cfg.flat_field, cfg.units,
-                                              cfg.calib_lens, cfg.calib_aperture, curve)
-        self._run_noise = None  # noise model fitted on the first bracket when none is stored
-        self._run_weighting: str | None = None  # that bracket's weighting (noise, or hat_dt when the model misfits)
+        # curve, noise model, flat field and absolute scale: looked up once at start (runner)
+        self.calibration = calibration
         self.catalog = catalog
         self.metrics = Metrics()
         self.schedule = Schedule(cfg)
@@ -247,7 +239,6 @@ class Pipeline:
         self._written = 0
         self._n = 0
         self._frame_shape: tuple[tuple[int, ...], str, int] | None = None
-        self._recovered: np.ndarray | None = None
         self._last_radiance: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._plan = self._fixed_plan(cfg)
         self.warnings: dict[str, str] = {}
@@ -391,7 +382,7 @@ class Pipeline:
     def _finish(self, job: Job, outcome: str) -> None:
         """Return the job's radiance buffer and tell the source how its bracket ended."""
         buf, job.buffer = job.buffer, None
-        job.radiance = None
+        job.radiance = job.result = None
         self.pool.release(buf)
         taken, job.taken = job.taken, None
         self._source_done(taken, outcome)
@@ -615,8 +606,8 @@ class Pipeline:
         self._stage_loop("write", "write", None, self._write)
 
     def _align(self, job: Job) -> bool:
-        alignment, job.offsets, job.reference = align_frames([f.pixels for f in job.frames], job.times_s,
-                                                             self.cfg.align)
+        job.aligned = align_frames([f.pixels for f in job.frames], job.times_s, self.cfg.align)
+        alignment, job.offsets, job.reference = job.aligned
         if alignment is not None:
             job.confidence = [float(c) for c in alignment.confidence]
         return True
@@ -626,85 +617,58 @@ class Pipeline:
         """Whether every frame of the bracket was decoded from a JPEG (how a recovered curve samples them)."""
         return all(f.meta.jpeg for f in job.frames)
 
-    def _curve_for(self, job: Job, pixels: list[np.ndarray], times: np.ndarray) -> tuple[np.ndarray, str, bool]:
-        """(inverse response, source, recovered from this very bracket)."""
-        if pixels[0].dtype != np.uint8:
-            return linear_inverse_response(), "linear", False
-        if self.curve.inverse is not None:
-            job.curve_id = self.curve.curve_id
-            return self.curve.inverse, "store", False
-        if self._recovered is not None:
-            return self._recovered, "recovered", False
-        inv = recover_curve(pixels, times, self._jpeg(job), job.offsets)
-        self._recovered = inv
-        event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
-        return inv, "recovered", True
-
     def _merge(self, job: Job) -> bool:
+        """The merge stage: :func:`capture.pipeline.process_bracket` on the align stage's offsets, into a
+        pooled buffer, with the run's state; then the statistics, the drift check and the auto-bracketing sample."""
         cfg = self.cfg
         pixels = [f.pixels for f in job.frames]
-        times = job.times_s
-        inv, source, fresh = self._curve_for(job, pixels, times)
-        check, times, inv = resolve_exposures(pixels, times, inv, job.offsets, cfg.exposure_source,
-                                              cfg.verify_exposures, recalibrate=fresh,
-                                              warn=lambda m: event(log, logging.WARNING, "exposure_check", m),
-                                              jpeg=self._jpeg(job))
-        if fresh and cfg.exposure_source == "pixels":
-            self._recovered = inv  # the curve re-solved with the measured times
-        if check is not None and check.flagged:
-            job.exposure_flagged = list(check.flagged)
-            self.metrics.inc("hdrcap_exposure_mismatch_total", len(check.flagged))
         h, w = pixels[0].shape[:2]
         job.buffer = self.pool.acquire(h, w, self.abandon)
         if job.buffer is None:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
-        offsets = job.offsets
-        if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype != np.uint8:
-            msg = (f"merge.registration = {cfg.registration!r} needs 8-bit frames: this camera's linear "
-                   "frames are merged with the integer MTB offsets")
-            if "registration" not in self.warnings:
-                event(log, logging.WARNING, "registration", msg)
-            self._warn("registration", msg)
-        if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype == np.uint8:
-            # hand-held: the MTB offsets refined into sub-pixel / rotation / perspective warps, and the
-            # frames resampled onto the reference (merge_cl.registration); a fit that fails keeps its offset
-            reg = refine_registration(pixels, times, inv, offsets, job.reference, cfg.registration)
-            pixels, offsets = warp_frames(pixels, reg), None
-            job.registration = [np.round(m, 6).tolist() for m in reg.warps]
-        # Noise model: the stored calibration, else fitted on the first bracket and kept for the run --
-        # and so is that fit's verdict: a camera whose frames the model does not describe (JPEG
-        # processing) is merged with hat × Δt weights for the rest of the run (merge_cl.merge).
-        noise = self.curve.noise if self.curve.noise is not None else self._run_noise
-        # (the verdict applies to noise weighting only: a reload that asks for hat or hat_dt gets it)
-        weighting = self._run_weighting if cfg.weighting == "noise" and self._run_weighting else cfg.weighting
-        res = merge_debevec(pixels, times, inv, offsets, weighting=weighting, out=job.buffer,
-                            deghost=cfg.deghost, noise=noise)
-        if noise is None and weighting == "noise":
-            self._run_noise = res.noise
-            self._run_weighting = res.weighting
-            if res.weighting != weighting:
-                event(log, logging.WARNING, "noise_model",
-                      f"the frames' noise does not follow the sensor model (median misfit {res.noise_misfit:.2f}): "
-                      f"merging with {res.weighting} weights for this run")
-        job.weighting = res.weighting
-        job.times_used = np.asarray(times, dtype=np.float64)
-        # Auto-bracketing predicts codes from relative radiance: keep a copy taken before the corrections.
-        relative_small = np.array(subsample(res.radiance), copy=True)
-        if self.corrections is not None:
-            self.corrections.apply(res.radiance)  # in place on the pooled buffer, before stats and preview
-        job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, inv, source
-        job.preview = tonemap(res.radiance, cfg.preview_operator)
+        had_curve, had_noise = self.run.inverse_response is not None, self.run.noise is not None
+        res = process_bracket(
+            pixels, job.times_s, weighting=cfg.weighting, tonemap_operator=cfg.preview_operator, deghost=cfg.deghost,
+            exposure_source=cfg.exposure_source, verify=cfg.verify_exposures,
+            registration=cfg.registration if job.offsets is not None else "mtb",
+            warn=lambda m: event(log, logging.WARNING, "exposure_check", m), jpeg=self._jpeg(job),
+            aligned=job.aligned, calibration=self.calibration, state=self.run, out=job.buffer,
+            keep_relative=SUBSAMPLE_PIXELS)
+        self._note_run_state(res, had_curve, had_noise)
+        job.result = res
+        if res.exposure_check is not None and res.exposure_check.flagged:
+            job.exposure_flagged = list(res.exposure_check.flagged)
+            self.metrics.inc("hdrcap_exposure_mismatch_total", len(res.exposure_check.flagged))
+        if res.curve_source == "store":
+            job.curve_id = self.calibration.curve.id
+        job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, res.inverse_response, \
+            res.curve_source
+        job.preview = res.preview
         job.stats = radiance_stats(res.radiance)
         job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
-        if self.drift is not None and source in ("store", "recovered"):
-            job.consistency_rms = self.drift.check(pixels, times, inv, job.offsets)
+        if self.drift is not None and res.curve_source in ("store", "recovered"):
+            job.consistency_rms = self.drift.check(pixels, res.exposure_times_s, res.inverse_response, job.offsets)
             self._warn("calibration_drift", "calibration drift: brackets disagree with the stored curve"
                        if self.drift.drifting else None)
         with self._lock:  # a small copy: the buffer goes back to the pool
-            self._last_radiance = (relative_small, inv, subsample(res.clipped))
+            self._last_radiance = (res.relative_subsample, res.inverse_response, subsample(res.clipped))
         self.metrics.inc("hdrcap_brackets_merged_total")
         return True
+
+    def _note_run_state(self, res: BracketResult, had_curve: bool, had_noise: bool) -> None:
+        """Log what this bracket settled for the run: a recovered curve, a noise model that misfits, a
+        registration that linear frames cannot have (once per run)."""
+        if not had_curve and self.run.inverse_response is not None:
+            event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
+        if not had_noise and self.run.noise is not None and res.weighting != res.weighting_requested:
+            event(log, logging.WARNING, "noise_model",
+                  f"the frames' noise does not follow the sensor model (median misfit {res.noise_misfit:.2f}): "
+                  f"merging with {res.weighting} weights for this run")
+        if res.registration_fallback is not None:
+            if "registration" not in self.warnings:
+                event(log, logging.WARNING, "registration", f"merge.{res.registration_fallback}")
+            self._warn("registration", f"merge.{res.registration_fallback}")
 
     # -- writing -------------------------------------------------------------------
     def check_disk(self) -> DiskState:
@@ -746,25 +710,10 @@ class Pipeline:
     def _write_files(self, job: Job, paths: BracketPaths) -> list[Path]:
         written: list[Path] = []
         try:
-            meta = {
-                "camera": f"{self.identity.make} {self.identity.model} {self.identity.serial}",
-                "captured_at": job.captured_at.isoformat(),
-                "exposure_times_s": ",".join(repr(float(t)) for t in
-                                             (job.times_used if job.times_used is not None else job.times_s)),
-                "nominal_exposure_times_s": ",".join(repr(float(f.meta.nominal_exposure_s)) for f in job.frames),
-                "curve": job.curve_source + (f":{job.curve_id}" if job.curve_id is not None else ""),
-                "weighting": job.weighting,
-                "units": "relative radiance (inverse response / exposure time)",
-            }
-            if job.offsets is not None:
-                meta["offsets"] = str(job.offsets)
-            if job.registration is not None:
-                meta["registration"] = self.cfg.registration
-                meta["registration_warps"] = json.dumps(job.registration)
-            exr_attributes = None
-            if self.corrections is not None:
-                extra, exr_attributes = self.corrections.metadata()
-                meta.update(extra)
+            meta, exr_attributes = job.result.attributes(
+                f"{self.identity.make} {self.identity.model} {self.identity.serial}",
+                captured_at=job.captured_at.isoformat(),
+                exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames])
             check_write(paths.radiance)
             write_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes)
             written.append(paths.radiance)

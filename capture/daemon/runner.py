@@ -38,8 +38,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from calib.camera_calibration import CameraCalibration
+
 from ..errors import EXIT_INTERNAL, EXIT_OK
-from .calibration import CurveChoice, choose_curve
+from .calibration import choose_calibration
 from .catalog import Catalog, CatalogError
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
@@ -66,24 +68,17 @@ def _sweep_temps(out_dir: Path) -> None:
             pass
 
 
-def _curve(cfg: DaemonConfig, identity) -> tuple[CurveChoice, bool]:
-    try:
-        choice = choose_curve(identity, cfg.store_path, cfg.on_missing_curve)
-    except ModuleNotFoundError as exc:
-        if exc.name != "calib.store":
-            raise
-        if cfg.on_missing_curve == "refuse":
-            raise ConfigError("calibration.on_missing_curve: \"refuse\" but this build has no calibration store") from None
-        event(log, logging.WARNING, "no_store", "no calibration store in this build: recovering the curve "
-              "from the first bracket")
-        choice = CurveChoice(None, None, "recover", None)
+def _calibration(cfg: DaemonConfig, identity) -> tuple[CameraCalibration, bool]:
+    """The camera's stored calibration (:func:`.calibration.choose_calibration`) and whether drift is checked."""
+    cal = choose_calibration(identity, cfg.store_path, cfg.on_missing_curve, cfg.flat_field, cfg.units,
+                             cfg.calib_lens, cfg.calib_aperture)
     try:
         import calib.consistency  # noqa: F401
         drift = True
     except ModuleNotFoundError:
         drift = False
         event(log, logging.WARNING, "no_drift_check", "calib.consistency unavailable: calibration drift not checked")
-    return choice, drift
+    return cal, drift
 
 
 def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | None = None,
@@ -110,8 +105,8 @@ def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[s
     camera = open_source(cfg.camera_uri)  # CameraError → exit 3 (a camera, or folder:// — see .sources)
     server: HttpServer | None = None
     try:
-        curve, drift = _curve(cfg, camera.identity)
-        pipe = Pipeline(cfg, camera, curve, catalog, drift)
+        calibration, drift = _calibration(cfg, camera.identity)
+        pipe = Pipeline(cfg, camera, calibration, catalog, drift)
         if cfg.listen:
             try:
                 server = HttpServer(pipe, cfg.listen, cfg.token)
