@@ -42,9 +42,9 @@
   the store open, its ``-shm`` exists and the plain read-only open works,
   seeing the writer's changes), and it is refused when a non-empty ``-wal``
   file (changes not yet in the main file) lies beside the store.
-* **Files**: :func:`export_curve` writes JSON (this store's own format,
-  :data:`JSON_FORMAT`), CSV ``code,r,g,b`` or ``.npy`` (3×256 float64 RGB,
-  the :mod:`calib.curve` layout); :func:`read_curve_file` reads JSON, CSV and
+* **Files**: :mod:`calib.curve_file` — :func:`~calib.curve_file.export_curve` writes JSON
+  (:data:`~calib.curve_file.JSON_FORMAT`), CSV ``code,r,g,b`` or ``.npy`` (3×256 float64 RGB,
+  the :mod:`calib.curve` layout); :func:`~calib.curve_file.read_curve_file` reads JSON, CSV and
   ``.npy`` (3×256 RGB or OpenCV's 256×1×3 BGR).  Every failure to read a
   curve file is a ``ValueError`` naming the file and field; every failure to
   write one a :class:`StoreError` naming the file.
@@ -66,50 +66,49 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import os
 import secrets
 import sqlite3
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .curve import (
-    N_CHANNELS,
-    N_CODES,
-    ResponseCurve,
-    atomic_write_bytes,
-    curve_csv_text,
-    curve_npy_bytes,
-    load_curve,
-    normalise_inverse,
-    validate_inverse_response,
+from .curve import N_CHANNELS, N_CODES, ResponseCurve
+from .store_records import (
+    CameraKey,
+    StoreError,
+    StoredCurve,
+    StoredModel,
+    default_store_path,
+    _blob,
+    _checksum,
+    _dumps,
+    _json_object,
+    _json_settings,
+    _model_checksum,
+    _number_or_null,
+    _settings_json,
+    _text,
 )
 
 __all__ = [
     "CameraKey",
     "CalibrationStore",
-    "JSON_FORMAT",
     "MIGRATIONS",
     "SCHEMA_VERSION",
     "StoreError",
     "StoredCurve",
     "StoredModel",
     "default_store_path",
-    "export_curve",
-    "read_curve_file",
 ]
 
 log = logging.getLogger("hdrcap.calib.store")
 
-JSON_FORMAT = "hdrcap-response-curve"
-JSON_VERSION = 1
 
 #: Migration k (0-based) brings the schema from version k to k + 1.
 MIGRATIONS: list[str] = [
@@ -153,150 +152,6 @@ MIGRATIONS: list[str] = [
     """,
 ]
 SCHEMA_VERSION = len(MIGRATIONS)
-
-
-class StoreError(Exception):
-    """A store problem; the one-line message names the store file and record."""
-
-
-@dataclass(frozen=True)
-class CameraKey:
-    """Camera identity: make, model, serial (calib's own type; capture maps its identity onto it)."""
-
-    make: str
-    model: str
-    serial: str
-
-    @classmethod
-    def parse(cls, text: str) -> "CameraKey":
-        """``"MAKE/MODEL/SERIAL"`` or a free name (``CameraKey(name, "", "")``)."""
-        t = text.strip()
-        if not t:
-            raise ValueError("camera id must not be empty (use MAKE/MODEL/SERIAL or a name)")
-        parts = t.split("/")
-        if len(parts) == 3:
-            return cls(*(p.strip() for p in parts))
-        if "/" in t:
-            raise ValueError(f"camera id {text!r}: use MAKE/MODEL/SERIAL (two slashes) or a name without '/'")
-        return cls(t, "", "")
-
-    def __str__(self) -> str:
-        if not self.model and not self.serial:
-            return self.make
-        return f"{self.make}/{self.model}/{self.serial}"
-
-
-@dataclass(frozen=True)
-class StoredCurve:
-    id: int
-    camera: CameraKey
-    settings: dict[str, str]
-    curve: ResponseCurve
-    created_at: datetime
-    pinned: bool
-
-
-def default_store_path() -> Path:
-    """``$HDRCAP_STORE``, else ``$XDG_DATA_HOME/hdrcap/calibration.sqlite`` (default ``~/.local/share``)."""
-    env = os.environ.get("HDRCAP_STORE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return Path(base) / "hdrcap" / "calibration.sqlite"
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, frozenset)):
-        return sorted(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
-
-
-def _dumps(o: Any) -> str:
-    return json.dumps(o, sort_keys=True, separators=(",", ":"), default=_jsonable)
-
-
-def _settings_json(settings: Mapping[str, str] | None) -> str:
-    s = {} if settings is None else dict(settings)
-    for k, v in s.items():
-        if not isinstance(k, str) or not isinstance(v, str):
-            raise ValueError(f"settings must map str to str, got {k!r}: {v!r}")
-    return _dumps(s)
-
-
-def _checksum(cam: CameraKey, settings: str, method: str, params: str, summary: str, residual: float | None,
-              inverse: bytes, unconstrained: bytes, created_at: str) -> str:
-    h = hashlib.sha256()
-    head = _dumps([cam.make, cam.model, cam.serial, settings, method, params, summary,
-                   None if residual is None else repr(float(residual)), created_at])
-    h.update(head.encode())
-    h.update(inverse)
-    h.update(unconstrained)
-    return h.hexdigest()
-
-
-def _text(value: Any, field: str) -> str:
-    """A text column read as bytes (``CAST … AS BLOB``), decoded here so a bad record fails alone."""
-    if not isinstance(value, bytes):
-        raise ValueError(f"field {field!r} is not text (got {type(value).__name__})")
-    try:
-        return value.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"field {field!r} is not valid UTF-8 ({exc.reason} at byte {exc.start})") from None
-
-
-def _blob(value: Any, field: str) -> bytes:
-    if not isinstance(value, bytes):
-        raise ValueError(f"field {field!r} is not a blob (got {type(value).__name__})")
-    return value
-
-
-def _number_or_null(value: Any, field: str) -> float | None:
-    """A REAL column: a number or NULL (text or a blob there — read as bytes — is a corrupt record)."""
-    if value is None or (isinstance(value, (int, float)) and not isinstance(value, bool)):
-        return value
-    shown = bytes(value)[:40] if isinstance(value, bytes) else value
-    raise ValueError(f"field {field!r} is not a number ({shown!r})")
-
-
-def _json_object(text: str, field: str) -> dict[str, Any]:
-    """``text`` parsed as a JSON object; ValueError naming ``field`` otherwise."""
-    value = json.loads(text)
-    if not isinstance(value, dict):
-        raise ValueError(f"field {field!r} is not a JSON object (got {type(value).__name__})")
-    return value
-
-
-def _json_settings(text: str) -> dict[str, str]:
-    value = _json_object(text, "settings")
-    if not all(isinstance(k, str) and isinstance(v, str) for k, v in value.items()):
-        raise ValueError("field 'settings' must map text to text")
-    return value
-
-
-MODEL_KINDS = ("vignetting", "absolute", "noise")
-
-
-@dataclass(frozen=True)
-class StoredModel:
-    """A stored non-curve calibration; ``value`` is a VignettingModel, AbsoluteScale or {"gain", "read"}."""
-
-    id: int
-    camera: CameraKey
-    kind: str
-    settings: dict[str, str]
-    value: Any
-    created_at: datetime
-
-
-def _model_checksum(kind: str, cam: CameraKey, settings: str, params: str, data: bytes, created_at: str) -> str:
-    h = hashlib.sha256()
-    h.update(_dumps([kind, cam.make, cam.model, cam.serial, settings, params, created_at]).encode())
-    h.update(data)
-    return h.hexdigest()
 
 
 class CalibrationStore:
@@ -701,156 +556,3 @@ class CalibrationStore:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# -- files -------------------------------------------------------------------
-
-
-EXPORT_FORMATS = ("json", "csv", "npy")
-
-
-def export_curve(stored: StoredCurve, path: str | os.PathLike[str], fmt: str | None = None) -> Path:
-    """Write a stored curve as JSON (``fmt="json"``, everything), CSV or ``.npy`` (the curve only), atomically.
-
-    ``fmt=None`` picks from the extension: ``.csv`` → CSV, ``.npy`` → ``(3, 256)`` float64 RGB (the
-    :mod:`calib.curve` layout, what :func:`read_curve_file` reads back bit-exactly), else JSON.  A
-    failure to write (missing or unwritable folder, ``path`` a directory, full disk) is a
-    :class:`StoreError` naming ``path``; the temporary file is removed and ``path`` left as it was.
-    """
-    p = Path(path)
-    fmt = fmt or {".csv": "csv", ".npy": "npy"}.get(p.suffix.lower(), "json")
-    if fmt not in EXPORT_FORMATS:
-        raise ValueError(f"unknown export format {fmt!r} (use {', '.join(EXPORT_FORMATS)})")
-    if fmt == "npy" and p.suffix.lower() != ".npy":
-        raise ValueError(f"{p}: a .npy export needs a file name ending in .npy (numpy reads it by that name)")
-    if fmt != "npy" and p.suffix.lower() == ".npy":
-        raise ValueError(f"{p}: a .npy file must hold the curve as a numpy array, not {fmt.upper()}; "
-                         "use another extension or format npy")
-    if not p.parent.is_dir():
-        raise StoreError(f"{p}: folder {p.parent} does not exist")
-    if p.is_dir():
-        raise StoreError(f"{p}: is a directory; give a file name")
-    if fmt == "csv":
-        data = curve_csv_text(stored.curve).encode("utf-8")
-    elif fmt == "npy":
-        data = curve_npy_bytes(stored.curve)
-    else:
-        data = (json.dumps(_json_doc(stored), indent=1, default=_jsonable) + "\n").encode("utf-8")
-    try:
-        atomic_write_bytes(p, data)
-    except OSError as exc:
-        raise StoreError(f"{p}: cannot write the curve file ({exc.strerror or exc})") from None
-    return p
-
-
-def _json_doc(stored: StoredCurve) -> dict[str, Any]:
-    """The :data:`JSON_FORMAT` document of a stored curve."""
-    c = stored.curve
-    return {
-        "format": JSON_FORMAT,
-        "version": JSON_VERSION,
-        "id": stored.id,
-        "camera": {"make": stored.camera.make, "model": stored.camera.model, "serial": stored.camera.serial},
-        "settings": stored.settings,
-        "created_at": stored.created_at.isoformat(),
-        "method": c.method,
-        "residual": None if not np.isfinite(c.residual) else c.residual,
-        "params": c.params,
-        "summary": c.summary,
-        "inverse": {"r": c.inverse[0].tolist(), "g": c.inverse[1].tolist(), "b": c.inverse[2].tolist()},
-        "unconstrained": {"r": c.unconstrained[0].tolist(), "g": c.unconstrained[1].tolist(),
-                          "b": c.unconstrained[2].tolist()},
-    }
-
-
-def _field(doc: Mapping[str, Any], name: str, kind: type | tuple[type, ...], what: str, where: str = "") -> Any:
-    """``doc[name]`` checked with ``isinstance(…, kind)``; ValueError("missing or malformed field …") otherwise."""
-    label = f"{where}.{name}" if where else name
-    if name not in doc:
-        raise ValueError(f"missing or malformed field {label!r}: missing")
-    value = doc[name]
-    if not _is(value, kind):
-        raise ValueError(f"missing or malformed field {label!r}: expected {what}, got {_type_name(value)}")
-    return value
-
-
-def _is(value: Any, kind: type | tuple[type, ...]) -> bool:
-    """``isinstance``, except that a JSON ``true``/``false`` is no number (``bool`` subclasses ``int``)."""
-    kinds = kind if isinstance(kind, tuple) else (kind,)
-    return bool in kinds if isinstance(value, bool) else isinstance(value, kinds)
-
-
-def _type_name(value: Any) -> str:
-    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null",
-            int: "a number", float: "a number"}.get(type(value), type(value).__name__)
-
-
-def _channels(doc: Mapping[str, Any], name: str, item: type | tuple[type, ...], what: str) -> list[list[Any]]:
-    """``doc[name]`` = ``{"r": [256 × item], "g": …, "b": …}``, each element checked with ``isinstance``."""
-    obj = _field(doc, name, dict, "an object with lists r, g, b")
-    rows = []
-    for k in "rgb":
-        row = _field(obj, k, list, f"a list of 256 {what}", name)
-        if len(row) != N_CODES:
-            raise ValueError(f"missing or malformed field '{name}.{k}': expected 256 {what}, got {len(row)}")
-        bad = next((i for i, v in enumerate(row) if not _is(v, item)), None)
-        if bad is not None:
-            raise ValueError(f"missing or malformed field '{name}.{k}': element {bad} is {_type_name(row[bad])}, "
-                             f"expected {what}")
-        rows.append(row)
-    return rows
-
-
-def _parse_curve_doc(doc: Mapping[str, Any]) -> tuple[Any, ...]:
-    """The fields of a :data:`JSON_FORMAT` document, type-checked; ValueError naming the field."""
-    inv = np.array(_channels(doc, "inverse", (int, float), "numbers"), dtype=np.float64)
-    unc = np.array(_channels(doc, "unconstrained", bool, "booleans (true/false)"), dtype=bool)
-    camera = _field(doc, "camera", dict, "an object with make, model, serial")
-    cam = CameraKey(*(_field(camera, k, str, "a string", "camera") for k in ("make", "model", "serial")))
-    settings = _field(doc, "settings", dict, "an object mapping names to strings")
-    for k, v in settings.items():
-        if not isinstance(v, str):
-            raise ValueError(f"missing or malformed field 'settings.{k}': expected a string, got {_type_name(v)}")
-    method = _field(doc, "method", str, "a string")
-    residual = _field(doc, "residual", (int, float, type(None)), "a number or null")
-    residual = float("nan") if residual is None else float(residual)
-    extra = []
-    for name in ("summary", "params"):
-        value = doc.get(name)
-        if value is not None and not isinstance(value, dict):
-            raise ValueError(f"missing or malformed field {name!r}: expected an object, got {_type_name(value)}")
-        extra.append(dict(value or {}))
-    return inv, unc, cam, dict(settings), method, residual, extra[0], extra[1]
-
-
-def read_curve_file(path: str | os.PathLike[str]) -> tuple[ResponseCurve, CameraKey | None, dict[str, str] | None]:
-    """Read ``.json`` (this store's format), ``.csv`` or ``.npy``; returns (curve, camera, settings).
-
-    Camera and settings come only from JSON (None otherwise).  Every failure is a one-line
-    ``ValueError`` naming the file (and, for JSON, the field: each is type-checked, no value is
-    coerced — ``"false"`` is not a boolean, ``null`` not a camera make).
-    """
-    p = Path(path)
-    if p.suffix.lower() != ".json":
-        return load_curve(p), None, None
-    try:
-        doc = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise ValueError(f"{p}: cannot read curve JSON: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != JSON_FORMAT:
-        raise ValueError(f"{p}: not an hdrcap curve file (field 'format' must be {JSON_FORMAT!r})")
-    if doc.get("version") != JSON_VERSION:
-        raise ValueError(f"{p}: field 'version' is {doc.get('version')!r}, this hdrcap reads {JSON_VERSION}")
-    try:
-        inv, unc, cam, settings, method, residual, summary, params = _parse_curve_doc(doc)
-    except ValueError as exc:
-        raise ValueError(f"{p}: {exc}") from None
-    except OverflowError as exc:  # an integer too large for a float, in 'inverse' or 'residual'
-        raise ValueError(f"{p}: malformed field 'inverse' or 'residual': {exc}") from None
-    try:
-        inv = validate_inverse_response(inv)
-    except ValueError as exc:
-        raise ValueError(f"{p}: field 'inverse': {exc}") from None
-    curve = ResponseCurve(inverse=normalise_inverse(inv), method=method, residual=residual,
-                          unconstrained=unc, summary=summary, params=params)
-    return curve, cam, settings

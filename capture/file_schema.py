@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from .pipeline import BracketResult
+from calib.camera_calibration import CameraCalibration
+from merge_cl.registration import Registration
 
 __all__ = ["SCHEMA_VERSION", "RELATIVE_UNITS", "bracket_attributes", "times_text"]
 
@@ -30,8 +30,25 @@ def times_text(times_s: Sequence[float] | np.ndarray) -> str:
     return ",".join(repr(float(t)) for t in times_s)
 
 
+class MergedBracket(Protocol):
+    """What the schema reads of a merged bracket (:class:`capture.pipeline.BracketResult`)."""
+
+    curve_source: str
+    exposure_times_s: np.ndarray | None
+    exposure_times_metadata_s: np.ndarray | None
+    exposure_source: str
+    weighting: str | None
+    weighting_requested: str | None
+    noise_misfit: float | None
+    offsets: list[tuple[int, int]] | None
+    reference: int
+    registration: Registration | None
+    ghost: np.ndarray | None
+    calibration: CameraCalibration | None
+
+
 def bracket_attributes(
-    result: BracketResult,
+    result: MergedBracket,
     camera: str,
     curve: str | None = None,
     frames: Sequence[str] | None = None,

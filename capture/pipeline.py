@@ -26,6 +26,8 @@ from merge_cl.registration import Registration, refine_registration, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
+from .file_schema import bracket_attributes
+
 log = logging.getLogger("hdrcap.pipeline")
 
 #: Where the merge takes exposure times from (``exposure_source``).
@@ -76,8 +78,6 @@ class BracketResult:
         ``store:PATH#ID``, else :attr:`curve_source`); ``frames``: the input files' names;
         ``captured_at``: ISO 8601 UTC; ``exposure_times_nominal_s``: the camera's nominal shutter speeds.
         """
-        from .file_schema import bracket_attributes
-
         return bracket_attributes(self, camera, curve, frames, captured_at, exposure_times_nominal_s)
 
 

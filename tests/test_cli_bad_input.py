@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from calib.curve import ResponseCurve
-from calib.store import CalibrationStore, CameraKey, export_curve
+from calib.curve_file import export_curve
+from calib.store import CalibrationStore, CameraKey
 from capture.cli import EXIT_OK, EXIT_USAGE, main
 from capture.radiance_io import read_radiance, write_radiance
 

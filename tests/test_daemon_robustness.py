@@ -35,7 +35,7 @@ import pytest
 
 from capture.bracket import nominal_shutter_speeds, true_time_for_nominal
 from capture.daemon import http as daemon_http
-from capture.daemon import pipeline as daemon_pipeline
+from capture.daemon import capture_stage
 from capture.daemon import runner as daemon_runner
 from capture.daemon.autobracket import plan_auto_bracket
 from calib.camera_calibration import CameraCalibration
@@ -107,7 +107,7 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
     """A camera unplugged for > 1024 re-open attempts (~17 h at 1 s → 60 s) is used again once it is back."""
     prelude = """
         from capture.camera import CameraDisconnected, CameraError
-        from capture.daemon import pipeline, runner, sources
+        from capture.daemon import capture_stage, runner, sources
         calls = {"open": 0, "take": 0}
         real_open = sources.open_source
 
@@ -134,7 +134,7 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
             return real_open(uri)
 
         runner.open_source = lambda uri: Unplugged(real_open(uri))
-        pipeline.open_source = reopen
+        capture_stage.open_source = reopen
     """
     cfg = tmp_path / "c.toml"
     cfg.write_text("[camera]\nreopen_backoff_s = 0.00001\nreopen_backoff_max_s = 0.00001\n"
@@ -263,15 +263,15 @@ def test_current_plan_falls_back_to_the_fixed_plan(tmp_path, monkeypatch):
     fixed = pipe.current_plan()
     assert len(fixed) == 5
     pipe._last_radiance = (np.ones((4, 4, 3), np.float32), np.ones((3, 256)), np.zeros((4, 4), np.uint8))
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", lambda *a, **k: [0.04])
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", lambda *a, **k: [0.04])
     assert pipe.current_plan() == fixed
 
     def broken(*a, **k):
         raise ValueError("auto-bracket: the last radiance map has no finite pixels")
 
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", broken)
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", broken)
     assert pipe.current_plan() == fixed
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", lambda *a, **k: [0.01, 0.04])
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", lambda *a, **k: [0.01, 0.04])
     assert pipe.current_plan() == [0.01, 0.04]
     pipe.catalog.close()
 

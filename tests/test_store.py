@@ -21,9 +21,8 @@ from calib.store import (
     CameraKey,
     StoreError,
     default_store_path,
-    export_curve,
-    read_curve_file,
 )
+from calib.curve_file import export_curve, read_curve_file
 
 ROOT = Path(__file__).resolve().parents[1]
 CAM = CameraKey("Canon", "EOS 550D", "0123")

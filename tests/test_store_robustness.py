@@ -19,7 +19,8 @@ import pytest
 import calib.curve as curve_mod
 import calib.store as store_mod
 from calib.curve import load_curve
-from calib.store import CalibrationStore, CameraKey, StoreError, export_curve, read_curve_file
+from calib.curve_file import export_curve, read_curve_file
+from calib.store import CalibrationStore, CameraKey, StoreError
 from test_store import CAM, make_curve
 
 OTHER = CameraKey("Nikon", "D90", "9")

@@ -5,13 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from calib.curve_file import EXPORT_FORMATS
+
 from ..errors import EXIT_OK, UserError
 from .options import store_path
-
-try:  # the formats calib.store writes (a newer store also writes .npy)
-    from calib.store import EXPORT_FORMATS
-except ImportError:  # pragma: no cover - an older calib.store
-    EXPORT_FORMATS = ("json", "csv")
 
 
 def _line(s) -> str:
@@ -21,7 +18,8 @@ def _line(s) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from calib.store import CalibrationStore, CameraKey, export_curve, read_curve_file
+    from calib.curve_file import export_curve, read_curve_file
+    from calib.store import CalibrationStore, CameraKey
 
     from ..outputs import check_outputs
     from ..radiance_io import os_reason

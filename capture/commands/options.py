@@ -110,7 +110,7 @@ def read_curve_option(path: str, option: str = "--curve"):
 
     Any failure to read or validate it becomes a one-line UserError naming the option and the file.
     """
-    from calib.store import read_curve_file
+    from calib.curve_file import read_curve_file
 
     p = Path(path)
     if not p.is_file():

@@ -9,58 +9,16 @@ is full the stage feeding it logs ``stage_behind`` and either waits
 oldest waiting bracket (``"drop_oldest"``: counted, and recorded in the
 catalog as ``dropped``).
 
-Faults. A camera error discards the bracket in flight — a bracket is never
-merged from a partial set of frames — and is counted by kind;
-:class:`~capture.camera.CameraDisconnected` (or ``max_consecutive_errors``
-errors in a row) closes the camera and re-opens it with exponential backoff
-(``reopen_backoff_s`` doubling up to ``reopen_backoff_max_s``, for as long as it
-takes: the exponent is capped, so days unplugged cannot overflow it). Any other
-exception while taking a bracket is handled like a camera error (kind
-``other``; logged with its traceback). Frames are
-checked before they count: all frames of a bracket, and of consecutive
-brackets, must have one shape, dtype and bit depth (a truncated transfer is a
-:class:`~capture.camera.BadFrame`). A watchdog thread flags a stage busy on one
-bracket for more than ``stall_s`` (log, metric, ``/healthz`` 503).
+The stages, one module each: capture (:mod:`.capture_stage`: faults, re-open backoff, sources),
+align and merge (:mod:`.stages`: the one bracket path), write and disk (:mod:`.disk`), the radiance
+buffers (:mod:`.buffers`); the watchdog (:mod:`.watchdog`);
+this module wires them: queues, bookkeeping, configuration, threads.
 
 A stage thread (or the watchdog) that dies of an unexpected exception is
 logged (``stage_died``, with the traceback), capture stops, downstream stages
 finish what is queued (each stage closes the queue it feeds however it ends),
 and the runner exits 1 so a supervisor restarts the daemon
 (:data:`.runner.EXIT_FAILURE`).
-
-Disk. Before each write and every ``retention.check_interval_s`` the
-retention policy runs (:mod:`.retention`); if free space stays under the
-floor, or a write fails with ENOSPC, the bracket is discarded (its partial
-outputs removed; files are written to temporary names and renamed, so none is
-ever broken), capture pauses with a warning, and resumes once retention or the
-operator has made room and a probe write succeeds.
-
-Stages. The align stage runs :func:`capture.pipeline.align_frames`; the merge stage runs the rest
-of the one bracket path, :func:`capture.pipeline.process_bracket` — the same code as ``hdrcap
-merge`` — on its offsets, with the camera's stored calibration (looked up once at start,
-:func:`.calibration.choose_calibration`) and the run's :class:`~capture.pipeline.RunState`: a curve
-recovered from the first bracket when none is stored, the noise model fitted on it and that fit's
-verdict, and the pool of ``queue_size + 2`` radiance buffers (one being merged, a full write queue,
-one being written) the merge writes into, returned when the bracket is written or discarded, so the
-largest per-bracket array is never reallocated. ``merge.exposure_source``, ``merge.verify_exposures``
-(frames whose pixels disagree with their metadata are logged as ``exposure_check`` events),
-``merge.weighting``, ``merge.deghost``, ``merge.registration`` (linear frames keep the integer MTB
-offsets, with one ``registration`` warning per run, as ``hdrcap merge`` warns) and
-``preview.operator`` are its options. With ``calibration.flat_field`` / ``output.units = "cd/m2"``
-the merged buffer is multiplied in place by k / V before the statistics and the preview; the file's
-attributes are :meth:`capture.pipeline.BracketResult.attributes`, one schema with ``hdrcap merge``
-(docs/file-schema.md).
-
-Sources (:mod:`.sources`): a camera the capture stage drives, or a watched
-folder (``folder://``) whose brackets arrive as grouped.
-
-``--brackets N``: a new bracket starts only while fewer than N are written
-or in flight; capture ends once N are *written* (a bracket discarded on the
-way is replaced), so exit 0 means N brackets written.
-
-Reporting a written bracket (the stdout line, the log event) happens after its
-catalog row is committed and can never undo it: a closed stdout (``| head``)
-is logged once and further lines go to /dev/null.
 
 Stop. SIGTERM/SIGINT: capture stops at once (a partly captured bracket is
 discarded: ``shutdown``); the later stages finish what is queued for up to
@@ -70,143 +28,45 @@ discarded: ``shutdown``); the later stages finish what is queued for up to
 
 from __future__ import annotations
 
-import errno
-import json
 import logging
-import os
-import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from calib.camera_calibration import CameraCalibration
-from merge_cl.merge import CLIPPED_HIGH, radiance_stats
 
-from ..bracket import plan_bracket, true_time_for_nominal
-from ..camera import BadFrame, CameraDisconnected, CameraError, CameraTimeout, Frame
-from ..outputs import BracketPaths, bracket_paths, write_preview
-from ..pipeline import Aligned, BracketResult, RunState, align_frames, process_bracket, subsample as _subsample
-from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
-from .autobracket import plan_auto_bracket
+from ..bracket import plan_bracket
+from ..camera import Frame
+from ..pipeline import RunState
+from .buffers import BufferPool
 from .calibration import DriftMonitor
+from .capture_stage import CaptureStage
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
-from .faults import check_write, disk_usage
+from .disk import DiskStage
+from .faults import disk_usage
+from .job import Job
 from .logs import event
 from .metrics import Metrics
-from .queues import Closed, StageQueue
+from .queues import StageQueue
 from .retention import DiskState, Retention
 from .schedule import Schedule
-from .sources import BracketSource, Interrupted, Taken, open_source
+from .sources import BracketSource
+from .stages import SUBSAMPLE_PIXELS, ProcessingStages, subsample
+from .watchdog import Watchdog
 
-__all__ = ["Pipeline", "Job"]
+__all__ = ["Pipeline", "Job", "BufferPool", "SUBSAMPLE_PIXELS", "subsample"]
 
 log = logging.getLogger("hdrcap.daemon")
 STAGES = ("capture", "align", "merge", "write")
-#: Pixels kept of a radiance map for auto-bracketing (strided subsample).
-SUBSAMPLE_PIXELS = 1 << 20
-#: Largest exponent of the re-open backoff (2**64 · reopen_backoff_s is far beyond any cap).
-_MAX_BACKOFF_EXPONENT = 64
 
 
-def subsample(a: np.ndarray, max_pixels: int = SUBSAMPLE_PIXELS) -> np.ndarray:
-    """A strided copy of ``a`` (H×W[×C]) with at most about ``max_pixels`` pixels."""
-    return _subsample(a, max_pixels)
-
-
-class BufferPool:
-    """At most ``size`` preallocated H×W×3 float32 radiance buffers, reused bracket after bracket.
-
-    :meth:`acquire` blocks while all are out (until ``abort`` is set: None);
-    a new frame size frees the pool's buffers of the old size.
-    """
-
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self._cond = threading.Condition()
-        self._free: list[np.ndarray] = []
-        self._out = 0
-        self._shape: tuple[int, int] | None = None
-
-    def acquire(self, h: int, w: int, abort: threading.Event) -> np.ndarray | None:
-        with self._cond:
-            if self._shape != (h, w):
-                self._shape, self._free = (h, w), []
-            while not self._free and self._out >= self.size:
-                if abort.is_set():
-                    return None
-                self._cond.wait(0.2)
-            self._out += 1
-            return self._free.pop() if self._free else np.empty((h, w, 3), np.float32)
-
-    def resize(self, size: int) -> None:
-        """A new number of buffers (SIGHUP ``pipeline.queue_size``); buffers above it are freed as they return."""
-        with self._cond:
-            self.size = int(size)
-            del self._free[max(0, self.size - self._out):]
-            self._cond.notify_all()
-
-    def release(self, buf: np.ndarray | None) -> None:
-        if buf is None:
-            return
-        with self._cond:
-            self._out -= 1
-            if buf.shape[:2] == self._shape and len(self._free) + self._out < self.size:
-                self._free.append(buf)
-            self._cond.notify()
-
-
-@dataclass
-class Job:
-    """One bracket on its way through the stages."""
-
-    n: int
-    nominal_s: list[float]
-    frames: list[Frame]
-    captured_at: datetime
-    stage_s: dict[str, float] = field(default_factory=dict)
-    offsets: list[tuple[int, int]] | None = None
-    confidence: list[float] | None = None
-    reference: int = 0
-    radiance: np.ndarray | None = None
-    clipped: np.ndarray | None = None
-    preview: np.ndarray | None = None
-    inverse: np.ndarray | None = None
-    curve_source: str = ""
-    curve_id: int | None = None
-    stats: dict[str, float] | None = None
-    clipped_share: float | None = None
-    consistency_rms: float | None = None
-    taken: Taken | None = None
-    buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
-    aligned: Aligned | None = None  # the align stage's result, for the merge stage
-    result: BracketResult | None = None  # the merge stage's result (its radiance is the buffer)
-    exposure_flagged: list[int] | None = None
-
-    @property
-    def times_s(self) -> np.ndarray:
-        return np.array([f.meta.exposure_s for f in self.frames], dtype=np.float64)
-
-
-class DiskFull(Exception):
-    pass
-
-
-def _is_enospc(exc: BaseException | None) -> bool:
-    while exc is not None:
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return True
-        exc = exc.__cause__ or exc.__context__
-    return False
-
-
-class Pipeline:
+class Pipeline(CaptureStage, ProcessingStages, DiskStage, Watchdog):
     """The running daemon's stages and shared state; built and driven by :mod:`.runner`."""
 
     def __init__(self, cfg: DaemonConfig, camera: BracketSource, calibration: CameraCalibration, catalog: Catalog,
@@ -298,31 +158,6 @@ class Pipeline:
                   f"SIGHUP: {', '.join(changed)} changed; the running flat field / units are kept until a restart")
         return replace(cfg, **{name: getattr(self.cfg, name) for name in keys})
 
-    def current_plan(self) -> list[float]:
-        """The next bracket's nominal times: auto-bracketed from the last map, else (and whenever the
-        auto plan fails or has fewer than two exposures, which cannot be merged) the fixed plan."""
-        with self._lock:
-            fixed = list(self._plan)
-            if self.cfg.bracket_mode != "auto" or self._last_radiance is None:
-                return fixed
-            rad, inv, clipped = self._last_radiance
-            cfg = self.cfg
-        try:
-            plan = plan_auto_bracket(rad, inv, self.supported, clipped, cfg.auto_max_ev_step, cfg.auto_min_frames,
-                                     cfg.auto_max_frames, cfg.min_exposure_s, cfg.max_exposure_s,
-                                     true_time_for_nominal)
-            why = "" if len(plan) >= 2 else f"it has {len(plan)} exposure(s)"
-        except ValueError as exc:
-            plan, why = [], str(exc)
-        if why:
-            if not self._plan_warned:
-                self._plan_warned = True
-                event(log, logging.WARNING, "auto_plan_fallback",
-                      f"auto-bracketing: plan unusable ({why}); using the fixed plan", reason=why)
-            return fixed
-        self._plan_warned = False
-        return plan
-
     # -- bookkeeping -----------------------------------------------------------
     def _warn(self, key: str, message: str | None) -> None:
         with self._lock:
@@ -409,443 +244,8 @@ class Pipeline:
             self._discard(dropped, "dropped")
         self.metrics.set("hdrcap_queue_depth", len(q), queue=qname)
 
-    # -- camera ------------------------------------------------------------------
-    def _validate(self, frames: list[Frame]) -> None:
-        # A camera keeps one format; a folder may hold brackets of several cameras: check within the bracket.
-        ref = self._frame_shape if self.camera is None or self.camera.commands_exposure else None
-        for i, f in enumerate(frames):
-            px = f.pixels
-            sig = (tuple(px.shape), str(px.dtype), int(f.meta.bit_depth))
-            if px.ndim != 3 or px.shape[2] != 3 or px.size == 0:
-                raise BadFrame(f"frame {i} of the bracket: pixels {px.shape} are not H×W×3")
-            if (px.dtype == np.uint8) != (f.meta.bit_depth == 8):
-                raise BadFrame(f"frame {i} of the bracket: {px.dtype} pixels but bit depth {f.meta.bit_depth}")
-            if ref is None:
-                ref = sig
-            elif sig != ref:
-                raise BadFrame(f"frame {i} of the bracket: {px.shape[1]}x{px.shape[0]} {px.dtype} "
-                               f"{f.meta.bit_depth}-bit, expected {ref[0][1]}x{ref[0][0]} {ref[1]} {ref[2]}-bit "
-                               "(truncated or damaged)")
-        self._frame_shape = ref
 
-    def _reopen(self, attempt: int) -> BracketSource | None:
-        delay = min(self.cfg.reopen_backoff_s * 2.0 ** min(attempt, _MAX_BACKOFF_EXPONENT),
-                    self.cfg.reopen_backoff_max_s)
-        self.state, self.state_reason = "camera_down", f"re-opening the camera in {delay:.1f} s"
-        if self.stop.wait(delay):
-            return None
-        try:
-            cam = open_source(self.cfg.camera_uri)
-        except Exception as exc:  # CameraError, or whatever else a driver raises: retried with backoff
-            self.metrics.inc("hdrcap_camera_errors_total", kind="open_failed")
-            text = str(exc) if isinstance(exc, CameraError) else f"{type(exc).__name__}: {exc}"
-            event(log, logging.WARNING, "camera_open_failed", f"cannot re-open the camera (attempt {attempt + 1}): "
-                  f"{text}", attempt=attempt + 1, error=text)
-            return None
-        self.metrics.inc("hdrcap_camera_reopens_total")
-        self.metrics.set("hdrcap_camera_connected", 1)
-        self.camera_connected = True
-        self._warn("camera", None)
-        event(log, logging.INFO, "camera_reopened", f"camera re-opened after {attempt + 1} attempt(s)")
-        return cam
 
-    def _close_camera(self) -> None:
-        cam, self.camera = self.camera, None
-        self.camera_connected = False
-        self.metrics.set("hdrcap_camera_connected", 0)
-        if cam is not None:
-            try:
-                cam.close()
-            except Exception as exc:  # a dead device may fail to close; it is dropped either way
-                event(log, logging.DEBUG, "camera_close_failed", str(exc))
-
-    def _source_done(self, taken: Taken | None, outcome: str) -> None:
-        """Tell the source how a bracket ended; a failure to do so (a folder's file move) is only logged."""
-        if taken is None or self.camera is None:
-            return
-        try:
-            self.camera.done(taken, outcome)
-        except Exception as exc:
-            event(log, logging.WARNING, "source_done_failed", f"cannot finish the source's files: "
-                  f"{type(exc).__name__}: {exc}")
-
-    def capture_loop(self) -> None:
-        try:
-            self._capture()
-        finally:  # however capture ends, align sees the end of its input (and then closes merge's, …)
-            self.queues["align"].close()
-
-    def _capture(self) -> None:
-        consecutive = 0
-        attempts = 0
-        last_start: datetime | None = None
-        last_start_mono: float | None = None
-        while not self.stop.is_set():
-            budget = self._budget()
-            if budget == "done":
-                break
-            if budget == "wait":  # N written or in flight: wait for them, replace any that is discarded
-                self.state, self.state_reason = "running", "finishing the last brackets"
-                self.stop.wait(0.05)
-                continue
-            if self.paused.is_set():
-                self.state, self.state_reason = "paused", "disk full"
-                self.stop.wait(0.2)
-                continue
-            if self.camera is None:
-                self.camera = self._reopen(attempts)
-                attempts = 0 if self.camera is not None else attempts + 1
-                continue
-            since = None if last_start_mono is None else time.monotonic() - last_start_mono
-            d = self.schedule.decide(datetime.now(timezone.utc), last_start, since)
-            if d.wait_s > 0:
-                self.state, self.state_reason = "idle", d.reason
-                self.stop.wait(min(d.wait_s, 0.5))
-                continue
-            self.state, self.state_reason = "running", ""
-            plan = self.current_plan() if self.camera.commands_exposure else []
-            started = datetime.now(timezone.utc)
-            t0 = time.monotonic()
-            frames: list[Frame] = []
-            taken: Taken | None = None
-            if self.camera.commands_exposure:
-                event(log, logging.DEBUG, "capture_started", f"capturing {len(plan)} frames",
-                      nominal_s=[float(t) for t in plan])
-            self._busy("capture", True)
-            try:
-                taken = self.camera.take(plan, self.stop, frames)
-                if taken is None:  # a folder with no complete bracket yet
-                    self.state, self.state_reason = "idle", "waiting for a complete bracket in the folder"
-                    self._busy("capture", False)
-                    self.stop.wait(0.25)
-                    continue
-                plan = taken.nominal_s
-                self._validate(frames)
-            except Interrupted:
-                self._discard(None, "shutdown", "stopped mid-bracket", plan, frames)
-                break
-            except Exception as exc:
-                # A camera error, or anything else a driver raised: this bracket is lost, the camera is kept
-                # (or, when lost or failing repeatedly, re-opened with backoff) and capture goes on.
-                self._source_done(taken, "failed")
-                if isinstance(exc, CameraError):
-                    kind = {CameraDisconnected: "disconnected", CameraTimeout: "timeout", BadFrame: "bad_frame"}.get(
-                        type(exc), "other")
-                    text = str(exc)
-                else:
-                    kind, text = "other", f"{type(exc).__name__}: {exc}"
-                    event(log, logging.ERROR, "capture_failed", f"unexpected error taking a bracket: {text}",
-                          exc_info=exc, error=text)
-                self.metrics.inc("hdrcap_camera_errors_total", kind=kind)
-                self._discard(None, f"camera_{kind}", text, plan, frames)
-                consecutive += 1
-                if isinstance(exc, CameraDisconnected) or consecutive >= self.cfg.max_consecutive_errors:
-                    self._warn("camera", f"camera lost: {text}")
-                    self._close_camera()
-                    consecutive = 0
-                continue
-            finally:
-                self._busy("capture", False)
-            consecutive = 0
-            last_start, last_start_mono = started, t0
-            dt = time.monotonic() - t0
-            self.metrics.observe("capture", dt)
-            self.metrics.inc("hdrcap_brackets_captured_total")
-            with self._lock:
-                self._n += 1
-                self._in_flight += 1
-                n = self._n
-            job = Job(n, list(plan), frames, frames[len(frames) // 2].meta.captured_at, {"capture": dt},
-                      taken=taken)
-            self._put("capture", "align", job)
-
-    # -- processing stages -------------------------------------------------------
-    def _stage_loop(self, stage: str, inq: str, outq: str | None, work) -> None:
-        try:
-            self._stage(stage, inq, outq, work)
-        finally:  # however this stage ends, the next one sees the end of its input
-            if outq is not None:
-                self.queues[outq].close()
-
-    def _stage(self, stage: str, inq: str, outq: str | None, work) -> None:
-        q = self.queues[inq]
-        while True:
-            try:
-                job = q.get()
-            except Closed:
-                break
-            self.metrics.set("hdrcap_queue_depth", len(q), queue=inq)
-            if job is None:
-                continue
-            if self.abandon.is_set():
-                self._discard(job, "shutdown", f"not {stage}d before the shutdown grace ran out")
-                continue
-            t0 = time.monotonic()
-            self._busy(stage, True)
-            try:
-                ok = work(job)
-            except Exception as exc:  # one bad bracket must not kill the daemon
-                log.debug("stage %s failed", stage, exc_info=True)
-                self._discard(job, f"{stage}_failed", f"{type(exc).__name__}: {exc}")
-                ok = False
-            finally:
-                self._busy(stage, False)
-            dt = time.monotonic() - t0
-            job.stage_s[stage] = dt
-            self.metrics.observe(stage, dt)
-            if ok and outq is not None:
-                self._put(stage, outq, job)
-
-    def align_loop(self) -> None:
-        self._stage_loop("align", "align", "merge", self._align)
-
-    def merge_loop(self) -> None:
-        self._stage_loop("merge", "merge", "write", self._merge)
-
-    def write_loop(self) -> None:
-        self._stage_loop("write", "write", None, self._write)
-
-    def _align(self, job: Job) -> bool:
-        job.aligned = align_frames([f.pixels for f in job.frames], job.times_s, self.cfg.align)
-        alignment, job.offsets, job.reference = job.aligned
-        if alignment is not None:
-            job.confidence = [float(c) for c in alignment.confidence]
-        return True
-
-    @staticmethod
-    def _jpeg(job: Job) -> bool:
-        """Whether every frame of the bracket was decoded from a JPEG (how a recovered curve samples them)."""
-        return all(f.meta.jpeg for f in job.frames)
-
-    def _merge(self, job: Job) -> bool:
-        """The merge stage: :func:`capture.pipeline.process_bracket` on the align stage's offsets, into a
-        pooled buffer, with the run's state; then the statistics, the drift check and the auto-bracketing sample."""
-        cfg = self.cfg
-        pixels = [f.pixels for f in job.frames]
-        h, w = pixels[0].shape[:2]
-        job.buffer = self.pool.acquire(h, w, self.abandon)
-        if job.buffer is None:
-            self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
-            return False
-        had_curve, had_noise = self.run.inverse_response is not None, self.run.noise is not None
-        res = process_bracket(
-            pixels, job.times_s, weighting=cfg.weighting, tonemap_operator=cfg.preview_operator, deghost=cfg.deghost,
-            exposure_source=cfg.exposure_source, verify=cfg.verify_exposures,
-            registration=cfg.registration if job.offsets is not None else "mtb",
-            warn=lambda m: event(log, logging.WARNING, "exposure_check", m), jpeg=self._jpeg(job),
-            aligned=job.aligned, calibration=self.calibration, state=self.run, out=job.buffer,
-            keep_relative=SUBSAMPLE_PIXELS)
-        self._note_run_state(res, had_curve, had_noise)
-        job.result = res
-        if res.exposure_check is not None and res.exposure_check.flagged:
-            job.exposure_flagged = list(res.exposure_check.flagged)
-            self.metrics.inc("hdrcap_exposure_mismatch_total", len(res.exposure_check.flagged))
-        if res.curve_source == "store":
-            job.curve_id = self.calibration.curve.id
-        job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, res.inverse_response, \
-            res.curve_source
-        job.preview = res.preview
-        job.stats = radiance_stats(res.radiance)
-        job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
-        if self.drift is not None and res.curve_source in ("store", "recovered"):
-            job.consistency_rms = self.drift.check(pixels, res.exposure_times_s, res.inverse_response, job.offsets)
-            self._warn("calibration_drift", "calibration drift: brackets disagree with the stored curve"
-                       if self.drift.drifting else None)
-        with self._lock:  # a small copy: the buffer goes back to the pool
-            self._last_radiance = (res.relative_subsample, res.inverse_response, subsample(res.clipped))
-        self.metrics.inc("hdrcap_brackets_merged_total")
-        return True
-
-    def _note_run_state(self, res: BracketResult, had_curve: bool, had_noise: bool) -> None:
-        """Log what this bracket settled for the run: a recovered curve, a noise model that misfits, a
-        registration that linear frames cannot have (once per run)."""
-        if not had_curve and self.run.inverse_response is not None:
-            event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
-        if not had_noise and self.run.noise is not None and res.weighting != res.weighting_requested:
-            event(log, logging.WARNING, "noise_model",
-                  f"the frames' noise does not follow the sensor model (median misfit {res.noise_misfit:.2f}): "
-                  f"merging with {res.weighting} weights for this run")
-        if res.registration_fallback is not None:
-            if "registration" not in self.warnings:
-                event(log, logging.WARNING, "registration", f"merge.{res.registration_fallback}")
-            self._warn("registration", f"merge.{res.registration_fallback}")
-
-    # -- writing -------------------------------------------------------------------
-    def check_disk(self) -> DiskState:
-        state = self.retention.enforce()
-        self.disk_state = state
-        self.metrics.set("hdrcap_disk_free_bytes", state.free_bytes)
-        return state
-
-    def _pause(self, why: str) -> None:
-        if not self.paused.is_set():
-            self.paused.set()
-            self.metrics.set("hdrcap_capture_paused", 1)
-            self._warn("disk", f"capture paused: {why}")
-            event(log, logging.WARNING, "capture_paused", f"capture paused: {why}", reason=why)
-
-    def probe_resume(self) -> None:
-        """While paused: make room, and resume when a probe write succeeds."""
-        state = self.check_disk()
-        if state.low:
-            return
-        probe = Path(self.cfg.out_dir) / ".hdrcap-probe"
-        try:
-            check_write(probe)
-            fd, tmp = atomic_temp(probe)
-            try:
-                os.write(fd, b"\0" * 65536)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-                unlink_quietly(tmp)
-        except OSError:
-            return
-        self.paused.clear()
-        self.metrics.set("hdrcap_capture_paused", 0)
-        self._warn("disk", None)
-        event(log, logging.INFO, "capture_resumed", f"capture resumed ({state.free_bytes / 1e9:.2f} GB free)",
-              free_bytes=state.free_bytes)
-
-    def _write_files(self, job: Job, paths: BracketPaths) -> list[Path]:
-        written: list[Path] = []
-        try:
-            meta, exr_attributes = job.result.attributes(
-                f"{self.identity.make} {self.identity.model} {self.identity.serial}",
-                captured_at=job.captured_at.isoformat(),
-                exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames])
-            check_write(paths.radiance)
-            write_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes)
-            written.append(paths.radiance)
-            check_write(paths.preview)
-            write_preview(paths.preview, job.preview, self.cfg.preview_quality)
-            written.append(paths.preview)
-            if self.cfg.save_frames:
-                for i, f in enumerate(job.frames):
-                    p = paths.radiance.with_name(f"{paths.radiance.stem}_f{i}.png")
-                    check_write(p)
-                    fd, tmp = atomic_temp(p)
-                    os.close(fd)
-                    try:
-                        if not cv2.imwrite(tmp, cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR)):
-                            raise RadianceFileError(f"{p}: OpenCV could not write the frame")
-                        os.replace(tmp, p)
-                    except BaseException:
-                        unlink_quietly(tmp)
-                        raise
-                    written.append(p)
-        except BaseException:
-            for p in written:  # all or nothing per bracket
-                unlink_quietly(str(p))
-            raise
-        return written
-
-    def _write(self, job: Job) -> bool:
-        state = self.check_disk()
-        if state.low:
-            self._pause(f"disk nearly full ({state.free_bytes / 1e9:.2f} GB free, floor "
-                        f"{state.floor_bytes / 1e9:.2f} GB) and nothing left to prune")
-            self._discard(job, "disk_full", "free space below the retention floor")
-            return False
-        paths = bracket_paths(self.cfg.out_dir, self.identity.slug(), job.captured_at, self.cfg.fmt)
-        try:
-            files = self._write_files(job, paths)
-        except Exception as exc:
-            self.metrics.inc("hdrcap_write_errors_total")
-            if _is_enospc(exc):
-                self._pause(f"no space left on device writing {paths.radiance.name}")
-                self._discard(job, "disk_full", str(exc))
-            else:
-                self._discard(job, "write_failed", str(exc))
-            return False
-        stats = job.stats or {}
-        frames = [str(p) for p in files[2:]]
-        self._record("written", "", job.nominal_s, job.frames, job.captured_at, extra={
-            "curve_id": job.curve_id, "curve_source": job.curve_source, "offsets": job.offsets,
-            "confidence": job.confidence, "radiance_path": str(paths.radiance), "preview_path": str(paths.preview),
-            "frame_paths": frames, "lum_min": stats.get("min"), "lum_p01": stats.get("p01"),
-            "lum_p50": stats.get("p50"), "lum_p99": stats.get("p99"), "lum_max": stats.get("max"),
-            "clipped_share": job.clipped_share, "consistency_rms": job.consistency_rms,
-            "stage_s": {k: round(v, 4) for k, v in job.stage_s.items()},
-        })
-        with self._lock:
-            self._in_flight -= 1
-            self._written += 1
-            done = self._written
-        # The bracket is committed (files renamed into place, catalog row written, counted). Nothing below
-        # may undo that: a failure to report it is logged, never turned into a discard.
-        try:
-            self._report_written(job, paths, done, stats)
-        except Exception as exc:
-            event(log, logging.WARNING, "report_failed", f"bracket {done} written, but reporting it failed: "
-                  f"{type(exc).__name__}: {exc}", error=f"{type(exc).__name__}: {exc}")
-        self._finish(job, "written")
-        job.frames = []  # release memory early
-        job.preview = None
-        return True
-
-    def _report_written(self, job: Job, paths: BracketPaths, done: int, stats: dict[str, float]) -> None:
-        self.metrics.inc("hdrcap_brackets_written_total")
-        self.latest_preview = paths.preview
-        self.last_bracket = {
-            "n": done, "captured_at": job.captured_at.isoformat(), "radiance": str(paths.radiance),
-            "preview": str(paths.preview), "exposures_s": [float(t) for t in job.times_s],
-            "nominal_s": job.nominal_s, "offsets": job.offsets, "curve_source": job.curve_source,
-            "curve_id": job.curve_id, "luminance": stats, "clipped_share": job.clipped_share,
-            "consistency_rms": job.consistency_rms,
-        }
-        hi = np.count_nonzero(job.clipped & CLIPPED_HIGH) / job.clipped.size if job.clipped is not None else 0.0
-        self.say(f"bracket {done}: wrote {paths.radiance} and {paths.preview} "
-                 f"(luminance {stats.get('min', 0):.3g}..{stats.get('max', 0):.3g}, clipped "
-                 f"{job.clipped_share or 0:.2%} ({hi:.2%} high), offsets {job.offsets or []})")
-        event(log, logging.INFO, "bracket_written", f"bracket {done} written: {paths.radiance}",
-              radiance=str(paths.radiance), stage_s=json.dumps({k: round(v, 4) for k, v in job.stage_s.items()}))
-
-    def say(self, line: str) -> None:
-        """One line on stdout; once stdout is gone (a closed pipe) logged once, and later lines dropped."""
-        if not self._stdout_ok:
-            return
-        try:
-            print(line, flush=True)
-        except (OSError, ValueError) as exc:  # BrokenPipeError, EIO; ValueError: stdout closed
-            self._stdout_ok = False
-            _silence_stdout()
-            event(log, logging.WARNING, "stdout_unavailable", f"stdout cannot be written ({type(exc).__name__}: "
-                  f"{exc}); bracket lines are no longer printed (the log and the catalog still record them)")
-
-    # -- watchdog ------------------------------------------------------------------
-    def watchdog_loop(self) -> None:
-        last_disk = -1e18
-        while not self.abandon.is_set():
-            now = time.monotonic()
-            with self._lock:
-                busy = dict(self._busy_since)
-            for stage, since in busy.items():
-                stalled = since is not None and now - since > self.cfg.stall_s
-                self.metrics.set("hdrcap_stage_stalled", 1 if stalled else 0, stage=stage)
-                if stalled and stage not in self._stalled:
-                    self._stalled.add(stage)
-                    self._warn(f"stalled_{stage}", f"stage {stage} stalled for {now - since:.0f} s")
-                    event(log, logging.ERROR, "stage_stalled",
-                          f"watchdog: stage {stage} busy on one bracket for {now - since:.0f} s", stage=stage)
-                elif not stalled and stage in self._stalled:
-                    self._stalled.discard(stage)
-                    self._warn(f"stalled_{stage}", None)
-                    event(log, logging.INFO, "stage_recovered", f"watchdog: stage {stage} is moving again")
-            # while paused the probe runs every ≤ 2 s from the moment of the pause on, not one full interval later
-            if now - last_disk >= (min(self.cfg.check_interval_s, 2.0) if self.paused.is_set()
-                                   else self.cfg.check_interval_s):
-                last_disk = now
-                try:
-                    if self.paused.is_set():
-                        self.probe_resume()
-                    else:
-                        self.check_disk()
-                except Exception as exc:  # OSError, CatalogError, …: checked again next time
-                    event(log, logging.WARNING, "disk_check_failed", f"{type(exc).__name__}: {exc}")
-            for name, q in self.queues.items():
-                self.metrics.set("hdrcap_queue_depth", len(q), queue=name)
-            self.abandon.wait(0.25)
 
     @property
     def stalled(self) -> set[str]:
@@ -875,16 +275,3 @@ class Pipeline:
 
     def stages_alive(self) -> bool:
         return not self.died and all(t.is_alive() for t in self.threads[:4])
-
-
-def _silence_stdout() -> None:
-    """Point file descriptor 1 at /dev/null, so that the interpreter's final flush cannot fail either."""
-    try:
-        fd = sys.stdout.fileno()
-        null = os.open(os.devnull, os.O_WRONLY)
-        try:
-            os.dup2(null, fd)
-        finally:
-            os.close(null)
-    except (OSError, ValueError, AttributeError):
-        pass
