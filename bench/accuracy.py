@@ -23,7 +23,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
 from capture.pipeline import process_bracket  # noqa: E402
-from capture.sim import SimCamera  # noqa: E402
+from capture.cameras.sim import SimCamera  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
 from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 from noise_bound import bound_variance  # noqa: E402

@@ -37,7 +37,7 @@ from calib.debevec import calibrate_debevec  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
-from capture.sim.camera import SimCamera  # noqa: E402
+from capture.cameras.sim.camera import SimCamera  # noqa: E402
 from merge_cl.histogram import code_histograms  # noqa: E402
 from timing import best_of  # noqa: E402
 

@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 import reference_tonemap as ref  # noqa: E402
-from capture.sim.camera import SimCamera  # noqa: E402
+from capture.cameras.sim.camera import SimCamera  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
 from merge_cl.tonemap import tonemap  # noqa: E402
 from timing import best_of  # noqa: E402

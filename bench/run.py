@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
-from capture.sim.camera import SimCamera  # noqa: E402
+from capture.cameras.sim.camera import SimCamera  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
 from merge_cl.merge import merge_debevec, vector_lanes  # noqa: E402

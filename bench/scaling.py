@@ -60,7 +60,7 @@ def base_bracket() -> dict:
         return {k: d[k] for k in d.files}
     sys.path.insert(0, str(ROOT))
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.sim.camera import SimCamera
+    from capture.cameras.sim.camera import SimCamera
 
     cam = SimCamera(scene="window", seed=11, curve="filmic", width=1000, height=1000, shake=8)
     br = capture_bracket(cam, plan_bracket(1 / 60, 1.0, 9, cam.supported_exposures_s()))

@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 def opencv_merge_s(width: int, height: int, frames: int) -> float:
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.sim import SimCamera
+    from capture.cameras.sim import SimCamera
 
     cam = SimCamera(scene="window", width=width, height=height)
     b = capture_bracket(cam, plan_bracket(1 / 60, 2.0, frames, cam.supported_exposures_s()))

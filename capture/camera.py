@@ -1,13 +1,13 @@
 """Camera interface shared by every capture backend.
 
-A backend is anything that satisfies the :class:`Camera` protocol; it is
-opened from a URI by :func:`open_camera`, which dispatches on the URI scheme
-(``sim://…`` is the physically based simulator in :mod:`capture.sim`).
+A backend is anything that satisfies the :class:`Camera` protocol; the backends live in
+:mod:`capture.cameras`, whose :func:`~capture.cameras.open_camera` opens one from a URI
+(``sim://…`` is the physically based simulator in :mod:`capture.cameras.sim`).
 
 Exposure times follow the photographic convention: cameras *report* marked
 ("nominal") shutter speeds such as 1/60 s, while the shutter actually runs
 the power-of-two time behind the marking (1/64 s, see
-:func:`capture.bracket.true_time_for_nominal`).  :class:`FrameMeta` keeps
+:func:`capture.shutter.true_time_for_nominal`).  :class:`FrameMeta` keeps
 both; radiometric code must use :attr:`FrameMeta.exposure_s`.
 """
 
@@ -18,7 +18,6 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Protocol, runtime_checkable
-from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -32,11 +31,8 @@ __all__ = [
     "Frame",
     "Camera",
     "CameraBase",
-    "open_camera",
-    "SUPPORTED_SCHEMES",
 ]
 
-SUPPORTED_SCHEMES: tuple[str, ...] = ("sim", "ptpip", "ptp-usb", "v4l2")
 
 _SLUG_BAD = re.compile(r"[^A-Za-z0-9._-]+")
 _SLUG_DOTS = re.compile(r"\.{2,}")
@@ -145,7 +141,7 @@ class Camera(Protocol):
 
 
 class CameraBase(ABC):
-    """Context-manager behaviour for backends: ``with open_camera(uri) as cam: …``."""
+    """Context-manager behaviour for backends: ``with capture.cameras.open_camera(uri) as cam: …``."""
 
     @abstractmethod
     def close(self) -> None:
@@ -156,33 +152,3 @@ class CameraBase(ABC):
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
-
-
-def open_camera(uri: str) -> Camera:
-    """Open the camera named by ``uri``, dispatching on its scheme.
-
-    Raises :class:`CameraError` (naming the URI) for an empty URI, an unknown
-    scheme, or options the backend rejects.
-    """
-    if not isinstance(uri, str) or not uri.strip():
-        raise CameraError(f"empty camera URI {uri!r}; expected e.g. 'sim://?scene=window'")
-    try:
-        scheme = urlsplit(uri.strip()).scheme.lower()
-    except ValueError as exc:
-        raise CameraError(f"malformed camera URI {uri!r}: {exc}") from None
-    if scheme == "sim":
-        from capture.sim.camera import SimCamera
-
-        return SimCamera.from_uri(uri.strip())
-    if scheme in ("ptpip", "ptp-usb"):
-        from capture.ptp import open_ptp_usb, open_ptpip
-
-        return (open_ptpip if scheme == "ptpip" else open_ptp_usb)(uri.strip())
-    if scheme == "v4l2":
-        from capture.v4l2 import V4L2Camera
-
-        return V4L2Camera.from_uri(uri.strip())
-    raise CameraError(
-        f"unsupported camera URI {uri!r}: unknown scheme {scheme or '(none)'!r} "
-        f"(supported: {', '.join(s + '://' for s in SUPPORTED_SCHEMES)})"
-    )

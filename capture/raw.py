@@ -117,7 +117,7 @@ class RawMetadata:
     captured_at: datetime | None = None  # naive: the camera clock, as EXIF DateTimeOriginal
 
     def exif(self) -> dict[str, float | str | None]:
-        """The fields as :mod:`capture.frames` / :mod:`capture.ptp` name them."""
+        """The fields as :mod:`capture.frames` / :mod:`capture.cameras.ptp` name them."""
         return {"exposure": self.exposure_s, "iso": self.iso, "fnumber": self.f_number,
                 "make": self.make, "model": self.model, "serial": self.serial}
 

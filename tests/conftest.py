@@ -16,7 +16,7 @@ import sys
 import pytest
 
 from capture.bracket import Bracket, capture_bracket, plan_bracket
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 
 DEFAULT_SIZE = {"width": 480, "height": 360}
 

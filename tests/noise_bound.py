@@ -2,7 +2,7 @@
 
 Per pixel and channel, the Cramér–Rao bound on ln E from the frames that did
 not clip: ``var(ln E) >= 1 / sum_k I_k`` with, for frame k at noise-free
-normalised exposure ``X = E·t_k`` (``capture.sim.sensor``: X = 1 is clipping),
+normalised exposure ``X = E·t_k`` (``capture.cameras.sim.sensor``: X = 1 is clipping),
 
     I_k = X² / (X / Q + (σ_r / Q)² + Δ_k² / 12)
 

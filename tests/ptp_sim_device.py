@@ -11,7 +11,7 @@ GetEvent records, SetDevicePropValueEx with APEX×8 codes, capture to PC RAM,
 RemoteReleaseOn/Off, 1 MiB partial reads, TransferComplete, KeepDeviceOn);
 ``mtp=True`` gives it the MTP personality of newer bodies (VendorExtensionID
 6, Microsoft, with ``canon.com/EOS`` in the extension description).
-Each picture is rendered by :class:`capture.sim.SimCamera` at the commanded
+Each picture is rendered by :class:`capture.cameras.sim.SimCamera` at the commanded
 speed (the marked speed nearest to the property value, shot at its true
 power-of-two time), JPEG-encoded by ``cv2.imencode`` with an EXIF block from
 Pillow whose ExposureTime is the time the shutter really ran.
@@ -70,16 +70,15 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
 from capture.camera import Frame
-from capture.sim.camera import SimCamera
-
-from . import codes as C
-from .canon import iso_code_to_iso, pack_eos_record, s_to_shutter_code, shutter_code_to_s
-from .container import HEADER, UNKNOWN_LENGTH, pack_container, params_of, parse_container, unpack_params
-from .datasets import FORM_ENUM, DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
-from .errors import PTPDisconnected
-from .ip import PKT, decode_name, encode_name, read_packet, send_packet
+from capture.cameras.ptp import codes as C
+from capture.cameras.ptp.canon import iso_code_to_iso, pack_eos_record, s_to_shutter_code, shutter_code_to_s
+from capture.cameras.ptp.container import HEADER, UNKNOWN_LENGTH, pack_container, params_of, parse_container, unpack_params
+from capture.cameras.ptp.datasets import FORM_ENUM, DeviceInfo, DevicePropDesc, ObjectInfo, Reader, pack_value
+from capture.cameras.ptp.errors import PTPDisconnected
+from capture.cameras.ptp.ip import PKT, decode_name, encode_name, read_packet, send_packet
+from capture.cameras.sim.camera import SimCamera
+from capture.shutter import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
 
 __all__ = ["Misbehaviour", "SimResponder", "SimPTPIPServer", "FakeUSBDevice", "jpeg_with_exif"]
 

@@ -21,7 +21,7 @@ from calib.curve import ResponseCurve, normalise_inverse, save_curve
 from capture.cli import EXIT_OK, EXIT_USAGE, main
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
-from capture.sim import CD_M2_PER_UNIT
+from capture.cameras.sim import CD_M2_PER_UNIT
 
 W, H = 240, 180
 COLS, ROWS = 8, 6  # the checker scene's patch grid

@@ -13,7 +13,7 @@ from capture.bracket import (
     snap_to_supported,
     true_time_for_nominal,
 )
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 
 SPEEDS = nominal_shutter_speeds()
 

@@ -16,7 +16,7 @@ from PIL import Image
 from calib.store import CalibrationStore, CameraKey
 from capture.cli import main
 from capture.radiance_io import read_radiance
-from capture.sim import inverse_response
+from capture.cameras.sim import inverse_response
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = "sim://?width=240&height=180&curve=gamma&seed=3"
@@ -61,7 +61,7 @@ def test_calibrate_sim_camera_each_method(tmp_path, capsys, method):
 
 def _write_bracket(tmp_path, n=4, exif=True, make="Canon", model="EOS 550D", serial="42"):
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.sim import SimCamera
+    from capture.cameras.sim import SimCamera
 
     cam = SimCamera(width=200, height=150, curve="srgb", seed=5)
     br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, n, cam.supported_exposures_s()))
@@ -203,7 +203,7 @@ def test_calibrate_stores_a_noise_model_that_merge_uses(tmp_path, capsys):
     from capture.bracket import capture_bracket, plan_bracket
     from capture.cli import main
     from capture.radiance_io import read_radiance
-    from capture.sim import SimCamera
+    from capture.cameras.sim import SimCamera
 
     store = tmp_path / "store.sqlite"
     uri = "sim://?scene=window&curve=filmic&width=240&height=180&full_well=4000&seed=3"

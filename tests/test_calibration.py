@@ -14,7 +14,7 @@ from calib.consistency import bracket_consistency
 from calib.debevec import calibrate_debevec
 from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
 from calib.robertson import calibrate_robertson
-from capture.sim import inverse_response
+from capture.cameras.sim import inverse_response
 from merge_cl.merge import merge_debevec
 from metrics import log2_errors_after_scale, rms, seen_mask
 

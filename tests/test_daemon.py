@@ -36,7 +36,7 @@ from capture.daemon.solar import sun_events
 from capture.errors import EXIT_USAGE
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 
 ROOT = Path(__file__).resolve().parents[1]
 CAM = "sim://?scene=checker&width=160&height=120&shake=2"
@@ -379,7 +379,7 @@ def _store_with(tmp_path: Path, inverse: np.ndarray) -> Path:
 
 def test_stored_curve_used_and_drift_detected(tmp_path):
     pytest.importorskip("calib.store")
-    from capture.sim.response import inverse_response
+    from capture.cameras.sim.response import inverse_response
 
     good = _store_with(tmp_path / "good", inverse_response("filmic"))
     d = Daemon(tmp_path / "good", "--camera", CAM, "--brackets", "2", "--frames", "3",
@@ -465,8 +465,8 @@ def test_a_jpeg_bracket_recovers_its_curve_per_exposure_pair(sim_bracket, tmp_pa
     recovery then samples per exposure pair on the bracket's MTB offsets, which on a JPEG bracket is
     within 0.03 stops of the true curve where the whole-bracket histograms are off by more than 0.08."""
     from capture.pipeline import recover_response
-    from capture.daemon.sources import open_source
-    from capture.ptp.sim_device import jpeg_with_exif
+    from capture.cameras import open_source
+    from ptp_sim_device import jpeg_with_exif
     from merge_cl.align import align_mtb
 
     cam, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)

@@ -27,7 +27,7 @@ from capture.bracket import capture_bracket, plan_bracket
 from capture.daemon.config import ConfigError, load_config
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H = 160, 120

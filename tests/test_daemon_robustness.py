@@ -45,8 +45,8 @@ from capture.daemon.http import HttpServer, status_document
 from capture.daemon.pipeline import Pipeline
 from capture.daemon.retention import Retention
 from capture.daemon.schedule import Schedule
-from capture.daemon.sources import open_source
-from capture.sim.response import inverse_response
+from capture.cameras import open_source
+from capture.cameras.sim.response import inverse_response
 from test_daemon import ROOT, Daemon, catalog_rows
 
 SMALL = "sim://?width=96&height=64"
@@ -107,9 +107,10 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
     """A camera unplugged for > 1024 re-open attempts (~17 h at 1 s → 60 s) is used again once it is back."""
     prelude = """
         from capture.camera import CameraDisconnected, CameraError
-        from capture.daemon import capture_stage, runner, sources
+        from capture import cameras
+        from capture.daemon import capture_stage, runner
         calls = {"open": 0, "take": 0}
-        real_open = sources.open_source
+        real_open = cameras.open_source
 
         class Unplugged:
             def __init__(self, src):
@@ -191,7 +192,7 @@ def test_a_dead_downstream_stage_exits_1(tmp_path):
 def test_an_oserror_finishing_a_failed_bracket_does_not_stop_capture(tmp_path):
     """A source whose done() fails (a folder's files cannot be moved) only logs it; capture goes on."""
     prelude = """
-        from capture.daemon import sources
+        from capture.cameras import sources
         def done(self, taken, outcome):
             raise OSError(5, "Input/output error")
         sources.CameraSource.done = done
@@ -207,7 +208,7 @@ def test_an_oserror_finishing_a_failed_bracket_does_not_stop_capture(tmp_path):
 
 def test_unexpected_exception_taking_a_bracket_is_a_camera_error(tmp_path):
     prelude = """
-        from capture.daemon import sources
+        from capture.cameras import sources
         real = sources.CameraSource.take
         n = {"calls": 0}
         def take(self, plan, stop, frames):

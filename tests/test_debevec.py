@@ -467,7 +467,7 @@ def test_validate_inverse_response_messages():
 
 @pytest.mark.parametrize(("curve_name", "shake"), [("filmic", 0), ("perchannel", 0), ("perchannel", 4)])
 def test_sim_camera_bracket(sim_bracket, curve_name, shake):
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
 
     _, bracket = sim_bracket(curve=curve_name, shake=shake)
     curve = calibrate_debevec(bracket.pixels, bracket.times_s)
@@ -529,7 +529,7 @@ def _jpeg_q90(frames):
 
 def _sim_error(sim_bracket, curve_name, jpeg, shake=0, **kw):
     """Curve error (stops RMS over codes 10..245 after one scale per channel) against the simulated truth."""
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
     from merge_cl.align import align_mtb
 
     _, br = sim_bracket(curve=curve_name, scene="window", seed=5, width=640, height=480, shake=shake)
@@ -562,7 +562,7 @@ def test_pairs_sampling_recovers_the_curve_from_jpeg_frames(sim_bracket, curve_n
 def test_pairs_sampling_needs_the_offsets_of_a_shaken_bracket(sim_bracket):
     """Not correspondence-free: the left-out pixels must be the same scene points in both frames. With the
     MTB offsets an 8 px shake costs nothing; without them the top of the curve is wrong."""
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
 
     with_offsets = _sim_error(sim_bracket, "srgb", jpeg=False, shake=8, sampling="pairs")
 
@@ -619,7 +619,7 @@ def test_robertson_pairs_sampling_on_jpeg_frames(sim_bracket):
     """Robertson on the pair tuples (pixel-share weighted, as its bracket tuples): on the JPEG bracket where
     the whole bracket's tuples leave 0.05 stops, within 0.02; the PNG frames stay within 0.015."""
     from calib.robertson import calibrate_robertson
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
 
     _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
     truth = np.log2(inverse_response("srgb"))

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 from capture.bracket import capture_bracket, plan_bracket, true_time_for_nominal
-from capture.folder import FolderSource
+from capture.cameras.folder import FolderSource
 from capture.frames import read_bracket_files
 from capture.pipeline import process_bracket
-from capture.ptp.sim_device import jpeg_with_exif
+from ptp_sim_device import jpeg_with_exif
 from capture.radiance_io import read_radiance, write_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 
 
 def _drop_brackets(folder, n_brackets=2, count=3):

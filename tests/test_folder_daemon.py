@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from capture.bracket import capture_bracket, plan_bracket
-from capture.ptp.sim_device import jpeg_with_exif
+from ptp_sim_device import jpeg_with_exif
 from capture.radiance_io import read_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 from test_daemon import Daemon, catalog_rows
 
 W, H = 160, 120

@@ -127,7 +127,7 @@ def test_guard_drops_jpeg_readings_next_to_clipped_highlights(sim_bracket, curve
     guarded merge must be several times better than the unguarded one — and a guard that believed the
     prediction only where the frame's own reading lies within 0.1 stop of its cut-off (tried in session
     8: it looked better on a real JPEG bracket's split halves) fails this: 0.159 vs 0.077 stops (filmic)."""
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
 
     cam, br = sim_bracket(curve=curve, count=7, scene="checker", seed=2, width=480, height=360)
     jp = _jpeg(br.pixels)
@@ -222,7 +222,7 @@ def _jpeg(frames, quality=90):
 def test_jpeg_brackets_fall_back_to_hat_dt_and_that_is_more_accurate(sim_bracket, curve):
     """JPEG compression adds noise the sensor model does not have: the fitted model misfits, the merge
     takes hat × Δt (exactly an explicit hat_dt merge), and against the ground truth that is the better map."""
-    from capture.sim import inverse_response
+    from capture.cameras.sim import inverse_response
 
     cam, br = sim_bracket(curve=curve, count=7, **SIZE)
     jp = _jpeg(br.pixels)

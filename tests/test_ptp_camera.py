@@ -12,16 +12,16 @@ import pytest
 import usb.core
 
 from capture.bracket import capture_bracket, plan_bracket, true_time_for_nominal
-from capture.camera import open_camera
+from capture.cameras import open_camera
 from capture.cli import EXIT_CAMERA, EXIT_OK, main
 from capture.pipeline import process_bracket
-from capture.ptp import codes as C
-from capture.ptp import open_ptp_usb
-from capture.ptp.canon import EOSDriver
-from capture.ptp.errors import PTPDeviceBusy, PTPDeviceHeld, PTPProtocolError
-from capture.ptp.ip import PTPIPTransport
-from capture.ptp.sim_device import FakeUSBDevice, Misbehaviour, SimPTPIPServer, SimResponder
-from capture.ptp.usb import processes_holding
+from capture.cameras.ptp import codes as C
+from capture.cameras.ptp import open_ptp_usb
+from capture.cameras.ptp.canon import EOSDriver
+from capture.cameras.ptp.errors import PTPDeviceBusy, PTPDeviceHeld, PTPProtocolError
+from capture.cameras.ptp.ip import PTPIPTransport
+from ptp_sim_device import FakeUSBDevice, Misbehaviour, SimPTPIPServer, SimResponder
+from capture.cameras.ptp.usb import processes_holding
 from tests.metrics import log2_errors_after_scale, rms, seen_mask
 
 
@@ -160,7 +160,7 @@ def test_camera_held_by_another_process_is_named(plug_usb, tmp_path, monkeypatch
         dev = FakeUSBDevice(SimResponder())
         dev.held_by_other = True
         plug_usb(dev)
-        import capture.ptp.usb as pusb
+        import capture.cameras.ptp.usb as pusb
 
         monkeypatch.setattr(pusb, "processes_holding", lambda path: [(4242, "gvfsd-gphoto2")])
         with pytest.raises(PTPDeviceHeld, match=r"in use by gvfsd-gphoto2 \(pid 4242\)"):
@@ -217,7 +217,7 @@ def test_hdrcap_daemon_reports_a_broken_camera_in_one_line(tmp_path, capsys):
 
 def test_hdrcap_cameras_lists_sim_and_says_plainly_when_none(capsys, plug_usb, monkeypatch):
     plug_usb()
-    import capture.v4l2 as v4l2
+    import capture.cameras.v4l2 as v4l2
 
     monkeypatch.setattr(v4l2, "list_video_devices", lambda dev_root="/dev": [])
     assert main(["cameras"]) == EXIT_OK

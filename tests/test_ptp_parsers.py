@@ -8,11 +8,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from capture.ptp import codes as C
-from capture.ptp.canon import is_eos, parse_eos_events, s_to_shutter_code, shutter_code_to_s
-from capture.ptp.container import parse_container, parse_header
-from capture.ptp.datasets import FORM_ENUM, FORM_RANGE, DeviceInfo, DevicePropDesc, ObjectInfo, Reader
-from capture.ptp.errors import PTPProtocolError
+from capture.cameras.ptp import codes as C
+from capture.cameras.ptp.canon import is_eos, parse_eos_events, s_to_shutter_code, shutter_code_to_s
+from capture.cameras.ptp.container import parse_container, parse_header
+from capture.cameras.ptp.datasets import FORM_ENUM, FORM_RANGE, DeviceInfo, DevicePropDesc, ObjectInfo, Reader
+from capture.cameras.ptp.errors import PTPProtocolError
 
 text = st.text(st.characters(min_codepoint=32, max_codepoint=0xD7FF), max_size=40)
 u16s = st.lists(st.integers(0, 0xFFFF), max_size=20).map(tuple)

@@ -8,13 +8,13 @@ from dataclasses import replace
 
 import pytest
 
-from capture.camera import open_camera
-from capture.ptp import codes as C
-from capture.ptp import open_ptp_usb
-from capture.ptp.errors import PTPProtocolError
-from capture.ptp.session import PTPSession, Response
-from capture.ptp.sim_device import FakeUSBDevice, SimPTPIPServer, SimResponder
-from capture.ptp.usb import USBTransport
+from capture.cameras import open_camera
+from capture.cameras.ptp import codes as C
+from capture.cameras.ptp import open_ptp_usb
+from capture.cameras.ptp.errors import PTPProtocolError
+from capture.cameras.ptp.session import PTPSession, Response
+from ptp_sim_device import FakeUSBDevice, SimPTPIPServer, SimResponder
+from capture.cameras.ptp.usb import USBTransport
 
 BIG = 20 * 1024 * 1024  # a RAW-sized object: more than the 16 × 512 KiB the old re-claim drain could drop
 

@@ -26,12 +26,12 @@ import rawpy
 
 from capture.bracket import capture_bracket, plan_bracket
 from capture.cli import EXIT_OK, EXIT_USAGE, main
-from capture.folder import FolderSource
+from capture.cameras.folder import FolderSource
 from capture.frames import FrameReadError, read_bracket_files, read_frame
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance, write_radiance
 from capture.raw import RawDecodeError, decode_raw, read_raw_metadata
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 from tests.dng_writer import mosaic_rggb, write_frame_dng
 from tests.metrics import log2_errors_after_scale, rms
 

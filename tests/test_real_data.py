@@ -222,7 +222,7 @@ def test_drift_figure_of_real_brackets_with_their_own_curve_is_below_the_thresho
     the toe are left out by default: from code 10 memorial's film fog gave 1.66 stops RMS."""
     from calib.consistency import bracket_consistency
     from capture.daemon.config import DaemonConfig
-    from capture.sim.response import inverse_response
+    from capture.cameras.sim.response import inverse_response
 
     threshold = DaemonConfig.drift_threshold_stops  # the default
     for name in ("memorial", "piccante_room"):

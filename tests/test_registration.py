@@ -7,7 +7,7 @@ import pytest
 import cv2
 
 from capture.pipeline import align_frames
-from capture.sim import inverse_response
+from capture.cameras.sim import inverse_response
 from merge_cl.merge import merge_debevec
 from merge_cl.registration import refine_registration, warp_frames
 from metrics import log2_errors_after_scale, rms

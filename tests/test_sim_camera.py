@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from capture.bracket import nominal_shutter_speeds, true_time_for_nominal
-from capture.camera import Camera, CameraError, CameraIdentity, open_camera
-from capture.sim import CURVES, SCENES, SimCamera, inverse_response
-from capture.sim.sensor import SensorModel, noise_rng
+from capture.camera import Camera, CameraError, CameraIdentity
+from capture.cameras import open_camera
+from capture.cameras.sim import CURVES, SCENES, SimCamera, inverse_response
+from capture.cameras.sim.sensor import SensorModel, noise_rng
 
 SMALL = {"width": 160, "height": 120}
 
@@ -309,7 +310,7 @@ def test_exr_scene_layouts_read_as_radiance_io_reads_them(tmp_path, layout):
     import OpenEXR
 
     from capture.radiance_io import read_radiance
-    from capture.sim.scenes import load_radiance_map
+    from capture.cameras.sim.scenes import load_radiance_map
 
     img = _radiance_map()
     planes = [np.ascontiguousarray(img[..., i]) for i in range(3)]
@@ -339,7 +340,7 @@ def test_hdr_scene_exposure_header_is_applied(tmp_path):
     magic, rest = plain.read_bytes().split(b"\n", 1)
     exposed = tmp_path / "exposed.hdr"
     exposed.write_bytes(magic + b"\nEXPOSURE=4\n" + rest)
-    from capture.sim.scenes import load_radiance_map
+    from capture.cameras.sim.scenes import load_radiance_map
 
     np.testing.assert_allclose(load_radiance_map(exposed), load_radiance_map(plain) / 4, rtol=1e-6)
 

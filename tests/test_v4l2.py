@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from capture.camera import CameraError
-from capture.v4l2 import V4L2_MANUAL, V4L2Camera
+from capture.cameras.v4l2 import V4L2_MANUAL, V4L2Camera
 
 
 class FakeCapture:

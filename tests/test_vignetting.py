@@ -18,7 +18,7 @@ from calib.store import MIGRATIONS, SCHEMA_VERSION, CalibrationStore, CameraKey,
 from calib.vignetting import VignettingModel, calibrate_vignetting, correct_vignetting
 from capture.cli import EXIT_OK, EXIT_USAGE, main
 from capture.radiance_io import read_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 from merge_cl.noise import NoiseModel
 
 W, H = 240, 180

@@ -233,7 +233,7 @@ class FolderSource:
 
     @classmethod
     def from_uri(cls, uri: str) -> "FolderSource":
-        from capture.ptp.camera import parse_options
+        from capture.cameras.uri import parse_options
 
         parts = urlsplit(uri)
         o = parse_options(parts.query, uri, {"move": lambda v: v not in ("0", "false", "no"), "settle": float,

@@ -7,7 +7,7 @@ A *source* hands the capture stage one complete bracket at a time
   ``ptpip://``, ``ptp-usb://``, ``v4l2://``): the daemon commands each
   planned exposure and captures it (``commands_exposure = True``).
 * :class:`FolderBracketSource` — ``folder:///PATH?…``
-  (:class:`capture.folder.FolderSource`): tethering software chose the
+  (:class:`capture.cameras.folder.FolderSource`): tethering software chose the
   exposures; brackets come as the files are grouped (EXIF capture time and
   exposure sequence), ``bracket.*`` settings do not apply. Frames carry the
   EXIF exposure time as their nominal time (no true time is known; set
@@ -18,9 +18,9 @@ A *source* hands the capture stage one complete bracket at a time
   the next run. An unreadable file fails its bracket (``camera_bad_frame``); a
   folder that disappears is a lost camera (re-opened with backoff).
 
-The scheme is dispatched here, not in :func:`capture.camera.open_camera`: a
-folder is not a camera one can set an exposure on, so it does not pretend to
-satisfy the :class:`~capture.camera.Camera` protocol.
+:func:`capture.cameras.open_source` dispatches on the scheme: a folder is not a
+camera one can set an exposure on, so it does not pretend to satisfy the
+:class:`~capture.camera.Camera` protocol.
 """
 
 from __future__ import annotations
@@ -29,15 +29,14 @@ import threading
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Protocol
-from urllib.parse import urlsplit
 
 import numpy as np
 
-from ..bracket import nominal_shutter_speeds
-from ..camera import BadFrame, Camera, CameraDisconnected, CameraError, CameraIdentity, Frame, FrameMeta, open_camera
+from ..shutter import nominal_shutter_speeds
+from ..camera import BadFrame, Camera, CameraDisconnected, CameraError, CameraIdentity, Frame, FrameMeta
 from ..frames import FrameReadError, read_bracket_files
 
-__all__ = ["Taken", "BracketSource", "CameraSource", "FolderBracketSource", "open_source", "Interrupted"]
+__all__ = ["Taken", "BracketSource", "CameraSource", "FolderBracketSource", "Interrupted"]
 
 
 @dataclass
@@ -105,7 +104,7 @@ class FolderBracketSource:
     commands_exposure = False
 
     def __init__(self, uri: str) -> None:
-        from ..folder import FolderSource
+        from .folder import FolderSource
 
         try:
             self.folder = FolderSource.from_uri(uri)
@@ -119,7 +118,7 @@ class FolderBracketSource:
         return nominal_shutter_speeds(1 / 8000, 30.0)
 
     def take(self, plan: list[float], stop: threading.Event, frames: list[Frame]) -> Taken | None:
-        from ..folder import capture_time
+        from .folder import capture_time
 
         try:
             groups = self.folder.brackets()
@@ -156,17 +155,3 @@ class FolderBracketSource:
 
     def close(self) -> None:
         return None
-
-
-def open_source(uri: str) -> BracketSource:
-    """The source named by ``uri``: ``folder://`` watches a folder, every other scheme opens a camera.
-
-    Raises :class:`~capture.camera.CameraError` when it cannot be opened (the CLI's exit code 3).
-    """
-    try:
-        scheme = urlsplit(uri.strip()).scheme.lower()
-    except (AttributeError, ValueError):
-        scheme = ""
-    if scheme == "folder":
-        return FolderBracketSource(uri.strip())
-    return CameraSource(open_camera(uri))

@@ -23,7 +23,7 @@ from urllib.parse import urlsplit
 import cv2
 import numpy as np
 
-from capture.bracket import nominal_shutter_speeds, snap_to_supported
+from capture.shutter import nominal_shutter_speeds, snap_to_supported
 from capture.camera import CameraBase, CameraError, CameraIdentity, Frame, FrameMeta
 
 __all__ = ["V4L2Camera", "V4L2_MANUAL", "list_video_devices"]
@@ -66,7 +66,7 @@ class V4L2Camera(CameraBase):
 
     @classmethod
     def from_uri(cls, uri: str, capture_factory: Callable[..., Any] | None = None) -> "V4L2Camera":
-        from capture.ptp.camera import parse_options
+        from capture.cameras.uri import parse_options
 
         parts = urlsplit(uri)
         if not parts.path.startswith("/dev/"):

@@ -184,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         files_camera_key(args)
         from ..bracket import capture_bracket, parse_exposure_time, plan_bracket
-        from ..camera import open_camera
+        from ..cameras import open_camera
 
         try:
             center = parse_exposure_time(args.center)

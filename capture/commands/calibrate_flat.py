@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         files_camera_key(args)
         from ..bracket import parse_exposure_time
-        from ..camera import open_camera
+        from ..cameras import open_camera
 
         try:
             exposure = parse_exposure_time(args.exposure)

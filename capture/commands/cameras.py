@@ -10,8 +10,8 @@ from ..errors import EXIT_OK
 def list_cameras() -> list[str]:
     """One line per camera or per empty category; says plainly when none is present."""
     lines = ["sim://?scene=window   simulated camera (hdrcap SimCam; scenes window, sky, lamp, checker)"]
-    from ..ptp.errors import PTPError
-    from ..ptp.usb import device_node, find_ptp_devices
+    from ..cameras.ptp.errors import PTPError
+    from ..cameras.ptp.usb import device_node, find_ptp_devices
 
     try:
         devices = find_ptp_devices()
@@ -22,7 +22,7 @@ def list_cameras() -> list[str]:
             lines.append("ptp-usb://   no USB PTP camera connected")
     except PTPError as exc:
         lines.append(f"ptp-usb://   cannot list USB devices: {exc}")
-    from ..v4l2 import list_video_devices
+    from ..cameras.v4l2 import list_video_devices
 
     videos = list_video_devices()
     lines += [f"v4l2://{v}   V4L2 video device" for v in videos] or ["v4l2://   no V4L2 video device (/dev/video*)"]

@@ -34,7 +34,8 @@ from ..camera import BadFrame, CameraDisconnected, CameraError, CameraTimeout, F
 from .autobracket import plan_auto_bracket
 from .job import Job
 from .logs import event
-from .sources import BracketSource, Interrupted, Taken, open_source
+from ..cameras import open_source
+from ..cameras.sources import BracketSource, Interrupted, Taken
 
 __all__ = ["CaptureStage"]
 

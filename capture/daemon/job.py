@@ -9,7 +9,7 @@ import numpy as np
 
 from ..camera import Frame
 from ..pipeline import Aligned, BracketResult
-from .sources import Taken
+from ..cameras.sources import Taken
 
 __all__ = ["Job"]
 

@@ -56,7 +56,7 @@ from .metrics import Metrics
 from .queues import StageQueue
 from .retention import DiskState, Retention
 from .schedule import Schedule
-from .sources import BracketSource
+from ..cameras.sources import BracketSource
 from .stages import SUBSAMPLE_PIXELS, ProcessingStages, subsample
 from .watchdog import Watchdog
 

@@ -47,7 +47,7 @@ from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
 from .logs import event, setup_logging, teardown_logging
 from .pipeline import Pipeline
-from .sources import open_source
+from ..cameras import open_source
 
 __all__ = ["run_daemon", "EXIT_FAILURE"]
 

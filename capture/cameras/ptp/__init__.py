@@ -15,7 +15,7 @@
 Vendor coverage.  **Nikon** bodies are driven through the generic path:
 they use the standard ExposureTime/ExposureIndex/FNumber/ExposureProgramMode
 properties and InitiateCapture with ObjectAdded/CaptureComplete in either
-order, which is what :class:`~capture.ptp.camera.GenericDriver` implements.
+order, which is what :class:`~capture.cameras.ptp.camera.GenericDriver` implements.
 Not covered: Nikon's InitiateCaptureRecInSdram (0x90C0) /
 InitiateCaptureRecInMedia (0x9207), DeviceReady (0x90C8) polling, the
 vendor GetEvent (0x90C7), "broken" bodies that send no ObjectAdded (libgphoto2
@@ -53,10 +53,11 @@ def _camera_kwargs(opts: dict) -> tuple[dict, float]:
 
 
 def open_ptpip(uri: str):
-    """``ptpip://HOST[:PORT][?iso=N&delete=0&timeout=S&prefer=raw|jpeg]`` → :class:`~capture.ptp.camera.PTPCamera`."""
+    """``ptpip://HOST[:PORT][?iso=N&delete=0&timeout=S&prefer=raw|jpeg]`` → :class:`~capture.cameras.ptp.camera.PTPCamera`."""
     from capture.camera import CameraError
 
-    from .camera import PTPCamera, parse_options
+    from ..uri import parse_options
+    from .camera import PTPCamera
     from .ip import DEFAULT_PORT, PTPIPTransport
 
     try:
@@ -71,11 +72,12 @@ def open_ptpip(uri: str):
 
 
 def open_ptp_usb(uri: str, devices=None):
-    """``ptp-usb://[VVVV:PPPP | BUS/ADDRESS][?options]`` → :class:`~capture.ptp.camera.PTPCamera`.
+    """``ptp-usb://[VVVV:PPPP | BUS/ADDRESS][?options]`` → :class:`~capture.cameras.ptp.camera.PTPCamera`.
 
     ``devices`` replaces pyusb's device list (the tests pass fake devices).
     """
-    from .camera import PTPCamera, parse_options
+    from ..uri import parse_options
+    from .camera import PTPCamera
     from .usb import USBTransport, find_ptp_devices, select_device
 
     rest = uri.split("://", 1)[1] if "://" in uri else ""

@@ -10,15 +10,15 @@ Association, i.e. a new DCIM folder, is skipped) and CaptureComplete in
 either order, GetObjectInfo, GetObject (GetPartialObject in 1 MiB chunks for
 objects over 1 MiB when offered), DeleteObject.  Either way the camera's data
 phases decide how long the file is; the ObjectInfo size only caps it
-(:mod:`capture.ptp.session`), as cameras report wrong sizes.  Canon EOS
-bodies take the :mod:`capture.ptp.canon` path instead.
+(:mod:`capture.cameras.ptp.session`), as cameras report wrong sizes.  Canon EOS
+bodies take the :mod:`capture.cameras.ptp.canon` path instead.
 
 RAW+JPEG (two ObjectAdded per shot, python-gphoto2's "two FILE_ADDED"; some
 Nikons send one after CaptureComplete): every file's ObjectAdded is
-collected until :data:`~capture.ptp.canon.GRACE_S` after CaptureComplete or
+collected until :data:`~capture.cameras.ptp.canon.GRACE_S` after CaptureComplete or
 the latest file, whichever is later, or until CaptureComplete and as many
 files as the last shot had.  The preferred file is downloaded — a RAW one
-(:func:`~capture.ptp.datasets.is_raw_object`), which decodes to linear
+(:func:`~capture.cameras.ptp.datasets.is_raw_object`), which decodes to linear
 data, unless ``prefer=jpeg``; among equals the last to come, as an earlier
 one may be a late file of the previous shot — and with deletion on, every
 file of the shot is deleted.  A file whose ObjectAdded comes later still is
@@ -35,7 +35,7 @@ Device Reset Request that clears a broken transfer) during a capture makes
 the camera reconnect once (transport reset, new session, exposure
 re-applied) and finish that frame — re-downloading the object when its
 handle was already known, else capturing again; a second failure raises.
-DeviceBusy is retried inside :class:`~capture.ptp.session.PTPSession`.
+DeviceBusy is retried inside :class:`~capture.cameras.ptp.session.PTPSession`.
 
 URI options: ``iso=N`` (nearest ExposureIndex the camera offers),
 ``delete=0`` keeps the pictures on the card (default: delete after download),
@@ -51,7 +51,6 @@ import math
 import time
 from datetime import datetime, timezone
 from typing import Callable, Sequence
-from urllib.parse import parse_qsl
 
 import cv2
 import numpy as np
@@ -66,7 +65,7 @@ from .session import Event, PTPSession, Transport
 
 log = logging.getLogger("hdrcap.ptp")
 
-__all__ = ["PTPCamera", "decode_image", "parse_options", "CHUNK"]
+__all__ = ["PTPCamera", "decode_image", "CHUNK"]
 
 CHUNK = 1 << 20  # 1 MiB partial-object reads ("the EOS R does not like 5MB", library.c L4600-4623)
 MAX_OBJECT = 1 << 30
@@ -122,24 +121,8 @@ def decode_image(data: bytes, name: str) -> tuple[np.ndarray, dict[str, float | 
     return rgb, exif, 8 if rgb.dtype == np.uint8 else 16
 
 
-def parse_options(query: str, uri: str, known: dict[str, Callable[[str], object]]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    try:
-        pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
-    except ValueError:
-        raise CameraError(f"malformed query in camera URI {uri!r}") from None
-    for k, v in pairs:
-        if k not in known:
-            raise CameraError(f"unknown option {k!r} in camera URI {uri!r} (known: {', '.join(known)})")
-        try:
-            out[k] = known[k](v)
-        except ValueError:
-            raise CameraError(f"invalid value {v!r} for option {k!r} in camera URI {uri!r}") from None
-    return out
-
-
 class PTPCamera(CameraBase):
-    """A camera driven over a PTP :class:`~capture.ptp.session.Transport` (see the module docstring)."""
+    """A camera driven over a PTP :class:`~capture.cameras.ptp.session.Transport` (see the module docstring)."""
 
     def __init__(self, uri: str, connect: Callable[[], Transport], iso: float | None = None, delete: bool = True,
                  capture_timeout_s: float = 100.0, busy_retries: int = 10, prefer: str = "raw") -> None:

@@ -18,7 +18,7 @@ manual focus), RemoteReleaseOff(3); poll GetEvent for
 RequestObjectTransfer (0xC186: @8 handle, @0x0C format, @0x14 size, @0x1C
 name); download with GetPartialObject (0x9107) in 1 MiB chunks until one
 comes back short at or past the record's size, or empty (the size only caps it, as the ObjectInfo size
-does on the generic path: :meth:`~capture.ptp.session.PTPSession.get_partial_chunks`),
+does on the generic path: :meth:`~capture.cameras.ptp.session.PTPSession.get_partial_chunks`),
 then TransferComplete(handle), which frees the camera's RAM.  KeepDeviceOn
 (0x911D) is sent before an operation when the camera was idle for 10 s.
 
@@ -46,7 +46,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from capture.bracket import nominal_shutter_speeds, snap_to_supported
+from capture.shutter import nominal_shutter_speeds, snap_to_supported
 from capture.camera import CameraError
 
 from . import codes as C

@@ -220,7 +220,7 @@ class ObjectInfo:
 
 
 def is_raw_object(object_format: int, filename: str) -> bool:
-    """Whether an object is a RAW file: a RAW format code (:data:`~capture.ptp.codes.RAW_FORMATS`) or, for the
+    """Whether an object is a RAW file: a RAW format code (:data:`~capture.cameras.ptp.codes.RAW_FORMATS`) or, for the
     vendor and Undefined codes other bodies use, a RAW file name (:data:`capture.raw.RAW_SUFFIXES`)."""
     from capture.raw import RAW_SUFFIXES
 

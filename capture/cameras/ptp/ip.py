@@ -16,9 +16,9 @@ Untrusted input: every packet length is checked against the packet type's
 layout and against the transaction's ``max_data`` before anything is read
 into memory; the data phase must add up to Start_Data's total; packets for
 another transaction are refused.  Violations raise
-:class:`~capture.ptp.errors.PTPProtocolError`; a closed socket,
-:class:`~capture.ptp.errors.PTPDisconnected`; silence beyond the timeout,
-:class:`~capture.ptp.errors.PTPTimeout`.
+:class:`~capture.cameras.ptp.errors.PTPProtocolError`; a closed socket,
+:class:`~capture.cameras.ptp.errors.PTPDisconnected`; silence beyond the timeout,
+:class:`~capture.cameras.ptp.errors.PTPTimeout`.
 """
 
 from __future__ import annotations

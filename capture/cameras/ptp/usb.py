@@ -4,7 +4,7 @@ The camera's interface of class 6 (Still Image) gives one bulk-IN, one
 bulk-OUT and one interrupt-IN endpoint; a device lacking any of them is
 refused (as ptpy's ``__setup_device``).  A kernel driver bound to the
 interface is detached before claiming.  Containers are
-:mod:`capture.ptp.container`; a data phase whose length is a multiple of
+:mod:`capture.cameras.ptp.container`; a data phase whose length is a multiple of
 wMaxPacketSize is terminated by a zero-length packet, and a stray ZLP at the
 start of a read is skipped (libgphoto2 ``usb.c`` L189-191, L216-219).  A
 data container with length 0xFFFFFFFF is read until a short packet.  Reads
@@ -17,7 +17,7 @@ buffer.
 Recovery (documented behaviour): a stalled endpoint (EPIPE) is cleared with
 CLEAR_FEATURE(HALT) and the transfer retried once (``usb.c`` L87-93,
 L224-230); :meth:`USBTransport.reset` sends the class Device Reset Request
-(0x66) and resets the port — :class:`~capture.ptp.session.PTPSession` uses it
+(0x66) and resets the port — :class:`~capture.cameras.ptp.session.PTPSession` uses it
 when OpenSession keeps failing.  A transaction that fails half-way (a
 protocol error or a timeout) leaves the rest of its data phase and its
 response in the pipe; :meth:`USBTransport.transaction` then follows the Still
@@ -28,10 +28,10 @@ OK (clearing the endpoints it reports as stalled), then the bulk-IN pipe
 drained until a read times out.  A camera that refuses the cancel or stays
 busy gets the Device Reset Request (0x66) and a second drain; a pipe that is
 still not quiet after that is marked :attr:`USBTransport.dirty`, and
-:meth:`~capture.ptp.session.PTPSession.close` then sends no CloseSession into
+:meth:`~capture.cameras.ptp.session.PTPSession.close` then sends no CloseSession into
 it.  Claiming the interface drains the pipe the same way (until a read times
 out, not a fixed count).  When another process has claimed the interface
-(EBUSY), :class:`~capture.ptp.errors.PTPDeviceHeld` names it, found by
+(EBUSY), :class:`~capture.cameras.ptp.errors.PTPDeviceHeld` names it, found by
 scanning ``/proc/*/fd`` for the device node ``/dev/bus/usb/BBB/DDD``.
 
 URIs: ``ptp-usb://`` (the first PTP device), ``ptp-usb://VVVV:PPPP`` (USB

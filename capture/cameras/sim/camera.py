@@ -8,8 +8,8 @@ Pipeline of one frame with sequence number k and marked speed t_nom:
    point (x − sx_k, y − sy_k), (sx_k, sy_k) the integer hand-shake offset
    drawn uniformly from [−N, N]², plus the moving disc at its k-th position;
 3. normalised exposure X = E·t (1 = full well) and the noisy, clipped X' of
-   :class:`~capture.sim.sensor.SensorModel`;
-4. 8-bit codes round(255·f_c(X')) (:mod:`capture.sim.response`), or in raw
+   :class:`~capture.cameras.sim.sensor.SensorModel`;
+4. 8-bit codes round(255·f_c(X')) (:mod:`capture.cameras.sim.response`), or in raw
    mode linear uint16 round(X'·(2^bits − 1)).
 
 Everything random is a PCG64 stream keyed by (seed, k): frames are
@@ -57,15 +57,16 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
-from urllib.parse import parse_qsl, urlencode, urlsplit
+from urllib.parse import urlencode, urlsplit
 
 import numpy as np
 
-from capture.bracket import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
+from capture.shutter import nominal_shutter_speeds, snap_to_supported, true_time_for_nominal
 from capture.camera import CameraBase, CameraDisconnected, CameraError, CameraIdentity, CameraTimeout, Frame, FrameMeta
-from capture.sim.response import CURVES, encode_8bit, inverse_response
-from capture.sim.scenes import SCENES, TARGETS, FileScene, Rendered, WaveTexture, make_scene
-from capture.sim.sensor import SensorModel, noise_rng
+from capture.cameras.sim.response import CURVES, encode_8bit, inverse_response
+from capture.cameras.sim.scenes import SCENES, TARGETS, FileScene, Rendered, WaveTexture, make_scene
+from capture.cameras.sim.sensor import SensorModel, noise_rng
+from capture.cameras.uri import parse_bool, parse_options
 
 __all__ = ["SimCamera", "SimTruth", "MOVER_RADIANCE", "CD_M2_PER_UNIT", "vignetting_gain"]
 
@@ -253,7 +254,7 @@ class SimCamera(CameraBase):
         image = None
         if is_file:
             try:
-                from capture.sim.scenes import load_radiance_map
+                from capture.cameras.sim.scenes import load_radiance_map
 
                 image = load_radiance_map(scene)
             except (OSError, ValueError) as exc:
@@ -297,35 +298,14 @@ class SimCamera(CameraBase):
                 f"unexpected {(parts.netloc + parts.path)!r} in camera URI {uri!r}; "
                 "give options as a query, e.g. sim://?scene=window&seed=3"
             )
-        converters: dict[str, tuple[str, Callable[[str], object]]] = {
-            "scene": ("scene", str), "seed": ("seed", int), "curve": ("curve", str),
-            "width": ("width", int), "height": ("height", int), "shake": ("shake", int),
-            "mover": ("mover", _parse_bool), "raw": ("raw_bits", int), "full_well": ("full_well", float),
-            "read_noise": ("read_noise", float), "iso": ("iso", float), "scale": ("scale", float),
-            "fail_every": ("fail_every", int), "truncate_every": ("truncate_every", int), "delay": ("delay", float),
-            "timeout_every": ("timeout_every", int), "cache": ("cache", _parse_bool),
-            "vignette": ("vignette", float), "vignette_cx": ("vignette_cx", float), "vignette_cy": ("vignette_cy", float),
+        converters: dict[str, Callable[[str], object]] = {
+            "scene": str, "seed": int, "curve": str, "width": int, "height": int, "shake": int,
+            "mover": parse_bool, "raw": int, "full_well": float, "read_noise": float, "iso": float, "scale": float,
+            "fail_every": int, "truncate_every": int, "delay": float, "timeout_every": int, "cache": parse_bool,
+            "vignette": float, "vignette_cx": float, "vignette_cy": float,
         }
-        kwargs: dict[str, object] = {}
-        try:
-            pairs = parse_qsl(parts.query, keep_blank_values=True, strict_parsing=bool(parts.query))
-        except ValueError:
-            raise CameraError(f"malformed query in camera URI {uri!r}") from None
-        for key, value in pairs:
-            if key not in converters:
-                raise CameraError(
-                    f"unknown option {key!r} in camera URI {uri!r} (known: {', '.join(converters)})"
-                )
-            name, conv = converters[key]
-            if name in kwargs:
-                raise CameraError(f"option {key!r} given twice in camera URI {uri!r}")
-            try:
-                parsed = conv(value.strip())
-                if isinstance(parsed, float) and not math.isfinite(parsed):
-                    raise ValueError
-            except ValueError:
-                raise CameraError(f"invalid value {value!r} for option {key!r} in camera URI {uri!r}") from None
-            kwargs[name] = parsed
+        options = parse_options(parts.query, uri, converters)
+        kwargs = {("raw_bits" if k == "raw" else k): v for k, v in options.items()}
         try:
             return cls(uri=uri, **kwargs)  # type: ignore[arg-type]
         except CameraError as exc:
@@ -460,12 +440,3 @@ class SimCamera(CameraBase):
                 patch[local] = (level[..., None] * colour)[local]
                 source[ys, xs][local] = False
         return Rendered(radiance=radiance, source=source)
-
-
-def _parse_bool(text: str) -> bool:
-    t = text.lower()
-    if t in ("1", "true", "yes", "on"):
-        return True
-    if t in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(text)

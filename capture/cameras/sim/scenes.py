@@ -2,7 +2,7 @@
 
 Radiometric unit: scene radiance E is expressed in *full wells per second*,
 so a frame exposed for the true time t receives the normalised sensor
-exposure X = E·t and X = 1 is clipping (see :mod:`capture.sim.sensor`).
+exposure X = E·t and X = 1 is clipping (see :mod:`capture.cameras.sim.sensor`).
 
 Every scene is a function of continuous pixel coordinates: :meth:`Scene.render`
 takes the x coordinates of the columns and the y coordinates of the rows of a
