@@ -27,7 +27,7 @@ from .curve import (
     normalise_inverse,
     validate_inverse_response,
 )
-from .store_records import CameraKey, StoredCurve, StoreError
+from .store_records import CameraKey, StoredCurve, StoreError, _jsonable
 
 __all__ = ["EXPORT_FORMATS", "JSON_FORMAT", "export_curve", "read_curve_file"]
 

@@ -80,6 +80,7 @@ import numpy as np
 
 from .curve import N_CHANNELS, N_CODES, ResponseCurve
 from .store_records import (
+    MODEL_KINDS,
     CameraKey,
     StoreError,
     StoredCurve,

@@ -134,16 +134,16 @@ class DriftMonitor:
         self._recent: deque[float] = deque(maxlen=window)
         self.drifting = False
 
-    def check(self, frames: Sequence[np.ndarray], times_s: np.ndarray, inverse: np.ndarray,
+    def check(self, frames: Sequence[np.ndarray], times_s: np.ndarray, inverse_response: np.ndarray,
               offsets: Sequence[tuple[int, int]] | None) -> float | None:
-        """RMS disagreement (stops) of this bracket with ``inverse`` (for the catalog); updates the
+        """RMS disagreement (stops) of this bracket with ``inverse_response`` (for the catalog); updates the
         drift state from its systematic part."""
         from calib.consistency import bracket_consistency
 
         if frames[0].dtype != np.uint8:
             return None
         try:
-            rep = bracket_consistency(list(frames), np.asarray(times_s, dtype=np.float64), inverse, offsets)
+            rep = bracket_consistency(list(frames), np.asarray(times_s, dtype=np.float64), inverse_response, offsets)
         except ValueError as exc:  # e.g. no well-exposed co-located pixels in any pair
             event(log, logging.DEBUG, "consistency_skipped", f"calibration check skipped: {exc}")
             return None

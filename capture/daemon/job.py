@@ -29,7 +29,6 @@ class Job:
     radiance: np.ndarray | None = None
     clipped: np.ndarray | None = None
     preview: np.ndarray | None = None
-    inverse: np.ndarray | None = None
     curve_source: str = ""
     curve_id: int | None = None
     stats: dict[str, float] | None = None

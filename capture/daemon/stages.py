@@ -129,8 +129,7 @@ class ProcessingStages:
             self.metrics.inc("hdrcap_exposure_mismatch_total", len(res.exposure_check.flagged))
         if res.curve_source == "store":
             job.curve_id = self.calibration.curve.id
-        job.radiance, job.clipped, job.inverse, job.curve_source = res.radiance, res.clipped, res.inverse_response, \
-            res.curve_source
+        job.radiance, job.clipped, job.curve_source = res.radiance, res.clipped, res.curve_source
         job.preview = res.preview
         job.stats = radiance_stats(res.radiance)
         job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
