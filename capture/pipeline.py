@@ -335,25 +335,20 @@ def process_bracket(
     out: np.ndarray | None = None,
     keep_relative: int | None = None,
 ) -> BracketResult:
-    """The one bracket path: align → verify exposures → calibrate if needed → merge → corrections → preview.
+    """The one bracket path: align → curve → verify exposures → registration → merge → corrections → preview.
 
-    ``hdrcap merge`` and the daemon both call it (docs/design.md, "Layers and the bracket path").
-    Alignment: MTB (Ward 2003) unless ``align=False``; ``aligned`` passes an :func:`align_frames`
-    result computed beforehand (the daemon's align stage). Curve: ``inverse_response``, else for
-    8-bit frames the ``calibration``'s stored curve, the run's (``state``) or one recovered from the
-    bracket (Debevec & Malik 1997; ``jpeg``: JPEG frames, sampled per exposure pair,
-    :func:`recover_response`); 16-bit frames are linear. ``verify`` checks the exposure times against
-    the pixels (``merge_cl.exposure``; ``warn`` receives the warning lines);
-    ``exposure_source="pixels"`` merges with the measured times (a recovered curve is then re-solved
-    with them). ``registration`` other than ``"mtb"`` refines the offsets into that motion model
-    (:mod:`merge_cl.registration`: ``translation``, ``euclidean``, ``affine``, ``homography``) for
-    8-bit frames; linear frames keep the MTB offsets and the result's ``registration_fallback`` says
-    so. Merge: ``weighting``, ``deghost``, ``noise`` (else the calibration's, else the run's, else
-    fitted; :func:`merge_cl.merge.merge_debevec`), into ``out`` when given. Corrections: the
-    ``calibration``'s flat field and absolute scale (k / V, in place), or ``flat_field`` alone
-    (:func:`calib.vignetting.correct_vignetting`); ``keep_relative`` keeps a strided copy of at most
-    that many pixels from before them. The preview is tone-mapped with ``tonemap_operator``
-    (``merge_cl.tonemap.OPERATORS``).
+    ``hdrcap merge`` and the daemon both call it (docs/design.md). ``aligned``: an :func:`align_frames`
+    result computed beforehand (the daemon's align stage), else MTB alignment unless ``align=False``.
+    Curve: ``inverse_response``, else for 8-bit frames the ``calibration``'s stored curve, the run's
+    (``state``) or one recovered here (:func:`recover_response`; ``jpeg``: sampled per exposure pair);
+    16-bit frames are linear. ``verify``/``exposure_source``: :func:`resolve_exposures` (``warn``
+    receives its warning lines). ``registration`` other than ``"mtb"`` refines the offsets
+    (:mod:`merge_cl.registration`) for 8-bit frames; linear frames keep the MTB offsets and
+    ``registration_fallback`` says so. Merge (:func:`merge_cl.merge.merge_debevec`): ``weighting``,
+    ``deghost``, ``noise`` (else the calibration's, the run's, or fitted), into ``out`` when given.
+    Corrections: the ``calibration``'s flat field and absolute scale (k / V, in place), or
+    ``flat_field`` alone; ``keep_relative`` keeps a strided copy (at most that many pixels) from
+    before them. Preview: ``tonemap_operator`` (``merge_cl.tonemap.OPERATORS``).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
