@@ -10,7 +10,7 @@
 * :mod:`.canon` — the Canon EOS extension (remote/event mode, GetEvent
   polling, SetDevicePropValueEx with APEX×8 codes, capture to PC RAM,
   RemoteReleaseOn/Off, 1 MiB chunks, TransferComplete, KeepDeviceOn);
-* :mod:`.sim_device` — a simulated camera (device side) for tests.
+* ``tests/ptp_sim_device.py`` (test-only) — a simulated camera, device side.
 
 Vendor coverage.  **Nikon** bodies are driven through the generic path:
 they use the standard ExposureTime/ExposureIndex/FNumber/ExposureProgramMode
