@@ -137,7 +137,10 @@ def test_cli_registration_errors(tmp_path, capsys):
         p = tmp_path / f"g{k}.png"
         cv2.imwrite(str(p), img.astype(np.uint16) * 257)
         p16.append(str(p))
+    # linear frames keep their integer MTB offsets, with a warning: the daemon's behaviour too (docs/design.md)
     assert main(["merge", *p16, "--times", "1/30", "1/60", "-o", str(tmp_path / "o.exr"),
-                 "--registration", "euclidean"]) == 2
-    assert "needs 8-bit frames" in capsys.readouterr().err
-    assert not (tmp_path / "o.exr").exists()
+                 "--registration", "euclidean"]) == 0
+    assert "warning: registration 'euclidean' needs 8-bit frames" in capsys.readouterr().out
+    from capture.radiance_io import read_radiance
+
+    assert "registration" not in read_radiance(tmp_path / "o.exr")[1]
