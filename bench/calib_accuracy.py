@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 from calib.debevec import calibrate_debevec  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
-from capture.sim import CURVES, SimCamera, inverse_response  # noqa: E402
+from capture.cameras.sim import CURVES, SimCamera, inverse_response  # noqa: E402
 
 SOLVERS = {"debevec": calibrate_debevec, "robertson": calibrate_robertson}
 

@@ -37,8 +37,8 @@ from capture.batch.task import MergeSettings  # noqa: E402
 
 def make_archive(folder: Path, width: int, height: int, frames: int, brackets: int) -> tuple[Path, Path]:
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.sim import SimCamera
-    from capture.sim.response import inverse_response
+    from capture.cameras.sim import SimCamera
+    from capture.cameras.sim.response import inverse_response
 
     cam = SimCamera(width=width, height=height, curve="filmic", seed=1, cache=True)
     br = capture_bracket(cam, plan_bracket(1 / 60, 2.0, frames, cam.supported_exposures_s()))

@@ -35,18 +35,18 @@ import pytest
 
 from capture.bracket import nominal_shutter_speeds, true_time_for_nominal
 from capture.daemon import http as daemon_http
-from capture.daemon import pipeline as daemon_pipeline
+from capture.daemon import capture_stage
 from capture.daemon import runner as daemon_runner
 from capture.daemon.autobracket import plan_auto_bracket
-from capture.daemon.calibration import CurveChoice
+from calib.camera_calibration import CameraCalibration
 from capture.daemon.catalog import Catalog, CatalogError
 from capture.daemon.config import ConfigError, load_config
 from capture.daemon.http import HttpServer, status_document
 from capture.daemon.pipeline import Pipeline
 from capture.daemon.retention import Retention
 from capture.daemon.schedule import Schedule
-from capture.daemon.sources import open_source
-from capture.sim.response import inverse_response
+from capture.cameras import open_source
+from capture.cameras.sim.response import inverse_response
 from test_daemon import ROOT, Daemon, catalog_rows
 
 pytestmark = pytest.mark.daemon
@@ -58,7 +58,7 @@ def _pipeline(tmp_path: Path, **overrides) -> Pipeline:
     cfg = load_config(None, {"camera.uri": SMALL, "output.dir": str(tmp_path / "out"), "http.listen": "",
                              **overrides})
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    return Pipeline(cfg, open_source(cfg.camera_uri), CurveChoice(None, None, "recover", None),
+    return Pipeline(cfg, open_source(cfg.camera_uri), CameraCalibration(),
                     Catalog(cfg.catalog_file), False)
 
 
@@ -109,9 +109,10 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
     """A camera unplugged for > 1024 re-open attempts (~17 h at 1 s → 60 s) is used again once it is back."""
     prelude = """
         from capture.camera import CameraDisconnected, CameraError
-        from capture.daemon import pipeline, runner, sources
+        from capture import cameras
+        from capture.daemon import capture_stage, runner
         calls = {"open": 0, "take": 0}
-        real_open = sources.open_source
+        real_open = cameras.open_source
 
         class Unplugged:
             def __init__(self, src):
@@ -136,7 +137,7 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
             return real_open(uri)
 
         runner.open_source = lambda uri: Unplugged(real_open(uri))
-        pipeline.open_source = reopen
+        capture_stage.open_source = reopen
     """
     cfg = tmp_path / "c.toml"
     cfg.write_text("[camera]\nreopen_backoff_s = 0.00001\nreopen_backoff_max_s = 0.00001\n"
@@ -193,7 +194,7 @@ def test_a_dead_downstream_stage_exits_1(tmp_path):
 def test_an_oserror_finishing_a_failed_bracket_does_not_stop_capture(tmp_path):
     """A source whose done() fails (a folder's files cannot be moved) only logs it; capture goes on."""
     prelude = """
-        from capture.daemon import sources
+        from capture.cameras import sources
         def done(self, taken, outcome):
             raise OSError(5, "Input/output error")
         sources.CameraSource.done = done
@@ -209,7 +210,7 @@ def test_an_oserror_finishing_a_failed_bracket_does_not_stop_capture(tmp_path):
 
 def test_unexpected_exception_taking_a_bracket_is_a_camera_error(tmp_path):
     prelude = """
-        from capture.daemon import sources
+        from capture.cameras import sources
         real = sources.CameraSource.take
         n = {"calls": 0}
         def take(self, plan, stop, frames):
@@ -265,15 +266,15 @@ def test_current_plan_falls_back_to_the_fixed_plan(tmp_path, monkeypatch):
     fixed = pipe.current_plan()
     assert len(fixed) == 5
     pipe._last_radiance = (np.ones((4, 4, 3), np.float32), np.ones((3, 256)), np.zeros((4, 4), np.uint8))
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", lambda *a, **k: [0.04])
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", lambda *a, **k: [0.04])
     assert pipe.current_plan() == fixed
 
     def broken(*a, **k):
         raise ValueError("auto-bracket: the last radiance map has no finite pixels")
 
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", broken)
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", broken)
     assert pipe.current_plan() == fixed
-    monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", lambda *a, **k: [0.01, 0.04])
+    monkeypatch.setattr(capture_stage, "plan_auto_bracket", lambda *a, **k: [0.01, 0.04])
     assert pipe.current_plan() == [0.01, 0.04]
     pipe.catalog.close()
 

@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 
 from capture.daemon import dashboard
-from capture.daemon.calibration import CurveChoice
+from calib.camera_calibration import CameraCalibration
+from calib.store import CameraKey
 from capture.daemon.catalog import Catalog
 from capture.daemon.config import load_config
 from capture.daemon.dashboard_data import PAGE_MAX, histogram_stops
 from capture.daemon.http import HttpServer
 from capture.daemon.pipeline import Pipeline
-from capture.daemon.sources import open_source
+from capture.cameras import open_source
 from merge_cl.merge import CLIPPED_HIGH, CLIPPED_LOW
 
 TOKEN = "s3cret-token-0123456789"
@@ -37,7 +38,7 @@ def pipe(tmp_path):
     cfg = load_config(None, {"camera.uri": "sim://?width=96&height=64", "output.dir": str(tmp_path / "out"),
                              "http.listen": ""})
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    p = Pipeline(cfg, open_source(cfg.camera_uri), CurveChoice(None, None, "recover", None),
+    p = Pipeline(cfg, open_source(cfg.camera_uri), CameraCalibration(CameraKey("sim", "", ""), None),
                  Catalog(cfg.catalog_file), False)
     yield p
     p.catalog.close()

@@ -53,7 +53,7 @@ PRELUDE = """
     import os
     from capture.camera import CameraDisconnected, CameraError, CameraIdentity
     from capture.daemon import pipeline
-    from capture.sim import camera as sim
+    from capture.cameras.sim import camera as sim
 
     FLAG = os.environ["HDRCAP_TEST_CAMERA_FAULT"]
     MAKE = os.environ["HDRCAP_TEST_CAMERA_MAKE"]

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from capture.bracket import capture_bracket, plan_bracket
-from capture.ptp.sim_device import jpeg_with_exif
+from ptp_sim_device import jpeg_with_exif
 from capture.radiance_io import read_radiance
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 from test_daemon import Daemon, catalog_rows
 
 pytestmark = pytest.mark.daemon

@@ -20,9 +20,9 @@ from capture.camera import BadFrame, CameraIdentity, Frame, FrameMeta
 from capture.daemon.readback import readback_mismatch
 from capture.daemon.streak import LIMIT, FailureStreak
 from capture.frames import FrameReadError, read_frame
-from capture.ptp.camera import decode_image
-from capture.ptp.errors import PTPError
-from capture.ptp.ip import PKT, PTPIPTransport, read_packet
+from capture.cameras.ptp.camera import decode_image
+from capture.cameras.ptp.errors import PTPError
+from capture.cameras.ptp.ip import PKT, PTPIPTransport, read_packet
 from test_daemon import CAM, Daemon
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from capture.daemon.catalog import Catalog, CatalogError
-from capture.daemon.disk import RowBacklog, WriteHealth, out_of_space
+from capture.daemon.write_health import RowBacklog, WriteHealth, out_of_space
 from capture.radiance_io import RadianceFileError, write_radiance
 from test_daemon import CAM, Daemon, catalog_rows
 

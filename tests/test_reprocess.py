@@ -24,7 +24,7 @@ from capture.batch.sources import BracketSpec, read_sources
 from capture.batch.task import MergeSettings, output_paths, recorded_hash
 from capture.cli import main
 from capture.radiance_io import read_radiance
-from capture.sim.response import inverse_response
+from capture.cameras.sim.response import inverse_response
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = "sim://?scene=window&seed=1&curve=filmic&shake=4&width=160&height=120"
@@ -60,8 +60,8 @@ def client():
 
 def _loose_jpegs(folder: Path) -> None:
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.ptp.sim_device import jpeg_with_exif
-    from capture.sim import SimCamera
+    from ptp_sim_device import jpeg_with_exif
+    from capture.cameras.sim import SimCamera
 
     folder.mkdir()
     cam = SimCamera(width=96, height=72, seed=5)

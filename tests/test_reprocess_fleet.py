@@ -16,8 +16,8 @@ import numpy as np
 from calib.debevec import calibrate_debevec, calibrate_debevec_histograms
 from calib.store import CalibrationStore, CameraKey
 from capture.bracket import capture_bracket, plan_bracket
-from capture.sim import SimCamera
-from capture.sim.response import inverse_response
+from capture.cameras.sim import SimCamera
+from capture.cameras.sim.response import inverse_response
 from merge_cl.histogram import code_histograms
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -6,7 +6,7 @@ A SOURCE is one of
   (:class:`capture.daemon.catalog.Catalog`) names the saved frames of every written bracket, with
   the exposure times the camera reported, the capture time and the camera;
 * a folder of loose bracket files (JPEG, TIFF, PNG, RAW), grouped into brackets exactly as the
-  ``folder://`` source groups them (:class:`capture.folder.FolderSource`: EXIF capture time and
+  ``folder://`` source groups them (:class:`capture.cameras.folder.FolderSource`: EXIF capture time and
   exposure, ``gap_s``); files never moved;
 * a text or CSV file listing one bracket per row: the frame paths (relative paths are relative to the
   list file), optionally one cell ``times=1/60 1/15 1/4`` (else EXIF); ``#`` starts a comment line.
@@ -80,7 +80,7 @@ def _relocated(folder: Path, path: str) -> str:
 
 
 def _folder_brackets(folder: Path, gap_s: float) -> list[BracketSpec]:
-    from ..folder import FolderSource
+    from ..cameras.folder import FolderSource
 
     source = FolderSource(folder, move=False, settle_s=0.0, gap_s=gap_s)
     # a settled archive: every file is ready on the second scan, no bracket is "still arriving"

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from merge_cl.merge import CLIPPED_HIGH, CLIPPED_LOW
 
-from . import http as api  # a module reference: http imports the dashboard
+from . import status as api
 
 if TYPE_CHECKING:
     from .pipeline import Pipeline
@@ -173,10 +173,13 @@ def curve_document(p: "Pipeline") -> dict[str, Any]:
     """The response curve in use: log₂ of the inverse response (relative exposure per code, normalised
     to 1 at code 128) per channel; the last merge's curve, else the stored one, else none yet."""
     small = _last_map(p)
-    inverse = small[1] if small is not None else p.curve.inverse
+    stored = p.calibration.curve  # calib.store.StoredCurve or None
+    inverse = small[1] if small is not None else (stored.curve.inverse if stored is not None else None)
     last = p.last_bracket
-    source = last.get("curve_source") if last is not None and small is not None else p.curve.source
-    doc: dict[str, Any] = {"source": source, "curve_id": p.curve.curve_id, "log2_inverse": None}
+    source = (last.get("curve_source") if last is not None and small is not None
+              else ("store" if stored is not None else "recover"))
+    doc: dict[str, Any] = {"source": source, "curve_id": stored.id if stored is not None else None,
+                           "log2_inverse": None}
     if inverse is not None:
         inv = np.asarray(inverse, dtype=np.float64)
         doc["log2_inverse"] = np.round(np.log2(np.maximum(inv, 1e-30)), 4).tolist()

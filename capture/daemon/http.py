@@ -7,7 +7,7 @@ otherwise); when a token is set every request must carry
 
 * ``/healthz`` — 200 ``ok`` (or ``idle: …`` outside a schedule window);
   503 with the reason while a stage is stalled or dead, the latest write
-  failed (:class:`.disk.WriteHealth`), capture is paused (disk full) or the
+  failed (:class:`.write_health.WriteHealth`), capture is paused (disk full) or the
   camera is down.
 * ``/status`` — JSON: camera, state, last bracket, queue depths, rates,
   counters, per-stage durations, disk, calibration, active warnings.
@@ -34,6 +34,7 @@ from . import dashboard
 from .config import split_listen
 from .http_server import BoundedHTTPServer, LimitedRequestHandler
 from .logs import event
+from .status import health, status_document
 
 if TYPE_CHECKING:
     from .pipeline import Pipeline
@@ -43,59 +44,6 @@ __all__ = ["HttpServer", "status_document", "health", "REQUEST_TIMEOUT_S"]
 log = logging.getLogger("hdrcap.daemon.http")
 #: Socket timeout of one connection (read or write), seconds.
 REQUEST_TIMEOUT_S = 10.0
-
-
-def health(p: "Pipeline") -> tuple[int, str]:
-    if p.stalled:
-        return 503, "stalled: " + ", ".join(sorted(p.stalled))
-    if p.died:
-        return 503, "a pipeline stage has died: " + ", ".join(sorted(p.died))
-    if p.threads and not p.stages_alive() and not p.stop.is_set():
-        return 503, "a pipeline stage has died"
-    if p.streak.stuck:
-        return 503, p.streak.stuck
-    failing = p.write_health.failing
-    if failing:
-        return 503, "writes failing: " + failing
-    if p.paused.is_set():
-        return 503, "paused: disk full"
-    if not p.camera_connected:
-        return 503, "camera down: " + p.state_reason
-    if p.state == "idle":
-        return 200, f"idle: {p.state_reason}"
-    return 200, "ok"
-
-
-def status_document(p: "Pipeline") -> dict[str, Any]:
-    m = p.metrics
-    ident = p.identity
-    return {
-        "camera": {"make": ident.make, "model": ident.model, "serial": ident.serial, "connected": p.camera_connected},
-        "state": p.state, "state_reason": p.state_reason,
-        "last_bracket": p.last_bracket,
-        "queues": {name: len(q) for name, q in p.queues.items()},
-        "queue_size": p.queues["align"].maxsize, "on_full": p.queues["align"].policy,
-        "rates": {"brackets_per_min": round(m.rate_per_min(), 3)},
-        "counters": {
-            "captured": int(m.total("hdrcap_brackets_captured_total")),
-            "merged": int(m.total("hdrcap_brackets_merged_total")),
-            "written": int(m.total("hdrcap_brackets_written_total")),
-            "dropped": int(m.total("hdrcap_brackets_dropped_total")),
-            "discarded": int(m.total("hdrcap_brackets_discarded_total")),
-            "camera_errors": int(m.total("hdrcap_camera_errors_total")),
-            "camera_reopens": int(m.total("hdrcap_camera_reopens_total")),
-        },
-        "stages": m.stage_summary(),
-        "disk": None if p.disk_state is None else {"free_bytes": p.disk_state.free_bytes,
-                                                   "floor_bytes": p.disk_state.floor_bytes,
-                                                   "paused": p.paused.is_set()},
-        "calibration": {"curve_source": p.curve.source, "curve_id": p.curve.curve_id,
-                        "drift": bool(p.drift.drifting) if p.drift is not None else None,
-                        "rms_stops": m.get("hdrcap_calibration_rms_stops") if p.drift is not None else None,
-                        "systematic_stops": (m.get("hdrcap_calibration_systematic_stops")
-                                             if p.drift is not None else None)},
-        "warnings": sorted(p.warnings.values()),
-    }
 
 
 class HttpServer:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from ..bracket import true_time_for_nominal
+from ..shutter import true_time_for_nominal
 from ..camera import Frame
 
 __all__ = ["TOLERANCE_STOPS", "readback_mismatch"]

@@ -38,15 +38,17 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from calib.camera_calibration import CameraCalibration
+
 from ..errors import EXIT_INTERNAL, EXIT_OK
-from .calibration import CurveChoice, choose_curve
+from .calibration import choose_calibration
 from .catalog import Catalog, CatalogError
 from .orphans import sweep_orphans
 from .config import DEFAULT_LISTEN, ConfigError, DaemonConfig, load_config
 from .http import HttpServer
 from .logs import event, setup_logging, teardown_logging
 from .pipeline import Pipeline
-from .sources import open_source
+from ..cameras import open_source
 
 __all__ = ["run_daemon", "EXIT_FAILURE"]
 
@@ -67,24 +69,17 @@ def _sweep_temps(out_dir: Path) -> None:
             pass
 
 
-def _curve(cfg: DaemonConfig, identity) -> tuple[CurveChoice, bool]:
-    try:
-        choice = choose_curve(identity, cfg.store_path, cfg.on_missing_curve)
-    except ModuleNotFoundError as exc:
-        if exc.name != "calib.store":
-            raise
-        if cfg.on_missing_curve == "refuse":
-            raise ConfigError("calibration.on_missing_curve: \"refuse\" but this build has no calibration store") from None
-        event(log, logging.WARNING, "no_store", "no calibration store in this build: recovering the curve "
-              "from the first bracket")
-        choice = CurveChoice(None, None, "recover", None)
+def _calibration(cfg: DaemonConfig, identity) -> tuple[CameraCalibration, bool]:
+    """The camera's stored calibration (:func:`.calibration.choose_calibration`) and whether drift is checked."""
+    cal = choose_calibration(identity, cfg.store_path, cfg.on_missing_curve, cfg.flat_field, cfg.units,
+                             cfg.calib_lens, cfg.calib_aperture)
     try:
         import calib.consistency  # noqa: F401
         drift = True
     except ModuleNotFoundError:
         drift = False
         event(log, logging.WARNING, "no_drift_check", "calib.consistency unavailable: calibration drift not checked")
-    return choice, drift
+    return cal, drift
 
 
 def run_daemon(config_path: str | Path | None, overrides: Mapping[str, Any] | None = None,
@@ -112,8 +107,8 @@ def _run(cfg: DaemonConfig, config_path: str | Path | None, overrides: Mapping[s
     sweep_orphans(cfg.out_dir, catalog)  # outputs no row names: adopted or removed (.orphans)
     server: HttpServer | None = None
     try:
-        curve, drift = _curve(cfg, camera.identity)
-        pipe = Pipeline(cfg, camera, curve, catalog, drift)
+        calibration, drift = _calibration(cfg, camera.identity)
+        pipe = Pipeline(cfg, camera, calibration, catalog, drift)
         if cfg.listen:
             try:
                 server = HttpServer(pipe, cfg.listen, cfg.token)
@@ -181,7 +176,7 @@ def _drive(pipe: Pipeline, server: HttpServer | None, config_path, overrides) ->
         for q in pipe.queues.values():
             for job in q.drain():
                 pipe._discard(job, "shutdown", "still queued at exit")
-        pipe.backlog.flush(pipe.catalog.add) or pipe.backlog.drop_all()  # rows a full disk refused (.disk)
+        pipe.backlog.flush(pipe.catalog.add) or pipe.backlog.drop_all()  # rows a full disk refused (.write_health)
         summary = {
             "written": int(pipe.metrics.total("hdrcap_brackets_written_total")),
             "captured": int(pipe.metrics.total("hdrcap_brackets_captured_total")),

@@ -1,5 +1,5 @@
 """``hdrcap calibrate --from-archive SOURCE… --camera-id ID``: one curve from an archive's brackets,
-reduced to histograms on the cluster (:mod:`.fleet`), solved once, stored with the archive's summary."""
+reduced to histograms on the cluster (:mod:`capture.batch.fleet`), solved once, stored with the archive's summary."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ __all__ = ["run_from_archive"]
 
 
 def _check(args: argparse.Namespace) -> None:
-    from ..commands.reprocess import check_engine_options
+    from .reprocess import check_engine_options
 
     check_engine_options(args)
     if args.camera is not None or args.from_files:
@@ -29,10 +29,10 @@ def _check(args: argparse.Namespace) -> None:
 def run_from_archive(args: argparse.Namespace) -> int:
     from calib.store import CalibrationStore, CameraKey
 
-    from .engine import cluster_client, dashboard, map_brackets
-    from .fleet import bracket_histograms, solve_fleet
-    from .progress import Progress
-    from .sources import describe, read_sources
+    from ..batch.engine import cluster_client, dashboard, map_brackets
+    from ..batch.fleet import bracket_histograms, solve_fleet
+    from ..batch.progress import Progress
+    from ..batch.sources import describe, read_sources
 
     _check(args)
     key = CameraKey.parse(args.camera_id)
@@ -47,7 +47,7 @@ def run_from_archive(args: argparse.Namespace) -> int:
         try:
             for spec, r, error in map_brackets(client, bracket_histograms, specs, prefix="histograms"):
                 if r is None:
-                    from .fleet import BracketHistograms
+                    from ..batch.fleet import BracketHistograms
 
                     r = BracketHistograms(spec.key, "failed", error, worker="")
                 reduced.append(r)
