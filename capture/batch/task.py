@@ -128,32 +128,17 @@ def merge_bracket(frames, times: np.ndarray, settings: MergeSettings, warn):
     )
 
 
-def _metadata(spec: BracketSpec, frames, times, result, settings: MergeSettings, digest: str) -> dict[str, str]:
+def _metadata(spec: BracketSpec, frames, result, settings: MergeSettings, digest: str) -> dict[str, str]:
+    """The file schema's attributes (:meth:`capture.pipeline.BracketResult.attributes`, the same as
+    ``hdrcap merge`` writes) plus ``input_hash``, which a rerun compares to skip the bracket."""
     first = frames[0]
-    meta = {
-        "exposure_times_s": ",".join(repr(float(t)) for t in result.times_used),
-        "frames": ",".join(f.path.name for f in frames),
-        "camera": spec.camera or " ".join(x for x in (first.make, first.model, first.serial) if x)
-        or settings.camera_id or "unknown",
-        "curve": settings.curve_label or result.curve_source,
-        "weighting": result.weighting or settings.weighting,
-        "units": "relative radiance (inverse response / exposure time)",
-        "input_hash": digest,
-    }
-    if spec.captured_at:
-        meta["captured_at"] = spec.captured_at
+    camera = (spec.camera or " ".join(x for x in (first.make, first.model, first.serial) if x)
+              or settings.camera_id or "unknown")
+    meta, _ = result.attributes(camera, settings.curve_label, frames=[f.path.name for f in frames],
+                                captured_at=spec.captured_at or None)
     if settings.noise_label is not None:
         meta["noise_model"] = settings.noise_label
-    if settings.trust_pixels:
-        meta["exposure_source"] = "pixels"
-        meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
-    if result.ghost is not None:
-        meta["ghost_pixels"] = str(int(np.count_nonzero(result.ghost)))
-    if result.alignment is not None:
-        meta["offsets"] = json.dumps(result.alignment.offsets)
-        meta["reference_frame"] = frames[result.alignment.reference].path.name
-    if result.registration is not None:
-        meta["registration"] = result.registration.model
+    meta["input_hash"] = digest
     return meta
 
 
@@ -204,7 +189,7 @@ def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previo
     except (FrameReadError, ValueError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
     try:
-        _write(out, preview, result, _metadata(spec, frames, times, result, settings, digest), settings)
+        _write(out, preview, result, _metadata(spec, frames, result, settings, digest), settings)
     except (RadianceFileError, OSError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
     return done("written", None, digest)
