@@ -95,9 +95,14 @@ def _run(args: argparse.Namespace) -> int:
     from .radiance_io import RadianceFileError
     from calib.store import StoreError
 
+    from .phases import recording
+
     try:
         select_device(args.cl_device)
-        return int(args.func(args))
+        if args.command == "daemon":  # a long-running service: its stages report in its own logs
+            return int(args.func(args))
+        with recording():
+            return int(args.func(args))
     except OpenCLUnavailableError as exc:
         print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_OPENCL

@@ -23,6 +23,8 @@ from merge_cl.registration import Registration, refine_registration, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
+from .phases import mark
+
 log = logging.getLogger("hdrcap.pipeline")
 
 #: Where the merge takes exposure times from (``exposure_source``).
@@ -239,6 +241,7 @@ def process_bracket(
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
     alignment, offsets, ref = align_frames(frames, times, align, reference)
+    mark("align")
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
@@ -247,6 +250,7 @@ def process_bracket(
         inv, source = linear_inverse_response(), "linear"
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
                                           recalibrate=source == "recovered", warn=warn, jpeg=jpeg)
+    mark("curve and exposure check")
     reg = None
     if registration != "mtb":
         if not align:
@@ -255,7 +259,10 @@ def process_bracket(
         frames, offsets = warp_frames(frames, reg), None
     result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise)
     radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
+    mark("merge")
     shown = tonemap(radiance, tonemap_operator) if preview else None
+    if preview:
+        mark("preview tone map")
     return BracketResult(
         radiance=radiance,
         clipped=result.clipped,

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..errors import EXIT_OK, UserError
+from ..phases import mark
 
 log = logging.getLogger("hdrcap.merge")
 
@@ -143,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
     parsed_times = _parse_times(args.times)
     inv = read_curve_option(args.curve).inverse if args.curve else None
     frames = read_bracket_files(args.frames)
+    mark("decode")
     times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
                         source="--times" if parsed_times is not None else "EXIF")
     if args.reference is not None and not 0 <= args.reference < len(frames):
@@ -169,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
         inv, args.curve = _stored_curve(args, frames)
     noise, noise_source = _stored_noise(args, frames) if args.weighting == "noise" else (None, None)
     exposure_lines: list[str] = []  # the check's lines: printed below, by file name, once
+    mark("calibration store")
     try:
         result = process_bracket(
             [f.pixels for f in frames],
@@ -238,12 +241,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         staged.append((stage_radiance(out, radiance, meta, float32=args.float32, exr_attributes=exr_attributes),
                        out))
+        mark(f"encode {out.suffix.lower()}")
         if preview_path is not None and result.preview is not None:
             staged.append((stage_preview(preview_path, result.preview), preview_path))
+            mark("encode preview")
     except BaseException:
         discard_staged(staged)
         raise
     commit_staged(staged)
+    mark("commit")
     n_clip = int(np.count_nonzero(result.clipped))
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {meta['curve']}, "
           f"{n_clip} pixel(s) clipped in every frame)")
