@@ -421,6 +421,36 @@ class NoiseFit:
         return not (self.bins >= MIN_MISFIT_BINS and self.misfit > MAX_NOISE_MISFIT)
 
 
+def nnls_two(a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``argmin ||a x - y||`` over ``x >= 0`` for an N×2 ``a``: the non-negative least squares of
+    Lawson & Hanson ("Solving Least Squares Problems", 1974, ch. 23) for two unknowns, solved exactly.
+
+    The problem is convex, so its optimum is the unconstrained least-squares solution when that is
+    non-negative, else the better of the two solutions on the faces ``x0 = 0`` and ``x1 = 0`` (each a
+    one-unknown fit clipped at 0). :func:`scipy.optimize.nnls` gives the same solution, but importing
+    ``scipy.optimize`` costs a command-line merge about half a second of CPU, more than the whole fit.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2 or y.shape != (a.shape[0],):
+        raise ValueError(f"nnls_two: a must be N×2 and y of length N, got {a.shape} and {y.shape}")
+    x = np.linalg.lstsq(a, y, rcond=None)[0]
+    if np.all(x >= 0):
+        return x
+    best, best_r = np.zeros(2), float(y @ y)
+    for i in range(2):
+        col = a[:, i]
+        den = float(col @ col)
+        if den <= 0:
+            continue
+        cand = np.zeros(2)
+        cand[i] = max(0.0, float(col @ y) / den)
+        r = float(np.sum((a @ cand - y) ** 2))
+        if r < best_r:
+            best, best_r = cand, r
+    return best
+
+
 def fit_noise(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -438,7 +468,7 @@ def fit_noise(
     binned by level; each bin's variance is taken robustly (1.4826 · MAD about
     the bin median, so motion, misalignment and a slightly wrong ratio do
     not inflate it) and ``gain``, ``read²`` solved by non-negative least squares
-    on the relative residual. Robustness to moving objects: a moving object
+    on the relative residual (:func:`nnls_two`). Robustness to moving objects: a moving object
     fills the level bins of its own radiance in one pair of frames only, so
     per channel and level a pair whose variance exceeds twice the median over
     the pairs is dropped; then bins more than 1.5× (or 3 median residuals)
@@ -447,8 +477,6 @@ def fit_noise(
     |ln(measured / predicted)|: a camera whose processing (JPEG, film scanning) does not follow the
     shot + read + quantisation model shows it there (:data:`MAX_NOISE_MISFIT`).
     """
-    from scipy.optimize import nnls  # on use: importing scipy.optimize costs a command-line merge ~0.3 s
-
     times = np.asarray(times_s, dtype=np.float64)
     g = np.asarray(inverse_response, dtype=np.float64)
     is8 = frames[0].dtype == np.uint8
@@ -505,7 +533,7 @@ def fit_noise(
             pos = y[m][y[m] > 0]
             keep[m] = y[m] <= 2.0 * (np.min(pos) if pos.size else np.median(y[m]))
     for _ in range(4):  # drop bins a moving object or a bad ratio inflated, refit
-        sol, _ = nnls(a[keep], y[keep])
+        sol = nnls_two(a[keep], y[keep])
         pred = a @ sol
         resid = np.abs(np.log(np.maximum(y, 1e-12) / np.maximum(pred, 1e-12)))
         new_keep = resid < max(np.log(1.5), np.median(resid[keep]) * 3.0)

@@ -286,3 +286,26 @@ def test_joint_code_histogram_counts_the_masked_code_pairs():
             want = np.bincount(za[ok].astype(np.intp) * 256 + zb[ok], minlength=65536).reshape(256, 256)
             got = joint_code_histogram(a, b, c, cutoff)
             np.testing.assert_array_equal(got, want, err_msg=f"trial {trial} channel {c}")
+
+
+def test_nnls_two_matches_scipy_on_free_and_constrained_problems():
+    """The two-unknown NNLS is the same optimum as scipy's Lawson-Hanson: where the unconstrained solution
+    is non-negative, where one unknown is held at 0, and where both are."""
+    from scipy.optimize import nnls
+
+    from merge_cl.noise import nnls_two
+
+    rng = np.random.default_rng(7)
+    seen = set()
+    for trial in range(400):
+        a = rng.random((rng.integers(2, 40), 2)) * rng.choice([1e-3, 1.0, 1e3], 2)
+        x_true = rng.normal(size=2) * rng.choice([1e-4, 1.0], 2)
+        y = a @ x_true + rng.normal(scale=0.1, size=a.shape[0]) * np.abs(a @ x_true).mean()
+        ref, _ = nnls(a, y)
+        got = nnls_two(a, y)
+        assert np.all(got >= 0)
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(ref).max())))
+        seen.add(tuple(ref > 0))
+    assert seen == {(True, True), (True, False), (False, True), (False, False)}
+    with pytest.raises(ValueError, match="N×2"):
+        nnls_two(np.ones((3, 3)), np.ones(3))
