@@ -17,7 +17,7 @@ partial file under the final name.
   error: the Python binding does not decode them and no reference file from
   the library's own writer was at hand to check a conversion against.
 * ``.hdr``: Radiance RGBE (Ward, "Real Pixels", Graphics Gems II 1991), run-length
-  encoded by OpenCV; RGBE keeps 8-bit mantissas, about 1 % relative precision.
+  encoded by OpenCV, in strips of rows on a thread per core (:func:`write_rgbe`); RGBE keeps 8-bit mantissas, about 1 % relative precision.
   OpenCV decodes the pixels but ignores the header's ``EXPOSURE=`` and
   ``COLORCORR=`` lines; the reader parses the header text (up to the blank
   line before the resolution string) and divides by them, as the Radiance
@@ -138,6 +138,54 @@ def _fits_half(rgb: np.ndarray) -> bool:
     return tiny <= 0.01 * positive
 
 
+#: Rows per strip of :func:`write_rgbe`: enough work per call to keep every core busy, small enough that
+#: the strips in flight (a BGR copy and its encoding each) cost a few tens of MB, not a second map.
+RGBE_STRIP_ROWS = 256
+
+
+def _rgbe_strip(rgb: np.ndarray) -> tuple[bytes, bytes]:
+    """(header up to the resolution line, run-length encoded scanlines) of OpenCV's RGBE encoding of rows."""
+    ok, enc = cv2.imencode(".hdr", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("OpenCV could not encode the .hdr file")
+    data = enc.tobytes()
+    head_end = data.find(b"\n\n")
+    body = data.find(b"\n", head_end + 2) + 1  # after "-Y H +X W"
+    if head_end < 0 or body <= 0:
+        raise ValueError("OpenCV's .hdr encoding has no resolution line")
+    return data[: head_end + 2], data[body:]
+
+
+def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
+    """Write an H×W×3 float32 RGB map as Radiance RGBE (``.hdr``), encoded by OpenCV in strips of rows
+    on a thread per core.
+
+    In the format's run-length encoding (Ward, "Real Pixels", Graphics Gems II 1991; the Radiance file
+    format's "new" RLE) every scanline is coded on its own, so the scanlines of strips encoded apart and
+    written in order under one header with the full resolution line are the file OpenCV writes for the
+    whole map, byte for byte; OpenCV's encoder releases the GIL, so the strips run in parallel, and no
+    second full-size copy (the BGR map OpenCV wants) is ever made. The strips are written as they
+    complete, in order.
+    """
+    h, w = rgb.shape[:2]
+    strips = [(a, min(a + RGBE_STRIP_ROWS, h)) for a in range(0, h, RGBE_STRIP_ROWS)] or [(0, 0)]
+    workers = max(1, min(os.cpu_count() or 1, 16, len(strips)))
+    with open(path, "wb") as f:
+        if workers == 1:
+            results = map(lambda ab: _rgbe_strip(rgb[ab[0]:ab[1]]), strips)
+            _write_rgbe_strips(f, results, h, w)
+        else:
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                _write_rgbe_strips(f, pool.map(lambda ab: _rgbe_strip(rgb[ab[0]:ab[1]]), strips), h, w)
+
+
+def _write_rgbe_strips(f, results, h: int, w: int) -> None:
+    for i, (head, body) in enumerate(results):
+        if i == 0:
+            f.write(head + f"-Y {h} +X {w}\n".encode("ascii"))
+        f.write(body)
+
+
 def stage_radiance(
     path: str | os.PathLike[str],
     radiance: np.ndarray,
@@ -177,6 +225,8 @@ def stage_radiance(
             pixels = _to_half(rgb) if use_half else rgb
             with OpenEXR.File(header, {"RGB": pixels}) as f:
                 f.write(tmp)
+        elif ext == ".hdr":
+            write_rgbe(tmp, rgb)
         else:
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
             if not cv2.imwrite(tmp, bgr):

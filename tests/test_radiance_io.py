@@ -169,3 +169,21 @@ def test_half_conversion_in_bands_equals_numpy():
         want = rgb.astype(np.float16)
     assert got.dtype == np.float16 and got.shape == rgb.shape
     np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+
+
+@pytest.mark.parametrize("height", [1, 255, 256, 257, 700])
+def test_rgbe_written_in_strips_is_opencvs_file_byte_for_byte(tmp_path, height):
+    """Strips of scanlines encoded apart and written under one header are the file OpenCV writes for the
+    whole map (every RGBE scanline is run-length coded on its own), at strip boundaries and heights below,
+    at and above one strip; values span the format's range, with zeros and runs that the RLE codes."""
+    import cv2
+
+    rng = np.random.default_rng(height)
+    rgb = (rng.lognormal(0.0, 4.0, (height, 333, 3))).astype(np.float32)
+    rgb[:, 40:120] = 2.5  # a run
+    rgb[height // 2, :, 1] = 0.0
+    write_radiance(tmp_path / "strips.hdr", rgb)
+    assert cv2.imwrite(str(tmp_path / "opencv.hdr"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert (tmp_path / "strips.hdr").read_bytes() == (tmp_path / "opencv.hdr").read_bytes()
+    back, _ = read_radiance(tmp_path / "strips.hdr")
+    assert np.all(np.abs(back - rgb) <= rgb.max(axis=2, keepdims=True) / 128)  # one exponent per pixel
