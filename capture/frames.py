@@ -279,6 +279,30 @@ def _exif(path: Path) -> dict[str, object]:
     }
 
 
+#: imdecode flags that decode an 8-bit three-component JPEG straight to RGB (libjpeg's own output order:
+#: no BGR frame and no second pass over it), with the pixels as stored, like ``IMREAD_UNCHANGED`` (no
+#: EXIF rotation); None with an OpenCV older than 4.11, which has no RGB decoding.
+_RGB_JPEG = (cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION) if hasattr(cv2, "IMREAD_COLOR_RGB") else None
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # SOF0..SOF15 less DHT, JPG, DAC
+
+
+def _jpeg_frame_header(data: bytes) -> tuple[int, int] | None:
+    """(sample precision, number of components) of a JPEG's frame header (the SOFn segment, ITU-T T.81
+    B.2.2), or None when the segments before the first scan hold none."""
+    pos, size = 2, len(data)
+    while pos + 4 <= size and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xFF:
+            pos += 1
+            continue
+        if marker in _JPEG_SOF:
+            return (data[pos + 4], data[pos + 9]) if pos + 10 <= size else None
+        if marker == 0xDA:  # start of scan: no frame header before it
+            return None
+        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return None
+
+
 def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     """Read one frame (PNG/TIFF/JPEG, 8 or 16 bit, or RAW → linear 16 bit) as RGB with its EXIF exposure."""
     path = Path(path)
@@ -295,8 +319,9 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     reason = _stream_incomplete(io.BytesIO(data), len(data))
     if reason is not None:
         raise FrameReadError(f"{path}: {reason}")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     jpeg = data.startswith(_JPEG_SOI)
+    flags = _RGB_JPEG if jpeg and _RGB_JPEG is not None and _jpeg_frame_header(data) == (8, 3) else cv2.IMREAD_UNCHANGED
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     del data
     if img is None:
         raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
@@ -308,7 +333,7 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     if img.ndim == 2:
         rgb = np.repeat(img[:, :, None], 3, axis=2)
     elif img.shape[2] == 3:
-        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        rgb = img if flags == _RGB_JPEG else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.shape[2] == 4:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
