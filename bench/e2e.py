@@ -128,6 +128,23 @@ def luminance(path: Path):
     return 0.0722 * img[..., 0] + 0.7152 * img[..., 1] + 0.2126 * img[..., 2]
 
 
+def compare_outputs(t: Path, middle: Path, with_base: bool) -> None:
+    """The outputs side by side: this checkout's against the base's (the same merge: bit for bit) and
+    against OpenCV's on the pixels the middle exposure holds well (codes 30..220; both maps are in its
+    coordinates), where different weights should still agree to a few per cent."""
+    import cv2
+    import numpy as np  # only now: a child's peak RSS would count this process's arrays at the fork
+
+    if with_base:
+        same = (t / "hdrcap.hdr").read_bytes() == (t / "base.hdr").read_bytes()
+        print(f"  output identical to base's: {same}")
+    ref = cv2.imread(str(middle))
+    ok = np.all((ref >= 30) & (ref <= 220), axis=2)
+    ratio = luminance(t / "hdrcap.hdr")[ok] / np.maximum(luminance(t / "opencv.hdr")[ok], 1e-12)
+    print(f"  hdrcap / OpenCV luminance on the middle frame's well-exposed pixels ({ok.mean():.0%}): "
+          f"median {np.median(ratio):.3f}, 5-95 % {np.percentile(ratio, 5):.3f}..{np.percentile(ratio, 95):.3f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="4000x3000")
@@ -182,16 +199,13 @@ def main() -> int:
         if "base" in med:
             print(f"  this checkout vs base: {med['base'][0] / med['hdrcap'][0]:.2f}x faster, "
                   f"peak RSS {med['hdrcap'][1]:.0f} vs {med['base'][1]:.0f} MB")
-        import numpy as np  # after the children: this process stays small while they fork
-
-        ratio = np.median(luminance(t / "hdrcap.hdr") / np.maximum(luminance(t / "opencv.hdr"), 1e-12))
-        print(f"  sanity: median luminance ratio hdrcap / OpenCV = {ratio:.3f}")
         cmd = hdrcap_cmd(ROOT, frames, store, t / "phases.hdr", verbose=True)
         wall, rss, err = run_child(cmd, ROOT, env_for(ROOT))
         print(f"  phases of one more `hdrcap -v merge` ({wall:.2f} s, peak RSS {rss:.0f} MB):")
         for line in err.splitlines():
             if "phase " in line:
                 print("    " + line.split("phase ", 1)[1])
+        compare_outputs(t, frames[len(frames) // 2], "base" in variants)
     print(f"  load after: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.vignetting import VignettingModel, correct_vignetting
-from merge_cl.align import AlignResult, align_mtb
+from merge_cl.align import AlignResult, align_mtb, release_workspaces
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
@@ -241,6 +241,7 @@ def process_bracket(
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
     alignment, offsets, ref = align_frames(frames, times, align, reference)
+    release_workspaces()  # one bracket per call: their memory serves the merge (the daemon keeps its own)
     mark("align")
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"

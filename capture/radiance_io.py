@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from collections import deque
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -139,21 +140,22 @@ def _fits_half(rgb: np.ndarray) -> bool:
 
 
 #: Rows per strip of :func:`write_rgbe`: enough work per call to keep every core busy, small enough that
-#: the strips in flight (a BGR copy and its encoding each) cost a few tens of MB, not a second map.
-RGBE_STRIP_ROWS = 256
+#: the strips in flight (a BGR copy and its encoding each) cost a few MB, not a second map.
+RGBE_STRIP_ROWS = 128
 
 
-def _rgbe_strip(rgb: np.ndarray) -> tuple[bytes, bytes]:
-    """(header up to the resolution line, run-length encoded scanlines) of OpenCV's RGBE encoding of rows."""
+def _rgbe_strip(rgb: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """OpenCV's RGBE encoding of some rows: (the encoded bytes, end of the header before the resolution
+    line, start of the run-length encoded scanlines after it)."""
     ok, enc = cv2.imencode(".hdr", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError("OpenCV could not encode the .hdr file")
-    data = enc.tobytes()
-    head_end = data.find(b"\n\n")
-    body = data.find(b"\n", head_end + 2) + 1  # after "-Y H +X W"
+    head = bytes(enc[:4096])
+    head_end = head.find(b"\n\n")
+    body = head.find(b"\n", head_end + 2) + 1  # after "-Y H +X W"
     if head_end < 0 or body <= 0:
         raise ValueError("OpenCV's .hdr encoding has no resolution line")
-    return data[: head_end + 2], data[body:]
+    return enc, head_end + 2, body
 
 
 def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
@@ -164,26 +166,28 @@ def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
     format's "new" RLE) every scanline is coded on its own, so the scanlines of strips encoded apart and
     written in order under one header with the full resolution line are the file OpenCV writes for the
     whole map, byte for byte; OpenCV's encoder releases the GIL, so the strips run in parallel, and no
-    second full-size copy (the BGR map OpenCV wants) is ever made. The strips are written as they
-    complete, in order.
+    second full-size copy (the BGR map OpenCV wants) is ever made. Strips are encoded at most two per
+    worker ahead of the one being written, so the memory in flight stays a few strips.
     """
     h, w = rgb.shape[:2]
     strips = [(a, min(a + RGBE_STRIP_ROWS, h)) for a in range(0, h, RGBE_STRIP_ROWS)] or [(0, 0)]
     workers = max(1, min(os.cpu_count() or 1, 16, len(strips)))
-    with open(path, "wb") as f:
-        if workers == 1:
-            results = map(lambda ab: _rgbe_strip(rgb[ab[0]:ab[1]]), strips)
-            _write_rgbe_strips(f, results, h, w)
-        else:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                _write_rgbe_strips(f, pool.map(lambda ab: _rgbe_strip(rgb[ab[0]:ab[1]]), strips), h, w)
+    header = f"-Y {h} +X {w}\n".encode("ascii")
 
+    def write(f, strip: tuple[np.ndarray, int, int]) -> None:
+        enc, head_end, body = strip
+        if f.tell() == 0:
+            f.write(bytes(enc[:head_end]) + header)
+        f.write(memoryview(enc.reshape(-1))[body:])
 
-def _write_rgbe_strips(f, results, h: int, w: int) -> None:
-    for i, (head, body) in enumerate(results):
-        if i == 0:
-            f.write(head + f"-Y {h} +X {w}\n".encode("ascii"))
-        f.write(body)
+    with open(path, "wb") as f, ThreadPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        for a, b in strips:
+            pending.append(pool.submit(_rgbe_strip, rgb[a:b]))
+            if len(pending) > 2 * workers:
+                write(f, pending.popleft().result())
+        while pending:
+            write(f, pending.popleft().result())
 
 
 def stage_radiance(

@@ -417,6 +417,14 @@ def _state(dims: list[tuple[int, int]]) -> tuple[_Kernels, _Workspace]:
     return _kernels, ws
 
 
+def release_workspaces() -> None:
+    """Drop the device buffers kept for the next bracket of the same size (pyramid levels, bitmaps,
+    histograms and scores: about 3.5 bytes per pixel for five frames), for a process that aligns one
+    bracket and then needs the memory for the merge; the next call allocates them again."""
+    with _lock:
+        _workspaces.clear()
+
+
 class _Bracket:
     """One bracket on the device: statistics, grey pyramids, histograms, the bitmaps made so far.
 
