@@ -4,9 +4,9 @@ Every writer goes through a temporary file in the destination folder that is
 renamed into place (``os.replace``), so a crash or a full disk never leaves a
 partial file under the final name.
 
-* ``.exr``: scanline, lossless PIZ compression (wavelet + Huffman, the
-  format's choice for noisy photographic data: on a merged 12 MP half-float
-  map 35.8 MB in 0.42 s against ZIP's 42.0 MB in 1.02 s), half float by default
+* ``.exr``: scanline, lossless PIZ compression by default (wavelet + Huffman, the
+  format's choice for noisy photographic data; ``compression`` picks another of
+  :data:`EXR_COMPRESSIONS`), half float by default
   (``float32=True`` for full precision). Metadata goes into string attributes
   prefixed ``hdrcap:`` plus OpenEXR's standard ``owner``/``comments``.
   Reading opens the file with ``separate_channels=True`` (channels of
@@ -41,7 +41,7 @@ import math
 import os
 import tempfile
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -52,6 +52,21 @@ import OpenEXR
 FORMATS = (".exr", ".hdr", ".pfm")
 _HALF_MAX = 65504.0
 _HALF_MIN_NORMAL = 2.0**-14
+
+
+#: OpenEXR compressions by the names ``output.exr_compression`` takes (those this OpenEXR offers). The
+#: lossless ones: none, rle, zips, zip, piz, pxr24 (lossless on half float, 24-bit on float32), zstd,
+#: htj2k32; b44, b44a, dwaa and dwab are lossy (DWA: a DCT, for archives only looked at, not measured).
+EXR_COMPRESSIONS: dict[str, int] = {
+    name: getattr(OpenEXR, f"{const}_COMPRESSION")
+    for name, const in (("none", "NO"), ("rle", "RLE"), ("zips", "ZIPS"), ("zip", "ZIP"), ("piz", "PIZ"),
+                        ("pxr24", "PXR24"), ("zstd", "ZSTD"), ("htj2k32", "HTJ2K32"), ("b44", "B44"),
+                        ("b44a", "B44A"), ("dwaa", "DWAA"), ("dwab", "DWAB"))
+    if hasattr(OpenEXR, f"{const}_COMPRESSION")
+}
+#: PIZ (wavelet + Huffman): of the lossless choices the smallest file of a merged photograph and, after
+#: none and RLE (twice the size), the least CPU to write.
+DEFAULT_EXR_COMPRESSION = "piz"
 
 
 class RadianceFileError(Exception):
@@ -196,6 +211,7 @@ def stage_radiance(
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
     exr_attributes: Mapping[str, object] | None = None,
+    compression: str = DEFAULT_EXR_COMPRESSION,
 ) -> str:
     """Encode a radiance map into a temporary file beside ``path``; returns the temporary's name.
 
@@ -207,6 +223,8 @@ def stage_radiance(
     ext = path.suffix.lower()
     if ext not in FORMATS:
         raise RadianceFileError(f"{path}: unsupported output format '{ext}' (use .exr, .hdr or .pfm)")
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"EXR compression {compression!r}: use one of {', '.join(EXR_COMPRESSIONS)}")
     if radiance.ndim != 3 or radiance.shape[2] != 3:
         raise RadianceFileError(f"{path}: radiance must be H×W×3, got {radiance.shape}")
     if not path.parent.is_dir():
@@ -219,7 +237,7 @@ def stage_radiance(
         if ext == ".exr":
             use_half = not float32 and _fits_half(rgb)
             header: dict[str, object] = {
-                "compression": OpenEXR.PIZ_COMPRESSION,
+                "compression": EXR_COMPRESSIONS[compression],
                 "type": OpenEXR.scanlineimage,
             }
             for key, value in (metadata or {}).items():
@@ -246,6 +264,32 @@ def stage_radiance(
     finally:
         if tmp is not None:
             unlink_quietly(tmp)
+
+
+def write_staged_together(stagers: Sequence[tuple[str | os.PathLike[str], Callable[[], str]]]) -> list[Path]:
+    """Encode several outputs of one job at once, each on its own thread, then put them in place together.
+
+    ``stagers`` are ``(final path, function returning its staged temporary)`` (:func:`stage_radiance`,
+    :func:`capture.outputs.stage_preview`); the encoders (OpenEXR's and OpenCV's) release the GIL, so a
+    preview's JPEG is encoded while the radiance map is. All or nothing: when one fails the others'
+    temporaries are removed and the first failure (in the order given) is raised; else all are renamed
+    into place (:func:`commit_staged`). Returns the final paths, in order.
+    """
+    with ThreadPoolExecutor(max_workers=max(1, len(stagers))) as pool:
+        futures = [pool.submit(fn) for _, fn in stagers]
+        outcomes = []
+        for fut in futures:
+            try:
+                outcomes.append((fut.result(), None))
+            except BaseException as exc:  # noqa: BLE001 - collected, the first one re-raised below
+                outcomes.append((None, exc))
+    staged = [(tmp, Path(p)) for (tmp, _), (p, _) in zip(outcomes, stagers) if tmp is not None]
+    failure = next((exc for _, exc in outcomes if exc is not None), None)
+    if failure is not None:
+        discard_staged(staged)
+        raise failure
+    commit_staged(staged)
+    return [p for _, p in staged]
 
 
 def commit_staged(staged: Sequence[tuple[str, str | os.PathLike[str]]]) -> None:
@@ -275,8 +319,11 @@ def write_radiance(
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
     exr_attributes: Mapping[str, object] | None = None,
+    compression: str = DEFAULT_EXR_COMPRESSION,
 ) -> Path:
     """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+
+    ``compression`` names the EXR compression (:data:`EXR_COMPRESSIONS`, default PIZ); ignored for .hdr/.pfm.
 
     ``exr_attributes`` are standard OpenEXR header attributes written under
     their own names (e.g. ``whiteLuminance``: float, the luminance in cd/m² of
@@ -289,7 +336,8 @@ def write_radiance(
     :class:`RadianceFileError` naming ``path`` (the OSError, if any, as its cause); no file is left.
     """
     path = Path(path)
-    tmp = stage_radiance(path, radiance, metadata, float32=float32, exr_attributes=exr_attributes)
+    tmp = stage_radiance(path, radiance, metadata, float32=float32, exr_attributes=exr_attributes,
+                         compression=compression)
     commit_staged([(tmp, path)])
     return path
 

@@ -252,6 +252,12 @@ def test_config_errors_name_the_key(tmp_path, capsys):
         load_config(cfg, {"camera.uri": "sim://"})
     with pytest.raises(ConfigError, match=r"http\.token"):
         load_config(None, {"camera.uri": "sim://", "http.listen": "0.0.0.0:8080"})
+    cfg.write_text("[output]\nexr_compression = 'zip9'\n")
+    with pytest.raises(ConfigError, match=r"output\.exr_compression: must be one of .*'piz'"):
+        load_config(cfg, {"camera.uri": "sim://"})
+    cfg.write_text("[output]\nexr_compression = 'dwaa'\n")
+    assert load_config(cfg, {"camera.uri": "sim://"}).exr_compression == "dwaa"
+    assert load_config(None, {"camera.uri": "sim://"}).exr_compression == "piz"
     cfg.write_text("[output]\nformat = 'tiff'\n")
     code = main(["daemon", "--config", str(cfg), "--camera", CAM, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err

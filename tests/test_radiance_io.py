@@ -187,3 +187,40 @@ def test_rgbe_written_in_strips_is_opencvs_file_byte_for_byte(tmp_path, height):
     assert (tmp_path / "strips.hdr").read_bytes() == (tmp_path / "opencv.hdr").read_bytes()
     back, _ = read_radiance(tmp_path / "strips.hdr")
     assert np.all(np.abs(back - rgb) <= rgb.max(axis=2, keepdims=True) / 128)  # one exponent per pixel
+
+
+@pytest.mark.parametrize("name", ["none", "rle", "zips", "zip", "piz", "pxr24"])
+def test_lossless_exr_compressions_round_trip_exactly(tmp_path, name):
+    from capture.radiance_io import EXR_COMPRESSIONS
+    import OpenEXR
+
+    rad = _map()
+    path = write_radiance(tmp_path / "m.exr", rad, compression=name)
+    back, _ = read_radiance(path)
+    np.testing.assert_array_equal(back, rad.astype(np.float16).astype(np.float32))
+    with OpenEXR.File(str(path)) as f:
+        assert f.header()["compression"] == EXR_COMPRESSIONS[name]
+
+
+def test_unknown_exr_compression_is_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(ValueError, match="'zip9'"):
+        write_radiance(tmp_path / "m.exr", _map(), compression="zip9")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_outputs_staged_together_are_all_or_nothing(tmp_path):
+    """Both outputs appear, or neither does and no temporary is left, whichever of them fails."""
+    from capture.outputs import stage_preview
+    from capture.radiance_io import stage_radiance, write_staged_together
+
+    rad, prev = _map(), np.full((6, 5, 3), 128, np.uint8)
+    exr, jpg = tmp_path / "m.exr", tmp_path / "m.jpg"
+    done = write_staged_together([(exr, lambda: stage_radiance(exr, rad)), (jpg, lambda: stage_preview(jpg, prev))])
+    assert done == [exr, jpg] and exr.is_file() and jpg.is_file()
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    bad_preview = np.zeros((6, 5), np.uint8)  # not H×W×3: stage_preview refuses it
+    with pytest.raises(RadianceFileError, match="preview must be"):
+        write_staged_together([(exr, lambda: stage_radiance(exr, rad * 2)), (jpg, lambda: stage_preview(jpg, bad_preview))])
+    with pytest.raises(RadianceFileError, match="radiance must be"):
+        write_staged_together([(exr, lambda: stage_radiance(exr, rad[..., 0])), (jpg, lambda: stage_preview(jpg, prev))])
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before  # old files kept, nothing left over

@@ -32,6 +32,7 @@ from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 
 from ..bracket import parse_exposure_time
 from ..pipeline import EXPOSURE_SOURCES
+from ..radiance_io import DEFAULT_EXR_COMPRESSION, EXR_COMPRESSIONS
 from ..errors import UserError
 
 __all__ = ["ConfigError", "DaemonConfig", "Window", "load_config", "parse_listen", "DEFAULT_LISTEN"]
@@ -81,6 +82,7 @@ class DaemonConfig:
     # [output]
     out_dir: Path = Path("out")
     fmt: str = ".exr"
+    exr_compression: str = DEFAULT_EXR_COMPRESSION  # capture.radiance_io.EXR_COMPRESSIONS
     save_frames: bool = False
     preview_quality: int = 92
     units: str = "relative"  # relative | cd/m2 (the stored absolute scale; exr only)
@@ -299,6 +301,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, Callable[[Any], Any]]]] = {
     "output": {
         "dir": ("out_dir", _path),
         "format": ("fmt", _format),
+        "exr_compression": ("exr_compression", _choice(*EXR_COMPRESSIONS)),
         "save_frames": ("save_frames", _bool),
         "preview_quality": ("preview_quality", _int(1, 100)),
         "units": ("units", _choice("relative", "cd/m2")),

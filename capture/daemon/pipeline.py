@@ -93,9 +93,10 @@ from merge_cl.tonemap import tonemap
 
 from ..bracket import plan_bracket, true_time_for_nominal
 from ..camera import BadFrame, CameraDisconnected, CameraError, CameraTimeout, Frame
-from ..outputs import BracketPaths, bracket_paths, write_preview
+from ..outputs import BracketPaths, bracket_paths, stage_preview
 from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
-from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
+from ..radiance_io import (RadianceFileError, atomic_temp, stage_radiance, unlink_quietly,
+                           write_staged_together)
 from .autobracket import plan_auto_bracket
 from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_curve
 from .catalog import Catalog, CatalogError
@@ -766,11 +767,13 @@ class Pipeline:
                 extra, exr_attributes = self.corrections.metadata()
                 meta.update(extra)
             check_write(paths.radiance)
-            write_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes)
-            written.append(paths.radiance)
             check_write(paths.preview)
-            write_preview(paths.preview, job.preview, self.cfg.preview_quality)
-            written.append(paths.preview)
+            # the preview's JPEG is encoded while the radiance map is; both renamed into place together
+            written += write_staged_together([
+                (paths.radiance, lambda: stage_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes,
+                                                        compression=self.cfg.exr_compression)),
+                (paths.preview, lambda: stage_preview(paths.preview, job.preview, self.cfg.preview_quality)),
+            ])
             if self.cfg.save_frames:
                 for i, f in enumerate(job.frames):
                     p = paths.radiance.with_name(f"{paths.radiance.stem}_f{i}.png")
