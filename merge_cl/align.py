@@ -417,6 +417,16 @@ def _state(dims: list[tuple[int, int]]) -> tuple[_Kernels, _Workspace]:
     return _kernels, ws
 
 
+def prepare() -> None:
+    """Start the OpenCL runtime and load the programs :func:`align_mtb` always uses, ahead of the first
+    bracket: a command calls it on a thread while it decodes the frames (the build and PoCL's cache load
+    release the GIL), so the first alignment does not wait for them."""
+    global _kernels
+    with _lock:
+        if _kernels is None:
+            _kernels = _Kernels()
+
+
 def release_workspaces() -> None:
     """Drop the device buffers kept for the next bracket of the same size (pyramid levels, bitmaps,
     histograms and scores: about 3.5 bytes per pixel for five frames), for a process that aligns one

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import threading
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -128,6 +129,17 @@ def _stored_noise(args: argparse.Namespace, frames):
     return NoiseModel(**stored.value), f"store:{path}#{stored.id}"
 
 
+def _prepare_alignment() -> None:
+    """:func:`merge_cl.align.prepare`, errors left to the alignment itself (which reports them on the
+    command's thread: no OpenCL device, a failed build)."""
+    from merge_cl.align import prepare
+
+    try:
+        prepare()
+    except Exception:  # noqa: BLE001 - raised again, and reported, where the alignment runs
+        pass
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -143,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     parsed_times = _parse_times(args.times)
     inv = read_curve_option(args.curve).inverse if args.curve else None
+    if not args.no_align:  # the alignment's programs loaded while the frames decode
+        threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare", daemon=True).start()
     frames = read_bracket_files(args.frames)
     mark("decode")
     times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
