@@ -155,8 +155,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     parsed_times = _parse_times(args.times)
     inv = read_curve_option(args.curve).inverse if args.curve else None
-    if not args.no_align:  # the alignment's programs loaded while the frames decode
-        threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare", daemon=True).start()
+    if not args.no_align:  # the alignment's programs loaded while the frames decode (joined at exit, so a
+        # bad frame's error never leaves the process while OpenCL is mid-build)
+        threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare").start()
     frames = read_bracket_files(args.frames)
     mark("decode")
     times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
