@@ -18,7 +18,7 @@ import numpy as np
 
 from calib.camera_calibration import CameraCalibration
 from calib.vignetting import VignettingModel, correct_vignetting
-from merge_cl.align import AlignResult, align_mtb
+from merge_cl.align import AlignResult, align_mtb, release_workspaces
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
@@ -27,6 +27,7 @@ from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
 from .file_schema import bracket_attributes
+from .phases import mark
 
 log = logging.getLogger("hdrcap.pipeline")
 
@@ -353,11 +354,15 @@ def process_bracket(
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
     alignment, offsets, ref = aligned if aligned is not None else align_frames(frames, times, align, reference)
+    if aligned is None:
+        release_workspaces()  # one bracket per call: their memory serves the merge (the daemon keeps its own)
+    mark("align")
     inv, source, fresh = _curve(frames, times, inverse_response, calibration, state, jpeg, offsets)
     check, times_used, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
                                                recalibrate=fresh, warn=warn, jpeg=jpeg)
     if fresh and state is not None:
         state.inverse_response = inv  # re-solved with the measured times when exposure_source = "pixels"
+    mark("curve and exposure check")
     merged, merge_offsets, reg, fallback = _register(frames, times_used, inv, offsets, ref, registration)
     result = _merge(merged, times_used, inv, merge_offsets, weighting, deghost, noise, calibration, state, out)
     radiance = result.radiance
@@ -366,13 +371,17 @@ def process_bracket(
         calibration.apply_corrections(radiance)
     if flat_field is not None:
         radiance = correct_vignetting(radiance, flat_field)
+    mark("merge")
+    shown = tonemap(radiance, tonemap_operator) if preview else None
+    if preview:
+        mark("preview tone map")
     return BracketResult(
         radiance=radiance,
         clipped=result.clipped,
         alignment=alignment,
         inverse_response=inv,
         curve_source=source,
-        preview=tonemap(radiance, tonemap_operator) if preview else None,
+        preview=shown,
         merge_kernel_s=result.kernel_s,
         ghost=result.ghost,
         exposure_check=check,

@@ -4,9 +4,9 @@ Every writer goes through a temporary file in the destination folder that is
 renamed into place (``os.replace``), so a crash or a full disk never leaves a
 partial file under the final name.
 
-* ``.exr``: scanline, lossless PIZ compression (wavelet + Huffman, the
-  format's choice for noisy photographic data: on a merged 12 MP half-float
-  map 35.8 MB in 0.42 s against ZIP's 42.0 MB in 1.02 s), half float by default
+* ``.exr``: scanline, lossless PIZ compression by default (wavelet + Huffman, the
+  format's choice for noisy photographic data; ``compression`` picks another of
+  :data:`EXR_COMPRESSIONS`), half float by default
   (``float32=True`` for full precision). Metadata goes into string attributes
   prefixed ``hdrcap:`` plus OpenEXR's standard ``owner``/``comments``.
   Reading opens the file with ``separate_channels=True`` (channels of
@@ -17,7 +17,7 @@ partial file under the final name.
   error: the Python binding does not decode them and no reference file from
   the library's own writer was at hand to check a conversion against.
 * ``.hdr``: Radiance RGBE (Ward, "Real Pixels", Graphics Gems II 1991), run-length
-  encoded by OpenCV; RGBE keeps 8-bit mantissas, about 1 % relative precision.
+  encoded by OpenCV, in strips of rows on a thread per core (:func:`write_rgbe`); RGBE keeps 8-bit mantissas, about 1 % relative precision.
   OpenCV decodes the pixels but ignores the header's ``EXPOSURE=`` and
   ``COLORCORR=`` lines; the reader parses the header text (up to the blank
   line before the resolution string) and divides by them, as the Radiance
@@ -40,7 +40,8 @@ from __future__ import annotations
 import math
 import os
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -51,6 +52,21 @@ import OpenEXR
 FORMATS = (".exr", ".hdr", ".pfm")
 _HALF_MAX = 65504.0
 _HALF_MIN_NORMAL = 2.0**-14
+
+
+#: OpenEXR compressions by the names ``output.exr_compression`` takes (those this OpenEXR offers). The
+#: lossless ones: none, rle, zips, zip, piz, pxr24 (lossless on half float, 24-bit on float32), zstd,
+#: htj2k32; b44, b44a, dwaa and dwab are lossy (DWA: a DCT, for archives only looked at, not measured).
+EXR_COMPRESSIONS: dict[str, int] = {
+    name: getattr(OpenEXR, f"{const}_COMPRESSION")
+    for name, const in (("none", "NO"), ("rle", "RLE"), ("zips", "ZIPS"), ("zip", "ZIP"), ("piz", "PIZ"),
+                        ("pxr24", "PXR24"), ("zstd", "ZSTD"), ("htj2k32", "HTJ2K32"), ("b44", "B44"),
+                        ("b44a", "B44A"), ("dwaa", "DWAA"), ("dwab", "DWAB"))
+    if hasattr(OpenEXR, f"{const}_COMPRESSION")
+}
+#: PIZ (wavelet + Huffman): of the lossless choices the smallest file of a merged photograph and, after
+#: none and RLE (twice the size), the least CPU to write.
+DEFAULT_EXR_COMPRESSION = "piz"
 
 
 class RadianceFileError(Exception):
@@ -138,12 +154,64 @@ def _fits_half(rgb: np.ndarray) -> bool:
     return tiny <= 0.01 * positive
 
 
+#: Rows per strip of :func:`write_rgbe`: enough work per call to keep every core busy, small enough that
+#: the strips in flight (a BGR copy and its encoding each) cost a few MB, not a second map.
+RGBE_STRIP_ROWS = 128
+
+
+def _rgbe_strip(rgb: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """OpenCV's RGBE encoding of some rows: (the encoded bytes, end of the header before the resolution
+    line, start of the run-length encoded scanlines after it)."""
+    ok, enc = cv2.imencode(".hdr", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("OpenCV could not encode the .hdr file")
+    head = bytes(enc[:4096])
+    head_end = head.find(b"\n\n")
+    body = head.find(b"\n", head_end + 2) + 1  # after "-Y H +X W"
+    if head_end < 0 or body <= 0:
+        raise ValueError("OpenCV's .hdr encoding has no resolution line")
+    return enc, head_end + 2, body
+
+
+def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
+    """Write an H×W×3 float32 RGB map as Radiance RGBE (``.hdr``), encoded by OpenCV in strips of rows
+    on a thread per core.
+
+    In the format's run-length encoding (Ward, "Real Pixels", Graphics Gems II 1991; the Radiance file
+    format's "new" RLE) every scanline is coded on its own, so the scanlines of strips encoded apart and
+    written in order under one header with the full resolution line are the file OpenCV writes for the
+    whole map, byte for byte; OpenCV's encoder releases the GIL, so the strips run in parallel, and no
+    second full-size copy (the BGR map OpenCV wants) is ever made. Strips are encoded at most two per
+    worker ahead of the one being written, so the memory in flight stays a few strips.
+    """
+    h, w = rgb.shape[:2]
+    strips = [(a, min(a + RGBE_STRIP_ROWS, h)) for a in range(0, h, RGBE_STRIP_ROWS)] or [(0, 0)]
+    workers = max(1, min(os.cpu_count() or 1, 16, len(strips)))
+    header = f"-Y {h} +X {w}\n".encode("ascii")
+
+    def write(f, strip: tuple[np.ndarray, int, int]) -> None:
+        enc, head_end, body = strip
+        if f.tell() == 0:
+            f.write(bytes(enc[:head_end]) + header)
+        f.write(memoryview(enc.reshape(-1))[body:])
+
+    with open(path, "wb") as f, ThreadPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        for a, b in strips:
+            pending.append(pool.submit(_rgbe_strip, rgb[a:b]))
+            if len(pending) > 2 * workers:
+                write(f, pending.popleft().result())
+        while pending:
+            write(f, pending.popleft().result())
+
+
 def stage_radiance(
     path: str | os.PathLike[str],
     radiance: np.ndarray,
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
     exr_attributes: Mapping[str, object] | None = None,
+    compression: str = DEFAULT_EXR_COMPRESSION,
 ) -> str:
     """Encode a radiance map into a temporary file beside ``path``; returns the temporary's name.
 
@@ -155,6 +223,8 @@ def stage_radiance(
     ext = path.suffix.lower()
     if ext not in FORMATS:
         raise RadianceFileError(f"{path}: unsupported output format '{ext}' (use .exr, .hdr or .pfm)")
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"EXR compression {compression!r}: use one of {', '.join(EXR_COMPRESSIONS)}")
     if radiance.ndim != 3 or radiance.shape[2] != 3:
         raise RadianceFileError(f"{path}: radiance must be H×W×3, got {radiance.shape}")
     if not path.parent.is_dir():
@@ -167,7 +237,7 @@ def stage_radiance(
         if ext == ".exr":
             use_half = not float32 and _fits_half(rgb)
             header: dict[str, object] = {
-                "compression": OpenEXR.PIZ_COMPRESSION,
+                "compression": EXR_COMPRESSIONS[compression],
                 "type": OpenEXR.scanlineimage,
             }
             for key, value in (metadata or {}).items():
@@ -177,6 +247,8 @@ def stage_radiance(
             pixels = _to_half(rgb) if use_half else rgb
             with OpenEXR.File(header, {"RGB": pixels}) as f:
                 f.write(tmp)
+        elif ext == ".hdr":
+            write_rgbe(tmp, rgb)
         else:
             bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
             if not cv2.imwrite(tmp, bgr):
@@ -192,6 +264,32 @@ def stage_radiance(
     finally:
         if tmp is not None:
             unlink_quietly(tmp)
+
+
+def write_staged_together(stagers: Sequence[tuple[str | os.PathLike[str], Callable[[], str]]]) -> list[Path]:
+    """Encode several outputs of one job at once, each on its own thread, then put them in place together.
+
+    ``stagers`` are ``(final path, function returning its staged temporary)`` (:func:`stage_radiance`,
+    :func:`capture.outputs.stage_preview`); the encoders (OpenEXR's and OpenCV's) release the GIL, so a
+    preview's JPEG is encoded while the radiance map is. All or nothing: when one fails the others'
+    temporaries are removed and the first failure (in the order given) is raised; else all are renamed
+    into place (:func:`commit_staged`). Returns the final paths, in order.
+    """
+    with ThreadPoolExecutor(max_workers=max(1, len(stagers))) as pool:
+        futures = [pool.submit(fn) for _, fn in stagers]
+        outcomes = []
+        for fut in futures:
+            try:
+                outcomes.append((fut.result(), None))
+            except BaseException as exc:  # noqa: BLE001 - collected, the first one re-raised below
+                outcomes.append((None, exc))
+    staged = [(tmp, Path(p)) for (tmp, _), (p, _) in zip(outcomes, stagers) if tmp is not None]
+    failure = next((exc for _, exc in outcomes if exc is not None), None)
+    if failure is not None:
+        discard_staged(staged)
+        raise failure
+    commit_staged(staged)
+    return [p for _, p in staged]
 
 
 def commit_staged(staged: Sequence[tuple[str, str | os.PathLike[str]]]) -> None:
@@ -221,8 +319,11 @@ def write_radiance(
     metadata: Mapping[str, object] | None = None,
     float32: bool = False,
     exr_attributes: Mapping[str, object] | None = None,
+    compression: str = DEFAULT_EXR_COMPRESSION,
 ) -> Path:
     """Write an H×W×3 linear RGB radiance map atomically; the extension picks the format.
+
+    ``compression`` names the EXR compression (:data:`EXR_COMPRESSIONS`, default PIZ); ignored for .hdr/.pfm.
 
     ``exr_attributes`` are standard OpenEXR header attributes written under
     their own names (e.g. ``whiteLuminance``: float, the luminance in cd/m² of
@@ -235,7 +336,8 @@ def write_radiance(
     :class:`RadianceFileError` naming ``path`` (the OSError, if any, as its cause); no file is left.
     """
     path = Path(path)
-    tmp = stage_radiance(path, radiance, metadata, float32=float32, exr_attributes=exr_attributes)
+    tmp = stage_radiance(path, radiance, metadata, float32=float32, exr_attributes=exr_attributes,
+                         compression=compression)
     commit_staged([(tmp, path)])
     return path
 

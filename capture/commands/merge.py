@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import EXIT_OK, UserError
+from ..phases import mark
 from .options import (camera_key, frame_times, frames_camera_key, parse_times, read_curve_option, settings_from,
                       store_path)
 
@@ -99,6 +101,17 @@ def _log_result(frames, result, curve: str) -> None:
         log.warning("%s", line)
 
 
+def _prepare_alignment() -> None:
+    """:func:`merge_cl.align.prepare`, errors left to the alignment itself (which reports them on the
+    command's thread: no OpenCL device, a failed build)."""
+    from merge_cl.align import prepare
+
+    try:
+        prepare()
+    except Exception:  # noqa: BLE001 - raised again, and reported, where the alignment runs
+        pass
+
+
 def _write(args: argparse.Namespace, out: Path, preview_path: Path | None, result, meta, standard) -> None:
     """Both files encoded under temporary names first and renamed together: a failure leaves neither."""
     from ..outputs import stage_preview
@@ -108,12 +121,15 @@ def _write(args: argparse.Namespace, out: Path, preview_path: Path | None, resul
     try:
         staged.append((stage_radiance(out, result.radiance, meta, float32=args.float32, exr_attributes=standard),
                        out))
+        mark(f"encode {out.suffix.lower()}")
         if preview_path is not None and result.preview is not None:
             staged.append((stage_preview(preview_path, result.preview), preview_path))
+            mark("encode preview")
     except BaseException:
         discard_staged(staged)
         raise
     commit_staged(staged)
+    mark("commit")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,12 +146,17 @@ def run(args: argparse.Namespace) -> int:
     _check_args(args)
     parsed_times = parse_times(args.times)
     inv = read_curve_option(args.curve).inverse if args.curve else None
+    if not args.no_align:  # the alignment's programs loaded while the frames decode (joined at exit, so a
+        # bad frame's error never leaves the process while OpenCL is mid-build)
+        threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare").start()
     frames = read_bracket_files(args.frames)
+    mark("decode")
     times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
                         source="--times" if parsed_times is not None else "EXIF")
     if args.reference is not None and not 0 <= args.reference < len(frames):
         raise UserError(f"--reference {args.reference}: must be between 0 and {len(frames) - 1}")
     calibration = _calibration(args, frames, inv is not None)
+    mark("calibration store")
     exposure_lines: list[str] = []  # the check's lines: printed below, by file name, once
     try:
         result = process_bracket(

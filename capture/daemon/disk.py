@@ -25,8 +25,9 @@ import numpy as np
 
 from merge_cl.merge import CLIPPED_HIGH
 
-from ..outputs import BracketPaths, bracket_paths, write_preview
-from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
+from ..outputs import BracketPaths, bracket_paths, stage_preview
+from ..radiance_io import (RadianceFileError, atomic_temp, stage_radiance, unlink_quietly,
+                           write_staged_together)
 from .faults import check_write
 from .job import Job
 from .logs import event
@@ -95,11 +96,14 @@ class DiskStage:
                 captured_at=job.captured_at.isoformat(),
                 exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames])
             check_write(paths.radiance)
-            write_radiance(paths.radiance, job.radiance, meta, exr_attributes=exr_attributes)
-            written.append(paths.radiance)
             check_write(paths.preview)
-            write_preview(paths.preview, job.preview, self.cfg.preview_quality)
-            written.append(paths.preview)
+            # the preview's JPEG is encoded while the radiance map is; both renamed into place together
+            written += write_staged_together([
+                (paths.radiance, lambda: stage_radiance(paths.radiance, job.radiance, meta,
+                                                        exr_attributes=exr_attributes,
+                                                        compression=self.cfg.exr_compression)),
+                (paths.preview, lambda: stage_preview(paths.preview, job.preview, self.cfg.preview_quality)),
+            ])
             if self.cfg.save_frames:
                 for i, f in enumerate(job.frames):
                     p = paths.radiance.with_name(f"{paths.radiance.stem}_f{i}.png")
