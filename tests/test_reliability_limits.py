@@ -96,7 +96,10 @@ def test_a_small_file_that_decodes_large_is_refused_by_the_limit_before_decoding
     paths = [tmp_path / f"f{i}.png" for i in range(3)]
     for p in paths:
         p.write_bytes(big)
-    code, err, peak_mb = _cli(*_argv("merge", paths, tmp_path), env={"HDRCAP_MAX_PIXELS": "1000000"},
+    # --no-align: the default merge loads the alignment's OpenCL programs on a thread while the frames
+    # decode, and that start-up alone is as large as two decoded frames; without it the refusal's peak is
+    # the interpreter's, far below one decoded frame's 36 MB
+    code, err, peak_mb = _cli(*_argv("merge", paths, tmp_path), "--no-align", env={"HDRCAP_MAX_PIXELS": "1000000"},
                               rss_file=tmp_path / "rss")
     assert code != 0 and "4000×3000" in err and "12.0 MP" in err and "Traceback" not in err, err
     _, _, decoded_mb = _cli("align", paths[0], paths[0], rss_file=tmp_path / "rss")  # the same frames, decoded

@@ -103,7 +103,7 @@ def _adopt(catalog: Catalog, radiance: Path, files: dict[str, list[Path]]) -> bo
     frames = [str(p) for p in sorted(files.get("frame", []))]
     try:
         catalog.add({"captured_at": when.isoformat(), "camera": meta.get("camera") or "unknown",
-                     "status": "written", "reason": "adopted", "nominal_s": _times(meta, "nominal_exposure_times_s"),
+                     "status": "written", "reason": "adopted", "nominal_s": _times(meta, "exposure_times_nominal_s"),
                      "true_s": _times(meta, "exposure_times_s"), "radiance_path": str(radiance),
                      "preview_path": str(preview) if preview is not None else None, "frame_paths": frames,
                      "error": None})
