@@ -20,6 +20,11 @@ METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 SAMPLINGS = ("bracket", "pairs")
 
 
+def default_sampling(jpeg: bool) -> str:
+    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given."""
+    return "pairs" if jpeg else "bracket"
+
+
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
     """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
@@ -234,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
     # JPEG frames: pairs (the whole bracket's histograms are wrong at the top of the curve there); lossless
     # frames: the correspondence-free bracket histograms (bench/NOTES.md item 43)
-    sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
+    sampling = args.sampling or default_sampling(bool(args.from_files) and all(f.jpeg for f in frames))
     try:
         try:
             curve = solve(args.method, pixels, times, mask, sampling)

@@ -1,0 +1,182 @@
+"""hdrcap's solvers and merge against OpenCV on the robustness family (``bench/family_cases.py``).
+
+Per pipeline and half of the family (A: the cases defaults are chosen on, B: the others), the worst case,
+90th percentile and median of
+
+* the curve error: stops RMS over codes 10..245 against the true inverse response, one scale per channel;
+* the self-calibrated, aligned merge against the true radiance: RMS and 99th percentile of the log2 error,
+  one scale per channel, over the pixels some frame saw between codes 5 and 250 (from the truth), inside a
+  border of the case's largest shift; ``bad`` counts the cases whose map has a 0, NaN or Inf pixel;
+
+and ``fail`` the cases where the solver refused the bracket, ``>cv`` those whose merge is worse than
+OpenCV's Debevec pipeline (AlignMTB + CalibrateDebevec + MergeDebevec) on the same case. Phone-processed
+cases (no single global response) are reported in their own rows and are not part of the targets.
+
+Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pairs on the MTB offsets),
+``default`` (what ``hdrcap merge`` recovers for the bracket, and ``hdrcap calibrate --from``'s Robertson),
+``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), OpenCV's Debevec and Robertson.
+
+    .venv/bin/python bench/family.py [--half A|B] [--cases 0,3,9] [--pipelines debevec/bracket,...] [--csv F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from bench.family_cases import FamilyCase, case_indices, curve_error, make_case  # noqa: E402
+from capture.pipeline import align_frames  # noqa: E402
+from merge_cl.merge import merge_debevec  # noqa: E402
+from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
+
+PIPELINES = ("default/debevec", "default/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
+             "robertson/pairs", "mitsunaga-nayar", "true curve", "opencv/debevec", "opencv/robertson")
+
+
+def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
+    """The inverse response pipeline ``name`` recovers from the case's frames (ValueError if it refuses)."""
+    from calib.debevec import calibrate_debevec
+    from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
+    from calib.robertson import calibrate_robertson
+    from capture.commands.calibrate import default_sampling, solve
+    from capture.pipeline import recover_response
+
+    frames, times = case.frames, case.times_s
+    if name == "true curve":
+        return case.inverse_response
+    if name == "default/debevec":
+        return recover_response(frames, times, case.jpeg, mtb_offsets)
+    if name == "default/robertson":
+        return solve("robertson", frames, times, None, default_sampling(case.jpeg)).inverse
+    if name == "mitsunaga-nayar":
+        return calibrate_mitsunaga_nayar(frames, times).inverse
+    solver, sampling = name.split("/")
+    fn = calibrate_debevec if solver == "debevec" else calibrate_robertson
+    if sampling == "bracket":
+        return fn(frames, times).inverse
+    return fn(frames, times, sampling="pairs", offsets=mtb_offsets).inverse
+
+
+def opencv_pipeline(case: FamilyCase, solver: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """OpenCV end to end: AlignMTB to the middle frame, CalibrateX, MergeDebevec. (radiance, 3×256, ref)."""
+    bgr = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in case.frames]
+    ref = len(bgr) // 2
+    mtb = cv2.createAlignMTB()
+    grey = [cv2.cvtColor(b, cv2.COLOR_BGR2GRAY) for b in bgr]
+    aligned = [mtb.shiftMat(b, np.array(mtb.calculateShift(grey[ref], g))) for b, g in zip(bgr, grey)]
+    t = np.asarray(case.times_s, np.float32)
+    cal = cv2.createCalibrateDebevec() if solver == "debevec" else cv2.createCalibrateRobertson()
+    resp = cal.process(aligned, t)
+    rad = cv2.createMergeDebevec().process(aligned, t, resp)
+    inv = resp.reshape(256, 3)[:, ::-1].T.astype(np.float64)
+    return cv2.cvtColor(rad, cv2.COLOR_BGR2RGB), np.maximum(inv, 1e-12), ref
+
+
+def merge_errors(rad: np.ndarray, case: FamilyCase, ref: int) -> tuple[float, float, bool]:
+    """(RMS, 99th percentile of |log2 error|, any 0/NaN/Inf pixel) of a map in frame ``ref``'s coordinates."""
+    truth = case.radiance_at(ref)
+    mask = seen_mask(truth, case.times_s, case.inverse_response, 5, 250)
+    b = max(abs(v) for s in case.shifts for v in s) + 2
+    inner = np.zeros(mask.shape[:2], bool)
+    inner[b:-b, b:-b] = True
+    mask &= inner[..., None]
+    bad = bool((~np.isfinite(rad) | (rad <= 0)).any())
+    e = log2_errors_after_scale(np.where(np.isfinite(rad) & (rad > 0), rad, 1e-30), truth, mask)
+    return rms(e), float(np.percentile(np.abs(e), 99)), bad
+
+
+def run_case(case: FamilyCase, pipelines) -> list[dict]:
+    """One row per pipeline: curve error, merge RMS / p99 / bad, or the refusal."""
+    _, offsets, ref = align_frames(case.frames, case.times_s)
+    mtb = offsets  # relative to the reference: pair sampling needs only the frames' relative shifts
+    rows = []
+    for name in pipelines:
+        row = dict(case=case.index, half=case.half, phone=case.phone, pipeline=name, label=case.label)
+        try:
+            if name.startswith("opencv/"):
+                rad, inv, r = opencv_pipeline(case, name.split("/")[1])
+            else:
+                inv = hdrcap_curve(name, case, mtb)
+                rad, r = merge_debevec(case.frames, case.times_s, inv, offsets).radiance, ref
+        except ValueError as exc:
+            row.update(error=" ".join(str(exc).split())[:120])
+            rows.append(row)
+            continue
+        m_rms, m_p99, bad = merge_errors(rad, case, r)
+        row.update(curve=curve_error(inv, case.inverse_response), merge_rms=m_rms, merge_p99=m_p99, bad=bad)
+        rows.append(row)
+    return rows
+
+
+def _q(values, q):
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def summarise(rows: list[dict], half: str, phone: bool) -> None:
+    sel = [r for r in rows if r["half"] == half and r["phone"] == phone]
+    if not sel:
+        return
+    cv = {r["case"]: r.get("merge_rms") for r in sel if r["pipeline"] == "opencv/debevec"}
+    kind = "phone-processed" if phone else "global-response"
+    n = len({r["case"] for r in sel})
+    print(f"\nhalf {half}, {kind} cases ({n}); curve: stops RMS 10..245; merge: stops, RMS and p99")
+    print("| pipeline | curve worst | p90 | median | merge RMS worst | p90 | median | p99 worst | bad | fail | >cv |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for name in dict.fromkeys(r["pipeline"] for r in sel):
+        ok = [r for r in sel if r["pipeline"] == name and "error" not in r]
+        fail = sum(1 for r in sel if r["pipeline"] == name and "error" in r)
+        c = [r["curve"] for r in ok]
+        m = [r["merge_rms"] for r in ok]
+        p = [r["merge_p99"] for r in ok]
+        worse = sum(1 for r in ok if cv.get(r["case"]) is not None and r["merge_rms"] > cv[r["case"]])
+        print(f"| {name} | {max(c, default=np.nan):.3f} | {_q(c, 90):.3f} | {_q(c, 50):.3f} | "
+              f"{max(m, default=np.nan):.3f} | {_q(m, 90):.3f} | {_q(m, 50):.3f} | {max(p, default=np.nan):.3f} | "
+              f"{sum(r['bad'] for r in ok)} | {fail} | {worse} |")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--half", choices=("A", "B"), default=None)
+    ap.add_argument("--cases", default=None, help="comma-separated case indices")
+    ap.add_argument("--pipelines", default=",".join(PIPELINES))
+    ap.add_argument("--csv", default=None, help="write every row to this CSV file")
+    ap.add_argument("--worst", type=int, default=5, help="list the N worst cases of the default Debevec")
+    args = ap.parse_args(argv)
+    idx = [int(v) for v in args.cases.split(",")] if args.cases else case_indices(args.half)
+    pipelines = args.pipelines.split(",")
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    for i in idx:
+        rows += run_case(make_case(i), pipelines)
+    print(f"{len(idx)} cases, {time.perf_counter() - t0:.0f} s")
+    for half in ("A", "B"):
+        for phone in (False, True):
+            summarise(rows, half, phone)
+    key = pipelines[0]
+    ranked = sorted((r for r in rows if r["pipeline"] == key and "error" not in r), key=lambda r: -r["curve"])
+    print(f"\nworst cases of {key} (curve, merge RMS):")
+    for r in ranked[: args.worst]:
+        print(f"  #{r['case']} {r['curve']:.3f} {r['merge_rms']:.3f}  {r['label']}")
+    for r in rows:
+        if "error" in r:
+            print(f"  refused: #{r['case']} {r['pipeline']}: {r['error']}")
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["case", "half", "phone", "pipeline", "curve", "merge_rms",
+                                              "merge_p99", "bad", "error", "label"])
+            w.writeheader()
+            w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
