@@ -28,6 +28,7 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.orientation import EXIF_ORIENTATION, ORIENTATION_NAMES, apply_orientation, orientation_of
 from capture.raw import RawDecodeError, decode_raw, is_raw_path
 
 EXIF_IFD = 0x8769
@@ -242,6 +243,7 @@ class FileFrame:
     f_number: float | None = None
     grey: bool = False  # the file holds one grey channel (replicated to RGB in ``pixels``)
     jpeg: bool = False  # lossy JPEG coding (blur and ringing around clipped areas: calib.sampling.sample_pairs)
+    orientation: int = 1  # EXIF orientation, already applied to ``pixels`` (capture.orientation)
 
 
 def _exif(path: Path) -> dict[str, object]:
@@ -276,6 +278,7 @@ def _exif(path: Path) -> dict[str, object]:
         "make": text(ex.get(TIFF_MAKE)),
         "model": text(ex.get(TIFF_MODEL)),
         "serial": text(sub.get(EXIF_BODY_SERIAL)),
+        "orientation": orientation_of(ex.get(EXIF_ORIENTATION)),
     }
 
 
@@ -314,9 +317,10 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     else:
         raise FrameReadError(f"{path}: {img.shape[2]} channels; expected grey, RGB or RGBA")
     ex = _exif(path)
+    orientation = int(ex.get("orientation", 1))  # type: ignore[call-overload]
     return FileFrame(
         path=path,
-        pixels=np.ascontiguousarray(rgb),
+        pixels=apply_orientation(rgb, orientation),
         exif_exposure_s=ex.get("exposure"),  # type: ignore[arg-type]
         make=ex.get("make"),  # type: ignore[arg-type]
         model=ex.get("model"),  # type: ignore[arg-type]
@@ -325,6 +329,7 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         f_number=ex.get("fnumber"),  # type: ignore[arg-type]
         grey=grey,
         jpeg=jpeg,
+        orientation=orientation,
     )
 
 
@@ -365,6 +370,7 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
             f"{odd.path}: {'greyscale' if odd.grey else 'colour'}, but {other.path.name} is "
             f"{'greyscale' if other.grey else 'colour'}; all frames of a bracket must have the same channels"
         )
+    check_orientations(frames)
     for f in frames[1:]:
         if f.pixels.shape != first.pixels.shape:
             h0, w0 = first.pixels.shape[:2]
@@ -376,6 +382,22 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
                 f"{first.pixels.dtype.itemsize * 8}-bit; all frames must have one bit depth"
             )
     return frames
+
+
+def check_orientations(frames: Sequence[FileFrame]) -> None:
+    """Refuse a bracket whose frames carry different EXIF orientations (one-line FrameReadError naming a frame).
+
+    Each frame is already turned as its own tag says, so their pixels would line up; but a bracket shot
+    from one position has one orientation, and frames that disagree were turned by different hands (an
+    editor that rewrote some files): which way the scene is up is then a guess.
+    """
+    first = frames[0]
+    for f in frames[1:]:
+        if f.orientation != first.orientation:
+            raise FrameReadError(
+                f"{f.path}: EXIF orientation {f.orientation} ({ORIENTATION_NAMES[f.orientation]}), but "
+                f"{first.path.name} has {first.orientation} ({ORIENTATION_NAMES[first.orientation]}); "
+                "all frames of a bracket must share one orientation")
 
 
 #: Exposure times a float32 merge can take (seconds): the merge divides relative exposures (which a

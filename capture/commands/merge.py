@@ -131,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..frames import check_times, read_bracket_files
+    from ..orientation import ORIENTATION_NAMES
     from ..outputs import PREVIEW_FORMATS, check_outputs, stage_preview
     from ..pipeline import process_bracket
     from ..radiance_io import FORMATS, commit_staged, discard_staged, stage_radiance
@@ -199,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
         "curve": str(args.curve) if args.curve else result.curve_source,
         "weighting": result.weighting or args.weighting,
         "units": "relative radiance (inverse response / exposure time)",
+        "exif_orientation": f"{first.orientation} ({ORIENTATION_NAMES[first.orientation]}), applied on read",
     }
     if noise_source is not None:
         meta["noise_model"] = f"{noise_source} (gain {noise.gain:.4g}, read {noise.read:.4g})"
