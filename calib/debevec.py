@@ -242,6 +242,81 @@ def _monotone(g: NDArray[np.float64], weight: NDArray[np.float64]) -> NDArray[np
     return strict - strict[NORM_CODE]
 
 
+def _samples(
+    flist: list[NDArray[np.uint8]],
+    times: NDArray[np.float64],
+    sampling: str,
+    smoothness: float,
+    n_samples: int,
+    mask: NDArray[np.bool_] | None,
+    cdfs: NDArray[np.float64] | None,
+    offsets: Sequence[tuple[int, int]] | None,
+    clip_radius: int,
+    pairs: list | None,
+) -> tuple[NDArray[np.uint8], int, float]:
+    """The ``(C, N, P)`` sample rows of ``sampling``, the code differences one row carries at least (the
+    under-determination guard's unit) and the smoothness the solve takes.
+
+    lambda is scaled by the mean number of data rows per code (module docstring), ``sqrt(N P / 256)`` for
+    rows across the bracket; a pair's row has 2 data codes, not ``P``, so the pair rows count ``2 / P`` of a
+    bracket row, and ``"both"`` (the bracket's rows and the pairs' rows in one system) their sum.
+    """
+    n_frames = len(flist)
+    if sampling not in ("bracket", "pairs", "both"):
+        raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
+    if sampling != "bracket" and cdfs is not None:
+        raise ValueError("cdfs are the whole bracket's histograms: they apply to sampling='bracket' only")
+    parts = []
+    if sampling in ("bracket", "both"):
+        parts.append(sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs))  # (C, N, P)
+    if sampling in ("pairs", "both"):
+        parts.append(sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
+                                  clip_radius=clip_radius, pairs=pairs))
+    samples = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+    if sampling == "bracket":
+        return samples, n_frames - 1, smoothness
+    if sampling == "pairs":
+        return samples, 1, smoothness * np.sqrt(2.0 / n_frames)
+    n_b, n_p = parts[0].shape[1], parts[1].shape[1]
+    rows = (n_b * n_frames + 2 * n_p) / max(n_b + n_p, 1)  # data codes per row, on average
+    return samples, 1, smoothness * np.sqrt(rows / n_frames)
+
+
+def _fit_channel(
+    codes: NDArray[np.uint8],
+    log_t: NDArray[np.float64],
+    smoothness: float,
+    weights: NDArray[np.float64],
+    label: str,
+    c: int,
+    extrapolation_span: int,
+    min_slope: float,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], float, float]:
+    """One channel's ``g`` (extrapolated, monotone), its unconstrained codes and the weighted squared
+    residual of the returned curve with ``ln E_i`` re-fitted to it, and the weights' sum."""
+    uncensored = np.ones(N_CODES, dtype=bool)
+    uncensored[[0, N_CODES - 1]] = False
+    tied = overlap_rows(codes, uncensored, label, "1..254")
+    g, _ = solve_debevec_channel(codes, log_t, smoothness, weights)
+    # Only rows unclipped in two frames constrain a code (module docstring, "Overlap").
+    hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
+    constrained = hits > 0
+    constrained[0] = constrained[255] = False
+    if constrained.sum() < 2:
+        raise ValueError(
+            f"channel {c}: fewer than 2 unclipped codes in the samples; the "
+            "bracket carries no usable response information"
+        )
+    g = _extrapolate_ends(g, constrained, extrapolation_span, min_slope)
+    g = _monotone(g, 1.0 + hits)
+    wz = weights[codes] ** 2
+    wz[(codes == 0) | (codes == N_CODES - 1)] = 0.0
+    target = g[codes] - log_t[None, :]
+    ln_e = (wz * target).sum(axis=1) / np.maximum(wz.sum(axis=1), 1e-300)
+    r = target - ln_e[:, None]
+    return g, ~constrained, float((wz * r**2).sum()), float(wz.sum())
+
+
 def calibrate_debevec(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -320,22 +395,9 @@ def calibrate_debevec(
     if not (np.isfinite(min_slope) and min_slope > 0):
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
+    samples, ties, solve_smoothness = _samples(flist, times, sampling, smoothness, n_samples, mask, cdfs,
+                                               offsets, clip_radius, pairs)
     n_frames = len(flist)
-    if sampling == "bracket":
-        samples = sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs)  # (C, N, P)
-        ties = n_frames - 1  # code differences one row can carry
-        solve_smoothness = smoothness
-    elif sampling == "pairs":
-        if cdfs is not None:
-            raise ValueError("cdfs are the whole bracket's histograms: they do not apply to sampling='pairs'")
-        samples = sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
-                               clip_radius=clip_radius, pairs=pairs)
-        ties = 1
-        # λ is scaled by the mean number of data rows per code (module docstring), sqrt(N P / 256) for rows
-        # across the bracket; a pair's row has 2 data codes, not P
-        solve_smoothness = smoothness * np.sqrt(2.0 / n_frames)
-    else:
-        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
     n = samples.shape[1]
     if n * ties < N_CODES - 1:
         raise ValueError(
@@ -345,41 +407,18 @@ def calibrate_debevec(
             f"P={n_frames} frames); use more samples, more frames or a more "
             "varied scene"
         )
-
     log_t = np.log(times)
     weights = hat_weights(weight_floor)
     n_ch = samples.shape[0]
     g_all = np.empty((n_ch, N_CODES))
     unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
-    sq_res = 0.0
-    sq_w = 0.0
-    uncensored = np.ones(N_CODES, dtype=bool)
-    uncensored[[0, N_CODES - 1]] = False
+    sq_res = sq_w = 0.0
     for c in range(n_ch):
-        codes = samples[c]
-        tied = overlap_rows(codes, uncensored, _channel_label(c, n_ch), "1..254")
-        g, _ = solve_debevec_channel(codes, log_t, solve_smoothness, weights)
-        # Only rows unclipped in two frames constrain a code (module docstring, "Overlap").
-        hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
-        constrained = hits > 0
-        constrained[0] = constrained[255] = False
-        if constrained.sum() < 2:
-            raise ValueError(
-                f"channel {c}: fewer than 2 unclipped codes in the samples; the "
-                "bracket carries no usable response information"
-            )
-        g = _extrapolate_ends(g, constrained, int(extrapolation_span), float(min_slope))
-        g = _monotone(g, 1.0 + hits)
-        g_all[c] = g
-        unconstrained[c] = ~constrained
-        # Residual of the returned curve, with ln E_i re-fitted to it.
-        wz = weights[codes] ** 2
-        wz[(codes == 0) | (codes == N_CODES - 1)] = 0.0
-        target = g[codes] - log_t[None, :]
-        ln_e = (wz * target).sum(axis=1) / wz.sum(axis=1)
-        r = target - ln_e[:, None]
-        sq_res += float((wz * r**2).sum())
-        sq_w += float(wz.sum())
+        g_all[c], unconstrained[c], res, wsum = _fit_channel(
+            samples[c], log_t, solve_smoothness, weights, _channel_label(c, n_ch), c,
+            int(extrapolation_span), float(min_slope))
+        sq_res += res
+        sq_w += wsum
 
     if n_ch == 1:
         g_all = np.repeat(g_all, 3, axis=0)
@@ -403,8 +442,9 @@ def calibrate_debevec(
             "weight_floor": float(weight_floor),
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
-            "sampling": ("grossberg-nayar-2003-histogram" if sampling == "bracket"
-                         else f"grossberg-nayar-2003-histogram-pairs/clip-radius-{int(clip_radius)}"),
+            "sampling": {"bracket": "grossberg-nayar-2003-histogram",
+                         "pairs": f"grossberg-nayar-2003-histogram-pairs/clip-radius-{int(clip_radius)}",
+                         "both": f"grossberg-nayar-2003-histogram+pairs/clip-radius-{int(clip_radius)}"}[sampling],
             "solver": "normal equations, ln E eliminated (Schur complement), scipy.sparse.linalg.spsolve",
         },
     )
