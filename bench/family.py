@@ -157,6 +157,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for i in idx:
         rows += run_case(make_case(i), pipelines)
+        print(f"case {i} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     print(f"{len(idx)} cases, {time.perf_counter() - t0:.0f} s")
     for half in ("A", "B"):
         for phone in (False, True):

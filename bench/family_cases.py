@@ -39,9 +39,9 @@ __all__ = ["FamilyCase", "make_case", "case_indices", "N_CASES", "MAX_SHIFT", "c
 
 N_CASES = 64
 MAX_SHIFT = 40
-WIDTH, HEIGHT = 256, 192
+WIDTH, HEIGHT = 320, 256  # 256 rows: MTB's pyramid reaches +-63 px
 _CODES = np.arange(256, dtype=np.float64)
-_FINE = np.linspace(0.0, 1.0, 1 << 16)
+_FINE = np.concatenate(([0.0], np.geomspace(1e-7, 1.0, 1 << 16)))  # exposure grid, fine at the toe
 
 
 @dataclass
@@ -50,7 +50,7 @@ class FamilyCase:
 
     ``frames`` H×W×3 uint8 in exposure order (shortest first), ``times_s`` the metadata exposure times,
     ``inverse_response`` the true 3×256 inverse response (relative exposure of each code's centre),
-    ``shifts`` each frame's integer ``(dx, dy)`` displacement of the content, ``radiance_at(k)`` the true
+    ``shifts`` each frame's integer ``(dx, dy)`` displacement of the content (the middle exposure's is 0), ``radiance_at(k)`` the true
     radiance in frame ``k``'s coordinates.
     """
 
@@ -206,10 +206,12 @@ def _memorial_cached(path: str, h: int, w: int) -> NDArray[np.float64] | None:
 
 
 def _scene(kind: str, rng: np.random.Generator, h: int, w: int) -> NDArray[np.float64]:
+    img = _memorial(h, w) if kind == "memorial" else None
+    if img is not None:
+        img = img / np.median(img)
+        _ramps(img, rng)
+        return img
     if kind == "memorial":
-        img = _memorial(h, w)
-        if img is not None:
-            return img / np.median(img)
         kind = "mixed"
     if kind == "blocks":
         img = _blocks(rng, h, w, texture=False)
@@ -232,7 +234,31 @@ def _scene(kind: str, rng: np.random.Generator, h: int, w: int) -> NDArray[np.fl
         yy, xx = np.mgrid[0:h, 0:w]
         cy, cx, r = rng.uniform(0.1, 0.5) * h, rng.uniform(0.1, 0.9) * w, rng.uniform(2, 6)
         img[(yy - cy) ** 2 + (xx - cx) ** 2 <= r * r] = 10 ** rng.uniform(3.0, 4.0)
-    return img / np.median(img)
+    img = img / np.median(img)
+    _ramps(img, rng)
+    return img
+
+
+def _ramps(img: NDArray[np.float64], rng: np.random.Generator) -> None:
+    """A deep shadow and a bright ramp (log-spaced radiance) inside the part of the canvas every frame sees.
+
+    They make every bracket show every code with a partner in a neighbouring frame, as a real bracket of a
+    scene wider than its span does (the shortest frame's shadows near black, the longest frame's highlights
+    clipped), so that the curve error over codes 10..245 measures the solver, not codes the bracket never
+    recorded.
+    """
+    h, w = img.shape[:2]
+    inner_h, inner_w = h - 2 * MAX_SHIFT, w - 2 * MAX_SHIFT
+    for lo, hi in ((-6.5, -1.0), (0.0, 4.5)):
+        t = int(rng.integers(10, 20))
+        if rng.random() < 0.5:  # a horizontal strip, ramping left to right
+            y0 = MAX_SHIFT + int(rng.integers(0, inner_h - t))
+            ramp = np.logspace(lo, hi, inner_w)
+            img[y0 : y0 + t, MAX_SHIFT : MAX_SHIFT + inner_w] = ramp[None, :, None]
+        else:
+            x0 = MAX_SHIFT + int(rng.integers(0, inner_w - t))
+            ramp = np.logspace(lo, hi, inner_h)
+            img[MAX_SHIFT : MAX_SHIFT + inner_h, x0 : x0 + t] = ramp[:, None, None]
 
 
 # ---------------------------------------------------------------- the camera
@@ -279,10 +305,10 @@ def make_case(index: int) -> FamilyCase:
     t_mid = 0.18
     rel = 2.0 ** (stops * (np.arange(n) - (n - 1) / 2))
     times = t_mid * rel
-    shifts = [(0, 0)] + [(int(rng.integers(-max_shift, max_shift + 1)), int(rng.integers(-max_shift, max_shift + 1)))
-                         for _ in range(n - 1)] if max_shift else [(0, 0)] * n
-    order = rng.permutation(n)
-    shifts = [shifts[int(k)] for k in order]  # the unshifted frame anywhere in the bracket
+    # the middle exposure (hdrcap's and OpenCV's reference) unshifted, the others up to max_shift from it
+    shifts = [(int(rng.integers(-max_shift, max_shift + 1)), int(rng.integers(-max_shift, max_shift + 1)))
+              for _ in range(n)]
+    shifts[n // 2] = (0, 0)
     gains = np.ones(n)
     if phone:
         gains = 2.0 ** np.sort(rng.uniform(-0.7, 0.15, n))[::-1]  # long frames darker than their metadata
