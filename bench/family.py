@@ -55,8 +55,14 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
         return case.inverse_response
     if name == "default/debevec":
         return recover_response(frames, times, case.jpeg, mtb_offsets)
-    if name == "default/robertson":
-        return solve("robertson", frames, times, None, default_sampling(case.jpeg)).inverse
+    if name == "default/robertson":  # as `hdrcap calibrate --from` solves it, with its fallback
+        sampling = default_sampling(case.jpeg)
+        try:
+            return solve("robertson", frames, times, None, sampling).inverse
+        except ValueError:
+            if sampling == "bracket":
+                raise
+            return solve("robertson", frames, times, None, "bracket").inverse
     if name == "mitsunaga-nayar":
         return calibrate_mitsunaga_nayar(frames, times).inverse
     solver, sampling = name.split("/")

@@ -74,9 +74,11 @@ from scipy.sparse.linalg import spsolve
 from .curve import N_CODES, NORM_CODE, ResponseCurve
 from .sampling import as_frame_list, sample_grossberg, sample_pairs
 
-__all__ = ["calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
+__all__ = ["SMOOTHNESS", "calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
 METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
+#: Default ``smoothness`` per sampling (:func:`calibrate_debevec`).
+SMOOTHNESS = {"bracket": 4.0, "pairs": 16.0, "both": 16.0}
 _STRICT_EPS = 1e-9
 
 
@@ -320,7 +322,7 @@ def _fit_channel(
 def calibrate_debevec(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
-    smoothness: float = 4.0,
+    smoothness: float | None = None,
     n_samples: int = 512,
     *,
     weight_floor: float = 1.0,
@@ -344,7 +346,10 @@ def calibrate_debevec(
         Exposure time of each frame in seconds: finite, ``> 0``, distinct.
     smoothness:
         ``lambda`` of the second-difference prior, relative to the per-code
-        data density (see module docstring).  Larger = smoother.
+        data density (see module docstring).  Larger = smoother.  ``None``:
+        :data:`SMOOTHNESS` of the sampling (chosen on the robustness family,
+        docs/accuracy.md: a pair's row ties two codes only, and its histogram
+        tuples are noisier than the whole bracket's, so pair rows need more).
     n_samples:
         Maximum samples per channel from :func:`calib.sampling.sample_grossberg`.
     weight_floor:
@@ -386,6 +391,8 @@ def calibrate_debevec(
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
+    if smoothness is None:
+        smoothness = SMOOTHNESS.get(sampling, SMOOTHNESS["bracket"])
     if not (np.isfinite(smoothness) and smoothness > 0):
         raise ValueError(f"smoothness must be finite and > 0, got {smoothness}")
     if not (np.isfinite(weight_floor) and weight_floor > 0):

@@ -38,8 +38,14 @@ from numpy.typing import NDArray
 from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
-__all__ = ["as_frame_list", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
+__all__ = ["DEFAULT_SAMPLING", "as_frame_list", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
            "quantile_tuples", "sample_grossberg", "sample_pairs"]
+
+#: The samples the response solvers take by default, for every coding (PNG, TIFF, JPEG, film scans): per pair
+#: of neighbouring exposures on the frames as MTB registers them (:func:`sample_pairs`). Chosen on the
+#: robustness family (bench/family.py, docs/accuracy.md): the whole bracket's histograms assume that every
+#: frame sees the same pixels, which a shift of a few pixels across a large dark or bright area breaks.
+DEFAULT_SAMPLING = "pairs"
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
 PAIR_PIXEL_BUDGET = 3_000_000

@@ -21,8 +21,12 @@ SAMPLINGS = ("bracket", "pairs")
 
 
 def default_sampling(jpeg: bool) -> str:
-    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given."""
-    return "pairs" if jpeg else "bracket"
+    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given: per exposure pair
+    on MTB-registered frames for every coding (:data:`calib.sampling.DEFAULT_SAMPLING`; ``jpeg`` is where a
+    coding-specific rule would go, and none is needed on the robustness family, docs/accuracy.md)."""
+    from calib.sampling import DEFAULT_SAMPLING
+
+    return DEFAULT_SAMPLING
 
 
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
@@ -237,8 +241,8 @@ def run(args: argparse.Namespace) -> int:
     mask = build_mask(pixels, args.mask, args.mask_colour)
     if args.sampling is not None and args.method == "mitsunaga-nayar":
         raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
-    # JPEG frames: pairs (the whole bracket's histograms are wrong at the top of the curve there); lossless
-    # frames: the correspondence-free bracket histograms (bench/NOTES.md item 43)
+    # pairs on MTB-registered frames (the whole bracket's histograms are wrong at the top of the curve for
+    # JPEG frames, and wherever a shift moves a large dark or bright area: docs/accuracy.md)
     sampling = args.sampling or default_sampling(bool(args.from_files) and all(f.jpeg for f in frames))
     try:
         try:
@@ -246,8 +250,8 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             if args.sampling is not None or sampling == "bracket":
                 raise
-            # chosen for JPEG files, but the pairs leave too few samples (small frames mostly clipped
-            # around): the whole bracket's histograms, and the output line says so
+            # the default, but the pairs leave too few samples (small frames mostly clipped around): the
+            # whole bracket's histograms, and the output line says so
             sampling = "bracket"
             curve = solve(args.method, pixels, times, mask, sampling)
     except ValueError as exc:
