@@ -14,7 +14,8 @@ cases (no single global response) are reported in their own rows and are not par
 
 Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pairs on the MTB offsets),
 ``default`` (what ``hdrcap merge`` recovers for the bracket, and ``hdrcap calibrate --from``'s Robertson),
-``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), OpenCV's Debevec and Robertson.
+``before/...`` (the rule these defaults replaced: whole-bracket histograms for lossless frames, pairs with
+smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), OpenCV's Debevec and Robertson.
 
     .venv/bin/python bench/family.py [--half A|B] [--cases 0,3,9] [--pipelines debevec/bracket,...] [--csv F]
 """
@@ -38,7 +39,7 @@ from capture.pipeline import align_frames  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
 from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 
-PIPELINES = ("default/debevec", "default/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
+PIPELINES = ("default/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
              "robertson/pairs", "mitsunaga-nayar", "true curve", "opencv/debevec", "opencv/robertson")
 
 
@@ -63,6 +64,16 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
             if sampling == "bracket":
                 raise
             return solve("robertson", frames, times, None, "bracket").inverse
+    if name.startswith("before/"):  # the rule these defaults replace: bracket histograms for lossless frames,
+        # pairs (smoothness 4) for JPEG, bracket histograms where the pairs are too few
+        fn = calibrate_debevec if name == "before/debevec" else calibrate_robertson
+        if case.jpeg:
+            try:
+                return fn(frames, times, sampling="pairs", offsets=mtb_offsets,
+                          **({"smoothness": 4.0} if fn is calibrate_debevec else {})).inverse
+            except ValueError:
+                pass
+        return fn(frames, times, **({"smoothness": 4.0} if fn is calibrate_debevec else {})).inverse
     if name == "mitsunaga-nayar":
         return calibrate_mitsunaga_nayar(frames, times).inverse
     solver, sampling = name.split("/")

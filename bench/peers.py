@@ -132,7 +132,7 @@ def _read_float(path: Path) -> np.ndarray:
 def pfstools_halves(paths, times, tmp: Path):
     def hdrgen(idx, name):
         p = tmp / name
-        p.write_text("".join(f"{paths[i]} {1.0 / times[i]!r} 1 100 0\n" for i in idx))
+        p.write_text("".join(f"{paths[i]} {1.0 / float(times[i])!r} 1 100 0\n" for i in idx))
         return p
 
     curve = tmp / "pfs_curve.m"
