@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test bench bench-scaling bench-soak clean
+.PHONY: demo test bench bench-scaling bench-soak bench-peers clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ bench-scaling: $(STAMP)
 # The daemon at 12 MP × 5 frames for two minutes: brackets/s, peak memory, drops, stage times.
 bench-soak: $(STAMP)
 	$(PY) bench/soak.py 120
+
+# hdrcap against pfstools, Luminance HDR and OpenCV on the real brackets (odd against even frames); installs
+# Debian's pfstools and luminance-hdr with apt-get when they are missing (docs/accuracy.md).
+bench-peers: $(STAMP)
+	$(PY) bench/peers.py
 
 clean:
 	rm -rf out .pytest_cache
