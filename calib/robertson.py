@@ -213,6 +213,57 @@ def _fill_log(g: NDArray[np.float64], constrained: NDArray[np.bool_]) -> NDArray
     return out
 
 
+def _tuples(
+    flist: list[NDArray[np.uint8]],
+    times: NDArray[np.float64],
+    sampling: str,
+    mask: NDArray[np.bool_] | None,
+    offsets: Sequence[tuple[int, int]] | None,
+    clip_radius: int,
+) -> tuple[list[tuple[NDArray[np.uint8], NDArray[np.float64]]], dict]:
+    """Per channel ``(codes (T, P), widths (T,))`` of ``sampling``, and the Debevec start's sampling options
+    (which reuse the histograms read here). ``"both"``: the whole bracket's tuples and the pairs' in one set,
+    each set's widths summing to at most 1 per pair or bracket."""
+    if sampling not in ("bracket", "pairs", "both"):
+        raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
+    parts, start_kw = [], {}
+    if sampling in ("bracket", "both"):
+        cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
+        parts.append(quantile_tuples(flist, mask, cdfs))
+        start_kw = {"cdfs": cdfs}
+    if sampling in ("pairs", "both"):
+        pairs = pair_histograms(flist, times, mask, offsets, clip_radius)  # once: the Debevec start reads them too
+        parts.append(pair_quantile_tuples(flist, times, pairs=pairs))
+        start_kw = {"sampling": sampling, "offsets": offsets, "clip_radius": clip_radius, "pairs": pairs}
+    if len(parts) == 1:
+        return parts[0], start_kw
+    return [(np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1]))) for a, b in zip(*parts)], start_kw
+
+
+def _fit_channel(codes, widths, tied, times, weights, c, tol, max_iter, smoothness, start, span, min_slope):
+    """One channel: Robertson's iteration, the filled, extrapolated, monotone ``ln I``, its unconstrained
+    codes, the iteration count, convergence, and the weighted squared residual with E re-estimated."""
+    inv, constrained, it, conv = solve_robertson_channel(codes, widths, times, weights, tol, max_iter, smoothness,
+                                                         start)
+    if constrained.sum() < 2:
+        raise ValueError(
+            f"channel {c}: fewer than 2 unclipped codes in the bracket; it carries no usable "
+            "response information"
+        )
+    g = _fill_log(np.log(np.where(constrained, inv, 1.0)), constrained)
+    g = _extrapolate_ends(g, constrained, span, min_slope)
+    hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
+    g = _monotone(g, 1.0 + hits)
+    w = weights[codes]
+    x = np.exp(g)[codes]
+    den = (w * times**2).sum(axis=1)
+    ok = den > 0
+    e = (w * times * x).sum(axis=1)[ok] / den[ok]
+    r = np.log(x[ok]) - np.log(np.maximum(e[:, None] * times, 1e-300))
+    ww = w[ok] * widths[ok, None]
+    return g, ~constrained, it, conv, float((ww * r**2).sum()), float(ww.sum())
+
+
 def calibrate_robertson(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -257,7 +308,9 @@ def calibrate_robertson(
         ``"pairs"``: the tuples of each pair of neighbouring exposures without
         the longer frame's clipped surroundings, for JPEG frames; the frames
         must be registered (``offsets`` from :func:`merge_cl.align.align_mtb`,
-        ``None`` for a tripod). See :func:`calib.debevec.calibrate_debevec`.
+        ``None`` for a tripod). ``"both"``: the two sets in one fit (the
+        default for lossless frames, :func:`calib.sampling.default_sampling`).
+        See :func:`calib.debevec.calibrate_debevec`.
 
     Returns
     -------
@@ -288,16 +341,7 @@ def calibrate_robertson(
     if not (np.isfinite(min_slope) and min_slope > 0):
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
-    if sampling == "bracket":
-        cdfs = bracket_cdfs(flist, mask)  # once: the Debevec start reads the same histograms
-        tuples = quantile_tuples(flist, mask, cdfs)
-        start_kw: dict = {"cdfs": cdfs}
-    elif sampling == "pairs":
-        pairs = pair_histograms(flist, times, mask, offsets, clip_radius)  # once: the Debevec start reads them too
-        tuples = pair_quantile_tuples(flist, times, pairs=pairs)
-        start_kw = {"sampling": "pairs", "offsets": offsets, "clip_radius": clip_radius, "pairs": pairs}
-    else:
-        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
+    tuples, start_kw = _tuples(flist, times, sampling, mask, offsets, clip_radius)
     weights = robertson_weights(int(lo), int(hi))
     n_ch = len(tuples)
     ties = []  # checked before the Debevec start, so the refusal names this solver's censoring lo..hi
@@ -312,33 +356,14 @@ def calibrate_robertson(
     converged: list[bool] = []
     sq_res = sq_w = 0.0
     for c, ((codes, widths), tied) in enumerate(zip(tuples, ties)):
-        inv, constrained, it, conv = solve_robertson_channel(
-            codes, widths, times, weights, tol, int(max_iter), float(smoothness),
-            None if start is None else start[min(c, start.shape[0] - 1)],
-        )
-        if constrained.sum() < 2:
-            raise ValueError(
-                f"channel {c}: fewer than 2 unclipped codes in the bracket; it carries no usable "
-                "response information"
-            )
-        g = _fill_log(np.log(np.where(constrained, inv, 1.0)), constrained)
-        g = _extrapolate_ends(g, constrained, int(extrapolation_span), float(min_slope))
-        hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
-        g = _monotone(g, 1.0 + hits)
-        g_all[c] = g
-        unconstrained[c] = ~constrained
+        g_all[c], unconstrained[c], it, conv, res, wsum = _fit_channel(
+            codes, widths, tied, times, weights, c, tol, int(max_iter), float(smoothness),
+            None if start is None else start[min(c, start.shape[0] - 1)], int(extrapolation_span),
+            float(min_slope))
         iterations.append(it)
         converged.append(conv)
-        # Residual of the returned curve with E re-estimated from it.
-        w = weights[codes]
-        x = np.exp(g)[codes]
-        den = (w * times**2).sum(axis=1)
-        ok = den > 0
-        e = (w * times * x).sum(axis=1)[ok] / den[ok]
-        r = np.log(x[ok]) - np.log(np.maximum(e[:, None] * times, 1e-300))
-        ww = (w[ok] * widths[ok, None])
-        sq_res += float((ww * r**2).sum())
-        sq_w += float(ww.sum())
+        sq_res += res
+        sq_w += wsum
 
     if n_ch == 1:
         g_all = np.repeat(g_all, 3, axis=0)
@@ -369,8 +394,10 @@ def calibrate_robertson(
             "hi": int(hi),
             "extrapolation_span": int(extrapolation_span),
             "min_slope": float(min_slope),
-            "sampling": ("grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)" if sampling == "bracket"
-                         else f"grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
-                              f"{int(clip_radius)}"),
+            "sampling": {"bracket": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",
+                         "pairs": "grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
+                                  f"{int(clip_radius)}",
+                         "both": "grossberg-nayar-2003-histogram-tuples+pairs (all, pixel-share weighted)/"
+                                 f"clip-radius-{int(clip_radius)}"}[sampling],
         },
     )

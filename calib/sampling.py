@@ -38,14 +38,23 @@ from numpy.typing import NDArray
 from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
-__all__ = ["DEFAULT_SAMPLING", "as_frame_list", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
+__all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_histograms", "pair_quantile_tuples",
            "quantile_tuples", "sample_grossberg", "sample_pairs"]
 
-#: The samples the response solvers take by default, for every coding (PNG, TIFF, JPEG, film scans): per pair
-#: of neighbouring exposures on the frames as MTB registers them (:func:`sample_pairs`). Chosen on the
-#: robustness family (bench/family.py, docs/accuracy.md): the whole bracket's histograms assume that every
-#: frame sees the same pixels, which a shift of a few pixels across a large dark or bright area breaks.
-DEFAULT_SAMPLING = "pairs"
+def default_sampling(jpeg: bool) -> str:
+    """The samples Debevec's and Robertson's solvers take by default: ``"pairs"`` for JPEG frames,
+    ``"both"`` (the whole bracket's rows and the pairs' rows in one fit) for lossless ones, pairs always on
+    the frames as MTB registers them (:func:`sample_pairs`).
+
+    Chosen on the robustness family (bench/family.py, docs/accuracy.md) and checked on the real brackets:
+    the whole bracket's histograms assume that every frame sees the same pixels, which a shift of a few
+    pixels across a large dark or bright area breaks, and JPEG's ringing around clipped areas breaks at the
+    top of the curve; pairs read the brightness transfer over one pixel set. On lossless frames the
+    bracket's rows, which tie every frame at once, still help (a registered 16-frame film scan: 0.35 stops
+    between halves with the bracket's rows, 0.71 with pairs alone, 0.25 with both).
+    """
+    return "pairs" if jpeg else "both"
+
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
 PAIR_PIXEL_BUDGET = 3_000_000

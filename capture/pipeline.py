@@ -139,17 +139,17 @@ def recover_response(
 ) -> np.ndarray:
     """A bracket's own inverse response (Debevec & Malik 1997) from the histograms of each exposure pair
     without the clipped areas' surroundings, on the frames as ``offsets`` register them
-    (:func:`calib.sampling.sample_pairs`, :data:`calib.sampling.DEFAULT_SAMPLING`, for every coding: ``jpeg``
-    only names the frames in the log).
+    (:func:`calib.sampling.sample_pairs`), for lossless frames together with the whole bracket's histograms
+    (:func:`calib.sampling.default_sampling`).
 
     Where the pairs leave too few samples (a small frame whose clipped surroundings cover most of it:
     a 96×72 two-frame JPEG bracket kept 201 tuples for 255 unknowns) the whole bracket's histograms are
     used instead, logged once per call; their own refusal, if any, is what is raised."""
     from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
-    from calib.sampling import DEFAULT_SAMPLING
+    from calib.sampling import default_sampling
 
     try:
-        return calibrate_debevec(list(frames), times, sampling=DEFAULT_SAMPLING, offsets=offsets).inverse
+        return calibrate_debevec(list(frames), times, sampling=default_sampling(jpeg), offsets=offsets).inverse
     except ValueError as exc:
         log.info("%s frames: the per-pair samples do not determine the curve (%s); using the whole bracket's "
                  "histograms", "JPEG" if jpeg else "the", " ".join(str(exc).split()))

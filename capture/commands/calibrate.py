@@ -17,16 +17,15 @@ from ..errors import EXIT_OK, UserError
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
 
-SAMPLINGS = ("bracket", "pairs")
+SAMPLINGS = ("bracket", "pairs", "both")
 
 
 def default_sampling(jpeg: bool) -> str:
-    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given: per exposure pair
-    on MTB-registered frames for every coding (:data:`calib.sampling.DEFAULT_SAMPLING`; ``jpeg`` is where a
-    coding-specific rule would go, and none is needed on the robustness family, docs/accuracy.md)."""
-    from calib.sampling import DEFAULT_SAMPLING
+    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given
+    (:func:`calib.sampling.default_sampling`)."""
+    from calib.sampling import default_sampling as rule
 
-    return DEFAULT_SAMPLING
+    return rule(jpeg)
 
 
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
@@ -43,14 +42,14 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
     fn = calibrate_debevec if method == "debevec" else calibrate_robertson
     if sampling == "bracket":
         return fn(pixels, times, mask=mask)
-    # a mask marks pixels in the frames' own coordinates, which only means something for registered
+    # "pairs" and "both": a mask marks pixels in the frames' own coordinates, which only means something for registered
     # frames (memorial's scans); without one the frames are registered by MTB first
     offsets = None
     if mask is None:
         from merge_cl.align import align_mtb
 
         offsets = align_mtb(pixels, times=times).offsets
-    return fn(pixels, times, mask=mask, sampling="pairs", offsets=offsets)
+    return fn(pixels, times, mask=mask, sampling=sampling, offsets=offsets)
 
 
 def files_camera_key(args: argparse.Namespace):
@@ -296,8 +295,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
     c.add_argument("--sampling", choices=SAMPLINGS, default=None,
                    help="Debevec's and Robertson's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
-                        "surroundings, frames registered by MTB; the default for JPEG files) or bracket (the whole "
-                        "bracket's histograms, correspondence-free; the default otherwise)")
+                        "surroundings, frames registered by MTB; the default for JPEG files), both (the pairs' and the "
+                        "whole bracket's samples in one fit; the default otherwise) or bracket (the whole bracket's "
+                        "histograms, correspondence-free: hand-held frames MTB cannot register)")
     c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
     c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")
     c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")
