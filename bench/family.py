@@ -5,7 +5,7 @@ Per pipeline and half of the family (A: the cases defaults are chosen on, B: the
 
 * the curve error: stops RMS over codes 10..245 against the true inverse response, one scale per channel;
 * the self-calibrated, aligned merge against the true radiance: RMS and 99th percentile of the log2 error,
-  one scale per channel, over the pixels some frame saw between codes 5 and 250 (from the truth), inside a
+  one scale per channel, over the pixels some frame saw between codes 20 and 250 (from the truth), inside a
   border of the case's largest shift; ``bad`` counts the cases whose map has a 0, NaN or Inf pixel;
 
 and ``fail`` the cases where the solver refused the bracket, ``>cv`` those whose merge is worse than
@@ -38,6 +38,11 @@ from bench.family_cases import FamilyCase, case_indices, curve_error, make_case 
 from capture.pipeline import align_frames  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
 from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
+
+#: Lowest code a frame must have recorded a pixel at (from the truth) for the pixel to count in the merge error:
+#: the family's deep-shadow ramp reaches far below what any frame records with a usable signal (at 2000 e- and
+#: gamma 2.2 code 5 holds 0.3 e-), and those pixels would measure the noise, not the curve or the merge.
+MERGE_LO = 20
 
 PIPELINES = ("default/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
              "robertson/pairs", "mitsunaga-nayar", "true curve", "opencv/debevec", "opencv/robertson")
@@ -101,7 +106,7 @@ def opencv_pipeline(case: FamilyCase, solver: str) -> tuple[np.ndarray, np.ndarr
 def merge_errors(rad: np.ndarray, case: FamilyCase, ref: int) -> tuple[float, float, bool]:
     """(RMS, 99th percentile of |log2 error|, any 0/NaN/Inf pixel) of a map in frame ``ref``'s coordinates."""
     truth = case.radiance_at(ref)
-    mask = seen_mask(truth, case.times_s, case.inverse_response, 5, 250)
+    mask = seen_mask(truth, case.times_s, case.inverse_response, MERGE_LO, 250)
     b = max(abs(v) for s in case.shifts for v in s) + 2
     inner = np.zeros(mask.shape[:2], bool)
     inner[b:-b, b:-b] = True
