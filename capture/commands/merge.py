@@ -212,6 +212,10 @@ def run(args: argparse.Namespace) -> int:
     if args.trust_pixels:
         meta["exposure_source"] = "pixels"
         meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
+    if result.exposure_check is not None and result.exposure_check.flagged:
+        # frames whose pixels disagree with their metadata: a bracket that does not keep fixed exposure
+        # ratios (a phone's per-frame gain and processing), recorded with the map, not only printed
+        meta["exposure_check"] = "; ".join(result.exposure_check.messages([f.path.name for f in frames]))
     if result.ghost is not None:
         meta["ghost_pixels"] = int(np.count_nonzero(result.ghost))
     if result.alignment is not None:
