@@ -550,13 +550,14 @@ def test_pairs_sampling_recovers_the_curve_from_jpeg_frames(sim_bracket, curve_n
     the whole bracket's histograms then match the wrong quantiles at the top of every clipping frame
     (measured 0.09–0.12 stops RMS on this bracket). Per pair without the longer frame's clipped surroundings
     the curve is within 0.03 here (0.008–0.031 over 18 simulated JPEG brackets, bench/NOTES.md item 43);
-    and on the PNG frames it stays within 0.015."""
+    and on the PNG frames it stays within 0.02 (the pair rows' smoothness is chosen on the robustness
+    family, docs/accuracy.md, not on this camera alone)."""
     bracket = _sim_error(sim_bracket, curve_name, jpeg=True)
     pairs = _sim_error(sim_bracket, curve_name, jpeg=True, sampling="pairs")
     print(f"\n[jpeg q90 {curve_name} window] bracket sampling {bracket:.4f}, pairs {pairs:.4f} stops RMS", end="")
     assert bracket > 0.08  # the failure is real on this bracket
     assert pairs < 0.03
-    assert _sim_error(sim_bracket, curve_name, jpeg=False, sampling="pairs") < 0.015
+    assert _sim_error(sim_bracket, curve_name, jpeg=False, sampling="pairs") < 0.02
 
 
 def test_pairs_sampling_needs_the_offsets_of_a_shaken_bracket(sim_bracket):
