@@ -270,7 +270,10 @@ def test_calibrate_mask_file_and_marker_colour(sim_bracket, tmp_path, capsys):
     from calib.debevec import calibrate_debevec
 
     px = [cv2.imread(str(p))[..., ::-1] for p in paths]
-    api = calibrate_debevec(px, [float(t) for t in times], mask=keep > 0).inverse
+    from calib.sampling import default_sampling
+
+    # the CLI's default sampling for PNG files, on the masked pixels of the registered frames
+    api = calibrate_debevec(px, [float(t) for t in times], mask=keep > 0, sampling=default_sampling(False)).inverse
     with CalibrationStore(store, readonly=True) as st:
         for name in ("colour", "file"):
             np.testing.assert_allclose(st.current_curve(CameraKey.parse(name)).curve.inverse, api, rtol=1e-9)
