@@ -50,8 +50,8 @@ def default_sampling(jpeg: bool) -> str:
     the whole bracket's histograms assume that every frame sees the same pixels, which a shift of a few
     pixels across a large dark or bright area breaks, and JPEG's ringing around clipped areas breaks at the
     top of the curve; pairs read the brightness transfer over one pixel set. On lossless frames the
-    bracket's rows, which tie every frame at once, still help (a registered 16-frame film scan: 0.35 stops
-    between halves with the bracket's rows, 0.71 with pairs alone, 0.25 with both).
+    bracket's rows, which tie every frame at once, still help: a registered film scan of many frames one
+    stop apart agrees with itself between its halves far better with both sets than with either alone.
     """
     return "pairs" if jpeg else "both"
 

@@ -299,9 +299,9 @@ def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
     assert not store.exists() or store_dump(store) == []
 
 
-def test_calibrate_sampling_defaults_to_pairs_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
-    """PNG and JPEG frames alike: pairs (with MTB registration); on the JPEG files a curve closer to the
-    truth than the bracket histograms give there.
+def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
+    """PNG frames: the pairs (with MTB registration) and the whole bracket's histograms in one fit; the same
+    frames as JPEG files: pairs, and a curve closer to the truth than the bracket histograms give there.
     Robertson takes the same choice; Mitsunaga–Nayar has no histogram samples, so `--sampling` with it is a
     one-line error and nothing is stored."""
     _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
@@ -318,7 +318,7 @@ def test_calibrate_sampling_defaults_to_pairs_and_refuses_other_methods(sim_brac
             args = ["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", name]
             rc, out, _ = run_cli(args + ([] if sampling is None else ["--sampling", sampling]), capsys)
             assert rc == 0
-            used = sampling or "pairs"
+            used = sampling or ("pairs" if ext == "jpg" else "both")
             assert f"(method debevec, {used} sampling," in out
     rc, out, _ = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id",
                           "jpg-robertson", "--method", "robertson"], capsys)

@@ -11,9 +11,9 @@ import pytest
 from bench.family_cases import N_CASES, case_indices, curve_error, make_case
 
 # A fast subset from both halves across responses, scenes, PNG and JPEG, shifts 4..40 and 3..7 frames
-# (global-response cases). Their default curves are 0.008..0.089 stops off and their merges 0.031..0.092 (the
-# whole family's worst cases are far above: docs/accuracy.md); the replaced default gave 0.124 on case 12
-# and 0.158 on case 28.
+# (global-response cases), with the bounds the defaults reach on them (the whole family's worst cases are
+# far above: bench/family.py). The whole-bracket sampling for lossless frames fails the curve bound on
+# case 12, and pairs with the weaker smoothness on case 28.
 SUBSET = (12, 28, 40, 17, 25, 43)
 CURVE_BOUND = 0.10
 MERGE_BOUND = 0.11
