@@ -140,7 +140,9 @@ def recover_response(
     """A bracket's own inverse response (Debevec & Malik 1997) from the histograms of each exposure pair
     without the clipped areas' surroundings, on the frames as ``offsets`` register them
     (:func:`calib.sampling.sample_pairs`), for lossless frames together with the whole bracket's histograms
-    (:func:`calib.sampling.default_sampling`).
+    (:func:`calib.sampling.default_sampling`). Lossless frames without ``offsets`` (not aligned: their
+    registration is unknown) take the whole bracket's histograms alone, which need no correspondence;
+    JPEG frames without ``offsets`` are taken as registered (a tripod).
 
     Where the pairs leave too few samples (a small frame whose clipped surroundings cover most of it:
     a 96×72 two-frame JPEG bracket kept 201 tuples for 255 unknowns) the whole bracket's histograms are
@@ -148,8 +150,11 @@ def recover_response(
     from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
     from calib.sampling import default_sampling
 
+    sampling = default_sampling(jpeg) if jpeg or offsets is not None else "bracket"
+    if sampling == "bracket":
+        return calibrate_debevec(list(frames), times).inverse
     try:
-        return calibrate_debevec(list(frames), times, sampling=default_sampling(jpeg), offsets=offsets).inverse
+        return calibrate_debevec(list(frames), times, sampling=sampling, offsets=offsets).inverse
     except ValueError as exc:
         log.info("%s frames: the per-pair samples do not determine the curve (%s); using the whole bracket's "
                  "histograms", "JPEG" if jpeg else "the", " ".join(str(exc).split()))

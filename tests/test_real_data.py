@@ -122,7 +122,10 @@ def test_memorial_cli_mask_colour_leaves_the_markers_out(tmp_path, capsys):
         marker |= np.all(p == (0, 0, 255), axis=2)
     with CalibrationStore(store, readonly=True) as st:
         stored = st.current_curve(CameraKey.parse("debevec-memorial")).curve.inverse
-    np.testing.assert_allclose(stored, calibrate_debevec(px, times, mask=~marker).inverse, rtol=1e-9)
+    from calib.sampling import default_sampling  # the CLI's default for PNG files, on the registered scans
+
+    np.testing.assert_allclose(stored, calibrate_debevec(px, times, mask=~marker, sampling=default_sampling(False)).inverse,
+                               rtol=1e-9)
 
 
 def test_jpeg_brackets_merge_with_hat_dt_and_say_so(tmp_path, capsys):
