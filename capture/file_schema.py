@@ -86,6 +86,12 @@ def bracket_attributes(
         meta["registration_warps"] = json.dumps([np.round(m, 6).tolist() for m in result.registration.warps])
     if result.ghost is not None:
         meta["ghost_pixels"] = str(int(np.count_nonzero(result.ghost)))
+    check = result.exposure_check
+    if check is not None and check.flagged:
+        # frames whose pixels disagree with their metadata: a bracket that does not keep fixed exposure
+        # ratios (a phone's per-frame gain and processing), recorded with the map, not only printed
+        names = list(frames) if frames is not None else [f"frame {i}" for i in range(len(result.exposure_times_s))]
+        meta["exposure_check"] = "; ".join(check.messages(names))
     standard = None
     if cal is not None and cal.has_corrections:
         extra, standard = cal.attributes()

@@ -271,7 +271,10 @@ def test_calibrate_mask_file_and_marker_colour(sim_bracket, tmp_path, capsys):
     from calib.debevec import calibrate_debevec
 
     px = [cv2.imread(str(p))[..., ::-1] for p in paths]
-    api = calibrate_debevec(px, [float(t) for t in times], mask=keep > 0).inverse
+    from calib.sampling import default_sampling
+
+    # the CLI's default sampling for PNG files, on the masked pixels of the registered frames
+    api = calibrate_debevec(px, [float(t) for t in times], mask=keep > 0, sampling=default_sampling(False)).inverse
     with CalibrationStore(store, readonly=True) as st:
         for name in ("colour", "file"):
             np.testing.assert_allclose(st.current_curve(CameraKey.parse(name)).curve.inverse, api, rtol=1e-9)
@@ -298,8 +301,8 @@ def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
 
 
 def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
-    """PNG frames: the correspondence-free bracket histograms; the same frames as JPEG files: pairs
-    (with MTB registration), and a curve closer to the truth than the bracket histograms give there.
+    """PNG frames: the pairs (with MTB registration) and the whole bracket's histograms in one fit; the same
+    frames as JPEG files: pairs, and a curve closer to the truth than the bracket histograms give there.
     Robertson takes the same choice; Mitsunaga–Nayar has no histogram samples, so `--sampling` with it is a
     one-line error and nothing is stored."""
     _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
@@ -316,7 +319,7 @@ def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_
             args = ["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", name]
             rc, out, _ = run_cli(args + ([] if sampling is None else ["--sampling", sampling]), capsys)
             assert rc == 0
-            used = sampling or ("pairs" if ext == "jpg" else "bracket")
+            used = sampling or ("pairs" if ext == "jpg" else "both")
             assert f"(method debevec, {used} sampling," in out
     rc, out, _ = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id",
                           "jpg-robertson", "--method", "robertson"], capsys)

@@ -18,7 +18,15 @@ from .options import files_camera_key, frame_times, parse_times, store_path
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
 
-SAMPLINGS = ("bracket", "pairs")
+SAMPLINGS = ("bracket", "pairs", "both")
+
+
+def default_sampling(jpeg: bool) -> str:
+    """The samples Debevec's and Robertson's solvers take when ``--sampling`` is not given
+    (:func:`calib.sampling.default_sampling`)."""
+    from calib.sampling import default_sampling as rule
+
+    return rule(jpeg)
 
 
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
@@ -35,14 +43,14 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
     fn = calibrate_debevec if method == "debevec" else calibrate_robertson
     if sampling == "bracket":
         return fn(pixels, times, mask=mask)
-    # a mask marks pixels in the frames' own coordinates, which only means something for registered
+    # "pairs" and "both": a mask marks pixels in the frames' own coordinates, which only means something for registered
     # frames (memorial's scans); without one the frames are registered by MTB first
     offsets = None
     if mask is None:
         from merge_cl.align import align_mtb
 
         offsets = align_mtb(pixels, times=times).offsets
-    return fn(pixels, times, mask=mask, sampling="pairs", offsets=offsets)
+    return fn(pixels, times, mask=mask, sampling=sampling, offsets=offsets)
 
 
 def parse_colour(text: str) -> tuple[int, int, int]:
@@ -222,17 +230,17 @@ def run(args: argparse.Namespace) -> int:
     mask = build_mask(pixels, args.mask, args.mask_colour)
     if args.sampling is not None and args.method == "mitsunaga-nayar":
         raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
-    # JPEG frames: pairs (the whole bracket's histograms are wrong at the top of the curve there); lossless
-    # frames: the correspondence-free bracket histograms (docs/design.md, "Design choices")
-    sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
+    # pairs on MTB-registered frames (the whole bracket's histograms are wrong at the top of the curve for
+    # JPEG frames, and wherever a shift moves a large dark or bright area: docs/accuracy.md)
+    sampling = args.sampling or default_sampling(bool(args.from_files) and all(f.jpeg for f in frames))
     try:
         try:
             curve = solve(args.method, pixels, times, mask, sampling)
         except ValueError:
             if args.sampling is not None or sampling == "bracket":
                 raise
-            # chosen for JPEG files, but the pairs leave too few samples (small frames mostly clipped
-            # around): the whole bracket's histograms, and the output line says so
+            # the default, but the pairs leave too few samples (small frames mostly clipped around): the
+            # whole bracket's histograms, and the output line says so
             sampling = "bracket"
             curve = solve(args.method, pixels, times, mask, sampling)
     except ValueError as exc:
@@ -280,8 +288,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
     c.add_argument("--sampling", choices=SAMPLINGS, default=None,
                    help="Debevec's and Robertson's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
-                        "surroundings, frames registered by MTB; the default for JPEG files) or bracket (the whole "
-                        "bracket's histograms, correspondence-free; the default otherwise)")
+                        "surroundings, frames registered by MTB; the default for JPEG files), both (the pairs' and the "
+                        "whole bracket's samples in one fit; the default otherwise) or bracket (the whole bracket's "
+                        "histograms, correspondence-free: hand-held frames MTB cannot register)")
     c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
     c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")
     c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")

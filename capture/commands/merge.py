@@ -134,6 +134,7 @@ def _write(args: argparse.Namespace, out: Path, preview_path: Path | None, resul
 
 def run(args: argparse.Namespace) -> int:
     from ..frames import check_times, read_bracket_files
+    from ..orientation import ORIENTATION_NAMES
     from ..outputs import PREVIEW_FORMATS, check_outputs
     from ..pipeline import process_bracket
     from ..radiance_io import FORMATS
@@ -173,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
     camera = " ".join(x for x in (first.make, first.model, first.serial) if x) or args.camera_id or "unknown"
     curve = str(args.curve) if args.curve else None
     meta, standard = result.attributes(camera, curve, frames=[f.path.name for f in frames])
+    meta["exif_orientation"] = f"{first.orientation} ({ORIENTATION_NAMES[first.orientation]}), applied on read"
     _log_result(frames, result, meta["curve"])
     _write(args, out, preview_path, result, meta, standard)
     _print_report(args, out, frames, result, meta["curve"], exposure_lines)

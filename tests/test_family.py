@@ -1,0 +1,117 @@
+"""The robustness family (bench/family_cases.py): its ground truth holds, and a fast subset of its cases meets
+the accuracy bounds the defaults reach on the whole family (bench/family.py prints the whole table)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from bench.family_cases import N_CASES, case_indices, curve_error, make_case
+
+# A fast subset from both halves across responses, scenes, PNG and JPEG, shifts 4..40 and 3..7 frames
+# (global-response cases), with the bounds the defaults reach on them (the whole family's worst cases are
+# far above: bench/family.py). The whole-bracket sampling for lossless frames fails the curve bound on
+# case 12, and pairs with the weaker smoothness on case 28.
+SUBSET = (12, 28, 40, 17, 25, 43)
+CURVE_BOUND = 0.10
+MERGE_BOUND = 0.11
+
+
+def test_family_size_and_halves():
+    assert N_CASES >= 60
+    a, b = case_indices("A"), case_indices("B")
+    assert len(a) + len(b) == N_CASES and not set(a) & set(b)
+
+
+def test_cases_are_deterministic():
+    one, two = make_case(7), make_case(7)
+    assert one.label == two.label
+    for x, y in zip(one.frames, two.frames):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("index", (3, 12, 22))
+def test_truth_explains_the_frames(index):
+    """The true curve over the exposure time maps each frame's codes back to the true radiance: the median
+    log2 ratio over mid codes is ~0 in every frame and channel (a wrong truth, shift or time would not be)."""
+    case = make_case(index)
+    assert not case.phone
+    for k, frame in enumerate(case.frames):
+        truth = case.radiance_at(k)
+        for c in range(3):
+            z = frame[..., c]
+            sel = (z >= 30) & (z <= 220)
+            est = case.inverse_response[c][z[sel]] / case.times_s[k]
+            d = np.log2(est) - np.log2(truth[..., c][sel])
+            assert abs(float(np.median(d))) < 0.03, (k, c)
+
+
+def test_both_ends_of_the_code_range_are_recorded():
+    """Each case's frames but the longest (each has a longer partner) show the toe (codes 10..30) and the
+    shoulder (225..245) in every channel (the ramps): the curve error over codes 10..245 measures the solver,
+    not ends the bracket never recorded (the middle may have gaps: piecewise-flat scenes are spiky)."""
+    for index in (0, 9, 22):
+        case = make_case(index)
+        for c in range(3):
+            seen = np.zeros(256, bool)
+            for f in case.frames[:-1]:  # every frame but the longest has a longer partner
+                seen[np.unique(f[..., c])] = True
+            ends = np.r_[10:31, 225:246]
+            # the ramps step by under two codes per pixel: a single code may be skipped, not a run of them
+            assert not (~seen[ends][:-1] & ~seen[ends][1:]).any(), (index, c, ends[~seen[ends]][:5])
+
+
+@pytest.fixture(scope="module")
+def subset_rows():
+    from bench.family import run_case
+
+    logging.disable(logging.WARNING)  # MTB's notes about clipped frames
+    try:
+        return {i: {r["pipeline"]: r for r in run_case(make_case(i), ("default/debevec", "opencv/debevec"))}
+                for i in SUBSET}
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+@pytest.mark.parametrize("index", SUBSET)
+def test_default_pipeline_accuracy_on_the_subset(subset_rows, index):
+    rows = subset_rows[index]
+    ours, cv = rows["default/debevec"], rows["opencv/debevec"]
+    assert "error" not in ours, ours.get("error")
+    assert ours["curve"] <= CURVE_BOUND, ours
+    assert ours["merge_rms"] <= MERGE_BOUND, ours
+    assert not ours["bad"]
+    assert ours["merge_rms"] <= cv["merge_rms"], (ours, cv)
+
+
+def test_curve_error_is_scale_free():
+    case = make_case(2)
+    assert curve_error(case.inverse_response * 3.0, case.inverse_response) < 1e-12
+    bent = case.inverse_response * np.linspace(1.0, 2.0, 256)[None, :]
+    assert curve_error(bent, case.inverse_response) > 0.1
+
+
+def test_phone_bracket_is_reported_in_the_merged_file(tmp_path, capsys):
+    """A phone-processed case (its long frames darker than their metadata): `hdrcap merge` prints the frames
+    the pixels disagree with and records them in the map's attributes."""
+    from PIL import Image
+
+    from capture.cli import EXIT_OK, main
+    from capture.radiance_io import read_radiance
+
+    case = make_case(13)
+    assert case.phone
+    paths = []
+    for k, f in enumerate(case.frames):
+        p = tmp_path / f"p{k}.png"
+        Image.fromarray(f).save(p)
+        paths.append(str(p))
+    out = tmp_path / "phone.exr"
+    assert main(["merge", *paths, "--times", *[repr(float(t)) for t in case.times_s], "-o", str(out)]) == EXIT_OK
+    printed = capsys.readouterr().out
+    _, meta = read_radiance(out)
+    assert "exposure_check" in meta
+    named = [p.split(":")[0] for p in meta["exposure_check"].split("; ")]
+    assert named and all(n in printed for n in named)
