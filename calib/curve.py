@@ -47,10 +47,13 @@ CSV_HEADER = ("code", "r", "g", "b")
 __all__ = [
     "NORM_CODE",
     "ResponseCurve",
+    "MAX_CODE_STEP",
     "atomic_write_bytes",
+    "bound_extrapolation",
     "curve_csv_text",
     "curve_npy_bytes",
     "load_curve",
+    "measured_codes",
     "normalise_inverse",
     "save_curve",
     "validate_inverse_response",
@@ -143,11 +146,101 @@ class ResponseCurve:
         mask.setflags(write=False)
         object.__setattr__(self, "inverse", inv)
         object.__setattr__(self, "unconstrained", mask)
+        self.measured  # noqa: B018 - a malformed recorded range is refused here, not at first use
 
     @property
     def log_inverse(self) -> NDArray[np.float64]:
         """``g(z) = ln inverse(z)``, shape ``(3, 256)``, ``g[:, 128] == 0``."""
         return np.log(self.inverse)
+
+    @property
+    def measured(self) -> NDArray[np.int64]:
+        """``(3, 2)`` lowest and highest code per channel that the samples measured.
+
+        Recorded by :func:`bound_extrapolation` as ``summary["measured_codes"]``;
+        a curve without it (a file, an older record) is measured from its first
+        to its last constrained code (all 256 codes when nothing is flagged).
+        Codes outside it are extrapolated: the merge treats them like clipped codes.
+        """
+        rec = self.summary.get("measured_codes")
+        if rec is not None:
+            a = np.asarray(rec)
+            if (a.shape == (N_CHANNELS, 2) and a.dtype.kind in "iu" and np.all(a >= 0)
+                    and np.all(a < N_CODES) and np.all(a[:, 0] <= a[:, 1])):
+                return a.astype(np.int64)
+            raise ValueError(f"summary.measured_codes must be 3 pairs of codes lo <= hi in 0..255, got {rec!r}")
+        out = np.empty((N_CHANNELS, 2), dtype=np.int64)
+        for c in range(N_CHANNELS):
+            idx = np.flatnonzero(~self.unconstrained[c])
+            out[c] = (idx[0], idx[-1]) if idx.size else (0, N_CODES - 1)
+        return out
+
+
+#: Largest step of ``ln g`` between neighbouring codes that still measures exposure: one stop. A code
+#: whose neighbour lies more than a factor 2 away quantises the exposure to worse than ±1/2 stop (a
+#: linear 8-bit sensor's steepest genuine step, code 1 to 2, is exactly this); steeper steps at the
+#: ends of a fit come from samples piled on a floor or a clip level (a film scan's base fog), not from
+#: a response.
+MAX_CODE_STEP = float(np.log(2.0))
+
+
+def measured_codes(log_inverse: NDArray[np.float64], constrained: NDArray[np.bool_],
+                   max_step: float = MAX_CODE_STEP) -> NDArray[np.int64]:
+    """``(3, 2)`` measured code range per channel: the constrained codes around the middle code 128 up to
+    the first step of ``ln g`` (from the middle outwards) that exceeds ``max_step`` (ln units)."""
+    g = np.asarray(log_inverse, dtype=np.float64)
+    out = np.empty((g.shape[0], 2), dtype=np.int64)
+    for c in range(g.shape[0]):
+        idx = np.flatnonzero(constrained[c])
+        lo, hi = (int(idx[0]), int(idx[-1])) if idx.size else (0, N_CODES - 1)
+        mid = min(max(NORM_CODE, lo), hi)
+        steep = np.flatnonzero(np.diff(g[c]) > max_step)  # step z -> z + 1
+        below, above = steep[steep < mid], steep[steep >= mid]
+        if below.size:
+            lo = max(lo, int(below[-1]) + 1)
+        if above.size:
+            hi = min(hi, int(above[0]))
+        out[c] = lo, hi
+    return out
+
+
+def bound_extrapolation(curve: ResponseCurve, toe_fraction: float = 0.25,
+                        max_step: float = MAX_CODE_STEP) -> ResponseCurve:
+    """The curve with its ends outside the measured range bounded by what the samples support.
+
+    Below the measured range (:func:`measured_codes`) ``ln g`` continues as a
+    straight line whose slope is the smallest of: the solver's own step there,
+    the secant slope of the measured toe (the lowest ``toe_fraction`` of the
+    measured codes) and ``max_step``; above it likewise with the shoulder. A
+    least-squares end slope of a few sparsely sampled codes otherwise runs
+    off: Debevec & Malik's solve of the memorial film scans put code 0 some
+    twenty stops below the lowest exposure any frame measured. The codes
+    outside the range are flagged ``unconstrained`` and the range is recorded
+    as ``summary["measured_codes"]`` (:attr:`ResponseCurve.measured`); the
+    result is renormalised at code 128 and stays strictly increasing.
+    """
+    g = np.log(curve.inverse)
+    rng = measured_codes(g, ~curve.unconstrained, max_step)
+    unc = curve.unconstrained.copy()
+    z = np.arange(N_CODES)
+    for c in range(N_CHANNELS):
+        lo, hi = (int(v) for v in rng[c])
+        q = max(2, int(round((hi - lo) * toe_fraction)))
+        q = min(q, hi - lo) if hi > lo else 1
+        if lo > 0:
+            toe = (g[c, lo + q] - g[c, lo]) / q if hi > lo else max_step
+            slope = max(min(g[c, lo] - g[c, lo - 1], toe, max_step), 1e-9)
+            g[c, :lo] = g[c, lo] - slope * (lo - z[:lo])
+        if hi < N_CODES - 1:
+            shoulder = (g[c, hi] - g[c, hi - q]) / q if hi > lo else max_step
+            slope = max(min(g[c, hi + 1] - g[c, hi], shoulder, max_step), 1e-9)
+            g[c, hi + 1:] = g[c, hi] + slope * (z[hi + 1:] - hi)
+        unc[c, :lo] = True
+        unc[c, hi + 1:] = True
+    g -= g[:, NORM_CODE : NORM_CODE + 1]
+    summary = dict(curve.summary, measured_codes=rng.tolist())
+    return ResponseCurve(inverse=np.exp(g), method=curve.method, residual=curve.residual,
+                         unconstrained=unc, summary=summary, params=dict(curve.params))
 
 
 def _read_umask() -> int:

@@ -71,7 +71,7 @@ import scipy.sparse as sp
 from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
-from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .sampling import as_frame_list, sample_grossberg, sample_pairs
 
 __all__ = ["calibrate_debevec", "hat_weights", "overlap_rows", "solve_debevec_channel"]
@@ -385,7 +385,7 @@ def calibrate_debevec(
         g_all = np.repeat(g_all, 3, axis=0)
         unconstrained = np.repeat(unconstrained, 3, axis=0)
     shape = flist[0].shape
-    return ResponseCurve(
+    return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,
         residual=float(np.sqrt(sq_res / sq_w)),
@@ -407,4 +407,4 @@ def calibrate_debevec(
                          else f"grossberg-nayar-2003-histogram-pairs/clip-radius-{int(clip_radius)}"),
             "solver": "normal equations, ln E eliminated (Schur complement), scipy.sparse.linalg.spsolve",
         },
-    )
+    ))

@@ -74,7 +74,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times
 from .robertson import _fill_log
 from .sampling import as_frame_list, quantile_tuples
@@ -266,7 +266,7 @@ def calibrate_mitsunaga_nayar(
     t_est = np.empty_like(t_sorted)
     t_est[order_idx] = t_sorted
     shape = flist[0].shape
-    return ResponseCurve(
+    return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,
         residual=errors[order],
@@ -291,4 +291,4 @@ def calibrate_mitsunaga_nayar(
             "hi": int(hi),
             "ratio_lo": int(ratio_lo),
         },
-    )
+    ))

@@ -95,7 +95,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.linalg import spsolve
 
-from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times, calibrate_debevec, overlap_rows
 from .sampling import as_frame_list, bracket_cdfs, pair_histograms, pair_quantile_tuples, quantile_tuples
 
@@ -345,7 +345,7 @@ def calibrate_robertson(
         unconstrained = np.repeat(unconstrained, 3, axis=0)
         iterations, converged = iterations * 3, converged * 3
     shape = flist[0].shape
-    return ResponseCurve(
+    return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,
         residual=float(np.sqrt(sq_res / sq_w)) if sq_w > 0 else float("nan"),
@@ -373,4 +373,4 @@ def calibrate_robertson(
                          else f"grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
                               f"{int(clip_radius)}"),
         },
-    )
+    ))

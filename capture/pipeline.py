@@ -14,12 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.curve import ResponseCurve
 from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
-from merge_cl.registration import Registration, refine_registration, warp_frames
+from merge_cl.registration import Registration, refine_registration, warp_coverage, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
@@ -137,7 +138,17 @@ def recover_response(
     jpeg: bool = False,
     offsets: Sequence[tuple[int, int]] | None = None,
 ) -> np.ndarray:
-    """A bracket's own inverse response (Debevec & Malik 1997): for JPEG frames from the histograms of each
+    """The inverse response of :func:`recover_curve` (3×256)."""
+    return recover_curve(frames, times, jpeg, offsets).inverse
+
+
+def recover_curve(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    jpeg: bool = False,
+    offsets: Sequence[tuple[int, int]] | None = None,
+) -> ResponseCurve:
+    """A bracket's own response curve (Debevec & Malik 1997): for JPEG frames from the histograms of each
     exposure pair without the clipped areas' surroundings, on the frames as ``offsets`` register them
     (:func:`calib.sampling.sample_pairs`), else from the whole bracket's histograms (correspondence-free).
 
@@ -148,11 +159,11 @@ def recover_response(
 
     if jpeg:
         try:
-            return calibrate_debevec(list(frames), times, sampling="pairs", offsets=offsets).inverse
+            return calibrate_debevec(list(frames), times, sampling="pairs", offsets=offsets)
         except ValueError as exc:
             log.info("JPEG frames: the per-pair samples do not determine the curve (%s); "
                      "using the whole bracket's histograms", " ".join(str(exc).split()))
-    return calibrate_debevec(list(frames), times).inverse
+    return calibrate_debevec(list(frames), times)
 
 
 def resolve_exposures(
@@ -215,6 +226,7 @@ def process_bracket(
     registration: str = "mtb",
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
+    measured: np.ndarray | None = None,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -234,7 +246,9 @@ def process_bracket(
     ``affine``, ``homography``; 8-bit frames) and merges the frames resampled
     onto the reference grid. ``warn`` receives the exposure check's warning lines (default: this
     module's logger; see :func:`resolve_exposures`). ``jpeg``: the frames were JPEG files, so a
-    recovered response samples them per exposure pair (:func:`recover_response`).
+    recovered response samples them per exposure pair (:func:`recover_response`). ``measured``: the
+    given curve's measured code range (:attr:`calib.curve.ResponseCurve.measured`; a recovered curve
+    brings its own): codes outside it are merged like clipped codes.
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
@@ -242,18 +256,21 @@ def process_bracket(
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
-        inv, source = recover_response(frames, times, jpeg, offsets), "recovered"
+        curve = recover_curve(frames, times, jpeg, offsets)
+        inv, source, measured = curve.inverse, "recovered", curve.measured
     else:
-        inv, source = linear_inverse_response(), "linear"
+        inv, source, measured = linear_inverse_response(), "linear", None
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
                                           recalibrate=source == "recovered", warn=warn, jpeg=jpeg)
-    reg = None
+    reg, coverage = None, None
     if registration != "mtb":
         if not align:
             raise ValueError(f"registration {registration!r} refines the alignment: it needs align=True")
         reg = refine_registration(frames, times, inv, offsets, ref, registration)
+        coverage = warp_coverage(frames[0].shape[:2], reg)
         frames, offsets = warp_frames(frames, reg), None
-    result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise)
+    result: MergeResult = merge_debevec(frames, times, inv, offsets, weighting=weighting, deghost=deghost, noise=noise,
+                                        coverage=coverage, measured=measured)
     radiance = result.radiance if flat_field is None else correct_vignetting(result.radiance, flat_field)
     shown = tonemap(radiance, tonemap_operator) if preview else None
     return BracketResult(

@@ -76,6 +76,7 @@ import numpy as np
 import pyopencl as cl
 
 from .context import in_buffer, kernel, out_buffer, read_back, runtime
+from .coverage import check_coverage, check_measured, covered_fallback, mask_uncovered
 from .noise import (
     DEFAULT_NOISE,
     NoiseModel,
@@ -190,9 +191,16 @@ def plan_merge(
     weighting: str,
     noise: NoiseModel | Sequence[NoiseModel] | None,
     white: np.ndarray | None = None,
+    measured: np.ndarray | None = None,
 ) -> MergePlan:
-    """White levels, cut-offs, noise model and the per-frame tables of a bracket."""
+    """White levels, cut-offs, noise model and the per-frame tables of a bracket.
+
+    ``measured`` (3×2 codes, :func:`merge_cl.coverage.check_measured`): codes above
+    the curve's measured range are cut off like clipped ones, 8-bit codes below it
+    get weight 0.
+    """
     _check_weighting(weighting)
+    rng = None if measured is None else check_measured(measured)
     n = len(frames)
     is16 = frames[0].dtype == np.uint16
     white = detect_white_levels(frames) if white is None else np.asarray(white, dtype=np.int64).reshape(3)
@@ -212,7 +220,7 @@ def plan_merge(
                 # the bracket's variances do not follow the model (JPEG or film processing):
                 # inverse-variance weights from it would be arbitrary; the foundation's hat × Δt,
                 # exactly as asked for (default margins), the misfit kept for the record
-                plan = plan_merge(frames, times, inv, offsets, "hat_dt", None, white)
+                plan = plan_merge(frames, times, inv, offsets, "hat_dt", None, white, measured)
                 return dataclasses.replace(plan, noise_misfit=misfit)
     elif isinstance(noise, NoiseModel):
         models = (noise,) * n
@@ -221,6 +229,8 @@ def plan_merge(
         if len(models) != n or not all(isinstance(m, NoiseModel) for m in models):
             raise ValueError(f"noise: one NoiseModel per frame expected ({n} frames, got {len(models)})")
     cutoff = white_cutoff(white, models[int(np.argmax(times))], curve_for_cut)
+    if rng is not None:
+        cutoff = np.minimum(cutoff, rng[:, 1] * 257 + 1 if is16 else rng[:, 1] + 1)
     g_cut = _g_at(inv, cutoff, is16)
     guard = g_cut[None, :] / times[:, None]
     ntab = np.zeros(1)
@@ -252,6 +262,8 @@ def plan_merge(
             codes = np.arange(256)[None, :]
             valid = (codes > 0) & (codes < cutoff[:, None])
             wtab = hat_scale(times, weighting)[:, None, None] * np.where(valid, hat_weights()[None, :], 0.0)[None]
+        if rng is not None:  # below the measured range: no weight (not a cut-off: it guards nothing)
+            wtab = wtab * (np.arange(256)[None, :] >= rng[:, :1])[None]
     return MergePlan(tab, wtab, ntab, guard, np.argsort(times, kind="stable").astype(np.int32), white,
                      cutoff, models, weighting, is16, misfit)
 
@@ -487,7 +499,7 @@ def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
         nsmall[..., 0] = nt[..., 256]
         nsmall[..., 1] = nt[..., 257]
     nonzero = np.arange(256) > 0
-    cut = nonzero & (w <= 0.0)
+    cut = nonzero & (w <= 0.0) & (np.arange(256) >= plan.cutoff[:, None])[None]
     reach = nonzero & (w[:-1] > 0.0) & (lg[:-1] >= gd[1:, :, None])
     bits = tab4.view(np.int32)[..., 3]
     bits[:-1] = (cut[:-1] | reach).astype(np.int32)
@@ -538,6 +550,8 @@ def merge_debevec(
     white: Sequence[int] | np.ndarray | None = None,
     guard: bool = True,
     deghost: bool = False,
+    coverage: Sequence[np.ndarray] | None = None,
+    measured: np.ndarray | None = None,
 ) -> MergeResult:
     """Merge a bracket into a linear radiance map (Debevec & Malik 1997).
 
@@ -557,6 +571,13 @@ def merge_debevec(
     white : per-channel white level; ``None`` detects it from the data.
     guard : lower a frame's weight where the darker frame predicts clipping.
     deghost : detect and remove ghosts (:func:`merge_cl.ghost.remove_ghosts`).
+    coverage : optional H×W bool per frame, False where the frame has no sample
+        (a resampled frame's uncovered border, :func:`merge_cl.registration.warp_coverage`):
+        there the frame gets weight 0 and is left out of the clipped-pixel rule
+        (:mod:`merge_cl.coverage`).
+    measured : optional 3×2 per-channel code range the response curve was measured
+        on (:attr:`calib.curve.ResponseCurve.measured`); 8-bit codes outside it get
+        weight 0, like clipped codes (pixels with no other sample are flagged).
 
     Examples
     --------
@@ -569,11 +590,18 @@ def merge_debevec(
     """
     _check_weighting(weighting)
     times, inv, offs = _check_inputs(frames, times_s, inverse_response, offsets)
+    cov = None
+    if coverage is not None:
+        cov = check_coverage(coverage, len(frames), frames[0].shape[:2])
+        frames = mask_uncovered(frames, cov)
     if noise is None and deghost and weighting != "noise":
         pre = plan_merge(frames, times, inv, offs, "noise", None, white)
         noise = pre.noise
-    plan = plan_merge(frames, times, inv, offs, weighting, noise, white)
+    plan = plan_merge(frames, times, inv, offs, weighting, noise, white, measured)
     result = _merger.run(frames, times, offs, plan, guard, out)
+    if cov is not None:
+        covered_fallback(frames, times, inv, cov, None if plan.is16 else plan.wtab, plan.cutoff,
+                         result.radiance, result.clipped)
     if not deghost:
         return result
     from .ghost import remove_ghosts

@@ -27,8 +27,11 @@ reference's edge there). The fit runs on frames reduced to at most
 Convention: ``warps[k]`` is a 3×3 matrix mapping a reference pixel (x, y, 1)
 to frame k's pixel coordinates (OpenCV's ``WARP_INVERSE_MAP`` sense); the
 reference's is the identity. :func:`warp_frames` resamples every frame onto
-the reference grid (bilinear on the codes; outside the frame code 0, which the
-merge gives no weight), so the merge then needs no offsets. 8-bit frames only.
+the reference grid (bilinear on the codes; outside the frame code 0), so the
+merge then needs no offsets, and :func:`warp_coverage` says where each frame
+has a sample: the merge's ``coverage`` (:mod:`merge_cl.coverage`), which gives a
+frame no vote where it does not cover the pixel and flags a pixel that no
+frame measures. 8-bit frames only.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["MODELS", "Registration", "refine_registration", "warp_frames"]
+__all__ = ["MODELS", "Registration", "refine_registration", "warp_coverage", "warp_frames"]
 
 #: Motion models: OpenCV's ECC motion types.
 MODELS = {"translation": cv2.MOTION_TRANSLATION, "euclidean": cv2.MOTION_EUCLIDEAN,
@@ -165,16 +168,31 @@ def _warp(img: np.ndarray, m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.warpPerspective(img, m, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def warp_coverage(shape: tuple[int, int], registration: Registration) -> list[np.ndarray]:
+    """Per frame, H×W bool: True where the bilinear sample of the warped frame lies wholly inside the frame.
+
+    Every interpolation tap of a covered pixel is a pixel of the frame; an
+    uncovered one would have mixed in the border (the reference covers all).
+    """
+    size = (shape[1], shape[0])
+    ones = np.full(shape, 255, np.uint8)
+    return [np.ones(shape, bool) if k == registration.reference else _warp(ones, m, size) == 255
+            for k, m in enumerate(registration.warps)]
+
+
 def warp_frames(frames: Sequence[np.ndarray], registration: Registration, clip_code: int = 250) -> list[np.ndarray]:
     """Every frame resampled onto the reference grid (bilinear on the codes).
 
-    Pixels that took anything from outside the frame become code 0 and pixels
-    that took anything from a code >= ``clip_code`` become 255 in that channel:
-    an interpolated value there would be a plausible-looking but wrong code,
-    and 0 / 255 are what the merge gives no weight.
+    Pixels that took anything from outside the frame (not in :func:`warp_coverage`)
+    become code 0 and pixels that took anything from a code >= ``clip_code``
+    become 255 in that channel: an interpolated value there would be a
+    plausible-looking but wrong code, and 0 / 255 are what the merge gives no
+    weight. Pass the coverage to the merge as well, so that its rule for pixels
+    clipped in every frame looks only at the frames that cover them.
     """
     if len(frames) != len(registration.warps):
         raise ValueError(f"{len(frames)} frames but {len(registration.warps)} warps")
+    cover = warp_coverage(frames[0].shape[:2], registration)
     out = []
     for k, (f, m) in enumerate(zip(frames, registration.warps)):
         if k == registration.reference:
@@ -182,7 +200,7 @@ def warp_frames(frames: Sequence[np.ndarray], registration: Registration, clip_c
             continue
         size = (f.shape[1], f.shape[0])
         g = _warp(f, m, size)
-        inside = _warp(np.full(f.shape[:2], 255, np.uint8), m, size) == 255
+        inside = cover[k]
         g[_warp((f >= clip_code).astype(np.uint8) * 255, m, size) > 0] = 255  # per channel, one warp
         g[~inside] = 0
         out.append(g)

@@ -134,9 +134,16 @@ def stage_plot(curve, path: Path) -> str:
         z = np.arange(256)
         for c, col in enumerate(("red", "green", "blue")):
             g = np.log2(curve.inverse[c])
-            ax.plot(z, g, color=col, lw=1.2, label=col)
+            lo, hi = (int(v) for v in curve.measured[c])
+            inside = (z >= lo) & (z <= hi)
+            ax.plot(z[inside], g[inside], color=col, lw=1.2, label=f"{col} (measured {lo}..{hi})")
+            # codes outside the measured range: extrapolated, not measured (the merge gives them no weight)
+            for part in (z <= lo, z >= hi):
+                if part.sum() > 1:
+                    ax.plot(z[part], g[part], color=col, lw=1.0, ls=":", alpha=0.6)
             hit = ~curve.unconstrained[c]
             ax.plot(z[hit], g[hit], ".", color=col, ms=2)
+        ax.plot([], [], color="grey", ls=":", label="extrapolated (not measured)")
         ax.set_xlabel("pixel code z")
         ax.set_ylabel("log2 relative exposure")
         ax.set_title(curve.method, fontsize=8)
@@ -156,7 +163,8 @@ def stage_plot(curve, path: Path) -> str:
 
 
 def plot_curve(curve, path: Path, pixels=None) -> None:
-    """Log2 relative exposure against code per channel, constrained codes as dots (matplotlib, Agg), atomically."""
+    """Log2 relative exposure against code per channel (matplotlib, Agg), atomically: the measured range solid,
+    the extrapolated codes outside it dotted, constrained codes as dots."""
     from capture.radiance_io import commit_staged
 
     commit_staged([(stage_plot(curve, Path(path)), Path(path))])

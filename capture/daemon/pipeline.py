@@ -88,7 +88,7 @@ import cv2
 import numpy as np
 
 from merge_cl.merge import CLIPPED_HIGH, merge_debevec, radiance_stats
-from merge_cl.registration import refine_registration, warp_frames
+from merge_cl.registration import refine_registration, warp_coverage, warp_frames
 from merge_cl.tonemap import tonemap
 
 from ..bracket import plan_bracket, true_time_for_nominal
@@ -659,7 +659,7 @@ class Pipeline:
         if job.buffer is None:
             self._discard(job, "shutdown", "no radiance buffer before the shutdown grace ran out")
             return False
-        offsets = job.offsets
+        offsets, coverage = job.offsets, None
         if cfg.registration != "mtb" and offsets is not None and pixels[0].dtype != np.uint8:
             msg = (f"merge.registration = {cfg.registration!r} needs 8-bit frames: this camera's linear "
                    "frames are merged with the integer MTB offsets")
@@ -670,7 +670,7 @@ class Pipeline:
             # hand-held: the MTB offsets refined into sub-pixel / rotation / perspective warps, and the
             # frames resampled onto the reference (merge_cl.registration); a fit that fails keeps its offset
             reg = refine_registration(pixels, times, inv, offsets, job.reference, cfg.registration)
-            pixels, offsets = warp_frames(pixels, reg), None
+            pixels, offsets, coverage = warp_frames(pixels, reg), None, warp_coverage(pixels[0].shape[:2], reg)
             job.registration = [np.round(m, 6).tolist() for m in reg.warps]
         # Noise model: the stored calibration, else fitted on the first bracket and kept for the run --
         # and so is that fit's verdict: a camera whose frames the model does not describe (JPEG
@@ -679,7 +679,7 @@ class Pipeline:
         # (the verdict applies to noise weighting only: a reload that asks for hat or hat_dt gets it)
         weighting = self._run_weighting if cfg.weighting == "noise" and self._run_weighting else cfg.weighting
         res = merge_debevec(pixels, times, inv, offsets, weighting=weighting, out=job.buffer,
-                            deghost=cfg.deghost, noise=noise)
+                            deghost=cfg.deghost, noise=noise, coverage=coverage)
         if noise is None and weighting == "noise":
             self._run_noise = res.noise
             self._run_weighting = res.weighting
