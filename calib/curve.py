@@ -204,39 +204,33 @@ def measured_codes(log_inverse: NDArray[np.float64], constrained: NDArray[np.boo
     return out
 
 
-def bound_extrapolation(curve: ResponseCurve, toe_fraction: float = 0.25,
-                        max_step: float = MAX_CODE_STEP) -> ResponseCurve:
+def bound_extrapolation(curve: ResponseCurve, max_step: float = MAX_CODE_STEP) -> ResponseCurve:
     """The curve with its ends outside the measured range bounded by what the samples support.
 
-    Below the measured range (:func:`measured_codes`) ``ln g`` continues as a
-    straight line whose slope is the smallest of: the solver's own step there,
-    the secant slope of the measured toe (the lowest ``toe_fraction`` of the
-    measured codes) and ``max_step``; above it likewise with the shoulder. A
-    least-squares end slope of a few sparsely sampled codes otherwise runs
-    off: Debevec & Malik's solve of the memorial film scans put code 0 some
-    twenty stops below the lowest exposure any frame measured. The codes
-    outside the range are flagged ``unconstrained`` and the range is recorded
-    as ``summary["measured_codes"]`` (:attr:`ResponseCurve.measured`); the
-    result is renormalised at code 128 and stays strictly increasing.
+    Below the lowest measured code ``lo`` (:func:`measured_codes`) the solver's
+    extrapolation is kept where it falls no faster than a linear sensor's toe
+    from there, ``ln g(z) >= ln g(lo) + ln((z + 1) / (lo + 1))`` (exposure
+    proportional to the code: the steepest toe whose codes still measure
+    exposure), and clipped to that bound where it falls faster; above the
+    highest measured code ``hi`` the same bound, mirrored:
+    ``ln g(z) <= ln g(hi) + ln((256 - hi) / (256 - z))``. An extrapolation from
+    codes piled on a floor otherwise runs off: Debevec & Malik's solve of the
+    memorial film scans put code 0 some twenty stops below the lowest code any
+    frame measured. The codes outside the range are flagged ``unconstrained``
+    and the range is recorded as ``summary["measured_codes"]``
+    (:attr:`ResponseCurve.measured`); the result is renormalised at code 128 and
+    stays strictly increasing (the maximum / minimum of two increasing curves).
     """
     g = np.log(curve.inverse)
     rng = measured_codes(g, ~curve.unconstrained, max_step)
     unc = curve.unconstrained.copy()
-    z = np.arange(N_CODES)
+    z = np.arange(N_CODES, dtype=np.float64)
     for c in range(N_CHANNELS):
         lo, hi = (int(v) for v in rng[c])
-        q = max(2, int(round((hi - lo) * toe_fraction)))
-        q = min(q, hi - lo) if hi > lo else 1
-        if lo > 0:
-            toe = (g[c, lo + q] - g[c, lo]) / q if hi > lo else max_step
-            slope = max(min(g[c, lo] - g[c, lo - 1], toe, max_step), 1e-9)
-            g[c, :lo] = g[c, lo] - slope * (lo - z[:lo])
-        if hi < N_CODES - 1:
-            shoulder = (g[c, hi] - g[c, hi - q]) / q if hi > lo else max_step
-            slope = max(min(g[c, hi + 1] - g[c, hi], shoulder, max_step), 1e-9)
-            g[c, hi + 1:] = g[c, hi] + slope * (z[hi + 1:] - hi)
+        g[c, :lo] = np.maximum(g[c, :lo], g[c, lo] + np.log((z[:lo] + 1.0) / (lo + 1.0)))
+        g[c, hi + 1 :] = np.minimum(g[c, hi + 1 :], g[c, hi] + np.log((N_CODES - hi) / (N_CODES - z[hi + 1 :])))
         unc[c, :lo] = True
-        unc[c, hi + 1:] = True
+        unc[c, hi + 1 :] = True
     g -= g[:, NORM_CODE : NORM_CODE + 1]
     summary = dict(curve.summary, measured_codes=rng.tolist())
     return ResponseCurve(inverse=np.exp(g), method=curve.method, residual=curve.residual,

@@ -115,17 +115,19 @@ def align_frames(
     times: np.ndarray,
     align: bool = True,
     reference: int | None = None,
+    names: Sequence[str] | None = None,
 ) -> tuple[AlignResult | None, list[tuple[int, int]] | None, int]:
     """Stage 1: MTB alignment (Ward 2003, :func:`merge_cl.align.align_mtb`).
 
     Returns ``(alignment, offsets, reference)`` with the offsets made relative
     to the reference frame, so the merge's output is in its coordinates;
-    ``align=False`` gives no offsets and the middle exposure (or ``reference``).
+    ``align=False`` gives no offsets and the middle exposure (or ``reference``). ``names`` name the
+    frames in the alignment's warnings (file names, frame ids).
     """
     if not align:
         ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
         return None, None, ref
-    alignment = align_mtb(frames_for_alignment(frames), reference=reference, times=times)
+    alignment = align_mtb(frames_for_alignment(frames), reference=reference, times=times, names=names)
     ref = alignment.reference
     rx, ry = alignment.offsets[ref]
     offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]
@@ -176,6 +178,7 @@ def resolve_exposures(
     recalibrate: bool = False,
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
+    names: Sequence[str] | None = None,
 ) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray]:
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
@@ -185,7 +188,7 @@ def resolve_exposures(
     (an unmeasurable bracket then raises ValueError) and, with
     ``recalibrate`` (a curve recovered from this very bracket), re-solves the
     curve with them. ``warn`` receives each warning line (default: this
-    module's logger). Returns ``(check, times, inverse_response)``.
+    module's logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response)``.
     """
     warn = warn or log.warning
     check = None
@@ -197,9 +200,9 @@ def resolve_exposures(
                 raise
             warn(f"exposure check skipped: {exc}")
     if check is not None:
-        for msg in check.messages():
+        for msg in check.messages(names):
             warn(msg)
-        for msg in check.unverified_messages():  # what the pixels cannot tell: information, not a warning
+        for msg in check.unverified_messages(names):  # what the pixels cannot tell: information, not a warning
             log.info(msg)
         if exposure_source == "pixels":
             times = check.times_pixels
@@ -227,6 +230,7 @@ def process_bracket(
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
     measured: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
 ) -> BracketResult:
     """Align, merge and tone-map one bracket.
 
@@ -248,11 +252,12 @@ def process_bracket(
     module's logger; see :func:`resolve_exposures`). ``jpeg``: the frames were JPEG files, so a
     recovered response samples them per exposure pair (:func:`recover_response`). ``measured``: the
     given curve's measured code range (:attr:`calib.curve.ResponseCurve.measured`; a recovered curve
-    brings its own): codes outside it are merged like clipped codes.
+    brings its own): codes outside it are merged like clipped codes. ``names``: what warnings call
+    the frames (file names).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
-    alignment, offsets, ref = align_frames(frames, times, align, reference)
+    alignment, offsets, ref = align_frames(frames, times, align, reference, names)
     if inverse_response is not None:
         inv, source = np.asarray(inverse_response, dtype=np.float64), "given"
     elif frames[0].dtype == np.uint8:
@@ -261,7 +266,7 @@ def process_bracket(
     else:
         inv, source, measured = linear_inverse_response(), "linear", None
     check, times, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                          recalibrate=source == "recovered", warn=warn, jpeg=jpeg)
+                                          recalibrate=source == "recovered", warn=warn, jpeg=jpeg, names=names)
     reg, coverage = None, None
     if registration != "mtb":
         if not align:

@@ -591,14 +591,17 @@ class _Bracket:
         return host.reshape(len(pairs), hl, 9, 2).sum(axis=1, dtype=np.int64)
 
 
-def _align_pairs(br: _Bracket, pairs: Sequence[tuple[int, int]]) -> list[tuple[int, int, int, int]]:
+def _align_pairs(br: _Bracket, pairs: Sequence[tuple[int, int]],
+                 names: Sequence[str] | None = None) -> list[tuple[int, int, int, int]]:
     """Offset of frame b onto frame a (pyramid search) and its level-0 (diff, valid), for each pair (a, b);
-    the pairs searched in lockstep, one launch per level for all of them."""
+    the pairs searched in lockstep, one launch per level for all of them. ``names`` name the frames in
+    the warnings (:func:`frame_names`)."""
+    label = frame_names(names, len(br.frames))
     pct = []
     for a, b in pairs:
         p, ok = br.percentile(a, b)
         if not ok:
-            log.warning("frames %d and %d share no unclipped grey range; alignment is a guess", a, b)
+            log.warning("%s and %s share no unclipped grey range; alignment is a guess", label[a], label[b])
         pct.append(p)
     est = [(0, 0, 0, 0)] * len(pairs)
     for level in range(len(br.dims) - 1, -1, -1):
@@ -629,9 +632,19 @@ def _evaluate(br: _Bracket, pairs: Sequence[tuple[int, int, int, int]]) -> list[
     return [(int(c[4, 0]), int(c[4, 1])) for c in br.score(0, rows)]
 
 
+def frame_names(names: Sequence[str] | None, n: int) -> list[str]:
+    """What the warnings call each frame: its given name (a file name, a camera's frame id), else "frame k"."""
+    if names is None:
+        return [f"frame {k}" for k in range(n)]
+    if len(names) != n:
+        raise ValueError(f"{len(names)} frame names for {n} frames")
+    return [str(x) for x in names]
+
+
 def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
               times: Sequence[float] | None = None, max_bits: int = 6,
-              exclude_range: int = 4, chain: bool = False) -> AlignResult:
+              exclude_range: int = 4, chain: bool = False,
+              names: Sequence[str] | None = None) -> AlignResult:
     """Align a bracket with median threshold bitmaps (Ward 2003, with the fixes above).
 
     ``frames``: H x W x 3 uint8 RGB (or H x W uint8 grey) arrays of one size.
@@ -640,9 +653,11 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
     ``max_bits``: pyramid levels; offsets up to +-(2**max_bits - 1) px.
     ``exclude_range``: half-width of the exclusion band around the threshold.
     ``chain``: align to the exposure neighbour and accumulate (see module doc).
+    ``names``: what the warnings call each frame (file names, frame ids; default "frame k").
     """
     fr = validate_frames(frames)
     n = len(fr)
+    label = frame_names(names, n)
     if not 1 <= int(max_bits) <= 15:
         raise ValueError(f"max_bits must be in 1..15, got {max_bits}")
     if not 0 <= int(exclude_range) < 128:
@@ -669,7 +684,7 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
             pos = order.index(ref)
             links = [(order[j - step], order[j]) for step in (-1, 1) for j in range(pos + step, n if step > 0 else -1, step)]
             br.build(_level0_thresholds(br, links + [(ref, i) for i in others]))
-            found = dict(zip(links, _align_pairs(br, links)))
+            found = dict(zip(links, _align_pairs(br, links, label)))
             for step in (-1, 1):
                 j = pos + step
                 while 0 <= j < n:
@@ -680,7 +695,7 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
             stats = dict(zip(others, _evaluate(br, [(ref, i, *offsets[i]) for i in others])))
         else:
             br.build(_level0_thresholds(br, [(ref, i) for i in others]))
-            for i, (dx, dy, d, v) in zip(others, _align_pairs(br, [(ref, i) for i in others])):
+            for i, (dx, dy, d, v) in zip(others, _align_pairs(br, [(ref, i) for i in others], label)):
                 offsets[i] = (dx, dy)
                 stats[i] = (d, v)
         conf = [1.0] * n
@@ -693,11 +708,11 @@ def align_mtb(frames: Sequence[np.ndarray], reference: int | None = None,
             dis[i] = d / v if v else 1.0
             conf[i] = 1.0 - dis[i]
             if v < MIN_VALID_FRACTION * npix:
-                log.warning("frame %d: only %d valid bits (%.2f%% of pixels) at offset %s against "
-                            "reference %d; alignment unreliable", i, v, 100.0 * v / npix, offsets[i], ref)
+                log.warning("%s: only %d valid bits (%.2f%% of pixels) at offset %s against "
+                            "reference %s; alignment unreliable", label[i], v, 100.0 * v / npix, offsets[i], label[ref])
             elif dis[i] > POOR_DISAGREEMENT:
-                log.warning("frame %d: %.1f%% of valid bits disagree with reference %d at offset %s; "
-                            "alignment unreliable", i, 100.0 * dis[i], ref, offsets[i])
+                log.warning("%s: %.1f%% of valid bits disagree with reference %s at offset %s; "
+                            "alignment unreliable", label[i], 100.0 * dis[i], label[ref], offsets[i])
         br.frames = []
         br.src = []
     return AlignResult(offsets=offsets, confidence=conf, disagreement=dis, reference=ref)

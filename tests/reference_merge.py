@@ -35,11 +35,15 @@ def _g(inv_c: np.ndarray, z: np.ndarray, is16: bool) -> np.ndarray:
 
 
 def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="noise",
-                    white=None, cutoff=None, noise=None, guard=True):
+                    white=None, cutoff=None, noise=None, guard=True, coverage=None, floor=None):
     """Returns (radiance float64 H×W×3, flags uint8 H×W).
 
     ``white``, ``cutoff``: per-channel codes; ``noise``: NoiseModel or one per frame.
     Defaults are taken from a merge_cl plan of the same input (detection only).
+    ``coverage``: optional H×W bool per frame; an uncovered sample has no weight
+    (whatever its code) and the clipped-everywhere rule takes the shortest / longest
+    *covering* frame (a pixel no frame covers: the longest frame's code 0, flagged low).
+    ``floor``: optional per-channel lowest code with weight (a curve's measured range).
     """
     from merge_cl.merge import plan_merge
 
@@ -66,7 +70,7 @@ def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="
         wk = np.zeros((h, w, 3))
         for c in range(3):
             zc = z[..., c]
-            ok = (zc > 0) & (zc < cutoff[c])
+            ok = (zc > 0) & (zc < cutoff[c]) & (zc >= (0 if floor is None else floor[c]))
             if weighting == "noise":
                 gw = float(_g(inv[c], np.array([white[c]]), is16)[0])
                 sig = lin[..., c] / gw
@@ -89,6 +93,9 @@ def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="
         e = lin / times[k]
         # state: 0 code 0, 1 usable, 2 cut off
         st = np.where(z == 0, 0, np.where(z >= cutoff[None, None, :], 2, 1))
+        if coverage is not None:
+            valid = valid & np.asarray(coverage[k], bool)
+            st = np.where(valid[..., None], st, 0)
         return wk * valid[..., None], e, st, valid
 
     n_pass = 2 if weighting == "noise" else 1  # merge_cl.merge.NOISE_PASSES (Granados et al. 2010)
@@ -110,13 +117,27 @@ def merge_reference(frames, times_s, inverse_response, offsets=None, weighting="
         with np.errstate(invalid="ignore", divide="ignore"):
             est = np.where(sw > 0, np.exp(sl / np.where(sw > 0, sw, 1.0)), 0.0)
     rad = np.where(sw > 0, est, np.nan)
-    ks, kl = int(np.argmin(times)), int(np.argmax(times))
-    s_short, _ = _shifted(frames[ks], *offsets[ks])
-    s_long, _ = _shifted(frames[kl], *offsets[kl])
     scale = 257.0 if is16 else 1.0
-    high = s_short.astype(np.float64) / scale >= 127.5
-    e_short = np.stack([_g(inv[c], s_short[..., c], is16) for c in range(3)], -1) / times[ks]
-    e_long = np.stack([_g(inv[c], s_long[..., c], is16) for c in range(3)], -1) / times[kl]
+    if coverage is None:
+        ks, kl = int(np.argmin(times)), int(np.argmax(times))
+        s_short, _ = _shifted(frames[ks], *offsets[ks])
+        s_long, _ = _shifted(frames[kl], *offsets[kl])
+        high = s_short.astype(np.float64) / scale >= 127.5
+        e_short = np.stack([_g(inv[c], s_short[..., c], is16) for c in range(3)], -1) / times[ks]
+        e_long = np.stack([_g(inv[c], s_long[..., c], is16) for c in range(3)], -1) / times[kl]
+    else:  # the shortest and the longest frame that cover each pixel, pixel by pixel
+        order = [int(k) for k in np.argsort(times, kind="stable")]
+        z_s = np.zeros((h, w, 3)); t_s = np.full((h, w), times[order[-1]]); found_s = np.zeros((h, w), bool)
+        z_l = np.zeros((h, w, 3)); t_l = np.full((h, w), times[order[-1]]); found_l = np.zeros((h, w), bool)
+        for k in order:
+            cov = np.asarray(coverage[k], bool) & ~found_s
+            z_s[cov], t_s[cov], found_s = frames[k][cov], times[k], found_s | cov
+        for k in order[::-1]:
+            cov = np.asarray(coverage[k], bool) & ~found_l
+            z_l[cov], t_l[cov], found_l = frames[k][cov], times[k], found_l | cov
+        high = (z_s / scale >= 127.5) & found_s[..., None]
+        e_short = np.stack([_g(inv[c], z_s[..., c], is16) for c in range(3)], -1) / t_s[..., None]
+        e_long = np.stack([_g(inv[c], z_l[..., c], is16) for c in range(3)], -1) / t_l[..., None]
     fallback = np.where(high, e_short, e_long)
     empty = sw <= 0
     rad = np.where(empty, fallback, rad)

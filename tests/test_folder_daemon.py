@@ -99,7 +99,7 @@ def test_wrong_exif_time_is_flagged_and_corrected_from_the_pixels(tmp_path):
                config='[merge]\nexposure_source = "pixels"\n', env={"HDRCAP_STORE": str(store)})
     assert d.proc.wait(40) == 0, d.events[-5:]
     warn = [e for e in d.events if e.get("event") == "exposure_check"]
-    assert len(warn) == 1 and "frame 2" in warn[0]["msg"]
+    assert len(warn) == 1 and warn[0]["msg"].startswith("IMG_0002.JPG: ")  # named by its file
     (row,) = catalog_rows(d.out)
     _, meta = read_radiance(row["radiance_path"])
     used = np.array([float(v) for v in str(meta["exposure_times_s"]).split(",")])

@@ -23,7 +23,8 @@ def run(args: argparse.Namespace) -> int:
     times = [f.exif_exposure_s for f in frames]
     times_arg = None if any(t is None for t in times) else np.asarray(times, dtype=np.float64)
     try:
-        res = align_mtb(frames_for_alignment([f.pixels for f in frames]), reference=args.reference, times=times_arg)
+        res = align_mtb(frames_for_alignment([f.pixels for f in frames]), reference=args.reference, times=times_arg,
+                        names=[f.path.name for f in frames])
     except ValueError as exc:  # what these frames cannot give; the message names them
         names = ", ".join(f.path.name for f in frames)
         raise UserError(f"{names}: cannot align: {' '.join(str(exc).split())}") from None

@@ -20,11 +20,11 @@ METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 SAMPLINGS = ("bracket", "pairs")
 
 
-def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
+def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", names=None):
     """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
     clipped surroundings left out, frames registered by MTB first: JPEG frames); see
-    :func:`calib.sampling.sample_pairs`."""
+    :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
@@ -40,7 +40,7 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
     if mask is None:
         from merge_cl.align import align_mtb
 
-        offsets = align_mtb(pixels, times=times).offsets
+        offsets = align_mtb(pixels, times=times, names=names).offsets
     return fn(pixels, times, mask=mask, sampling="pairs", offsets=offsets)
 
 
@@ -207,6 +207,7 @@ def run(args: argparse.Namespace) -> int:
         times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
                             source="--times" if parsed_times is not None else "EXIF")
         pixels = [f.pixels for f in frames]
+        names = [f.path.name for f in frames]
         if frames[0].iso:
             settings["iso"] = f"{frames[0].iso:g}"
     else:
@@ -229,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
         if bracket.frames[0].meta.bit_depth != 8:
             raise UserError(f"{args.camera}: the camera delivers linear raw frames; nothing to calibrate")
         pixels = bracket.pixels
+        names = [f"{args.camera} frame {f.meta.sequence}" for f in bracket.frames]
         # Mitsunaga-Nayar is for nominal times; the others use what the camera reports (true when known).
         if args.method == "mitsunaga-nayar":
             times = np.array([f.meta.nominal_exposure_s for f in bracket.frames])
@@ -245,14 +247,14 @@ def run(args: argparse.Namespace) -> int:
     sampling = args.sampling or ("pairs" if args.from_files and all(f.jpeg for f in frames) else "bracket")
     try:
         try:
-            curve = solve(args.method, pixels, times, mask, sampling)
+            curve = solve(args.method, pixels, times, mask, sampling, names)
         except ValueError:
             if args.sampling is not None or sampling == "bracket":
                 raise
             # chosen for JPEG files, but the pairs leave too few samples (small frames mostly clipped
             # around): the whole bracket's histograms, and the output line says so
             sampling = "bracket"
-            curve = solve(args.method, pixels, times, mask, sampling)
+            curve = solve(args.method, pixels, times, mask, sampling, names)
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
     fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)

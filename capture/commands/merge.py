@@ -77,7 +77,8 @@ def store_path(args: argparse.Namespace) -> Path:
 
 
 def _stored_curve(args: argparse.Namespace, frames):
-    """Current stored curve for --camera-id, else for the frames' EXIF identity when one is stored."""
+    """Current stored curve for --camera-id, else for the frames' EXIF identity when one is stored:
+    (inverse, source, measured code range), Nones when there is none."""
     from calib.store import CalibrationStore, CameraKey, default_store_path
 
     if args.camera_id:
@@ -85,20 +86,20 @@ def _stored_curve(args: argparse.Namespace, frames):
     else:
         f = frames[0]
         if not (f.make or f.model or f.serial):
-            return None, None
+            return None, None, None
         key = CameraKey(f.make or "", f.model or "", f.serial or "")
     path = Path(args.store) if args.store else default_store_path()
     if not path.is_file():
         if args.camera_id:
             raise UserError(f"--camera-id {args.camera_id}: calibration store {path} does not exist")
-        return None, None
+        return None, None, None
     with CalibrationStore(path, readonly=True) as store:
         stored = store.current_curve(key)
     if stored is None:
         if args.camera_id:
             raise UserError(f"--camera-id {args.camera_id}: no curve stored for {key} in {path}")
-        return None, None
-    return stored.curve.inverse, f"store:{path}#{stored.id}"
+        return None, None, None
+    return stored.curve.inverse, f"store:{path}#{stored.id}", stored.curve.measured
 
 
 def _stored_noise(args: argparse.Namespace, frames):
@@ -141,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
     if args.units == "cd/m2" and out.suffix.lower() != ".exr":
         raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     parsed_times = _parse_times(args.times)
-    inv = read_curve_option(args.curve).inverse if args.curve else None
+    given = read_curve_option(args.curve) if args.curve else None
+    inv, measured = (given.inverse, given.measured) if given is not None else (None, None)
     frames = read_bracket_files(args.frames)
     times = check_times(_frame_times(frames, parsed_times), [f.path.name for f in frames],
                         source="--times" if parsed_times is not None else "EXIF")
@@ -166,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     flat = stored_vignetting(args, frames) if args.flat_field else None
     absolute = stored_absolute_scale(args, frames) if args.units == "cd/m2" else None
     if inv is None:
-        inv, args.curve = _stored_curve(args, frames)
+        inv, args.curve, measured = _stored_curve(args, frames)
     noise, noise_source = _stored_noise(args, frames) if args.weighting == "noise" else (None, None)
     exposure_lines: list[str] = []  # the check's lines: printed below, by file name, once
     try:
@@ -186,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
             registration=args.registration,
             warn=exposure_lines.append,
             jpeg=all(f.jpeg for f in frames),
+            measured=measured,
+            names=[f.path.name for f in frames],
         )
     except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
         names = ", ".join(f.path.name for f in frames)

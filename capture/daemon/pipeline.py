@@ -616,10 +616,19 @@ class Pipeline:
 
     def _align(self, job: Job) -> bool:
         alignment, job.offsets, job.reference = align_frames([f.pixels for f in job.frames], job.times_s,
-                                                             self.cfg.align)
+                                                             self.cfg.align, names=self._frame_names(job))
         if alignment is not None:
             job.confidence = [float(c) for c in alignment.confidence]
         return True
+
+    @staticmethod
+    def _frame_names(job: Job) -> list[str]:
+        """What warnings call the bracket's frames: a watched folder's file names, else the camera's
+        frame sequence numbers."""
+        paths = getattr(job.taken.token, "paths", None) if job.taken is not None else None
+        if paths is not None and len(paths) == len(job.frames):
+            return [p.name for p in paths]
+        return [f"camera frame {f.meta.sequence}" for f in job.frames]
 
     @staticmethod
     def _jpeg(job: Job) -> bool:
@@ -648,6 +657,7 @@ class Pipeline:
         check, times, inv = resolve_exposures(pixels, times, inv, job.offsets, cfg.exposure_source,
                                               cfg.verify_exposures, recalibrate=fresh,
                                               warn=lambda m: event(log, logging.WARNING, "exposure_check", m),
+                                              names=self._frame_names(job),
                                               jpeg=self._jpeg(job))
         if fresh and cfg.exposure_source == "pixels":
             self._recovered = inv  # the curve re-solved with the measured times
