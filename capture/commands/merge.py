@@ -209,8 +209,6 @@ def run(args: argparse.Namespace) -> int:
     if result.weighting != args.weighting:
         meta["weighting_requested"] = args.weighting
         meta["noise_model_misfit"] = f"{result.noise_misfit:.3g}"
-        log.info("%s: the frames' noise does not follow the sensor model (median misfit %.2f): merged with "
-                 "hat × Δt weights", frames[0].path.name, result.noise_misfit)
     if args.trust_pixels:
         meta["exposure_source"] = "pixels"
         meta["exposure_times_metadata_s"] = ",".join(repr(float(t)) for t in times)
@@ -251,6 +249,12 @@ def run(args: argparse.Namespace) -> int:
     n_clip = int(np.count_nonzero(result.clipped))
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {meta['curve']}, "
           f"{n_clip} pixel(s) clipped in every frame)")
+    if result.weighting != args.weighting:  # the method changed: one line says what was used and why
+        from merge_cl.noise import MAX_NOISE_MISFIT
+
+        print(f"  note: merged with {result.weighting} (hat × Δt) weights instead of {args.weighting}: the frames' "
+              f"noise does not follow the sensor model (median misfit {result.noise_misfit:.2f} > "
+              f"{MAX_NOISE_MISFIT:.2f}; JPEG or film processing)")
     if result.exposure_check is None:
         for line in exposure_lines:  # the check could not run (e.g. "exposure check skipped: ...")
             print(f"  warning: {line}")
