@@ -70,7 +70,7 @@ def main() -> int:
         cmd = [sys.executable, "-m", "capture.cli", "daemon", "--config", str(cfg), "--camera",
                f"sim://?scene=window&seed=1&curve=filmic&shake=6&width={w}&height={h}&cache={int(cache)}&delay={delay:g}",
                "--out", f"{tmp}/out",
-               "--frames", str(frames), "--log-json", "--listen", "127.0.0.1:0"]
+               "--frames", str(frames), "--interval", "0", "--log-json", "--listen", "127.0.0.1:0"]
         env = {**os.environ, "HDRCAP_STORE": f"{tmp}/none.sqlite"}
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         t0 = time.monotonic()

@@ -115,7 +115,7 @@ def test_camera_that_cannot_be_opened(tmp_path, capsys):
 
 def test_daemon_writes_dated_outputs(tmp_path, capsys):
     code = main(["daemon", "--camera", "sim://?scene=checker&width=160&height=120&shake=3",
-                 "--out", str(tmp_path), "--brackets", "2", "--frames", "3"])
+                 "--out", str(tmp_path), "--brackets", "2", "--frames", "3", "--interval", "0"])
     assert code == EXIT_OK
     exrs = sorted(tmp_path.glob("*/*.exr"))
     jpgs = sorted(tmp_path.glob("*/*.jpg"))

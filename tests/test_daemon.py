@@ -51,6 +51,12 @@ class Daemon:
         self.out = tmp / "out"
         cmd = [sys.executable, "-m", "capture.cli", "daemon", "--out", str(self.out), "--log-json",
                "--listen", "127.0.0.1:0", *args]
+        # the tests' own schedule and bracket, unless a test sets them: brackets one after the other, 5 frames
+        # (the daemon's defaults are for an unattended camera: one 7-frame bracket a minute)
+        if "--interval" not in args and "[schedule]" not in (config or ""):
+            cmd += ["--interval", "0"]
+        if "--frames" not in args and "frames" not in (config or ""):
+            cmd += ["--frames", "5"]
         if config is not None:
             cfg = tmp / "hdrcap.toml"
             cfg.write_text(config)

@@ -81,7 +81,7 @@ def _daemon(tmp: Path, store: Path, extra: str = "", brackets: int = 1, timeout:
     cfg.write_text(f'[camera]\nuri = "{URI}"\n[pipeline]\nalign = false\n'
                    f'[calibration]\nstore = "{store}"\n{extra}')
     cmd = [sys.executable, "-m", "capture.cli", "daemon", "--config", str(cfg), "--out", str(out), "--listen", "",
-           "--brackets", str(brackets)]
+           "--brackets", str(brackets), "--interval", "0", "--frames", "5"]
     env = {**os.environ, "HDRCAP_STORE": str(tmp / "unused.sqlite")}
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     return proc, out

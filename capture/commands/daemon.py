@@ -77,16 +77,23 @@ def _int_arg(text: str) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    d = sub.add_parser("daemon", help="capture, align, merge and write brackets continuously")
+    d = sub.add_parser(
+        "daemon", help="capture, align, merge and write brackets unattended",
+        description="Capture, align, merge and write brackets until stopped (SIGTERM/SIGINT; SIGHUP re-reads "
+                    "--config). Defaults without a config: one bracket every 60 s (schedule.mode = \"interval\", "
+                    "schedule.interval_s = 60; --interval 0 captures one bracket after the other), 7 frames 2 stops "
+                    "apart centred on 1/60 s (12 stops between the ends; --auto-bracket plans each bracket from the "
+                    "last map instead), outputs under ./out, status on http://127.0.0.1:8765.")
     d.add_argument("--config", metavar="FILE", help="TOML config (see hdrcap.example.toml); options below override it")
     d.add_argument("--camera", metavar="URI", help="camera URI, e.g. sim://?scene=window [camera.uri]")
     d.add_argument("--out", metavar="DIR", help="output folder (default: out) [output.dir]")
     d.add_argument("--brackets", type=_int_arg, metavar="N", help="stop after N written brackets (default: run until stopped)")
     d.add_argument("--center", metavar="T", help="centre exposure in seconds (default 1/60) [bracket.center]")
     d.add_argument("--ev-step", type=float, metavar="S", help="stops between frames (default 2) [bracket.ev_step]")
-    d.add_argument("--frames", type=_int_arg, metavar="N", help="frames per bracket (default 5) [bracket.frames]")
+    d.add_argument("--frames", type=_int_arg, metavar="N", help="frames per bracket (default 7) [bracket.frames]")
     d.add_argument("--auto-bracket", action="store_true", help="choose exposures from the last map [bracket.mode]")
-    d.add_argument("--interval", type=float, metavar="S", help="seconds between bracket starts [schedule.interval_s]")
+    d.add_argument("--interval", type=float, metavar="S",
+                   help="seconds between bracket starts (default 60; 0: one after the other) [schedule.interval_s]")
     d.add_argument("--format", choices=("exr", "hdr"), help="radiance file format (default exr) [output.format]")
     d.add_argument("--no-align", action="store_true", help="skip MTB alignment [pipeline.align]")
     d.add_argument("--listen", metavar="HOST:PORT", help="HTTP address (default 127.0.0.1:8765; '' disables) [http.listen]")

@@ -65,15 +65,15 @@ class DaemonConfig:
     bracket_mode: str = "fixed"  # fixed | auto
     center_s: float = 1 / 60
     ev_step: float = 2.0
-    frames: int = 5
+    frames: int = 7  # 12 stops between the ends at 2 stops apart: a room with a sunlit window
     auto_max_ev_step: float = 2.0
     auto_min_frames: int = 2
     auto_max_frames: int = 9
     min_exposure_s: float = 1 / 8000
     max_exposure_s: float = 30.0
     # [schedule]
-    schedule_mode: str = "continuous"  # continuous | interval | windows
-    interval_s: float = 0.0
+    schedule_mode: str = "interval"  # continuous | interval | windows
+    interval_s: float = 60.0  # one bracket a minute: an unattended camera does not fill its disk in minutes
     timezone: str = "UTC"
     latitude: float | None = None
     longitude: float | None = None
