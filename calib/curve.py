@@ -214,9 +214,9 @@ def bound_extrapolation(curve: ResponseCurve, max_step: float = MAX_CODE_STEP) -
     exposure), and clipped to that bound where it falls faster; above the
     highest measured code ``hi`` the same bound, mirrored:
     ``ln g(z) <= ln g(hi) + ln((256 - hi) / (256 - z))``. An extrapolation from
-    codes piled on a floor otherwise runs off: Debevec & Malik's solve of the
-    memorial film scans put code 0 some twenty stops below the lowest code any
-    frame measured. The codes outside the range are flagged ``unconstrained``
+    codes piled on a floor otherwise runs off: Debevec & Malik's solve of film
+    scans with a base-fog floor puts the codes below it far below any exposure
+    the frames measured. The codes outside the range are flagged ``unconstrained``
     and the range is recorded as ``summary["measured_codes"]``
     (:attr:`ResponseCurve.measured`); the result is renormalised at code 128 and
     stays strictly increasing (the maximum / minimum of two increasing curves).

@@ -576,8 +576,9 @@ def merge_debevec(
         there the frame gets weight 0 and is left out of the clipped-pixel rule
         (:mod:`merge_cl.coverage`).
     measured : optional 3×2 per-channel code range the response curve was measured
-        on (:attr:`calib.curve.ResponseCurve.measured`); 8-bit codes outside it get
-        weight 0, like clipped codes (pixels with no other sample are flagged).
+        on (:attr:`calib.curve.ResponseCurve.measured`): codes above it are cut off
+        like clipped codes, 8-bit codes below it get weight 0 (a pixel left with no
+        sample is flagged).
 
     Examples
     --------
