@@ -33,6 +33,20 @@ def test_no_config_captures_one_bracket_a_minute():
     assert fast.decide(now + timedelta(seconds=5), now).wait_s == 0.0
 
 
+def test_a_watched_folder_is_not_paced_by_the_default_interval(tmp_path, monkeypatch):
+    """Without a config, a folder:// camera's brackets are taken as they arrive (interval 0)."""
+    import capture.daemon
+
+    seen = {}
+    monkeypatch.setattr(capture.daemon, "run_daemon",
+                        lambda path, overrides, brackets=None: seen.update(overrides) or 0)
+    main(["daemon", "--camera", f"folder://{tmp_path}", "--brackets", "1"])
+    assert seen.get("schedule.interval_s") == 0.0
+    seen.clear()
+    main(["daemon", "--camera", "sim://", "--brackets", "1"])
+    assert "schedule.interval_s" not in seen
+
+
 def test_help_and_example_config_state_the_defaults(capsys):
     try:
         main(["daemon", "--help"])

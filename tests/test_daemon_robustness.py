@@ -68,7 +68,7 @@ def _cli(tmp_path: Path, prelude: str, *args: str, timeout: float = 60.0) -> sub
         sys.exit(main(sys.argv[1:]))
     """)
     cmd = [sys.executable, "-c", script, "daemon", "--out", str(tmp_path / "out"), "--listen", "", "--log-json",
-           *args]
+           *args, *(() if "--interval" in args else ("--interval", "0"))]  # brackets one after the other
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "no-store.sqlite"), "PYTHONPATH": str(ROOT)}
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -505,7 +505,7 @@ def test_sighup_with_a_half_typed_time_zone_keeps_the_daemon_running(tmp_path):
 def test_a_closed_stdout_does_not_turn_written_brackets_into_discards(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "capture.cli", "daemon", "--camera", SMALL, "--frames", "3", "--out", str(out),
-           "--brackets", "3", "--listen", "", "--log-json"]
+           "--brackets", "3", "--listen", "", "--log-json", "--interval", "0"]
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "none.sqlite")}
     read_end, write_end = os.pipe()
     os.close(read_end)  # `hdrcap daemon … | head -0`: every line printed hits a broken pipe

@@ -32,6 +32,9 @@ def run(args: argparse.Namespace) -> int:
     if args.interval is not None:
         overrides["schedule.interval_s"] = args.interval
         overrides["schedule.mode"] = "interval"
+    elif args.config is None and str(args.camera or "").startswith("folder:"):
+        # a watched folder's brackets are taken as they arrive: the default interval paces a camera
+        overrides["schedule.interval_s"] = 0.0
     if args.no_align:
         overrides["pipeline.align"] = False
     if args.log_json:
@@ -83,7 +86,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "--config). Defaults without a config: one bracket every 60 s (schedule.mode = \"interval\", "
                     "schedule.interval_s = 60; --interval 0 captures one bracket after the other), 7 frames 2 stops "
                     "apart centred on 1/60 s (12 stops between the ends; --auto-bracket plans each bracket from the "
-                    "last map instead), outputs under ./out, status on http://127.0.0.1:8765.")
+                    "last map instead; a folder:// camera's brackets are taken as they arrive), outputs under ./out, status "
+                    "on http://127.0.0.1:8765.")
     d.add_argument("--config", metavar="FILE", help="TOML config (see hdrcap.example.toml); options below override it")
     d.add_argument("--camera", metavar="URI", help="camera URI, e.g. sim://?scene=window [camera.uri]")
     d.add_argument("--out", metavar="DIR", help="output folder (default: out) [output.dir]")
