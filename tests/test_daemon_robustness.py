@@ -261,7 +261,7 @@ def test_auto_plan_of_a_scene_that_fits_one_exposure_is_widened():
 def test_current_plan_falls_back_to_the_fixed_plan(tmp_path, monkeypatch):
     pipe = _pipeline(tmp_path, **{"bracket.mode": "auto"})
     fixed = pipe.current_plan()
-    assert len(fixed) == 5
+    assert len(fixed) == pipe.cfg.frames
     pipe._last_radiance = (np.ones((4, 4, 3), np.float32), np.ones((3, 256)), np.zeros((4, 4), np.uint8))
     monkeypatch.setattr(daemon_pipeline, "plan_auto_bracket", lambda *a, **k: [0.04])
     assert pipe.current_plan() == fixed

@@ -54,8 +54,9 @@ def test_memorial_matches_debevecs_radiance_map():
     marker = np.zeros(px[0].shape[:2], bool)  # pure blue marks registration borders (data README)
     for p in px:
         marker |= np.all(p == (0, 0, 255), axis=2)
-    g = calibrate_debevec(px, times, mask=~marker).inverse
-    ours = merge_debevec(px, times, g).radiance
+    curve = calibrate_debevec(px, times, mask=~marker)
+    # merged as hdrcap merge does, codes outside the curve's measured range unweighted
+    ours = merge_debevec(px, times, curve.inverse, measured=curve.measured).radiance
     theirs, _ = read_radiance(folder / "memorial.hdr")
     valid = np.all(theirs > 0, axis=2) & ~marker
     medians = []
@@ -63,8 +64,10 @@ def test_memorial_matches_debevecs_radiance_map():
         d = np.log2(ours[..., c][valid] / theirs[..., c][valid])
         d -= np.median(d)
         medians.append(np.median(np.abs(d)))
-        # measured: median 0.033 / 0.031 / 0.061, RMS 0.070 / 0.088 / 0.126 (hat × Δt: the film scans'
-        # noise does not follow the sensor model, merge_cl.merge); a wrong curve is off by >= 0.3
+        # measured: median 0.033 / 0.033 / 0.065, RMS 0.071 / 0.101 / 0.138 (hat × Δt: the film scans'
+        # noise does not follow the sensor model, merge_cl.merge; Debevec's map keeps his curve's steep
+        # toe below the film's fog, which calib.curve.bound_extrapolation no longer extrapolates: with it
+        # RMS 0.070 / 0.088 / 0.126); a wrong curve is off by >= 0.3
         assert medians[-1] < 0.07, f"channel {c}"
         assert np.sqrt(np.mean(d**2)) < 0.14, f"channel {c}"
     assert np.mean(medians) < 0.05
@@ -234,6 +237,8 @@ def test_drift_figure_of_real_brackets_with_their_own_curve_is_below_the_thresho
                 keep &= ~np.all(p == (0, 0, 255), axis=2)
         g = calibrate_debevec(px, times, mask=keep).inverse
         own = bracket_consistency(px, times, g)
+        if name == "memorial":
+            own_memorial = own
         print(f"\n[drift {name}] own curve: systematic {own.systematic_stops:.3f} RMS {own.rms_stops:.3f} "
               f"(lo {own.lo})")
         assert own.systematic_stops < threshold < own.rms_stops
@@ -242,7 +247,7 @@ def test_drift_figure_of_real_brackets_with_their_own_curve_is_below_the_thresho
             wrong = bracket_consistency(px, times, inverse_response("gamma"))
             assert wrong.systematic_stops > 3 * threshold
     toe = bracket_consistency(*_memorial_pixels(), lo=10)
-    assert toe.rms_stops > 1.0
+    assert toe.rms_stops > 3 * own_memorial.rms_stops  # the fog's codes agree with no curve
 
 
 def _memorial_pixels():
