@@ -53,7 +53,8 @@ from ..camera import CameraIdentity
 from .config import ConfigError
 from .logs import event
 
-__all__ = ["CurveChoice", "choose_curve", "recover_curve", "Corrections", "choose_corrections", "DriftMonitor"]
+__all__ = ["CurveChoice", "choose_curve", "recover_curve", "recover_measured_curve", "Corrections", "choose_corrections",
+           "DriftMonitor"]
 
 log = logging.getLogger("hdrcap.daemon.calibration")
 
@@ -65,6 +66,7 @@ class CurveChoice:
     source: str  # "store" | "recover"
     store_path: Path | None
     noise: object | None = None  # merge_cl.noise.NoiseModel stored by `hdrcap calibrate`, else fitted per bracket
+    measured: np.ndarray | None = None  # 3×2 codes the stored curve was measured on (ResponseCurve.measured)
 
 
 def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool = False,
@@ -84,6 +86,16 @@ def recover_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool 
     from ..pipeline import recover_response
 
     return recover_response(pixels, times_s, jpeg, offsets)
+
+
+def recover_measured_curve(pixels: Sequence[np.ndarray], times_s: np.ndarray, jpeg: bool = False,
+                           offsets: Sequence[tuple[int, int]] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`recover_curve` with the curve's measured code range (:attr:`calib.curve.ResponseCurve.measured`):
+    ``(inverse, measured)``; the merge treats codes outside the range like clipped codes."""
+    from ..pipeline import recover_curve as recover_response_curve
+
+    curve = recover_response_curve(pixels, times_s, jpeg, offsets)
+    return curve.inverse, curve.measured
 
 
 def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: str) -> CurveChoice:
@@ -111,7 +123,8 @@ def choose_curve(identity: CameraIdentity, store_path: Path | None, on_missing: 
     if stored is not None:
         event(log, logging.INFO, "curve_from_store", f"using curve {stored.id} from {path} for {who}",
               curve_id=stored.id, store=str(path))
-        return CurveChoice(np.asarray(stored.curve.inverse, dtype=np.float64), stored.id, "store", path, noise)
+        return CurveChoice(np.asarray(stored.curve.inverse, dtype=np.float64), stored.id, "store", path, noise,
+                           stored.curve.measured)
     if on_missing == "refuse":
         raise ConfigError(f"calibration.on_missing_curve: no curve for camera {who} in {path} "
                           f"(calibrate it first, or set on_missing_curve = \"recover\")")

@@ -97,7 +97,7 @@ from ..outputs import BracketPaths, bracket_paths, write_preview
 from ..pipeline import align_frames, linear_inverse_response, resolve_exposures
 from ..radiance_io import RadianceFileError, atomic_temp, unlink_quietly, write_radiance
 from .autobracket import plan_auto_bracket
-from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_curve
+from .calibration import CurveChoice, DriftMonitor, choose_corrections, recover_measured_curve
 from .catalog import Catalog, CatalogError
 from .config import DaemonConfig
 from .faults import check_write, disk_usage
@@ -248,6 +248,7 @@ class Pipeline:
         self._n = 0
         self._frame_shape: tuple[tuple[int, ...], str, int] | None = None
         self._recovered: np.ndarray | None = None
+        self._recovered_measured: np.ndarray | None = None  # the recovered curve's measured code range
         self._last_radiance: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._plan = self._fixed_plan(cfg)
         self.warnings: dict[str, str] = {}
@@ -644,7 +645,7 @@ class Pipeline:
             return self.curve.inverse, "store", False
         if self._recovered is not None:
             return self._recovered, "recovered", False
-        inv = recover_curve(pixels, times, self._jpeg(job), job.offsets)
+        inv, self._recovered_measured = recover_measured_curve(pixels, times, self._jpeg(job), job.offsets)
         self._recovered = inv
         event(log, logging.INFO, "curve_recovered", "response curve recovered from the first bracket")
         return inv, "recovered", True
@@ -689,7 +690,9 @@ class Pipeline:
         # (the verdict applies to noise weighting only: a reload that asks for hat or hat_dt gets it)
         weighting = self._run_weighting if cfg.weighting == "noise" and self._run_weighting else cfg.weighting
         res = merge_debevec(pixels, times, inv, offsets, weighting=weighting, out=job.buffer,
-                            deghost=cfg.deghost, noise=noise, coverage=coverage)
+                            deghost=cfg.deghost, noise=noise, coverage=coverage,
+                            measured=self.curve.measured if source == "store" else
+                            self._recovered_measured if source == "recovered" else None)
         if noise is None and weighting == "noise":
             self._run_noise = res.noise
             self._run_weighting = res.weighting
