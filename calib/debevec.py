@@ -71,7 +71,7 @@ import scipy.sparse as sp
 from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
-from .curve import N_CODES, NORM_CODE, ResponseCurve
+from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .sampling import as_frame_list, sample_grossberg, sample_pairs, samples_from_cdfs
 
 __all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "hat_weights", "overlap_rows", "solve_debevec_channel"]
@@ -476,7 +476,7 @@ def _fit_samples(
     if n_ch == 1:
         g_all = np.repeat(g_all, 3, axis=0)
         unconstrained = np.repeat(unconstrained, 3, axis=0)
-    return ResponseCurve(
+    return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,
         residual=float(np.sqrt(sq_res / sq_w)),
@@ -499,4 +499,4 @@ def _fit_samples(
                          "both": f"grossberg-nayar-2003-histogram+pairs/clip-radius-{int(clip_radius)}"}[sampling],
             "solver": "normal equations, ln E eliminated (Schur complement), scipy.sparse.linalg.spsolve",
         },
-    )
+    ))

@@ -17,12 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.camera_calibration import CameraCalibration
+from calib.curve import ResponseCurve
 from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb, release_workspaces
 from merge_cl.exposure import ExposureCheck, verify_exposures
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
-from merge_cl.registration import Registration, refine_registration, warp_frames
+from merge_cl.registration import Registration, refine_registration, warp_coverage, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
@@ -88,7 +89,7 @@ class RunState:
 
     ``inverse_response``: the curve recovered from the run's first 8-bit bracket (Debevec & Malik
     1997), reused; ``noise``: the noise model fitted on the first bracket when none is stored, and
-    ``weighting`` that fit's verdict (``hat_dt`` when the frames do not follow the sensor model,
+    ``measured`` its measured code range; ``weighting`` that fit's verdict (``hat_dt`` when the frames do not follow the sensor model,
     :mod:`merge_cl.merge`); ``buffers``: the run's pool of radiance buffers (the caller acquires one
     and passes it as ``out``).
     """
@@ -97,6 +98,7 @@ class RunState:
     noise: NoiseModel | None = None
     weighting: str | None = None
     buffers: object | None = None
+    measured: np.ndarray | None = None  # the recovered curve's measured code range (calib.curve)
 
 
 def subsample(a: np.ndarray, max_pixels: int) -> np.ndarray:
@@ -173,17 +175,19 @@ def align_frames(
     times: np.ndarray,
     align: bool = True,
     reference: int | None = None,
+    names: Sequence[str] | None = None,
 ) -> tuple[AlignResult | None, list[tuple[int, int]] | None, int]:
     """Stage 1: MTB alignment (Ward 2003, :func:`merge_cl.align.align_mtb`).
 
     Returns ``(alignment, offsets, reference)`` with the offsets made relative
     to the reference frame, so the merge's output is in its coordinates;
-    ``align=False`` gives no offsets and the middle exposure (or ``reference``).
+    ``align=False`` gives no offsets and the middle exposure (or ``reference``). ``names`` name the
+    frames in the alignment's warnings (file names, frame ids).
     """
     if not align:
         ref = reference if reference is not None else int(np.argsort(times)[len(times) // 2])
         return None, None, ref
-    alignment = align_mtb(frames_for_alignment(frames), reference=reference, times=times)
+    alignment = align_mtb(frames_for_alignment(frames), reference=reference, times=times, names=names)
     ref = alignment.reference
     rx, ry = alignment.offsets[ref]
     offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]
@@ -196,7 +200,17 @@ def recover_response(
     jpeg: bool = False,
     offsets: Sequence[tuple[int, int]] | None = None,
 ) -> np.ndarray:
-    """A bracket's own inverse response (Debevec & Malik 1997) from the histograms of each exposure pair
+    """The inverse response (3×256) of :func:`recover_curve`."""
+    return recover_curve(frames, times, jpeg, offsets).inverse
+
+
+def recover_curve(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    jpeg: bool = False,
+    offsets: Sequence[tuple[int, int]] | None = None,
+) -> ResponseCurve:
+    """A bracket's own response curve (Debevec & Malik 1997) from the histograms of each exposure pair
     without the clipped areas' surroundings, on the frames as ``offsets`` register them
     (:func:`calib.sampling.sample_pairs`), for lossless frames together with the whole bracket's histograms
     (:func:`calib.sampling.default_sampling`). Lossless frames without ``offsets`` (not aligned: their
@@ -211,13 +225,13 @@ def recover_response(
 
     sampling = default_sampling(jpeg) if jpeg or offsets is not None else "bracket"
     if sampling == "bracket":
-        return calibrate_debevec(list(frames), times).inverse
+        return calibrate_debevec(list(frames), times)
     try:
-        return calibrate_debevec(list(frames), times, sampling=sampling, offsets=offsets).inverse
+        return calibrate_debevec(list(frames), times, sampling=sampling, offsets=offsets)
     except ValueError as exc:
         log.info("%s frames: the per-pair samples do not determine the curve (%s); using the whole bracket's "
                  "histograms", "JPEG" if jpeg else "the", " ".join(str(exc).split()))
-    return calibrate_debevec(list(frames), times).inverse
+    return calibrate_debevec(list(frames), times)
 
 
 def resolve_exposures(
@@ -230,6 +244,7 @@ def resolve_exposures(
     recalibrate: bool = False,
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
+    names: Sequence[str] | None = None,
 ) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray]:
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
@@ -239,7 +254,7 @@ def resolve_exposures(
     (an unmeasurable bracket then raises ValueError) and, with
     ``recalibrate`` (a curve recovered from this very bracket), re-solves the
     curve with them. ``warn`` receives each warning line (default: this
-    module's logger). Returns ``(check, times, inverse_response)``.
+    module's logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response)``.
     """
     warn = warn or log.warning
     check = None
@@ -251,9 +266,9 @@ def resolve_exposures(
                 raise
             warn(f"exposure check skipped: {exc}")
     if check is not None:
-        for msg in check.messages():
+        for msg in check.messages(names):
             warn(msg)
-        for msg in check.unverified_messages():  # what the pixels cannot tell: information, not a warning
+        for msg in check.unverified_messages(names):  # what the pixels cannot tell: information, not a warning
             log.info(msg)
         if exposure_source == "pixels":
             times = check.times_pixels
@@ -263,45 +278,49 @@ def resolve_exposures(
     return check, times, inv
 
 
-def _curve(frames: Sequence[np.ndarray], times: np.ndarray, given: np.ndarray | None,
+def _curve(frames: Sequence[np.ndarray], times: np.ndarray, given: np.ndarray | None, measured: np.ndarray | None,
            calibration: CameraCalibration | None, state: RunState | None, jpeg: bool,
-           offsets: Sequence[tuple[int, int]] | None) -> tuple[np.ndarray, str, bool]:
-    """(inverse response, source, recovered from this very bracket): ``given``, else for 8-bit frames
-    the stored curve, the run's recovered one or one recovered now; 16-bit frames are linear."""
+           offsets: Sequence[tuple[int, int]] | None) -> tuple[np.ndarray, str, bool, np.ndarray | None]:
+    """(inverse response, source, recovered from this very bracket, measured code range): ``given`` (with
+    ``measured``), else for 8-bit frames the stored curve, the run's recovered one or one recovered now;
+    16-bit frames are linear (every code measured)."""
     if given is not None:
-        return np.asarray(given, dtype=np.float64), "given", False
+        return np.asarray(given, dtype=np.float64), "given", False, measured
     if frames[0].dtype != np.uint8:
-        return linear_inverse_response(), "linear", False
+        return linear_inverse_response(), "linear", False, None
     if calibration is not None and calibration.curve is not None:
-        return calibration.inverse_response, "store", False
+        return calibration.inverse_response, "store", False, calibration.curve.curve.measured
     if state is not None and state.inverse_response is not None:
-        return state.inverse_response, "recovered", False
-    inv = recover_response(frames, times, jpeg, offsets)
+        return state.inverse_response, "recovered", False, state.measured
+    curve = recover_curve(frames, times, jpeg, offsets)
     if state is not None:
-        state.inverse_response = inv
-    return inv, "recovered", True
+        state.inverse_response, state.measured = curve.inverse, curve.measured
+    return curve.inverse, "recovered", True, curve.measured
 
 
 def _register(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
               offsets: list[tuple[int, int]] | None, ref: int, registration: str,
-              ) -> tuple[Sequence[np.ndarray], list[tuple[int, int]] | None, Registration | None, str | None]:
+              ) -> tuple[Sequence[np.ndarray], list[tuple[int, int]] | None, Registration | None, str | None,
+                         np.ndarray | None]:
     """Refine the MTB offsets into ``registration``'s motion model and resample the frames onto the
     reference (:mod:`merge_cl.registration`; 8-bit frames). Linear 16-bit frames keep their integer
-    MTB offsets: returned with the reason, for the caller to warn."""
+    MTB offsets: returned with the reason, for the caller to warn. Last: the warped frames' coverage
+    (:func:`merge_cl.registration.warp_coverage`: where a frame has no data it gets no vote)."""
     if registration == "mtb":
-        return frames, offsets, None, None
+        return frames, offsets, None, None, None
     if offsets is None:
         raise ValueError(f"registration {registration!r} refines the alignment: it needs align=True")
     if frames[0].dtype != np.uint8:
         return frames, offsets, None, (f"registration {registration!r} needs 8-bit frames: these linear "
-                                       "frames are merged with the integer MTB offsets")
+                                       "frames are merged with the integer MTB offsets"), None
     reg = refine_registration(frames, times, inv, offsets, ref, registration)
-    return warp_frames(frames, reg), None, reg, None
+    return warp_frames(frames, reg), None, reg, None, warp_coverage(frames[0].shape[:2], reg)
 
 
 def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
            offsets: list[tuple[int, int]] | None, weighting: str, deghost: bool, noise: NoiseModel | None,
-           calibration: CameraCalibration | None, state: RunState | None, out: np.ndarray | None) -> MergeResult:
+           calibration: CameraCalibration | None, state: RunState | None, out: np.ndarray | None,
+           coverage: np.ndarray | None = None, measured: np.ndarray | None = None) -> MergeResult:
     """The radiance merge with the noise model given, stored, or the run's, recording a first fit in ``state``.
 
     The run's verdict on its noise model applies to noise weighting only (a later ``hat`` or
@@ -312,7 +331,8 @@ def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
         noise = state.noise
     if state is not None and weighting == "noise" and state.weighting:
         weighting = state.weighting
-    result = merge_debevec(frames, times, inv, offsets, weighting=weighting, out=out, deghost=deghost, noise=noise)
+    result = merge_debevec(frames, times, inv, offsets, weighting=weighting, out=out, deghost=deghost, noise=noise,
+                           coverage=coverage, measured=measured)
     if state is not None and noise is None and weighting == "noise":
         state.noise, state.weighting = result.noise, result.weighting
     return result
@@ -341,6 +361,8 @@ def process_bracket(
     state: RunState | None = None,
     out: np.ndarray | None = None,
     keep_relative: int | None = None,
+    measured: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
 ) -> BracketResult:
     """The one bracket path: align → curve → verify exposures → registration → merge → corrections → preview.
 
@@ -355,22 +377,27 @@ def process_bracket(
     ``deghost``, ``noise`` (else the calibration's, the run's, or fitted), into ``out`` when given.
     Corrections: the ``calibration``'s flat field and absolute scale (k / V, in place), or
     ``flat_field`` alone; ``keep_relative`` keeps a strided copy (at most that many pixels) from
-    before them. Preview: ``tonemap_operator`` (``merge_cl.tonemap.OPERATORS``).
+    before them. Preview: ``tonemap_operator`` (``merge_cl.tonemap.OPERATORS``). ``measured``: the
+    given curve's measured code range (:attr:`calib.curve.ResponseCurve.measured`; stored and recovered
+    curves bring their own): codes outside it are merged like clipped codes. ``names``: what warnings
+    call the frames (file names, frame ids).
     """
     check_options(exposure_source, tonemap_operator if preview else None)
     times = np.asarray(times_s, dtype=np.float64)
-    alignment, offsets, ref = aligned if aligned is not None else align_frames(frames, times, align, reference)
+    alignment, offsets, ref = aligned if aligned is not None else align_frames(frames, times, align, reference, names)
     if aligned is None:
         release_workspaces()  # one bracket per call: their memory serves the merge (the daemon keeps its own)
     mark("align")
-    inv, source, fresh = _curve(frames, times, inverse_response, calibration, state, jpeg, offsets)
+    inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
+                                          offsets)
     check, times_used, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                               recalibrate=fresh, warn=warn, jpeg=jpeg)
+                                               recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
     if fresh and state is not None:
         state.inverse_response = inv  # re-solved with the measured times when exposure_source = "pixels"
     mark("curve and exposure check")
-    merged, merge_offsets, reg, fallback = _register(frames, times_used, inv, offsets, ref, registration)
-    result = _merge(merged, times_used, inv, merge_offsets, weighting, deghost, noise, calibration, state, out)
+    merged, merge_offsets, reg, fallback, coverage = _register(frames, times_used, inv, offsets, ref, registration)
+    result = _merge(merged, times_used, inv, merge_offsets, weighting, deghost, noise, calibration, state, out,
+                    coverage, measured)
     radiance = result.radiance
     relative = None if keep_relative is None else np.array(subsample(radiance, keep_relative), copy=True)
     if calibration is not None and calibration.has_corrections:

@@ -70,7 +70,7 @@ def _cli(tmp_path: Path, prelude: str, *args: str, timeout: float = 60.0) -> sub
         sys.exit(main(sys.argv[1:]))
     """)
     cmd = [sys.executable, "-c", script, "daemon", "--out", str(tmp_path / "out"), "--listen", "", "--log-json",
-           *args]
+           *args, *(() if "--interval" in args else ("--interval", "0"))]  # brackets one after the other
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "no-store.sqlite"), "PYTHONPATH": str(ROOT)}
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -264,7 +264,7 @@ def test_auto_plan_of_a_scene_that_fits_one_exposure_is_widened():
 def test_current_plan_falls_back_to_the_fixed_plan(tmp_path, monkeypatch):
     pipe = _pipeline(tmp_path, **{"bracket.mode": "auto"})
     fixed = pipe.current_plan()
-    assert len(fixed) == 5
+    assert len(fixed) == pipe.cfg.frames
     pipe._last_radiance = (np.ones((4, 4, 3), np.float32), np.ones((3, 256)), np.zeros((4, 4), np.uint8))
     monkeypatch.setattr(capture_stage, "plan_auto_bracket", lambda *a, **k: [0.04])
     assert pipe.current_plan() == fixed
@@ -508,7 +508,7 @@ def test_sighup_with_a_half_typed_time_zone_keeps_the_daemon_running(tmp_path):
 def test_a_closed_stdout_does_not_turn_written_brackets_into_discards(tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "capture.cli", "daemon", "--camera", SMALL, "--frames", "3", "--out", str(out),
-           "--brackets", "3", "--listen", "", "--log-json"]
+           "--brackets", "3", "--listen", "", "--log-json", "--interval", "0"]
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "none.sqlite")}
     read_end, write_end = os.pipe()
     os.close(read_end)  # `hdrcap daemon … | head -0`: every line printed hits a broken pipe

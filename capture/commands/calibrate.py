@@ -29,11 +29,11 @@ def default_sampling(jpeg: bool) -> str:
     return rule(jpeg)
 
 
-def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
+def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", names=None):
     """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
     clipped surroundings left out, frames registered by MTB first: JPEG frames); see
-    :func:`calib.sampling.sample_pairs`."""
+    :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
@@ -49,7 +49,7 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket"):
     if mask is None:
         from merge_cl.align import align_mtb
 
-        offsets = align_mtb(pixels, times=times).offsets
+        offsets = align_mtb(pixels, times=times, names=names).offsets
     return fn(pixels, times, mask=mask, sampling=sampling, offsets=offsets)
 
 
@@ -130,9 +130,16 @@ def stage_plot(curve, path: Path) -> str:
         z = np.arange(256)
         for c, col in enumerate(("red", "green", "blue")):
             g = np.log2(curve.inverse[c])
-            ax.plot(z, g, color=col, lw=1.2, label=col)
+            lo, hi = (int(v) for v in curve.measured[c])
+            inside = (z >= lo) & (z <= hi)
+            ax.plot(z[inside], g[inside], color=col, lw=1.2, label=f"{col} (measured {lo}..{hi})")
+            # codes outside the measured range: extrapolated, not measured (the merge gives them no weight)
+            for part in (z <= lo, z >= hi):
+                if part.sum() > 1:
+                    ax.plot(z[part], g[part], color=col, lw=1.0, ls=":", alpha=0.6)
             hit = ~curve.unconstrained[c]
             ax.plot(z[hit], g[hit], ".", color=col, ms=2)
+        ax.plot([], [], color="grey", ls=":", label="extrapolated (not measured)")
         ax.set_xlabel("pixel code z")
         ax.set_ylabel("log2 relative exposure")
         ax.set_title(curve.method, fontsize=8)
@@ -152,7 +159,8 @@ def stage_plot(curve, path: Path) -> str:
 
 
 def plot_curve(curve, path: Path, pixels=None) -> None:
-    """Log2 relative exposure against code per channel, constrained codes as dots (matplotlib, Agg), atomically."""
+    """Log2 relative exposure against code per channel (matplotlib, Agg), atomically: the measured range solid,
+    the extrapolated codes outside it dotted, constrained codes as dots."""
     from capture.radiance_io import commit_staged
 
     commit_staged([(stage_plot(curve, Path(path)), Path(path))])
@@ -197,6 +205,7 @@ def run(args: argparse.Namespace) -> int:
         times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
                             source="--times" if parsed_times is not None else "EXIF")
         pixels = [f.pixels for f in frames]
+        names = [f.path.name for f in frames]
         if frames[0].iso:
             settings["iso"] = f"{frames[0].iso:g}"
     else:
@@ -219,6 +228,7 @@ def run(args: argparse.Namespace) -> int:
         if bracket.frames[0].meta.bit_depth != 8:
             raise UserError(f"{args.camera}: the camera delivers linear raw frames; nothing to calibrate")
         pixels = bracket.pixels
+        names = [f"{args.camera} frame {f.meta.sequence}" for f in bracket.frames]
         # Mitsunaga-Nayar is for nominal times; the others use what the camera reports (true when known).
         if args.method == "mitsunaga-nayar":
             times = np.array([f.meta.nominal_exposure_s for f in bracket.frames])
@@ -235,14 +245,14 @@ def run(args: argparse.Namespace) -> int:
     sampling = args.sampling or default_sampling(bool(args.from_files) and all(f.jpeg for f in frames))
     try:
         try:
-            curve = solve(args.method, pixels, times, mask, sampling)
+            curve = solve(args.method, pixels, times, mask, sampling, names)
         except ValueError:
             if args.sampling is not None or sampling == "bracket":
                 raise
             # the default, but the pairs leave too few samples (small frames mostly clipped around): the
             # whole bracket's histograms, and the output line says so
             sampling = "bracket"
-            curve = solve(args.method, pixels, times, mask, sampling)
+            curve = solve(args.method, pixels, times, mask, sampling, names)
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
     fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)

@@ -71,6 +71,12 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
     print(f"wrote {out} ({result.radiance.shape[1]}×{result.radiance.shape[0]}, curve: {curve}, "
           f"{n_clip} pixel(s) clipped in every frame)")
     names = [f.path.name for f in frames]
+    if result.weighting != result.weighting_requested:  # the method changed: one line says what was used and why
+        from merge_cl.noise import MAX_NOISE_MISFIT
+
+        print(f"  note: merged with {result.weighting} (hat × Δt) weights instead of {result.weighting_requested}: "
+              f"the frames' noise does not follow the sensor model (median misfit {result.noise_misfit:.2f} > "
+              f"{MAX_NOISE_MISFIT:.2f}; JPEG or film processing)")
     if result.exposure_check is None:
         for line in exposure_lines:  # the check could not run (e.g. "exposure check skipped: ...")
             print(f"  warning: {line}")
@@ -89,10 +95,7 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
 
 
 def _log_result(frames, result, curve: str) -> None:
-    """The merge's notes for the log: a noise-model fallback, failed registration fits, provenance."""
-    if result.weighting != result.weighting_requested:
-        log.info("%s: the frames' noise does not follow the sensor model (median misfit %.2f): merged with "
-                 "hat × Δt weights", frames[0].path.name, result.noise_misfit)
+    """The merge's notes for the log: failed registration fits, provenance."""
     if result.registration is not None:
         for k, ok in enumerate(result.registration.refined):
             if not ok:
@@ -146,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"{out}: --units cd/m2 needs an .exr output (only OpenEXR carries the units attributes)")
     _check_args(args)
     parsed_times = parse_times(args.times)
-    inv = read_curve_option(args.curve).inverse if args.curve else None
+    given = read_curve_option(args.curve) if args.curve else None
+    inv, measured = (given.inverse, given.measured) if given is not None else (None, None)
     if not args.no_align:  # the alignment's programs loaded while the frames decode (joined at exit, so a
         # bad frame's error never leaves the process while OpenCL is mid-build)
         threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare").start()
@@ -165,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
             reference=args.reference, weighting=args.weighting, preview=preview_path is not None,
             deghost=args.deghost, exposure_source="pixels" if args.trust_pixels else "metadata", verify=True,
             registration=args.registration, warn=exposure_lines.append, jpeg=all(f.jpeg for f in frames),
-            calibration=calibration)
+            calibration=calibration, measured=measured, names=[f.path.name for f in frames])
     except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
         names = ", ".join(f.path.name for f in frames)
         raise UserError(f"{names}: cannot merge: {' '.join(str(exc).split())}") from None

@@ -93,11 +93,21 @@ class ProcessingStages:
         self._stage_loop("write", "write", None, self._write)
 
     def _align(self, job: Job) -> bool:
-        job.aligned = align_frames([f.pixels for f in job.frames], job.times_s, self.cfg.align)
+        job.aligned = align_frames([f.pixels for f in job.frames], job.times_s, self.cfg.align,
+                                   names=self._frame_names(job))
         alignment, job.offsets, job.reference = job.aligned
         if alignment is not None:
             job.confidence = [float(c) for c in alignment.confidence]
         return True
+
+    @staticmethod
+    def _frame_names(job: Job) -> list[str]:
+        """What warnings call the bracket's frames: a watched folder's file names, else the camera's
+        frame sequence numbers."""
+        paths = getattr(job.taken.token, "paths", None) if job.taken is not None else None
+        if paths is not None and len(paths) == len(job.frames):
+            return [p.name for p in paths]
+        return [f"camera frame {f.meta.sequence}" for f in job.frames]
 
     @staticmethod
     def _jpeg(job: Job) -> bool:
@@ -121,7 +131,7 @@ class ProcessingStages:
             registration=cfg.registration if job.offsets is not None else "mtb",
             warn=lambda m: event(log, logging.WARNING, "exposure_check", m), jpeg=self._jpeg(job),
             aligned=job.aligned, calibration=self.calibration, state=self.run, out=job.buffer,
-            keep_relative=SUBSAMPLE_PIXELS)
+            keep_relative=SUBSAMPLE_PIXELS, names=self._frame_names(job))
         self._note_run_state(res, had_curve, had_noise)
         job.result = res
         if res.exposure_check is not None and res.exposure_check.flagged:
