@@ -69,8 +69,8 @@ def make_frames(cache: Path, width: int, height: int, count: int) -> tuple[list[
     from calib.curve import ResponseCurve
     from calib.store import CalibrationStore, CameraKey
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.ptp.sim_device import jpeg_with_exif
-    from capture.sim.camera import SimCamera
+    from capture.cameras.ptp.sim_device import jpeg_with_exif
+    from capture.cameras.sim.camera import SimCamera
 
     # a phone's small pixels: 4000 e- full well at ISO 800, so the JPEGs carry a phone's noise and size
     # (about 0.27 MB per megapixel at quality 94, where the default sensor's smooth frames take 0.1)

@@ -1,5 +1,5 @@
 """The robustness family: simulated brackets from camera models and scenes that hdrcap's own simulated
-camera (``capture.sim``) does not have, with their ground truth (response curve and radiance).
+camera (``capture.cameras.sim``) does not have, with their ground truth (response curve and radiance).
 
 Each case is drawn from its index alone (``make_case(i)``, seeded), so a case is the same on every machine.
 What varies is what real cameras and scenes vary:

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from calib.curve import ResponseCurve, bound_extrapolation, measured_codes
-from calib.store import CalibrationStore, CameraKey, export_curve, read_curve_file
+from calib.curve_file import export_curve, read_curve_file
+from calib.store import CalibrationStore, CameraKey
 
 DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
 

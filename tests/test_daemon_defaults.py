@@ -13,7 +13,7 @@ from capture.bracket import capture_bracket, plan_bracket
 from capture.cli import main
 from capture.daemon.config import load_config
 from capture.daemon.schedule import Schedule
-from capture.sim import SimCamera
+from capture.cameras.sim import SimCamera
 from merge_cl.merge import merge_debevec
 
 ROOT = Path(__file__).resolve().parents[1]
