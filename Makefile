@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 demo: $(STAMP)
-	$(VENV)/bin/hdrcap daemon --camera 'sim://?scene=window&seed=1&curve=filmic&shake=6' --out out --brackets 3 --frames 7 --interval 0
+	$(VENV)/bin/hdrcap daemon --camera 'sim://?scene=window&seed=1&curve=filmic&shake=6' --out out --brackets 3 --frames 7 --interval 0 --save-frames
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["log.format"] = "json"
     if args.auto_bracket:
         overrides["bracket.mode"] = "auto"
+    if args.save_frames:
+        overrides["output.save_frames"] = True
     if args.config is None and "output.dir" not in overrides:
         overrides["output.dir"] = "out"
     code = run_daemon(args.config, overrides, brackets=args.brackets)
@@ -96,6 +98,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--ev-step", type=float, metavar="S", help="stops between frames (default 2) [bracket.ev_step]")
     d.add_argument("--frames", type=_int_arg, metavar="N", help="frames per bracket (default 7) [bracket.frames]")
     d.add_argument("--auto-bracket", action="store_true", help="choose exposures from the last map [bracket.mode]")
+    d.add_argument("--save-frames", action="store_true",
+                   help="keep each bracket's frames as PNG beside its map, for hdrcap reprocess [output.save_frames]")
     d.add_argument("--interval", type=float, metavar="S",
                    help="seconds between bracket starts (default 60; 0: one after the other) [schedule.interval_s]")
     d.add_argument("--format", choices=("exr", "hdr"), help="radiance file format (default exr) [output.format]")
