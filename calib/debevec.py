@@ -164,9 +164,9 @@ def solve_debevec_channel(
     ))
     schur = np.bincount(pair, weights=value, minlength=N_CODES * N_CODES).reshape(N_CODES, N_CODES)
     keep = np.r_[0:NORM_CODE, NORM_CODE + 1 : N_CODES]  # g(128) = 0: drop its row and column
-    # Solved as a sparse system (codes couple only where one scene point hits both: ~5 % of
-    # the pairs) without LAPACK: a threaded BLAS solve leaves its threads spinning for tens of
-    # ms, which halves the speed of the OpenCL kernels that run next (bench/NOTES.md item 39).
+    # Solved as a sparse system (codes couple only where one scene point hits both) without
+    # LAPACK: a threaded BLAS solve leaves its threads spinning after it returns, which slows the
+    # OpenCL kernels that run next on the same cores.
     g = np.zeros(N_CODES)
     g[keep] = spsolve(sp.csc_matrix(schur[np.ix_(keep, keep)]), rhs[keep])
     ln_e = (w2 * (g[z] - log_times[None, :])).sum(axis=1) / d
