@@ -52,12 +52,12 @@ WAIT_S = 60.0  # upper bound only: every wait returns as soon as its condition h
 PRELUDE = """
     import os
     from capture.camera import CameraDisconnected, CameraError, CameraIdentity
-    from capture.daemon import pipeline
+    from capture.daemon import capture_stage  # where the capture loop re-opens the camera
     from capture.cameras.sim import camera as sim
 
     FLAG = os.environ["HDRCAP_TEST_CAMERA_FAULT"]
     MAKE = os.environ["HDRCAP_TEST_CAMERA_MAKE"]
-    real_init, real_capture, real_open = sim.SimCamera.__init__, sim.SimCamera.capture, pipeline.open_source
+    real_init, real_capture, real_open = sim.SimCamera.__init__, sim.SimCamera.capture, capture_stage.open_source
 
     def init(self, *a, **k):
         real_init(self, *a, **k)
@@ -73,7 +73,7 @@ PRELUDE = """
             raise CameraError("no such device (test flag file)")
         return real_open(uri)
 
-    sim.SimCamera.__init__, sim.SimCamera.capture, pipeline.open_source = init, capture, reopen
+    sim.SimCamera.__init__, sim.SimCamera.capture, capture_stage.open_source = init, capture, reopen
     import sys
     from capture.cli import main
     sys.exit(main(sys.argv[1:]))

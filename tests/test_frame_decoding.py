@@ -47,9 +47,10 @@ def test_colour_jpeg_decodes_to_the_pixels_of_opencvs_bgr_decoding(tmp_path, cod
     assert f.pixels.flags.c_contiguous and f.pixels.flags.writeable  # what merge_cl's zero-copy buffers take
 
 
-def test_rgb_decoding_keeps_the_stored_orientation(tmp_path):
-    """An EXIF Orientation tag (6: rotate 90° clockwise to display) does not turn the pixels: they stay as
-    stored, as ``IMREAD_UNCHANGED`` gives them (a bracket's frames are all stored alike)."""
+def test_rgb_decoding_turns_the_pixels_once_by_the_exif_orientation(tmp_path):
+    """An EXIF Orientation tag (6: rotate 90° clockwise to display) turns the pixels exactly once: OpenCV's
+    own orientation handling is off on the RGB path (``IMREAD_IGNORE_ORIENTATION``) and
+    :mod:`capture.orientation` applies the tag, so the frame is upright as viewers show the file."""
     rgb = _textured(64, 160, seed=3)
     ex = Image.Exif()
     ex[0x0112] = 6
@@ -57,8 +58,8 @@ def test_rgb_decoding_keeps_the_stored_orientation(tmp_path):
     p = tmp_path / "rot.jpg"
     p.write_bytes(data)
     f = read_frame(p)
-    assert f.pixels.shape == (64, 160, 3)
-    np.testing.assert_array_equal(f.pixels, _opencv_rgb(data))
+    assert f.pixels.shape == (160, 64, 3)
+    np.testing.assert_array_equal(f.pixels, np.rot90(_opencv_rgb(data), k=-1))  # IMREAD_UNCHANGED: as stored
 
 
 def test_grey_jpeg_stays_grey(tmp_path):

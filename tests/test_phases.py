@@ -3,6 +3,7 @@ logs a command's phases, without ``-v`` nothing."""
 
 from __future__ import annotations
 
+import re
 import threading
 
 import cv2
@@ -59,7 +60,9 @@ def test_verbose_merge_logs_its_phases_in_order(tmp_path, capsys, frames):
     argv = ["merge", *paths, "--times", *times, "--preview", str(tmp_path / "p.jpg"), "-o", str(tmp_path / "o.hdr")]
     assert main(["-v", *argv]) == EXIT_OK
     err = capsys.readouterr().err
-    names = [line.split("phase ", 1)[1].split("  ")[0].strip() for line in err.splitlines() if "INFO: phase " in line]
+    # the name is what stands before the phase's seconds ("NAME  1.234 s ..."), however wide the figure
+    names = [re.split(r"\s+[0-9.]+ s\b", line.split("phase ", 1)[1], maxsplit=1)[0].strip()
+             for line in err.splitlines() if "INFO: phase " in line]
     want = ["decode", "calibration store", "align", "curve and exposure check", "merge", "preview tone map",
             "encode .hdr", "encode preview", "commit", "total"]
     assert [n for n in names if n != "interpreter and imports"] == want

@@ -2,7 +2,7 @@
 decoding (``HDRCAP_MAX_PIXELS``), frame counts refused before any file is read.
 
 The commands run as subprocesses, so that the test sees their real stderr (no OpenCV traceback) and their
-own peak memory (``ru_maxrss`` of the child: a property of the work done, not of the machine's load).
+own peak memory (the child's VmHWM: a property of the work done, not of the machine's load).
 """
 
 from __future__ import annotations
@@ -43,13 +43,16 @@ def _jpeg_claiming(w: int, h: int) -> bytes:
     return bytes(data)
 
 
-_MEASURED = ("import resource, runpy, sys\n"
+# The peak is VmHWM, this process image's own high-water mark: getrusage's ru_maxrss keeps the largest RSS
+# across execve, so a child forked from a large test process would report the parent's size.
+_MEASURED = ("import runpy, sys\n"
              "out = sys.argv.pop()\n"
              "try:\n"
              "    sys.argv[0] = 'hdrcap'\n"
              "    runpy.run_module('capture.cli', run_name='__main__')\n"
              "finally:\n"
-             "    open(out, 'w').write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))\n")
+             "    hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0].split()[1]\n"
+             "    open(out, 'w').write(hwm)\n")
 
 
 def _cli(*argv: object, env: dict[str, str] | None = None, rss_file: Path | None = None) -> tuple[int, str, int]:
@@ -96,10 +99,7 @@ def test_a_small_file_that_decodes_large_is_refused_by_the_limit_before_decoding
     paths = [tmp_path / f"f{i}.png" for i in range(3)]
     for p in paths:
         p.write_bytes(big)
-    # --no-align: the default merge loads the alignment's OpenCL programs on a thread while the frames
-    # decode, and that start-up alone is as large as two decoded frames; without it the refusal's peak is
-    # the interpreter's, far below one decoded frame's 36 MB
-    code, err, peak_mb = _cli(*_argv("merge", paths, tmp_path), "--no-align", env={"HDRCAP_MAX_PIXELS": "1000000"},
+    code, err, peak_mb = _cli(*_argv("merge", paths, tmp_path), env={"HDRCAP_MAX_PIXELS": "1000000"},
                               rss_file=tmp_path / "rss")
     assert code != 0 and "4000×3000" in err and "12.0 MP" in err and "Traceback" not in err, err
     _, _, decoded_mb = _cli("align", paths[0], paths[0], rss_file=tmp_path / "rss")  # the same frames, decoded
