@@ -46,7 +46,7 @@ def sim_bracket() -> SimBracketFactory:
 def _no_stray_daemons():
     """A daemon subprocess a failed test did not stop is killed, so it cannot outlive the run."""
     yield
-    mod = sys.modules.get("test_daemon")
+    mod = sys.modules.get("daemon_harness")
     if mod is None:
         return
     for proc in mod.Daemon.spawned:

@@ -1,6 +1,6 @@
 """The capture daemon as a real subprocess on the simulated camera (issue 4), plus its pure parts.
 
-Subprocess tests use ≤ 160×120 frames, 3-frame brackets and short backoffs so
+Subprocess tests (helpers in daemon_harness.py) use ≤ 160×120 frames, 3-frame brackets and short backoffs so
 the file runs in well under a minute on two cores.
 """
 
@@ -10,13 +10,8 @@ import json
 import logging
 import os
 import signal
-import sqlite3
-import subprocess
-import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from datetime import date, datetime, timezone
 from pathlib import Path
 
@@ -37,117 +32,13 @@ from capture.errors import EXIT_USAGE
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
+from daemon_harness import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows, patience
 
 pytestmark = pytest.mark.daemon
 
-ROOT = Path(__file__).resolve().parents[1]
-CAM = "sim://?scene=checker&width=160&height=120&shake=2"
-
-
-class Daemon:
-    spawned: list[subprocess.Popen] = []
-
-    """``hdrcap daemon`` in a subprocess with JSON logs; collects its log events."""
-
-    def __init__(self, tmp: Path, *args: str, config: str | None = None, env: dict[str, str] | None = None):
-        self.out = tmp / "out"
-        cmd = [sys.executable, "-m", "capture.cli", "daemon", "--out", str(self.out), "--log-json",
-               "--listen", "127.0.0.1:0", *args]
-        if config is not None:
-            cfg = tmp / "hdrcap.toml"
-            cfg.write_text(config)
-            cmd += ["--config", str(cfg)]
-        e = {**os.environ, "HDRCAP_STORE": str(tmp / "no-store.sqlite"), **(env or {})}
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        Daemon.spawned.append(self.proc)  # killed after the test if still running (conftest)
-        self.events: list[dict] = []
-        self.stdout: list[str] = []
-        self._lock = threading.Lock()
-        threading.Thread(target=self._read_err, daemon=True).start()
-        threading.Thread(target=self._read_out, daemon=True).start()
-
-    def _read_err(self):
-        for line in self.proc.stderr:
-            try:
-                ev = json.loads(line)
-            except json.JSONDecodeError:
-                ev = {"event": "raw", "msg": line.rstrip()}
-            with self._lock:
-                self.events.append(ev)
-
-    def _read_out(self):
-        for line in self.proc.stdout:
-            with self._lock:
-                self.stdout.append(line)
-
-    def wait_for(self, pred, timeout=20.0, what="condition"):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self._lock:
-                got = pred(self)
-            if got:
-                return got
-            if self.proc.poll() is not None and not pred(self):
-                raise AssertionError(f"daemon exited ({self.proc.returncode}) before {what}: {self.events[-5:]}")
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}; last events {self.events[-5:]}")
-
-    def written(self) -> int:
-        return sum(1 for e in self.events if e.get("event") == "bracket_written")
-
-    @property
-    def url(self) -> str:
-        ev = self.wait_for(lambda d: next((e for e in d.events if e.get("event") == "http_listening"), None),
-                           what="HTTP")
-        return f"http://{ev['address']}"
-
-    def get(self, path: str, token: str | None = None) -> tuple[int, bytes]:
-        req = urllib.request.Request(self.url + path)
-        if token:
-            req.add_header("Authorization", f"Bearer {token}")
-        try:
-            with urllib.request.urlopen(req, timeout=5) as r:
-                return r.status, r.read()
-        except urllib.error.HTTPError as exc:
-            return exc.code, exc.read()
-
-    def stop(self, sig=signal.SIGTERM, timeout=8.0) -> tuple[int, float]:
-        t0 = time.monotonic()
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        rc = self.proc.wait(timeout)
-        return rc, time.monotonic() - t0
-
-
-def catalog_rows(out: Path) -> list[dict]:
-    db = sqlite3.connect(f"file:{out / 'catalog.sqlite'}?mode=ro", uri=True)
-    db.row_factory = sqlite3.Row
-    try:
-        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        return [dict(r) for r in db.execute("SELECT * FROM brackets ORDER BY id")]
-    finally:
-        db.close()
-
-
-def assert_outputs_consistent(out: Path) -> list[dict]:
-    """No temporary files; every output on disk is a readable, catalogued, written bracket and vice versa."""
-    assert not [p for p in out.rglob(".*") if ".tmp" in p.name], "temporary files left behind"
-    rows = catalog_rows(out)
-    written = [r for r in rows if r["status"] == "written"]
-    on_disk = {str(p) for p in out.glob("*/*.exr")}
-    assert on_disk == {r["radiance_path"] for r in written}
-    assert {str(p) for p in out.glob("*/*.jpg")} == {r["preview_path"] for r in written}
-    for r in written:
-        rad, meta = read_radiance(r["radiance_path"])
-        assert rad.shape == (120, 160, 3) and np.all(np.isfinite(rad)) and rad.min() > 0
-        assert len(json.loads(r["true_s"])) == 3 and len(json.loads(r["nominal_s"])) == 3
-        assert cv2.imread(r["preview_path"]).shape == (120, 160, 3)
-    return rows
-
-
 def test_daemon_writes_brackets_and_catalog(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM, "--brackets", "3", "--frames", "3")
-    rc = d.proc.wait(40)
+    rc = d.wait_exit(40)
     assert rc == 0, d.events[-5:]
     rows = assert_outputs_consistent(d.out)
     written = [r for r in rows if r["status"] == "written"]
@@ -169,22 +60,26 @@ def test_daemon_writes_brackets_and_catalog(tmp_path):
 
 
 def test_sigterm_mid_bracket_exits_cleanly(tmp_path):
-    d = Daemon(tmp_path, "--camera", CAM + "&delay=0.25", "--frames", "3", config='[log]\nlevel = "debug"\n')
+    # Each frame takes 1 s: a SIGTERM sent as a bracket's capture starts arrives while its first frames are
+    # taken (the capture checks for a stop between frames), however slowly the test itself runs.
+    d = Daemon(tmp_path, "--camera", CAM + "&delay=1", "--frames", "3", config='[log]\nlevel = "debug"\n')
     d.wait_for(lambda d: d.written() >= 1, what="first bracket")
-    n = sum(e.get("event") == "capture_started" for e in d.events)
-    d.wait_for(lambda d: sum(e.get("event") == "capture_started" for e in d.events) > n, what="next bracket")
-    time.sleep(0.3)  # inside that bracket's capture (3 × 0.25 s)
-    rc, took = d.stop()
-    assert rc == 0 and took < 6.0
+    n = d.count("capture_started")
+    d.wait_for(lambda d: d.count("capture_started") > n, what="next bracket")
+    rc, _ = d.stop()
+    assert rc == 0
+    names = [e.get("event") for e in d.events]
+    assert "capture_started" not in names[names.index("stopping"):]  # no bracket begun once told to stop
     rows = assert_outputs_consistent(d.out)
-    assert any(r["status"] == "discarded" and r["reason"] == "shutdown" for r in rows)
+    assert any(r["status"] == "discarded" and r["reason"] == "shutdown" and r["error"] == "stopped mid-bracket"
+               for r in rows)
 
 
 def test_disconnects_and_truncated_frames_cost_only_brackets_in_flight(tmp_path):
     config = "[camera]\nreopen_backoff_s = 0.05\nreopen_backoff_max_s = 0.2\n"
     d = Daemon(tmp_path, "--camera", CAM + "&fail_every=7&truncate_every=5", "--brackets", "3", "--frames", "3",
                config=config)
-    rc = d.proc.wait(40)
+    rc = d.wait_exit(40)
     assert rc == 0, d.events[-5:]
     rows = assert_outputs_consistent(d.out)
     reasons = [r["reason"] for r in rows if r["status"] == "discarded"]
@@ -385,7 +280,7 @@ def test_stored_curve_used_and_drift_detected(tmp_path):
     good = _store_with(tmp_path / "good", inverse_response("filmic"))
     d = Daemon(tmp_path / "good", "--camera", CAM, "--brackets", "2", "--frames", "3",
                env={"HDRCAP_STORE": str(good)})
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = [r for r in catalog_rows(d.out) if r["status"] == "written"]
     assert all(r["curve_source"] == "store" and r["curve_id"] == 1 for r in rows)
     assert all(r["consistency_rms"] < 0.1 for r in rows)
@@ -394,7 +289,7 @@ def test_stored_curve_used_and_drift_detected(tmp_path):
     bad = _store_with(tmp_path / "bad", inverse_response("gamma"))
     d = Daemon(tmp_path / "bad", "--camera", CAM, "--brackets", "3", "--frames", "3",
                config="[calibration]\ndrift_window = 2\n", env={"HDRCAP_STORE": str(bad)})
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = [r for r in catalog_rows(d.out) if r["status"] == "written"]
     assert all(r["consistency_rms"] > 0.15 for r in rows)
     assert any(e.get("event") == "calibration_drift" for e in d.events)
@@ -418,7 +313,7 @@ def test_daemon_registration_refinement(tmp_path):
     """merge.registration refines the align stage's integer offsets; the warps are recorded per bracket."""
     d = Daemon(tmp_path, "--camera", CAM, "--brackets", "2", "--frames", "3",
                config='[merge]\nregistration = "euclidean"\n')
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = assert_outputs_consistent(d.out)
     written = [r for r in rows if r["status"] == "written"]
     assert len(written) == 2
@@ -438,7 +333,7 @@ def test_daemon_registration_with_linear_frames_warns_and_merges(tmp_path):
     """16-bit (raw) frames cannot be refined: one warning event, the brackets merged with the MTB offsets."""
     d = Daemon(tmp_path, "--camera", CAM + "&raw=12", "--brackets", "2", "--frames", "3",
                config='[merge]\nregistration = "homography"\n')
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     written = [r for r in catalog_rows(d.out) if r["status"] == "written"]
     assert len(written) == 2
     assert sum(e.get("event") == "registration" for e in d.events) == 1

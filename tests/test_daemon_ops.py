@@ -1,7 +1,7 @@
 """The daemon in operation (issue 4 follow-ups): SIGHUP reload, camera timeouts, the watchdog, retention by
 free space, exit codes, JSON logs, and the merge/preview options shared with ``hdrcap merge``.
 
-Each test runs ``hdrcap daemon`` as a subprocess on ≤ 160×120 simulated frames (helpers in test_daemon.py).
+Each test runs ``hdrcap daemon`` as a subprocess on ≤ 160×120 simulated frames (helpers in daemon_harness.py).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 
 from capture.radiance_io import read_radiance
 from merge_cl.tonemap import tonemap
-from test_daemon import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows
+from daemon_harness import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows
 
 pytestmark = pytest.mark.daemon
 
@@ -28,35 +28,55 @@ def _written(rows):
     return [r for r in rows if r["status"] == "written"]
 
 
+def _plans(d: Daemon) -> list[int]:
+    """Frames per bracket, in capture order, as each ``capture_started`` event (debug log) planned them."""
+    return [len(e["nominal_s"]) for e in d.events if e.get("event") == "capture_started"]
+
+
+def _plans_after(d: Daemon, name: str) -> list[int]:
+    """Capture order numbers of the brackets whose ``capture_started`` was logged after event ``name``."""
+    at = next(i for i, e in enumerate(d.events) if e.get("event") == name)
+    starts = [i for i, e in enumerate(d.events) if e.get("event") == "capture_started"]
+    return [k for k, i in enumerate(starts) if i > at]
+
+
 def test_sighup_reloads_config_and_keeps_it_when_the_new_one_is_bad(tmp_path):
+    """A reload changes the plan of the brackets captured after it, never of those already in the queues
+    (up to one per queue slot and stage, still written with the plan they were captured with), and a refused
+    reload changes nothing. The test therefore waits on brackets *planned* after each SIGHUP (the debug log's
+    ``capture_started`` events, in capture order) reaching the catalog, not on a count of writes."""
     cfg = tmp_path / "hdrcap.toml"
-    d = Daemon(tmp_path, "--camera", CAM, config="[bracket]\nframes = 3\n")
+    debug = '[log]\nlevel = "debug"\n'
+    d = Daemon(tmp_path, "--camera", CAM, config=debug + "[bracket]\nframes = 3\n")
     d.wait_for(lambda d: d.written() >= 1, what="first bracket")
-    cfg.write_text("[bracket]\nframes = 4\n[output]\nformat = \"hdr\"\n")  # the format needs a restart
+    cfg.write_text(debug + "[bracket]\nframes = 4\n[output]\nformat = \"hdr\"\n")  # the format needs a restart
     d.proc.send_signal(signal.SIGHUP)
     d.wait_for(lambda d: any(e.get("event") == "reloaded" for e in d.events), what="reload")
     restart = [e for e in d.events if e.get("event") == "reload_needs_restart"]
     assert restart and "fmt" in restart[0]["msg"]
-    n = d.written()
-    d.wait_for(lambda d: d.written() >= n + 2, what="brackets after the reload")
+    d.wait_for(lambda d: sum(len(json.loads(r["nominal_s"])) == 4 for r in _written(catalog_rows(d.out))) >= 2,
+               what="two brackets with the reloaded plan")
     cfg.write_text("[bracket]\nframes = 5\nfarmes = 2\n")  # a typo: the whole file is refused
     d.proc.send_signal(signal.SIGHUP)
     bad = d.wait_for(lambda d: next((e for e in d.events if e.get("event") == "reload_failed"), None),
                      what="refused reload")
     assert bad["level"] in ("warning", "error") and "bracket.farmes" in bad["msg"]
-    n = d.written()
-    d.wait_for(lambda d: d.written() >= n + 2, what="brackets after the refused reload")
+    # the first capture logged after the refusal may have taken its plan just before it; the second cannot
+    after = d.wait_for(lambda d: _plans_after(d, "reload_failed")[1:], what="brackets planned after the refusal")
+    d.wait_for(lambda d: len(_written(catalog_rows(d.out))) > after[0],
+               what="a bracket planned after the refused reload written")
     rc, _ = d.stop()
     assert rc == 0
     counts = [len(json.loads(r["nominal_s"])) for r in _written(catalog_rows(d.out))]
-    assert counts[0] == 3 and counts[-1] == 4 and 5 not in counts
+    assert counts == _plans(d)[:len(counts)]  # every bracket written, in capture order, with the plan it was given
+    assert counts[0] == 3 and counts[after[0]] == 4 and counts[-1] == 4 and 5 not in counts
     assert counts == sorted(counts)  # 3 … 3, 4 … 4: the new plan from one bracket on, never back
     assert not list(d.out.glob("*/*.hdr"))  # the running format stays until a restart
 
 
 def test_camera_timeouts_discard_only_that_bracket_without_reopening(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM + "&timeout_every=4", "--brackets", "3", "--frames", "3")
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = assert_outputs_consistent(d.out)
     assert len(_written(rows)) == 3
     timeouts = [r for r in rows if r["reason"] == "camera_timeout"]
@@ -122,7 +142,7 @@ def test_exit_codes_camera_unopenable_3_config_error_2(tmp_path):
 
 def test_json_logs_are_one_object_per_line(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM + "&truncate_every=4", "--brackets", "2", "--frames", "3")
-    assert d.proc.wait(40) == 0
+    assert d.wait_exit(40) == 0
     time.sleep(0.2)  # let the reader thread reach EOF
     assert d.events and not [e for e in d.events if e.get("event") == "raw"], "a stderr line was not JSON"
     for e in d.events:
@@ -135,7 +155,7 @@ def test_json_logs_are_one_object_per_line(tmp_path):
 def test_merge_and_preview_options_reach_the_outputs(tmp_path):
     config = ('[merge]\nweighting = "hat"\ndeghost = true\n[preview]\noperator = "drago"\n')
     d = Daemon(tmp_path, "--camera", CAM, "--brackets", "1", "--frames", "3", config=config)
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     (row,) = _written(assert_outputs_consistent(d.out))
     rad, _ = read_radiance(row["radiance_path"])
     shown = cv2.cvtColor(cv2.imread(row["preview_path"]), cv2.COLOR_BGR2RGB).astype(np.float64)

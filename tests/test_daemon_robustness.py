@@ -47,7 +47,7 @@ from capture.daemon.retention import Retention
 from capture.daemon.schedule import Schedule
 from capture.daemon.sources import open_source
 from capture.sim.response import inverse_response
-from test_daemon import ROOT, Daemon, catalog_rows
+from daemon_harness import ROOT, Daemon, catalog_rows
 
 pytestmark = pytest.mark.daemon
 
@@ -283,7 +283,7 @@ def test_daemon_auto_brackets_the_reviewers_scene(tmp_path):
     # the scene's own size; an interval, so that each bracket is planned from the one before
     d = Daemon(tmp_path, "--camera", f"sim://?scene={scene}&curve=filmic&width=128&height=96", "--auto-bracket",
                "--brackets", "3", "--interval", "0.3", "--listen", "")
-    assert d.proc.wait(30) == 0, d.events[-5:]
+    assert d.wait_exit(30) == 0, d.events[-5:]
     rows = catalog_rows(d.out)
     assert [r["status"] for r in rows] == ["written"] * 3, [(r["status"], r["reason"], r["error"]) for r in rows]
     assert all(len(json.loads(r["nominal_s"])) >= 2 for r in rows)
@@ -326,7 +326,7 @@ def test_brackets_n_replaces_discarded_brackets(tmp_path):
                env={"HDRCAP_FAULT_ENOSPC": str(flag)})
     d.wait_for(lambda d: any(e.get("event") == "capture_paused" for e in d.events), what="pause")
     flag.unlink()
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = catalog_rows(d.out)
     assert sum(r["status"] == "written" for r in rows) == 2  # exactly N: in-flight ones are not over-captured
     assert any(r["reason"] == "disk_full" for r in rows)
@@ -338,7 +338,6 @@ def test_brackets_n_stopped_early_exits_nonzero_with_a_summary(tmp_path):
     d.wait_for(lambda d: d.written() >= 1, what="first bracket")
     rc, _ = d.stop()
     assert rc == 1
-    time.sleep(0.2)
     last = [e for e in d.events if e.get("event") == "exit_failure"]
     assert len(last) == 1 and "--brackets 1000" in last[0]["msg"] and "SIGTERM" in last[0]["msg"]
     assert last[0]["written"] == sum(r["status"] == "written" for r in catalog_rows(d.out))

@@ -15,7 +15,7 @@ from capture.bracket import capture_bracket, plan_bracket
 from capture.ptp.sim_device import jpeg_with_exif
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
-from test_daemon import Daemon, catalog_rows
+from daemon_harness import Daemon, catalog_rows
 
 pytestmark = pytest.mark.daemon
 
@@ -55,7 +55,7 @@ def test_folder_brackets_become_radiance_maps_and_are_moved(tmp_path):
     src.mkdir()
     truth = _drop(src)
     d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1&make=Acme&model=Tether", "--brackets", "2")
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     rows = catalog_rows(d.out)
     written = [r for r in rows if r["status"] == "written"]
     assert len(written) == 2 and len(rows) == 2
@@ -100,7 +100,7 @@ def test_wrong_exif_time_is_flagged_and_corrected_from_the_pixels(tmp_path):
             SimCamera(width=W, height=H).truth.inverse_response, "test:true", float("nan"), np.zeros((3, 256), bool)))
     d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1", "--brackets", "1",
                config='[merge]\nexposure_source = "pixels"\n', env={"HDRCAP_STORE": str(store)})
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     warn = [e for e in d.events if e.get("event") == "exposure_check"]
     assert len(warn) == 1 and "frame 2" in warn[0]["msg"]
     (row,) = catalog_rows(d.out)
@@ -155,7 +155,7 @@ def test_raw_plus_jpeg_shots_are_one_raw_bracket_and_all_files_move(tmp_path):
     for p in src.iterdir():
         os.utime(p, (old, old))
     d = Daemon(tmp_path, "--camera", f"folder://{src}?settle=0.1&gap=1", "--brackets", "1")
-    assert d.proc.wait(40) == 0, d.events[-5:]
+    assert d.wait_exit(40) == 0, d.events[-5:]
     (row,) = catalog_rows(d.out)
     assert row["status"] == "written", row
     np.testing.assert_allclose(sorted(json.loads(row["nominal_s"])), sorted(rb.times_s), rtol=1e-4)

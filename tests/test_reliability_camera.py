@@ -23,7 +23,7 @@ from capture.frames import FrameReadError, read_frame
 from capture.ptp.camera import decode_image
 from capture.ptp.errors import PTPError
 from capture.ptp.ip import PKT, PTPIPTransport, read_packet
-from test_daemon import CAM, Daemon
+from daemon_harness import CAM, Daemon
 
 
 def _exif_blob(entries: list[tuple[int, int, int, bytes]]) -> bytes:

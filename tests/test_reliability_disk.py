@@ -22,7 +22,7 @@ import pytest
 from capture.daemon.catalog import Catalog, CatalogError
 from capture.daemon.disk import RowBacklog, WriteHealth, out_of_space
 from capture.radiance_io import RadianceFileError, write_radiance
-from test_daemon import CAM, Daemon, catalog_rows
+from daemon_harness import CAM, Daemon, catalog_rows
 
 CONFIG = ("[retention]\nmin_free_gb = 0.0\nmin_free_percent = 0.0\ncheck_interval_s = 0.2\n"
           "[schedule]\nmode = \"interval\"\ninterval_s = 0.1\n")

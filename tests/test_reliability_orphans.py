@@ -10,12 +10,12 @@ from __future__ import annotations
 import json
 import sqlite3
 
-from test_daemon import CAM, Daemon, assert_outputs_consistent, catalog_rows
+from daemon_harness import CAM, Daemon, assert_outputs_consistent, catalog_rows
 
 
 def test_startup_sweep_adopts_orphans_and_removes_what_cannot_be_adopted(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM, "--brackets", "2", "--frames", "3")
-    assert d.proc.wait(60) == 0
+    assert d.wait_exit(60) == 0
     rows = [r for r in catalog_rows(d.out) if r["status"] == "written"]
     orphan = rows[-1]
     db = sqlite3.connect(d.out / "catalog.sqlite")
@@ -33,7 +33,7 @@ def test_startup_sweep_adopts_orphans_and_removes_what_cannot_be_adopted(tmp_pat
         p.write_text("not the daemon's")
 
     d2 = Daemon(tmp_path, "--camera", CAM, "--brackets", "1", "--frames", "3")
-    assert d2.proc.wait(60) == 0
+    assert d2.wait_exit(60) == 0
     adopted = [e for e in d2.events if e.get("event") == "orphan_adopted"]
     removed = {e["path"] for e in d2.events if e.get("event") == "orphan_removed"}
     assert [e["path"] for e in adopted] == [orphan["radiance_path"]]

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from capture.cli import main
-from test_daemon import ROOT
+from daemon_harness import ROOT
 
 
 def test_a_negative_fraction_in_times_is_refused_by_its_check_not_argparse(tmp_path, capfd):

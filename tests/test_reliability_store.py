@@ -22,7 +22,7 @@ import pytest
 
 from calib.curve import ResponseCurve
 from calib.store import CalibrationStore, CameraKey, StoreDamaged
-from test_daemon import CAM, ROOT
+from daemon_harness import CAM, ROOT
 
 PAGE = 4096
 CAMERA = "hdrcap/SimCam/SIM-0000"
