@@ -28,6 +28,7 @@ from capture.daemon.config import ConfigError, load_config
 from capture.pipeline import process_bracket
 from capture.radiance_io import read_radiance
 from capture.sim import SimCamera
+from daemon_harness import patience
 
 pytestmark = pytest.mark.daemon
 
@@ -85,7 +86,7 @@ def _daemon(tmp: Path, store: Path, extra: str = "", brackets: int = 1, timeout:
     cmd = [sys.executable, "-m", "capture.cli", "daemon", "--config", str(cfg), "--out", str(out), "--listen", "",
            "--brackets", str(brackets)]
     env = {**os.environ, "HDRCAP_STORE": str(tmp / "unused.sqlite")}
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=patience(timeout))
     return proc, out
 
 

@@ -10,7 +10,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -19,7 +18,7 @@ import pytest
 
 from capture.radiance_io import read_radiance
 from merge_cl.tonemap import tonemap
-from daemon_harness import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows
+from daemon_harness import CAM, ROOT, Daemon, assert_outputs_consistent, catalog_rows, patience
 
 pytestmark = pytest.mark.daemon
 
@@ -126,7 +125,7 @@ def test_retention_by_free_space_prunes_oldest_first(tmp_path):
 def test_exit_codes_camera_unopenable_3_config_error_2(tmp_path):
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "capture.cli", "daemon", "--out", str(tmp_path / "o"),
-                               "--listen", "", *args], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                               "--listen", "", *args], cwd=ROOT, capture_output=True, text=True, timeout=patience(60),
                               env={"HDRCAP_STORE": str(tmp_path / "none.sqlite"), "PATH": "/usr/bin:/bin"})
 
     for uri in (f"folder://{tmp_path / 'no-such-folder'}", "sim://?scene=nowhere", "ptpip://127.0.0.1:1"):
@@ -142,8 +141,7 @@ def test_exit_codes_camera_unopenable_3_config_error_2(tmp_path):
 
 def test_json_logs_are_one_object_per_line(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM + "&truncate_every=4", "--brackets", "2", "--frames", "3")
-    assert d.wait_exit(40) == 0
-    time.sleep(0.2)  # let the reader thread reach EOF
+    assert d.wait_exit(40) == 0  # all its log lines read
     assert d.events and not [e for e in d.events if e.get("event") == "raw"], "a stderr line was not JSON"
     for e in d.events:
         assert isinstance(e, dict) and {"ts", "level", "logger", "event", "msg"} <= set(e)

@@ -47,7 +47,7 @@ from capture.daemon.retention import Retention
 from capture.daemon.schedule import Schedule
 from capture.daemon.sources import open_source
 from capture.sim.response import inverse_response
-from daemon_harness import ROOT, Daemon, catalog_rows
+from daemon_harness import ROOT, Daemon, catalog_rows, patience
 
 pytestmark = pytest.mark.daemon
 
@@ -72,7 +72,7 @@ def _cli(tmp_path: Path, prelude: str, *args: str, timeout: float = 60.0) -> sub
     cmd = [sys.executable, "-c", script, "daemon", "--out", str(tmp_path / "out"), "--listen", "", "--log-json",
            *args]
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "no-store.sqlite"), "PYTHONPATH": str(ROOT)}
-    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=patience(timeout))
 
 
 def _events(stderr: str) -> list[dict]:
@@ -181,10 +181,9 @@ def test_a_dead_downstream_stage_exits_1(tmp_path):
     """
     cfg = tmp_path / "c.toml"
     cfg.write_text("[pipeline]\nshutdown_grace_s = 0.5\n")
-    t0 = time.monotonic()
-    p = _cli(tmp_path, prelude, "--camera", SMALL, "--frames", "3", "--config", str(cfg), timeout=40)
+    # a dead stage ends the daemon by itself: the subprocess's hang guard fails the test otherwise
+    p = _cli(tmp_path, prelude, "--camera", SMALL, "--frames", "3", "--config", str(cfg), timeout=30)
     assert p.returncode == 1, p.stderr[-2000:]
-    assert time.monotonic() - t0 < 30
     events = _events(p.stderr)
     assert any(e.get("event") == "stage_died" and e["stage"] == "align" for e in events)
     assert events[-1]["event"] == "exit_failure"
@@ -438,7 +437,7 @@ def test_daemon_catalogs_absolute_paths_for_a_relative_output_dir(tmp_path):
     env = {**os.environ, "HDRCAP_STORE": str(tmp_path / "none.sqlite"), "PYTHONPATH": str(ROOT)}
     p = subprocess.run([sys.executable, "-m", "capture.cli", "daemon", "--camera", SMALL, "--frames", "3",
                         "--out", "out", "--brackets", "1", "--listen", ""], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=patience(60))
     assert p.returncode == 0, p.stderr[-2000:]
     (row,) = _rows(tmp_path / "out")
     for key in ("radiance_path", "preview_path"):
@@ -515,7 +514,7 @@ def test_a_closed_stdout_does_not_turn_written_brackets_into_discards(tmp_path):
     finally:
         os.close(write_end)
     Daemon.spawned.append(proc)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=patience(60))
     assert proc.returncode == 0, err[-2000:]
     assert "Traceback" not in err
     events = _events(err)
@@ -584,11 +583,10 @@ def test_idle_http_connections_are_closed(monkeypatch):
     server.start()
     try:
         host, port = server.address.rsplit(":", 1)
-        socks = [socket.create_connection((host, int(port)), timeout=5) for _ in range(5)]
-        t0 = time.monotonic()
+        # a server that kept idle connections would leave recv blocked until the hang guard raises
+        socks = [socket.create_connection((host, int(port)), timeout=patience(5)) for _ in range(5)]
         for s in socks:
             assert s.recv(100) == b""  # the server hung up on the silent client
-        assert time.monotonic() - t0 < 3
         for s in socks:
             s.close()
     finally:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import pytest
 
+from daemon_harness import patience
+
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("HDRCAP_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = os.environ.get("HDRCAP_CHROMEDRIVER") or shutil.which("chromedriver") or "/usr/bin/chromedriver"
@@ -47,7 +49,7 @@ if _missing is None:
 
 TOKEN = "browser-test-token-0123456789"
 MAKE = '<img src=x onerror="window.pwned=1"><b>Evil & Co'
-WAIT_S = 60.0  # upper bound only: every wait returns as soon as its condition holds
+WAIT_S = patience(60.0)  # upper bound only: every wait returns as soon as its condition holds
 
 PRELUDE = """
     import os
@@ -127,7 +129,7 @@ class Daemon:
         self.fault.unlink(missing_ok=True)
         self.proc.terminate()
         try:
-            self.proc.wait(timeout=30)
+            self.proc.wait(timeout=patience(30))
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()

@@ -25,6 +25,7 @@ from capture.daemon import http as daemon_http
 from capture.daemon.http import HttpServer
 from capture.daemon.http_server import MAX_HEAD_LINES, PREAUTH_BYTES, WAITING, WORKERS
 from capture.daemon.logs import setup_logging, teardown_logging
+from daemon_harness import patience
 
 TOKEN = "s3cret-token"
 
@@ -47,7 +48,7 @@ def _get(server, path: str, token: str | None = None) -> int:
     if token:
         req.add_header("Authorization", f"Bearer {token}")
     try:
-        with urllib.request.urlopen(req, timeout=30) as r:
+        with urllib.request.urlopen(req, timeout=patience(30)) as r:
             return r.status
     except urllib.error.HTTPError as exc:
         return exc.code
@@ -70,7 +71,7 @@ def test_an_ordinary_client_with_the_token_is_served_and_without_it_refused(serv
 
 
 def test_a_wrong_token_is_refused_before_the_rest_of_the_head_is_read(server):
-    with socket.create_connection(server.host_port, timeout=30) as s:
+    with socket.create_connection(server.host_port, timeout=patience(30)) as s:
         s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer nope\r\n")  # head not finished
         assert _status_line(s).startswith(b"HTTP/1.0 401")
 
@@ -80,7 +81,7 @@ def test_huge_headers_before_the_token_cost_a_few_kilobytes(server):
     line = b"X-Filler: " + b"a" * 65_000 + b"\r\n"
 
     def hostile() -> bytes:
-        with socket.create_connection(server.host_port, timeout=30) as s:
+        with socket.create_connection(server.host_port, timeout=patience(30)) as s:
             try:
                 s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
                 for _ in range(98):
@@ -103,7 +104,7 @@ def test_huge_headers_before_the_token_cost_a_few_kilobytes(server):
 
 
 def test_too_many_header_lines_after_the_token_is_431(server):
-    with socket.create_connection(server.host_port, timeout=30) as s:
+    with socket.create_connection(server.host_port, timeout=patience(30)) as s:
         s.sendall(b"GET /x HTTP/1.1\r\nAuthorization: Bearer " + TOKEN.encode() + b"\r\n"
                   + b"X-A: b\r\n" * (MAX_HEAD_LINES + 1) + b"\r\n")
         assert _status_line(s).startswith(b"HTTP/1.0 431")
@@ -111,14 +112,14 @@ def test_too_many_header_lines_after_the_token_is_431(server):
 
 def test_idle_connections_hold_no_threads_and_never_block_a_real_request(server):
     before = threading.active_count()
-    socks = [socket.create_connection(server.host_port, timeout=30) for _ in range(300)]
+    socks = [socket.create_connection(server.host_port, timeout=patience(30)) for _ in range(300)]
     try:
         deadline = time.monotonic() + 30
         while server.server.waiting + server.server.evicted < 300 and time.monotonic() < deadline:
             time.sleep(0.05)  # the accept loop catches up with the connections
         assert server.server.waiting <= WAITING and server.server.evicted == 300 - WAITING
         assert threading.active_count() <= before  # silent connections wait without a thread
-        with socket.create_connection(server.host_port, timeout=30) as s:  # while all of them stay open
+        with socket.create_connection(server.host_port, timeout=patience(30)) as s:  # while all of them stay open
             s.sendall(b"GET /x HTTP/1.0\r\nAuthorization: Bearer " + TOKEN.encode() + b"\r\n\r\n")
             assert _status_line(s).startswith(b"HTTP/1.0 404")
     finally:
@@ -132,7 +133,7 @@ def test_a_head_trickled_byte_by_byte_is_cut_off_at_the_deadline(monkeypatch):
     server.start()
     try:
         host, port = server.address.rsplit(":", 1)
-        with socket.create_connection((host, int(port)), timeout=30) as s:
+        with socket.create_connection((host, int(port)), timeout=patience(30)) as s:
             closed = False
             for _ in range(400):  # 400 × 0.05 s = 20 s of trickling if never cut off
                 try:
@@ -164,7 +165,7 @@ def test_a_handler_exception_is_one_json_event_and_no_traceback(server, capfd):
     try:
         assert _get(server, "/nothing") == 404
         with pytest.raises((urllib.error.URLError, ConnectionError, OSError)):
-            urllib.request.urlopen(f"http://{server.address}/status", timeout=30)  # no pipeline: the handler fails
+            urllib.request.urlopen(f"http://{server.address}/status", timeout=patience(30))  # no pipeline: the handler fails
     finally:
         teardown_logging()
     err = capfd.readouterr().err

@@ -20,6 +20,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from capture.limits import DEFAULT_MAX_PIXELS, header_size, max_pixels, pixels_refused
+from daemon_harness import patience
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +58,7 @@ def _cli(*argv: object, env: dict[str, str] | None = None, rss_file: Path | None
     e = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     cmd = [sys.executable, "-m", "capture.cli", *map(str, argv)] if rss_file is None else \
         [sys.executable, "-c", _MEASURED, *map(str, argv), str(rss_file)]
-    p = subprocess.run(cmd, cwd=ROOT, env=e, capture_output=True, text=True, timeout=300)
+    p = subprocess.run(cmd, cwd=ROOT, env=e, capture_output=True, text=True, timeout=patience(300))
     peak = int(rss_file.read_text()) // 1024 if rss_file is not None else 0
     return p.returncode, p.stderr, peak
 

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from capture.cli import main
-from daemon_harness import ROOT
+from daemon_harness import ROOT, patience
 
 
 def test_a_negative_fraction_in_times_is_refused_by_its_check_not_argparse(tmp_path, capfd):
@@ -24,7 +24,7 @@ def test_a_negative_fraction_in_times_is_refused_by_its_check_not_argparse(tmp_p
 def test_a_camera_that_cannot_be_opened_creates_nothing(tmp_path, uri):
     out = tmp_path / "o"
     p = subprocess.run([sys.executable, "-m", "capture.cli", "daemon", "--out", str(out), "--listen", "",
-                        "--camera", uri], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                        "--camera", uri], cwd=ROOT, capture_output=True, text=True, timeout=patience(60),
                        env={"HDRCAP_STORE": str(tmp_path / "none.sqlite"), "PATH": "/usr/bin:/bin",
                             "PYTHONPATH": str(ROOT)})
     assert p.returncode == 3, p.stderr

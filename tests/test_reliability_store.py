@@ -22,7 +22,7 @@ import pytest
 
 from calib.curve import ResponseCurve
 from calib.store import CalibrationStore, CameraKey, StoreDamaged
-from daemon_harness import CAM, ROOT
+from daemon_harness import CAM, ROOT, patience
 
 PAGE = 4096
 CAMERA = "hdrcap/SimCam/SIM-0000"
@@ -64,7 +64,7 @@ def _damaged(tmp_path: Path, opens: bool) -> Path:
 def _cli(*argv: object, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
     e = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     return subprocess.run([sys.executable, "-m", "capture.cli", *map(str, argv)], cwd=ROOT, env=e,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=patience(timeout))
 
 
 def _digest(p: Path) -> str:
