@@ -114,7 +114,7 @@ def test_idle_connections_hold_no_threads_and_never_block_a_real_request(server)
     before = threading.active_count()
     socks = [socket.create_connection(server.host_port, timeout=patience(30)) for _ in range(300)]
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + patience(30)  # hang guard
         while server.server.waiting + server.server.evicted < 300 and time.monotonic() < deadline:
             time.sleep(0.05)  # the accept loop catches up with the connections
         assert server.server.waiting <= WAITING and server.server.evicted == 300 - WAITING
