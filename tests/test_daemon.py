@@ -374,11 +374,11 @@ def test_a_jpeg_bracket_recovers_its_curve_per_exposure_pair(sim_bracket, tmp_pa
     src = open_source(f"folder://{tmp_path}?move=0&settle=0.1&gap=5")
     frames: list = []
     taken = None
-    for _ in range(20):
+    deadline = time.monotonic() + patience(1.0)  # hang guard: the files settled a minute ago
+    while taken is None and time.monotonic() < deadline:
         taken = src.take([], threading.Event(), frames)
-        if taken is not None:
-            break
-        time.sleep(0.05)
+        if taken is None:
+            time.sleep(0.05)
     assert taken is not None and len(frames) == len(br.frames)
     assert all(f.meta.jpeg for f in frames)
     px = [f.pixels for f in frames]
