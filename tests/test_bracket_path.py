@@ -12,7 +12,7 @@ from capture.cli import main
 from capture.file_schema import SCHEMA_VERSION
 from capture.pipeline import RunState, process_bracket
 from capture.radiance_io import read_radiance
-from test_daemon import CAM, Daemon, catalog_rows
+from daemon_harness import CAM, Daemon, catalog_rows
 
 #: Attributes every file of this schema carries, whoever wrote it (docs/file-schema.md).
 REQUIRED = {"schema", "camera", "exposure_times_s", "exposure_times_metadata_s", "exposure_source", "curve",
