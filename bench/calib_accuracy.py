@@ -19,6 +19,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_calib import opencv_inverse as opencv_curve_rgb  # noqa: E402
 from calib.debevec import calibrate_debevec  # noqa: E402
 from calib.robertson import calibrate_robertson  # noqa: E402
 from capture.bracket import capture_bracket, plan_bracket  # noqa: E402
@@ -37,12 +38,8 @@ def curve_error(inv: np.ndarray, reference: np.ndarray) -> float:
 def opencv_inverse(frames: list[np.ndarray], times: np.ndarray, kind: str) -> np.ndarray:
     """OpenCV's inverse response as 3×256 RGB, normalised at code 128 (codes no pixel hit interpolated)."""
     cal = cv2.createCalibrateDebevec() if kind == "debevec" else cv2.createCalibrateRobertson()
-    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], np.asarray(times, np.float32))
-    inv = crv[:, 0, ::-1].T.astype(np.float64)
-    for c in range(3):
-        ok = np.isfinite(inv[c]) & (inv[c] > 0)
-        inv[c] = np.interp(np.arange(256), np.flatnonzero(ok), inv[c][ok])
-    return inv / inv[:, 128:129]
+    return opencv_curve_rgb(cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames],
+                                        np.asarray(times, np.float32)))
 
 
 def main() -> int:

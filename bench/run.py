@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -46,6 +45,7 @@ from capture.cameras.sim.camera import SimCamera  # noqa: E402
 from merge_cl.align import align_mtb  # noqa: E402
 from merge_cl.context import runtime  # noqa: E402
 from merge_cl.merge import merge_debevec, vector_lanes  # noqa: E402
+from report import cpu_name  # noqa: E402
 from timing import interleaved  # noqa: E402
 
 
@@ -63,16 +63,6 @@ def make_bracket(width: int, height: int, frames: int):
     plan = plan_bracket(1 / 60, 2.0, frames, cam.supported_exposures_s())
     br = capture_bracket(cam, plan)
     return cam, br
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> int:
