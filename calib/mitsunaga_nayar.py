@@ -167,6 +167,85 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter):
     return tables, ratios, it, float(np.sqrt(sq / sw))
 
 
+def _check_pairs(all_pairs: list, order_idx: NDArray[np.intp], ts: NDArray[np.float64], lo: int, hi: int) -> None:
+    """Refuse a bracket whose neighbouring frames, or one of whose channels, share no codes in ``lo..hi``.
+
+    The message names the two frames (by index and time) or the channel: their ratio, or the channel's
+    polynomial, has nothing to be estimated from."""
+    n_pairs = len(order_idx) - 1
+    for q in range(n_pairs):
+        if sum(p[q][0].size for p in all_pairs) == 0:
+            raise ValueError(
+                f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
+                f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
+            )
+    for c, pairs in enumerate(all_pairs):
+        if sum(a.size for a, _, _ in pairs) == 0:
+            raise ValueError(
+                f"{_channel_label(c, len(all_pairs))}: no scene point has codes in {lo}..{hi} in two consecutive "
+                "frames, so its polynomial cannot be fitted (every pixel clipped or near-clipped in all but one "
+                "frame); use exposures closer together"
+            )
+
+
+def _choose_order(all_pairs: list, ratio_pairs: list, ratios0: NDArray[np.float64], constrained: NDArray[np.bool_],
+                  max_order: int, order_tolerance: float, tol: float, max_iter: int) -> tuple[int, dict, tuple]:
+    """The lowest polynomial order within ``order_tolerance`` of the best error among the orders whose
+    curve is positive and increasing over the constrained codes (Mitsunaga & Nayar 1999, section 4).
+
+    Returns ``(order, error of every order tried, (tables, ratios, iterations) of the chosen one)``."""
+    errors: dict[int, float] = {}
+    fits = {}
+    for order in range(1, int(max_order) + 1):
+        tables, ratios, it, err = _solve(all_pairs, ratio_pairs, ratios0, order, tol, int(max_iter))
+        ok = all(
+            (tab[con] > 0).all() and (np.diff(tab[con]) >= -1e-6).all()
+            for tab, con in zip(tables, constrained)
+        )
+        errors[order] = err
+        if ok and np.isfinite(err):
+            fits[order] = (tables, ratios, it)
+    if not fits:
+        raise ValueError(
+            "Mitsunaga-Nayar: no polynomial order up to "
+            f"{max_order} gives a positive, increasing curve over the constrained codes"
+        )
+    best = min(errors[o] for o in fits)
+    order = min(o for o in fits if errors[o] <= (1.0 + order_tolerance) * best)
+    return order, errors, fits[order]
+
+
+def _log_inverse(tables: list, constrained: NDArray[np.bool_], tuples: list) -> tuple[NDArray[np.float64],
+                                                                                 NDArray[np.bool_]]:
+    """``ln I`` per channel from the fitted polynomial tables, normalised to code 128 and monotone, and the codes
+    the fit did not constrain; a grey bracket's one channel repeated to three."""
+    g_all = np.empty((len(tuples), N_CODES))
+    unconstrained = np.empty((len(tuples), N_CODES), dtype=bool)
+    for c, tab in enumerate(tables):
+        valid = constrained[c] & (tab > 0)
+        model = _polynomial_continuation(tab, valid)
+        g = _fill_log(np.log(np.where(model, tab, 1.0)), model)
+        g = _extrapolate_ends(g, model, 8, 1e-4)
+        hits = np.bincount(tuples[c][0].ravel(), minlength=N_CODES).astype(np.float64)
+        g_all[c] = _monotone(g - g[NORM_CODE], 1.0 + hits)
+        unconstrained[c] = ~valid
+    if len(tuples) == 1:
+        g_all = np.repeat(g_all, 3, axis=0)
+        unconstrained = np.repeat(unconstrained, 3, axis=0)
+    return g_all, unconstrained
+
+
+def _estimated_times(ratios: NDArray[np.float64], ts: NDArray[np.float64],
+                     order_idx: NDArray[np.intp]) -> NDArray[np.float64]:
+    """Exposure times from the estimated ratios, in the frames' given order, scaled to the nominal times'
+    geometric mean (only the ratios are observable)."""
+    t_sorted = np.concatenate(([1.0], np.cumprod(1.0 / ratios)))
+    t_sorted *= np.exp(np.mean(np.log(ts)) - np.mean(np.log(t_sorted)))
+    t_est = np.empty_like(t_sorted)
+    t_est[order_idx] = t_sorted
+    return t_est
+
+
 def calibrate_mitsunaga_nayar(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -206,19 +285,7 @@ def calibrate_mitsunaga_nayar(
         cs = codes[:, order_idx]
         all_pairs.append([_pairs(cs, widths, q, lo, hi) for q in range(n_pairs)])
         ratio_pairs.append([_pairs(cs, widths, q, ratio_lo, hi) for q in range(n_pairs)])
-    for q in range(n_pairs):
-        if sum(p[q][0].size for p in all_pairs) == 0:
-            raise ValueError(
-                f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
-                f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
-            )
-    for c, pairs in enumerate(all_pairs):
-        if sum(a.size for a, _, _ in pairs) == 0:
-            raise ValueError(
-                f"{_channel_label(c, len(all_pairs))}: no scene point has codes in {lo}..{hi} in two consecutive "
-                "frames, so its polynomial cannot be fitted (every pixel clipped or near-clipped in all but one "
-                "frame); use exposures closer together"
-            )
+    _check_pairs(all_pairs, order_idx, ts, lo, hi)
     ratios0 = ts[:-1] / ts[1:]
 
     constrained = np.zeros((len(tuples), N_CODES), dtype=bool)
@@ -226,44 +293,10 @@ def calibrate_mitsunaga_nayar(
         for a, b, _ in pairs:
             constrained[c, a] = constrained[c, b] = True
 
-    errors: dict[int, float] = {}
-    fits = {}
-    for order in range(1, int(max_order) + 1):
-        tables, ratios, it, err = _solve(all_pairs, ratio_pairs, ratios0, order, tol, int(max_iter))
-        ok = all(
-            (tab[con] > 0).all() and (np.diff(tab[con]) >= -1e-6).all()
-            for tab, con in zip(tables, constrained)
-        )
-        errors[order] = err
-        if ok and np.isfinite(err):
-            fits[order] = (tables, ratios, it)
-    if not fits:
-        raise ValueError(
-            "Mitsunaga-Nayar: no polynomial order up to "
-            f"{max_order} gives a positive, increasing curve over the constrained codes"
-        )
-    best = min(errors[o] for o in fits)
-    order = min(o for o in fits if errors[o] <= (1.0 + order_tolerance) * best)
-    tables, ratios, iterations = fits[order]
-
-    g_all = np.empty((len(tuples), N_CODES))
-    unconstrained = np.empty((len(tuples), N_CODES), dtype=bool)
-    for c, tab in enumerate(tables):
-        valid = constrained[c] & (tab > 0)
-        model = _polynomial_continuation(tab, valid)
-        g = _fill_log(np.log(np.where(model, tab, 1.0)), model)
-        g = _extrapolate_ends(g, model, 8, 1e-4)
-        hits = np.bincount(tuples[c][0].ravel(), minlength=N_CODES).astype(np.float64)
-        g_all[c] = _monotone(g - g[NORM_CODE], 1.0 + hits)
-        unconstrained[c] = ~valid
-    if len(tuples) == 1:
-        g_all = np.repeat(g_all, 3, axis=0)
-        unconstrained = np.repeat(unconstrained, 3, axis=0)
-
-    t_sorted = np.concatenate(([1.0], np.cumprod(1.0 / ratios)))
-    t_sorted *= np.exp(np.mean(np.log(ts)) - np.mean(np.log(t_sorted)))
-    t_est = np.empty_like(t_sorted)
-    t_est[order_idx] = t_sorted
+    order, errors, (tables, ratios, iterations) = _choose_order(
+        all_pairs, ratio_pairs, ratios0, constrained, max_order, order_tolerance, tol, max_iter)
+    g_all, unconstrained = _log_inverse(tables, constrained, tuples)
+    t_est = _estimated_times(ratios, ts, order_idx)
     shape = flist[0].shape
     return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),

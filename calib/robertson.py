@@ -257,6 +257,102 @@ def _fit_channel(codes, widths, tied, times, weights, c, tol, max_iter, smoothne
     return g, ~constrained, it, conv, float((ww * r**2).sum()), float(ww.sum())
 
 
+def _overlap_ties(tuples: list, weights: NDArray[np.float64], lo: int, hi: int) -> list:
+    """Each channel's rows tied by a shared uncensored code (:func:`calib.debevec.overlap_rows`).
+
+    Raises ``ValueError`` naming the channel when every pixel is clipped or the frames do not overlap."""
+    n_ch = len(tuples)
+    ties = []
+    for c, (codes, _) in enumerate(tuples):
+        if codes.shape[0] == 0:
+            raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
+        ties.append(overlap_rows(codes, weights > 0, _channel_label(c, n_ch), f"{lo}..{hi}"))
+    return ties
+
+
+def _fit_channels(tuples, ties, times, weights, start, tol, max_iter, smoothness, span, min_slope):
+    """Fit every channel (:func:`_fit_channel`); a grey bracket's one channel repeated to three.
+
+    Returns ``(ln I (3, 256), unconstrained (3, 256), iterations, converged, residual)``, the residual the
+    weighted RMS over all channels."""
+    n_ch = len(tuples)
+    g_all = np.empty((n_ch, N_CODES))
+    unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
+    iterations: list[int] = []
+    converged: list[bool] = []
+    sq_res = sq_w = 0.0
+    for c, ((codes, widths), tied) in enumerate(zip(tuples, ties)):
+        g_all[c], unconstrained[c], it, conv, res, wsum = _fit_channel(
+            codes, widths, tied, times, weights, c, tol, max_iter, smoothness,
+            None if start is None else start[min(c, start.shape[0] - 1)], span, min_slope)
+        iterations.append(it)
+        converged.append(conv)
+        sq_res += res
+        sq_w += wsum
+
+    if n_ch == 1:
+        g_all = np.repeat(g_all, 3, axis=0)
+        unconstrained = np.repeat(unconstrained, 3, axis=0)
+        iterations, converged = iterations * 3, converged * 3
+    residual = float(np.sqrt(sq_res / sq_w)) if sq_w > 0 else float("nan")
+    return g_all, unconstrained, iterations, converged, residual
+
+
+def _check_params(tol: float, max_iter: int, smoothness: float, init: str, lo: int, hi: int,
+                  extrapolation_span: int, min_slope: float) -> None:
+    """Refuse a bad solver parameter with a message naming it, before any work is done."""
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be finite and > 0, got {tol}")
+    if init not in ("debevec", "linear"):
+        raise ValueError(f"init must be 'debevec' or 'linear', got {init!r}")
+    if not (np.isfinite(smoothness) and smoothness >= 0):
+        raise ValueError(f"smoothness must be finite and >= 0, got {smoothness}")
+    if isinstance(max_iter, bool) or int(max_iter) < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+    if not 0 < int(lo) < NORM_CODE < int(hi) < N_CODES - 1:
+        raise ValueError(f"need 0 < lo < 128 < hi < 255, got lo={lo} hi={hi}")
+    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
+        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
+    if not (np.isfinite(min_slope) and min_slope > 0):
+        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+
+
+def _summary(flist: list[NDArray[np.uint8]], times: NDArray[np.float64], tuples: list) -> dict:
+    """The curve's description of the bracket it was recovered from."""
+    shape = flist[0].shape
+    return {
+        "n_frames": len(flist),
+        "times_s": times.tolist(),
+        "n_samples": int(min(t[0].shape[0] for t in tuples)),
+        "image_size": (int(shape[0]), int(shape[1])),
+        "channels": 1 if len(shape) == 2 else 3,
+    }
+
+
+def _params(tol: float, smoothness: float, init: str, max_iter: int, iterations: list[int],
+            converged: list[bool], lo: int, hi: int, extrapolation_span: int, min_slope: float,
+            sampling: str, clip_radius: int) -> dict:
+    """The curve's record of the solver settings and of each channel's convergence."""
+    return {
+        "tol": float(tol),
+        "smoothness": float(smoothness),
+        "init": init,
+        "max_iter": int(max_iter),
+        "iterations": iterations,
+        "converged": converged,
+        "weights": f"robertson-2003-gaussian, codes outside {int(lo)}..{int(hi)} censored",
+        "lo": int(lo),
+        "hi": int(hi),
+        "extrapolation_span": int(extrapolation_span),
+        "min_slope": float(min_slope),
+        "sampling": {"bracket": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",
+                     "pairs": "grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
+                              f"{int(clip_radius)}",
+                     "both": "grossberg-nayar-2003-histogram-tuples+pairs (all, pixel-share weighted)/"
+                             f"clip-radius-{int(clip_radius)}"}[sampling],
+    }
+
+
 def calibrate_robertson(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -319,78 +415,21 @@ def calibrate_robertson(
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be finite and > 0, got {tol}")
-    if init not in ("debevec", "linear"):
-        raise ValueError(f"init must be 'debevec' or 'linear', got {init!r}")
-    if not (np.isfinite(smoothness) and smoothness >= 0):
-        raise ValueError(f"smoothness must be finite and >= 0, got {smoothness}")
-    if isinstance(max_iter, bool) or int(max_iter) < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
-    if not 0 < int(lo) < NORM_CODE < int(hi) < N_CODES - 1:
-        raise ValueError(f"need 0 < lo < 128 < hi < 255, got lo={lo} hi={hi}")
-    if isinstance(extrapolation_span, bool) or int(extrapolation_span) < 2:
-        raise ValueError(f"extrapolation_span must be >= 2, got {extrapolation_span}")
-    if not (np.isfinite(min_slope) and min_slope > 0):
-        raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
+    _check_params(tol, max_iter, smoothness, init, lo, hi, extrapolation_span, min_slope)
 
     tuples, start_kw = _tuples(flist, times, sampling, mask, offsets, clip_radius)
     weights = robertson_weights(int(lo), int(hi))
-    n_ch = len(tuples)
-    ties = []  # checked before the Debevec start, so the refusal names this solver's censoring lo..hi
-    for c, (codes, _) in enumerate(tuples):
-        if codes.shape[0] == 0:
-            raise ValueError(f"channel {c}: every pixel is clipped in every frame; no response information")
-        ties.append(overlap_rows(codes, weights > 0, _channel_label(c, n_ch), f"{int(lo)}..{int(hi)}"))
+    ties = _overlap_ties(tuples, weights, int(lo), int(hi))  # before the Debevec start: names this lo..hi
     start = calibrate_debevec(flist, times, mask=mask, **start_kw).inverse if init == "debevec" else None
-    g_all = np.empty((n_ch, N_CODES))
-    unconstrained = np.empty((n_ch, N_CODES), dtype=bool)
-    iterations: list[int] = []
-    converged: list[bool] = []
-    sq_res = sq_w = 0.0
-    for c, ((codes, widths), tied) in enumerate(zip(tuples, ties)):
-        g_all[c], unconstrained[c], it, conv, res, wsum = _fit_channel(
-            codes, widths, tied, times, weights, c, tol, int(max_iter), float(smoothness),
-            None if start is None else start[min(c, start.shape[0] - 1)], int(extrapolation_span),
-            float(min_slope))
-        iterations.append(it)
-        converged.append(conv)
-        sq_res += res
-        sq_w += wsum
-
-    if n_ch == 1:
-        g_all = np.repeat(g_all, 3, axis=0)
-        unconstrained = np.repeat(unconstrained, 3, axis=0)
-        iterations, converged = iterations * 3, converged * 3
-    shape = flist[0].shape
+    g_all, unconstrained, iterations, converged, residual = _fit_channels(
+        tuples, ties, times, weights, start, tol, int(max_iter), float(smoothness), int(extrapolation_span),
+        float(min_slope))
     return bound_extrapolation(ResponseCurve(
         inverse=np.exp(g_all),
         method=METHOD,
-        residual=float(np.sqrt(sq_res / sq_w)) if sq_w > 0 else float("nan"),
+        residual=residual,
         unconstrained=unconstrained,
-        summary={
-            "n_frames": len(flist),
-            "times_s": times.tolist(),
-            "n_samples": int(min(t[0].shape[0] for t in tuples)),
-            "image_size": (int(shape[0]), int(shape[1])),
-            "channels": 1 if len(shape) == 2 else 3,
-        },
-        params={
-            "tol": float(tol),
-            "smoothness": float(smoothness),
-            "init": init,
-            "max_iter": int(max_iter),
-            "iterations": iterations,
-            "converged": converged,
-            "weights": f"robertson-2003-gaussian, codes outside {int(lo)}..{int(hi)} censored",
-            "lo": int(lo),
-            "hi": int(hi),
-            "extrapolation_span": int(extrapolation_span),
-            "min_slope": float(min_slope),
-            "sampling": {"bracket": "grossberg-nayar-2003-histogram-tuples (all, pixel-share weighted)",
-                         "pairs": "grossberg-nayar-2003-histogram-pairs (all, pixel-share weighted)/clip-radius-"
-                                  f"{int(clip_radius)}",
-                         "both": "grossberg-nayar-2003-histogram-tuples+pairs (all, pixel-share weighted)/"
-                                 f"clip-radius-{int(clip_radius)}"}[sampling],
-        },
+        summary=_summary(flist, times, tuples),
+        params=_params(tol, smoothness, init, max_iter, iterations, converged, lo, hi, extrapolation_span,
+                       min_slope, sampling, clip_radius),
     ))
