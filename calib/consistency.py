@@ -115,6 +115,58 @@ def _grid(z: NDArray[np.uint8], stride: int) -> NDArray[np.uint8]:
     return g.reshape(nh, nw, z.shape[2])
 
 
+def _pair_sums(za: NDArray[np.uint8], zb: NDArray[np.uint8], log_inv: NDArray[np.float64], ta: float, tb: float,
+               los: Sequence[int], hi: int, sys_sq: float) -> tuple[int, float, float, float]:
+    """One frame pair's count, sum and sum of squares of the log2 radiance ratio over its co-located codes
+    ``lo..hi`` per channel, and ``sys_sq`` plus the pair's systematic part (``n * mean^2`` per level band)."""
+    n_ch = za.shape[2]
+    n, s1, s2 = 0, 0.0, 0.0
+    for c in range(n_ch):
+        # the pair's co-located codes as a joint histogram: the disagreement of code i in frame a
+        # against code j in frame b is the same for every pixel with that pair of codes
+        joint = cv2.calcHist([za, zb], [c, n_ch + c], None, [256, 256], [0, 256, 0, 256])
+        codes = slice(los[c], hi + 1)
+        hist = joint[codes, codes].astype(np.float64)
+        ea = log_inv[c, codes] - np.log2(ta)
+        eb = log_inv[c, codes] - np.log2(tb)
+        d = ea[:, None] - eb[None, :]
+        n += int(round(hist.sum()))
+        s1 += float(np.sum(hist * d))
+        s2 += float(np.sum(hist * d * d))
+        # per half-stop band of the level both estimates share (their mean): the band's mean ratio
+        band = np.floor((ea[:, None] + eb[None, :]) / (2.0 * LEVEL_BAND_STOPS)).astype(np.int64).ravel()
+        band -= band.min()
+        bn = np.bincount(band, weights=hist.ravel())
+        bs = np.bincount(band, weights=(hist * d).ravel())
+        used = bn > 0
+        sys_sq += float(np.sum(bs[used] ** 2 / bn[used]))  # sum over the bands of n * mean^2
+    return n, s1, s2, sys_sq
+
+
+def _check_inputs(n_frames: int, inv: NDArray[np.float64], offsets: Sequence[tuple[int, int]] | None,
+                  lo: int | None, hi: int, max_pixels: int) -> tuple[list[tuple[int, int]], tuple[int, ...]]:
+    """The per-frame offsets and the per-channel lowest code counted; ``ValueError`` naming a bad argument."""
+    if offsets is None:
+        offs = [(0, 0)] * n_frames
+    else:
+        offs = [(int(o[0]), int(o[1])) for o in offsets]
+        if len(offs) != n_frames:
+            raise ValueError(f"got {n_frames} frames but {len(offs)} offsets")
+    if not 0 < hi < 255:
+        raise ValueError(f"need 0 < hi < 255, got hi={hi}")
+    if lo is None:
+        los = default_lo(inv, hi)
+        if max(los) >= hi:
+            raise ValueError(f"need 0 < lo < hi < 255: the default lo ({max(los)}) is not below hi={hi}")
+    elif not 0 < lo < hi:
+        raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
+    else:
+        los = (int(lo),) * 3
+    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
+        raise ValueError(f"max_pixels must be an integer >= 1, got {max_pixels!r}")
+    return offs, los
+
+
 def bracket_consistency(
     frames: Sequence[NDArray[np.uint8]],
     times_s: Sequence[float] | NDArray[np.floating],
@@ -137,24 +189,7 @@ def bracket_consistency(
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
     inv = validate_inverse_response(inverse_response)
-    if offsets is None:
-        offs = [(0, 0)] * len(flist)
-    else:
-        offs = [(int(o[0]), int(o[1])) for o in offsets]
-        if len(offs) != len(flist):
-            raise ValueError(f"got {len(flist)} frames but {len(offs)} offsets")
-    if not 0 < hi < 255:
-        raise ValueError(f"need 0 < hi < 255, got hi={hi}")
-    if lo is None:
-        los = default_lo(inv, hi)
-        if max(los) >= hi:
-            raise ValueError(f"need 0 < lo < hi < 255: the default lo ({max(los)}) is not below hi={hi}")
-    elif not 0 < lo < hi:
-        raise ValueError(f"need 0 < lo < hi < 255, got lo={lo} hi={hi}")
-    else:
-        los = (int(lo),) * 3
-    if isinstance(max_pixels, bool) or not isinstance(max_pixels, (int, np.integer)) or max_pixels < 1:
-        raise ValueError(f"max_pixels must be an integer >= 1, got {max_pixels!r}")
+    offs, los = _check_inputs(len(flist), inv, offsets, lo, hi, max_pixels)
     log_inv = np.log2(inv)
     h, w = flist[0].shape[:2]
     stride = max(1, int(np.ceil(np.sqrt(h * w / max_pixels))))
@@ -170,26 +205,7 @@ def bracket_consistency(
             continue
         za, zb = _grid(flist[a][sl[0]], stride), _grid(flist[b][sl[1]], stride)
         n_ch = za.shape[2]
-        n, s1, s2 = 0, 0.0, 0.0
-        for c in range(n_ch):
-            # the pair's co-located codes as a joint histogram: the disagreement of code i in frame a
-            # against code j in frame b is the same for every pixel with that pair of codes
-            joint = cv2.calcHist([za, zb], [c, n_ch + c], None, [256, 256], [0, 256, 0, 256])
-            codes = slice(los[c], hi + 1)
-            hist = joint[codes, codes].astype(np.float64)
-            ea = log_inv[c, codes] - np.log2(times[a])
-            eb = log_inv[c, codes] - np.log2(times[b])
-            d = ea[:, None] - eb[None, :]
-            n += int(round(hist.sum()))
-            s1 += float(np.sum(hist * d))
-            s2 += float(np.sum(hist * d * d))
-            # per half-stop band of the level both estimates share (their mean): the band's mean ratio
-            band = np.floor((ea[:, None] + eb[None, :]) / (2.0 * LEVEL_BAND_STOPS)).astype(np.int64).ravel()
-            band -= band.min()
-            bn = np.bincount(band, weights=hist.ravel())
-            bs = np.bincount(band, weights=(hist * d).ravel())
-            used = bn > 0
-            sys_sq += float(np.sum(bs[used] ** 2 / bn[used]))  # sum over the bands of n * mean^2
+        n, s1, s2, sys_sq = _pair_sums(za, zb, log_inv, times[a], times[b], los, hi, sys_sq)
         if n == 0:
             pairs.append(PairConsistency(int(a), int(b), float("nan"), float("nan"), 0))
             continue

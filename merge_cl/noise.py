@@ -448,34 +448,15 @@ def nnls_two(a: np.ndarray, y: np.ndarray) -> np.ndarray:
     return best
 
 
-def fit_noise(
-    frames: Sequence[np.ndarray],
-    times_s: Sequence[float] | np.ndarray,
-    inverse_response: np.ndarray,
-    white: np.ndarray,
-    cutoff: np.ndarray,
-    offsets: Sequence[tuple[int, int]] | None = None,
-    fallback: NoiseModel = DEFAULT_NOISE,
-) -> NoiseFit:
-    """Fit ``gain`` and ``read`` to a bracket (photon transfer across frames), with the fit's misfit.
+def _level_bins(frames: Sequence[np.ndarray], times: np.ndarray, g: np.ndarray, white: np.ndarray,
+                cutoff: np.ndarray, offsets: Sequence[tuple[int, int]] | None,
+                fallback: NoiseModel) -> tuple[list, list, list, list, list]:
+    """The level bins of :func:`fit_noise`'s photon-transfer fit, over neighbouring pairs and channels.
 
-    For neighbouring frames j, k (t_k > t_j, ratio r) and co-located samples
-    unclipped in both, ``d = s_k − r·s_j`` has variance
-    ``gain·(s_k + r²·s_j) + read²·(1 + r²) + q_k + r²·q_j``. The samples are
-    binned by level; each bin's variance is taken robustly (1.4826 · MAD about
-    the bin median, so motion, misalignment and a slightly wrong ratio do
-    not inflate it) and ``gain``, ``read²`` solved by non-negative least squares
-    on the relative residual (:func:`nnls_two`). Robustness to moving objects: a moving object
-    fills the level bins of its own radiance in one pair of frames only, so
-    per channel and level a pair whose variance exceeds twice the median over
-    the pairs is dropped; then bins more than 1.5× (or 3 median residuals)
-    off the fit are dropped and the fit repeated. Returns ``fallback`` when fewer than 3 bins hold
-    enough samples. The misfit (:class:`NoiseFit`) is the median over all bins of the final fit's
-    |ln(measured / predicted)|: a camera whose processing (JPEG, film scanning) does not follow the
-    shot + read + quantisation model shows it there (:data:`MAX_NOISE_MISFIT`).
-    """
-    times = np.asarray(times_s, dtype=np.float64)
-    g = np.asarray(inverse_response, dtype=np.float64)
+    Returns per bin with enough samples: the design row ``[signal, 1 + r²]`` and the robust variance
+    less quantisation, both divided by the ``fallback`` model's prediction (so the fit is on the
+    relative residual); the bin's group ``channel * 100 + level``; that scale; its quantisation variance.
+    8-bit frames are binned through their joint code histogram, raw frames sample by sample."""
     is8 = frames[0].dtype == np.uint8
     q_tab = quantisation_variance(g, white) if is8 else None
     rows, ys, groups, scales, qvs = [], [], [], [], []
@@ -514,6 +495,38 @@ def fit_noise(
                 groups.append(c * 100 + int(bi))
                 scales.append(scale)
                 qvs.append(float(qv))
+    return rows, ys, groups, scales, qvs
+
+
+def fit_noise(
+    frames: Sequence[np.ndarray],
+    times_s: Sequence[float] | np.ndarray,
+    inverse_response: np.ndarray,
+    white: np.ndarray,
+    cutoff: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    fallback: NoiseModel = DEFAULT_NOISE,
+) -> NoiseFit:
+    """Fit ``gain`` and ``read`` to a bracket (photon transfer across frames), with the fit's misfit.
+
+    For neighbouring frames j, k (t_k > t_j, ratio r) and co-located samples
+    unclipped in both, ``d = s_k − r·s_j`` has variance
+    ``gain·(s_k + r²·s_j) + read²·(1 + r²) + q_k + r²·q_j``. The samples are
+    binned by level; each bin's variance is taken robustly (1.4826 · MAD about
+    the bin median, so motion, misalignment and a slightly wrong ratio do
+    not inflate it) and ``gain``, ``read²`` solved by non-negative least squares
+    on the relative residual (:func:`nnls_two`). Robustness to moving objects: a moving object
+    fills the level bins of its own radiance in one pair of frames only, so
+    per channel and level a pair whose variance exceeds twice the median over
+    the pairs is dropped; then bins more than 1.5× (or 3 median residuals)
+    off the fit are dropped and the fit repeated. Returns ``fallback`` when fewer than 3 bins hold
+    enough samples. The misfit (:class:`NoiseFit`) is the median over all bins of the final fit's
+    |ln(measured / predicted)|: a camera whose processing (JPEG, film scanning) does not follow the
+    shot + read + quantisation model shows it there (:data:`MAX_NOISE_MISFIT`).
+    """
+    times = np.asarray(times_s, dtype=np.float64)
+    g = np.asarray(inverse_response, dtype=np.float64)
+    rows, ys, groups, scales, qvs = _level_bins(frames, times, g, white, cutoff, offsets, fallback)
     if len(rows) < 3:
         return NoiseFit(fallback, float("nan"), len(rows))
     a, y = np.asarray(rows), np.asarray(ys)
