@@ -7,40 +7,8 @@ The kernel (``merge.cl``) computes, per pixel and channel,
 where ``g`` is the inverse response (relative exposure per code), ``dt_k`` the
 exposure time of frame ``k`` and ``Z_k`` the frame's code at the pixel after
 the frame's alignment offset is applied. The result is linear radiance in the
-units of ``g / dt``.
-
-Weightings
-----------
-``"noise"`` (default)
-    Inverse variance of ``ln E`` from the noise model (shot + read +
-    quantisation, :mod:`merge_cl.noise`): ``w = s² / var(s)`` with ``s`` the
-    signal as a fraction of the white level (Granados et al. 2010, Hasinoff
-    et al. 2010, Hanji et al. 2020). For 8-bit data the quantisation step is
-    propagated through the slope of the inverse response. The model is given
-    (``noise=``) or fitted to the bracket (:func:`merge_cl.noise.fit_noise`). A
-    fitted model that does not describe its bracket (median misfit of the
-    measured variances over ×1.3, :data:`merge_cl.noise.MAX_NOISE_MISFIT`:
-    JPEG and film-scan brackets, whose processing is not shot + read +
-    quantisation noise; the simulated camera's PNG frames fit within ×1.23)
-    is not used for weights: that merge falls back to ``"hat_dt"`` and says
-    so in ``MergeResult.weighting``: on such brackets hat × Δt is closer to
-    the truth than weights from a model that does not hold (simulated JPEG
-    brackets, and the real brackets' split halves, ``bench/split_halves.py``).
-``"hat"``
-    The paper's triangle ``w(z) = z`` for ``z <= 127``, ``255 - z`` above;
-    zero at both clip ends. Kept to compare with the peers (OpenCV, Luminance HDR).
-``"hat_dt"``
-    The hat times ``dt_k`` (the foundation's default; Robertson et al. 2003).
-
-Saturation
-----------
-Per-channel white levels are detected from the data
-(:func:`merge_cl.noise.detect_white_levels`) and codes from the white level
-less a noise margin up get no weight (:func:`merge_cl.noise.white_cutoff`);
-for 16-bit frames the hat spans 0 … white, so 12/14-bit raw in uint16 works.
-A guard lowers a frame's weight (×1e-4, all channels) where the next darker
-frame predicts that it reaches the cut-off in some channel (Luminance HDR's
-anti-saturation, PR #263), so no highlight is tinted by a clipping channel.
+units of ``g / dt``. The weights, cut-offs, noise model and per-frame tables
+are the merge plan's (:mod:`merge_cl.merge_plan`, which lists the weightings).
 
 Pixels clipped in every frame take the shortest exposure's value when it is
 clipped high, the longest's otherwise, and are reported in ``MergeResult.clipped``;
@@ -65,7 +33,6 @@ Photographs", SIGGRAPH 1997, eq. (6).
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -75,16 +42,20 @@ import numpy as np
 import pyopencl as cl
 
 from .context import in_buffer, kernel, out_buffer, read_back, runtime
-from .coverage import check_coverage, check_measured, covered_fallback, mask_uncovered
-from .noise import (
-    DEFAULT_NOISE,
-    NoiseModel,
-    detect_white_levels,
-    fit_noise,
-    noise_weight_tables,
-    quantisation_variance,
-    white_cutoff,
+from .coverage import check_coverage, covered_fallback, mask_uncovered
+from .merge_plan import (  # WEIGHTINGS, hat_weights, hat_scale: importable here, beside the merge
+    DEFAULT_WEIGHTING,
+    WEIGHTINGS,
+    MergePlan,
+    check_weighting,
+    hat_scale,
+    hat_weights,
+    is_linear_curve,
+    merge8_tables,
+    merge16_tables,
+    plan_merge,
 )
+from .noise import NoiseModel
 
 #: Passes of the noise-optimal merge: the first weights the measured codes,
 #: each further one the signal predicted by the previous estimate (Granados et al. 2010).
@@ -93,8 +64,6 @@ NOISE_PASSES = 2
 MAX_FRAMES = 32
 FLOAT32_MIN_NORMAL = float(np.finfo(np.float32).tiny)
 FLOAT32_MAX = float(np.finfo(np.float32).max)
-WEIGHTINGS = ("noise", "hat", "hat_dt")
-DEFAULT_WEIGHTING = "noise"
 
 CLIPPED_HIGH = 1
 CLIPPED_LOW = 2
@@ -129,142 +98,6 @@ class MergeResult:
     ghost: np.ndarray | None = None
     weighting: str | None = None
     noise_misfit: float | None = None
-
-
-def hat_weights(n_codes: int = 256) -> np.ndarray:
-    """Debevec & Malik's hat: ``z - Zmin`` below the middle, ``Zmax - z`` above; 0 at the ends."""
-    z = np.arange(n_codes, dtype=np.float64)
-    zmax = n_codes - 1
-    return np.where(z <= zmax / 2.0, z, zmax - z)
-
-
-def hat_scale(times_s: np.ndarray, weighting: str) -> np.ndarray:
-    """Per-frame factor of the hat: 1 (``"hat"``) or ``dt_k / dt_max`` (``"hat_dt"``)."""
-    if weighting == "hat":
-        return np.ones_like(times_s)
-    return times_s / times_s.max()
-
-
-def _check_weighting(weighting: str) -> None:
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"unknown weighting '{weighting}' (choose from {', '.join(WEIGHTINGS)})")
-
-
-@dataclass(frozen=True)
-class MergePlan:
-    """Everything the kernel needs besides the pixels (float64; the launcher casts to float32).
-
-    tab : n×3×256, 8-bit ``ln g - ln dt``; 16-bit ``g / dt``.
-    wtab : 8-bit n×3×256 weights; 16-bit n×3×8 weight parameters (see merge.cl).
-    ntab : 8-bit ``"noise"``: n×3×258, per code read² + quantisation variance,
-        then ``dt_k / g(white)`` and the gain (for the predicted-signal passes).
-    guard : n×3 radiance (8-bit: log) at which frame k reaches the cut-off.
-    """
-
-    tab: np.ndarray
-    wtab: np.ndarray
-    ntab: np.ndarray
-    guard: np.ndarray
-    order: np.ndarray
-    white: np.ndarray
-    cutoff: np.ndarray
-    noise: tuple[NoiseModel, ...]
-    weighting: str
-    is16: bool
-    noise_misfit: float | None = None
-
-
-def _g_at(inv: np.ndarray, codes: np.ndarray, is16: bool) -> np.ndarray:
-    """Inverse response per channel at per-channel codes (16-bit: values, read at v/257 interpolated)."""
-    if not is16:
-        return inv[np.arange(3), codes]
-    grid = np.arange(256.0)
-    return np.array([np.interp(codes[c] / 257.0, grid, inv[c]) for c in range(3)])
-
-
-def plan_merge(
-    frames: Sequence[np.ndarray],
-    times: np.ndarray,
-    inv: np.ndarray,
-    offsets: np.ndarray | None,
-    weighting: str,
-    noise: NoiseModel | Sequence[NoiseModel] | None,
-    white: np.ndarray | None = None,
-    measured: np.ndarray | None = None,
-) -> MergePlan:
-    """White levels, cut-offs, noise model and the per-frame tables of a bracket.
-
-    ``measured`` (3×2 codes, :func:`merge_cl.coverage.check_measured`): codes above
-    the curve's measured range are cut off like clipped ones, 8-bit codes below it
-    get weight 0.
-    """
-    _check_weighting(weighting)
-    rng = None if measured is None else check_measured(measured)
-    n = len(frames)
-    is16 = frames[0].dtype == np.uint16
-    white = detect_white_levels(frames) if white is None else np.asarray(white, dtype=np.int64).reshape(3)
-    top = 65535 if is16 else 255
-    if np.any(white < 2) or np.any(white > top):
-        raise ValueError(f"white levels must lie in 2..{top}, got {white.tolist()}")
-    curve_for_cut = None if is16 else inv
-    misfit = None
-    if noise is None:
-        pre_cut = white_cutoff(white, DEFAULT_NOISE, curve_for_cut)
-        models: tuple[NoiseModel, ...] = (DEFAULT_NOISE,) * n
-        if weighting == "noise":
-            fit = fit_noise(frames, times, inv, white, pre_cut, offsets)
-            models = (fit.model,) * n
-            misfit = fit.misfit
-            if not fit.describes_data:
-                # the bracket's variances do not follow the model (JPEG or film processing):
-                # inverse-variance weights from it would be arbitrary; the foundation's hat × Δt,
-                # exactly as asked for (default margins), the misfit kept for the record
-                plan = plan_merge(frames, times, inv, offsets, "hat_dt", None, white, measured)
-                return dataclasses.replace(plan, noise_misfit=misfit)
-    elif isinstance(noise, NoiseModel):
-        models = (noise,) * n
-    else:
-        models = tuple(noise)
-        if len(models) != n or not all(isinstance(m, NoiseModel) for m in models):
-            raise ValueError(f"noise: one NoiseModel per frame expected ({n} frames, got {len(models)})")
-    cutoff = white_cutoff(white, models[int(np.argmax(times))], curve_for_cut)
-    if rng is not None:
-        cutoff = np.minimum(cutoff, rng[:, 1] * 257 + 1 if is16 else rng[:, 1] + 1)
-    g_cut = _g_at(inv, cutoff, is16)
-    guard = g_cut[None, :] / times[:, None]
-    ntab = np.zeros(1)
-    if is16:
-        tab = inv[None, :, :] / times[:, None, None]
-        g_white = _g_at(inv, white, True)
-        wtab = np.zeros((n, 3, 8))
-        hs = hat_scale(times, weighting)
-        for k, m in enumerate(models):
-            wtab[k, :, 0] = times[k] / g_white
-            wtab[k, :, 1] = m.gain
-            wtab[k, :, 2] = m.read**2 + 1.0 / (12.0 * white.astype(np.float64) ** 2)
-            wtab[k, :, 3] = hs[k]
-            wtab[k, :, 4] = 255.0 / white
-            wtab[k, :, 5] = cutoff
-    else:
-        tab = np.log(inv)[None, :, :] - np.log(times)[:, None, None]
-        guard = np.log(guard)
-        if weighting == "noise":
-            wtab = noise_weight_tables(inv, white, cutoff, models)
-            q = quantisation_variance(inv, white)
-            g_white = inv[np.arange(3), white]
-            ntab = np.zeros((n, 3, 258))
-            for k, m in enumerate(models):
-                ntab[k, :, :256] = m.read**2 + q
-                ntab[k, :, 256] = times[k] / g_white
-                ntab[k, :, 257] = m.gain
-        else:
-            codes = np.arange(256)[None, :]
-            valid = (codes > 0) & (codes < cutoff[:, None])
-            wtab = hat_scale(times, weighting)[:, None, None] * np.where(valid, hat_weights()[None, :], 0.0)[None]
-        if rng is not None:  # below the measured range: no weight (not a cut-off: it guards nothing)
-            wtab = wtab * (np.arange(256)[None, :] >= rng[:, :1])[None]
-    return MergePlan(tab, wtab, ntab, guard, np.argsort(times, kind="stable").astype(np.int32), white,
-                     cutoff, models, weighting, is16, misfit)
 
 
 def _check_inputs(
@@ -468,64 +301,6 @@ def vector_lanes() -> int:
 MERGE8_LOCAL = 16
 
 
-def merge8_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray]:
-    """The per-sample table of ``merge8`` and its per-frame noise constants, in time order.
-
-    ``tab4[k, c, z] = (w, ln g - ln dt, var0, bits)`` (float32, n×3×256×4; the
-    last field holds int32 bits): the weight and log radiance of code ``z`` (as
-    ``plan.wtab`` and ``plan.tab``), read² + quantisation variance (``plan.ntab``;
-    0 without noise weighting); bit 1 of ``bits`` is ``z >= 128`` (the
-    clipped-everywhere fallback's "clipped high"), bit 0 is set where this code,
-    seen in frame k, guards frame k+1: the code is non-zero and
-    either cut off (weight 0) or its log radiance reaches frame k+1's guard level
-    (Luminance HDR's anti-saturation, as ``merge_debevec`` tests the previous frame,
-    here in float32 on the kernel's own float32 values). ``nsmall[k, c]`` =
-    (``dt_k / g_c(white)``, gain_k) for the predicted-signal noise pass.
-    """
-    order = plan.order
-    n = order.size
-    w = plan.wtab[order].astype(np.float32)
-    lg = plan.tab[order].astype(np.float32)
-    gd = plan.guard[order].astype(np.float32)
-    tab4 = np.zeros((n, 3, 256, 4), dtype=np.float32)
-    tab4[..., 0] = w
-    tab4[..., 1] = lg
-    nsmall = np.zeros((n, 3, 2), dtype=np.float32)
-    if plan.weighting == "noise":
-        nt = plan.ntab[order].astype(np.float32)
-        tab4[..., 2] = nt[..., :256]
-        nsmall[..., 0] = nt[..., 256]
-        nsmall[..., 1] = nt[..., 257]
-    nonzero = np.arange(256) > 0
-    cut = nonzero & (w <= 0.0) & (np.arange(256) >= plan.cutoff[:, None])[None]
-    reach = nonzero & (w[:-1] > 0.0) & (lg[:-1] >= gd[1:, :, None])
-    bits = tab4.view(np.int32)[..., 3]
-    bits[:-1] = (cut[:-1] | reach).astype(np.int32)
-    bits |= (np.arange(256, dtype=np.int32) >= 128) << 1
-    return tab4, nsmall
-
-
-def is_linear_curve(g: np.ndarray, rtol: float = 1e-9) -> bool:
-    """Whether every row of ``g`` (…×256 curve or table, e.g. a linear sensor's ``g(z)/dt``) is
-    proportional to the code from code 1 up (node 0 is free): then ``merge16`` interpolates it in
-    closed form (``-DLINEAR16``: two multiply-adds instead of a table gather per sample)."""
-    rows = np.asarray(g, dtype=np.float64).reshape(-1, 256)
-    line = rows[:, 1:2] * np.arange(1, 256, dtype=np.float64)[None, :]
-    return bool(np.all(np.abs(rows[:, 1:] - line) <= rtol * np.abs(line)))
-
-
-def merge16_tables(plan: MergePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The tables of ``merge16``, in time order: ``tab2[k, c, i] = (g(i)/dt_k, g(i+1)/dt_k)`` (the
-    interpolation's two ends in one 8-byte entry; i = 255 repeats its own value), the W16_* weight
-    parameters (``plan.wtab``) and the linear guard levels (``plan.guard``)."""
-    tab = plan.tab[plan.order]
-    tab2 = np.empty((*tab.shape, 2), dtype=np.float32)
-    tab2[..., 0] = tab
-    tab2[..., :255, 1] = tab[..., 1:]
-    tab2[..., 255, 1] = tab[..., 255]
-    return tab2, plan.wtab[plan.order], plan.guard[plan.order]
-
-
 def _check_out(out: np.ndarray | None, h: int, w: int) -> np.ndarray:
     if out is None:
         return np.empty((h, w, 3), dtype=np.float32)
@@ -587,7 +362,7 @@ def merge_debevec(
     >>> bool(np.all(np.isfinite(r.radiance)))
     True
     """
-    _check_weighting(weighting)
+    check_weighting(weighting)
     times, inv, offs = _check_inputs(frames, times_s, inverse_response, offsets)
     cov = None
     if coverage is not None:
