@@ -14,7 +14,9 @@ frame(x, y)``; the reference gets (0, 0). ``tests/reference_mtb.py`` is a
 plain-numpy implementation of exactly this algorithm, and the OpenCL path
 must give identical offsets. The algorithm step by step, the reference-frame
 rule, direct against chained alignment and the kernels' layout (``align.cl``)
-are in docs/design.md, "Alignment: median threshold bitmaps".
+are in docs/design.md, "Alignment: median threshold bitmaps"; its host-side
+rules (pyramid levels, percentile, reference, candidate choice) in
+:mod:`merge_cl.align_rules`.
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from fractions import Fraction
 from typing import Sequence
 
 import math
@@ -30,28 +31,30 @@ import math
 import numpy as np
 import pyopencl as cl
 
+from merge_cl.align_rules import (
+    best_candidate,
+    choose_reference,
+    clip_fractions,
+    exposure_order,
+    pair_percentile,
+    percentile_threshold,
+    pyramid_dims,
+    stat_row_step,
+)
 from merge_cl.context import program, runtime
 
 log = logging.getLogger("hdrcap.align")
 
-CLIP_LO = 8
-"""Grey levels ``<= CLIP_LO`` count as clipped to black for the percentile choice."""
-CLIP_HI = 247
-"""Grey levels ``>= CLIP_HI`` count as clipped to white for the percentile choice."""
 POOR_DISAGREEMENT = 0.25
 """Warn when the share of valid bits that disagree at the chosen offset exceeds this."""
 MIN_VALID_FRACTION = 0.02
 """Warn when fewer than this share of level-0 pixels are valid at the chosen offset."""
-MIN_COARSE_SIDE = 8
-"""Pyramid levels are dropped until the coarsest level is at least this many pixels a side."""
 MIN_SIDE = 8
 """Smallest accepted frame side."""
 
 _HIST_CHUNK = 1 << 17  # pixels per histogram work-item
 _LOCAL = 4  # work-group size of the one-item-per-row kernels
 _FUSED_ROW_PAIRS = 8  # row pairs per grey_pyr_pack work-item, rows per stat_hist work-item (RP in align.cl)
-STAT_ROWS = 128
-"""The statistics level is sampled every ``max(1, rows // STAT_ROWS)``-th row (see :func:`stat_row_step`)."""
 _DS_LOCAL = 8  # work-group size of downsample along a row (faster than PoCL's own choice for a row of 63 items)
 
 
@@ -102,80 +105,6 @@ def validate_frames(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
             raise ValueError(f"frame {i}: shape {f.shape} differs from frame 0's {s0}; "
                              "all frames of a bracket must have the same size and channels")
     return out
-
-
-def pyramid_dims(h: int, w: int, max_bits: int) -> list[tuple[int, int]]:
-    """(height, width) of each pyramid level, finest first."""
-    n = max_bits
-    while n > 1 and min(h, w) >> (n - 1) < MIN_COARSE_SIDE:
-        n -= 1
-    dims = [(h, w)]
-    for _ in range(n - 1):
-        ph, pw = dims[-1]
-        dims.append((ph // 2, pw // 2))
-    return dims
-
-
-def clip_fractions(hist0: np.ndarray) -> tuple[float, float]:
-    """(share at/below CLIP_LO, share at/above CLIP_HI) of a histogram (the statistics level's)."""
-    n = int(hist0.sum())
-    return int(hist0[: CLIP_LO + 1].sum()) / n, int(hist0[CLIP_HI:].sum()) / n
-
-
-def pair_percentile(fa: tuple[float, float], fb: tuple[float, float]) -> tuple[float, bool]:
-    """The shared threshold percentile of a pair and whether an unclipped range existed."""
-    lo = max(fa[0], fb[0])
-    hi = 1.0 - max(fa[1], fb[1])
-    if hi <= lo:
-        return 0.5, False
-    q = (hi - lo) / 4.0
-    return min(max(0.5, lo + q), hi - q), True
-
-
-def percentile_threshold(hist: np.ndarray, p: float) -> int:
-    """Smallest grey level t with #(g <= t) >= p * n."""
-    cum = np.cumsum(hist.astype(np.int64))
-    need = p * float(cum[-1])
-    return int(np.searchsorted(cum, need, side="left"))
-
-
-def stat_row_step(rows: int) -> int:
-    """Row step of the statistics sample: every row below 2 * STAT_ROWS rows, else every
-    ``rows // STAT_ROWS``-th (at least STAT_ROWS rows counted; 137 of level 1's 1500 at 12 MP)."""
-    return max(1, rows // STAT_ROWS)
-
-
-def choose_reference(n: int, means: Sequence[float], times: Sequence[float] | None) -> int:
-    """Middle (n // 2) of the frames sorted by exposure time, else by mean grey."""
-    keys = list(times) if times is not None else list(means)
-    order = sorted(range(n), key=lambda i: (keys[i], i))
-    return order[n // 2]
-
-
-def exposure_order(n: int, means: Sequence[float], times: Sequence[float] | None) -> list[int]:
-    keys = list(times) if times is not None else list(means)
-    return sorted(range(n), key=lambda i: (keys[i], i))
-
-
-def best_candidate(counts: np.ndarray, dx0: int, dy0: int) -> tuple[int, int, int, int]:
-    """Pick among 9 (diff, valid) pairs; returns (dx, dy, diff, valid).
-
-    ``counts`` is (9, 2), candidate k = (j+1)*3 + (i+1) for offset (dx0+i, dy0+j).
-    """
-    vmax = int(counts[:, 1].max())
-    best = None
-    for k in range(9):
-        d, v = int(counts[k, 0]), int(counts[k, 1])
-        if v == 0 or 2 * v < vmax:
-            continue
-        dx, dy = dx0 + k % 3 - 1, dy0 + k // 3 - 1
-        key = (Fraction(d, v), abs(dx) + abs(dy), k)
-        if best is None or key < best[0]:
-            best = (key, dx, dy, d, v)
-    if best is None:
-        c = counts[4]
-        return dx0, dy0, int(c[0]), int(c[1])
-    return best[1], best[2], best[3], best[4]
 
 
 # ----------------------------------------------------------------------------- OpenCL state
