@@ -338,6 +338,27 @@ def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
     return result
 
 
+def _finish(radiance: np.ndarray, calibration: CameraCalibration | None, flat_field: VignettingModel | None,
+            keep_relative: int | None, tonemap_operator: str | None
+            ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The merged map's corrections and preview: ``(radiance, relative subsample, preview)``.
+
+    The subsample (at most ``keep_relative`` pixels) is copied before the calibration's flat field and
+    absolute scale (in place) or ``flat_field``; the preview, tone mapped with ``tonemap_operator``, is
+    None when that is None."""
+    relative = None if keep_relative is None else np.array(subsample(radiance, keep_relative), copy=True)
+    if calibration is not None and calibration.has_corrections:
+        calibration.apply_corrections(radiance)
+    if flat_field is not None:
+        radiance = correct_vignetting(radiance, flat_field)
+    mark("merge")
+    if tonemap_operator is None:
+        return radiance, relative, None
+    shown = tonemap(radiance, tonemap_operator)
+    mark("preview tone map")
+    return radiance, relative, shown
+
+
 def process_bracket(
     frames: Sequence[np.ndarray],
     times_s: Sequence[float] | np.ndarray,
@@ -398,36 +419,14 @@ def process_bracket(
     merged, merge_offsets, reg, fallback, coverage = _register(frames, times_used, inv, offsets, ref, registration)
     result = _merge(merged, times_used, inv, merge_offsets, weighting, deghost, noise, calibration, state, out,
                     coverage, measured)
-    radiance = result.radiance
-    relative = None if keep_relative is None else np.array(subsample(radiance, keep_relative), copy=True)
-    if calibration is not None and calibration.has_corrections:
-        calibration.apply_corrections(radiance)
-    if flat_field is not None:
-        radiance = correct_vignetting(radiance, flat_field)
-    mark("merge")
-    shown = tonemap(radiance, tonemap_operator) if preview else None
-    if preview:
-        mark("preview tone map")
+    radiance, relative, shown = _finish(result.radiance, calibration, flat_field, keep_relative,
+                                        tonemap_operator if preview else None)
     return BracketResult(
-        radiance=radiance,
-        clipped=result.clipped,
-        alignment=alignment,
-        inverse_response=inv,
-        curve_source=source,
-        preview=shown,
-        merge_kernel_s=result.kernel_s,
-        ghost=result.ghost,
-        exposure_check=check,
-        exposure_times_s=times_used,
-        registration=reg,
-        weighting=result.weighting,
-        noise_misfit=result.noise_misfit,
-        exposure_times_metadata_s=times,
+        radiance=radiance, clipped=result.clipped, preview=shown, relative_subsample=relative,
+        alignment=alignment, offsets=offsets, reference=ref, registration=reg, registration_fallback=fallback,
+        inverse_response=inv, curve_source=source, calibration=calibration,
+        exposure_check=check, exposure_times_s=times_used, exposure_times_metadata_s=times,
         exposure_source=exposure_source,
-        offsets=offsets,
-        reference=ref,
-        weighting_requested=weighting,
-        registration_fallback=fallback,
-        relative_subsample=relative,
-        calibration=calibration,
+        merge_kernel_s=result.kernel_s, ghost=result.ghost, weighting=result.weighting,
+        weighting_requested=weighting, noise_misfit=result.noise_misfit,
     )
