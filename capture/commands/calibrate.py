@@ -11,9 +11,17 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..errors import EXIT_OK, UserError
 from .options import files_camera_key, frame_times, parse_times, store_path
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from calib.curve import ResponseCurve
+    from calib.store import CameraKey
+    from merge_cl.noise import NoiseFit
 
 METHODS = ("debevec", "robertson", "mitsunaga-nayar")
 
@@ -177,99 +185,101 @@ def _sensor_noise(pixels, times, inverse):
     return fit_noise(pixels, [float(t) for t in times], inverse, white, cutoff)
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.from_archive:
-        from .calibrate_archive import run_from_archive
-
-        return run_from_archive(args)
+def _files_bracket(
+    args: argparse.Namespace,
+) -> tuple[list[np.ndarray], np.ndarray, list[str], CameraKey, dict[str, str], bool]:
+    """``--from``: the frames' pixels, times (``--times``, else EXIF), names, camera key, settings and
+    whether every frame is a JPEG; a ``UserError`` naming the file for 16-bit frames."""
     import numpy as np
 
-    from merge_cl.noise import MAX_NOISE_MISFIT
+    from ..frames import check_times, read_bracket_files
 
-    from calib.store import CalibrationStore, CameraKey
-
-    from ..outputs import check_outputs
-    from ..radiance_io import commit_staged, discard_staged
-
-    inputs = [("frame", f) for f in args.from_files or []] + [("--mask", args.mask)]
-    check_outputs([("--plot", args.plot, (".png",))], inputs, store_path(args), store_written=True)
     settings: dict[str, str] = {}
-    if args.from_files:
-        from ..frames import check_times, read_bracket_files
+    key = files_camera_key(args)
+    parsed_times = parse_times(args.times)
+    frames = read_bracket_files(args.from_files)
+    if frames[0].pixels.dtype != np.uint8:
+        raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
+    times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
+                        source="--times" if parsed_times is not None else "EXIF")
+    pixels = [f.pixels for f in frames]
+    names = [f.path.name for f in frames]
+    if frames[0].iso:
+        settings["iso"] = f"{frames[0].iso:g}"
+    return pixels, times, names, key, settings, all(f.jpeg for f in frames)
 
-        key = files_camera_key(args)
-        parsed_times = parse_times(args.times)
-        frames = read_bracket_files(args.from_files)
-        if frames[0].pixels.dtype != np.uint8:
-            raise UserError(f"{frames[0].path}: 16-bit frames are linear; calibration needs 8-bit frames")
-        times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
-                            source="--times" if parsed_times is not None else "EXIF")
-        pixels = [f.pixels for f in frames]
-        names = [f.path.name for f in frames]
-        if frames[0].iso:
-            settings["iso"] = f"{frames[0].iso:g}"
+
+def _camera_bracket(
+    args: argparse.Namespace,
+) -> tuple[list[np.ndarray], np.ndarray, list[str], CameraKey, dict[str, str]]:
+    """``--camera``: a captured bracket's pixels, times, names, camera key and settings; ``UserError`` for a
+    bad ``--center``, ``--ev-step`` or ``--frames`` (before the camera is opened) or a raw camera."""
+    import numpy as np
+
+    from calib.store import CameraKey
+
+    from ..bracket import capture_bracket, parse_exposure_time, plan_bracket
+    from ..cameras import open_camera
+
+    settings: dict[str, str] = {}
+    files_camera_key(args)
+    try:
+        center = parse_exposure_time(args.center)
+    except ValueError as exc:
+        raise UserError(f"--center: {exc}") from None
+    if args.ev_step <= 0:
+        raise UserError(f"--ev-step {args.ev_step}: must be positive")
+    if args.frames < 2:
+        raise UserError(f"--frames {args.frames}: a bracket needs at least 2 frames")
+    with open_camera(args.camera) as cam:
+        plan = plan_bracket(center, args.ev_step, args.frames, cam.supported_exposures_s())
+        bracket = capture_bracket(cam, plan)
+        ident = cam.identity
+    if bracket.frames[0].meta.bit_depth != 8:
+        raise UserError(f"{args.camera}: the camera delivers linear raw frames; nothing to calibrate")
+    pixels = bracket.pixels
+    names = [f"{args.camera} frame {f.meta.sequence}" for f in bracket.frames]
+    # Mitsunaga-Nayar is for nominal times; the others use what the camera reports (true when known).
+    if args.method == "mitsunaga-nayar":
+        times = np.array([f.meta.nominal_exposure_s for f in bracket.frames])
     else:
-        files_camera_key(args)
-        from ..bracket import capture_bracket, parse_exposure_time, plan_bracket
-        from ..cameras import open_camera
+        times = bracket.times_s
+    key = CameraKey(ident.make, ident.model, ident.serial)
+    if bracket.frames[0].meta.iso:
+        settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
+    return pixels, times, names, key, settings
 
-        try:
-            center = parse_exposure_time(args.center)
-        except ValueError as exc:
-            raise UserError(f"--center: {exc}") from None
-        if args.ev_step <= 0:
-            raise UserError(f"--ev-step {args.ev_step}: must be positive")
-        if args.frames < 2:
-            raise UserError(f"--frames {args.frames}: a bracket needs at least 2 frames")
-        with open_camera(args.camera) as cam:
-            plan = plan_bracket(center, args.ev_step, args.frames, cam.supported_exposures_s())
-            bracket = capture_bracket(cam, plan)
-            ident = cam.identity
-        if bracket.frames[0].meta.bit_depth != 8:
-            raise UserError(f"{args.camera}: the camera delivers linear raw frames; nothing to calibrate")
-        pixels = bracket.pixels
-        names = [f"{args.camera} frame {f.meta.sequence}" for f in bracket.frames]
-        # Mitsunaga-Nayar is for nominal times; the others use what the camera reports (true when known).
-        if args.method == "mitsunaga-nayar":
-            times = np.array([f.meta.nominal_exposure_s for f in bracket.frames])
-        else:
-            times = bracket.times_s
-        key = CameraKey(ident.make, ident.model, ident.serial)
-        if bracket.frames[0].meta.iso:
-            settings["iso"] = f"{bracket.frames[0].meta.iso:g}"
-    mask = build_mask(pixels, args.mask, args.mask_colour)
+
+def _recover(args: argparse.Namespace, pixels: list[np.ndarray], times: np.ndarray, mask: np.ndarray | None,
+             jpeg: bool, names: list[str]) -> tuple[ResponseCurve, str]:
+    """The curve by ``--method`` and the sampling it used: ``--sampling``, else the default for the frames
+    (:func:`default_sampling`), else the whole bracket's histograms when the default's pairs leave too few
+    samples. A solver's refusal becomes a ``UserError``."""
     if args.sampling is not None and args.method == "mitsunaga-nayar":
         raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
     # pairs on MTB-registered frames (the whole bracket's histograms are wrong at the top of the curve for
     # JPEG frames, and wherever a shift moves a large dark or bright area: docs/accuracy.md)
-    sampling = args.sampling or default_sampling(bool(args.from_files) and all(f.jpeg for f in frames))
+    sampling = args.sampling or default_sampling(jpeg)
     try:
         try:
-            curve = solve(args.method, pixels, times, mask, sampling, names)
+            return solve(args.method, pixels, times, mask, sampling, names), sampling
         except ValueError:
             if args.sampling is not None or sampling == "bracket":
                 raise
             # the default, but the pairs leave too few samples (small frames mostly clipped around): the
             # whole bracket's histograms, and the output line says so
             sampling = "bracket"
-            curve = solve(args.method, pixels, times, mask, sampling, names)
+            return solve(args.method, pixels, times, mask, sampling, names), sampling
     except ValueError as exc:
         raise UserError(f"calibration ({args.method}): {exc}") from None
-    fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
+
+
+def _report(args: argparse.Namespace, curve: ResponseCurve, sampling: str, key: CameraKey, where: Path, cid: int,
+            nid: int | None, fit: NoiseFit, wrote_plot: bool) -> None:
+    """What ``hdrcap calibrate`` stored: the curve, the noise model or why none, the estimated ratios."""
+    from merge_cl.noise import MAX_NOISE_MISFIT
+
     noise = fit.model
-    # the plot is rendered before the store is written and renamed into place after it: a plot that
-    # cannot be written stores nothing (a retry does not add a second curve), a failed store write leaves
-    # no plot
-    staged = [(stage_plot(curve, Path(args.plot)), Path(args.plot))] if args.plot is not None else []
-    try:
-        with CalibrationStore(args.store) as store:
-            cid = store.add_curve(key, curve, settings)
-            nid = store.add_noise_model(key, noise, settings) if fit.describes_data else None
-            where = store.path
-    except BaseException:
-        discard_staged(staged)
-        raise
-    commit_staged(staged)
     how = args.method if args.method == "mitsunaga-nayar" else f"{args.method}, {sampling} sampling"
     print(f"stored curve {cid} for {key} in {where} (method {how}, residual {curve.residual:.4g})")
     if nid is not None:
@@ -281,8 +291,43 @@ def run(args: argparse.Namespace) -> int:
     if "ratios_estimated" in curve.summary:
         for q, (n, e) in enumerate(zip(curve.summary["ratios_nominal"], curve.summary["ratios_estimated"])):
             print(f"  exposure ratio {q}->{q + 1}: nominal {n:.4f} estimated {e:.4f}")
-    if staged:
+    if wrote_plot:
         print(f"wrote {args.plot}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.from_archive:
+        from .calibrate_archive import run_from_archive
+
+        return run_from_archive(args)
+    from calib.store import CalibrationStore
+
+    from ..outputs import check_outputs
+    from ..radiance_io import commit_staged, discard_staged
+
+    inputs = [("frame", f) for f in args.from_files or []] + [("--mask", args.mask)]
+    check_outputs([("--plot", args.plot, (".png",))], inputs, store_path(args), store_written=True)
+    if args.from_files:
+        pixels, times, names, key, settings, jpeg = _files_bracket(args)
+    else:
+        (pixels, times, names, key, settings), jpeg = _camera_bracket(args), False
+    mask = build_mask(pixels, args.mask, args.mask_colour)
+    curve, sampling = _recover(args, pixels, times, mask, jpeg, names)
+    fit = _sensor_noise(pixels, curve.summary.get("times_s_estimated", times), curve.inverse)
+    # the plot is rendered before the store is written and renamed into place after it: a plot that
+    # cannot be written stores nothing (a retry does not add a second curve), a failed store write leaves
+    # no plot
+    staged = [(stage_plot(curve, Path(args.plot)), Path(args.plot))] if args.plot is not None else []
+    try:
+        with CalibrationStore(args.store) as store:
+            cid = store.add_curve(key, curve, settings)
+            nid = store.add_noise_model(key, fit.model, settings) if fit.describes_data else None
+            where = store.path
+    except BaseException:
+        discard_staged(staged)
+        raise
+    commit_staged(staged)
+    _report(args, curve, sampling, key, where, cid, nid, fit, bool(staged))
     return EXIT_OK
 
 
