@@ -20,7 +20,8 @@ from capture.cameras.ptp import open_ptp_usb
 from capture.cameras.ptp.canon import EOSDriver
 from capture.cameras.ptp.errors import PTPDeviceBusy, PTPDeviceHeld, PTPProtocolError
 from capture.cameras.ptp.ip import PTPIPTransport
-from ptp_sim_device import FakeUSBDevice, Misbehaviour, SimPTPIPServer, SimResponder
+from ptp_sim_device import Misbehaviour, SimResponder
+from ptp_sim_transports import FakeUSBDevice, SimPTPIPServer
 from capture.cameras.ptp.usb import processes_holding
 from tests.metrics import log2_errors_after_scale, rms, seen_mask
 

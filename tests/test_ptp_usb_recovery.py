@@ -13,7 +13,8 @@ from capture.cameras.ptp import codes as C
 from capture.cameras.ptp import open_ptp_usb
 from capture.cameras.ptp.errors import PTPProtocolError
 from capture.cameras.ptp.session import PTPSession, Response
-from ptp_sim_device import FakeUSBDevice, SimPTPIPServer, SimResponder
+from ptp_sim_device import SimResponder
+from ptp_sim_transports import FakeUSBDevice, SimPTPIPServer
 from capture.cameras.ptp.usb import USBTransport
 
 BIG = 20 * 1024 * 1024  # a RAW-sized object: more than the 16 × 512 KiB the old re-claim drain could drop

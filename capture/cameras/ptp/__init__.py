@@ -10,7 +10,8 @@
 * :mod:`.canon` — the Canon EOS extension (remote/event mode, GetEvent
   polling, SetDevicePropValueEx with APEX×8 codes, capture to PC RAM,
   RemoteReleaseOn/Off, 1 MiB chunks, TransferComplete, KeepDeviceOn);
-* ``tests/ptp_sim_device.py`` (test-only) — a simulated camera, device side.
+* ``tests/ptp_sim_device.py`` (test-only) — a simulated camera, device side;
+  ``tests/ptp_sim_transports.py`` carries it over PTP/IP and fake USB.
 
 Vendor coverage.  **Nikon** bodies are driven through the generic path:
 they use the standard ExposureTime/ExposureIndex/FNumber/ExposureProgramMode
