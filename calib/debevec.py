@@ -22,7 +22,7 @@ deliberate:
   above some threshold, so its data rows get weight 0.  (Keeping them, even at
   floor weight, drags ``g(0)``/``g(255)`` outwards and, through the
   smoothness prior, biased codes 250..254 by 0.3..2.4 stops on the synthetic
-  bracket of ``tests/test_debevec.py``.)  Sample rows clipped in every frame
+  bracket of ``tests/synthetic_response.py``.)  Sample rows clipped in every frame
   are already dropped by the sampler.
 * **lambda scaling**: ``smoothness`` is multiplied by ``sqrt(N * P / 256)``
   (``N`` samples, ``P`` frames), the mean number of data rows per code, so the

@@ -1,119 +1,37 @@
-"""Tests for calib.debevec / calib.sampling / calib.curve.
+"""Tests for calib.debevec and calib.sampling: the Debevec solver and its samples.
 
-The synthetic bracket is self-contained: a textured radiance field that is
-log-uniform over 1:1e4, a known per-channel forward response with toe and
-shoulder (a Hill / log-logistic curve, i.e. an S-curve in log exposure, with a
-different exponent per channel), Poisson shot noise on a 30000 e- full well
-plus 2 e- read noise, saturation after the noise, 8-bit quantisation
-``round(255 f(x))``, and 7 exposures 2 stops apart.  The truth is
-``f^{-1}(z / 255)`` normalised at code 128, compared in stops (log2).
+On the synthetic camera of ``tests/synthetic_response.py`` (a known per-channel
+response with toe and shoulder, shot and read noise, 7 exposures 2 stops apart)
+and on the project's simulated camera; the curve type and its files are
+``tests/test_curve_files.py``'s.
 """
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter
 
-from calib.curve import (
-    ResponseCurve,
-    load_curve,
-    save_curve,
-    validate_inverse_response,
-)
 from calib.debevec import calibrate_debevec, hat_weights, solve_debevec_channel
 from calib.sampling import sample_grossberg
-
-# --------------------------------------------------------------------------
-# synthetic camera
-# --------------------------------------------------------------------------
-
-K = 0.35
-EXPONENTS = (0.8, 0.9, 1.0)  # R, G, B: different "gammas"
-FULL_WELL = 30000.0
-READ_NOISE_E = 2.0
-TIMES = 4.0 ** np.arange(7)  # 7 exposures, 2 stops apart
-TINT = np.array([1.0, 0.8, 0.6])
-H = 384
-MARGIN = 10
-LO, HI = 5, 250  # codes compared against the truth
-
-
-def forward(x: np.ndarray, n: float) -> np.ndarray:
-    """Hill curve: f(0)=0, f(1)=1, logistic in ln x (toe + shoulder)."""
-    xn = np.power(x, n)
-    return xn * (1.0 + K**n) / (xn + K**n)
-
-
-def inverse(y: np.ndarray, n: float) -> np.ndarray:
-    return K * np.power(y / (1.0 + K**n - y), 1.0 / n)
-
-
-def true_log2_inverse(exponents=EXPONENTS) -> np.ndarray:
-    y = np.arange(256) / 255.0
-    with np.errstate(divide="ignore"):
-        g = np.stack([np.log2(inverse(y, n)) for n in exponents])
-    return g - g[:, 128:129]
-
-
-def radiance(size: int, seed: int) -> np.ndarray:
-    """Textured field, log-uniform over 1:1e4 (rank-transformed noise), RGB tint."""
-    rng = np.random.default_rng(seed)
-    a = gaussian_filter(rng.standard_normal((size, size)), 1.5)
-    a += 0.5 * gaussian_filter(rng.standard_normal((size, size)), 6.0)
-    u = (np.argsort(np.argsort(a.ravel())) + 0.5) / a.size
-    e = 10.0 ** (-4.0 * u).reshape(size, size)
-    return e[..., None] * TINT
-
-
-def shoot(e: np.ndarray, seed: int, exponents=EXPONENTS) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    frames = []
-    for t in TIMES:
-        electrons = rng.poisson(np.minimum(e * t, 2.0) * FULL_WELL)
-        x = np.clip((electrons + rng.normal(0.0, READ_NOISE_E, e.shape)) / FULL_WELL, 0, 1)
-        chans = [np.round(255.0 * forward(x[..., c], exponents[c])) for c in range(e.shape[2])]
-        frames.append(np.stack(chans, axis=-1).astype(np.uint8))
-    return frames
-
-
-def stops_error(log2_curve: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
-    d = (log2_curve - ref)[:, LO : HI + 1]
-    return float(np.sqrt(np.mean(d**2))), float(np.abs(d).max())
-
-
-def opencv_log2(frames: list[np.ndarray]) -> np.ndarray:
-    cal = cv2.createCalibrateDebevec()
-    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], TIMES.astype(np.float32))
-    inv = crv[:, 0, ::-1].T.astype(np.float64)  # (256,1,3) BGR -> (3,256) RGB
-    return np.log2(inv / inv[:, 128:129])
+from synthetic_response import (
+    H,
+    HI,
+    LO,
+    TIMES,
+    TINT,
+    make_scene,
+    opencv_log2,
+    radiance,
+    shoot,
+    stops_error,
+    true_log2_inverse,
+)
 
 
 @pytest.fixture(scope="module")
 def scene() -> dict[str, object]:
-    big = radiance(H + 2 * MARGIN, seed=0)
-    centre = big[MARGIN : MARGIN + H, MARGIN : MARGIN + H]
-    frames = shoot(centre, seed=10)
-    # Misaligned bracket: every frame a different crop (content enters/leaves).
-    offsets = np.random.default_rng(0).integers(-MARGIN, MARGIN + 1, size=(len(TIMES), 2))
-    big_frames = shoot(big, seed=20)
-    shifted = [
-        big_frames[j][MARGIN + dy : MARGIN + dy + H, MARGIN + dx : MARGIN + dx + H].copy()
-        for j, (dy, dx) in enumerate(offsets)
-    ]
-    # Half-resolution sensor: radiance area-averaged 2x2, then shot.
-    half = centre.reshape(H // 2, 2, H // 2, 2, 3).mean(axis=(1, 3))
-    return {
-        "frames": frames,
-        "shifted": shifted,
-        "offsets": offsets,
-        "half": shoot(half, seed=30),
-        "curve": calibrate_debevec(frames, TIMES),
-    }
+    return make_scene()
 
 
 # --------------------------------------------------------------------------
@@ -339,106 +257,6 @@ def test_sampling_caps_at_available_tuples():
     # The tuple (0, 0) is clipped everywhere and dropped.
     assert s[0].tolist() == [[100, 200], [100, 255]]
     assert sample_grossberg([a, b], n_samples=1).tolist() == [[[100, 200]]]
-
-
-# --------------------------------------------------------------------------
-# curve type and files
-# --------------------------------------------------------------------------
-
-
-def test_csv_round_trip_is_exact(scene, tmp_path: Path):
-    curve = scene["curve"]
-    path = tmp_path / "resp.csv"
-    save_curve(curve, path)
-    lines = path.read_text().splitlines()
-    assert lines[0] == "code,r,g,b" and len(lines) == 257
-    assert lines[1].startswith("0,") and lines[-1].startswith("255,")
-    loaded = load_curve(path)
-    np.testing.assert_array_equal(loaded.inverse, curve.inverse)
-    assert loaded.method == "file:csv" and np.isnan(loaded.residual)
-    assert os.listdir(tmp_path) == ["resp.csv"]  # no temp file left behind
-    # Overwrite in place works (os.replace).
-    save_curve(loaded, path)
-    np.testing.assert_array_equal(load_curve(path).inverse, curve.inverse)
-
-
-def test_opencv_layout_import(scene, tmp_path: Path):
-    cal = cv2.createCalibrateDebevec()
-    frames = scene["half"]
-    crv = cal.process([np.ascontiguousarray(f[..., ::-1]) for f in frames], TIMES.astype(np.float32))
-    assert crv.shape == (256, 1, 3)
-    # OpenCV's curve is not always monotone; keep the test about the layout.
-    crv = np.maximum.accumulate(crv, axis=0)
-    path = tmp_path / "opencv.npy"
-    np.save(path, crv)
-    loaded = load_curve(path)
-    expected = crv[:, 0, ::-1].T.astype(np.float64)
-    expected /= expected[:, 128:129]
-    np.testing.assert_allclose(loaded.inverse, expected, rtol=1e-12)
-    # Channel order: our red row follows OpenCV's last (R of BGR) column.
-    np.testing.assert_allclose(loaded.inverse[0], crv[:, 0, 2] / crv[128, 0, 2], rtol=1e-6)
-    np.save(tmp_path / "rgb.npy", scene["curve"].inverse)
-    np.testing.assert_array_equal(load_curve(tmp_path / "rgb.npy").inverse, scene["curve"].inverse)
-
-
-def _write(path: Path, text: str) -> Path:
-    path.write_text(text)
-    return path
-
-
-def _good_rows() -> list[str]:
-    return [f"{z},{1 + z},{1 + z},{1 + z}" for z in range(256)]
-
-
-@pytest.mark.parametrize(
-    ("body", "match"),
-    [
-        ("code,r,g\n" + "\n".join(_good_rows()), "header"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:200]), "256 data rows"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,1,2"] + _good_rows()[6:]), "line 7: expected 4 fields"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,x,2,3"] + _good_rows()[6:]), "line 7: not a number"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["9,6,6,6"] + _good_rows()[6:]), "expected code 5"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,1,6,6"] + _good_rows()[6:]), "non-decreasing"),
-        ("code,r,g,b\n" + "\n".join(_good_rows()[:5] + ["5,-1,6,6"] + _good_rows()[6:]), "> 0"),
-        ("", "empty"),
-    ],
-)
-def test_load_csv_errors_name_file(tmp_path: Path, body: str, match: str):
-    path = _write(tmp_path / "bad.csv", body)
-    with pytest.raises(ValueError, match=match) as exc:
-        load_curve(path)
-    assert "bad.csv" in str(exc.value)
-
-
-def test_load_other_errors(tmp_path: Path):
-    np.save(tmp_path / "wrong.npy", np.ones((256, 3)))
-    with pytest.raises(ValueError, match=r"wrong\.npy.*\(256, 1, 3\)"):
-        load_curve(tmp_path / "wrong.npy")
-    with pytest.raises(ValueError, match=r"curve\.txt.*unsupported"):
-        load_curve(_write(tmp_path / "curve.txt", "x"))
-    with pytest.raises(ValueError, match="missing.csv"):
-        load_curve(tmp_path / "missing.csv")
-
-
-def test_validate_inverse_response_messages():
-    good = np.tile(np.linspace(0.1, 2.0, 256), (3, 1))
-    np.testing.assert_array_equal(validate_inverse_response(good), good)
-    with pytest.raises(ValueError, match=r"shape \(3, 256\), got \(256, 3\)"):
-        validate_inverse_response(good.T)
-    bad = good.copy()
-    bad[1, 7] = np.nan
-    with pytest.raises(ValueError, match="not finite at channel 1, code 7"):
-        validate_inverse_response(bad)
-    bad = good.copy()
-    bad[2, 0] = 0.0
-    with pytest.raises(ValueError, match="> 0"):
-        validate_inverse_response(bad)
-    bad = good.copy()
-    bad[0, 100] = 0.5
-    with pytest.raises(ValueError, match="channel 0 drops .* code 99"):
-        validate_inverse_response(bad)
-    with pytest.raises(ValueError, match="unconstrained mask"):
-        ResponseCurve(good, "x", 0.0, np.zeros((3, 255), bool))
 
 
 # --------------------------------------------------------------------------
