@@ -21,11 +21,6 @@ MAX_FUNCTION_LINES = 80
 PACKAGES = ("capture", "calib", "merge_cl")
 #: Folders whose files are measured, besides the packages.
 FILE_ONLY = ("tests", "bench")
-#: Files over the size limit while another change splits them: each entry must still be over it (else the
-#: entry is stale and the check says to remove it).
-PENDING_FILES = {
-    "tests/test_daemon_robustness.py": "the daemon tests are being reorganised on their own branch",
-}
 
 
 def _python_files(root: Path, folders: tuple[str, ...]) -> list[Path]:
@@ -56,14 +51,8 @@ def long_functions(root: Path, limit: int = MAX_FUNCTION_LINES) -> list[str]:
 
 
 def test_no_file_over_600_lines():
-    over = [line for line in long_files(ROOT) if line.split(":")[0] not in PENDING_FILES]
+    over = long_files(ROOT)
     assert not over, "split these files (one concern per module):\n" + "\n".join(over)
-
-
-def test_pending_files_are_still_over_the_limit():
-    over = {line.split(":")[0] for line in long_files(ROOT)}
-    stale = [f"{path} ({why})" for path, why in PENDING_FILES.items() if path not in over]
-    assert not stale, "no longer over the limit, remove from PENDING_FILES: " + ", ".join(stale)
 
 
 def test_no_function_over_80_lines():
