@@ -41,7 +41,7 @@ def archive(tmp_path_factory) -> Path:
     (base / "cfg.toml").write_text("[output]\nsave_frames = true\n")
     subprocess.run([sys.executable, "-m", "capture.cli", "daemon", "--config", str(base / "cfg.toml"),
                     "--camera", SIM, "--out", str(base / "out"), "--brackets", "4", "--frames", "3",
-                    "--listen", ""], check=True, env=_env(), cwd=base, capture_output=True, timeout=300)
+                    "--interval", "0", "--listen", ""], check=True, env=_env(), cwd=base, capture_output=True, timeout=300)
     return base / "out"
 
 
