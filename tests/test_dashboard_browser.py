@@ -39,7 +39,8 @@ try:
         f"no headless browser ({CHROMIUM} and {CHROMEDRIVER}; apt-get install chromium chromium-driver)"
 except ImportError:
     _missing = "the selenium package is not installed (pip install selenium)"
-pytestmark = pytest.mark.skipif(_missing is not None, reason=f"web page browser tests skipped: {_missing}")
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(_missing is not None, reason=f"web page browser tests skipped: {_missing}")]
 
 if _missing is None:
     from selenium import webdriver

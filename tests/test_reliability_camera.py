@@ -103,6 +103,7 @@ def test_a_streak_of_identical_failures_stops_and_others_do_not():
         assert s.failed("camera_timeout", "timed out") is None  # has its own recovery
 
 
+@pytest.mark.daemon
 def test_a_camera_whose_metadata_is_wrong_stops_being_retried_with_health_503(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM + "&misreport=1000", "--frames", "3", config="[bracket]\nframes = 3\n")
     ev = d.wait_for(lambda d: next((e for e in d.events if e.get("event") == "stopped_retrying"), None),

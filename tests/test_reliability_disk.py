@@ -134,6 +134,7 @@ def _summary(d: Daemon) -> dict:
     return next(e for e in d.events if e.get("event") == "stopped")
 
 
+@pytest.mark.daemon
 def test_a_really_full_disk_pauses_prunes_resumes_and_loses_no_catalog_row(tmpfs):
     out = tmpfs / "out"
     d = Daemon(tmpfs, "--camera", CAM, "--frames", "3", config=CONFIG)
@@ -161,6 +162,7 @@ def test_a_really_full_disk_pauses_prunes_resumes_and_loses_no_catalog_row(tmpfs
     assert not list(out.rglob(".*tmp*"))
 
 
+@pytest.mark.daemon
 def test_failed_writes_of_any_kind_reach_health(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=CONFIG)
     d.wait_for(lambda d: d.written() >= 2, timeout=60, what="two brackets")

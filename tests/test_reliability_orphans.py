@@ -10,9 +10,12 @@ from __future__ import annotations
 import json
 import sqlite3
 
+import pytest
+
 from daemon_harness import CAM, Daemon, assert_outputs_consistent, catalog_rows
 
 
+@pytest.mark.daemon
 def test_startup_sweep_adopts_orphans_and_removes_what_cannot_be_adopted(tmp_path):
     d = Daemon(tmp_path, "--camera", CAM, "--brackets", "2", "--frames", "3")
     assert d.wait_exit(60) == 0

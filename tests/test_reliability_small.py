@@ -20,6 +20,7 @@ def test_a_negative_fraction_in_times_is_refused_by_its_check_not_argparse(tmp_p
     assert "-1/250" in err or "--times" in err, err
 
 
+@pytest.mark.daemon
 @pytest.mark.parametrize("uri", ["sim://?scene=nowhere", "nosuch://cam", "ptpip://127.0.0.1:1"])
 def test_a_camera_that_cannot_be_opened_creates_nothing(tmp_path, uri):
     out = tmp_path / "o"

@@ -106,6 +106,7 @@ def test_a_writable_open_of_a_damaged_store_is_refused(tmp_path):
         assert st.damage is None and len(st.list_curves()) == 32
 
 
+@pytest.mark.daemon
 def test_the_daemon_runs_on_a_damaged_store_and_says_so(tmp_path):
     bad = _damaged(tmp_path, True)
     p = _cli("daemon", "--out", tmp_path / "out", "--camera", CAM, "--frames", "3", "--brackets", "1",

@@ -26,6 +26,8 @@ from capture.cli import main
 from capture.radiance_io import read_radiance
 from capture.cameras.sim.response import inverse_response
 
+pytestmark = pytest.mark.slow  # a Dask LocalCluster of worker processes per module
+
 ROOT = Path(__file__).resolve().parents[1]
 SIM = "sim://?scene=window&seed=1&curve=filmic&shake=4&width=160&height=120"
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from calib.debevec import calibrate_debevec, calibrate_debevec_histograms
 from calib.store import CalibrationStore, CameraKey
@@ -19,6 +20,8 @@ from capture.bracket import capture_bracket, plan_bracket
 from capture.cameras.sim import SimCamera
 from capture.cameras.sim.response import inverse_response
 from merge_cl.histogram import code_histograms
+
+pytestmark = pytest.mark.slow  # a Dask LocalCluster of worker processes per module
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("window", "sky", "lamp", "checker")
