@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs
 
 from . import dashboard_data as data
+from .http_server import send_body
 
 if TYPE_CHECKING:
     from http.server import BaseHTTPRequestHandler
@@ -99,18 +100,8 @@ def _static(name: str) -> bytes:
 
 def _reply(h: "BaseHTTPRequestHandler", code: int, body: bytes, ctype: str,
            extra: dict[str, str] | None = None) -> None:
-    h.send_response(code)
-    h.send_header("Content-Type", ctype)
-    h.send_header("Content-Length", str(len(body)))
-    h.send_header("Cache-Control", "no-store")
-    h.send_header("Content-Security-Policy", CSP)
-    h.send_header("X-Content-Type-Options", "nosniff")
-    h.send_header("Referrer-Policy", "no-referrer")
-    for k, v in (extra or {}).items():
-        h.send_header(k, v)
-    h.end_headers()
-    if h.command != "HEAD":
-        h.wfile.write(body)
+    send_body(h, code, body, ctype, {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff",
+                                     "Referrer-Policy": "no-referrer", **(extra or {})})
 
 
 def _text(h: "BaseHTTPRequestHandler", code: int, text: str, extra: dict[str, str] | None = None) -> None:

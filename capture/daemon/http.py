@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 from . import dashboard
 from .config import split_listen
-from .http_server import BoundedHTTPServer, LimitedRequestHandler
+from .http_server import BoundedHTTPServer, LimitedRequestHandler, send_body
 from .logs import event
 from .status import health, status_document
 
@@ -76,15 +76,7 @@ def _make_handler(p: "Pipeline", token: str):
             log.debug("http %s " + fmt, self.client_address[0], *args)
 
         def _send(self, code: int, body: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
-            self.send_response(code)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            for k, v in (extra or {}).items():
-                self.send_header(k, v)
-            self.end_headers()
-            if self.command != "HEAD":
-                self.wfile.write(body)
+            send_body(self, code, body, ctype, extra)
 
         def do_HEAD(self) -> None:
             self.do_GET()

@@ -230,6 +230,21 @@ class BoundedHTTPServer(HTTPServer):
                 self.shutdown_request(item[0])
 
 
+def send_body(h: BaseHTTPRequestHandler, code: int, body: bytes, ctype: str,
+              headers: dict[str, str] | None = None) -> None:
+    """One whole response: status, type, length, ``Cache-Control: no-store``, ``headers``, and the body
+    (none for HEAD). The API's and the web page's answers alike."""
+    h.send_response(code)
+    h.send_header("Content-Type", ctype)
+    h.send_header("Content-Length", str(len(body)))
+    h.send_header("Cache-Control", "no-store")
+    for k, v in (headers or {}).items():
+        h.send_header(k, v)
+    h.end_headers()
+    if h.command != "HEAD":
+        h.wfile.write(body)
+
+
 class LimitedRequestHandler(BaseHTTPRequestHandler):
     """Reads the request head within the limits (see the module docstring) before :mod:`http.server` parses it.
 
