@@ -23,15 +23,6 @@ pytestmark = pytest.mark.daemon
 SMALL = "sim://?width=96&height=64"
 
 
-def _rows(out: Path) -> list[dict]:
-    db = sqlite3.connect(f"file:{out / 'catalog.sqlite'}?mode=ro", uri=True)
-    db.row_factory = sqlite3.Row
-    try:
-        return [dict(r) for r in db.execute("SELECT * FROM brackets ORDER BY id")]
-    finally:
-        db.close()
-
-
 # -- 5. retention: absolute paths, only the current output folder -----------------------------------
 
 def _bracket_files(folder: Path, names: list[str], size: int = 1000) -> list[Path]:
@@ -129,7 +120,7 @@ def test_daemon_catalogs_absolute_paths_for_a_relative_output_dir(tmp_path):
                         "--out", "out", "--brackets", "1", "--listen", ""], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=patience(60))
     assert p.returncode == 0, p.stderr[-2000:]
-    (row,) = _rows(tmp_path / "out")
+    (row,) = catalog_rows(tmp_path / "out")
     for key in ("radiance_path", "preview_path"):
         path = Path(row[key])
         assert path.is_absolute() and path.exists() and path.parent.parent == (tmp_path / "out").resolve()

@@ -83,15 +83,6 @@ def _events(stderr: str) -> list[dict]:
     return out
 
 
-def _rows(out: Path) -> list[dict]:
-    db = sqlite3.connect(f"file:{out / 'catalog.sqlite'}?mode=ro", uri=True)
-    db.row_factory = sqlite3.Row
-    try:
-        return [dict(r) for r in db.execute("SELECT * FROM brackets ORDER BY id")]
-    finally:
-        db.close()
-
-
 # -- 1. the re-open backoff; dead stages ------------------------------------------------------------
 
 def test_reopen_backoff_is_capped_after_any_number_of_attempts(tmp_path):
@@ -142,7 +133,7 @@ def test_camera_back_after_more_than_1024_failed_reopens(tmp_path):
                    "[log]\nlevel = \"error\"\n")  # 1100 open failures are warnings: not printed
     p = _cli(tmp_path, prelude, "--camera", SMALL, "--frames", "3", "--brackets", "2", "--config", str(cfg))
     assert p.returncode == 0, p.stderr[-2000:]
-    assert sum(r["status"] == "written" for r in _rows(tmp_path / "out")) == 2
+    assert sum(r["status"] == "written" for r in catalog_rows(tmp_path / "out")) == 2
 
 
 def test_a_dead_capture_stage_exits_1_for_the_supervisor(tmp_path):
@@ -165,7 +156,7 @@ def test_a_dead_capture_stage_exits_1_for_the_supervisor(tmp_path):
     assert "RuntimeError" in died[0]["traceback"]
     assert events[-1]["event"] == "exit_failure" and "stage capture died" in events[-1]["msg"]
     # the bracket captured before the bug went through align/merge/write: downstream queues were closed
-    assert sum(r["status"] == "written" for r in _rows(tmp_path / "out")) == 1
+    assert sum(r["status"] == "written" for r in catalog_rows(tmp_path / "out")) == 1
 
 
 def test_a_dead_downstream_stage_exits_1(tmp_path):
@@ -200,7 +191,7 @@ def test_an_oserror_finishing_a_failed_bracket_does_not_stop_capture(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     events = _events(p.stderr)
     assert any(e.get("event") == "source_done_failed" for e in events)
-    rows = _rows(tmp_path / "out")
+    rows = catalog_rows(tmp_path / "out")
     assert sum(r["status"] == "written" for r in rows) == 2
     assert any(r["reason"] == "camera_bad_frame" for r in rows)
 
@@ -223,7 +214,7 @@ def test_unexpected_exception_taking_a_bracket_is_a_camera_error(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     events = _events(p.stderr)
     assert any(e.get("event") == "capture_failed" and "driver bug" in e["msg"] for e in events)
-    rows = _rows(tmp_path / "out")
+    rows = catalog_rows(tmp_path / "out")
     assert [r["status"] for r in rows].count("written") == 2
     assert any(r["reason"] == "camera_other" for r in rows)
 
@@ -415,7 +406,7 @@ def test_a_closed_stdout_does_not_turn_written_brackets_into_discards(tmp_path):
     assert "Traceback" not in err
     events = _events(err)
     assert sum(e.get("event") == "stdout_unavailable" for e in events) == 1
-    rows = _rows(out)
+    rows = catalog_rows(out)
     assert [r["status"] for r in rows] == ["written"] * 3
     summary = next(e for e in events if e.get("event") == "stopped")
     assert summary["written"] == 3 and summary["discarded"] == 0
