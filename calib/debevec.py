@@ -106,6 +106,10 @@ def _validate_times(times_s: Sequence[float] | NDArray[np.floating], n_frames: i
     return t
 
 
+#: Row-pair entries of the normal equations' outer products summed at a time (:func:`solve_debevec_channel`).
+_OUTER_ENTRIES = 1 << 18
+
+
 def solve_debevec_channel(
     codes: NDArray[np.uint8],
     log_times: NDArray[np.float64],
@@ -152,17 +156,21 @@ def solve_debevec_channel(
     zc = np.arange(1, N_CODES - 1)
     band = zc[:, None] + np.array([-1, 0, 1])[None, :]
     stencil = np.array([1.0, -2.0, 1.0])
-    pair = np.concatenate((
-        flat * (N_CODES + 1),
-        (z[:, :, None] * N_CODES + z[:, None, :]).ravel(),
-        (band[:, :, None] * N_CODES + band[:, None, :]).ravel(),
-    ))
+    pair = np.concatenate((flat * (N_CODES + 1), (band[:, :, None] * N_CODES + band[:, None, :]).ravel()))
     value = np.concatenate((
         w2.ravel(),
-        -(w2[:, :, None] * w2[:, None, :] / d[:, None, None]).ravel(),
         ((lam * weights[zc])[:, None, None] ** 2 * (stencil[:, None] * stencil[None, :])[None]).ravel(),
     ))
-    schur = np.bincount(pair, weights=value, minlength=N_CODES * N_CODES).reshape(N_CODES, N_CODES)
+    schur = np.bincount(pair, weights=value, minlength=N_CODES * N_CODES)
+    # The outer products, a P x P block per row, in chunks of rows: all at once they would take
+    # N P^2 entries, and N grows with P (a pair's rows), so memory would grow as P^3.
+    chunk = max(1, _OUTER_ENTRIES // (p * p))
+    for s in range(0, n, chunk):
+        zs, ws, ds = z[s:s + chunk], w2[s:s + chunk], d[s:s + chunk]
+        schur -= np.bincount((zs[:, :, None] * N_CODES + zs[:, None, :]).ravel(),
+                             weights=(ws[:, :, None] * ws[:, None, :] / ds[:, None, None]).ravel(),
+                             minlength=N_CODES * N_CODES)
+    schur = schur.reshape(N_CODES, N_CODES)
     keep = np.r_[0:NORM_CODE, NORM_CODE + 1 : N_CODES]  # g(128) = 0: drop its row and column
     # Solved as a sparse system (codes couple only where one scene point hits both) without
     # LAPACK: a threaded BLAS solve leaves its threads spinning after it returns, which slows the

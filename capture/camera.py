@@ -9,6 +9,13 @@ Exposure times follow the photographic convention: cameras *report* marked
 the power-of-two time behind the marking (1/64 s, see
 :func:`capture.shutter.true_time_for_nominal`).  :class:`FrameMeta` keeps
 both; radiometric code must use :attr:`FrameMeta.exposure_s`.
+
+A frame's time is known up to three ways: the time commanded (``nominal_exposure_s``), the time the
+camera's own exposure property reports once set (``property_exposure_s``: PTP ExposureTime 0x500D read
+back with GetDevicePropValue, V4L2 ``exposure_time_absolute`` read back with VIDIOC_G_CTRL) and the time
+the frame's metadata reports (``true_exposure_s``: EXIF ExposureTime, CIPA DC-008 tag 0x829A). The merge
+uses the most direct one known (:attr:`FrameMeta.exposure_source`); :mod:`capture.daemon.readback`
+checks that they agree.
 """
 
 from __future__ import annotations
@@ -95,12 +102,23 @@ class FrameMeta:
     sequence: int
     bit_depth: int
     jpeg: bool = False  # decoded from a JPEG (a recovered curve then samples per exposure pair)
+    property_exposure_s: float | None = None  # the camera's exposure property read back (module docstring)
+
+    @property
+    def exposure_source(self) -> str:
+        """Which report :attr:`exposure_s` is: ``exif`` (the frame's metadata), ``property`` (the camera's
+        exposure property read back) or ``commanded`` (neither known)."""
+        if self.true_exposure_s is not None:
+            return "exif"
+        return "property" if self.property_exposure_s is not None else "commanded"
 
     @property
     def exposure_s(self) -> float:
-        """The physical exposure time when known, else the nominal one."""
+        """The physical exposure time: the frame's metadata, else the camera's property, else the nominal one."""
         if self.true_exposure_s is not None:
             return float(self.true_exposure_s)
+        if self.property_exposure_s is not None:
+            return float(self.property_exposure_s)
         return float(self.nominal_exposure_s)
 
 

@@ -54,6 +54,7 @@ def bracket_attributes(
     frames: Sequence[str] | None = None,
     captured_at: str | None = None,
     exposure_times_nominal_s: Sequence[float] | None = None,
+    exposure_times_metadata_source: Sequence[str] | None = None,
 ) -> tuple[dict[str, str], dict[str, object] | None]:
     """(``hdrcap:`` attributes, OpenEXR standard attributes) of one merged bracket (see the module docstring)."""
     cal = result.calibration
@@ -68,6 +69,8 @@ def bracket_attributes(
     meta["exposure_times_metadata_s"] = times_text(result.exposure_times_metadata_s)
     if exposure_times_nominal_s is not None:
         meta["exposure_times_nominal_s"] = times_text(exposure_times_nominal_s)
+    if exposure_times_metadata_source is not None:  # per frame: exif, property or commanded (capture.camera)
+        meta["exposure_times_metadata_source"] = ",".join(exposure_times_metadata_source)
     meta["exposure_source"] = result.exposure_source
     meta["curve"] = curve
     meta["weighting"] = result.weighting or result.weighting_requested or ""

@@ -73,6 +73,7 @@ class BracketResult:
 
     def attributes(self, camera: str, curve: str | None = None, frames: Sequence[str] | None = None,
                    captured_at: str | None = None, exposure_times_nominal_s: Sequence[float] | None = None,
+                   exposure_times_metadata_source: Sequence[str] | None = None,
                    ) -> tuple[dict[str, str], dict[str, object] | None]:
         """The file's attributes: (``hdrcap:`` attributes, OpenEXR standard attributes), docs/file-schema.md.
 
@@ -80,7 +81,8 @@ class BracketResult:
         ``store:PATH#ID``, else :attr:`curve_source`); ``frames``: the input files' names;
         ``captured_at``: ISO 8601 UTC; ``exposure_times_nominal_s``: the camera's nominal shutter speeds.
         """
-        return bracket_attributes(self, camera, curve, frames, captured_at, exposure_times_nominal_s)
+        return bracket_attributes(self, camera, curve, frames, captured_at, exposure_times_nominal_s,
+                                  exposure_times_metadata_source)
 
 
 @dataclass

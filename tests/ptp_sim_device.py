@@ -33,7 +33,11 @@ empty RAM.
 object download), ``malformed`` (a response container with a broken length),
 ``wrong_length`` (a data phase whose bytes disagree with its announced
 length), ``stall`` (USB: halt the bulk-IN endpoint once), ``stuck_session``
-(OpenSession answers InvalidTransactionID until a device reset).
+(OpenSession answers InvalidTransactionID until a device reset). Two factors
+(1 = honest) make the camera misreport its exposure: ``property_factor``
+scales the ExposureTime value GetDevicePropValue returns (a body whose
+property says something else than it was set to), ``exif_factor`` the EXIF
+ExposureTime written into each picture (a firmware that writes the tag wrong).
 
 Transports (:class:`ptp_sim_transports.SimPTPIPServer` over PTP/IP,
 :class:`ptp_sim_transports.FakeUSBDevice` for USB) carry its transactions.
@@ -99,6 +103,8 @@ class Misbehaviour:
     wrong_length: int = 0
     stall: int = 0
     stuck_session: int = 0
+    property_factor: float = 1.0
+    exif_factor: float = 1.0
 
 
 class SimResponder:
@@ -181,7 +187,7 @@ class SimResponder:
         self.sim.set_exposure(marked)
         frame = self.sim.capture()
         t_true = true_time_for_nominal(marked)
-        data = jpeg_with_exif(frame.pixels, t_true, iso, self.fnumber / 100, "hdrcap", "SimPTP", self.serial)
+        data = jpeg_with_exif(frame.pixels, t_true * self.mis.exif_factor, iso, self.fnumber / 100, "hdrcap", "SimPTP", self.serial)
         self.captured.append((marked, t_true))
         handle = self._store(C.OFC_EXIF_JPEG, "JPG", data, frame, 24)
         if self.raw_sim is None or self.raw_writer is None:
@@ -249,7 +255,10 @@ class SimResponder:
             return (OK, (), d.pack()) if d else (C.RC_DevicePropNotSupported, (), None)
         if op == C.OC_GetDevicePropValue:
             d = self.prop_desc(p[0] if p else 0)
-            return (OK, (), pack_value(d.datatype, d.current)) if d else (C.RC_DevicePropNotSupported, (), None)
+            if d is None:
+                return C.RC_DevicePropNotSupported, (), None
+            value = int(round(d.current * self.mis.property_factor)) if d.code == C.DPC_ExposureTime else d.current
+            return OK, (), pack_value(d.datatype, value)
         if op == C.OC_SetDevicePropValue:
             d = self.prop_desc(p[0] if p else 0)
             if d is None:

@@ -87,4 +87,5 @@ def test_merge_and_daemon_write_one_schema(sim_bracket, tmp_path):
     assert [float(t) for t in merged["exposure_times_metadata_s"].split(",")] == pytest.approx(br.times_s, rel=1e-12)
     assert merged["frames"] == "f0.png,f1.png,f2.png" and "captured_at" in daemon
     assert len(daemon["exposure_times_nominal_s"].split(",")) == 3
+    assert daemon["exposure_times_metadata_source"] == "exif,exif,exif"  # the sim's frames report their time
     assert not {"nominal_exposure_times_s"} & (set(merged) | set(daemon))

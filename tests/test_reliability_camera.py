@@ -23,7 +23,14 @@ from capture.frames import FrameReadError, read_frame
 from capture.cameras.ptp.camera import decode_image
 from capture.cameras.ptp.errors import PTPError
 from capture.cameras.ptp.ip import PKT, PTPIPTransport, read_packet
+from capture.cameras import open_camera
+from capture.cameras.v4l2 import V4L2Camera
+from capture.daemon.readback import DEFAULT_STEP_STOPS, table_step_stops
+from capture.shutter import nominal_shutter_speeds
 from daemon_harness import CAM, Daemon
+from ptp_sim_device import Misbehaviour, SimResponder
+from ptp_sim_transports import SimPTPIPServer
+from test_v4l2 import FakeCapture
 
 
 def _exif_blob(entries: list[tuple[int, int, int, bytes]]) -> bytes:
@@ -75,18 +82,95 @@ def test_exposure_time_that_is_not_a_rational_is_an_error_naming_the_tag(tmp_pat
         decode_image(bad.read_bytes(), "IMG_2.JPG")
 
 
-def _frame(commanded: float, read: float | None) -> Frame:
+def _frame(commanded: float, read: float | None, prop: float | None = None) -> Frame:
     ident = CameraIdentity("m", "c", "s")
     return Frame(np.zeros((2, 2, 3), np.uint8), FrameMeta(ident, commanded, read, None, None,
-                                                          datetime.now(timezone.utc), 0, 8))
+                                                          datetime.now(timezone.utc), 0, 8, property_exposure_s=prop))
+
+
+THIRDS = nominal_shutter_speeds(1 / 8000, 30.0)  # a third-stop table: half a step is 1/6 stop
 
 
 def test_read_back_time_is_compared_with_the_commanded_and_the_series_value():
-    assert readback_mismatch([_frame(1 / 60, 1 / 64), _frame(1 / 125, 1 / 125), _frame(1 / 4, None)]) is None
-    why = readback_mismatch([_frame(1 / 60, 1 / 64), _frame(1 / 1000, 1.0)])
+    assert readback_mismatch([_frame(1 / 60, 1 / 64), _frame(1 / 125, 1 / 125), _frame(1 / 4, None)], THIRDS) is None
+    why = readback_mismatch([_frame(1 / 60, 1 / 64), _frame(1 / 1000, 1.0)], THIRDS)
     assert why is not None and why.startswith("frame 1:")
-    for value in ("read back 1 s", "commanded 0.001 s", "series value 0.000976562 s"):
+    for value in ("EXIF 1 s", "commanded 0.001 s", "series value 0.000976562 s", "property not reported"):
         assert value in why, why
+
+
+def test_the_rule_three_reports_half_a_table_step_or_one_device_unit():
+    """Each report (property, EXIF) must lie within half the table step of the commanded marking or its series
+    value, or within one device unit of either: nearer the commanded entry than its neighbours."""
+    c, s = 1 / 60, 2.0 ** -6
+    for f in (2 ** 0.16, 2 ** -0.16):  # inside half a third-stop step of the series value
+        assert readback_mismatch([_frame(c, s * f, c)], THIRDS) is None
+    for f in (2 ** 0.27, 2 ** -0.18):  # beyond it on either side of both (1/60 is 0.09 stops above 1/64)
+        assert readback_mismatch([_frame(c, s * f, c)], THIRDS) is not None
+    assert readback_mismatch([_frame(c, s, c * 2 ** 0.18)], THIRDS) is not None  # the property alone is off
+    full = [0.5 * 2 ** -k for k in range(14)]  # a full-stop table: half a step is half a stop
+    assert readback_mismatch([_frame(1 / 64, 1 / 64 * 2 ** 0.4)], full) is None
+    # a control in whole device units: 1/8000 s is 1.25 units of 100 us; the camera holds 1 unit
+    assert readback_mismatch([_frame(1 / 8000, None, 1e-4)], THIRDS) is not None
+    assert readback_mismatch([_frame(1 / 8000, None, 1e-4)], THIRDS, quantum_s=1e-4) is None
+    why = readback_mismatch([_frame(1 / 30, 1 / 32, 1 / 15)], THIRDS, quantum_s=1e-4)
+    for value in ("commanded 0.0333333 s", "property 0.0666667 s", "EXIF 0.03125 s", "the property is 1.00 stops"):
+        assert value in why, why
+    assert table_step_stops(THIRDS) == pytest.approx(1 / 3, abs=0.02)
+    assert table_step_stops(full) == pytest.approx(1.0) and table_step_stops([1 / 60]) == DEFAULT_STEP_STOPS
+    assert readback_mismatch([_frame(1 / 60, 1 / 50)], THIRDS) is not None  # the neighbouring entry
+
+
+def _ptp_frames(**mis) -> tuple[list[Frame], str | None, list[tuple[float, float]]]:
+    resp = SimResponder(misbehave=Misbehaviour(**mis), width=64, height=48)
+    with SimPTPIPServer(resp) as srv, open_camera(srv.uri) as cam:
+        frames = []
+        for t in (1 / 250, 1 / 60, 1 / 15):
+            cam.set_exposure(t)
+            frames.append(cam.capture())
+        return frames, readback_mismatch(frames, cam.supported_exposures_s(), cam.exposure_quantum_s), resp.captured
+
+
+def test_ptp_property_is_read_back_and_compared_with_exif_and_the_command():
+    frames, why, captured = _ptp_frames()
+    assert why is None
+    for f, (marked, true) in zip(frames, captured):
+        assert f.meta.nominal_exposure_s == pytest.approx(marked, abs=1e-4)  # the table entry: 0.1 ms units
+        assert f.meta.property_exposure_s == f.meta.nominal_exposure_s  # GetDevicePropValue after the set
+        assert f.meta.true_exposure_s == pytest.approx(true, rel=1e-6) and f.meta.exposure_source == "exif"
+    frames, why, _ = _ptp_frames(property_factor=2.0)  # the body says it is set to twice the time
+    assert frames[0].meta.property_exposure_s == pytest.approx(2 * frames[0].meta.nominal_exposure_s, rel=0.1)
+    assert why is not None and why.startswith("frame 0:") and "the property is" in why
+    assert "commanded 0.004 s" in why and "property 0.008 s" in why and "EXIF 0.00390625 s" in why, why
+    _, why, _ = _ptp_frames(exif_factor=0.5)  # the firmware writes half the time into EXIF
+    assert why is not None and "the EXIF is 1.00 stops" in why and "property 0.004 s" in why, why
+
+
+def test_v4l2_control_read_back_is_the_property_and_an_ignored_control_is_refused():
+    fake: dict = {}
+    cam = V4L2Camera("/dev/video0", capture_factory=lambda d: fake.setdefault("c", FakeCapture(d)))
+    frames = []
+    for t in (1 / 250, 1 / 60, 1 / 15):
+        cam.set_exposure(t)
+        frames.append(cam.capture())
+    assert [f.meta.exposure_source for f in frames] == ["property"] * 3
+    assert readback_mismatch(frames, cam.supported_exposures_s(), cam.exposure_quantum_s) is None  # rounded to 3 units
+    fake["c"].set = lambda prop, value: True  # a driver that accepts the control and ignores it
+    cam.set_exposure(1 / 4)
+    why = readback_mismatch([cam.capture()], cam.supported_exposures_s(), cam.exposure_quantum_s)
+    assert why is not None and "commanded 0.25 s" in why and "property 0.0666" in why and "EXIF not reported" in why
+
+
+def test_sim_camera_reports_its_own_property_and_can_misreport_it():
+    with open_camera("sim://?scene=flat&width=32&height=24") as cam:
+        cam.set_exposure(1 / 60)
+        m = cam.capture().meta
+        assert m.property_exposure_s == m.true_exposure_s == 2.0 ** -6
+    with open_camera("sim://?scene=flat&width=32&height=24&misreport_property=2") as cam:
+        cam.set_exposure(1 / 60)
+        f = cam.capture()
+        why = readback_mismatch([f], cam.supported_exposures_s())
+        assert f.meta.true_exposure_s == 2.0 ** -6 and why is not None and "the property is 0.91 stops" in why
 
 
 def test_a_streak_of_identical_failures_stops_and_others_do_not():

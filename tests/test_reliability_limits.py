@@ -150,3 +150,46 @@ def test_header_size_never_raises_on_garbage(data):
     for prefix in (b"", b"\xff\xd8", b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*"):
         got = header_size(prefix + data)
         assert got is None or (len(got) == 2 and all(isinstance(v, int) and v >= 0 for v in got))
+
+
+def _bracket_pngs(tmp: Path, n: int, w: int, h: int) -> tuple[list[Path], list[str]]:
+    """``n`` 8-bit frames of one smooth scene (four decades of radiance), a third of a stop apart, and their
+    times: a bracket every stage takes (alignment, curve recovery, the exposure check, the noise fit)."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    radiance = 10 ** (-1 + 4 * xx / w) * (1 + 0.3 * np.sin(yy / 7.0))
+    rng = np.random.default_rng(0)
+    paths, times = [], []
+    for i in range(n):
+        t = 2.0 ** (-i / 3)
+        code = np.clip((radiance * t / 10) ** (1 / 2.2), 0, 1)[..., None].repeat(3, 2) * 255
+        p = tmp / f"b{n}_{i:02d}.png"
+        cv2.imwrite(str(p), np.clip(np.rint(code + rng.normal(0, 1, code.shape)), 0, 255).astype(np.uint8))
+        paths.append(p)
+        times.append(repr(t))
+    return paths, times
+
+
+def test_merge_peak_memory_grows_with_the_frames_bytes_not_faster(tmp_path):
+    """Peak RSS (the child's VmHWM) of ``hdrcap merge`` with 32 frames against 4 frames of the same size.
+
+    What may grow with the frame count: the decoded frames themselves (28 more, 1 x their bytes), one float32
+    frame-sized buffer (4 x a frame's bytes), and the curve fit's sample system, which depends on the frame
+    count but not on the frame size: per channel about 6 arrays of N x P float64 (P frames, N = 512 bracket
+    rows + 512 per pair of neighbouring exposures). Anything kept per frame beyond its bytes (a float copy
+    of each frame: 4 x; the fit's N x P x P outer products: 50 MB per channel at 32 frames) breaks the bound.
+    """
+    w, h = 640, 480
+    frame_bytes = w * h * 3
+    small, t_small = _bracket_pngs(tmp_path, 4, w, h)
+    large, t_large = _bracket_pngs(tmp_path, 32, w, h)
+    rss = tmp_path / "rss"
+    warm = _cli("merge", *small[:2], "--times", *t_small[:2], "-o", tmp_path / "w.exr")  # the kernel cache
+    assert warm[0] == 0, warm[1]
+    peaks = {}
+    for n, paths, times in ((4, small, t_small), (32, large, t_large)):
+        code, err, peaks[n] = _cli("merge", *paths, "--times", *times, "-o", tmp_path / f"o{n}.exr", rss_file=rss)
+        assert code == 0, err
+    fit_bytes = 6 * (512 + 31 * 512) * 32 * 8
+    allowed = (28 * frame_bytes + 4 * frame_bytes + fit_bytes) / 2**20
+    k = allowed / (28 * frame_bytes / 2**20)
+    assert peaks[32] - peaks[4] <= allowed, (peaks, f"allowed {allowed:.0f} MB = {k:.2f} x the 28 frames' bytes")

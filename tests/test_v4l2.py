@@ -57,7 +57,9 @@ def test_manual_mode_stale_frames_discarded_and_actual_exposure_read_back():
     assert cap.props[cv2.CAP_PROP_EXPOSURE] == pytest.approx(100.0)  # 1/100 s in 100 µs units
     frame = cam.capture()
     assert frame.pixels[0, 0, 0] == 99  # exposed at the new setting: the stale frames were dropped
-    assert frame.meta.true_exposure_s == pytest.approx(99e-4)  # the camera rounded; read back
+    assert frame.meta.property_exposure_s == pytest.approx(99e-4)  # the camera rounded; read back
+    assert frame.meta.true_exposure_s is None and frame.meta.exposure_source == "property"
+    assert frame.meta.exposure_s == pytest.approx(99e-4)  # what the merge uses
     assert frame.meta.nominal_exposure_s == pytest.approx(1 / 100)
     cam.close()
     assert cap.released

@@ -83,6 +83,11 @@ class CameraSource:
     def supported_exposures_s(self) -> list[float]:
         return self.camera.supported_exposures_s()
 
+    @property
+    def exposure_quantum_s(self) -> float:
+        """The device unit of the camera's exposure property (the rounding it may add), 0 where none."""
+        return float(getattr(self.camera, "exposure_quantum_s", 0.0))
+
     def take(self, plan: list[float], stop: threading.Event, frames: list[Frame]) -> Taken:
         for t in plan:
             if stop.is_set():
@@ -139,7 +144,9 @@ class FolderBracketSource:
             raise BadFrame(f"folder bracket {', '.join(p.name for p in g.paths)}: {exc}") from None
         for f, t in zip(files, g.times_s):
             depth = 8 if f.pixels.dtype == np.uint8 else 16
-            meta = FrameMeta(self.identity, float(t), None, f.iso, f.f_number, when, self._seq, depth, jpeg=f.jpeg)
+            # the file's own metadata time, as nominal (nothing was commanded) and as the frame's report
+            meta = FrameMeta(self.identity, float(t), float(t), f.iso, f.f_number, when, self._seq, depth,
+                             jpeg=f.jpeg)
             self._seq += 1
             frames.append(Frame(f.pixels, meta))
         return Taken([float(t) for t in g.times_s], list(frames), g)

@@ -5,9 +5,13 @@ through by OpenCV's V4L2 backend), then ``CAP_PROP_EXPOSURE`` in the backend's
 unit, V4L2 ``exposure_absolute`` = 100 µs (``units_s=0.0001``; the research
 notes' units table, C.3).  After each change the driver's queued buffers still
 hold frames exposed the old way, so ``discard`` frames (default 4, the usual
-V4L2 queue depth) are grabbed and dropped; the value is then read back and the
-frame's true exposure is the read-back value (UVC cameras round or ignore
-requests).  The supported speeds are the marked third stops between ``min``
+V4L2 queue depth) are grabbed and dropped; the control is then read back
+(OpenCV's ``CAP_PROP_EXPOSURE`` get: VIDIOC_G_CTRL of
+``V4L2_CID_EXPOSURE_ABSOLUTE``, ``exposure_time_absolute``) and is the frame's
+``property_exposure_s`` — the time the merge uses, as UVC cameras round or
+ignore requests; a V4L2 frame carries no EXIF. The control is a whole number
+of ``units``: :attr:`V4L2Camera.exposure_quantum_s` is the rounding that
+allows (:mod:`capture.daemon.readback`).  The supported speeds are the marked third stops between ``min``
 and ``max`` seconds (URI options; OpenCV does not expose the control's range).
 
 URI: ``v4l2:///dev/video0?min=0.0001&max=0.5&discard=4&units=0.0001&width=&height=``.
@@ -55,6 +59,7 @@ class V4L2Camera(CameraBase):
         if not self.cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_MANUAL):
             raise CameraError(f"{self.uri}: the camera refuses manual exposure mode")
         self.units_s, self.discard = float(units_s), int(discard)
+        self.exposure_quantum_s = self.units_s
         self._supported = nominal_shutter_speeds(max(min_s, 1 / 8000), min(max_s, 30.0))
         if not self._supported:
             raise CameraError(f"{self.uri}: no marked shutter speed between {min_s} and {max_s} s")
@@ -101,8 +106,8 @@ class V4L2Camera(CameraBase):
         seq = self._sequence
         self._sequence += 1
         mjpeg = int(self.cap.get(cv2.CAP_PROP_FOURCC)) == cv2.VideoWriter_fourcc(*"MJPG")  # the stream's coding
-        meta = FrameMeta(self.identity, self._nominal, self._actual, None, None, datetime.now(timezone.utc), seq, 8,
-                         jpeg=mjpeg)
+        meta = FrameMeta(self.identity, self._nominal, None, None, None, datetime.now(timezone.utc), seq, 8,
+                         jpeg=mjpeg, property_exposure_s=self._actual)
         return Frame(rgb, meta)
 
     def close(self) -> None:

@@ -90,7 +90,9 @@ class CaptureStage:
                                f"{f.meta.bit_depth}-bit, expected {ref[0][1]}x{ref[0][0]} {ref[1]} {ref[2]}-bit "
                                "(truncated or damaged)")
         self._frame_shape = ref
-        mismatch = readback_mismatch(frames) if self.camera is not None and self.camera.commands_exposure else None
+        cam = self.camera
+        mismatch = readback_mismatch(frames, cam.supported_exposures_s(), getattr(cam, "exposure_quantum_s", 0.0)) \
+            if cam is not None and cam.commands_exposure else None
         if mismatch:
             raise BadFrame(mismatch)
 

@@ -94,7 +94,8 @@ class DiskStage:
             meta, exr_attributes = job.result.attributes(
                 f"{self.identity.make} {self.identity.model} {self.identity.serial}",
                 captured_at=job.captured_at.isoformat(),
-                exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames])
+                exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames],
+                exposure_times_metadata_source=[f.meta.exposure_source for f in job.frames])
             check_write(paths.radiance)
             check_write(paths.preview)
             # the preview's JPEG is encoded while the radiance map is; both renamed into place together

@@ -27,7 +27,11 @@ shot's files.
 
 The exposure the frame really had is read back from its EXIF ExposureTime
 (cameras silently round the commanded value); ``FrameMeta.nominal_exposure_s``
-is the value the camera's property reported.
+is the table entry commanded, and ``FrameMeta.property_exposure_s`` the
+camera's own ExposureTime read back with GetDevicePropValue once set (EOS:
+the ShutterSpeed its event data reports), so that the three can be compared
+(:mod:`capture.daemon.readback`; the property is in :data:`EXPOSURE_QUANTUM_S`
+units).
 
 Recovery (documented): a lost connection, a timeout, a malformed
 container or SessionNotOpen (the camera dropped the session, e.g. after the
@@ -65,12 +69,14 @@ from .session import Event, PTPSession, Transport
 
 log = logging.getLogger("hdrcap.ptp")
 
-__all__ = ["PTPCamera", "decode_image", "CHUNK"]
+__all__ = ["PTPCamera", "decode_image", "CHUNK", "EXPOSURE_QUANTUM_S"]
 
 CHUNK = 1 << 20  # 1 MiB partial-object reads ("the EOS R does not like 5MB", library.c L4600-4623)
 MAX_OBJECT = 1 << 30
 _SPECIAL_TIMES = (0, 0xFFFFFFFF, 0xFFFFFFFD)
 _RECOVERABLE = (PTPDisconnected, PTPTimeout, PTPProtocolError)
+#: The device unit of ExposureTime (0x500D): 0.1 ms (ISO 15740 §13.5.3; libgphoto2 ptp.h).
+EXPOSURE_QUANTUM_S = C.EXPOSURE_TIME_UNIT_S
 
 
 def _recoverable(exc: PTPError) -> bool:
@@ -152,6 +158,8 @@ class PTPCamera(CameraBase):
         self.recoveries = 0
         self.deleted: list[int] = []
         self._code: int | None = None
+        self._property_s: float | None = None
+        self.exposure_quantum_s = EXPOSURE_QUANTUM_S
         self._open_session()
 
     # -- session set-up ---------------------------------------------------------
@@ -199,6 +207,11 @@ class PTPCamera(CameraBase):
             self._recover(exc)
             self.driver.set_code(code)
         self._code, self._nominal = code, t
+        try:
+            self._property_s = self.driver.exposure_property_s()
+        except PTPResponseError as exc:  # a camera that cannot read the property back: nothing to compare
+            log.info("%s: ExposureTime not read back: %s", self.uri, exc)
+            self._property_s = None
         return t
 
     def capture(self) -> Frame:
@@ -230,7 +243,7 @@ class PTPCamera(CameraBase):
             true_exposure_s=exif.get("exposure"),  # type: ignore[arg-type]
             iso=exif.get("iso"), f_number=exif.get("fnumber"),  # type: ignore[arg-type]
             captured_at=datetime.now(timezone.utc), sequence=seq, bit_depth=bits,
-            jpeg=bytes(data[:2]) == b"\xff\xd8",
+            jpeg=bytes(data[:2]) == b"\xff\xd8", property_exposure_s=self._property_s,
         )
         return Frame(pixels=pixels, meta=meta)
 
@@ -290,6 +303,11 @@ class GenericDriver:
 
     def set_code(self, code: int) -> None:
         self.s.set_prop_value(C.DPC_ExposureTime, self.desc.datatype, code)
+
+    def exposure_property_s(self) -> float | None:
+        """ExposureTime as the camera reports it now (GetDevicePropValue), seconds; None for Bulb/Time."""
+        v = self.s.get_prop_value(C.DPC_ExposureTime, self.desc.datatype)
+        return v * C.EXPOSURE_TIME_UNIT_S if isinstance(v, int) and v not in _SPECIAL_TIMES else None
 
     def _file_added(self, ev: Event) -> tuple[int, ObjectInfo] | None:
         """``(handle, ObjectInfo)`` when ``ev`` is ObjectAdded for a file; None otherwise (an Association is a

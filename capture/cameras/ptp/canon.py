@@ -218,6 +218,11 @@ class EOSDriver:
         self.last_io = time.monotonic()
         self.poll()  # lets the camera's cached values update (libgphoto2 does the same)
 
+    def exposure_property_s(self) -> float | None:
+        """ShutterSpeed as the camera's event data last reported it, seconds; None when unknown, Bulb or Auto."""
+        code = self.props.get(C.EOS_DPC_ShutterSpeed)
+        return shutter_code_to_s(code) if code is not None and code not in _BULB_OR_AUTO else None
+
     def trigger(self, timeout_s: float) -> int:
         """Release, collect the shot's RequestObjectTransfers (module docstring), return the preferred handle."""
         self._release_stragglers()

@@ -42,7 +42,9 @@ capture takes S extra seconds (a slow camera); ``timeout_every=N`` — every
 N-th capture raises :class:`~capture.camera.CameraTimeout` (the device stays
 usable, as a camera that missed one trigger); ``misreport=F`` — each frame's
 metadata reports F times the exposure it really had (a camera whose EXIF
-ExposureTime is wrong; the pixels are right).
+ExposureTime is wrong; the pixels are right); ``misreport_property=F`` — the
+camera's own exposure property (``FrameMeta.property_exposure_s``, the time
+it says it set; else the true time) reports F times it.
 
 Speed (soak runs): ``cache=1`` renders each marked exposure once and returns
 copies of those pixels afterwards (fresh metadata, the sequence still
@@ -190,6 +192,7 @@ class SimCamera(CameraBase):
         delay: float = 0.0,
         timeout_every: int = 0,
         misreport: float = 1.0,
+        misreport_property: float = 1.0,
         cache: bool = False,
         vignette: float = 0.0,
         vignette_cx: float = 0.5,
@@ -224,9 +227,10 @@ class SimCamera(CameraBase):
             raise CameraError(f"sim camera: delay must be 0..60 s, got {delay!r}")
         self.fail_every, self.truncate_every, self.delay = int(fail_every), int(truncate_every), float(delay)
         self.timeout_every, self.cache = int(timeout_every), bool(cache)
-        if not (math.isfinite(misreport) and misreport > 0):
-            raise CameraError(f"sim camera: misreport must be a positive factor, got {misreport!r}")
-        self.misreport = float(misreport)
+        for name, v in (("misreport", misreport), ("misreport_property", misreport_property)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise CameraError(f"sim camera: {name} must be a positive factor, got {v!r}")
+        self.misreport, self.misreport_property = float(misreport), float(misreport_property)
         self._cached: dict[float, tuple[np.ndarray, int]] = {}
         for name, v, hi in (("vignette", vignette, 0.95), ("vignette_cx", vignette_cx, 1.0), ("vignette_cy", vignette_cy, 1.0)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= hi:
@@ -308,7 +312,7 @@ class SimCamera(CameraBase):
             "scene": str, "seed": int, "curve": str, "width": int, "height": int, "shake": int,
             "mover": parse_bool, "raw": int, "full_well": float, "read_noise": float, "iso": float, "scale": float,
             "fail_every": int, "truncate_every": int, "delay": float, "timeout_every": int, "cache": parse_bool,
-            "misreport": float, "vignette": float, "vignette_cx": float, "vignette_cy": float,
+            "misreport": float, "misreport_property": float, "vignette": float, "vignette_cx": float, "vignette_cy": float,
         }
         options = parse_options(parts.query, uri, converters)
         kwargs = {("raw_bits" if k == "raw" else k): v for k, v in options.items()}
@@ -373,7 +377,7 @@ class SimCamera(CameraBase):
         meta = FrameMeta(
             camera=self.identity, nominal_exposure_s=float(self._nominal), true_exposure_s=t_true * self.misreport,
             iso=float(self.sensor.iso), f_number=None, captured_at=datetime.now(timezone.utc),
-            sequence=seq, bit_depth=bits,
+            sequence=seq, bit_depth=bits, property_exposure_s=t_true * self.misreport_property,
         )
         return Frame(pixels=pixels, meta=meta)
 
