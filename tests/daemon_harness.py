@@ -141,6 +141,14 @@ class Daemon:
         except urllib.error.HTTPError as exc:
             return exc.code, exc.read()
 
+    def healthz(self) -> tuple[int, str, int]:
+        """``/healthz``: (status, body, the number of the latest write it judged: ``X-Hdrcap-Writes``)."""
+        try:
+            with urllib.request.urlopen(self.url + "/healthz", timeout=patience(5.0)) as r:
+                return r.status, r.read().decode(), int(r.headers["X-Hdrcap-Writes"])
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read().decode(), int(exc.headers["X-Hdrcap-Writes"])
+
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 8.0) -> tuple[int, float]:
         """Signal the daemon; its exit status (all its log lines read) and the seconds it took — the latter
         for messages only: a test asserts what the daemon did (events, rows), never how long it took."""

@@ -187,3 +187,56 @@ def test_failed_writes_of_any_kind_reach_health(tmp_path):
     s = _summary(d)
     assert len(catalog_rows(d.out)) == s["written"] + s["discarded"] + s["dropped"]
     assert not any(e.get("event") == "capture_paused" for e in d.events)
+
+
+def write_outcomes(d: Daemon) -> int:
+    """Write outcomes the daemon has logged so far: brackets written, or discarded because a write failed."""
+    return sum(1 for e in d.events if e.get("event") == "bracket_written"
+               or (e.get("event") == "bracket_discarded" and e.get("reason") in ("write_failed", "disk_full")))
+
+
+def failing_after(events: list[dict], write: int) -> bool:
+    """The documented rule, from the log alone: failing after write number ``write`` iff the latest verdict
+    change at or before it is ``writes_failing``."""
+    state = False
+    for e in events:
+        if e.get("event") in ("writes_failing", "writes_recovered") and e["write"] <= write:
+            state = e["event"] == "writes_failing"
+    return state
+
+
+@pytest.mark.daemon
+def test_healthz_is_503_exactly_while_the_latest_write_failed(tmp_path):
+    """Every answer is checked against the write it judged (its ``X-Hdrcap-Writes`` number) and the verdict
+    changes the log recorded: no sampling, no timing. The writes fail for real (a file where the dated folder
+    goes), then succeed again."""
+    d = Daemon(tmp_path, "--camera", CAM, "--frames", "3", config=CONFIG)
+    polls: list[tuple[int, str, int]] = []
+
+    def poll_through(k: int, what: str, pred=lambda d: True) -> None:
+        """Poll /healthz after each of the next ``k`` write outcomes in the log (until ``pred`` too)."""
+        for _ in range(k):
+            seen = write_outcomes(d)
+            d.wait_for(lambda d: write_outcomes(d) > seen and pred(d), timeout=60, what=what)
+            polls.append(d.healthz())
+
+    poll_through(2, "brackets written")
+    today = datetime.now(timezone.utc).date()
+    blocked = [d.out / str(day) for day in (today, today + timedelta(days=1))]
+    for folder in blocked:
+        if folder.is_dir():
+            folder.rename(folder.with_name(folder.name + ".moved"))
+        folder.write_text("not a folder")
+    poll_through(3, "failed writes", lambda d: d.count("writes_failing") >= 1)
+    for folder in blocked:
+        folder.unlink()
+    poll_through(3, "writes after the folder came back", lambda d: d.count("writes_recovered") >= 1)
+    rc, _ = d.stop()
+    assert rc == 0
+    changes = [(e["event"], e["write"]) for e in d.events if e.get("event") in ("writes_failing", "writes_recovered")]
+    assert [c[0] for c in changes] == ["writes_failing", "writes_recovered"], changes
+    for code, body, write in polls:
+        failing = failing_after(d.events, write)
+        assert code == (503 if failing else 200), (code, body, write, changes)
+        assert body.startswith("writes failing: ") == failing, body
+    assert {failing_after(d.events, w) for _, _, w in polls} == {True, False}  # both states were judged

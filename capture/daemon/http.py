@@ -8,7 +8,8 @@ otherwise); when a token is set every request must carry
 * ``/healthz`` — 200 ``ok`` (or ``idle: …`` outside a schedule window);
   503 with the reason while a stage is stalled or dead, the latest write
   failed (:class:`.write_health.WriteHealth`), capture is paused (disk full) or the
-  camera is down.
+  camera is down. Header ``X-Hdrcap-Writes``: the number of the latest write the
+  answer judged (checked against the log's ``writes_failing``/``writes_recovered``).
 * ``/status`` — JSON: camera, state, last bracket, queue depths, rates,
   counters, per-stage durations, disk, calibration, active warnings.
 * ``/metrics`` — Prometheus text format (:mod:`.metrics`).
@@ -34,7 +35,7 @@ from . import dashboard
 from .config import split_listen
 from .http_server import BoundedHTTPServer, LimitedRequestHandler, send_body
 from .logs import event
-from .status import health, status_document
+from .status import health, health_and_writes, status_document
 
 if TYPE_CHECKING:
     from .pipeline import Pipeline
@@ -97,8 +98,8 @@ def _make_handler(p: "Pipeline", token: str):
                            {"WWW-Authenticate": 'Bearer realm="hdrcap"'})
                 return
             if path == "/healthz":
-                code, text = health(p)
-                self._send(code, (text + "\n").encode(), "text/plain; charset=utf-8")
+                code, text, writes = health_and_writes(p)
+                self._send(code, (text + "\n").encode(), "text/plain; charset=utf-8", {"X-Hdrcap-Writes": str(writes)})
             elif path == "/status":
                 self._send(200, json.dumps(status_document(p), default=str).encode(), "application/json")
             elif path == "/metrics":

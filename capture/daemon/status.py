@@ -12,10 +12,22 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from .pipeline import Pipeline
 
-__all__ = ["health", "status_document"]
+__all__ = ["health", "health_and_writes", "status_document"]
 
 
 def health(p: "Pipeline") -> tuple[int, str]:
+    code, text, _ = health_and_writes(p)
+    return code, text
+
+
+def health_and_writes(p: "Pipeline") -> tuple[int, str, int]:
+    """:func:`health` and the number of the latest write it judged (:class:`.write_health.WriteHealth`)."""
+    seq, failing = p.write_health.state()
+    code, text = _verdict(p, failing)
+    return code, text, seq
+
+
+def _verdict(p: "Pipeline", failing: str | None) -> tuple[int, str]:
     if p.stalled:
         return 503, "stalled: " + ", ".join(sorted(p.stalled))
     if p.died:
@@ -24,7 +36,6 @@ def health(p: "Pipeline") -> tuple[int, str]:
         return 503, "a pipeline stage has died"
     if p.streak.stuck:
         return 503, p.streak.stuck
-    failing = p.write_health.failing
     if failing:
         return 503, "writes failing: " + failing
     if p.paused.is_set():

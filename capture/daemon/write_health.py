@@ -12,6 +12,10 @@ so every write path pauses capture the same way.
 :class:`WriteHealth` keeps the outcome of the last writes: ``/healthz`` is
 503 while the most recent one failed (for any reason: a full disk, too many
 open files, a permission lost) and 200 again from the first write that works.
+Writes are numbered; ``/healthz`` sends the number of the latest one it judged
+(``X-Hdrcap-Writes``) and each change of verdict is logged once with the number
+of the write that made it (``writes_failing``, ``writes_recovered``), so the
+verdict of any answer can be checked against the log exactly, with no timing.
 
 :class:`RowBacklog` holds catalog rows that SQLite refused for lack of space
 and commits them, in order, once the disk has room again (before capture
@@ -81,23 +85,37 @@ class WriteHealth:
     def __init__(self, window: int = 8) -> None:
         self._lock = threading.Lock()
         self._last: deque[str | None] = deque(maxlen=window)
+        self._seq = 0  # writes so far: the number of the latest
 
     def ok(self) -> None:
-        with self._lock:
-            self._last.append(None)
+        self._add(None)
 
     def failed(self, reason: str) -> None:
+        self._add(reason.splitlines()[0] if reason else "write failed")
+
+    def _add(self, outcome: str | None) -> None:
+        with self._lock:  # the change is logged before any answer can carry the new number
+            was = bool(self._last) and self._last[-1] is not None
+            self._seq += 1
+            self._last.append(outcome)
+            if outcome is not None and not was:
+                event(log, logging.WARNING, "writes_failing", f"write {self._seq} failed: {outcome}",
+                      write=self._seq, error=outcome)
+            elif outcome is None and was:
+                event(log, logging.INFO, "writes_recovered", f"write {self._seq} succeeded", write=self._seq)
+
+    def state(self) -> tuple[int, str | None]:
+        """``(number of the latest write, failing)`` read together."""
         with self._lock:
-            self._last.append(reason.splitlines()[0] if reason else "write failed")
+            if not self._last or self._last[-1] is None:
+                return self._seq, None
+            bad = sum(1 for r in self._last if r is not None)
+            return self._seq, f"{bad} of the last {len(self._last)} writes failed; last: {self._last[-1]}"
 
     @property
     def failing(self) -> str | None:
         """``"k of the last n writes failed; last: <reason>"`` while the latest write failed, else None."""
-        with self._lock:
-            if not self._last or self._last[-1] is None:
-                return None
-            bad = sum(1 for r in self._last if r is not None)
-            return f"{bad} of the last {len(self._last)} writes failed; last: {self._last[-1]}"
+        return self.state()[1]
 
 
 class RowBacklog:
