@@ -12,14 +12,19 @@ where mounting is not allowed), while
   (a really full disk: ENOSPC from OpenEXR, OpenCV and SQLite);
 * HOSTILE connections stay open doing nothing, and every second a dozen more
   send 98 header lines of 65 kB without the token;
-* ``/healthz`` is polled every 0.2 s with the token (each transition is kept).
+* ``/healthz`` is polled every 0.2 s with the token (each transition is kept, and
+  each answer's ``X-Hdrcap-Writes``: the number of the write it judged).
 
 Then SIGTERM, and a report: brackets written, lost with their reason (the
 catalog's rows), health transitions, peak RSS against the RSS before the
 hostile connections (``VmHWM``/``VmRSS`` of the child), and the checks the
 issue asks for — every output has its row and vice versa, no temporary file,
 every bracket the daemon counted is in the catalog, ``/healthz`` 503 while
-writes were failing. Not part of the test suite.
+writes were failing — checked per poll against the documented rule (503
+``writes failing`` exactly when the latest verdict change the log recorded
+at or before the write the answer judged is ``writes_failing``; an answer
+that a higher-ranked reason — stalled, stopped retrying — took is counted
+apart). Not part of the test suite.
 """
 
 from __future__ import annotations
@@ -67,17 +72,20 @@ class Health:
         t0 = time.monotonic()
         while not self.stop.is_set():
             req = urllib.request.Request(self.url + "/healthz", headers={"Authorization": f"Bearer {TOKEN}"})
+            write = -1
             try:
                 with urllib.request.urlopen(req, timeout=10) as r:
-                    code, body = r.status, r.read().decode().strip()
+                    code, body, write = r.status, r.read().decode().strip(), int(r.headers["X-Hdrcap-Writes"])
             except urllib.error.HTTPError as exc:
                 code, body = exc.code, exc.read().decode().strip()
+                write = int(exc.headers.get("X-Hdrcap-Writes", -1))
             except OSError as exc:
                 code, body = 0, f"unreachable: {exc}"
-            self.samples.append((time.monotonic() - t0, code, body))
-            if code != last:
+            self.samples.append((time.monotonic() - t0, code, body, write))
+            kind = (code, body.split(":")[0])
+            if kind != last:
                 self.transitions.append((round(time.monotonic() - t0, 1), code, body[:100]))
-                last = code
+                last = kind
             self.stop.wait(0.2)
 
 
@@ -178,7 +186,7 @@ def _report(out: Path, events: list[dict], raw_lines: list[str], health: Health,
     counted = stopped.get("written", 0) + stopped.get("discarded", 0) + stopped.get("dropped", 0)
     failing = [e for e in events if e.get("event") == "bracket_discarded" and e.get("reason") in
                ("disk_full", "write_failed")]
-    disk_503 = [round(t, 1) for t, c, b in health.samples if c == 503 and b.startswith(("writes failing", "paused"))]
+    disk_503 = [round(t, 1) for t, c, b, _ in health.samples if c == 503 and b.startswith(("writes failing", "paused"))]
     print(header)
     print(f"brackets: captured {stopped.get('captured')}, written {stopped.get('written')}, "
           f"pruned {sum(1 for r in rows if r[3])}; lost by reason {dict(lost)}")
@@ -191,6 +199,38 @@ def _report(out: Path, events: list[dict], raw_lines: list[str], health: Health,
           f"({counted} counted, {len(rows)} rows); non-JSON stderr lines {len(raw_lines)}")
     print(f"write failures {len(failing)} (at {[e['ts'][11:22] for e in failing]}); /healthz 503 for the disk "
           f"(writes failing / paused) in {len(disk_503)} of {len(health.samples)} samples, at {disk_503[:10]} s")
+    _check_rule(events, health.samples)
+
+
+def _failing_after(changes: list[tuple[int, bool]], write: int) -> bool:
+    state = False
+    for w, failing in changes:
+        if w <= write:
+            state = failing
+    return state
+
+
+def _check_rule(events: list[dict], samples: list[tuple[float, int, str, int]]) -> None:
+    """Every poll's verdict against the write outcomes the log recorded up to the write it judged."""
+    changes = [(e["write"], e["event"] == "writes_failing") for e in events
+               if e.get("event") in ("writes_failing", "writes_recovered")]
+    outranked = ("stalled", "a pipeline stage", "stopped retrying")
+    agree, masked, wrong = 0, 0, []
+    for t, code, body, write in samples:
+        if write < 0:
+            continue
+        expected = _failing_after(changes, write)
+        said = code == 503 and body.startswith("writes failing")
+        if said == expected:
+            agree += 1
+        elif expected and code == 503 and body.startswith(outranked):
+            masked += 1
+        else:
+            wrong.append((round(t, 1), code, body[:60], write, expected))
+    print(f"health rule (503 'writes failing' exactly while the latest write failed): {agree} polls agree, "
+          f"{masked} outranked by a higher reason, {len(wrong)} disagree {wrong[:5]}; "
+          f"{len(changes)} verdict changes in the log ({sum(f for _, f in changes)} to failing), "
+          f"{max((w for *_, w in samples), default=0)} writes judged")
 
 
 def main() -> int:
