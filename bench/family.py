@@ -15,9 +15,13 @@ cases (no single global response) are reported in their own rows and are not par
 Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pairs on the MTB offsets),
 ``default`` (what ``hdrcap merge`` recovers for the bracket, and ``hdrcap calibrate --from``'s Robertson),
 ``before/...`` (the rule these defaults replaced: whole-bracket histograms for lossless frames, pairs with
-smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), OpenCV's Debevec and Robertson.
+smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), ``code
+oracle`` (:func:`code_oracle`: from the ground truth, the median exposure behind each recorded code: how far the
+bracket's codes themselves stand from the true curve), OpenCV's Debevec and Robertson. The worst-case list
+splits each curve error into its toe (codes 10..40), mid codes and shoulder (215..245).
 
     .venv/bin/python bench/family.py [--half A|B] [--cases 0,3,9] [--pipelines debevec/bracket,...] [--csv F]
+                                     [--curves-only]
 """
 
 from __future__ import annotations
@@ -45,7 +49,38 @@ from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 MERGE_LO = 20
 
 PIPELINES = ("default/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
-             "robertson/pairs", "mitsunaga-nayar", "true curve", "opencv/debevec", "opencv/robertson")
+             "robertson/pairs", "mitsunaga-nayar", "true curve", "code oracle", "opencv/debevec", "opencv/robertson")
+
+#: Code ranges of the curve error's parts in the worst-case list: toe, mid codes, shoulder.
+REGIONS = {"toe": (10, 40), "mid": (41, 214), "shoulder": (215, 245)}
+
+
+def code_oracle(case: FamilyCase) -> np.ndarray:
+    """Per channel and code, the median true exposure of the pixels that recorded the code (every frame).
+
+    Not a solver: it reads the ground truth. It is the curve a solver that maps codes to exposures without a
+    noise model approaches at best, so where it is far from the true curve (codes whose exposure is below the
+    read noise, the toe of a lifted-shadow response) the bracket does not measure the true curve there."""
+    inv = np.array(case.inverse_response, dtype=np.float64)
+    x = [case.radiance_at(k) * t for k, t in enumerate(case.times_s)]
+    for c in range(3):
+        z = np.concatenate([f[..., c].ravel() for f in case.frames])
+        e = np.concatenate([v[..., c].ravel() for v in x])
+        order = np.argsort(z, kind="stable")
+        z, e = z[order], e[order]
+        edges = np.searchsorted(z, np.arange(257))
+        for code in range(256):
+            if edges[code + 1] > edges[code]:
+                inv[c, code] = max(float(np.median(e[edges[code] : edges[code + 1]])), 1e-12)
+    return inv
+
+
+def region_errors(inverse: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """The curve error's deviation (one scale per channel over codes 10..245) as RMS over each of
+    :data:`REGIONS`: where on the curve the error sits."""
+    d = np.log2(inverse[:, 10:246]) - np.log2(truth[:, 10:246])
+    d -= d.mean(axis=1, keepdims=True)
+    return {k: float(np.sqrt(np.mean(d[:, lo - 10 : hi - 9] ** 2))) for k, (lo, hi) in REGIONS.items()}
 
 
 def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
@@ -59,6 +94,8 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
     frames, times = case.frames, case.times_s
     if name == "true curve":
         return case.inverse_response
+    if name == "code oracle":
+        return code_oracle(case)
     if name == "default/debevec":
         return recover_response(frames, times, case.jpeg, mtb_offsets)
     if name == "default/robertson":  # as `hdrcap calibrate --from` solves it, with its fallback
@@ -116,8 +153,9 @@ def merge_errors(rad: np.ndarray, case: FamilyCase, ref: int) -> tuple[float, fl
     return rms(e), float(np.percentile(np.abs(e), 99)), bad
 
 
-def run_case(case: FamilyCase, pipelines) -> list[dict]:
-    """One row per pipeline: curve error, merge RMS / p99 / bad, or the refusal."""
+def run_case(case: FamilyCase, pipelines, merge: bool = True) -> list[dict]:
+    """One row per pipeline: curve error (and its toe / mid / shoulder parts), merge RMS / p99 / bad, or the
+    refusal. ``merge=False``: the curves only (the merge columns stay empty)."""
     _, offsets, ref = align_frames(case.frames, case.times_s)
     mtb = offsets  # relative to the reference: pair sampling needs only the frames' relative shifts
     rows = []
@@ -128,13 +166,14 @@ def run_case(case: FamilyCase, pipelines) -> list[dict]:
                 rad, inv, r = opencv_pipeline(case, name.split("/")[1])
             else:
                 inv = hdrcap_curve(name, case, mtb)
-                rad, r = merge_debevec(case.frames, case.times_s, inv, offsets).radiance, ref
+                rad, r = (merge_debevec(case.frames, case.times_s, inv, offsets).radiance, ref) if merge else (None, ref)
         except ValueError as exc:
             row.update(error=" ".join(str(exc).split())[:120])
             rows.append(row)
             continue
-        m_rms, m_p99, bad = merge_errors(rad, case, r)
-        row.update(curve=curve_error(inv, case.inverse_response), merge_rms=m_rms, merge_p99=m_p99, bad=bad)
+        m_rms, m_p99, bad = merge_errors(rad, case, r) if rad is not None else (np.nan, np.nan, False)
+        row.update(curve=curve_error(inv, case.inverse_response), merge_rms=m_rms, merge_p99=m_p99, bad=bad,
+                   **region_errors(inv, case.inverse_response))
         rows.append(row)
     return rows
 
@@ -171,14 +210,15 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=None, help="comma-separated case indices")
     ap.add_argument("--pipelines", default=",".join(PIPELINES))
     ap.add_argument("--csv", default=None, help="write every row to this CSV file")
-    ap.add_argument("--worst", type=int, default=5, help="list the N worst cases of the default Debevec")
+    ap.add_argument("--worst", type=int, default=5, help="list the N worst cases of the first pipeline")
+    ap.add_argument("--curves-only", action="store_true", help="recover the curves, skip the merges")
     args = ap.parse_args(argv)
     idx = [int(v) for v in args.cases.split(",")] if args.cases else case_indices(args.half)
     pipelines = args.pipelines.split(",")
     rows: list[dict] = []
     t0 = time.perf_counter()
     for i in idx:
-        rows += run_case(make_case(i), pipelines)
+        rows += run_case(make_case(i), pipelines, merge=not args.curves_only)
         print(f"case {i} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     print(f"{len(idx)} cases, {time.perf_counter() - t0:.0f} s")
     for half in ("A", "B"):
@@ -186,16 +226,17 @@ def main(argv=None) -> int:
             summarise(rows, half, phone)
     key = pipelines[0]
     ranked = sorted((r for r in rows if r["pipeline"] == key and "error" not in r), key=lambda r: -r["curve"])
-    print(f"\nworst cases of {key} (curve, merge RMS):")
+    print(f"\nworst cases of {key} (curve, its toe/mid/shoulder RMS, merge RMS):")
     for r in ranked[: args.worst]:
-        print(f"  #{r['case']} {r['curve']:.3f} {r['merge_rms']:.3f}  {r['label']}")
+        print(f"  #{r['case']} {r['curve']:.3f} ({r['toe']:.3f}/{r['mid']:.3f}/{r['shoulder']:.3f}) "
+              f"{r['merge_rms']:.3f}  {r['label']}")
     for r in rows:
         if "error" in r:
             print(f"  refused: #{r['case']} {r['pipeline']}: {r['error']}")
     if args.csv:
         with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=["case", "half", "phone", "pipeline", "curve", "merge_rms",
-                                              "merge_p99", "bad", "error", "label"])
+            w = csv.DictWriter(f, fieldnames=["case", "half", "phone", "pipeline", "curve", *REGIONS,
+                                              "merge_rms", "merge_p99", "bad", "error", "label"])
             w.writeheader()
             w.writerows(rows)
     return 0
