@@ -47,14 +47,18 @@ Choices where the paper is silent:
   nominal one (only ratios are knowable).  ``summary["ratios_nominal"]`` and
   ``summary["ratios_estimated"]`` list ``t_{q+1} / t_q`` (> 1) per pair in
   increasing-exposure order.
-* **Where it cannot work**: on film scans (Debevec's memorial, 16 scans
-  1 stop apart) every order 1..10 is refused as not positive and
-  increasing over the constrained codes 5..250.  Cause: the fit minimises
-  *absolute* errors of ``I`` in linear exposure, so codes whose exposure is a
-  small fraction of ``I(1)`` (film's toe spans several stops below code 50)
-  weigh almost nothing, and an order-≤10 polynomial fitted to the bright
-  codes dips below zero or turns down there.  Refusing such a curve (instead
-  of clamping it) is deliberate: its low codes would carry no information.
+* **Where the paper's fit fails, a monotone fallback.** The fit minimises *absolute* errors of ``I`` in
+  linear exposure, so codes whose exposure is a small fraction of ``I(1)`` (film's toe spans several stops
+  below code 50, a black offset or a lifted-shadow response do the same) weigh almost nothing, and an
+  order-<=10 polynomial fitted to the bright codes dips below zero or turns down there: on film scans
+  (Debevec's memorial) and on most of the robustness family (``bench/family.py``) no order 1..10 is positive
+  and increasing over the constrained codes. Then every order is fitted again with two changes: the
+  polynomial in the Bernstein basis with non-decreasing, non-negative coefficients (non-negative least
+  squares on their differences, ``scipy.optimize.nnls``; positive and non-decreasing on 0..1 by
+  construction: Farouki 2012, "The Bernstein polynomial basis: a centennial retrospective", CAGD 29(6)), and each row divided by the current curve at the shorter frame's code
+  (at least :data:`REL_FLOOR`), i.e. relative errors, which to first order is the objective in ``ln I``, so
+  the toe counts. The order is chosen among those as above; ``params["fit"]`` says which fit the curve is.
+  A curve is refused only where every pair's rows are degenerate.
 * **Curve**: ``I(z / 255)`` at the constrained codes, continued outwards with
   the polynomial itself while it stays positive and strictly increasing (the
   paper's model spans ``M`` in 0..1; a log-linear extrapolation from codes
@@ -72,6 +76,8 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import nnls
+from scipy.special import comb
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times
@@ -90,28 +96,62 @@ def _pairs(codes: NDArray[np.uint8], widths: NDArray[np.float64], q: int, lo: in
     return a[keep], b[keep], widths[keep]
 
 
-_POWERS = (np.arange(N_CODES) / 255.0)[:, None] ** np.arange(11)[None, :]
+_M = np.arange(N_CODES) / 255.0
+_POWERS = _M[:, None] ** np.arange(11)[None, :]
+#: Smallest inverse response a pair's row is divided by (relative errors, :func:`_fit_table`): a code whose
+#: current estimate is below it counts as if it stood for this share of code 255's exposure.
+REL_FLOOR = 1e-2
+_SUM_ROW = 1e3  # weight of the row sum(d) = 1 in the monotone NNLS fit (I(1) = 1)
 
 
-def _fit_poly(pairs, ratios: NDArray[np.float64], order: int) -> NDArray[np.float64]:
-    """Weighted LSQ coefficients c_0..c_N with sum c = 1 for one channel."""
-    rows, rhs = [], []
+def _monotone_basis(order: int) -> NDArray[np.float64]:
+    """``S_j(M) = sum_{k >= j} B_k^N(M)`` (256 × N+1), ``B_k^N`` the Bernstein basis of degree ``N``.
+
+    ``I = sum_j d_j S_j`` has Bernstein coefficients ``b_k = sum_{j <= k} d_j``: with every ``d_j >= 0`` they are
+    non-decreasing and non-negative, so ``I`` is a non-decreasing, non-negative polynomial of degree ``N`` on
+    0..1 (a sufficient condition, Farouki 2012), and ``I(1) = sum d``.
+    """
+    k = np.arange(order + 1)
+    bern = comb(order, k)[None, :] * _M[:, None] ** k[None, :] * (1.0 - _M[:, None]) ** (order - k)[None, :]
+    return np.cumsum(bern[:, ::-1], axis=1)[:, ::-1]
+
+
+def _fit_table(pairs, ratios: NDArray[np.float64], order: int, scale: NDArray[np.float64],
+               monotone: bool) -> NDArray[np.float64]:
+    """One channel's polynomial ``I`` of degree ``order`` with ``I(1) = 1``, tabulated at the 256 codes.
+
+    Each pair's row ``I(M_q) - R_q I(M_{q+1})`` is weighted by the square root of its pixel share and divided
+    by ``scale[z_q]`` (the current estimate of ``I`` at the shorter frame's code): the fit minimises relative
+    errors, so the toe, whose exposures are a small fraction of ``I(1)``, counts as much as the bright codes
+    (to first order the paper's objective in ``ln I``). ``monotone``: the fit in the cone of
+    :func:`_monotone_basis` (non-negative least squares), a non-decreasing positive curve whatever the data;
+    otherwise the paper's unconstrained least squares with ``c_N`` eliminated by ``sum c = 1``.
+    """
+    basis = _monotone_basis(order) if monotone else _POWERS[:, : order + 1]
+    rows = []
     for (a, b, w), r in zip(pairs, ratios):
-        if a.size == 0:
-            continue
-        d = _POWERS[a, : order + 1] - r * _POWERS[b, : order + 1]  # (n, N+1)
-        sw = np.sqrt(w)[:, None]
-        rows.append(sw * (d[:, :-1] - d[:, -1:]))
-        rhs.append(-sw[:, 0] * d[:, -1])
-    a_mat = np.concatenate(rows)
-    b_vec = np.concatenate(rhs)
-    c_free = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
-    return np.concatenate((c_free, [1.0 - c_free.sum()]))
+        if a.size:
+            rows.append((np.sqrt(w) / scale[a])[:, None] * (basis[a] - r * basis[b]))
+    d = np.concatenate(rows)
+    if monotone:
+        a_mat = np.vstack((d, np.full((1, order + 1), _SUM_ROW)))
+        rhs = np.zeros(a_mat.shape[0])
+        rhs[-1] = _SUM_ROW
+        coef = nnls(a_mat, rhs, maxiter=50 * (order + 1))[0]
+        if coef.sum() <= 0:
+            coef = np.full(order + 1, 1.0 / (order + 1))
+        return basis @ (coef / coef.sum())
+    c_free = np.linalg.lstsq(d[:, :-1] - d[:, -1:], -d[:, -1], rcond=None)[0]
+    return basis @ np.concatenate((c_free, [1.0 - c_free.sum()]))
 
 
-def _poly_table(c: NDArray[np.float64]) -> NDArray[np.float64]:
-    m = np.arange(N_CODES) / 255.0
-    return np.polynomial.polynomial.polyval(m, c)
+def _row_scale(table: NDArray[np.float64] | None, relative: bool) -> NDArray[np.float64]:
+    """What each row is divided by: 1 (absolute errors), or for relative errors the current ``I`` (at least
+    :data:`REL_FLOOR`), a linear camera's ``I(M) = M`` before the first fit."""
+    if not relative:
+        return np.ones(N_CODES)
+    base = _M if table is None else table
+    return np.maximum(base, REL_FLOOR)
 
 
 def _polynomial_continuation(tab: NDArray[np.float64], valid: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -131,13 +171,17 @@ def _polynomial_continuation(tab: NDArray[np.float64], valid: NDArray[np.bool_])
     return use
 
 
-def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter):
-    """Alternate polynomial fit and ratio update; returns (tables, ratios, iterations, error)."""
+def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter, monotone=False):
+    """Alternate polynomial fit and ratio update; returns (tables, ratios, iterations, error).
+
+    ``monotone``: the fallback fit (:func:`_fit_table`), its rows in relative errors that follow the fit (each
+    round divides by the previous round's curve); otherwise the paper's fit in absolute errors."""
     ratios = ratios0.copy()
     n_ch = len(all_pairs)
     it = 0
+    tables: list = [None] * n_ch
     for it in range(1, max_iter + 1):
-        tables = [_poly_table(_fit_poly(all_pairs[c], ratios, order)) for c in range(n_ch)]
+        tables = [_fit_table(all_pairs[c], ratios, order, _row_scale(tables[c], monotone), monotone) for c in range(n_ch)]
         new = np.empty_like(ratios)
         for q in range(ratios.size):
             num = den = 0.0
@@ -156,7 +200,7 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter):
         ratios = new
         if step < tol:
             break
-    tables = [_poly_table(_fit_poly(all_pairs[c], ratios, order)) for c in range(n_ch)]
+    tables = [_fit_table(all_pairs[c], ratios, order, _row_scale(tables[c], monotone), monotone) for c in range(n_ch)]
     sq = sw = 0.0
     for c in range(n_ch):
         for (a, b, w), r in zip(all_pairs[c], ratios):
@@ -193,26 +237,32 @@ def _choose_order(all_pairs: list, ratio_pairs: list, ratios0: NDArray[np.float6
     """The lowest polynomial order within ``order_tolerance`` of the best error among the orders whose
     curve is positive and increasing over the constrained codes (Mitsunaga & Nayar 1999, section 4).
 
-    Returns ``(order, error of every order tried, (tables, ratios, iterations) of the chosen one)``."""
-    errors: dict[int, float] = {}
-    fits = {}
-    for order in range(1, int(max_order) + 1):
-        tables, ratios, it, err = _solve(all_pairs, ratio_pairs, ratios0, order, tol, int(max_iter))
-        ok = all(
-            (tab[con] > 0).all() and (np.diff(tab[con]) >= -1e-6).all()
-            for tab, con in zip(tables, constrained)
-        )
-        errors[order] = err
-        if ok and np.isfinite(err):
-            fits[order] = (tables, ratios, it)
-    if not fits:
-        raise ValueError(
-            "Mitsunaga-Nayar: no polynomial order up to "
-            f"{max_order} gives a positive, increasing curve over the constrained codes"
-        )
-    best = min(errors[o] for o in fits)
-    order = min(o for o in fits if errors[o] <= (1.0 + order_tolerance) * best)
-    return order, errors, fits[order]
+    The paper's least-squares fits first; where no order gives such a curve (a strong toe: the absolute errors
+    leave the low codes to an order-<=10 polynomial that dips or turns there), every order is fitted again in
+    the monotone cone with relative errors (:func:`_fit_table`), which is positive and increasing by
+    construction, and the order chosen among those.
+
+    Returns ``(order, error of every order tried, (tables, ratios, iterations, monotone) of the chosen one)``."""
+    for monotone in (False, True):
+        errors: dict[int, float] = {}
+        fits = {}
+        for order in range(1, int(max_order) + 1):
+            tables, ratios, it, err = _solve(all_pairs, ratio_pairs, ratios0, order, tol, int(max_iter), monotone)
+            ok = all(
+                (tab[con] > 0).all() and (np.diff(tab[con]) >= -1e-6).all()
+                for tab, con in zip(tables, constrained)
+            )
+            errors[order] = err
+            if ok and np.isfinite(err):
+                fits[order] = (tables, ratios, it, monotone)
+        if fits:
+            best = min(errors[o] for o in fits)
+            order = min(o for o in fits if errors[o] <= (1.0 + order_tolerance) * best)
+            return order, errors, fits[order]
+    raise ValueError(  # only where every pair's rows are degenerate: the monotone fit is positive by construction
+        "Mitsunaga-Nayar: no polynomial order up to "
+        f"{max_order} gives a positive, increasing curve over the constrained codes"
+    )
 
 
 def _log_inverse(tables: list, constrained: NDArray[np.bool_], tuples: list) -> tuple[NDArray[np.float64],
@@ -293,7 +343,7 @@ def calibrate_mitsunaga_nayar(
         for a, b, _ in pairs:
             constrained[c, a] = constrained[c, b] = True
 
-    order, errors, (tables, ratios, iterations) = _choose_order(
+    order, errors, (tables, ratios, iterations, monotone) = _choose_order(
         all_pairs, ratio_pairs, ratios0, constrained, max_order, order_tolerance, tol, max_iter)
     g_all, unconstrained = _log_inverse(tables, constrained, tuples)
     t_est = _estimated_times(ratios, ts, order_idx)
@@ -317,6 +367,8 @@ def calibrate_mitsunaga_nayar(
             "order": int(order),
             "errors_by_order": {int(k): float(v) for k, v in errors.items()},
             "iterations": int(iterations),
+            "fit": "monotone-bernstein-nnls" if monotone else "least-squares",
+            "weights": f"relative (rows divided by the current curve, floor {REL_FLOOR:g})",
             "max_order": int(max_order),
             "order_tolerance": float(order_tolerance),
             "lo": int(lo),

@@ -86,6 +86,50 @@ def test_default_pipeline_accuracy_on_the_subset(subset_rows, index):
     assert ours["merge_rms"] <= cv["merge_rms"], (ours, cv)
 
 
+# The worst case of half A for the default Debevec (bench/family.py): a black offset of 4.5 codes, gamma 2.48,
+# 5151 e- full well and 4.3 e- read noise, so codes below ~19 record less exposure than the read noise. The
+# ground truth's code oracle (the median exposure behind each recorded code) is itself far off the true
+# curve, nearly all of it in the toe: what the bracket measures there is noise, not the curve.
+WORST_TOE_CASE = 14
+
+
+@pytest.mark.slow
+def test_worst_case_error_sits_in_the_unmeasured_toe():
+    """On the worst diagnosed case the default curve is within 0.35 stops RMS of the truth over the mid codes
+    and shoulder (41..245), and its toe error (10..40) is no more than 0.25 stops above the code oracle's: the
+    curve is as far off as the bracket's own codes are."""
+    from bench.family import code_oracle, region_errors, run_case
+
+    case = make_case(WORST_TOE_CASE)
+    logging.disable(logging.WARNING)
+    try:
+        row = {r["pipeline"]: r for r in run_case(case, ("default/debevec",), merge=False)}["default/debevec"]
+    finally:
+        logging.disable(logging.NOTSET)
+    oracle = region_errors(code_oracle(case), case.inverse_response)
+    assert "error" not in row, row.get("error")
+    assert max(row["mid"], row["shoulder"]) <= 0.35, row  # mid/shoulder carry the toe's scale offset
+    assert oracle["toe"] >= 0.5  # the codes themselves are far from the truth in the toe
+    assert row["toe"] <= oracle["toe"] + 0.25, (row, oracle)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", [i for i in SUBSET if i in (12, 17, 25, 43)])
+def test_mitsunaga_nayar_returns_a_curve_on_the_subset(index):
+    """Every global-response case of the fast subset with at least 4 frames gets a Mitsunaga-Nayar curve
+    (the paper's fit, or its monotone fallback where no order of the paper's fit is positive and increasing),
+    strictly increasing and normalised at code 128."""
+    from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
+
+    case = make_case(index)
+    assert len(case.frames) >= 4 and not case.phone
+    curve = calibrate_mitsunaga_nayar(case.frames, case.times_s)
+    assert curve.params["fit"] in ("least-squares", "monotone-bernstein-nnls")
+    assert (np.diff(curve.inverse, axis=1) > 0).all()
+    assert np.allclose(curve.inverse[:, 128], 1.0)
+    assert curve_error(curve.inverse, case.inverse_response) <= 0.30
+
+
 def test_curve_error_is_scale_free():
     case = make_case(2)
     assert curve_error(case.inverse_response * 3.0, case.inverse_response) < 1e-12
