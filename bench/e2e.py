@@ -95,8 +95,9 @@ def make_frames(cache: Path, width: int, height: int, count: int) -> tuple[list[
     return paths, times, store, resp
 
 
-def run_child(cmd: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, float, str]:
-    """(wall seconds, peak RSS in MB, stderr) of one child process; a failure stops the bench."""
+def run_child(cmd: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, float, str, float]:
+    """(wall seconds, peak RSS in MB, stderr, CPU seconds: user + system, all threads) of one child
+    process; a failure stops the bench."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     err = proc.stderr.read().decode(errors="replace")  # type: ignore[union-attr]
@@ -105,7 +106,7 @@ def run_child(cmd: list[str], cwd: Path, env: dict[str, str]) -> tuple[float, fl
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         sys.exit(f"{' '.join(cmd)} exited {proc.returncode}:\n{err[-3000:]}")
-    return wall, usage.ru_maxrss / 1024, err
+    return wall, usage.ru_maxrss / 1024, err, usage.ru_utime + usage.ru_stime
 
 
 def hdrcap_cmd(checkout: Path, frames: list[Path], store: Path, out: Path, verbose: bool = False) -> list[str]:
@@ -116,8 +117,14 @@ def hdrcap_cmd(checkout: Path, frames: list[Path], store: Path, out: Path, verbo
             "--store", str(store), "-o", str(out)]
 
 
-def env_for(checkout: Path) -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(checkout)}
+def env_for(checkout: Path, pycache: Path) -> dict[str, str]:
+    """The environment of an ``hdrcap`` child: ``checkout`` on the path, its modules byte-compiled once into
+    ``pycache`` and loaded from there after, as an installed package's are (pip compiles them at install;
+    a checkout run under ``PYTHONDONTWRITEBYTECODE`` would compile every module on every run, while the
+    OpenCV script's modules, all installed, load compiled)."""
+    env = {**os.environ, "PYTHONPATH": str(checkout), "PYTHONPYCACHEPREFIX": str(pycache)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
 
 
 def luminance(path: Path):
@@ -173,34 +180,36 @@ def main() -> int:
         script.write_text(OPENCV_SCRIPT)
         pairs = [a for tp in zip(times, frames) for a in (repr(tp[0]), str(tp[1]))]
         variants: dict[str, tuple[list[str], Path, dict[str, str]]] = {
-            "hdrcap": (hdrcap_cmd(ROOT, frames, store, t / "hdrcap.hdr"), ROOT, env_for(ROOT)),
+            "hdrcap": (hdrcap_cmd(ROOT, frames, store, t / "hdrcap.hdr"), ROOT, env_for(ROOT, t / "pycache")),
             "opencv": ([sys.executable, str(script), str(t / "opencv.hdr"), str(resp), *pairs], ROOT, dict(os.environ)),
         }
         if args.base is not None:
             base = args.base.resolve()
-            variants["base"] = (hdrcap_cmd(base, frames, store, t / "base.hdr"), base, env_for(base))
-        # one untimed run each: page cache, PoCL's kernel cache, Python's bytecode
+            variants["base"] = (hdrcap_cmd(base, frames, store, t / "base.hdr"), base, env_for(base, t / "pycache"))
+        # one untimed run each: page cache, PoCL's kernel cache, Python's bytecode (env_for)
         for cmd, cwd, env in variants.values():
             run_child(cmd, cwd, env)
-        results: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
+        results: dict[str, list[tuple[float, float, float]]] = {k: [] for k in variants}
         for _ in range(args.repeats):
             for name, (cmd, cwd, env) in variants.items():
-                wall, rss, _ = run_child(cmd, cwd, env)
-                results[name].append((wall, rss))
+                wall, rss, _, cpu = run_child(cmd, cwd, env)
+                results[name].append((wall, rss, cpu))
         med = {k: (statistics.median(r[0] for r in v), statistics.median(r[1] for r in v)) for k, v in results.items()}
+        cpu_med = {k: statistics.median(r[2] for r in v) for k, v in results.items()}
         for name, (wall, rss) in med.items():
             runs = " ".join(f"{r[0]:.2f}" for r in results[name])
-            print(f"  {name:7s} {wall:6.2f} s  peak RSS {rss:6.0f} MB   (runs: {runs} s)")
+            print(f"  {name:7s} {wall:6.2f} s  peak RSS {rss:6.0f} MB  CPU {cpu_med[name]:5.2f} s   (runs: {runs} s)")
         cv_wall, cv_rss = med["opencv"]
         for name in ("hdrcap", "base"):
             if name in med:
                 print(f"  {name}: OpenCV / {name} time = {cv_wall / med[name][0]:.2f}x, "
-                      f"peak RSS {100 * med[name][1] / cv_rss:.0f} % of OpenCV's")
+                      f"peak RSS {100 * med[name][1] / cv_rss:.0f} % of OpenCV's, "
+                      f"CPU {cpu_med['opencv'] / cpu_med[name]:.2f}x less")
         if "base" in med:
             print(f"  this checkout vs base: {med['base'][0] / med['hdrcap'][0]:.2f}x faster, "
                   f"peak RSS {med['hdrcap'][1]:.0f} vs {med['base'][1]:.0f} MB")
         cmd = hdrcap_cmd(ROOT, frames, store, t / "phases.hdr", verbose=True)
-        wall, rss, err = run_child(cmd, ROOT, env_for(ROOT))
+        wall, rss, err, _ = run_child(cmd, ROOT, env_for(ROOT, t / "pycache"))
         print(f"  phases of one more `hdrcap -v merge` ({wall:.2f} s, peak RSS {rss:.0f} MB):")
         for line in err.splitlines():
             if "phase " in line:

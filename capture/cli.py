@@ -128,6 +128,19 @@ def _quiet_opencv() -> None:
         pass
 
 
+class _NotRaised(Exception):
+    """Stands in an ``except`` clause for an error class whose module was never imported (so never raised)."""
+
+
+def _loaded(module: str, name: str) -> type[BaseException]:
+    """The exception class ``module.name`` when that module has been imported, else :class:`_NotRaised`:
+    an ``except`` clause evaluates its classes only when an exception reaches it, and an exception of a
+    class can only exist once its module has been loaded, so the CLI need not import every command's
+    modules to map their errors to exit codes."""
+    mod = sys.modules.get(module)
+    return getattr(mod, name) if mod is not None else _NotRaised
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -154,28 +167,28 @@ def _run(args: argparse.Namespace) -> int:
     if not args.verbose and args.command != "daemon":
         _quiet_opencv()
 
-    from merge_cl.context import OpenCLUnavailableError, select_device
-
-    from .camera import CameraError
-    from .frames import FrameReadError
-    from .radiance_io import RadianceFileError
-    from calib.store import StoreError
-
     from .phases import recording
 
     try:
-        select_device(args.cl_device)
+        # the device choice only records the spec; the OpenCL modules (pyopencl and the kernels' modules,
+        # about a third of a second to import) are left to the commands that use them, which import them
+        # while their input decodes
+        if args.cl_device is not None or "merge_cl.context" in sys.modules:
+            from merge_cl.context import select_device
+
+            select_device(args.cl_device)
         if args.command == "daemon":  # a long-running service: its stages report in its own logs
             return int(args.func(args))
         with recording():
             return int(args.func(args))
-    except OpenCLUnavailableError as exc:
+    except _loaded("merge_cl.context", "OpenCLUnavailableError") as exc:
         print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_OPENCL
-    except CameraError as exc:
+    except _loaded("capture.camera", "CameraError") as exc:
         print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_CAMERA
-    except (UserError, FrameReadError, RadianceFileError, StoreError, ValueError) as exc:
+    except (UserError, _loaded("capture.frames", "FrameReadError"), _loaded("capture.radiance_io", "RadianceFileError"),
+            _loaded("calib.store_records", "StoreError"), ValueError) as exc:
         print(f"hdrcap: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:  # a file the command could not read or write (the commands name most themselves)

@@ -19,7 +19,7 @@ import math
 import os
 import re
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +32,7 @@ from capture.exif import ExifTypeError, exposure_time
 from capture.limits import pixels_refused
 from capture.orientation import EXIF_ORIENTATION, ORIENTATION_NAMES, apply_orientation, orientation_of
 from capture.raw import RawDecodeError, decode_raw, is_raw_path
-from merge_cl.merge import MAX_FRAMES
+from merge_cl.merge_plan import MAX_FRAMES
 
 EXIF_IFD = 0x8769
 EXIF_EXPOSURE_TIME = 0x829A
@@ -389,9 +389,18 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
                        max_frames: int = MAX_FRAMES) -> list[FileFrame]:
     """Read several frames and check they form a bracket (count, size, bit depth).
 
-    At most ``max_frames`` (the merge's :data:`merge_cl.merge.MAX_FRAMES`): the count is checked before any
+    At most ``max_frames`` (the merge's :data:`merge_cl.merge_plan.MAX_FRAMES`): the count is checked before any
     file is read, so a thousand frames cost nothing before they are refused.
     """
+    return start_reading(paths, min_frames, max_frames)()
+
+
+def start_reading(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                  max_frames: int = MAX_FRAMES) -> Callable[[], list[FileFrame]]:
+    """:func:`read_bracket_files` begun: the count is checked now, the frames decode on a thread per core
+    while the caller goes on (OpenCV's and LibRaw's decoders release the GIL, so a command imports and
+    starts OpenCL meanwhile); the function returned waits for them and checks the bracket, raising the
+    first frame's error in the order given."""
     if len(paths) > max_frames:
         raise FrameReadError(f"{len(paths)} frames given; a bracket takes at most {max_frames} frames "
                              f"(refused before reading any)")
@@ -401,14 +410,23 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
             if len(paths) == 1
             else f"a bracket needs at least {min_frames} frames, got {len(paths)}"
         )
-    # decoded on a thread per core (OpenCV's and LibRaw's decoders release the GIL; five 12 MP JPEGs
-    # 0.47 s one by one); map() hands back results and the first error in the order given
     workers = min(len(paths), os.cpu_count() or 1)
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            frames = list(pool.map(read_frame, paths))
-    else:
+    if workers <= 1:
         frames = [read_frame(p) for p in paths]
+        return lambda: _check_bracket(frames)
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hdrcap-decode")
+    futures = [pool.submit(read_frame, p) for p in paths]
+    pool.shutdown(wait=False)  # the workers end once the last frame is decoded
+
+    def finish() -> list[FileFrame]:
+        return _check_bracket([f.result() for f in futures])
+
+    return finish
+
+
+def _check_bracket(frames: list[FileFrame]) -> list[FileFrame]:
+    """The frames of a bracket, refused (FrameReadError naming a frame) when they mix grey and colour,
+    orientations, sizes or bit depths."""
     first = frames[0]
     if any(f.grey for f in frames) and not all(f.grey for f in frames):
         # name the frame of the minority kind (the first frame's kind wins a tie)

@@ -5,7 +5,8 @@ end of each phase, which charges the time since the previous mark to that phase.
 (the daemon, the library used from Python, another thread) :func:`mark` does nothing and costs one
 context-variable lookup, so the pipeline can mark its stages unconditionally.
 
-Memory is the process's resident set: its current size at the mark (``/proc/self/statm``) and the
+Each phase also records the CPU time the whole process (every thread) spent in it (``os.times``), which on a
+shared machine says what the phase costs better than its wall time does. Memory is the process's resident set: its current size at the mark (``/proc/self/statm``) and the
 high-water mark so far (``getrusage``'s ``ru_maxrss``), the figure ``/usr/bin/time`` reports as the
 command's peak. ``hdrcap -v`` logs one line per phase when the command ends.
 """
@@ -52,12 +53,19 @@ def process_age_s() -> float | None:
         return None
 
 
+def cpu_s() -> float:
+    """CPU seconds (user + system) this process has used so far, all its threads together."""
+    t = os.times()
+    return t.user + t.system
+
+
 @dataclass
 class Phase:
     name: str
     seconds: float
     rss_mb: float | None
     peak_mb: float
+    cpu_s: float = float("nan")
 
 
 @dataclass
@@ -67,25 +75,29 @@ class Recording:
     phases: list[Phase] = field(default_factory=list)
     last: float = field(default_factory=time.perf_counter)
     start: float = field(default_factory=time.perf_counter)
+    last_cpu: float = field(default_factory=cpu_s)
 
     def mark(self, name: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), cpu_s()
         seconds, self.last = now - self.last, now
+        used, self.last_cpu = cpu - self.last_cpu, cpu
         if self.phases and self.phases[-1].name == name:  # the same phase again (e.g. a loop): one line
             self.phases[-1].seconds += seconds
+            self.phases[-1].cpu_s += used
             self.phases[-1].rss_mb, self.phases[-1].peak_mb = rss_mb(), peak_rss_mb()
         else:
-            self.phases.append(Phase(name, seconds, rss_mb(), peak_rss_mb()))
+            self.phases.append(Phase(name, seconds, rss_mb(), peak_rss_mb(), used))
 
     def lines(self) -> list[str]:
-        """One line per phase: seconds, share of the total, resident set and peak after it."""
+        """One line per phase: seconds, share of the total, CPU seconds, resident set and peak after it."""
         total = sum(p.seconds for p in self.phases) or float("nan")
+        total_cpu = sum(p.cpu_s for p in self.phases)
         out = []
         for p in self.phases:
             rss = "" if p.rss_mb is None else f"  RSS {p.rss_mb:6.0f} MB"
-            out.append(f"phase {p.name:<22s} {p.seconds:6.3f} s {100 * p.seconds / total:5.1f} %{rss}"
-                       f"  peak {p.peak_mb:6.0f} MB")
-        out.append(f"phase {'total':<22s} {total:6.3f} s")
+            out.append(f"phase {p.name:<22s} {p.seconds:6.3f} s {100 * p.seconds / total:5.1f} %  cpu {p.cpu_s:6.3f} s"
+                       f"{rss}  peak {p.peak_mb:6.0f} MB")
+        out.append(f"phase {'total':<22s} {total:6.3f} s         cpu {total_cpu:6.3f} s")
         return out
 
 
@@ -102,7 +114,7 @@ def recording(startup: str | None = "interpreter and imports") -> Iterator[Recor
     rec = Recording()
     age = process_age_s() if startup else None
     if age is not None:
-        rec.phases.append(Phase(str(startup), max(age, 0.0), rss_mb(), peak_rss_mb()))
+        rec.phases.append(Phase(str(startup), max(age, 0.0), rss_mb(), peak_rss_mb(), rec.last_cpu))
     token = _current.set(rec)
     try:
         yield rec

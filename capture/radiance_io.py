@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+import threading
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -116,23 +117,17 @@ def _use_all_cores_for_exr() -> None:
 _use_all_cores_for_exr()
 
 
+#: Per-channel factor 1 for :func:`_to_half`'s multiply (OpenCV takes a four-element scalar).
+_ONE = (1.0, 1.0, 1.0, 1.0)
+
+
 def _to_half(rgb: np.ndarray) -> np.ndarray:
-    """``rgb.astype(np.float16)`` in row bands on a thread per core (numpy converts in one thread and
-    releases the GIL: a 12 MP map 0.21 s in one band, 0.12 s in two)."""
+    """``rgb.astype(np.float16)``, bit for bit, by OpenCV: its conversion to CV_16F runs on the CPU's
+    half-precision vector instructions (F16C: round to nearest even, as numpy) on OpenCV's threads, where
+    numpy converts value by value in software on one thread (a 12 MP map: 0.18 s of CPU against 0.11).
+    The multiply by exactly 1 changes no value (signed zeros, subnormals, infinities and NaN included)."""
     out = np.empty(rgb.shape, np.float16)
-    n = max(1, min(os.cpu_count() or 1, 16, rgb.shape[0]))
-    bands = [(i * rgb.shape[0] // n, (i + 1) * rgb.shape[0] // n) for i in range(n)]
-    if n == 1 or rgb.size < 1 << 20:
-        np.copyto(out, rgb, casting="same_kind")
-        return out
-    err = np.geterr()  # the caller's floating-point error handling, which worker threads do not inherit
-
-    def band(b: tuple[int, int]) -> None:
-        with np.errstate(**err):
-            np.copyto(out[b[0]:b[1]], rgb[b[0]:b[1]], casting="same_kind")
-
-    with ThreadPoolExecutor(max_workers=n) as pool:
-        list(pool.map(band, bands))
+    cv2.multiply(rgb, _ONE, dst=out, dtype=cv2.CV_16F)
     return out
 
 
@@ -159,10 +154,20 @@ def _fits_half(rgb: np.ndarray) -> bool:
 RGBE_STRIP_ROWS = 128
 
 
+_strip_buffers = threading.local()
+
+
 def _rgbe_strip(rgb: np.ndarray) -> tuple[np.ndarray, int, int]:
     """OpenCV's RGBE encoding of some rows: (the encoded bytes, end of the header before the resolution
-    line, start of the run-length encoded scanlines after it)."""
-    ok, enc = cv2.imencode(".hdr", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    line, start of the run-length encoded scanlines after it). The BGR rows OpenCV wants go into one
+    buffer per worker thread, reused strip after strip (a fresh array per strip is fresh memory the kernel
+    must zero: a second map's worth of page faults over the whole file)."""
+    shape = rgb.shape
+    buf = getattr(_strip_buffers, "bgr", None)
+    if buf is None or buf.shape[1:] != shape[1:] or buf.shape[0] < shape[0] or buf.dtype != rgb.dtype:
+        buf = _strip_buffers.bgr = np.empty((max(shape[0], RGBE_STRIP_ROWS), *shape[1:]), rgb.dtype)
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR, dst=buf[: shape[0]])
+    ok, enc = cv2.imencode(".hdr", bgr)
     if not ok:
         raise ValueError("OpenCV could not encode the .hdr file")
     head = bytes(enc[:4096])

@@ -43,8 +43,9 @@ import pyopencl as cl
 
 from .context import in_buffer, kernel, out_buffer, read_back, runtime
 from .coverage import check_coverage, covered_fallback, mask_uncovered
-from .merge_plan import (  # WEIGHTINGS, hat_weights, hat_scale: importable here, beside the merge
+from .merge_plan import (  # WEIGHTINGS, hat_weights, hat_scale, MAX_FRAMES: importable here, beside the merge
     DEFAULT_WEIGHTING,
+    MAX_FRAMES,
     WEIGHTINGS,
     MergePlan,
     check_weighting,
@@ -61,7 +62,6 @@ from .noise import NoiseModel
 #: each further one the signal predicted by the previous estimate (Granados et al. 2010).
 NOISE_PASSES = 2
 
-MAX_FRAMES = 32
 FLOAT32_MIN_NORMAL = float(np.finfo(np.float32).tiny)
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 

@@ -63,6 +63,9 @@ from .noise import (
     white_cutoff,
 )
 
+#: Most frames one merge takes (the kernels' frame-pointer table; checked before any frame is read).
+MAX_FRAMES = 32
+
 WEIGHTINGS = ("noise", "hat", "hat_dt")
 DEFAULT_WEIGHTING = "noise"
 

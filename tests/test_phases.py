@@ -63,7 +63,7 @@ def test_verbose_merge_logs_its_phases_in_order(tmp_path, capsys, frames):
     # the name is what stands before the phase's seconds ("NAME  1.234 s ..."), however wide the figure
     names = [re.split(r"\s+[0-9.]+ s\b", line.split("phase ", 1)[1], maxsplit=1)[0].strip()
              for line in err.splitlines() if "INFO: phase " in line]
-    want = ["decode", "calibration store", "align", "curve and exposure check", "merge", "preview tone map",
+    want = ["imports and OpenCL start", "decode", "calibration store", "align", "curve and exposure check", "merge", "preview tone map",
             "encode .hdr", "encode preview", "commit", "total"]
     assert [n for n in names if n != "interpreter and imports"] == want
     assert main(argv) == EXIT_OK

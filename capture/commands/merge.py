@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -136,10 +135,9 @@ def _write(args: argparse.Namespace, out: Path, preview_path: Path | None, resul
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..frames import check_times, read_bracket_files
+    from ..frames import check_times, start_reading
     from ..orientation import ORIENTATION_NAMES
     from ..outputs import PREVIEW_FORMATS, check_outputs
-    from ..pipeline import process_bracket
     from ..radiance_io import FORMATS
 
     inputs = [("frame", f) for f in args.frames] + [("--curve", args.curve)]
@@ -151,10 +149,15 @@ def run(args: argparse.Namespace) -> int:
     parsed_times = parse_times(args.times)
     given = read_curve_option(args.curve) if args.curve else None
     inv, measured = (given.inverse, given.measured) if given is not None else (None, None)
-    if not args.no_align:  # the alignment's programs loaded while the frames decode (joined at exit, so a
-        # bad frame's error never leaves the process while OpenCL is mid-build)
-        threading.Thread(target=_prepare_alignment, name="hdrcap-cl-prepare").start()
-    frames = read_bracket_files(args.frames)
+    reading = start_reading(args.frames)
+    # while the frames decode on their threads: the merge's modules (pyopencl, the kernels' modules, the
+    # store's) and, unless --no-align, the OpenCL runtime and the alignment's programs
+    from ..pipeline import process_bracket
+
+    if not args.no_align:
+        _prepare_alignment()
+    mark("imports and OpenCL start")
+    frames = reading()
     mark("decode")
     times = check_times(frame_times(frames, parsed_times), [f.path.name for f in frames],
                         source="--times" if parsed_times is not None else "EXIF")

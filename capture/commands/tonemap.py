@@ -16,7 +16,6 @@ from pathlib import Path
 
 from ..errors import EXIT_OK, UserError
 
-from ..outputs import PREVIEW_FORMATS  # noqa: F401  (re-exported: .jpg, .jpeg, .png)
 
 # CLI option -> the open interval its value must lie in (and every value must be finite)
 _RANGES = {
@@ -48,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.store import default_store_path
 
-    from ..outputs import check_outputs, write_preview
+    from ..outputs import PREVIEW_FORMATS, check_outputs, write_preview
     from ..radiance_io import read_radiance
 
     src = Path(args.input)
