@@ -120,9 +120,12 @@ def main() -> int:
         print("  fewer than three brackets written: no steady state to report (run longer)")
         return 1
     rate, n, means = steady
+    # a bracket's own record is made while it is written, before its write time is known: the write
+    # stage's mean is the daemon's over every bracket (the first one's write is like the others)
+    means["write"] = summary["stages"].get("write", {}).get("mean_s", float("nan"))
     print(f"  sustained {rate:.3f} brackets/s: brackets 2..{n + 1}, from the first bracket written to the last "
           "(the first bracket renders the camera's frames and fits the run's curve and noise model)")
-    print("  per-stage mean seconds per bracket over those brackets:")
+    print("  per-stage mean seconds per bracket over those brackets (write: over all):")
     for name in ("capture", "align", "merge", "write"):
         print(f"    {name:8s} {means.get(name, float('nan')):7.3f}")
     slowest = max(means, key=lambda k: means[k])

@@ -154,6 +154,22 @@ def bracket_paths(out_dir: Path, camera_slug: str, captured_at: datetime, fmt: s
         n += 1
 
 
+def encode_preview(rgb8: np.ndarray, suffix: str = ".jpg", quality: int = 92) -> bytes:
+    """An 8-bit RGB preview encoded in memory as the file :func:`stage_preview` writes (JPEG at
+    ``quality``, or PNG, by ``suffix``): OpenCV's ``imencode``, the same encoder and parameters as its
+    ``imwrite``, so the same bytes. The daemon encodes its preview in the merge stage and writes the bytes
+    in the write stage (:func:`stage_encoded`). ValueError on a wrong array or suffix, cv2.error from OpenCV."""
+    if rgb8.dtype != np.uint8 or rgb8.ndim != 3 or rgb8.shape[2] != 3:
+        raise ValueError(f"preview must be H×W×3 uint8, got {rgb8.dtype} {rgb8.shape}")
+    if suffix.lower() not in PREVIEW_FORMATS:
+        raise ValueError(f"unsupported preview format '{suffix}' (use {_either(PREVIEW_FORMATS)})")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if suffix.lower() in (".jpg", ".jpeg") else []
+    ok, enc = cv2.imencode(suffix.lower(), cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise ValueError("OpenCV could not encode the preview")
+    return enc.tobytes()
+
+
 def stage_preview(path: PathLike, rgb8: np.ndarray, quality: int = 92) -> str:
     """Encode an 8-bit RGB preview (JPEG, or PNG by extension) into a temporary file beside ``path``.
 
@@ -161,26 +177,29 @@ def stage_preview(path: PathLike, rgb8: np.ndarray, quality: int = 92) -> str:
     (RadianceFileError naming ``path``) nothing is left behind.
     """
     path = Path(path)
-    if rgb8.dtype != np.uint8 or rgb8.ndim != 3 or rgb8.shape[2] != 3:
-        raise RadianceFileError(f"{path}: preview must be H×W×3 uint8, got {rgb8.dtype} {rgb8.shape}")
-    if path.suffix.lower() not in PREVIEW_FORMATS:
-        raise RadianceFileError(f"{path}: unsupported preview format '{path.suffix}' (use {_either(PREVIEW_FORMATS)})")
+    try:
+        data = encode_preview(rgb8, path.suffix, quality)
+    except ValueError as exc:
+        raise RadianceFileError(f"{path}: {exc}") from None
+    except cv2.error as exc:
+        raise RadianceFileError(f"{path}: cannot write the preview: {str(exc).strip().splitlines()[-1]}") from exc
+    return stage_encoded(path, data)
+
+
+def stage_encoded(path: PathLike, data: bytes) -> str:
+    """Write an already encoded file's bytes into a temporary file beside ``path``; returns its name, for
+    :func:`capture.radiance_io.commit_staged`. On an error (RadianceFileError naming ``path``) nothing is
+    left behind."""
+    path = Path(path)
     tmp: str | None = None
     try:
         fd, tmp = atomic_temp(path)
-        os.close(fd)
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if path.suffix.lower() in (".jpg", ".jpeg") else []
-        ok = cv2.imwrite(tmp, cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR), params)
-        if not ok:
-            raise RadianceFileError(f"{path}: OpenCV could not write the preview")
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         done, tmp = tmp, None
         return done
-    except RadianceFileError:
-        raise
     except OSError as exc:
         raise RadianceFileError(f"{path}: cannot write ({os_reason(exc)})") from exc
-    except cv2.error as exc:
-        raise RadianceFileError(f"{path}: cannot write the preview: {str(exc).strip().splitlines()[-1]}") from exc
     finally:
         if tmp is not None:
             unlink_quietly(tmp)

@@ -57,13 +57,19 @@ inline float tm_exp(float x)
 
 /* tm_exp on vectors (the same operations lane by lane): tm_exp_8, tm_exp_16 -- the
  * merge kernels' exp; the short chain matters there: their two exps per pixel sit
- * on the critical path. */
+ * on the critical path. rint of the vector is taken in line as (y + 1.5 * 2^23) -
+ * 1.5 * 2^23, exact for |y| < 2^22 (here |y| <= 127): the sum lies where the float
+ * spacing is 1, so round-to-nearest-even makes it rint(y) + 1.5 * 2^23 and the
+ * difference is exact -- the value rint gives, but PoCL's vector rint is an
+ * out-of-line library call per vector. y is its own statement, so the multiply is
+ * not contracted with the add into one fused rounding. */
 #define TM_EXP_VEC(N) \
 inline float##N tm_exp_##N(const float##N x) \
 { \
     float##N xc = x < -87.33654f ? (float##N)(-87.33654f) : x; \
     xc = xc > 88.0f ? (float##N)(88.0f) : xc; \
-    const float##N n = rint(xc * 1.44269504088896341f); \
+    const float##N y = xc * 1.44269504088896341f; \
+    const float##N n = (y + 12582912.0f) - 12582912.0f; \
     const float##N r = (xc - n * 0.693145751953125f) - n * 1.4286068202862268e-6f; \
     const float##N r2 = r * r; \
     const float##N p = ((1.0f + r) + r2 * (0.5f + r * (1.0f / 6.0f))) \

@@ -25,7 +25,7 @@ import numpy as np
 
 from merge_cl.merge import CLIPPED_HIGH
 
-from ..outputs import BracketPaths, bracket_paths, stage_preview
+from ..outputs import BracketPaths, bracket_paths, stage_encoded
 from ..radiance_io import (RadianceFileError, atomic_temp, stage_radiance, unlink_quietly,
                            write_staged_together)
 from .faults import check_write
@@ -97,12 +97,13 @@ class DiskStage:
                 exposure_times_nominal_s=[f.meta.nominal_exposure_s for f in job.frames])
             check_write(paths.radiance)
             check_write(paths.preview)
-            # the preview's JPEG is encoded while the radiance map is; both renamed into place together
+            # the preview's JPEG was encoded by the merge stage (.stages): its bytes are written while the
+            # radiance map is encoded; both renamed into place together
             written += write_staged_together([
                 (paths.radiance, lambda: stage_radiance(paths.radiance, job.radiance, meta,
                                                         exr_attributes=exr_attributes,
                                                         compression=self.cfg.exr_compression)),
-                (paths.preview, lambda: stage_preview(paths.preview, job.preview, self.cfg.preview_quality)),
+                (paths.preview, lambda: stage_encoded(paths.preview, job.preview_jpeg)),
             ])
             if self.cfg.save_frames:
                 for i, f in enumerate(job.frames):
@@ -139,7 +140,7 @@ class DiskStage:
             self.metrics.inc("hdrcap_write_errors_total")
             self.write_health.failed(str(exc))
             if _is_enospc(exc):
-                self.retention.need_room(room_for(job.radiance, job.preview, *(f.pixels for f in job.frames
+                self.retention.need_room(room_for(job.radiance, *(f.pixels for f in job.frames
                                                                               if self.cfg.save_frames)))
                 self._pause(f"no space left on device writing {paths.radiance.name if paths else self.cfg.out_dir}")
                 self._discard(job, "disk_full", str(exc))
@@ -171,7 +172,7 @@ class DiskStage:
                   f"{type(exc).__name__}: {exc}", error=f"{type(exc).__name__}: {exc}")
         self._finish(job, "written")
         job.frames = []  # release memory early
-        job.preview = None
+        job.preview_jpeg = None
         return True
 
     def _report_written(self, job: Job, paths: BracketPaths, done: int, stats: dict[str, float]) -> None:

@@ -28,7 +28,7 @@ class Job:
     reference: int = 0
     radiance: np.ndarray | None = None
     clipped: np.ndarray | None = None
-    preview: np.ndarray | None = None
+    preview_jpeg: bytes | None = None  # the preview's JPEG file, encoded by the merge stage
     curve_source: str = ""
     curve_id: int | None = None
     stats: dict[str, float] | None = None

@@ -26,6 +26,7 @@ import numpy as np
 
 from merge_cl.merge import radiance_stats
 
+from ..outputs import encode_preview
 from ..pipeline import BracketResult, align_frames, process_bracket
 from ..pipeline import subsample as _subsample
 from .job import Job
@@ -140,7 +141,9 @@ class ProcessingStages:
         if res.curve_source == "store":
             job.curve_id = self.calibration.curve.id
         job.radiance, job.clipped, job.curve_source = res.radiance, res.clipped, res.curve_source
-        job.preview = res.preview
+        # the preview's JPEG encoded here, not in the write stage, whose EXR encoding takes more CPU than
+        # this stage's work: the two stages run side by side, and the slower one sets the daemon's pace
+        job.preview_jpeg = encode_preview(res.preview, ".jpg", cfg.preview_quality)
         job.stats = radiance_stats(res.radiance)
         job.clipped_share = float(np.count_nonzero(res.clipped) / res.clipped.size)
         if self.drift is not None and res.curve_source in ("store", "recovered"):
