@@ -10,7 +10,9 @@ frames are cached under ``--cache`` (rendering five 12 MP frames takes tens of s
 
 Each variant runs as a whole process (interpreter start, imports, OpenCL start-up, decoding, work,
 writing a ``.hdr``), in turn (a, b, c, a, b, c, …) so that load from other tenants of the machine hits
-all alike; reported are the median wall time and the median peak RSS of the child (``os.wait4``):
+all alike; reported are the median wall time, peak RSS and CPU time (user + system) of the child
+(``os.wait4``). The ``hdrcap`` children load their modules byte-compiled, as an installed package does
+(:func:`env_for`):
 
 * ``hdrcap``: ``hdrcap merge FRAMES --store STORE -o out.hdr`` from this checkout;
 * ``base`` (with ``--base DIR``): the same command from another checkout, for before/after;
