@@ -366,9 +366,10 @@ def test_preview_that_fails_to_encode_leaves_neither_file(tmp_path, capfd, brack
     paths, times = bracket
     out, pv = tmp_path / "o.exr", tmp_path / "p.jpg"
     out.write_bytes(b"previous map")
-    monkeypatch.setattr(cv2, "imwrite", lambda *a, **k: False)  # the .exr goes through OpenEXR, the preview not
+    # the .exr goes through OpenEXR, the preview through OpenCV's imencode (capture.outputs.encode_preview)
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: (False, None))
     code, _, err = run(capfd, ["merge", *paths, "--times", *times, "--preview", pv, "-o", out])
-    assert_user_error(code, err, "p.jpg", "could not write the preview")
+    assert_user_error(code, err, "p.jpg", "could not encode the preview")
     assert out.read_bytes() == b"previous map" and not pv.exists() and not leftovers(tmp_path)
 
 
