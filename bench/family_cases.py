@@ -18,8 +18,10 @@ What varies is what real cameras and scenes vary:
   gain, noise reduction (a blur of strength that follows the frame's noise) and local tone mapping (a
   low-frequency gain in code space), so no single global response and fixed exposure ratios fit the bracket.
 
-The family is split into halves ``"A"`` (even indices: choose defaults on them) and ``"B"`` (odd indices:
-report only), so what is tuned on one can be checked on the other.
+The family is split into halves ``"A"`` (choose defaults on them) and ``"B"`` (report only), so what is
+tuned on one can be checked on the other: even indices in A for the blocks of eight indices 0–7, 16–23, …,
+odd ones for 8–15, 24–31, … (:func:`half_of`). Each half then holds every response kind and four of the
+eight phone cases (indices 5 mod 8, all odd).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from numpy.typing import NDArray
 from PIL import Image
 from scipy.ndimage import gaussian_filter, zoom
 
-__all__ = ["FamilyCase", "make_case", "case_indices", "N_CASES", "MAX_SHIFT", "curve_error"]
+__all__ = ["FamilyCase", "make_case", "case_indices", "half_of", "N_CASES", "MAX_SHIFT", "curve_error"]
 
 N_CASES = 64
 MAX_SHIFT = 40
@@ -66,18 +68,24 @@ class FamilyCase:
 
     @property
     def half(self) -> str:
-        return "A" if self.index % 2 == 0 else "B"
+        return half_of(self.index)
 
     def radiance_at(self, k: int) -> NDArray[np.float64]:
         dx, dy = self.shifts[k]
         return self.canvas[MAX_SHIFT + dy : MAX_SHIFT + dy + HEIGHT, MAX_SHIFT + dx : MAX_SHIFT + dx + WIDTH]
 
 
+def half_of(index: int) -> str:
+    """The half of case ``index``: ``"A"`` when ``index + index // 8`` is even (the parity flips every eight
+    cases, so the phone cases, every eighth from 5, fall in both halves), else ``"B"``."""
+    return "A" if (index + index // 8) % 2 == 0 else "B"
+
+
 def case_indices(half: str | None = None) -> list[int]:
-    """The case indices of half ``"A"`` (even), ``"B"`` (odd) or all (``None``)."""
+    """The case indices of half ``"A"``, ``"B"`` (:func:`half_of`) or all (``None``)."""
     if half is None:
         return list(range(N_CASES))
-    return [i for i in range(N_CASES) if (i % 2 == 0) == (half == "A")]
+    return [i for i in range(N_CASES) if half_of(i) == half]
 
 
 def curve_error(inverse: NDArray[np.float64], truth: NDArray[np.float64]) -> float:

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from calib.camera_calibration import CameraCalibration
 from merge_cl.registration import Registration
+
+if TYPE_CHECKING:
+    from merge_cl.processing import ProcessingCheck
 
 __all__ = ["SCHEMA_VERSION", "RELATIVE_UNITS", "bracket_attributes", "times_text"]
 
@@ -45,6 +48,7 @@ class MergedBracket(Protocol):
     registration: Registration | None
     ghost: np.ndarray | None
     calibration: CameraCalibration | None
+    processing: ProcessingCheck | None
 
 
 def bracket_attributes(
@@ -92,6 +96,9 @@ def bracket_attributes(
         # ratios (a phone's per-frame gain and processing), recorded with the map, not only printed
         names = list(frames) if frames is not None else [f"frame {i}" for i in range(len(result.exposure_times_s))]
         meta["exposure_check"] = "; ".join(check.messages(names))
+    if result.processing is not None and result.processing.detected:
+        # not one global response and fixed exposure ratios (a phone's per-frame processing): how far, where
+        meta["per_frame_processing"] = result.processing.attribute()
     standard = None
     if cal is not None and cal.has_corrections:
         extra, standard = cal.attributes()

@@ -21,6 +21,7 @@ from calib.curve import ResponseCurve
 from calib.vignetting import VignettingModel, correct_vignetting
 from merge_cl.align import AlignResult, align_mtb, release_workspaces
 from merge_cl.exposure import ExposureCheck, verify_exposures
+from merge_cl.processing import ProcessingCheck, check_processing
 from merge_cl.merge import DEFAULT_WEIGHTING, MergeResult, merge_debevec
 from merge_cl.noise import NoiseModel
 from merge_cl.registration import Registration, refine_registration, warp_coverage, warp_frames
@@ -32,8 +33,10 @@ from .phases import mark
 
 log = logging.getLogger("hdrcap.pipeline")
 
-#: Where the merge takes exposure times from (``exposure_source``).
-EXPOSURE_SOURCES = ("metadata", "pixels")
+#: Where the merge takes exposure times from (``exposure_source``): ``"auto"`` takes the metadata's unless
+#: the bracket does not follow one global response and fixed exposure ratios (per-frame processing,
+#: :mod:`merge_cl.processing`), then the pixels'.
+EXPOSURE_SOURCES = ("auto", "metadata", "pixels")
 
 
 #: What :func:`align_frames` returns: ``(alignment, offsets relative to the reference, reference)``.
@@ -65,6 +68,7 @@ class BracketResult:
     registration_fallback: str | None = None  # why a requested registration was not done (linear frames)
     relative_subsample: np.ndarray | None = None  # strided copy of the map before the corrections (keep_relative)
     calibration: CameraCalibration | None = None  # the stored records the merge used
+    processing: ProcessingCheck | None = None  # one global response and fixed ratios? (exposure_source="auto")
 
     @property
     def times_used(self) -> np.ndarray | None:
@@ -165,7 +169,7 @@ def _sqrt_lut(bits: int) -> np.ndarray:
 def check_options(exposure_source: str, tonemap_operator: str | None = None) -> None:
     """Validate ``exposure_source`` and (unless None) the preview's ``tonemap_operator``; ValueError names it."""
     if exposure_source not in EXPOSURE_SOURCES:
-        raise ValueError(f"exposure_source {exposure_source!r}: use 'metadata' or 'pixels'")
+        raise ValueError(f"exposure_source {exposure_source!r}: use 'auto', 'metadata' or 'pixels'")
     if tonemap_operator is not None and tonemap_operator not in TONEMAP_OPERATORS:
         raise ValueError(f"tonemap_operator {tonemap_operator!r}: unknown (use {', '.join(TONEMAP_OPERATORS)})")
 
@@ -245,20 +249,22 @@ def resolve_exposures(
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
     names: Sequence[str] | None = None,
-) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray]:
+) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray, ProcessingCheck | None, str]:
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
     ``verify`` checks the metadata against the pixels (flagged frames are
     logged as warnings, frames it cannot tie to the others at INFO; a bracket
     too flat to measure is skipped with a warning); ``exposure_source="pixels"`` merges with the estimated times
-    (an unmeasurable bracket then raises ValueError) and, with
-    ``recalibrate`` (a curve recovered from this very bracket), re-solves the
-    curve with them. ``warn`` receives each warning line (default: this
-    module's logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response)``.
+    (an unmeasurable bracket then raises ValueError); ``"auto"`` verifies, measures whether the bracket
+    follows one global response and fixed ratios (:func:`merge_cl.processing.check_processing`) and merges
+    with the estimated times when it does not. With ``recalibrate`` (a curve recovered from this very
+    bracket) the curve is re-solved with the estimated times. ``warn`` receives each warning line (default:
+    this module's logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response,
+    processing check or None, the source used: "metadata" or "pixels")``.
     """
     warn = warn or log.warning
-    check = None
-    if verify or exposure_source == "pixels":
+    check = processing = None
+    if verify or exposure_source != "metadata":
         try:
             check = verify_exposures(frames, times, inv, offsets)
         except ValueError as exc:
@@ -270,12 +276,29 @@ def resolve_exposures(
             warn(msg)
         for msg in check.unverified_messages(names):  # what the pixels cannot tell: information, not a warning
             log.info(msg)
+        if exposure_source == "auto":
+            processing = check_processing(frames, times, inv, offsets, check)
+            if processing.detected:
+                try:
+                    times, inv = _pixel_times(frames, check.times_pixels, inv, offsets, recalibrate, jpeg)
+                    return check, times, inv, processing, "pixels"
+                except ValueError as exc:  # the measured times do not give a curve: keep the metadata's
+                    warn(f"exposure times from the pixels not used: {' '.join(str(exc).split())}")
+            return check, times, inv, processing, "metadata"
         if exposure_source == "pixels":
-            times = check.times_pixels
-            if recalibrate:
-                inv = recover_response(frames, times, jpeg, offsets)
-                times = verify_exposures(frames, times, inv, offsets).times_pixels
-    return check, times, inv
+            times, inv = _pixel_times(frames, check.times_pixels, inv, offsets, recalibrate, jpeg)
+    return check, times, inv, processing, exposure_source
+
+
+def _pixel_times(frames: Sequence[np.ndarray], times_pixels: np.ndarray, inv: np.ndarray,
+                 offsets: Sequence[tuple[int, int]] | None, recalibrate: bool,
+                 jpeg: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels' exposure times and the curve to merge with: with ``recalibrate``, the curve re-solved
+    with those times and the times measured again through it (ValueError when no curve fits them)."""
+    if not recalibrate:
+        return times_pixels, inv
+    inv = recover_response(frames, times_pixels, jpeg, offsets)
+    return verify_exposures(frames, times_pixels, inv, offsets).times_pixels, inv
 
 
 def _curve(frames: Sequence[np.ndarray], times: np.ndarray, given: np.ndarray | None, measured: np.ndarray | None,
@@ -411,8 +434,8 @@ def process_bracket(
     mark("align")
     inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
                                           offsets)
-    check, times_used, inv = resolve_exposures(frames, times, inv, offsets, exposure_source, verify,
-                                               recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
+    check, times_used, inv, processing, source_used = resolve_exposures(
+        frames, times, inv, offsets, exposure_source, verify, recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
     if fresh and state is not None:
         state.inverse_response = inv  # re-solved with the measured times when exposure_source = "pixels"
     mark("curve and exposure check")
@@ -426,7 +449,7 @@ def process_bracket(
         alignment=alignment, offsets=offsets, reference=ref, registration=reg, registration_fallback=fallback,
         inverse_response=inv, curve_source=source, calibration=calibration,
         exposure_check=check, exposure_times_s=times_used, exposure_times_metadata_s=times,
-        exposure_source=exposure_source,
+        exposure_source=source_used, processing=processing,
         merge_kernel_s=result.kernel_s, ghost=result.ghost, weighting=result.weighting,
         weighting_requested=weighting, noise_misfit=result.noise_misfit,
     )

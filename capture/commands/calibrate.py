@@ -274,6 +274,26 @@ def _recover(args: argparse.Namespace, pixels: list[np.ndarray], times: np.ndarr
         raise UserError(f"calibration ({args.method}): {exc}") from None
 
 
+def _processing_note(pixels, times, inv: np.ndarray, names, registered: bool) -> str | None:
+    """The ``note:`` line when the bracket does not follow one global response and fixed exposure ratios
+    (:func:`merge_cl.processing.check_processing`, frames MTB-registered unless ``registered``), else None."""
+    from merge_cl.exposure import verify_exposures
+    from merge_cl.processing import check_processing
+
+    from ..pipeline import align_frames
+
+    offsets = None if registered else align_frames(pixels, times, names=names)[1]
+    try:
+        check = check_processing(pixels, times, inv, offsets, verify_exposures(pixels, times, inv, offsets))
+    except ValueError:  # too flat or too short a bracket to measure its exposures: nothing to say
+        return None
+    if not check.detected:
+        return None
+    return (f"note: the frames do not follow one global response and fixed exposure ratios (per-frame "
+            f"processing, as a phone's): {check.describe(names)}; this curve describes them only on average "
+            "(hdrcap merge takes such a bracket's exposure ratios from the pixels)")
+
+
 def _report(args: argparse.Namespace, curve: ResponseCurve, sampling: str, key: CameraKey, where: Path, cid: int,
             nid: int | None, fit: NoiseFit, wrote_plot: bool) -> None:
     """What ``hdrcap calibrate`` stored: the curve, the noise model or why none, the estimated ratios."""
@@ -328,6 +348,9 @@ def run(args: argparse.Namespace) -> int:
         raise
     commit_staged(staged)
     _report(args, curve, sampling, key, where, cid, nid, fit, bool(staged))
+    note = _processing_note(pixels, times, curve.inverse, names, mask is not None)
+    if note is not None:
+        print(note)
     return EXIT_OK
 
 
