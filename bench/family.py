@@ -18,6 +18,7 @@ Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pai
 smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), OpenCV's Debevec and Robertson.
 
     .venv/bin/python bench/family.py [--half A|B] [--cases 0,3,9] [--pipelines debevec/bracket,...] [--csv F]
+        [--weighting noise|hat_dt|hat]
 """
 
 from __future__ import annotations
@@ -116,8 +117,9 @@ def merge_errors(rad: np.ndarray, case: FamilyCase, ref: int) -> tuple[float, fl
     return rms(e), float(np.percentile(np.abs(e), 99)), bad
 
 
-def run_case(case: FamilyCase, pipelines) -> list[dict]:
-    """One row per pipeline: curve error, merge RMS / p99 / bad, or the refusal."""
+def run_case(case: FamilyCase, pipelines, weighting: str = "noise") -> list[dict]:
+    """One row per pipeline: curve error, merge RMS / p99 / bad, or the refusal (hdrcap's merges with
+    ``weighting``)."""
     _, offsets, ref = align_frames(case.frames, case.times_s)
     mtb = offsets  # relative to the reference: pair sampling needs only the frames' relative shifts
     rows = []
@@ -128,7 +130,7 @@ def run_case(case: FamilyCase, pipelines) -> list[dict]:
                 rad, inv, r = opencv_pipeline(case, name.split("/")[1])
             else:
                 inv = hdrcap_curve(name, case, mtb)
-                rad, r = merge_debevec(case.frames, case.times_s, inv, offsets).radiance, ref
+                rad, r = merge_debevec(case.frames, case.times_s, inv, offsets, weighting=weighting).radiance, ref
         except ValueError as exc:
             row.update(error=" ".join(str(exc).split())[:120])
             rows.append(row)
@@ -171,6 +173,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=None, help="comma-separated case indices")
     ap.add_argument("--pipelines", default=",".join(PIPELINES))
     ap.add_argument("--csv", default=None, help="write every row to this CSV file")
+    ap.add_argument("--weighting", default="noise", help="hdrcap's merge weighting (default noise)")
     ap.add_argument("--worst", type=int, default=5, help="list the N worst cases of the default Debevec")
     args = ap.parse_args(argv)
     idx = [int(v) for v in args.cases.split(",")] if args.cases else case_indices(args.half)
@@ -178,7 +181,7 @@ def main(argv=None) -> int:
     rows: list[dict] = []
     t0 = time.perf_counter()
     for i in idx:
-        rows += run_case(make_case(i), pipelines)
+        rows += run_case(make_case(i), pipelines, args.weighting)
         print(f"case {i} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     print(f"{len(idx)} cases, {time.perf_counter() - t0:.0f} s")
     for half in ("A", "B"):

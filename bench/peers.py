@@ -15,7 +15,7 @@ Pipelines: hdrcap (``hdrcap calibrate``'s default Debevec curve, the default mer
 installed with apt-get when missing; a peer that cannot be installed or fails on a bracket prints "fails"
 with the reason below the table.
 
-    .venv/bin/python bench/peers.py [--data DIR]
+    .venv/bin/python bench/peers.py [--data DIR] [--weighting noise|hat_dt|hat]
 """
 
 from __future__ import annotations
@@ -90,13 +90,14 @@ def compare(a: np.ndarray, b: np.ndarray, valid: np.ndarray) -> tuple[float, flo
     return rms(per_pixel), rms(per_block)
 
 
-def hdrcap_halves(frames, times):
+def hdrcap_halves(frames, times, weighting="noise"):
     from capture.commands.calibrate import default_sampling, solve
     from merge_cl.merge import merge_debevec
 
     jpeg = all(f.jpeg for f in frames)
     inv = solve("debevec", [f.pixels for f in frames], times, None, default_sampling(jpeg)).inverse
-    return [merge_debevec([frames[i].pixels for i in h], times[h], inv).radiance for h in _halves(len(frames))]
+    return [merge_debevec([frames[i].pixels for i in h], times[h], inv, weighting=weighting).radiance
+            for h in _halves(len(frames))]
 
 
 def opencv_halves(frames, times, solver):
@@ -174,6 +175,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default = Path(os.environ.get("HDRCAP_TEST_DATA", ROOT / ".." / "shared" / "data"))
     ap.add_argument("--data", type=Path, default=default)
+    ap.add_argument("--weighting", default="noise", help="hdrcap's merge weighting (default noise)")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"{args.data}: no real brackets (set HDRCAP_TEST_DATA)", file=sys.stderr)
@@ -193,7 +195,7 @@ def main(argv=None) -> int:
         cells = []
         with tempfile.TemporaryDirectory() as td:
             runs = {
-                "hdrcap": lambda: hdrcap_halves(frames, times),
+                "hdrcap": lambda: hdrcap_halves(frames, times, args.weighting),
                 "pfstools": lambda: pfstools_halves(paths, times, Path(td)),
                 "luminance-hdr": lambda: luminance_halves(paths, times, Path(td)),
                 "opencv debevec": lambda: opencv_halves(frames, times, "debevec"),

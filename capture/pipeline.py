@@ -33,10 +33,8 @@ from .phases import mark
 
 log = logging.getLogger("hdrcap.pipeline")
 
-#: Where the merge takes exposure times from (``exposure_source``): ``"auto"`` takes the metadata's unless
-#: the bracket does not follow one global response and fixed exposure ratios (per-frame processing,
-#: :mod:`merge_cl.processing`), then the pixels'.
-EXPOSURE_SOURCES = ("auto", "metadata", "pixels")
+#: Where the merge takes exposure times from (``exposure_source``).
+EXPOSURE_SOURCES = ("metadata", "pixels")
 
 
 #: What :func:`align_frames` returns: ``(alignment, offsets relative to the reference, reference)``.
@@ -68,7 +66,7 @@ class BracketResult:
     registration_fallback: str | None = None  # why a requested registration was not done (linear frames)
     relative_subsample: np.ndarray | None = None  # strided copy of the map before the corrections (keep_relative)
     calibration: CameraCalibration | None = None  # the stored records the merge used
-    processing: ProcessingCheck | None = None  # one global response and fixed ratios? (exposure_source="auto")
+    processing: ProcessingCheck | None = None  # one global response and fixed ratios? (verify)
 
     @property
     def times_used(self) -> np.ndarray | None:
@@ -169,7 +167,7 @@ def _sqrt_lut(bits: int) -> np.ndarray:
 def check_options(exposure_source: str, tonemap_operator: str | None = None) -> None:
     """Validate ``exposure_source`` and (unless None) the preview's ``tonemap_operator``; ValueError names it."""
     if exposure_source not in EXPOSURE_SOURCES:
-        raise ValueError(f"exposure_source {exposure_source!r}: use 'auto', 'metadata' or 'pixels'")
+        raise ValueError(f"exposure_source {exposure_source!r}: use 'metadata' or 'pixels'")
     if tonemap_operator is not None and tonemap_operator not in TONEMAP_OPERATORS:
         raise ValueError(f"tonemap_operator {tonemap_operator!r}: unknown (use {', '.join(TONEMAP_OPERATORS)})")
 
@@ -249,22 +247,22 @@ def resolve_exposures(
     warn: Callable[[str], None] | None = None,
     jpeg: bool = False,
     names: Sequence[str] | None = None,
-) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray, ProcessingCheck | None, str]:
+) -> tuple[ExposureCheck | None, np.ndarray, np.ndarray, ProcessingCheck | None]:
     """Stage 2: the exposure times the merge uses (``merge_cl.exposure``, Debevec & Malik eq. 2 turned around).
 
     ``verify`` checks the metadata against the pixels (flagged frames are
     logged as warnings, frames it cannot tie to the others at INFO; a bracket
     too flat to measure is skipped with a warning); ``exposure_source="pixels"`` merges with the estimated times
-    (an unmeasurable bracket then raises ValueError); ``"auto"`` verifies, measures whether the bracket
-    follows one global response and fixed ratios (:func:`merge_cl.processing.check_processing`) and merges
-    with the estimated times when it does not. With ``recalibrate`` (a curve recovered from this very
-    bracket) the curve is re-solved with the estimated times. ``warn`` receives each warning line (default:
-    this module's logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response,
-    processing check or None, the source used: "metadata" or "pixels")``.
+    (an unmeasurable bracket then raises ValueError). A verified bracket is also measured for
+    per-frame processing (:func:`merge_cl.processing.check_processing`: does it follow one global response
+    and fixed exposure ratios?). With ``recalibrate`` (a curve recovered from this very bracket) the curve
+    is re-solved with the estimated times. ``warn`` receives each warning line (default: this module's
+    logger); ``names`` name the frames in them. Returns ``(check, times, inverse_response, processing
+    check or None)``.
     """
     warn = warn or log.warning
     check = processing = None
-    if verify or exposure_source != "metadata":
+    if verify or exposure_source == "pixels":
         try:
             check = verify_exposures(frames, times, inv, offsets)
         except ValueError as exc:
@@ -276,18 +274,11 @@ def resolve_exposures(
             warn(msg)
         for msg in check.unverified_messages(names):  # what the pixels cannot tell: information, not a warning
             log.info(msg)
-        if exposure_source == "auto":
+        if verify:
             processing = check_processing(frames, times, inv, offsets, check)
-            if processing.detected:
-                try:
-                    times, inv = _pixel_times(frames, check.times_pixels, inv, offsets, recalibrate, jpeg)
-                    return check, times, inv, processing, "pixels"
-                except ValueError as exc:  # the measured times do not give a curve: keep the metadata's
-                    warn(f"exposure times from the pixels not used: {' '.join(str(exc).split())}")
-            return check, times, inv, processing, "metadata"
         if exposure_source == "pixels":
             times, inv = _pixel_times(frames, check.times_pixels, inv, offsets, recalibrate, jpeg)
-    return check, times, inv, processing, exposure_source
+    return check, times, inv, processing
 
 
 def _pixel_times(frames: Sequence[np.ndarray], times_pixels: np.ndarray, inv: np.ndarray,
@@ -434,7 +425,7 @@ def process_bracket(
     mark("align")
     inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
                                           offsets)
-    check, times_used, inv, processing, source_used = resolve_exposures(
+    check, times_used, inv, processing = resolve_exposures(
         frames, times, inv, offsets, exposure_source, verify, recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
     if fresh and state is not None:
         state.inverse_response = inv  # re-solved with the measured times when exposure_source = "pixels"
@@ -449,7 +440,7 @@ def process_bracket(
         alignment=alignment, offsets=offsets, reference=ref, registration=reg, registration_fallback=fallback,
         inverse_response=inv, curve_source=source, calibration=calibration,
         exposure_check=check, exposure_times_s=times_used, exposure_times_metadata_s=times,
-        exposure_source=source_used, processing=processing,
+        exposure_source=exposure_source, processing=processing,
         merge_kernel_s=result.kernel_s, ghost=result.ghost, weighting=result.weighting,
         weighting_requested=weighting, noise_misfit=result.noise_misfit,
     )

@@ -290,8 +290,7 @@ def _processing_note(pixels, times, inv: np.ndarray, names, registered: bool) ->
     if not check.detected:
         return None
     return (f"note: the frames do not follow one global response and fixed exposure ratios (per-frame "
-            f"processing, as a phone's): {check.describe(names)}; this curve describes them only on average "
-            "(hdrcap merge takes such a bracket's exposure ratios from the pixels)")
+            f"processing, as a phone's): {check.describe(names)}; this curve describes them only on average")
 
 
 def _report(args: argparse.Namespace, curve: ResponseCurve, sampling: str, key: CameraKey, where: Path, cid: int,

@@ -28,8 +28,6 @@ def _check_args(args: argparse.Namespace) -> None:
                         "or --units cd/m2, or drop them")
     if args.registration != "mtb" and args.no_align:
         raise UserError(f"--registration {args.registration} refines the alignment: drop --no-align")
-    if args.trust_pixels and args.trust_metadata:
-        raise UserError("--trust-pixels and --trust-metadata exclude each other: choose one")
 
 
 def _calibration(args: argparse.Namespace, frames, curve_given: bool):
@@ -90,8 +88,8 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
             print(f"  note: {line}")
     if result.processing is not None and result.processing.detected:
         print(f"  note: the frames do not follow one global response and fixed exposure ratios (per-frame "
-              f"processing, as a phone's): {result.processing.describe(names)}; merged with the exposure "
-              f"ratios measured from the pixels" + ("" if args.trust_metadata else " (--trust-metadata: the metadata's)"))
+              f"processing, as a phone's): {result.processing.describe(names)}; merged with the "
+              + ("pixels' exposure ratios" if result.exposure_source == "pixels" else "metadata's exposure ratios"))
     if result.registration_fallback is not None:
         print(f"  warning: {result.registration_fallback}")
     if result.ghost is not None:
@@ -174,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         result = process_bracket(
             [f.pixels for f in frames], times, inverse_response=inv, align=not args.no_align,
             reference=args.reference, weighting=args.weighting, preview=preview_path is not None,
-            deghost=args.deghost, exposure_source=_exposure_source(args), verify=True,
+            deghost=args.deghost, exposure_source="pixels" if args.trust_pixels else "metadata", verify=True,
             registration=args.registration, warn=exposure_lines.append, jpeg=all(f.jpeg for f in frames),
             calibration=calibration, measured=measured, names=[f.path.name for f in frames])
     except ValueError as exc:  # what the frames and times cannot give (e.g. no response curve fits them)
@@ -190,12 +188,6 @@ def run(args: argparse.Namespace) -> int:
     _write(args, out, preview_path, result, meta, standard)
     _print_report(args, out, frames, result, meta["curve"], exposure_lines)
     return EXIT_OK
-
-
-def _exposure_source(args: argparse.Namespace) -> str:
-    """``--trust-pixels``: the pixels' ratios; ``--trust-metadata``: the metadata's; else ``auto`` (the
-    pixels' when the bracket does not follow one global response and fixed ratios: a phone's processing)."""
-    return "pixels" if args.trust_pixels else "metadata" if args.trust_metadata else "auto"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -216,9 +208,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
     m.add_argument("--trust-pixels", action="store_true",
                    help="merge with the exposure ratios measured from the pixels instead of the metadata")
-    m.add_argument("--trust-metadata", action="store_true",
-                   help="merge with the metadata's exposure ratios even when the bracket shows per-frame "
-                        "processing (default: the pixels' ratios then)")
     m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
     m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
                    help="cd/m2: scale by the camera's stored absolute calibration (hdrcap calibrate-absolute)")
