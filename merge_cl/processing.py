@@ -14,9 +14,10 @@ curve describes the bracket. Two measurements say how far a bracket is from the 
   mapping (a gain that follows each frame's own low-frequency brightness) does not. The RMS over the
   tiles, the worst pair and its worst tile.
 
-The bracket is reported as processed per frame when either exceeds its threshold
-(:data:`EXPOSURE_STOPS`, :data:`LOCAL_GAIN_STOPS`); the merge then takes the exposure ratios from the
-pixels (what the metadata says is not what the frames recorded).
+The bracket is reported when either exceeds its threshold (:data:`EXPOSURE_STOPS`,
+:data:`LOCAL_GAIN_STOPS`). Frames that the alignment did not register break both measures as well (their
+co-located samples are not the same scene points), so a report means "per-frame processing or
+misregistration", and says how far and where.
 """
 
 from __future__ import annotations

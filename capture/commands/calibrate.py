@@ -289,8 +289,9 @@ def _processing_note(pixels, times, inv: np.ndarray, names, registered: bool) ->
         return None
     if not check.detected:
         return None
-    return (f"note: the frames do not follow one global response and fixed exposure ratios (per-frame "
-            f"processing, as a phone's): {check.describe(names)}; this curve describes them only on average")
+    return (f"note: the frames do not follow one global response and fixed exposure ratios (a phone's "
+            f"per-frame processing, or frames the alignment did not register): {check.describe(names)}; "
+            "this curve describes them only on average")
 
 
 def _report(args: argparse.Namespace, curve: ResponseCurve, sampling: str, key: CameraKey, where: Path, cid: int,

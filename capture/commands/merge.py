@@ -87,9 +87,9 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
         for line in result.exposure_check.unverified_messages(names):
             print(f"  note: {line}")
     if result.processing is not None and result.processing.detected:
-        print(f"  note: the frames do not follow one global response and fixed exposure ratios (per-frame "
-              f"processing, as a phone's): {result.processing.describe(names)}; merged with the "
-              + ("pixels' exposure ratios" if result.exposure_source == "pixels" else "metadata's exposure ratios"))
+        print(f"  note: the frames do not follow one global response and fixed exposure ratios (a phone's "
+              f"per-frame processing, or frames the alignment did not register): {result.processing.describe(names)}; "
+              f"merged with the {'pixels' if result.exposure_source == 'pixels' else 'metadata'}' exposure ratios")
     if result.registration_fallback is not None:
         print(f"  warning: {result.registration_fallback}")
     if result.ghost is not None:
