@@ -21,7 +21,7 @@ bracket's codes themselves stand from the true curve), OpenCV's Debevec and Robe
 splits each curve error into its toe (codes 10..40), mid codes and shoulder (215..245).
 
     .venv/bin/python bench/family.py [--half A|B] [--cases 0,3,9] [--pipelines debevec/bracket,...] [--csv F]
-                                     [--curves-only]
+                                     [--curves-only] [--weighting noise|hat_dt|hat]
 """
 
 from __future__ import annotations
@@ -153,9 +153,10 @@ def merge_errors(rad: np.ndarray, case: FamilyCase, ref: int) -> tuple[float, fl
     return rms(e), float(np.percentile(np.abs(e), 99)), bad
 
 
-def run_case(case: FamilyCase, pipelines, merge: bool = True) -> list[dict]:
+def run_case(case: FamilyCase, pipelines, merge: bool = True, weighting: str = "noise") -> list[dict]:
     """One row per pipeline: curve error (and its toe / mid / shoulder parts), merge RMS / p99 / bad, or the
-    refusal. ``merge=False``: the curves only (the merge columns stay empty)."""
+    refusal (hdrcap's merges with ``weighting``). ``merge=False``: the curves only (the merge columns stay
+    empty)."""
     _, offsets, ref = align_frames(case.frames, case.times_s)
     mtb = offsets  # relative to the reference: pair sampling needs only the frames' relative shifts
     rows = []
@@ -166,7 +167,8 @@ def run_case(case: FamilyCase, pipelines, merge: bool = True) -> list[dict]:
                 rad, inv, r = opencv_pipeline(case, name.split("/")[1])
             else:
                 inv = hdrcap_curve(name, case, mtb)
-                rad, r = (merge_debevec(case.frames, case.times_s, inv, offsets).radiance, ref) if merge else (None, ref)
+                rad = merge_debevec(case.frames, case.times_s, inv, offsets, weighting=weighting).radiance if merge else None
+                r = ref
         except ValueError as exc:
             row.update(error=" ".join(str(exc).split())[:120])
             rows.append(row)
@@ -212,13 +214,14 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", default=None, help="write every row to this CSV file")
     ap.add_argument("--worst", type=int, default=5, help="list the N worst cases of the first pipeline")
     ap.add_argument("--curves-only", action="store_true", help="recover the curves, skip the merges")
+    ap.add_argument("--weighting", default="noise", help="hdrcap's merge weighting (default noise)")
     args = ap.parse_args(argv)
     idx = [int(v) for v in args.cases.split(",")] if args.cases else case_indices(args.half)
     pipelines = args.pipelines.split(",")
     rows: list[dict] = []
     t0 = time.perf_counter()
     for i in idx:
-        rows += run_case(make_case(i), pipelines, merge=not args.curves_only)
+        rows += run_case(make_case(i), pipelines, merge=not args.curves_only, weighting=args.weighting)
         print(f"case {i} done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     print(f"{len(idx)} cases, {time.perf_counter() - t0:.0f} s")
     for half in ("A", "B"):

@@ -80,10 +80,15 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
         for line in exposure_lines:  # the check could not run (e.g. "exposure check skipped: ...")
             print(f"  warning: {line}")
     else:
+        pixels = result.exposure_source == "pixels"
         for line in result.exposure_check.messages(names):
-            print(f"  warning: {line}" + ("" if args.trust_pixels else " (use --trust-pixels to merge with it)"))
+            print(f"  warning: {line}" + ("" if pixels else " (use --trust-pixels to merge with it)"))
         for line in result.exposure_check.unverified_messages(names):
             print(f"  note: {line}")
+    if result.processing is not None and result.processing.detected:
+        print(f"  note: the frames do not follow one global response and fixed exposure ratios (a phone's "
+              f"per-frame processing, or frames the alignment did not register): {result.processing.describe(names)}; "
+              f"merged with the {'pixels' if result.exposure_source == 'pixels' else 'metadata'}' exposure ratios")
     if result.registration_fallback is not None:
         print(f"  warning: {result.registration_fallback}")
     if result.ghost is not None:
