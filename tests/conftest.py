@@ -16,9 +16,11 @@ import sys
 import pytest
 
 from capture.bracket import Bracket, capture_bracket, plan_bracket
+from capture.cameras.ptp.canon import GRACE_S
 from capture.cameras.sim import SimCamera
 
 DEFAULT_SIZE = {"width": 480, "height": 360}
+PRODUCT_PTP_GRACE_S = GRACE_S
 
 SimBracketFactory = Callable[..., "tuple[SimCamera, Bracket]"]
 
@@ -40,6 +42,25 @@ def sim_bracket() -> SimBracketFactory:
         return cache[key]
 
     return make
+
+
+@pytest.fixture()
+def short_ptp_grace(monkeypatch):
+    """A PTP camera waits ``GRACE_S`` after its first shot for more files of that shot (RAW+JPEG); a simulated
+    camera that stores one file a shot sends none, so the wait only costs time. Tests of such cameras use a
+    short grace; RAW+JPEG tests ask for ``product_ptp_grace``, which puts the real one back."""
+    from capture.cameras.ptp import camera, canon
+
+    for module in (camera, canon):
+        monkeypatch.setattr(module, "GRACE_S", 0.2)
+
+
+@pytest.fixture()
+def product_ptp_grace(short_ptp_grace, monkeypatch):
+    from capture.cameras.ptp import camera, canon
+
+    for module in (camera, canon):
+        monkeypatch.setattr(module, "GRACE_S", PRODUCT_PTP_GRACE_S)
 
 
 @pytest.fixture(autouse=True)

@@ -64,6 +64,7 @@ def test_run_state_keeps_the_first_brackets_curve_and_noise_model(sim_bracket):
     assert not np.array_equal(alone.inverse_response, inv)  # its own curve would differ
 
 
+@pytest.mark.daemon
 def test_merge_and_daemon_write_one_schema(sim_bracket, tmp_path):
     """`hdrcap merge` and the daemon write the same versioned attribute set: the required names, the
     same exposure-time names, offsets as JSON relative to the reference frame."""

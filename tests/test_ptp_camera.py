@@ -25,6 +25,8 @@ from ptp_sim_transports import FakeUSBDevice, SimPTPIPServer
 from capture.cameras.ptp.usb import processes_holding
 from tests.metrics import log2_errors_after_scale, rms, seen_mask
 
+pytestmark = pytest.mark.usefixtures("short_ptp_grace")  # RAW+JPEG tests: product_ptp_grace (conftest.py)
+
 
 @pytest.fixture()
 def plug_usb(monkeypatch):
@@ -269,7 +271,7 @@ def _pictures(resp: SimResponder) -> list[str]:
 
 
 @pytest.mark.parametrize("personality", ["generic", "eos"])
-def test_raw_plus_jpeg_takes_the_raw_and_frees_every_file(personality, tmp_path):
+def test_raw_plus_jpeg_takes_the_raw_and_frees_every_file(personality, tmp_path, product_ptp_grace):
     resp = SimResponder(personality=personality, raw_writer=_dng_writer(tmp_path))
     dev = FakeUSBDevice(resp)
     with open_ptp_usb("ptp-usb://", devices=[dev]) as cam:
@@ -286,7 +288,7 @@ def test_raw_plus_jpeg_takes_the_raw_and_frees_every_file(personality, tmp_path)
             assert len(cam.deleted) == 10 and len(resp.deleted) == 10
 
 
-def test_raw_plus_jpeg_can_prefer_the_jpeg(tmp_path):
+def test_raw_plus_jpeg_can_prefer_the_jpeg(tmp_path, product_ptp_grace):
     resp = SimResponder(raw_writer=_dng_writer(tmp_path))
     with open_ptp_usb("ptp-usb://?prefer=jpeg", devices=[FakeUSBDevice(resp)]) as cam:
         for t in (1 / 250, 1 / 60):
@@ -297,7 +299,7 @@ def test_raw_plus_jpeg_can_prefer_the_jpeg(tmp_path):
             assert frame.meta.jpeg  # decoded from the camera's JPEG: a recovered curve samples it per pair
 
 
-def test_a_file_announced_after_its_shot_is_deleted_with_the_next(tmp_path):
+def test_a_file_announced_after_its_shot_is_deleted_with_the_next(tmp_path, product_ptp_grace):
     writer = _dng_writer(tmp_path)
     resp = SimResponder(raw_writer=writer)
     resp.raw_writer = None  # JPEG only at first …

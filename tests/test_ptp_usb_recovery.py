@@ -17,6 +17,8 @@ from ptp_sim_device import SimResponder
 from ptp_sim_transports import FakeUSBDevice, SimPTPIPServer
 from capture.cameras.ptp.usb import USBTransport
 
+pytestmark = pytest.mark.usefixtures("short_ptp_grace")  # one file a shot (conftest.py)
+
 BIG = 20 * 1024 * 1024  # a RAW-sized object: more than the 16 × 512 KiB the old re-claim drain could drop
 
 

@@ -79,8 +79,13 @@ def _argv(command: str, paths: list[Path], tmp: Path) -> list[object]:
 COMMANDS = ["merge", "align", "calibrate", "calibrate-flat"]
 
 
-@pytest.mark.parametrize("command", COMMANDS)
-@pytest.mark.parametrize("kind", ["png", "jpeg"])
+# Every command and both decoders in the unit tests; the rest of the grid (one subprocess each) is `slow`.
+_COVERING = {("png", "merge"), ("jpeg", "align"), ("png", "calibrate"), ("jpeg", "calibrate-flat")}
+
+
+@pytest.mark.parametrize("kind, command", [
+    pytest.param(k, c, marks=() if (k, c) in _COVERING else pytest.mark.slow)
+    for k in ("png", "jpeg") for c in COMMANDS])
 def test_a_header_claiming_a_huge_image_is_one_line_before_decoding(tmp_path, command, kind):
     bomb = _png_claiming(100_000, 100_000) if kind == "png" else _jpeg_claiming(65_500, 65_500)
     good = cv2.imencode(f".{'png' if kind == 'png' else 'jpg'}", np.full((48, 64, 3), 90, np.uint8))[1].tobytes()
@@ -94,6 +99,7 @@ def test_a_header_claiming_a_huge_image_is_one_line_before_decoding(tmp_path, co
     assert not (tmp_path / "o.exr").exists() and not (tmp_path / "s.sqlite").exists()
 
 
+@pytest.mark.slow  # two subprocesses, one decoding two 12 MP frames to measure its peak memory
 def test_a_small_file_that_decodes_large_is_refused_by_the_limit_before_decoding(tmp_path):
     big = cv2.imencode(".png", np.zeros((3000, 4000, 3), np.uint8))[1].tobytes()  # 12 MP of zeros: ~35 kB
     assert len(big) < 200_000

@@ -44,6 +44,9 @@ __all__ = ["HttpServer", "status_document", "health", "REQUEST_TIMEOUT_S"]
 log = logging.getLogger("hdrcap.daemon.http")
 #: Socket timeout of one connection (read or write), seconds.
 REQUEST_TIMEOUT_S = 10.0
+#: How often the serving thread looks for a shutdown request, seconds (``serve_forever``'s poll interval):
+#: the daemon's stop waits up to this long for its HTTP thread.
+SHUTDOWN_POLL_S = 0.1
 
 
 class HttpServer:
@@ -53,7 +56,8 @@ class HttpServer:
         self.server = BoundedHTTPServer((host, port), handler)  # OSError when the address is taken
         self.address = f"{host}:{self.server.server_address[1]}" if ":" not in host else \
             f"[{host}]:{self.server.server_address[1]}"
-        self._thread = threading.Thread(target=self.server.serve_forever, name="hdrcap-http", daemon=True)
+        self._thread = threading.Thread(target=self.server.serve_forever, args=(SHUTDOWN_POLL_S,),
+                                        name="hdrcap-http", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
