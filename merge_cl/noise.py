@@ -95,7 +95,7 @@ def subsample(frame: np.ndarray, step: int) -> np.ndarray:
     The whole-step block goes through ``cv2.resize`` at exactly 1/step (several
     times faster than numpy's strided copy, which reads every cache line of the
     sampled rows in one thread); a last partial row or column is appended from
-    the frame itself. tests/test_noise.py checks equality with the slice.
+    the frame itself. tests/merge_cl/test_noise.py checks equality with the slice.
     """
     if step <= 1:
         return np.ascontiguousarray(frame)
@@ -330,7 +330,7 @@ def joint_code_histogram(a: np.ndarray, b: np.ndarray, channel: int, cutoff: int
 
     One ``cv2.calcHist`` over the two images (its channel list runs on from the first image's
     channels into the second's), then the rows and columns outside the code range set to 0 — the
-    same counts as ``np.bincount`` of the masked samples (tests/test_noise.py checks it).
+    same counts as ``np.bincount`` of the masked samples (tests/merge_cl/test_noise.py checks it).
     """
     hist = cv2.calcHist([a, b], [channel, a.shape[2] + channel], None, [256, 256], [0, 256, 0, 256])
     hist[0, :] = 0

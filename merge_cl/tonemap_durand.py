@@ -20,7 +20,7 @@ decades: ~100×77×48 cells). Against the exact brute-force filter
 (tests/reference_tonemap.py, 128×96 window scene, σ_s = 6 px) the base layer
 differs by 0.003 log10 units on average, 0.02 at the 99th percentile, 0.06 at
 worst (a plain Gaussian: 0.33 on average); the 8-bit result by 0.5 levels on
-average, 3 at the 99th percentile (tests/test_tonemap.py bounds these).
+average, 3 at the 99th percentile (tests/merge_cl/test_tonemap.py bounds these).
 Choices where the paper is silent: the offset δ = 1e-6 keeps black pixels
 finite; the absolute scale puts the brightest base at display white; sRGB
 encoding as the other hdrcap operators.

@@ -16,7 +16,7 @@ from capture.daemon.schedule import Schedule
 from capture.cameras.sim import SimCamera
 from merge_cl.merge import merge_debevec
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_no_config_captures_one_bracket_a_minute():

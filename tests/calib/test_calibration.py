@@ -20,7 +20,7 @@ from metrics import log2_errors_after_scale, rms, seen_mask
 
 CURVES = ["linear", "gamma", "srgb", "filmic", "perchannel"]
 SOLVERS = {"debevec": calibrate_debevec, "robertson": calibrate_robertson}
-DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
 
 
 def curve_error(inv: np.ndarray, curve_name: str) -> float:

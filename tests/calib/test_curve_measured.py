@@ -14,7 +14,7 @@ from calib.curve import ResponseCurve, bound_extrapolation, measured_codes
 from calib.curve_file import export_curve, read_curve_file
 from calib.store import CalibrationStore, CameraKey
 
-DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
 
 
 def _runaway_toe() -> ResponseCurve:

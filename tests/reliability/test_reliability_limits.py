@@ -22,7 +22,7 @@ from hypothesis import given, settings, strategies as st
 from capture.limits import DEFAULT_MAX_PIXELS, header_size, max_pixels, pixels_refused
 from daemon_harness import patience
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _png_chunk(kind: bytes, body: bytes) -> bytes:

@@ -23,7 +23,7 @@ from merge_cl.histogram import code_histograms
 
 pytestmark = pytest.mark.slow  # a Dask LocalCluster of worker processes per module
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENES = ("window", "sky", "lamp", "checker")
 
 

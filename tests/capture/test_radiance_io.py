@@ -10,7 +10,7 @@ import pytest
 
 from capture.radiance_io import RadianceFileError, read_radiance, write_radiance
 
-DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
 
 
 def _map(seed=0, shape=(31, 47)):

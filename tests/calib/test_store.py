@@ -24,7 +24,7 @@ from calib.store import (
 )
 from calib.curve_file import export_curve, read_curve_file
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CAM = CameraKey("Canon", "EOS 550D", "0123")
 
 

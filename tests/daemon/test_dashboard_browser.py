@@ -30,7 +30,7 @@ import pytest
 
 from daemon_harness import patience
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = os.environ.get("HDRCAP_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = os.environ.get("HDRCAP_CHROMEDRIVER") or shutil.which("chromedriver") or "/usr/bin/chromedriver"
 try:

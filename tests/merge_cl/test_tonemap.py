@@ -23,7 +23,7 @@ from capture.radiance_io import write_radiance
 from merge_cl.tonemap import OPERATORS, drago, durand, reinhard_global, reinhard_local, tonemap
 from merge_cl.tonemap_durand import bilateral_grid
 
-DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
 
 REFERENCES = {
     "reinhard": ref.reinhard_global,

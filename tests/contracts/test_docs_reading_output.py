@@ -12,7 +12,7 @@ import pytest
 from capture.cli import EXIT_OK, main
 from capture.radiance_io import read_radiance
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "reading-output.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "reading-output.md"
 
 
 def _snippets() -> list[str]:

@@ -27,7 +27,7 @@ from merge_cl.merge import merge_debevec
 
 pytestmark = pytest.mark.real_data
 
-DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+DATA = Path(os.environ.get("HDRCAP_TEST_DATA", Path(__file__).resolve().parents[2] / ".." / "shared" / "data"))
 
 
 def _load(name: str):

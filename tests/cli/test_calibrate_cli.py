@@ -18,7 +18,7 @@ from capture.cli import main
 from capture.radiance_io import read_radiance
 from capture.cameras.sim import inverse_response
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SIM = "sim://?width=240&height=180&curve=gamma&seed=3"
 
 

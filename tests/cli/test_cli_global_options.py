@@ -14,7 +14,7 @@ import pytest
 from capture.cli import EXIT_OK, EXIT_OPENCL, EXIT_USAGE, build_parser, main
 from merge_cl.context import ENV_DEVICE
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture()

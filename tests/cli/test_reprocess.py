@@ -28,7 +28,7 @@ from capture.cameras.sim.response import inverse_response
 
 pytestmark = pytest.mark.slow  # a Dask LocalCluster of worker processes per module
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SIM = "sim://?scene=window&seed=1&curve=filmic&shake=4&width=160&height=120"
 
 

@@ -32,7 +32,7 @@ from daemon_harness import patience
 
 pytestmark = pytest.mark.daemon
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 W, H = 160, 120
 COLS, ROWS = 8, 6  # the checker scene's patch grid
 OPTICS = "vignette=0.3&vignette_cx=0.45"

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("importlinter", reason="import-linter is in the test extras (pip install -e '.[test]')")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 _RUN = ("from importlinter.cli import lint_imports; import sys; "
         "sys.exit(lint_imports(config_filename='pyproject.toml', no_cache=True, no_logo=True))")
 
