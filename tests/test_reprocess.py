@@ -221,6 +221,12 @@ def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, cl
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o"], "list.csv: bracket 1: a bracket needs at least 2 frames"),
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--workers", "0"], "--workers 0: must be at least 1"),
     (["reprocess", "{tmp}", "--out", "{tmp}/o"], "no bracket found"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--flat-field"], "--flat-field needs --camera-id"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--units", "cd/m2", "--camera-id", "x", "--format", "hdr"],
+     "--units cd/m2 needs exr"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--lens", "kit"], "--lens only choose the stored"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--flat-field", "--camera-id", "x", "--store",
+      "{tmp}/none.sqlite"], "--flat-field: calibration store"),
     (["calibrate", "--from-archive", "{tmp}/list.csv"], "--from-archive needs --camera-id"),
     (["calibrate", "--from-archive", "{tmp}/list.csv", "--camera-id", "x", "--method", "robertson"],
      "--method debevec"),
@@ -231,3 +237,68 @@ def test_bad_input_is_one_line_before_any_cluster_starts(tmp_path, capsys, argv,
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not (tmp_path / "o").exists()  # nothing made
+
+
+def _store_with_corrections(path: Path, coeffs: tuple[float, float, float]) -> None:
+    from calib.absolute import AbsoluteScale
+    from calib.store import CalibrationStore, CameraKey
+    from calib.vignetting import VignettingModel
+
+    with CalibrationStore(path) as st:
+        st.add_vignetting(CameraKey.parse("Sim/Archive/1"),
+                          VignettingModel("radial", 160, 120, (78.0, 61.0), coeffs), {"lens": "kit"})
+        st.add_absolute_scale(CameraKey.parse("Sim/Archive/1"),
+                              AbsoluteScale(factor=123.5, reference_cd_m2=250.0, region=(1, 2, 3, 4),
+                                            measured_relative=2.0), {"lens": "kit"})
+
+
+def test_flat_field_and_units_equal_merge_and_a_new_flat_field_remakes_all(archive, curve, tmp_path, client,
+                                                                           capsys):
+    store = tmp_path / "store.sqlite"
+    _store_with_corrections(store, (-0.3, 0.05, 0.0))
+    opts = ["--curve", str(curve), "--camera-id", "Sim/Archive/1", "--store", str(store), "--flat-field",
+            "--units", "cd/m2", "--lens", "kit"]
+    out = tmp_path / "re"
+    argv = ["reprocess", str(archive), "--out", str(out), "--scheduler", client.scheduler.address, "--json", *opts]
+    assert main(argv) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["counts"] == {"written": 4, "skipped": 0, "failed": 0}
+    by_key = {b["key"]: b for b in doc["brackets"]}
+    plain = None
+    for frames, times in _catalog_brackets(archive):
+        key = f"{Path(frames[0]).parent.name}/{Path(frames[0]).name.rsplit('_f', 1)[0]}"
+        ref = tmp_path / "merge.exr"
+        assert main(["merge", *frames, "--times", *map(repr, times), *opts, "-o", str(ref)]) == 0
+        a, meta = read_radiance(by_key[key]["output"])
+        b, ref_meta = read_radiance(ref)
+        np.testing.assert_array_equal(a, b)
+        assert meta["units"] == ref_meta["units"] and meta["flat_field"] == ref_meta["flat_field"]
+        if plain is None:  # the corrections were applied: k / V of the relative map, not the map itself
+            plain = tmp_path / "plain.exr"
+            assert main(["merge", *frames, "--times", *map(repr, times), "--curve", str(curve), "-o", str(plain)]) == 0
+            rel = read_radiance(plain)[0]
+            assert float(np.median(a / np.maximum(rel, 1e-12))) > 100.0
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["counts"]["skipped"] == 4
+    _store_with_corrections(store, (-0.25, 0.04, 0.0))  # the flat field re-calibrated: every map re-made
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["counts"]["written"] == 4
+
+
+def test_flat_field_of_another_frame_size_fails_each_bracket_with_its_reason(archive, curve, tmp_path, client,
+                                                                              capsys):
+    from calib.store import CalibrationStore, CameraKey
+    from calib.vignetting import VignettingModel
+
+    store = tmp_path / "store.sqlite"
+    with CalibrationStore(store) as st:
+        st.add_vignetting(CameraKey.parse("Sim/Archive/1"), VignettingModel("radial", 320, 240, (160.0, 120.0),
+                                                                            (-0.3, 0.05, 0.0)))
+    out = tmp_path / "re"
+    assert main(["reprocess", str(archive), "--out", str(out), "--scheduler", client.scheduler.address, "--json",
+                 "--curve", str(curve), "--camera-id", "Sim/Archive/1", "--store", str(store), "--flat-field"]) == 2
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["counts"]["failed"] == 4
+    assert all("is for 320x240 frames, this bracket is 160x120" in b["reason"] for b in doc["brackets"])
+    assert not list(out.rglob("*.exr"))

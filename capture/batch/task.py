@@ -18,10 +18,12 @@ import json
 import os
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+
+from calib.camera_calibration import CameraCalibration
 
 from .sources import BracketSpec
 
@@ -41,6 +43,7 @@ class MergeSettings:
     """The merge options of ``hdrcap merge`` that a batch run applies to every bracket."""
 
     inverse_response: np.ndarray | None = None  # 3×256; None: each bracket's own (8-bit) or linear (16-bit)
+    measured: np.ndarray | None = None  # the curve's measured code range (calib.curve.ResponseCurve.measured)
     curve_label: str | None = None  # where the curve came from (file, store:PATH#ID), recorded in the output
     noise: dict | None = None  # stored NoiseModel fields (weighting "noise"), else estimated per bracket
     noise_label: str | None = None
@@ -54,12 +57,21 @@ class MergeSettings:
     fmt: str = ".exr"
     preview: str | None = None  # ".jpg" / ".png" preview beside the map, or None
     camera_id: str | None = None
+    #: the stored flat field and absolute scale (a CameraCalibration without curve and noise model), or None
+    corrections: CameraCalibration | None = None
 
     def digest_fields(self) -> dict[str, object]:
-        d = asdict(self)
-        d.pop("inverse_response")
+        """Every setting as JSON-able values: arrays as their digests, the corrections as their records."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)
+             if f.name not in ("inverse_response", "measured", "corrections")}
         d["inverse_response_sha"] = (None if self.inverse_response is None else hashlib.blake2b(
             np.ascontiguousarray(self.inverse_response, dtype=np.float64).tobytes(), digest_size=16).hexdigest())
+        d["measured"] = None if self.measured is None else np.asarray(self.measured).tolist()
+        cal = self.corrections
+        d["corrections"] = None if cal is None else {
+            name: None if rec is None else {"store": str(cal.store_path), "id": rec.id, "settings": rec.settings,
+                                            "created_at": str(rec.created_at), "value": _value_digest(rec.value)}
+            for name, rec in (("flat_field", cal.flat_field), ("absolute", cal.absolute))}
         return d
 
     def digest(self, spec: BracketSpec) -> str:
@@ -72,6 +84,16 @@ class MergeSettings:
                     h.update(block)
             h.update(b"\0")
         return h.hexdigest()
+
+
+def _value_digest(value: object) -> str:
+    """Digest of a stored record's value (a VignettingModel, an AbsoluteScale): every field, arrays by bytes."""
+    h = hashlib.blake2b(digest_size=16)
+    for f in fields(value):
+        v = getattr(value, f.name)
+        h.update(f.name.encode() + b"=")
+        h.update(np.ascontiguousarray(v).tobytes() if isinstance(v, np.ndarray) else repr(v).encode())
+    return h.hexdigest()
 
 
 @dataclass
@@ -125,21 +147,25 @@ def merge_bracket(frames, times: np.ndarray, settings: MergeSettings, warn):
         registration=settings.registration,
         warn=warn,
         jpeg=all(f.jpeg for f in frames),
+        calibration=settings.corrections,
+        measured=settings.measured,
+        names=[f.path.name for f in frames],
     )
 
 
-def _metadata(spec: BracketSpec, frames, result, settings: MergeSettings, digest: str) -> dict[str, str]:
+def _metadata(spec: BracketSpec, frames, result, settings: MergeSettings, digest: str,
+              ) -> tuple[dict[str, str], dict[str, object] | None]:
     """The file schema's attributes (:meth:`capture.pipeline.BracketResult.attributes`, the same as
     ``hdrcap merge`` writes) plus ``input_hash``, which a rerun compares to skip the bracket."""
     first = frames[0]
     camera = (spec.camera or " ".join(x for x in (first.make, first.model, first.serial) if x)
               or settings.camera_id or "unknown")
-    meta, _ = result.attributes(camera, settings.curve_label, frames=[f.path.name for f in frames],
-                                captured_at=spec.captured_at or None)
+    meta, standard = result.attributes(camera, settings.curve_label, frames=[f.path.name for f in frames],
+                                       captured_at=spec.captured_at or None)
     if settings.noise_label is not None:
         meta["noise_model"] = settings.noise_label
     meta["input_hash"] = digest
-    return meta
+    return meta, standard
 
 
 def _frames_and_times(spec: BracketSpec):
@@ -183,19 +209,23 @@ def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previo
             return done("skipped", None, digest)
     try:
         frames, times = _frames_and_times(spec)
+        if settings.corrections is not None:  # before the merge: a flat field of another frame size
+            h, w = frames[0].pixels.shape[:2]
+            settings.corrections.check_size(w, h)
         warnings: list[str] = []
         with _MERGE_LOCK:
             result = merge_bracket(frames, times, settings, warnings.append)
     except (FrameReadError, ValueError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
     try:
-        _write(out, preview, result, _metadata(spec, frames, result, settings, digest), settings)
+        _write(out, preview, result, *_metadata(spec, frames, result, settings, digest), settings)
     except (RadianceFileError, OSError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
     return done("written", None, digest)
 
 
-def _write(out: Path, preview: Path | None, result, meta: dict[str, str], settings: MergeSettings) -> None:
+def _write(out: Path, preview: Path | None, result, meta: dict[str, str], standard: dict[str, object] | None,
+           settings: MergeSettings) -> None:
     from ..outputs import stage_preview
     from ..radiance_io import commit_staged, discard_staged, stage_radiance
 
@@ -206,7 +236,8 @@ def _write(out: Path, preview: Path | None, result, meta: dict[str, str], settin
                 stale.unlink(missing_ok=True)
     staged: list[tuple[str, Path]] = []
     try:
-        staged.append((stage_radiance(out, result.radiance, meta, float32=settings.float32), out))
+        staged.append((stage_radiance(out, result.radiance, meta, float32=settings.float32,
+                                      exr_attributes=standard), out))
         if preview is not None and result.preview is not None:
             staged.append((stage_preview(preview, result.preview), preview))
     except BaseException:

@@ -47,6 +47,22 @@ def _calibration(args: argparse.Namespace, frames, curve_given: bool):
     iso = settings_from(args, iso=True).get("iso")
     cal = load_calibration(path, key, settings, iso=iso, curve=not curve_given, noise=args.weighting == "noise",
                            flat_field=flat, absolute=absolute)
+    require_records(args, cal, key, path, curve_given)
+    if flat:
+        h, w = frames[0].pixels.shape[:2]
+        try:
+            cal.check_size(w, h)
+        except ValueError as exc:
+            raise UserError(f"--flat-field: {str(exc).replace('this bracket', frames[0].path.name)}") from None
+    return cal
+
+
+def require_records(args: argparse.Namespace, cal, key, path: Path, curve_given: bool) -> None:
+    """UserError naming the option (``--flat-field``, ``--units cd/m2``, ``--camera-id``) whose record
+    :func:`calib.camera_calibration.load_calibration` did not find in the store at ``path``."""
+    flat, absolute = bool(args.flat_field), args.units == "cd/m2"
+    settings = settings_from(args)
+    iso = settings_from(args, iso=True).get("iso")
     scale_settings = {**settings, "iso": iso} if iso else settings
     for option, on, rec, what, which, tool in (
             ("--flat-field", flat, cal.flat_field, "vignetting model", settings, "calibrate-flat"),
@@ -57,13 +73,6 @@ def _calibration(args: argparse.Namespace, frames, curve_given: bool):
             if not path.is_file():
                 raise UserError(f"{option}: calibration store {path} does not exist{hint}")
             raise UserError(f"{option}: no {what} stored for {key}{f' with {which}' if which else ''} in {path}{hint}")
-    if flat:
-        h, w = frames[0].pixels.shape[:2]
-        try:
-            cal.check_size(w, h)
-        except ValueError as exc:
-            raise UserError(f"--flat-field: {str(exc).replace('this bracket', frames[0].path.name)}") from None
-    return cal
 
 
 def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: str, exposure_lines: list[str]) -> None:

@@ -8,43 +8,62 @@ import sys
 from pathlib import Path
 
 from ..errors import EXIT_OK, EXIT_USAGE, UserError
+from .merge import read_curve_option, store_path
 
 PREVIEW_SUFFIXES = {"jpg": ".jpg", "png": ".png", "none": None}
 
 
-def settings_from_args(args: argparse.Namespace):
-    """The run's :class:`~capture.batch.task.MergeSettings`: ``hdrcap merge``'s options, the curve and noise
-    model read once here (``--curve``, else the ``--camera-id``'s current ones in the store)."""
-    from ..batch.task import MergeSettings
-    from .merge import read_curve_option, store_path
-
+def _check_calibration_options(args: argparse.Namespace) -> None:
+    """The option combinations refused before anything is read (as ``hdrcap merge`` refuses them)."""
     if args.registration != "mtb" and args.no_align:
         raise UserError(f"--registration {args.registration} refines the alignment: drop --no-align")
-    inv = label = noise = noise_label = None
-    if args.curve:
-        inv, label = read_curve_option(args.curve).inverse, str(Path(args.curve).resolve())
-    if args.camera_id:
-        from calib.store import CalibrationStore, CameraKey
+    flat, absolute = bool(args.flat_field), args.units == "cd/m2"
+    unused = [f"--{name}" for name in ("lens", "aperture", "iso") if getattr(args, name, None) is not None]
+    if unused and not flat and not absolute:
+        raise UserError(f"{' '.join(unused)} only choose the stored flat field or absolute scale: add --flat-field "
+                        "or --units cd/m2, or drop them")
+    if absolute and args.format != "exr":
+        raise UserError(f"--format {args.format}: --units cd/m2 needs exr (only OpenEXR carries the units attributes)")
+    if (flat or absolute) and not args.camera_id:
+        raise UserError(f"{'--flat-field' if flat else '--units cd/m2'} needs --camera-id NAME (the camera whose "
+                        "stored records every bracket of the run is corrected with)")
 
-        path = store_path(args)
-        if not path.is_file():
-            raise UserError(f"--camera-id {args.camera_id}: calibration store {path} does not exist")
-        key = CameraKey.parse(args.camera_id)
-        with CalibrationStore(path, readonly=True) as store:
-            if inv is None:
-                stored = store.current_curve(key)
-                if stored is None:
-                    raise UserError(f"--camera-id {args.camera_id}: no curve stored for {key} in {path}")
-                inv, label = stored.curve.inverse, f"store:{path}#{stored.id}"
-            model = store.current_noise_model(key) if args.weighting == "noise" else None
-            if model is not None:
-                noise = dict(model.value)
-                noise_label = f"store:{path}#{model.id} (gain {noise['gain']:.4g}, read {noise['read']:.4g})"
+
+def settings_from_args(args: argparse.Namespace):
+    """The run's :class:`~capture.batch.task.MergeSettings`: ``hdrcap merge``'s options, the camera's records
+    read once here (:func:`calib.camera_calibration.load_calibration`: ``--curve``, else the ``--camera-id``'s
+    current curve; its noise model for noise weighting; the flat field and absolute scale when asked for)."""
+    from dataclasses import replace
+
+    from ..batch.task import MergeSettings
+    from .merge import require_records
+    from .options import settings_from
+
+    _check_calibration_options(args)
+    inv = measured = label = corrections = noise = noise_label = None
+    if args.curve:
+        given = read_curve_option(args.curve)
+        inv, measured, label = given.inverse, given.measured, str(Path(args.curve).resolve())
+    if args.camera_id:
+        from calib.camera_calibration import load_calibration
+        from calib.store import CameraKey
+
+        path, key = store_path(args), CameraKey.parse(args.camera_id)
+        cal = load_calibration(path, key, settings_from(args), iso=settings_from(args, iso=True).get("iso"),
+                               curve=inv is None, noise=args.weighting == "noise", flat_field=bool(args.flat_field),
+                               absolute=args.units == "cd/m2")
+        require_records(args, cal, key, path, inv is not None)
+        if inv is None:
+            inv, measured, label = cal.inverse_response, cal.curve.curve.measured, cal.curve_label
+        if cal.noise is not None:
+            noise, noise_label = dict(cal.noise.value), cal.noise_label
+        if cal.has_corrections:  # the corrections alone: curve and noise model travel as the fields above
+            corrections = replace(cal, curve=None, noise=None)
     return MergeSettings(
-        inverse_response=inv, curve_label=label, noise=noise, noise_label=noise_label, weighting=args.weighting,
-        deghost=args.deghost, registration=args.registration, align=not args.no_align, reference=args.reference,
-        trust_pixels=args.trust_pixels, float32=args.float32, fmt="." + args.format,
-        preview=PREVIEW_SUFFIXES[args.preview], camera_id=args.camera_id)
+        inverse_response=inv, measured=measured, curve_label=label, noise=noise, noise_label=noise_label,
+        corrections=corrections, weighting=args.weighting, deghost=args.deghost, registration=args.registration,
+        align=not args.no_align, reference=args.reference, trust_pixels=args.trust_pixels, float32=args.float32,
+        fmt="." + args.format, preview=PREVIEW_SUFFIXES[args.preview], camera_id=args.camera_id)
 
 
 def prepare_out(out: str) -> Path:
@@ -133,6 +152,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
     m.add_argument("--trust-pixels", action="store_true", help="merge with the exposure ratios the pixels give")
     m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
+    m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
+                   help="cd/m2: scale by the --camera-id's stored absolute calibration (exr output)")
+    m.add_argument("--flat-field", action="store_true",
+                   help="divide by the --camera-id's stored vignetting model (hdrcap calibrate-flat)")
+    m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
+    m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
+    m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")
     m.add_argument("--format", choices=("exr", "hdr", "pfm"), default="exr", help="output format (default exr)")
     m.add_argument("--preview", choices=tuple(PREVIEW_SUFFIXES), default="none",
                    help="also write a tone-mapped preview beside each map (default none)")
