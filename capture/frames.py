@@ -249,7 +249,7 @@ class FileFrame:
     orientation: int = 1  # EXIF orientation, already applied to ``pixels`` (capture.orientation)
 
 
-def _exif(path: Path) -> dict[str, object]:
+def _exif(path: Path | BinaryIO) -> dict[str, object]:
     try:
         from PIL import Image
     except ImportError:  # pragma: no cover - Pillow is a dependency
@@ -322,20 +322,33 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         data = path.read_bytes()
     except OSError as exc:
         raise FrameReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return frame_from_bytes(path, data)
+
+
+def frame_from_bytes(path: str | os.PathLike[str], data: bytes, label: str | None = None) -> FileFrame:
+    """:func:`read_frame` of a file's bytes already read (``path`` gives the name and, for RAW, the kind;
+    ``label``, default ``path``, names the file in errors: a URL the bytes came from)."""
+    path = Path(path)
+    label = str(path) if label is None else label
+    if is_raw_path(path):
+        try:
+            raw = decode_raw(data, label)
+        except RawDecodeError as exc:
+            raise FrameReadError(str(exc)) from None
+        return _raw_frame(path, raw)
     reason = _stream_incomplete(io.BytesIO(data), len(data)) or _refused(data)
     if reason is not None:
-        raise FrameReadError(f"{path}: {reason}")
+        raise FrameReadError(f"{label}: {reason}")
     jpeg = data.startswith(_JPEG_SOI)
     flags = _RGB_JPEG if jpeg and _RGB_JPEG is not None and _jpeg_frame_header(data) == (8, 3) else cv2.IMREAD_UNCHANGED
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     except cv2.error as exc:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS) on a format without a header check
-        raise FrameReadError(f"{path}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
-    del data
+        raise FrameReadError(f"{label}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
     if img is None:
-        raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
+        raise FrameReadError(f"{label}: not a readable image (PNG, TIFF or JPEG expected)")
     if img.dtype not in (np.uint8, np.uint16):
-        raise FrameReadError(f"{path}: {img.dtype} pixels; frames must be 8- or 16-bit integers")
+        raise FrameReadError(f"{label}: {img.dtype} pixels; frames must be 8- or 16-bit integers")
     grey = img.ndim == 2 or img.shape[2] == 1
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -346,11 +359,11 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     elif img.shape[2] == 4:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
-        raise FrameReadError(f"{path}: {img.shape[2]} channels; expected grey, RGB or RGBA")
+        raise FrameReadError(f"{label}: {img.shape[2]} channels; expected grey, RGB or RGBA")
     try:
-        ex = _exif(path)
+        ex = _exif(io.BytesIO(data))
     except ExifTypeError as exc:
-        raise FrameReadError(f"{path}: {exc}") from None
+        raise FrameReadError(f"{label}: {exc}") from None
     orientation = int(ex.get("orientation", 1))  # type: ignore[call-overload]
     return FileFrame(
         path=path,
@@ -380,18 +393,17 @@ def _read_raw_frame(path: Path) -> FileFrame:
         raw = decode_raw(path, str(path))
     except RawDecodeError as exc:
         raise FrameReadError(str(exc)) from None
+    return _raw_frame(path, raw)
+
+
+def _raw_frame(path: Path, raw) -> FileFrame:
     m = raw.metadata
     return FileFrame(path=path, pixels=raw.pixels, exif_exposure_s=m.exposure_s, make=m.make, model=m.model,
                      serial=m.serial, iso=m.iso, f_number=m.f_number)
 
 
-def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
-                       max_frames: int = MAX_FRAMES) -> list[FileFrame]:
-    """Read several frames and check they form a bracket (count, size, bit depth).
-
-    At most ``max_frames`` (the merge's :data:`merge_cl.merge.MAX_FRAMES`): the count is checked before any
-    file is read, so a thousand frames cost nothing before they are refused.
-    """
+def check_frame_count(paths: Sequence[object], min_frames: int = 2, max_frames: int = MAX_FRAMES) -> None:
+    """FrameReadError unless a bracket of ``len(paths)`` frames is between ``min_frames`` and ``max_frames``."""
     if len(paths) > max_frames:
         raise FrameReadError(f"{len(paths)} frames given; a bracket takes at most {max_frames} frames "
                              f"(refused before reading any)")
@@ -401,14 +413,28 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
             if len(paths) == 1
             else f"a bracket needs at least {min_frames} frames, got {len(paths)}"
         )
+
+
+def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                       max_frames: int = MAX_FRAMES, blobs: Sequence[bytes] | None = None,
+                       labels: Sequence[str] | None = None) -> list[FileFrame]:
+    """Read several frames and check they form a bracket (count, size, bit depth).
+
+    At most ``max_frames`` (the merge's :data:`merge_cl.merge.MAX_FRAMES`): the count is checked before any
+    file is read, so a thousand frames cost nothing before they are refused. ``blobs``: the files' bytes
+    already read (:func:`frame_from_bytes`, ``labels`` naming them in errors), decoded instead of the files.
+    """
+    check_frame_count(paths, min_frames, max_frames)
     # decoded on a thread per core (OpenCV's and LibRaw's decoders release the GIL; five 12 MP JPEGs
     # 0.47 s one by one); map() hands back results and the first error in the order given
     workers = min(len(paths), os.cpu_count() or 1)
     if workers > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            frames = list(pool.map(read_frame, paths))
+            frames = list(pool.map(read_frame, paths) if blobs is None else
+                          pool.map(frame_from_bytes, paths, blobs, labels or [None] * len(paths)))
     else:
-        frames = [read_frame(p) for p in paths]
+        frames = ([read_frame(p) for p in paths] if blobs is None else
+                  [frame_from_bytes(p, b, n) for p, b, n in zip(paths, blobs, labels or [None] * len(paths))])
     first = frames[0]
     if any(f.grey for f in frames) and not all(f.grey for f in frames):
         # name the frame of the minority kind (the first frame's kind wins a tie)

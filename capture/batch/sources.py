@@ -9,7 +9,8 @@ A SOURCE is one of
   ``folder://`` source groups them (:class:`capture.cameras.folder.FolderSource`: EXIF capture time and
   exposure, ``gap_s``); files never moved;
 * a text or CSV file listing one bracket per row: the frame paths (relative paths are relative to the
-  list file), optionally one cell ``times=1/60 1/15 1/4`` (else EXIF); ``#`` starts a comment line.
+  list file) or fsspec URLs (:mod:`.frame_io`), optionally one cell ``times=1/60 1/15 1/4`` (else EXIF);
+  ``#`` starts a comment line.
 
 Only descriptions (paths, times) are made here; the frames are read by the worker that merges them.
 """
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import UserError
+from .frame_io import check_locations, is_url
 
 __all__ = ["BracketSpec", "read_sources"]
 
@@ -118,7 +120,7 @@ def _list_brackets(path: Path) -> list[BracketSpec]:
                 except ValueError as exc:
                     raise UserError(f"{path}: bracket {n}: {exc}") from None
             else:
-                frames.append(str(Path(c) if os.path.isabs(c) else path.parent / c))
+                frames.append(c if is_url(c) or os.path.isabs(c) else str(path.parent / c))
         if times is not None and len(times) != len(frames):
             raise UserError(f"{path}: bracket {n}: times= gives {len(times)} values for {len(frames)} frames")
         if len(frames) < 2:
@@ -126,6 +128,7 @@ def _list_brackets(path: Path) -> list[BracketSpec]:
         out.append(BracketSpec(Path(frames[0]).stem, tuple(frames), times))
     if not out:
         raise UserError(f"{path}: the bracket list is empty")
+    check_locations((f for s in out for f in s.frames), str(path))
     return out
 
 

@@ -18,6 +18,7 @@ import json
 import os
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from calib.camera_calibration import CameraCalibration
 
+from .frame_io import is_url, read_location
 from .sources import BracketSpec
 
 __all__ = ["MergeSettings", "Outcome", "merge_bracket", "output_paths", "run_bracket"]
@@ -74,14 +76,13 @@ class MergeSettings:
             for name, rec in (("flat_field", cal.flat_field), ("absolute", cal.absolute))}
         return d
 
-    def digest(self, spec: BracketSpec) -> str:
-        """Digest of the bracket's frames (their bytes), its exposure times and these settings."""
+    def digest(self, spec: BracketSpec, blobs: Sequence[bytes] | None = None) -> str:
+        """Digest of the bracket's frames (their bytes: ``blobs`` when already read), its exposure times
+        and these settings."""
         h = hashlib.blake2b(digest_size=20)
         h.update(json.dumps([DIGEST_VERSION, self.digest_fields(), spec.times_s], sort_keys=True).encode())
-        for p in spec.frames:
-            with open(p, "rb") as f:
-                for block in iter(lambda: f.read(1 << 22), b""):
-                    h.update(block)
+        for p, data in zip(spec.frames, blobs if blobs is not None else map(read_location, spec.frames)):
+            h.update(data)
             h.update(b"\0")
         return h.hexdigest()
 
@@ -168,10 +169,26 @@ def _metadata(spec: BracketSpec, frames, result, settings: MergeSettings, digest
     return meta, standard
 
 
-def _frames_and_times(spec: BracketSpec):
+def _name_path(location: str) -> str:
+    """What names a frame (its file name, its kind for RAW): a URL's path part, else the path itself."""
+    return location.rsplit("::", 1)[-1].split("://", 1)[-1] if is_url(location) else location
+
+
+def read_blobs(spec: BracketSpec) -> list[bytes]:
+    """The bytes of every frame of the bracket (:func:`.frame_io.read_location`), its frame count checked
+    first; FrameReadError naming the frame that cannot be read."""
+    from ..frames import check_frame_count
+
+    check_frame_count(spec.frames)
+    return [read_location(p) for p in spec.frames]
+
+
+def _frames_and_times(spec: BracketSpec, blobs: Sequence[bytes] | None = None):
+    """The bracket's decoded frames (from ``blobs`` when already read) and exposure times (the spec's, else EXIF)."""
     from ..frames import check_times, read_bracket_files
 
-    frames = read_bracket_files(spec.frames)
+    frames = read_bracket_files([_name_path(p) for p in spec.frames],
+                                blobs=blobs if blobs is not None else read_blobs(spec), labels=list(spec.frames))
     names = [f.path.name for f in frames]
     if spec.times_s is not None:
         raw = list(spec.times_s)
@@ -200,15 +217,17 @@ def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previo
     if spec.error:
         return done("failed", spec.error)
     try:
-        digest = settings.digest(spec)
-    except OSError as exc:
-        return done("failed", f"{exc.filename or spec.frames[0]}: {exc.strerror or exc}")
+        blobs = read_blobs(spec)
+    except FrameReadError as exc:
+        return done("failed", " ".join(str(exc).split()))
+    digest = settings.digest(spec, blobs)
     if out.is_file() and (preview is None or preview.is_file()):
         recorded = recorded_hash(out) if settings.fmt == ".exr" else previous_hash
         if recorded == digest:
             return done("skipped", None, digest)
     try:
-        frames, times = _frames_and_times(spec)
+        frames, times = _frames_and_times(spec, blobs)
+        del blobs
         if settings.corrections is not None:  # before the merge: a flat field of another frame size
             h, w = frames[0].pixels.shape[:2]
             settings.corrections.check_size(w, h)
