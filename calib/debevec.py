@@ -72,9 +72,9 @@ from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
-from .sampling import as_frame_list, sample_grossberg, sample_pairs, samples_from_cdfs
+from .sampling import as_frame_list, pair_from_counts, pair_rows, sample_grossberg, sample_pairs, samples_from_cdfs
 
-__all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "hat_weights", "overlap_rows", "solve_debevec_channel"]
+__all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "counted_pairs", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
 METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
 #: Default ``smoothness`` per sampling (:func:`calibrate_debevec`).
@@ -274,6 +274,13 @@ def _samples(
     if sampling in ("pairs", "both"):
         parts.append(sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
                                   clip_radius=clip_radius, pairs=pairs))
+    return _combined(parts, sampling, n_frames, smoothness)
+
+
+def _combined(parts: list[NDArray[np.uint8]], sampling: str, n_frames: int, smoothness: float,
+              ) -> tuple[NDArray[np.uint8], int, float]:
+    """The sample rows of ``sampling``'s parts (the bracket's, the pairs', or both) in one set, with
+    :func:`_samples`'s code differences per row and smoothness."""
     samples = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
     if sampling == "bracket":
         return samples, n_frames - 1, smoothness
@@ -410,27 +417,60 @@ def calibrate_debevec_histograms(
     weight_floor: float = 1.0,
     extrapolation_span: int = 8,
     min_slope: float = 1e-4,
+    sampling: str = "bracket",
+    pair_counts: tuple[NDArray[np.integer], NDArray[np.integer]] | None = None,
+    clip_radius: int = 8,
 ) -> ResponseCurve:
-    """:func:`calibrate_debevec` (``sampling="bracket"``) from per-frame code histograms ``(C, P, 256)``.
+    """:func:`calibrate_debevec` from per-frame code histograms ``(C, P, 256)`` and, for ``sampling``
+    ``"pairs"`` or ``"both"``, the pairs' counts (:func:`calib.sampling.pair_counts`: pairs ``(K, 2)`` and
+    counts ``(K, 2, C, 256)``, ``clip_radius`` the one they were counted with, recorded).
 
-    The whole-bracket sampler reads nothing but the frames' histograms (Grossberg & Nayar 2003), so this
-    is the same fit as from the frames; and histograms of many brackets of one exposure series, summed,
-    fit one curve to all their scenes at once (:func:`calib.sampling.samples_from_cdfs`): a fleet's
-    calibration reduced to 3 × P × 256 counts per bracket. ``image_size`` is recorded in the summary.
+    Both samplers read nothing but these counts (Grossberg & Nayar 2003), so this is the same fit as from
+    the frames; and the counts of many brackets of one exposure series, summed, fit one curve to all their
+    scenes at once (:func:`calib.sampling.samples_from_cdfs`, :func:`calib.sampling.pair_from_counts`): a
+    fleet's calibration reduced to a few kB per bracket. ``image_size`` is recorded in the summary.
     """
+    h = _checked_histograms(histograms)
+    times = _validate_times(times_s, h.shape[1])
+    if smoothness is None:
+        smoothness = SMOOTHNESS.get(sampling, SMOOTHNESS["bracket"])
+    _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
+    parts = []
+    if sampling in ("bracket", "both"):
+        parts.append(samples_from_cdfs(np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True), n_samples))
+    if sampling in ("pairs", "both"):
+        parts.append(pair_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0], n_samples))
+    elif sampling != "bracket":
+        raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
+    samples, ties, solve_smoothness = _combined(parts, sampling, h.shape[1], smoothness)
+    shape = (int(image_size[0]), int(image_size[1])) + (() if h.shape[0] == 1 else (3,))
+    return _fit_samples(samples, times, ties, sampling, solve_smoothness, smoothness, n_samples,
+                        weight_floor, extrapolation_span, min_slope, shape, clip_radius)
+
+
+def _checked_histograms(histograms: NDArray[np.integer] | NDArray[np.floating]) -> NDArray[np.float64]:
     h = np.asarray(histograms, dtype=np.float64)
     if h.ndim != 3 or h.shape[2] != N_CODES or h.shape[0] not in (1, 3) or h.shape[1] < 2:
         raise ValueError(f"histograms must be (C, P, 256) with C 1 or 3 and P >= 2 frames, got {h.shape}")
     if not np.isfinite(h).all() or (h < 0).any() or (h.sum(axis=2) <= 0).any():
         raise ValueError("histograms must be finite counts >= 0, every frame with some pixels")
-    times = _validate_times(times_s, h.shape[1])
-    smoothness = SMOOTHNESS["bracket"] if smoothness is None else smoothness
-    _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
-    cdfs = np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True)
-    samples = samples_from_cdfs(cdfs, n_samples)
-    shape = (int(image_size[0]), int(image_size[1])) + (() if h.shape[0] == 1 else (3,))
-    return _fit_samples(samples, times, h.shape[1] - 1, "bracket", smoothness, smoothness, n_samples,
-                        weight_floor, extrapolation_span, min_slope, shape)
+    return h
+
+
+def counted_pairs(pair_counts: tuple[NDArray[np.integer], NDArray[np.integer]] | None,
+                  shape: tuple[int, ...]) -> list:
+    """The pairs' tuples (:func:`calib.sampling.pair_from_counts`) of ``pair_counts`` for histograms of
+    ``shape`` ``(C, P, 256)``; ValueError when they are missing or do not fit."""
+    if pair_counts is None:
+        raise ValueError("pair sampling needs the pairs' counts (calib.sampling.pair_counts)")
+    pairs, counts = (np.asarray(a) for a in pair_counts)
+    n_ch, n_frames = shape[0], shape[1]
+    if pairs.ndim != 2 or pairs.shape[1:] != (2,) or counts.shape != (pairs.shape[0], 2, n_ch, N_CODES) \
+            or pairs.min(initial=0) < 0 or pairs.max(initial=0) >= n_frames or (counts < 0).any():
+        raise ValueError(f"pair counts must be (K, 2) frame pairs of {n_frames} frames and (K, 2, {n_ch}, 256) "
+                         f"counts >= 0, got {pairs.shape} and {counts.shape}")
+    out = [pair_from_counts(int(a), int(b), c) for (a, b), c in zip(pairs, counts)]
+    return [p for p in out if p is not None]
 
 
 def _check_params(smoothness: float, weight_floor: float, extrapolation_span: int, min_slope: float) -> None:

@@ -89,10 +89,12 @@ from numpy.typing import NDArray
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
-from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times, calibrate_debevec, overlap_rows
-from .sampling import as_frame_list, bracket_cdfs, pair_histograms, pair_quantile_tuples, quantile_tuples
+from .debevec import (_channel_label, _checked_histograms, _extrapolate_ends, _monotone, _validate_times,
+                      calibrate_debevec, calibrate_debevec_histograms, counted_pairs, overlap_rows)
+from .sampling import (as_frame_list, bracket_cdfs, pair_histograms, pair_quantile_tuples, pair_weighted_rows,
+                       quantile_tuples, tuples_from_cdfs)
 
-__all__ = ["calibrate_robertson", "robertson_weights", "solve_robertson_channel"]
+__all__ = ["calibrate_robertson", "calibrate_robertson_histograms", "robertson_weights", "solve_robertson_channel"]
 
 METHOD = "robertson-2003/grossberg-nayar-2003-histogram-tuples"
 
@@ -317,11 +319,10 @@ def _check_params(tol: float, max_iter: int, smoothness: float, init: str, lo: i
         raise ValueError(f"min_slope must be finite and > 0, got {min_slope}")
 
 
-def _summary(flist: list[NDArray[np.uint8]], times: NDArray[np.float64], tuples: list) -> dict:
-    """The curve's description of the bracket it was recovered from."""
-    shape = flist[0].shape
+def _summary(shape: tuple[int, ...], times: NDArray[np.float64], tuples: list) -> dict:
+    """The curve's description of the bracket (frames of ``shape``) it was recovered from."""
     return {
-        "n_frames": len(flist),
+        "n_frames": len(times),
         "times_s": times.tolist(),
         "n_samples": int(min(t[0].shape[0] for t in tuples)),
         "image_size": (int(shape[0]), int(shape[1])),
@@ -418,9 +419,60 @@ def calibrate_robertson(
     _check_params(tol, max_iter, smoothness, init, lo, hi, extrapolation_span, min_slope)
 
     tuples, start_kw = _tuples(flist, times, sampling, mask, offsets, clip_radius)
+    return _solve(tuples, times, lambda: calibrate_debevec(flist, times, mask=mask, **start_kw).inverse,
+                  flist[0].shape, tol=tol, max_iter=max_iter, smoothness=smoothness, init=init, lo=lo, hi=hi,
+                  extrapolation_span=extrapolation_span, min_slope=min_slope, sampling=sampling,
+                  clip_radius=clip_radius)
+
+
+def calibrate_robertson_histograms(
+    histograms: NDArray[np.integer] | NDArray[np.floating],
+    times_s: Sequence[float] | NDArray[np.floating],
+    image_size: tuple[int, int],
+    *,
+    tol: float = 1e-3,
+    max_iter: int = 100,
+    smoothness: float = 1.0,
+    init: str = "debevec",
+    lo: int = 3,
+    hi: int = 238,
+    extrapolation_span: int = 8,
+    min_slope: float = 1e-4,
+    sampling: str = "bracket",
+    pair_counts: tuple[NDArray[np.integer], NDArray[np.integer]] | None = None,
+    clip_radius: int = 8,
+) -> ResponseCurve:
+    """:func:`calibrate_robertson` from per-frame code histograms ``(C, P, 256)`` and the pairs' counts, as
+    :func:`calib.debevec.calibrate_debevec_histograms` takes them: the tuples Robertson's iteration weights
+    by pixel share are the histograms' (Grossberg & Nayar 2003), so the counts of many brackets of one
+    exposure series, summed, fit one curve to all their scenes."""
+    h = _checked_histograms(histograms)
+    times = _validate_times(times_s, h.shape[1])
+    _check_params(tol, max_iter, smoothness, init, lo, hi, extrapolation_span, min_slope)
+    if sampling not in ("bracket", "pairs", "both"):
+        raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
+    parts = []
+    if sampling in ("bracket", "both"):
+        parts.append(tuples_from_cdfs(np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True)))
+    if sampling in ("pairs", "both"):
+        parts.append(pair_weighted_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0]))
+    tuples = parts[0] if len(parts) == 1 else \
+        [(np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1]))) for a, b in zip(*parts)]
+    shape = (int(image_size[0]), int(image_size[1])) + (() if h.shape[0] == 1 else (3,))
+    return _solve(tuples, times, lambda: calibrate_debevec_histograms(
+        h, times, image_size, sampling=sampling, pair_counts=pair_counts, clip_radius=clip_radius).inverse,
+        shape, tol=tol, max_iter=max_iter, smoothness=smoothness, init=init, lo=lo, hi=hi,
+        extrapolation_span=extrapolation_span, min_slope=min_slope, sampling=sampling, clip_radius=clip_radius)
+
+
+def _solve(tuples: list, times: NDArray[np.float64], debevec_start, shape: tuple[int, ...], *, tol: float,
+           max_iter: int, smoothness: float, init: str, lo: int, hi: int, extrapolation_span: int,
+           min_slope: float, sampling: str, clip_radius: int) -> ResponseCurve:
+    """Robertson's fit of ``tuples`` (per channel codes and widths) from the start ``init`` names
+    (``debevec_start()`` gives Debevec's curve of the same samples)."""
     weights = robertson_weights(int(lo), int(hi))
     ties = _overlap_ties(tuples, weights, int(lo), int(hi))  # before the Debevec start: names this lo..hi
-    start = calibrate_debevec(flist, times, mask=mask, **start_kw).inverse if init == "debevec" else None
+    start = debevec_start() if init == "debevec" else None
     g_all, unconstrained, iterations, converged, residual = _fit_channels(
         tuples, ties, times, weights, start, tol, int(max_iter), float(smoothness), int(extrapolation_span),
         float(min_slope))
@@ -429,7 +481,7 @@ def calibrate_robertson(
         method=METHOD,
         residual=residual,
         unconstrained=unconstrained,
-        summary=_summary(flist, times, tuples),
+        summary=_summary(shape, times, tuples),
         params=_params(tol, smoothness, init, max_iter, iterations, converged, lo, hi, extrapolation_span,
                        min_slope, sampling, clip_radius),
     ))

@@ -38,8 +38,9 @@ from numpy.typing import NDArray
 from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
-__all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_histograms",
-           "pair_quantile_tuples", "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs"]
+__all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_counts",
+           "pair_from_counts", "pair_histograms", "pair_quantile_tuples", "pair_rows", "pair_weighted_rows",
+           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs"]
 
 def default_sampling(jpeg: bool) -> str:
     """The samples Debevec's and Robertson's solvers take by default: ``"pairs"`` for JPEG frames,
@@ -187,6 +188,12 @@ def quantile_tuples(
     not depend on the image size.
     """
     _, cdfs = _checked_cdfs(frames, mask, cdfs)
+    return tuples_from_cdfs(cdfs)
+
+
+def tuples_from_cdfs(cdfs: NDArray[np.float64]) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
+    """:func:`quantile_tuples` from the cumulative histograms ``(C, P, 256)`` alone (summed brackets'
+    histograms: :func:`samples_from_cdfs`)."""
     return [_channel_tuples_weighted(cdfs[c]) for c in range(cdfs.shape[0])]
 
 
@@ -297,6 +304,55 @@ def _pair_tuples(
     clip_radius: int,
 ):
     """:func:`pair_histograms`, one pair at a time."""
+    for a, b, counts in _pair_counts(frames, times_s, mask, offsets, clip_radius):
+        pair = pair_from_counts(a, b, counts)
+        if pair is not None:
+            yield pair
+
+
+def pair_from_counts(a: int, b: int, counts: NDArray[np.floating]) -> PairTuples | None:
+    """The histogram tuples of one pair (``a`` the shorter frame) from its two frames' code counts
+    ``(2, C, 256)`` over the pair's kept pixels (:func:`pair_counts`), both codes in 1..254; None when the
+    pair kept no pixel. Counts of many brackets of one exposure series, summed, give the tuples of all
+    their scenes side by side, as :func:`samples_from_cdfs` does for the whole bracket's histograms."""
+    counts = np.asarray(counts, dtype=np.float64)
+    total = counts.sum(axis=2, keepdims=True)
+    if not (total > 0).all():
+        return None
+    cdf = np.cumsum(counts, axis=2) / total
+    per_channel = []
+    for c in range(counts.shape[1]):
+        t, share = _channel_tuples_weighted(np.stack([cdf[0, c], cdf[1, c]]))
+        both = ((t > 0) & (t < 255)).all(axis=1)  # both codes informative: a row that ties the pair
+        per_channel.append((t[both], share[both]))
+    return int(a), int(b), per_channel
+
+
+def pair_counts(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    mask: NDArray[np.bool_] | None = None,
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
+) -> tuple[NDArray[np.intp], NDArray[np.int64]]:
+    """What :func:`sample_pairs` reads from the frames, as counts that add up across brackets: the pairs of
+    neighbouring exposures ``(P-1, 2)`` (shorter frame first) and, per pair, both frames' code histograms
+    over the pixels the pair keeps ``(P-1, 2, C, 256)`` (:func:`pair_from_counts` makes its tuples)."""
+    pairs, counts = [], []
+    for a, b, c in _pair_counts(frames, times_s, mask, offsets, clip_radius):
+        pairs.append((a, b))
+        counts.append(c)
+    return np.asarray(pairs, dtype=np.intp).reshape(-1, 2), np.asarray(counts, dtype=np.int64)
+
+
+def _pair_counts(
+    frames: Sequence[NDArray[np.uint8]],
+    times_s: Sequence[float] | NDArray[np.floating],
+    mask: NDArray[np.bool_] | None,
+    offsets: Sequence[tuple[int, int]] | None,
+    clip_radius: int,
+):
+    """``(a, b, counts (2, C, 256))`` of every pair of neighbouring exposures, in exposure order."""
     if isinstance(clip_radius, bool) or not isinstance(clip_radius, (int, np.integer)) or clip_radius < 0:
         raise ValueError(f"clip_radius must be an integer >= 0, got {clip_radius!r}")
     flist = as_frame_list(frames)
@@ -325,18 +381,12 @@ def _pair_tuples(
         if clip_radius:
             clipped = cv2.dilate(clipped, kernel)
         keep = cv2.bitwise_and(base, cv2.bitwise_not(clipped))
-        if not cv2.countNonZero(keep):
-            continue
-        cdf = []
-        for k in (a, b):
-            hst = np.stack([cv2.calcHist([views[k]], [c], keep, [256], [0, 256]).ravel() for c in range(n_ch)])
-            cdf.append(np.cumsum(hst, axis=1) / hst.sum(axis=1, keepdims=True))
-        per_channel = []
-        for c in range(n_ch):
-            t, share = _channel_tuples_weighted(np.stack([cdf[0][c], cdf[1][c]]))
-            both = ((t > 0) & (t < 255)).all(axis=1)  # both codes informative: a row that ties the pair
-            per_channel.append((t[both], share[both]))
-        yield int(a), int(b), per_channel
+        counts = np.zeros((2, n_ch, 256), np.int64)
+        if cv2.countNonZero(keep):
+            for i, k in enumerate((a, b)):
+                counts[i] = np.stack([cv2.calcHist([views[k]], [c], keep, [256], [0, 256]).ravel()
+                                      for c in range(n_ch)])
+        yield int(a), int(b), counts
 
 
 def _embed(t: NDArray[np.uint8], a: int, b: int, n_frames: int) -> NDArray[np.uint8]:
@@ -359,15 +409,20 @@ def pair_quantile_tuples(
     summing to at most 1 (a solver weighting by width then sees every pair as many pixels as it kept).
     ``pairs``: :func:`pair_histograms` of these frames and options, to reuse them."""
     n_frames = len(as_frame_list(frames))
+    channels = 1 if np.asarray(frames[0]).ndim == 2 else 3
+    return pair_weighted_rows(pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
+                              n_frames, channels)
+
+
+def pair_weighted_rows(pairs, n_frames: int, channels: int) -> list[tuple[NDArray[np.uint8], NDArray[np.float64]]]:
+    """:func:`pair_quantile_tuples` from the pairs' tuples (:func:`pair_histograms`, :func:`pair_from_counts`)."""
     rows: list[list[tuple[NDArray[np.uint8], NDArray[np.float64]]]] | None = None
-    for a, b, per_channel in (pairs if pairs is not None else
-                              _pair_tuples(frames, times_s, mask, offsets, clip_radius)):
+    for a, b, per_channel in pairs:
         if rows is None:
             rows = [[] for _ in per_channel]
         for c, (t, share) in enumerate(per_channel):
             rows[c].append((_embed(t, a, b, n_frames), share))
     if rows is None:
-        channels = 1 if np.asarray(frames[0]).ndim == 2 else 3
         return [(np.zeros((0, n_frames), np.uint8), np.zeros(0)) for _ in range(channels)]
     return [(np.concatenate([r[0] for r in rc]), np.concatenate([r[1] for r in rc])) for rc in rows]
 
@@ -412,9 +467,14 @@ def sample_pairs(
         raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
     n_frames = len(as_frame_list(frames))
     n_ch = 1 if np.asarray(frames[0]).ndim == 2 else 3
+    return pair_rows(pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
+                     n_frames, n_ch, n_samples)
+
+
+def pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512) -> NDArray[np.uint8]:
+    """:func:`sample_pairs` from the pairs' tuples (:func:`pair_histograms`, :func:`pair_from_counts`)."""
     rows: list[list[NDArray[np.uint8]]] = [[] for _ in range(n_ch)]
-    for a, b, per_channel in (pairs if pairs is not None else
-                              _pair_tuples(frames, times_s, mask, offsets, clip_radius)):
+    for a, b, per_channel in pairs:
         for c, (t, _) in enumerate(per_channel):
             if t.shape[0]:
                 pick = np.round(np.linspace(0, t.shape[0] - 1, min(int(n_samples), t.shape[0]))).astype(np.intp)

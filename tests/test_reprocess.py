@@ -228,8 +228,8 @@ def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, cl
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--flat-field", "--camera-id", "x", "--store",
       "{tmp}/none.sqlite"], "--flat-field: calibration store"),
     (["calibrate", "--from-archive", "{tmp}/list.csv"], "--from-archive needs --camera-id"),
-    (["calibrate", "--from-archive", "{tmp}/list.csv", "--camera-id", "x", "--method", "robertson"],
-     "--method debevec"),
+    (["calibrate", "--from-archive", "{tmp}/list.csv", "--camera-id", "x", "--method", "mitsunaga-nayar"],
+     "--method debevec or robertson"),
 ])
 def test_bad_input_is_one_line_before_any_cluster_starts(tmp_path, capsys, argv, message):
     (tmp_path / "list.csv").write_text("only_one.png\n")

@@ -1,13 +1,16 @@
 """Fleet calibration: one response curve from many brackets of an archive (``hdrcap calibrate
 --from-archive``).
 
-Each worker reduces a bracket to the statistics Debevec & Malik's solver reads with histogram sampling
-(Grossberg & Nayar 2003): the code histograms of its frames, 3 × P × 256 counts
-(:func:`merge_cl.histogram.code_histograms`), a few kB whatever the frame size. The driver sums them per
-exposure series (the sum is the histogram of every scene at once, :func:`calib.sampling.samples_from_cdfs`)
-and solves once (:func:`calib.debevec.calibrate_debevec_histograms`). Histograms only add up across
-brackets of one exposure series, so the largest series is solved and brackets of other series are
-reported as skipped, with the series they have.
+Each worker reduces a bracket to the counts Debevec & Malik's and Robertson's solvers read with histogram
+sampling (Grossberg & Nayar 2003), a few kB whatever the frame size: the code histograms of its frames,
+3 × P × 256 (:func:`merge_cl.histogram.code_histograms`), and, unless only those are asked for, each pair
+of neighbouring exposures' histograms over the pixels the pair keeps (the longer frame's clipped
+surroundings left out, frames registered by MTB first: :func:`calib.sampling.pair_counts`). The driver
+sums them per exposure series (the sums are the counts of every scene side by side:
+:func:`calib.sampling.samples_from_cdfs`, :func:`calib.sampling.pair_from_counts`) and solves once, with
+``hdrcap calibrate``'s default sampling (:func:`calib.sampling.default_sampling`: pairs for JPEG, both
+sets for lossless frames). Counts only add up across brackets of one exposure series, so the largest
+series is solved and brackets of other series are reported as skipped, with the series they have.
 """
 
 from __future__ import annotations
@@ -24,6 +27,9 @@ from .task import _frames_and_times
 
 __all__ = ["BracketHistograms", "bracket_histograms", "solve_fleet"]
 
+#: The solvers a fleet calibration offers (both read histogram counts only).
+FLEET_METHODS = ("debevec", "robertson")
+
 
 @dataclass
 class BracketHistograms:
@@ -35,11 +41,16 @@ class BracketHistograms:
     times_s: tuple[float, ...] = ()
     histograms: np.ndarray | None = None  # (C, P, 256) int64
     image_size: tuple[int, int] = (0, 0)
+    pair_counts: np.ndarray | None = None  # (P-1, 2, C, 256) int64, pairs (k, k+1); None: not counted
+    jpeg: bool = False
     worker: str = field(default_factory=lambda: f"pid {os.getpid()}")
 
 
-def bracket_histograms(spec: BracketSpec) -> BracketHistograms:
-    """The task of a fleet calibration: read one bracket and count its codes per frame and channel."""
+def bracket_histograms(spec: BracketSpec, pairs: bool = True) -> BracketHistograms:
+    """The task of a fleet calibration: read one bracket and count its codes per frame and channel, and
+    (``pairs``) per pair of neighbouring exposures on the MTB-registered frames."""
+    from calib.sampling import pair_counts
+    from merge_cl.align import align_mtb
     from merge_cl.histogram import code_histograms
 
     from ..frames import FrameReadError
@@ -54,11 +65,21 @@ def bracket_histograms(spec: BracketSpec) -> BracketHistograms:
         return BracketHistograms(spec.key, "failed", f"{frames[0].path}: 16-bit frames are linear; "
                                                      "calibration needs 8-bit frames")
     order = np.argsort(times)
-    hists = code_histograms([frames[i].pixels for i in order]).transpose(1, 0, 2)
-    if frames[0].grey:
-        hists = hists[:1]
-    return BracketHistograms(spec.key, "reduced", None, tuple(float(times[i]) for i in order),
-                             np.asarray(hists, dtype=np.int64), frames[0].pixels.shape[:2])
+    pixels = [frames[i].pixels for i in order]
+    sorted_times = np.asarray([times[i] for i in order], dtype=np.float64)
+    counts = None
+    if pairs:
+        try:
+            offsets = align_mtb(pixels, times=sorted_times, names=[frames[i].path.name for i in order]).offsets
+            counts = pair_counts(pixels, sorted_times, offsets=offsets)[1]
+        except ValueError as exc:  # no common region of the registered frames
+            return BracketHistograms(spec.key, "failed", " ".join(str(exc).split()))
+    hists = code_histograms(pixels).transpose(1, 0, 2)
+    if frames[0].grey:  # one channel, replicated to RGB on reading
+        hists, counts = hists[:1], None if counts is None else counts[:, :, :1]
+    return BracketHistograms(spec.key, "reduced", None, tuple(float(t) for t in sorted_times),
+                             np.asarray(hists, dtype=np.int64), frames[0].pixels.shape[:2], counts,
+                             all(f.jpeg for f in frames))
 
 
 def series_of(times_s: Sequence[float]) -> tuple[float, ...]:
@@ -66,12 +87,26 @@ def series_of(times_s: Sequence[float]) -> tuple[float, ...]:
     return tuple(round(float(np.log2(t)), 3) for t in times_s)
 
 
-def solve_fleet(reduced: Sequence[BracketHistograms],
-                on_skip: Callable[[BracketHistograms], None] = lambda r: None):
-    """Sum the histograms of the largest exposure series and fit one curve; ``(curve, used, skipped)``.
-
-    ``on_skip`` receives each bracket of another series (status set to ``skipped`` with the reason)."""
+def _solve(method: str, sampling: str, hists: np.ndarray, counts: np.ndarray | None, times: np.ndarray,
+           size: tuple[int, int]):
     from calib.debevec import calibrate_debevec_histograms
+    from calib.robertson import calibrate_robertson_histograms
+
+    fn = calibrate_debevec_histograms if method == "debevec" else calibrate_robertson_histograms
+    pairs = None if counts is None else (np.stack([np.arange(len(counts)), np.arange(1, len(counts) + 1)], 1),
+                                         counts)
+    return fn(hists, times, size, sampling=sampling, pair_counts=pairs)
+
+
+def solve_fleet(reduced: Sequence[BracketHistograms], method: str = "debevec", sampling: str | None = None,
+                on_skip: Callable[[BracketHistograms], None] = lambda r: None):
+    """Sum the counts of the largest exposure series and fit one curve; ``(curve, sampling, used, skipped)``.
+
+    ``sampling``: ``"bracket"``, ``"pairs"`` or ``"both"``; None: ``hdrcap calibrate``'s default for the
+    series' frames, falling back to the whole bracket's histograms (as ``hdrcap calibrate`` does) where the
+    pairs leave too few samples. ``on_skip`` receives each bracket of another series (status set to
+    ``skipped`` with the reason)."""
+    from calib.sampling import default_sampling
 
     groups: dict[tuple, list[BracketHistograms]] = defaultdict(list)
     for r in reduced:
@@ -89,7 +124,18 @@ def solve_fleet(reduced: Sequence[BracketHistograms],
                     f"main series ({main} s, {len(used)} brackets); solved with those")
         on_skip(r)
     total = np.sum([r.histograms for r in used], axis=0)
+    counts = None if any(r.pair_counts is None for r in used) else np.sum([r.pair_counts for r in used], axis=0)
+    times = np.mean([r.times_s for r in used], axis=0)
+    chosen = sampling or default_sampling(all(r.jpeg for r in used))
+    if chosen != "bracket" and counts is None:
+        raise ValueError(f"{chosen} sampling needs the pairs' counts, which these brackets were reduced without")
+    try:
+        curve = _solve(method, chosen, total, counts, times, used[0].image_size)
+    except ValueError:
+        if sampling is not None or chosen == "bracket":
+            raise
+        chosen = "bracket"  # the default's pairs leave too few samples: the whole brackets' histograms
+        curve = _solve(method, chosen, total, None, times, used[0].image_size)
     pixels = sum(r.image_size[0] * r.image_size[1] for r in used)
-    curve = calibrate_debevec_histograms(total, np.mean([r.times_s for r in used], axis=0), used[0].image_size)
     curve.summary.update({"brackets": len(used), "pixels_per_frame_total": int(pixels)})
-    return curve, used, skipped
+    return curve, chosen, used, skipped

@@ -1,5 +1,7 @@
 """``hdrcap calibrate --from-archive SOURCE… --camera-id ID``: one curve from an archive's brackets,
-reduced to histograms on the cluster (:mod:`capture.batch.fleet`), solved once, stored with the archive's summary."""
+reduced to histogram counts on the cluster (:mod:`capture.batch.fleet`), solved once with ``hdrcap calibrate``'s
+method and sampling options (Debevec or Robertson; pairs for JPEG, both sets for lossless frames by default),
+stored with the archive's summary."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import json
 import sys
 from dataclasses import asdict
 
+from ..batch.fleet import FLEET_METHODS
 from ..errors import EXIT_OK, UserError
 
 __all__ = ["run_from_archive"]
@@ -21,9 +24,11 @@ def _check(args: argparse.Namespace) -> None:
         raise UserError("give --from-archive, --from or --camera, only one of them")
     if not args.camera_id:
         raise UserError("--from-archive needs --camera-id NAME (the camera the archive's curve is stored for)")
-    if args.method != "debevec" or args.sampling not in (None, "bracket") or args.mask or args.mask_colour:
-        raise UserError("--from-archive solves Debevec & Malik from the brackets' histograms: --method debevec, "
-                        "bracket sampling, no --mask")
+    if args.method not in FLEET_METHODS:
+        raise UserError(f"--method {args.method}: --from-archive solves from the brackets' histogram counts: "
+                        f"--method {' or '.join(FLEET_METHODS)}")
+    if args.mask or args.mask_colour:
+        raise UserError("--mask/--mask-colour mark one bracket's pixels: --from-archive takes none")
 
 
 def run_from_archive(args: argparse.Namespace) -> int:
@@ -45,7 +50,8 @@ def run_from_archive(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         progress = Progress(len(specs), enabled=not args.json)
         try:
-            for spec, r, error in map_brackets(client, bracket_histograms, specs, prefix="histograms"):
+            for spec, r, error in map_brackets(client, bracket_histograms, specs, args.sampling != "bracket",
+                                               prefix="histograms"):
                 if r is None:
                     from ..batch.fleet import BracketHistograms
 
@@ -55,11 +61,11 @@ def run_from_archive(args: argparse.Namespace) -> int:
         finally:
             progress.close()
     try:
-        curve, used, skipped = solve_fleet(reduced)
+        curve, sampling, used, skipped = solve_fleet(reduced, args.method, args.sampling)
     except ValueError as exc:
         failed = [r for r in reduced if r.status == "failed"]
         first = f" (first: {failed[0].key}: {failed[0].reason})" if failed else ""
-        raise UserError(f"--from-archive: calibration (debevec): {' '.join(str(exc).split())}{first}") from None
+        raise UserError(f"--from-archive: calibration ({args.method}): {' '.join(str(exc).split())}{first}") from None
     failed = [r for r in reduced if r.status == "failed"]
     curve.summary["archive"] = {"sources": list(args.from_archive), **describe(specs),
                                 "brackets_used": len(used), "brackets_skipped": len(skipped),
@@ -68,13 +74,13 @@ def run_from_archive(args: argparse.Namespace) -> int:
         cid = store.add_curve(key, curve, {})
         where_store = store.path
     if args.json:
-        print(json.dumps({"curve_id": cid, "camera": str(key), "store": str(where_store),
-                          "residual": curve.residual, "summary": curve.summary,
-                          "brackets": [{k: v for k, v in asdict(r).items() if k != "histograms"}
+        print(json.dumps({"curve_id": cid, "camera": str(key), "store": str(where_store), "method": args.method,
+                          "sampling": sampling, "residual": curve.residual, "summary": curve.summary,
+                          "brackets": [{k: v for k, v in asdict(r).items() if k not in ("histograms", "pair_counts")}
                                        for r in reduced]}, indent=1, default=str))
     else:
-        print(f"stored curve {cid} for {key} in {where_store} (method debevec, histograms of {len(used)} "
-              f"bracket(s) summed, residual {curve.residual:.4g})")
+        print(f"stored curve {cid} for {key} in {where_store} (method {args.method}, {sampling} sampling, counts "
+              f"of {len(used)} bracket(s) summed, residual {curve.residual:.4g})")
         for r in skipped + failed:
             print(f"  {r.status} {r.key}: {r.reason}")
     return EXIT_OK
