@@ -2,12 +2,15 @@
 `hdrcap merge` (one process per bracket, as a shell loop runs it), in the same run; peak memory per
 worker; and the scheduler's overhead per task (no-op tasks through the same submission path).
 
-    python bench/reprocess.py                      # 12 MP × 5 frames, 8 brackets (the issue's figure)
+    python bench/reprocess.py                      # 12 MP × 5 frames, 12 brackets (the issue's figure)
     python bench/reprocess.py --width 640 --height 480 --brackets 6   # a quick run
 
 The frames are one simulated bracket (``sim://…&cache=1``) saved as 8-bit PNG and linked under a name
 per bracket, so every bracket reads and decodes its own files. Every engine merges with the same
-curve (the simulator's true one), so the timings compare the same work.
+curve (the simulator's true one), so the timings compare the same work. The engines run interleaved
+(``--rounds``: each round a share of the brackets through all three, in a rotating order) so that a
+load drifting during the run (a shared machine) weighs on each alike; the load averages before and
+after are printed with the figures.
 """
 
 from __future__ import annotations
@@ -81,27 +84,52 @@ def _noop(spec: BracketSpec) -> str:
     return spec.key
 
 
-def reprocess(specs: list[BracketSpec], settings: MergeSettings, out: Path, workers: int) -> dict:
+def _batch(client, specs: list[BracketSpec], settings: MergeSettings, out: Path) -> float:
+    catalog = RunCatalog(out / FILE_NAME)
+    catalog.start("bench", [], {})
     t0 = time.perf_counter()
-    with cluster_client(workers=workers) as client:
-        client.run(lambda: None)  # the workers are up and set up (plugin ran)
-        started = time.perf_counter() - t0
-        catalog = RunCatalog(out / FILE_NAME)
-        catalog.start("bench", [], {})
-        t1 = time.perf_counter()
-        outcomes = run_batch(client, specs, settings, out, catalog)
-        run_s = time.perf_counter() - t1
-        catalog.close()
-        rss = client.run(_peak_rss_mb)
-        noop = [BracketSpec(f"noop{i}", ()) for i in range(400)]
-        t2 = time.perf_counter()
-        for _ in map_brackets(client, _noop, noop, prefix="noop"):
-            pass
-        per_task_ms = (time.perf_counter() - t2) / len(noop) * 1e3
+    outcomes = run_batch(client, specs, settings, out, catalog)
+    seconds = time.perf_counter() - t0
+    catalog.close()
     assert all(o.status == "written" for o in outcomes), [o.reason for o in outcomes if o.status != "written"]
-    return {"workers": workers, "startup_s": round(started, 2), "run_s": round(run_s, 2),
-            "brackets_per_s": round(len(specs) / run_s, 3), "peak_rss_mb_per_worker": sorted(rss.values()),
-            "scheduler_ms_per_task": round(per_task_ms, 2)}
+    return seconds
+
+
+def _scheduler_ms_per_task(client) -> float:
+    noop = [BracketSpec(f"noop{i}", ()) for i in range(400)]
+    t0 = time.perf_counter()
+    for _ in map_brackets(client, _noop, noop, prefix="noop"):
+        pass
+    return (time.perf_counter() - t0) / len(noop) * 1e3
+
+
+def interleaved(specs: list[BracketSpec], settings: MergeSettings, curve: Path, tmp: Path, rounds: int) -> dict:
+    """The three engines on the same brackets, round after round in a rotating order (each round a share
+    of the brackets, every engine writing its own folder), so a load that drifts during the run weighs on
+    all three alike; both clusters are started (and set up) before the first round."""
+    t0 = time.perf_counter()
+    with cluster_client(workers=1) as one, cluster_client(workers=2) as two:
+        for c in (one, two):
+            c.run(lambda: None)  # the workers are up and set up (plugin ran)
+        started = time.perf_counter() - t0
+        engines = {"loop": lambda chunk, out: merge_loop(chunk, curve, out),
+                   "w1": lambda chunk, out: _batch(one, chunk, settings, out),
+                   "w2": lambda chunk, out: _batch(two, chunk, settings, out)}
+        seconds = dict.fromkeys(engines, 0.0)
+        order = list(engines)
+        for r in range(rounds):
+            chunk = specs[r::rounds]
+            for name in order[r % 3:] + order[:r % 3]:
+                out = tmp / f"out_{name}_{r}"
+                out.mkdir()
+                seconds[name] += engines[name](chunk, out)
+        result = {name: {"run_s": round(s, 2), "brackets_per_s": round(len(specs) / s, 3)}
+                  for name, s in seconds.items()}
+        for name, c in (("w1", one), ("w2", two)):
+            result[name]["peak_rss_mb_per_worker"] = sorted(c.run(_peak_rss_mb).values())
+            result[name]["scheduler_ms_per_task"] = round(_scheduler_ms_per_task(c), 2)
+    result["startup_s"] = round(started, 2)
+    return result
 
 
 def main() -> None:
@@ -109,7 +137,8 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=4000)
     ap.add_argument("--height", type=int, default=3000)
     ap.add_argument("--frames", type=int, default=5)
-    ap.add_argument("--brackets", type=int, default=8)
+    ap.add_argument("--brackets", type=int, default=12)
+    ap.add_argument("--rounds", type=int, default=2, help="interleaved rounds (each engine, a share of the brackets)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="hdrcap-bench-reprocess-"))
@@ -117,30 +146,27 @@ def main() -> None:
         listing, curve = make_archive(tmp, args.width, args.height, args.frames, args.brackets)
         specs = read_sources([str(listing)])
         settings = MergeSettings(inverse_response=np.load(curve), curve_label=str(curve))
+        load = os.getloadavg()
+        r = interleaved(specs, settings, curve, tmp, max(1, args.rounds))
         results = {"size": f"{args.width}x{args.height}x{args.frames}", "brackets": len(specs),
-                   "cores": os.cpu_count()}
-        for name in ("loop", "w1", "w2"):  # fresh output folders: every engine writes every map
-            out = tmp / f"out_{name}"
-            out.mkdir()
-            if name == "loop":
-                s = merge_loop(specs, curve, out)
-                results["merge_loop"] = {"run_s": round(s, 2), "brackets_per_s": round(len(specs) / s, 3)}
-            else:
-                results[f"reprocess_{name[1]}"] = reprocess(specs, settings, out, int(name[1]))
-        loop = results["merge_loop"]["brackets_per_s"]
-        one, two = results["reprocess_1"]["brackets_per_s"], results["reprocess_2"]["brackets_per_s"]
+                   "rounds": args.rounds, "cores": os.cpu_count(), "load_before": [round(v, 2) for v in load],
+                   "load_after": [round(v, 2) for v in os.getloadavg()], "merge_loop": r["loop"],
+                   "reprocess_1": r["w1"], "reprocess_2": r["w2"], "cluster_startup_s": r["startup_s"]}
+        loop = r["loop"]["brackets_per_s"]
+        one, two = r["w1"]["brackets_per_s"], r["w2"]["brackets_per_s"]
         results["ratio_2_over_1"] = round(two / one, 3)
         results["ratio_1_over_loop"] = round(one / loop, 3)
         if args.json:
             print(json.dumps(results, indent=1))
         else:
-            print(f"{results['size']}, {len(specs)} brackets, {results['cores']} cores")
+            print(f"{results['size']}, {len(specs)} brackets in {args.rounds} interleaved rounds, "
+                  f"{results['cores']} cores, load {results['load_before'][0]:.1f} -> {results['load_after'][0]:.1f}")
             print(f"  hdrcap merge loop : {loop:.3f} brackets/s")
             for n in (1, 2):
-                r = results[f"reprocess_{n}"]
-                print(f"  reprocess {n} worker(s): {r['brackets_per_s']:.3f} brackets/s (start-up {r['startup_s']} s, "
-                      f"peak RSS per worker {', '.join(f'{m:.0f}' for m in r['peak_rss_mb_per_worker'])} MB, "
-                      f"scheduler {r['scheduler_ms_per_task']} ms/task)")
+                w = r[f"w{n}"]
+                print(f"  reprocess {n} worker(s): {w['brackets_per_s']:.3f} brackets/s (peak RSS per worker "
+                      f"{', '.join(f'{m:.0f}' for m in w['peak_rss_mb_per_worker'])} MB, "
+                      f"scheduler {w['scheduler_ms_per_task']} ms/task)")
             print(f"  2 workers / 1 worker: {results['ratio_2_over_1']:.2f}×; 1 worker / merge loop: "
                   f"{results['ratio_1_over_loop']:.2f}×")
     finally:

@@ -28,6 +28,7 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.cores import thread_count
 from capture.exif import ExifTypeError, exposure_time
 from capture.limits import pixels_refused
 from capture.orientation import EXIF_ORIENTATION, ORIENTATION_NAMES, apply_orientation, orientation_of
@@ -249,15 +250,46 @@ class FileFrame:
     orientation: int = 1  # EXIF orientation, already applied to ``pixels`` (capture.orientation)
 
 
+_PNG_TEXT_CHUNKS = (b"tEXt", b"zTXt", b"iTXt")
+
+
+def _png_exif_chunk(data: bytes) -> bytes | None:
+    """The payload of a PNG's ``eXIf`` chunk (PNG 3rd edition, 11.3.3.8), b"" when it has none; None when
+    it has text chunks, where some writers keep EXIF instead (ImageMagick's ``Raw profile type exif``),
+    or its chunks do not parse: Pillow reads those. Pillow's own ``getexif`` decodes the whole image to
+    reach chunks after the image data (as much time as the decode itself for a 12 MP frame); walking the
+    chunk headers costs microseconds."""
+    pos, size, found = 8, len(data), b""
+    while pos + 8 <= size:
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        if ctype in _PNG_TEXT_CHUNKS or pos + 12 + length > size:
+            return None
+        if ctype == b"eXIf":
+            found = data[pos + 8:pos + 8 + length]
+        if ctype == b"IEND":
+            return found
+        pos += 12 + length
+    return None
+
+
 def _exif(path: Path | BinaryIO) -> dict[str, object]:
     try:
         from PIL import Image
     except ImportError:  # pragma: no cover - Pillow is a dependency
         return {}
+    chunk = None
+    if isinstance(path, io.BytesIO) and path.getbuffer()[:8] == _PNG_SIGNATURE:
+        chunk = _png_exif_chunk(path.getvalue())
     try:
-        with Image.open(path) as im:
-            ex = im.getexif()
+        if chunk is not None:
+            ex = Image.Exif()
+            if chunk:
+                ex.load(chunk)
             sub = ex.get_ifd(EXIF_IFD)
+        else:
+            with Image.open(path) as im:
+                ex = im.getexif()
+                sub = ex.get_ifd(EXIF_IFD)
     except Exception:
         return {}
 
@@ -361,7 +393,7 @@ def frame_from_bytes(path: str | os.PathLike[str], data: bytes, label: str | Non
     else:
         raise FrameReadError(f"{label}: {img.shape[2]} channels; expected grey, RGB or RGBA")
     try:
-        ex = _exif(io.BytesIO(data))
+        ex = _exif(io.BytesIO(data))  # the bytes already read, not the file again
     except ExifTypeError as exc:
         raise FrameReadError(f"{label}: {exc}") from None
     orientation = int(ex.get("orientation", 1))  # type: ignore[call-overload]
@@ -427,7 +459,7 @@ def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int 
     check_frame_count(paths, min_frames, max_frames)
     # decoded on a thread per core (OpenCV's and LibRaw's decoders release the GIL; five 12 MP JPEGs
     # 0.47 s one by one); map() hands back results and the first error in the order given
-    workers = min(len(paths), os.cpu_count() or 1)
+    workers = min(len(paths), thread_count())
     if workers > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             frames = list(pool.map(read_frame, paths) if blobs is None else

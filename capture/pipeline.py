@@ -9,7 +9,6 @@ file's attributes, docs/file-schema.md).
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from merge_cl.registration import Registration, refine_registration, warp_covera
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
 
+from .cores import thread_count
 from .file_schema import bracket_attributes
 from .phases import mark
 
@@ -142,7 +142,7 @@ def frames_for_alignment(frames: Sequence[np.ndarray]) -> list[np.ndarray]:
     if frames[0].dtype != np.uint16:
         return [to_8bit_for_alignment(f) for f in frames]
     bits = bracket_bit_depth(frames)
-    with ThreadPoolExecutor(max_workers=max(1, min(len(frames), os.cpu_count() or 1))) as pool:
+    with ThreadPoolExecutor(max_workers=max(1, min(len(frames), thread_count()))) as pool:
         return list(pool.map(lambda f: to_8bit_for_alignment(f, bits), frames))
 
 

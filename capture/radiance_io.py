@@ -49,6 +49,8 @@ import cv2
 import numpy as np
 import OpenEXR
 
+from .cores import thread_count
+
 FORMATS = (".exr", ".hdr", ".pfm")
 _HALF_MAX = 65504.0
 _HALF_MIN_NORMAL = 2.0**-14
@@ -110,7 +112,7 @@ def _use_all_cores_for_exr() -> None:
     application set before importing this module is left as it is.
     """
     if OpenEXR.global_thread_count() == 0:
-        OpenEXR.set_global_thread_count(max(1, min(os.cpu_count() or 1, 16)))
+        OpenEXR.set_global_thread_count(max(1, min(thread_count(), 16)))
 
 
 _use_all_cores_for_exr()
@@ -120,7 +122,7 @@ def _to_half(rgb: np.ndarray) -> np.ndarray:
     """``rgb.astype(np.float16)`` in row bands on a thread per core (numpy converts in one thread and
     releases the GIL: a 12 MP map 0.21 s in one band, 0.12 s in two)."""
     out = np.empty(rgb.shape, np.float16)
-    n = max(1, min(os.cpu_count() or 1, 16, rgb.shape[0]))
+    n = max(1, min(thread_count(), 16, rgb.shape[0]))
     bands = [(i * rgb.shape[0] // n, (i + 1) * rgb.shape[0] // n) for i in range(n)]
     if n == 1 or rgb.size < 1 << 20:
         np.copyto(out, rgb, casting="same_kind")
@@ -186,7 +188,7 @@ def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
     """
     h, w = rgb.shape[:2]
     strips = [(a, min(a + RGBE_STRIP_ROWS, h)) for a in range(0, h, RGBE_STRIP_ROWS)] or [(0, 0)]
-    workers = max(1, min(os.cpu_count() or 1, 16, len(strips)))
+    workers = max(1, min(thread_count(), 16, len(strips)))
     header = f"-Y {h} +X {w}\n".encode("ascii")
 
     def write(f, strip: tuple[np.ndarray, int, int]) -> None:

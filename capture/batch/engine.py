@@ -45,8 +45,9 @@ def _dashboard_available() -> bool:
 def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_device: str | None = None,
                    ) -> Iterator:
     """A ``distributed.Client`` on ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``), else on a LocalCluster of
-    ``workers`` processes (default one per core), one thread each and an equal share of the cores for each
-    worker's OpenCL device; every worker set up by :class:`~.plugin.OpenCLWorker`."""
+    ``workers`` processes (default one per core), each with an equal share of the cores for its task
+    threads, its OpenCL device and its decoding and encoding pools; every worker set up by
+    :class:`~.plugin.OpenCLWorker`."""
     from distributed import Client, LocalCluster
 
     address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
@@ -62,7 +63,10 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_
     else:
         n = workers if workers is not None else usable_cores()
         cores = max(1, usable_cores() // n)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+        # a thread per core of the worker's share: while one task's bracket is in the OpenCL kernels
+        # (one at a time per process, task.OPENCL_LOCK), another's frames are read and decoded and a
+        # third's map encoded, so a worker with two cores keeps both busy through the serial phases
+        cluster = LocalCluster(n_workers=n, threads_per_worker=cores, processes=True,
                                dashboard_address=":0" if _dashboard_available() else None,
                                env=core_environment(cores), silence_logs=logging.ERROR)
         client = Client(cluster)

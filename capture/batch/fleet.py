@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .sources import BracketSpec
-from .task import _frames_and_times
+from .task import OPENCL_LOCK, _frames_and_times
 
 __all__ = ["BracketHistograms", "bracket_histograms", "solve_fleet"]
 
@@ -68,13 +68,14 @@ def bracket_histograms(spec: BracketSpec, pairs: bool = True) -> BracketHistogra
     pixels = [frames[i].pixels for i in order]
     sorted_times = np.asarray([times[i] for i in order], dtype=np.float64)
     counts = None
-    if pairs:
-        try:
-            offsets = align_mtb(pixels, times=sorted_times, names=[frames[i].path.name for i in order]).offsets
-            counts = pair_counts(pixels, sorted_times, offsets=offsets)[1]
-        except ValueError as exc:  # no common region of the registered frames
-            return BracketHistograms(spec.key, "failed", " ".join(str(exc).split()))
-    hists = code_histograms(pixels).transpose(1, 0, 2)
+    with OPENCL_LOCK:  # the process's one OpenCL queue and kernels (alignment, histograms)
+        if pairs:
+            try:
+                offsets = align_mtb(pixels, times=sorted_times, names=[frames[i].path.name for i in order]).offsets
+                counts = pair_counts(pixels, sorted_times, offsets=offsets)[1]
+            except ValueError as exc:  # no common region of the registered frames
+                return BracketHistograms(spec.key, "failed", " ".join(str(exc).split()))
+        hists = code_histograms(pixels).transpose(1, 0, 2)
     if frames[0].grey:  # one channel, replicated to RGB on reading
         hists, counts = hists[:1], None if counts is None else counts[:, :, :1]
     return BracketHistograms(spec.key, "reduced", None, tuple(float(t) for t in sorted_times),

@@ -5,7 +5,8 @@ PoCL's CPU device runs one thread per core of the machine by default; two worker
 then run four kernel threads fighting for two cores. The share is set through PoCL's environment
 (``POCL_MAX_PTHREAD_COUNT``, the pthread device of PoCL 1.x–3.x; ``POCL_CPU_MAX_CU_NUM``, its name
 in PoCL 4 and later), read when the platform is first opened, so it is set before the context is built
-(:mod:`merge_cl.context` builds one context per process), and OpenCV's thread pool likewise. A worker
+(:mod:`merge_cl.context` builds one context per process), and OpenCV's thread pool and hdrcap's own
+(decoding, EXR encoding: :mod:`capture.cores`) likewise. A worker
 that was given these variables by its deployer (a SLURM job script, a Kubernetes pod spec) keeps them.
 """
 
@@ -17,6 +18,8 @@ import os
 import numpy as np
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from ..cores import THREADS_VARIABLE
+
 log = logging.getLogger("hdrcap.batch")
 
 __all__ = ["OpenCLWorker", "POCL_CORE_VARIABLES"]
@@ -27,7 +30,7 @@ POCL_CORE_VARIABLES = ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_NUM")
 def core_environment(cores: int) -> dict[str, str]:
     """The environment that limits one worker process's OpenCL (PoCL) and OpenCV threads to ``cores``."""
     n = str(max(1, int(cores)))
-    return {**{v: n for v in POCL_CORE_VARIABLES}, "OPENCV_FOR_THREADS_NUM": n}
+    return {**{v: n for v in POCL_CORE_VARIABLES}, "OPENCV_FOR_THREADS_NUM": n, THREADS_VARIABLE: n}
 
 
 class OpenCLWorker(WorkerPlugin):

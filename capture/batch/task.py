@@ -34,10 +34,10 @@ __all__ = ["MergeSettings", "Outcome", "merge_bracket", "output_paths", "run_bra
 #: Bumped when the merge itself changes what it makes of the same frames and settings.
 DIGEST_VERSION = "hdrcap-reprocess-1"
 
-#: One merge at a time per worker process: its tasks share the process's one OpenCL queue and kernel
+#: One merge (or fleet reduction) at a time per worker process: its tasks share the process's one OpenCL queue and kernel
 #: objects (:mod:`merge_cl.context`), whose arguments are set per launch. A worker with several threads
 #: still reads and hashes brackets concurrently.
-_MERGE_LOCK = threading.Lock()
+OPENCL_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -232,7 +232,7 @@ def run_bracket(spec: BracketSpec, settings: MergeSettings, out_dir: str, previo
             h, w = frames[0].pixels.shape[:2]
             settings.corrections.check_size(w, h)
         warnings: list[str] = []
-        with _MERGE_LOCK:
+        with OPENCL_LOCK:
             result = merge_bracket(frames, times, settings, warnings.append)
     except (FrameReadError, ValueError) as exc:
         return done("failed", " ".join(str(exc).split()), digest)
