@@ -302,3 +302,30 @@ def test_flat_field_of_another_frame_size_fails_each_bracket_with_its_reason(arc
     assert doc["counts"]["failed"] == 4
     assert all("is for 320x240 frames, this bracket is 160x120" in b["reason"] for b in doc["brackets"])
     assert not list(out.rglob("*.exr"))
+
+
+def test_one_worker_runs_a_task_thread_per_core_and_makes_the_same_maps(archive, curve, tmp_path, client):
+    """One local worker gets every core: as many task threads (brackets decoded and encoded while another
+    is in the kernels) and the same maps as two single-thread workers."""
+    from capture.batch.engine import usable_cores
+
+    specs = read_sources([str(archive)])
+    settings = MergeSettings(inverse_response=np.load(curve))
+    made = {}
+    for name, c in (("two", client), ("one", None)):
+        out = tmp_path / name
+        out.mkdir()
+        catalog = RunCatalog(out / FILE_NAME)
+        catalog.start("reprocess", [], {})
+        if c is None:
+            with cluster_client(workers=1) as one:
+                threads = [w["nthreads"] for w in one.scheduler_info(n_workers=-1)["workers"].values()]
+                assert threads == [usable_cores()]
+                outcomes = run_batch(one, specs, settings, out, catalog)
+        else:
+            outcomes = run_batch(c, specs, settings, out, catalog)
+        catalog.close()
+        assert sorted(o.status for o in outcomes) == ["written"] * len(specs)
+        made[name] = {o.key: read_radiance(o.output)[0] for o in outcomes}
+    for key, image in made["two"].items():
+        np.testing.assert_array_equal(made["one"][key], image)
