@@ -104,28 +104,31 @@ def _scheduler_ms_per_task(client) -> float:
 
 
 def interleaved(specs: list[BracketSpec], settings: MergeSettings, curve: Path, tmp: Path, rounds: int) -> dict:
-    """The three engines on the same brackets, round after round in a rotating order (each round a share
-    of the brackets, every engine writing its own folder), so a load that drifts during the run weighs on
-    all three alike; both clusters are started (and set up) before the first round."""
+    """The engines (the loop; 1 worker; 2 workers; and, for reference, 1 worker with one task thread) on the
+    same brackets, round after round in a rotating order (each round a share of the brackets, every engine
+    writing its own folder), so a load that drifts during the run weighs on all alike; every cluster is
+    started (and set up) before the first round."""
     t0 = time.perf_counter()
-    with cluster_client(workers=1) as one, cluster_client(workers=2) as two:
-        for c in (one, two):
+    with cluster_client(workers=1) as one, cluster_client(workers=2) as two, \
+            cluster_client(workers=1, threads=1) as serial:
+        for c in (one, two, serial):
             c.run(lambda: None)  # the workers are up and set up (plugin ran)
         started = time.perf_counter() - t0
         engines = {"loop": lambda chunk, out: merge_loop(chunk, curve, out),
                    "w1": lambda chunk, out: _batch(one, chunk, settings, out),
-                   "w2": lambda chunk, out: _batch(two, chunk, settings, out)}
+                   "w2": lambda chunk, out: _batch(two, chunk, settings, out),
+                   "w1t1": lambda chunk, out: _batch(serial, chunk, settings, out)}
         seconds = dict.fromkeys(engines, 0.0)
         order = list(engines)
         for r in range(rounds):
             chunk = specs[r::rounds]
-            for name in order[r % 3:] + order[:r % 3]:
+            for name in order[r % len(order):] + order[:r % len(order)]:
                 out = tmp / f"out_{name}_{r}"
                 out.mkdir()
                 seconds[name] += engines[name](chunk, out)
         result = {name: {"run_s": round(s, 2), "brackets_per_s": round(len(specs) / s, 3)}
                   for name, s in seconds.items()}
-        for name, c in (("w1", one), ("w2", two)):
+        for name, c in (("w1", one), ("w2", two), ("w1t1", serial)):
             result[name]["peak_rss_mb_per_worker"] = sorted(c.run(_peak_rss_mb).values())
             result[name]["scheduler_ms_per_task"] = round(_scheduler_ms_per_task(c), 2)
     result["startup_s"] = round(started, 2)
@@ -151,7 +154,8 @@ def main() -> None:
         results = {"size": f"{args.width}x{args.height}x{args.frames}", "brackets": len(specs),
                    "rounds": args.rounds, "cores": os.cpu_count(), "load_before": [round(v, 2) for v in load],
                    "load_after": [round(v, 2) for v in os.getloadavg()], "merge_loop": r["loop"],
-                   "reprocess_1": r["w1"], "reprocess_2": r["w2"], "cluster_startup_s": r["startup_s"]}
+                   "reprocess_1": r["w1"], "reprocess_2": r["w2"], "reprocess_1_one_thread": r["w1t1"],
+                   "cluster_startup_s": r["startup_s"]}
         loop = r["loop"]["brackets_per_s"]
         one, two = r["w1"]["brackets_per_s"], r["w2"]["brackets_per_s"]
         results["ratio_2_over_1"] = round(two / one, 3)
@@ -167,6 +171,9 @@ def main() -> None:
                 print(f"  reprocess {n} worker(s): {w['brackets_per_s']:.3f} brackets/s (peak RSS per worker "
                       f"{', '.join(f'{m:.0f}' for m in w['peak_rss_mb_per_worker'])} MB, "
                       f"scheduler {w['scheduler_ms_per_task']} ms/task)")
+            w = r["w1t1"]
+            print(f"  (1 worker, --threads-per-worker 1: {w['brackets_per_s']:.3f} brackets/s, peak RSS "
+                  f"{w['peak_rss_mb_per_worker'][0]:.0f} MB)")
             print(f"  2 workers / 1 worker: {results['ratio_2_over_1']:.2f}×; 1 worker / merge loop: "
                   f"{results['ratio_1_over_loop']:.2f}×")
     finally:

@@ -221,6 +221,8 @@ def test_killed_worker_loses_and_duplicates_nothing(archive, curve, tmp_path, cl
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o"], "list.csv: bracket 1: a bracket needs at least 2 frames"),
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--workers", "0"], "--workers 0: must be at least 1"),
     (["reprocess", "{tmp}", "--out", "{tmp}/o"], "no bracket found"),
+    (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--threads-per-worker", "0"],
+     "--threads-per-worker 0: must be at least 1"),
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--flat-field"], "--flat-field needs --camera-id"),
     (["reprocess", "{tmp}/list.csv", "--out", "{tmp}/o", "--units", "cd/m2", "--camera-id", "x", "--format", "hdr"],
      "--units cd/m2 needs exr"),

@@ -43,11 +43,11 @@ def _dashboard_available() -> bool:
 
 @contextlib.contextmanager
 def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_device: str | None = None,
-                   ) -> Iterator:
+                   threads: int | None = None) -> Iterator:
     """A ``distributed.Client`` on ``scheduler`` (or ``$DASK_SCHEDULER_ADDRESS``), else on a LocalCluster of
     ``workers`` processes (default one per core), each with an equal share of the cores for its task
-    threads, its OpenCL device and its decoding and encoding pools; every worker set up by
-    :class:`~.plugin.OpenCLWorker`."""
+    threads (``threads`` per worker instead, where given: fewer brackets in memory at once), its OpenCL
+    device and its decoding and encoding pools; every worker set up by :class:`~.plugin.OpenCLWorker`."""
     from distributed import Client, LocalCluster
 
     address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
@@ -66,7 +66,7 @@ def cluster_client(workers: int | None = None, scheduler: str | None = None, cl_
         # a thread per core of the worker's share: while one task's bracket is in the OpenCL kernels
         # (one at a time per process, task.OPENCL_LOCK), another's frames are read and decoded and a
         # third's map encoded, so a worker with two cores keeps both busy through the serial phases
-        cluster = LocalCluster(n_workers=n, threads_per_worker=cores, processes=True,
+        cluster = LocalCluster(n_workers=n, threads_per_worker=threads or cores, processes=True,
                                dashboard_address=":0" if _dashboard_available() else None,
                                env=core_environment(cores), silence_logs=logging.ERROR)
         client = Client(cluster)

@@ -43,7 +43,7 @@ def run_from_archive(args: argparse.Namespace) -> int:
     key = CameraKey.parse(args.camera_id)
     specs = read_sources(args.from_archive, gap_s=args.gap)
     reduced = []
-    with cluster_client(args.workers, args.scheduler, args.cl_device) as client:
+    with cluster_client(args.workers, args.scheduler, args.cl_device, args.threads_per_worker) as client:
         where = dashboard(client)
         if not args.json:
             print(f"{len(specs)} bracket(s) to reduce; dashboard: {where or 'not served (install bokeh for it)'}",

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     catalog = RunCatalog(out / FILE_NAME)
     try:
         run_id = catalog.start("reprocess", args.sources, settings.digest_fields())
-        with cluster_client(args.workers, args.scheduler, args.cl_device) as client:
+        with cluster_client(args.workers, args.scheduler, args.cl_device, args.threads_per_worker) as client:
             where = dashboard(client)
             if not args.json:
                 n = len(client.scheduler_info(n_workers=-1)["workers"])
@@ -120,6 +120,12 @@ def check_engine_options(args: argparse.Namespace) -> None:
         raise UserError(f"--workers {args.workers}: must be at least 1")
     if args.gap <= 0:
         raise UserError(f"--gap {args.gap:g}: must be positive")
+    if args.threads_per_worker is not None:
+        if args.threads_per_worker < 1:
+            raise UserError(f"--threads-per-worker {args.threads_per_worker}: must be at least 1")
+        if args.scheduler:
+            raise UserError("--threads-per-worker sets up local workers: with --scheduler the workers' own "
+                            "--nthreads apply")
 
 
 def add_engine_options(p: argparse.ArgumentParser) -> None:
@@ -129,6 +135,9 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
                    help="local worker processes (default: one per core), each with its share of the cores")
     g.add_argument("--scheduler", metavar="ADDRESS",
                    help="join this Dask scheduler (tcp://HOST:8786; default $DASK_SCHEDULER_ADDRESS)")
+    p.add_argument("--threads-per-worker", type=int, metavar="N",
+                   help="task threads per local worker (default: one per core of its share; 1 halves the "
+                        "brackets each worker holds in memory)")
     p.add_argument("--gap", type=float, default=2.0, metavar="S",
                    help="loose-folder sources: shots further apart than this start a new bracket (default 2 s)")
     p.add_argument("--json", action="store_true", help="print the run's result as JSON (no progress line)")
