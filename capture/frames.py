@@ -28,6 +28,7 @@ from typing import BinaryIO
 import cv2
 import numpy as np
 
+from capture.cores import thread_count
 from capture.exif import ExifTypeError, exposure_time
 from capture.limits import pixels_refused
 from capture.orientation import EXIF_ORIENTATION, ORIENTATION_NAMES, apply_orientation, orientation_of
@@ -249,15 +250,46 @@ class FileFrame:
     orientation: int = 1  # EXIF orientation, already applied to ``pixels`` (capture.orientation)
 
 
-def _exif(path: Path) -> dict[str, object]:
+_PNG_TEXT_CHUNKS = (b"tEXt", b"zTXt", b"iTXt")
+
+
+def _png_exif_chunk(data: bytes) -> bytes | None:
+    """The payload of a PNG's ``eXIf`` chunk (PNG 3rd edition, 11.3.3.8), b"" when it has none; None when
+    it has text chunks, where some writers keep EXIF instead (ImageMagick's ``Raw profile type exif``),
+    or its chunks do not parse: Pillow reads those. Pillow's own ``getexif`` decodes the whole image to
+    reach chunks after the image data (as much time as the decode itself for a 12 MP frame); walking the
+    chunk headers costs microseconds."""
+    pos, size, found = 8, len(data), b""
+    while pos + 8 <= size:
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        if ctype in _PNG_TEXT_CHUNKS or pos + 12 + length > size:
+            return None
+        if ctype == b"eXIf":
+            found = data[pos + 8:pos + 8 + length]
+        if ctype == b"IEND":
+            return found
+        pos += 12 + length
+    return None
+
+
+def _exif(path: Path | BinaryIO) -> dict[str, object]:
     try:
         from PIL import Image
     except ImportError:  # pragma: no cover - Pillow is a dependency
         return {}
+    chunk = None
+    if isinstance(path, io.BytesIO) and path.getbuffer()[:8] == _PNG_SIGNATURE:
+        chunk = _png_exif_chunk(path.getvalue())
     try:
-        with Image.open(path) as im:
-            ex = im.getexif()
+        if chunk is not None:
+            ex = Image.Exif()
+            if chunk:
+                ex.load(chunk)
             sub = ex.get_ifd(EXIF_IFD)
+        else:
+            with Image.open(path) as im:
+                ex = im.getexif()
+                sub = ex.get_ifd(EXIF_IFD)
     except Exception:
         return {}
 
@@ -322,20 +354,33 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
         data = path.read_bytes()
     except OSError as exc:
         raise FrameReadError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return frame_from_bytes(path, data)
+
+
+def frame_from_bytes(path: str | os.PathLike[str], data: bytes, label: str | None = None) -> FileFrame:
+    """:func:`read_frame` of a file's bytes already read (``path`` gives the name and, for RAW, the kind;
+    ``label``, default ``path``, names the file in errors: a URL the bytes came from)."""
+    path = Path(path)
+    label = str(path) if label is None else label
+    if is_raw_path(path):
+        try:
+            raw = decode_raw(data, label)
+        except RawDecodeError as exc:
+            raise FrameReadError(str(exc)) from None
+        return _raw_frame(path, raw)
     reason = _stream_incomplete(io.BytesIO(data), len(data)) or _refused(data)
     if reason is not None:
-        raise FrameReadError(f"{path}: {reason}")
+        raise FrameReadError(f"{label}: {reason}")
     jpeg = data.startswith(_JPEG_SOI)
     flags = _RGB_JPEG if jpeg and _RGB_JPEG is not None and _jpeg_frame_header(data) == (8, 3) else cv2.IMREAD_UNCHANGED
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     except cv2.error as exc:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS) on a format without a header check
-        raise FrameReadError(f"{path}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
-    del data
+        raise FrameReadError(f"{label}: not decodable ({str(exc).strip().splitlines()[-1]})") from None
     if img is None:
-        raise FrameReadError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
+        raise FrameReadError(f"{label}: not a readable image (PNG, TIFF or JPEG expected)")
     if img.dtype not in (np.uint8, np.uint16):
-        raise FrameReadError(f"{path}: {img.dtype} pixels; frames must be 8- or 16-bit integers")
+        raise FrameReadError(f"{label}: {img.dtype} pixels; frames must be 8- or 16-bit integers")
     grey = img.ndim == 2 or img.shape[2] == 1
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -346,11 +391,11 @@ def read_frame(path: str | os.PathLike[str]) -> FileFrame:
     elif img.shape[2] == 4:
         rgb = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
-        raise FrameReadError(f"{path}: {img.shape[2]} channels; expected grey, RGB or RGBA")
+        raise FrameReadError(f"{label}: {img.shape[2]} channels; expected grey, RGB or RGBA")
     try:
-        ex = _exif(path)
+        ex = _exif(io.BytesIO(data))  # the bytes already read, not the file again
     except ExifTypeError as exc:
-        raise FrameReadError(f"{path}: {exc}") from None
+        raise FrameReadError(f"{label}: {exc}") from None
     orientation = int(ex.get("orientation", 1))  # type: ignore[call-overload]
     return FileFrame(
         path=path,
@@ -380,27 +425,17 @@ def _read_raw_frame(path: Path) -> FileFrame:
         raw = decode_raw(path, str(path))
     except RawDecodeError as exc:
         raise FrameReadError(str(exc)) from None
+    return _raw_frame(path, raw)
+
+
+def _raw_frame(path: Path, raw) -> FileFrame:
     m = raw.metadata
     return FileFrame(path=path, pixels=raw.pixels, exif_exposure_s=m.exposure_s, make=m.make, model=m.model,
                      serial=m.serial, iso=m.iso, f_number=m.f_number)
 
 
-def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
-                       max_frames: int = MAX_FRAMES) -> list[FileFrame]:
-    """Read several frames and check they form a bracket (count, size, bit depth).
-
-    At most ``max_frames`` (the merge's :data:`merge_cl.merge_plan.MAX_FRAMES`): the count is checked before any
-    file is read, so a thousand frames cost nothing before they are refused.
-    """
-    return start_reading(paths, min_frames, max_frames)()
-
-
-def start_reading(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
-                  max_frames: int = MAX_FRAMES) -> Callable[[], list[FileFrame]]:
-    """:func:`read_bracket_files` begun: the count is checked now, the frames decode on a thread per core
-    while the caller goes on (OpenCV's and LibRaw's decoders release the GIL, so a command imports and
-    starts OpenCL meanwhile); the function returned waits for them and checks the bracket, raising the
-    first frame's error in the order given."""
+def check_frame_count(paths: Sequence[object], min_frames: int = 2, max_frames: int = MAX_FRAMES) -> None:
+    """FrameReadError unless a bracket of ``len(paths)`` frames is between ``min_frames`` and ``max_frames``."""
     if len(paths) > max_frames:
         raise FrameReadError(f"{len(paths)} frames given; a bracket takes at most {max_frames} frames "
                              f"(refused before reading any)")
@@ -410,12 +445,39 @@ def start_reading(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
             if len(paths) == 1
             else f"a bracket needs at least {min_frames} frames, got {len(paths)}"
         )
-    workers = min(len(paths), os.cpu_count() or 1)
+
+
+def read_bracket_files(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                       max_frames: int = MAX_FRAMES, blobs: Sequence[bytes] | None = None,
+                       labels: Sequence[str] | None = None) -> list[FileFrame]:
+    """Read several frames and check they form a bracket (count, size, bit depth).
+
+    At most ``max_frames`` (the merge's :data:`merge_cl.merge_plan.MAX_FRAMES`): the count is checked before any
+    file is read, so a thousand frames cost nothing before they are refused. ``blobs``: the files' bytes
+    already read (:func:`frame_from_bytes`, ``labels`` naming them in errors), decoded instead of the files.
+    """
+    return start_reading(paths, min_frames, max_frames, blobs, labels)()
+
+
+def start_reading(paths: Sequence[str | os.PathLike[str]], min_frames: int = 2,
+                  max_frames: int = MAX_FRAMES, blobs: Sequence[bytes] | None = None,
+                  labels: Sequence[str] | None = None) -> Callable[[], list[FileFrame]]:
+    """:func:`read_bracket_files` begun: the count is checked now, the frames decode on a thread per core
+    while the caller goes on (OpenCV's and LibRaw's decoders release the GIL, so a command imports and
+    starts OpenCL meanwhile); the function returned waits for them and checks the bracket, raising the
+    first frame's error in the order given."""
+    check_frame_count(paths, min_frames, max_frames)
+    names = list(labels) if labels is not None else [None] * len(paths)
+
+    def decode(i: int) -> FileFrame:
+        return read_frame(paths[i]) if blobs is None else frame_from_bytes(paths[i], blobs[i], names[i])
+
+    workers = min(len(paths), thread_count())
     if workers <= 1:
-        frames = [read_frame(p) for p in paths]
+        frames = [decode(i) for i in range(len(paths))]
         return lambda: _check_bracket(frames)
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hdrcap-decode")
-    futures = [pool.submit(read_frame, p) for p in paths]
+    futures = [pool.submit(decode, i) for i in range(len(paths))]
     pool.shutdown(wait=False)  # the workers end once the last frame is decoded
 
     def finish() -> list[FileFrame]:

@@ -50,6 +50,8 @@ import cv2
 import numpy as np
 import OpenEXR
 
+from .cores import thread_count
+
 FORMATS = (".exr", ".hdr", ".pfm")
 _HALF_MAX = 65504.0
 _HALF_MIN_NORMAL = 2.0**-14
@@ -111,7 +113,7 @@ def _use_all_cores_for_exr() -> None:
     application set before importing this module is left as it is.
     """
     if OpenEXR.global_thread_count() == 0:
-        OpenEXR.set_global_thread_count(max(1, min(os.cpu_count() or 1, 16)))
+        OpenEXR.set_global_thread_count(max(1, min(thread_count(), 16)))
 
 
 _use_all_cores_for_exr()
@@ -191,7 +193,7 @@ def write_rgbe(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
     """
     h, w = rgb.shape[:2]
     strips = [(a, min(a + RGBE_STRIP_ROWS, h)) for a in range(0, h, RGBE_STRIP_ROWS)] or [(0, 0)]
-    workers = max(1, min(os.cpu_count() or 1, 16, len(strips)))
+    workers = max(1, min(thread_count(), 16, len(strips)))
     header = f"-Y {h} +X {w}\n".encode("ascii")
 
     def write(f, strip: tuple[np.ndarray, int, int]) -> None:
