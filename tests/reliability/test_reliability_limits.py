@@ -190,8 +190,11 @@ def test_merge_peak_memory_grows_with_the_frames_bytes_not_faster(tmp_path):
     small, t_small = _bracket_pngs(tmp_path, 4, w, h)
     large, t_large = _bracket_pngs(tmp_path, 32, w, h)
     rss = tmp_path / "rss"
-    warm = _cli("merge", *small[:2], "--times", *t_small[:2], "-o", tmp_path / "w.exr")  # the kernel cache
-    assert warm[0] == 0, warm[1]
+    # the kernel cache first: the merge kernel is built per frame count (-DNFRAMES), and PoCL's compiler
+    # holds well over 100 MB while it builds, so a cold cache would measure the compiler, not the merge
+    for paths, times in ((small, t_small), (large, t_large)):
+        warm = _cli("merge", *paths, "--times", *times, "-o", tmp_path / "w.exr")
+        assert warm[0] == 0, warm[1]
     peaks = {}
     for n, paths, times in ((4, small, t_small), (32, large, t_large)):
         code, err, peaks[n] = _cli("merge", *paths, "--times", *times, "-o", tmp_path / f"o{n}.exr", rss_file=rss)
