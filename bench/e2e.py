@@ -71,8 +71,10 @@ def make_frames(cache: Path, width: int, height: int, count: int) -> tuple[list[
     from calib.curve import ResponseCurve
     from calib.store import CalibrationStore, CameraKey
     from capture.bracket import capture_bracket, plan_bracket
-    from capture.cameras.ptp.sim_device import jpeg_with_exif
     from capture.cameras.sim.camera import SimCamera
+
+    sys.path.insert(0, str(ROOT / "tests"))  # the simulated PTP camera's JPEG writer (EXIF by Pillow)
+    from ptp_sim_device import jpeg_with_exif
 
     # a phone's small pixels: 4000 e- full well at ISO 800, so the JPEGs carry a phone's noise and size
     # (about 0.27 MB per megapixel at quality 94, where the default sensor's smooth frames take 0.1)

@@ -73,6 +73,20 @@ def steady_state(written: list[dict]) -> tuple[float, int, dict[str, float]] | N
     return (len(written) - 1) / (ts[-1] - ts[0]), len(written) - 1, means
 
 
+#: Width of the windows the written brackets are counted in (a rate that sags during the run shows there).
+WINDOW_S = 20.0
+
+
+def per_window(events: list[dict], t0: float, wall: float) -> list[int]:
+    """Brackets written in each ``WINDOW_S`` of the run (``t0``: the run's start, epoch seconds)."""
+    counts = [0] * max(1, int(-(-wall // WINDOW_S)))
+    for e in events:
+        if e.get("event") == "bracket_written":
+            i = int((datetime.fromisoformat(e["ts"]).timestamp() - t0) // WINDOW_S)
+            counts[min(max(i, 0), len(counts) - 1)] += 1
+    return counts
+
+
 def main() -> int:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 180.0
     w, h = (int(v) for v in (sys.argv[2] if len(sys.argv) > 2 else "4000x3000").split("x"))
@@ -89,12 +103,18 @@ def main() -> int:
                "--frames", str(frames), "--interval", "0", "--log-json", "--listen", "127.0.0.1:0"]
         env = {**os.environ, "HDRCAP_STORE": f"{tmp}/none.sqlite"}
         load0 = os.getloadavg()[0]
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        t0 = time.monotonic()
+        # the log goes to a file, not a pipe read only at the end: a full pipe (64 KB of JSON lines) would block
+        # the daemon's next log call and stall every stage behind it
+        log_file = open(Path(tmp) / "daemon.log", "w+")
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log_file, text=True)
+        t0, t_wall0 = time.monotonic(), time.time()
         time.sleep(seconds)
         proc.send_signal(signal.SIGTERM)
         t_stop = time.monotonic()
-        _, err = proc.communicate(timeout=120)
+        proc.wait(timeout=120)
+        log_file.seek(0)
+        err = log_file.read()
+        log_file.close()
         stop_s = time.monotonic() - t_stop
         peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         events = [json.loads(l) for l in err.splitlines() if l.startswith("{")]
@@ -105,6 +125,9 @@ def main() -> int:
             return 1
         db = sqlite3.connect(f"{tmp}/out/catalog.sqlite")
         statuses = dict(db.execute("SELECT status, COUNT(*) FROM brackets GROUP BY status").fetchall())
+        cols = {r[1] for r in db.execute("PRAGMA table_info(brackets)")}
+        reasons = (dict(db.execute("SELECT reason, COUNT(*) FROM brackets WHERE status != 'written' GROUP BY reason"))
+                   if "reason" in cols else {})
         db.close()
     steady = steady_state([e for e in events if e.get("event") == "bracket_written"])
     cv_s = opencv_merge_s(w, h, frames)
@@ -116,6 +139,9 @@ def main() -> int:
     print(f"  brackets written {written}, dropped {summary['dropped']}, discarded {summary['discarded']} "
           f"(catalog: {statuses}); {written / wall:.3f} brackets/s over the whole run")
     print(f"  peak RSS {peak_mb:.0f} MB; SIGTERM → exit {stop_s:.1f} s, exit code {proc.returncode}")
+    if reasons:
+        print(f"  not written, by reason: {reasons}")
+    print(f"  written per {WINDOW_S:.0f} s of the run: {' '.join(map(str, per_window(events, t_wall0, wall)))}")
     if steady is None:
         print("  fewer than three brackets written: no steady state to report (run longer)")
         return 1

@@ -248,9 +248,15 @@ class Pipeline(CaptureStage, ProcessingStages, DiskStage, Watchdog):
         full, dropped = q.put(job, self.abandon)
         if full:
             self.metrics.inc("hdrcap_queue_full_total", queue=qname)
+        change, n = q.episode(full)
+        if change == "behind":
             event(log, logging.WARNING, "stage_behind",
                   f"stage {qname} is behind: its queue is full ({q.maxsize}); policy {q.policy}",
                   stage=qname, policy=q.policy)
+        elif change == "caught_up":
+            event(log, logging.INFO, "stage_caught_up",
+                  f"stage {qname} caught up: its queue had been full at {n} bracket(s) in a row",
+                  stage=qname, full_puts=n)
         if dropped is job:  # abandoned while waiting
             self._discard(job, "shutdown")
         elif dropped is not None:

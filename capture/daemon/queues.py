@@ -29,6 +29,7 @@ class StageQueue(Generic[T]):
         self._items: deque[T] = deque()
         self._cond = threading.Condition()
         self._closed = False
+        self._full_puts = 0  # full puts since the last one that found room (:meth:`episode`)
 
     def __len__(self) -> int:
         with self._cond:
@@ -52,6 +53,18 @@ class StageQueue(Generic[T]):
             self._items.append(item)
             self._cond.notify_all()
             return full, dropped
+
+    def episode(self, full: bool) -> tuple[str | None, int]:
+        """One put's ``full`` as part of an episode of back-pressure, for the log: ``("behind", 1)`` on the
+        first full put after one with room, ``("caught_up", n)`` on the first put with room after ``n`` full
+        ones, else ``(None, n)``. A queue that stays full (a flat-out camera under ``wait``: every put) is
+        then logged twice per episode instead of once per bracket, month after month. Called by the queue's
+        one producer after each :meth:`put`."""
+        if full:
+            self._full_puts += 1
+            return ("behind" if self._full_puts == 1 else None), self._full_puts
+        n, self._full_puts = self._full_puts, 0
+        return ("caught_up" if n else None), n
 
     def get(self, timeout: float = 0.2) -> T | None:
         """Next item, None on timeout; raises :class:`Closed` once closed and drained."""

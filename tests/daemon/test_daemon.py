@@ -241,6 +241,13 @@ def test_drop_oldest_queue_and_wait_queue():
     assert w.put("c", abort) == (True, "c")  # gives up instead of blocking forever
 
 
+def test_a_queue_that_stays_full_is_one_episode_not_a_line_per_bracket():
+    q = StageQueue("merge", 1, "drop_oldest")
+    seen = [q.episode(full) for full in (False, True, True, True, False, False, True, False)]
+    assert seen == [(None, 0), ("behind", 1), (None, 2), (None, 3), ("caught_up", 3), (None, 0),
+                    ("behind", 1), ("caught_up", 1)]
+
+
 def test_retention_prunes_oldest_catalogued_outputs_only(tmp_path):
     cat = Catalog(tmp_path / "catalog.sqlite")
     day = tmp_path / "2024-01-01"
