@@ -172,7 +172,7 @@ def main() -> int:
         return 0
     # made in a child: a child's peak RSS counts its parent's at the fork, so this process stays small
     subprocess.run([sys.executable, __file__, "--make-frames", "--size", args.size, "--frames", str(args.frames),
-                    "--cache", str(cache)], check=True)
+                    "--cache", str(cache)], check=True, env={**os.environ, "HDRCAP_BENCH_NO_DOC": "1"})
     frames, times, store, resp = make_frames(cache, w, h, args.frames)
     mb_in = sum(p.stat().st_size for p in frames) / 1e6
     print(f"e2e: {len(frames)} JPEG frames {w}x{h} ({w * h / 1e6:.1f} MP, quality {QUALITY}, {mb_in:.1f} MB on disk), "
@@ -224,4 +224,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from report import exit_published  # writes this run's figures into docs/benchmarks.md
+
+    exit_published("e2e", main)
