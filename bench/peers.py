@@ -10,7 +10,8 @@ registration markers).
 Pipelines: hdrcap (``hdrcap calibrate``'s default Debevec curve, the default merge), pfstools 2.2
 (``pfsinhdrgen LIST | pfshdrcalibrate -c robertson -s CURVE.m``, then ``-f CURVE.m`` per half),
 ``luminance-hdr-cli`` (``--hdrModel robertsonauto --outputCameraResponseCurve``, then ``--hdrModel debevec
---hdrResponseCurve from_file --inputCameraResponseCurve``; JPEG and TIFF only, so PNG frames are handed over as TIFF) and OpenCV
+--hdrResponseCurve from_file --inputCameraResponseCurve``, the map saved with ``-s``; it reads JPEG and TIFF only and stops on
+an assertion with JPEG input, so every frame is handed over as a TIFF of its decoded pixels) and OpenCV
 (CalibrateDebevec / CalibrateRobertson, MergeDebevec). Debian's ``pfstools`` and ``luminance-hdr`` are
 installed with apt-get when missing; a peer that cannot be installed or fails on a bracket prints "fails"
 with the reason below the table.
@@ -150,8 +151,11 @@ def pfstools_halves(paths, times, tmp: Path):
 
 def luminance_halves(paths, times, tmp: Path):
     files = []
-    for p in paths:  # JPEG and TIFF only: PNG frames are handed over as TIFF (lossless)
-        if p.suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff"):
+    # it reads JPEG and TIFF only, and its Robertson fit on JPEG input stops on an assertion in Debian's 2.6
+    # build (weights.h: input <= 1.f): every frame that is not TIFF is handed over as a TIFF of its decoded
+    # pixels (lossless; the EVs come from -e)
+    for p in paths:
+        if p.suffix.lower() in (".tif", ".tiff"):
             files.append(str(p))
         else:
             q = tmp / (p.stem + ".tif")
@@ -161,12 +165,12 @@ def luminance_halves(paths, times, tmp: Path):
     curve = tmp / "lhdr_curve.csv"
     allidx = list(range(len(paths)))
     _run(["luminance-hdr-cli", "-e", ev(allidx), "--hdrModel", "robertsonauto", "--outputCameraResponseCurve",
-          str(curve), "-o", str(tmp / "lhdr_all.exr"), *files])
+          str(curve), "-s", str(tmp / "lhdr_all.exr"), *files])  # -s: the HDR file (-o is the tone-mapped LDR one)
     out = []
     for k, h in enumerate(_halves(len(paths))):
         exr = tmp / f"lhdr_half{k}.exr"
         _run(["luminance-hdr-cli", "-e", ev(list(h)), "--hdrModel", "debevec", "--hdrResponseCurve", "from_file",
-              "--inputCameraResponseCurve", str(curve), "-o", str(exr), *[files[i] for i in h]])
+              "--inputCameraResponseCurve", str(curve), "-s", str(exr), *[files[i] for i in h]])
         out.append(_read_float(exr))
     return out
 
