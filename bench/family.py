@@ -39,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from bench.family_cases import FamilyCase, case_indices, curve_error, make_case  # noqa: E402
-from capture.pipeline import align_frames  # noqa: E402
+from capture.pipeline import align_frames, cut_off_range  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
 from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 
@@ -83,13 +83,15 @@ def region_errors(inverse: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {k: float(np.sqrt(np.mean(d[:, lo - 10 : hi - 9] ** 2))) for k, (lo, hi) in REGIONS.items()}
 
 
-def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
-    """The inverse response pipeline ``name`` recovers from the case's frames (ValueError if it refuses)."""
+def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets):
+    """The curve pipeline ``name`` recovers from the case's frames: a :class:`calib.curve.ResponseCurve`
+    (its measured code range goes to the merge, as ``hdrcap merge`` passes it), or the inverse response
+    itself for the true curve and the code oracle (ValueError if the solver refuses)."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
     from capture.commands.calibrate import default_sampling, solve
-    from capture.pipeline import recover_response
+    from capture.pipeline import recover_curve
 
     frames, times = case.frames, case.times_s
     if name == "true curve":
@@ -97,32 +99,32 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets) -> np.ndarray:
     if name == "code oracle":
         return code_oracle(case)
     if name == "default/debevec":
-        return recover_response(frames, times, case.jpeg, mtb_offsets)
+        return recover_curve(frames, times, case.jpeg, mtb_offsets)
     if name == "default/robertson":  # as `hdrcap calibrate --from` solves it, with its fallback
         sampling = default_sampling(case.jpeg)
         try:
-            return solve("robertson", frames, times, None, sampling).inverse
+            return solve("robertson", frames, times, None, sampling)
         except ValueError:
             if sampling == "bracket":
                 raise
-            return solve("robertson", frames, times, None, "bracket").inverse
+            return solve("robertson", frames, times, None, "bracket")
     if name.startswith("before/"):  # the rule these defaults replace: bracket histograms for lossless frames,
         # pairs (smoothness 4) for JPEG, bracket histograms where the pairs are too few
         fn = calibrate_debevec if name == "before/debevec" else calibrate_robertson
         if case.jpeg:
             try:
                 return fn(frames, times, sampling="pairs", offsets=mtb_offsets,
-                          **({"smoothness": 4.0} if fn is calibrate_debevec else {})).inverse
+                          **({"smoothness": 4.0} if fn is calibrate_debevec else {}))
             except ValueError:
                 pass
-        return fn(frames, times, **({"smoothness": 4.0} if fn is calibrate_debevec else {})).inverse
+        return fn(frames, times, **({"smoothness": 4.0} if fn is calibrate_debevec else {}))
     if name == "mitsunaga-nayar":
-        return calibrate_mitsunaga_nayar(frames, times).inverse
+        return calibrate_mitsunaga_nayar(frames, times)
     solver, sampling = name.split("/")
     fn = calibrate_debevec if solver == "debevec" else calibrate_robertson
     if sampling == "bracket":
-        return fn(frames, times).inverse
-    return fn(frames, times, sampling="pairs", offsets=mtb_offsets).inverse
+        return fn(frames, times)
+    return fn(frames, times, sampling="pairs", offsets=mtb_offsets)
 
 
 def opencv_pipeline(case: FamilyCase, solver: str) -> tuple[np.ndarray, np.ndarray, int]:
@@ -166,8 +168,10 @@ def run_case(case: FamilyCase, pipelines, merge: bool = True, weighting: str = "
             if name.startswith("opencv/"):
                 rad, inv, r = opencv_pipeline(case, name.split("/")[1])
             else:
-                inv = hdrcap_curve(name, case, mtb)
-                rad = merge_debevec(case.frames, case.times_s, inv, offsets, weighting=weighting).radiance if merge else None
+                got = hdrcap_curve(name, case, mtb)
+                inv, measured = (got.inverse, got.measured) if hasattr(got, "inverse") else (got, None)
+                rad = merge_debevec(case.frames, case.times_s, inv, offsets, weighting=weighting,
+                                    measured=cut_off_range(measured)).radiance if merge else None
                 r = ref
         except ValueError as exc:
             row.update(error=" ".join(str(exc).split())[:120])

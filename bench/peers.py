@@ -95,10 +95,13 @@ def hdrcap_halves(frames, times, weighting="noise"):
     from capture.commands.calibrate import default_sampling, solve
     from merge_cl.merge import merge_debevec
 
+    from capture.pipeline import cut_off_range
+
     jpeg = all(f.jpeg for f in frames)
-    inv = solve("debevec", [f.pixels for f in frames], times, None, default_sampling(jpeg)).inverse
-    return [merge_debevec([frames[i].pixels for i in h], times[h], inv, weighting=weighting).radiance
-            for h in _halves(len(frames))]
+    curve = solve("debevec", [f.pixels for f in frames], times, None, default_sampling(jpeg))
+    # the curve's measured range as `hdrcap merge` applies a stored or recovered curve's
+    return [merge_debevec([frames[i].pixels for i in h], times[h], curve.inverse, weighting=weighting,
+                          measured=cut_off_range(curve.measured)).radiance for h in _halves(len(frames))]
 
 
 def opencv_halves(frames, times, solver):

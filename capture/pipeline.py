@@ -333,6 +333,23 @@ def _register(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
     return warp_frames(frames, reg), None, reg, None, warp_coverage(frames[0].shape[:2], reg)
 
 
+def cut_off_range(measured: np.ndarray | None) -> np.ndarray | None:
+    """The part of a curve's measured code range (:attr:`calib.curve.ResponseCurve.measured`) the merge
+    enforces: codes above it are cut off like clipped codes (and guard the next frame, Debevec & Malik's
+    saturation rule), codes below it keep their weight.
+
+    Below the range the curve is the bounded extrapolation of :func:`calib.curve.bound_extrapolation` and the
+    hat (or noise) weight of those codes is already small, so they count only where a pixel has nothing
+    better. With no weight at all, a pixel whose samples all lie there has none left and takes the
+    clipped-pixel rule (the shortest frame's code decides "bright" or "dark"), which on pixels whose codes
+    disagree between frames (film dust, noise in the toe) is off by stops, and the real brackets' split
+    halves show it (bench/NOTES.md)."""
+    if measured is None:
+        return None
+    rng = np.asarray(measured, dtype=np.int64)
+    return np.column_stack([np.zeros(len(rng), np.int64), rng[:, 1]])
+
+
 def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
            offsets: list[tuple[int, int]] | None, weighting: str, deghost: bool, noise: NoiseModel | None,
            calibration: CameraCalibration | None, state: RunState | None, out: np.ndarray | None,
@@ -348,7 +365,7 @@ def _merge(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray,
     if state is not None and weighting == "noise" and state.weighting:
         weighting = state.weighting
     result = merge_debevec(frames, times, inv, offsets, weighting=weighting, out=out, deghost=deghost, noise=noise,
-                           coverage=coverage, measured=measured)
+                           coverage=coverage, measured=cut_off_range(measured))
     if state is not None and noise is None and weighting == "noise":
         state.noise, state.weighting = result.noise, result.weighting
     return result

@@ -90,3 +90,28 @@ def test_merge_and_daemon_write_one_schema(sim_bracket, tmp_path):
     assert len(daemon["exposure_times_nominal_s"].split(",")) == 3
     assert daemon["exposure_times_metadata_source"] == "exif,exif,exif"  # the sim's frames report their time
     assert not {"nominal_exposure_times_s"} & (set(merged) | set(daemon))
+
+
+def test_codes_below_a_curves_measured_range_still_merge_and_codes_above_are_cut_off():
+    """``process_bracket`` applies a curve's measured range as its upper cut-off only
+    (capture.pipeline.cut_off_range).
+
+    Pixel (0, 0) has codes 0, 12, 14, 0 (shortest to longest: film dust, noise in the toe), all below the
+    floor 20: it merges from its two non-zero samples through the curve, between their own estimates. With
+    no weight below the floor it had none left and took the clipped-pixel rule: the longest frame's code 0,
+    below both samples. Pixel (0, 1) reads 250 in every frame, above the range's top 240: cut off like a
+    clipped code and flagged."""
+    g = np.tile(np.exp(np.linspace(-7.0, 1.0, 256)), (3, 1))
+    g /= g[:, 128:129]
+    times = np.array([1 / 64, 1 / 16, 1 / 4, 1.0])
+    frames = [np.full((4, 4, 3), 128, np.uint8) for _ in times]
+    for f, z in zip(frames, (0, 12, 14, 0)):
+        f[0, 0] = z
+    for f in frames:
+        f[0, 1] = 250
+    measured = np.array([[20, 240]] * 3)
+    res = process_bracket(frames, times, inverse_response=g, align=False, preview=False, weighting="hat_dt",
+                          measured=measured)
+    samples = [g[0, 12] / times[1], g[0, 14] / times[2]]
+    assert min(samples) <= res.radiance[0, 0, 0] <= max(samples)
+    assert res.clipped[0, 0] == 0 and res.clipped[0, 1] != 0
