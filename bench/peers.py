@@ -7,7 +7,8 @@ after averaging each map over 8×8 blocks (linear), which removes pixel noise an
 curve gets wrong. Pixels count where both maps are finite and > 0 (and, for memorial, not the pure-blue
 registration markers).
 
-Pipelines: hdrcap (``hdrcap calibrate``'s default Debevec curve, the default merge), pfstools 2.2
+Pipelines: hdrcap (``hdrcap calibrate``'s default Debevec curve, the default merge with the curve's measured
+range as ``hdrcap merge`` applies it), pfstools 2.2
 (``pfsinhdrgen LIST | pfshdrcalibrate -c robertson -s CURVE.m``, then ``-f CURVE.m`` per half),
 ``luminance-hdr-cli`` (``--hdrModel robertsonauto --outputCameraResponseCurve``, then ``--hdrModel debevec
 --hdrResponseCurve from_file --inputCameraResponseCurve``, the map saved with ``-s``; it reads JPEG and TIFF only and stops on
