@@ -74,8 +74,9 @@ def test_merge_says_when_the_weighting_falls_back(tmp_path, capfd, sim_bracket):
 
 
 def test_stored_curves_measured_range_flags_the_merge(tmp_path, capfd, sim_bracket):
-    """A stored curve measured on codes 40..200 only: pixels no frame shows inside that range are flagged
-    (reported in the count), exactly those the frames say."""
+    """A stored curve measured on codes 40..200 only: pixels no frame shows at a non-zero code up to 200 are
+    flagged (reported in the count), at least those the frames say; codes above the range are cut off like
+    clipped ones, codes below it still merge (capture.pipeline.cut_off_range)."""
     cam, br = sim_bracket(count=3, ev_step=2.0, width=W, height=H, scene="window")
     png = _write(tmp_path, br.pixels, "png")
     times = [repr(float(t)) for t in br.times_s]
@@ -92,5 +93,5 @@ def test_stored_curves_measured_range_flags_the_merge(tmp_path, capfd, sim_brack
         assert code == EXIT_OK
         counts[label] = int(re.search(r"(\d+) pixel\(s\) clipped in every frame", out).group(1))
     z = np.stack(br.pixels)
-    outside = np.any(np.all((z < 40) | (z > 200), axis=0), axis=2)
+    outside = np.any(np.all((z == 0) | (z > 200), axis=0), axis=2)
     assert counts["narrow"] > counts["full"] and counts["narrow"] >= int(outside.sum()) > 0
