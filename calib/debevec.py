@@ -72,7 +72,8 @@ from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
-from .sampling import as_frame_list, pair_from_counts, pair_rows, sample_grossberg, sample_pairs, samples_from_cdfs
+from .sampling import (as_frame_list, pair_from_counts, sample_grossberg, sample_pairs, samples_from_cdfs,
+                       weighted_pair_rows)
 
 __all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "counted_pairs", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
@@ -115,6 +116,7 @@ def solve_debevec_channel(
     log_times: NDArray[np.float64],
     smoothness: float,
     weights: NDArray[np.float64],
+    row_weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Solve the Debevec–Malik system for one channel.
 
@@ -122,7 +124,9 @@ def solve_debevec_channel(
     ``weights`` ``(256,)`` (data rows of clipped codes 0 and 255 get weight
     0, they are censored; the smoothness rows use ``weights`` as is).
     Returns ``(g, ln_E)`` with ``g`` of shape ``(256,)``, ``g[128] == 0``, and
-    ``ln_E`` of shape ``(N,)``.  The ``ln E`` unknowns are eliminated from the
+    ``ln_E`` of shape ``(N,)``.  ``row_weights`` ``(N,)`` (mean about 1) scale each sample row's data terms:
+    the pixels a histogram tuple stands for (:func:`calib.sampling.weighted_pair_rows`).  The ``ln E``
+    unknowns are eliminated from the
     normal equations in closed form (their block is diagonal), leaving a sparse
     255-unknown system for ``g`` whatever ``N`` is: the same solution as the
     ``(256 + N)``-unknown one, several times faster.  Every sample row needs a
@@ -134,6 +138,8 @@ def solve_debevec_channel(
     z = codes.astype(np.intp)
     w2 = weights[z] ** 2
     w2[(z == 0) | (z == N_CODES - 1)] = 0.0  # censored: clipped codes only bound E
+    if row_weights is not None:
+        w2 *= np.asarray(row_weights, np.float64)[:, None]
     # Normal equations [[G, B], [B^T, D]] [g; ln E] = [r_g; r_E] of the data rows
     # w_ij (g(z_ij) - ln E_i) = w_ij ln dt_j and the smoothness rows. D is diagonal
     # (each ln E_i sits in its own rows only), so ln E is eliminated in closed form:
@@ -263,9 +269,11 @@ def _samples(
     offsets: Sequence[tuple[int, int]] | None,
     clip_radius: int,
     pairs: list | None,
-) -> tuple[NDArray[np.uint8], int, float]:
+) -> tuple[NDArray[np.uint8], int, float, NDArray[np.float64]]:
     """The ``(C, N, P)`` sample rows of ``sampling``, the code differences one row carries at least (the
-    under-determination guard's unit) and the smoothness the solve takes.
+    under-determination guard's unit), the smoothness the solve takes and the rows' weights ``(C, N)``
+    (1 for the whole bracket's rows, which stand for equal shares of it; a pair's rows by the pixels they
+    stand for, :func:`calib.sampling.weighted_pair_rows`).
 
     lambda is scaled by the mean number of data rows per code (module docstring), ``sqrt(N P / 256)`` for
     rows across the bracket; a pair's row has 2 data codes, not ``P``, so the pair rows count ``2 / P`` of a
@@ -278,25 +286,27 @@ def _samples(
         raise ValueError("cdfs are the whole bracket's histograms: they apply to sampling='bracket' only")
     parts = []
     if sampling in ("bracket", "both"):
-        parts.append(sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs))  # (C, N, P)
+        rows = sample_grossberg(flist, n_samples=n_samples, mask=mask, cdfs=cdfs)  # (C, N, P)
+        parts.append((rows, np.ones(rows.shape[:2])))
     if sampling in ("pairs", "both"):
         parts.append(sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
-                                  clip_radius=clip_radius, pairs=pairs))
+                                  clip_radius=clip_radius, pairs=pairs, weighted=True))
     return _combined(parts, sampling, n_frames, smoothness)
 
 
-def _combined(parts: list[NDArray[np.uint8]], sampling: str, n_frames: int, smoothness: float,
-              ) -> tuple[NDArray[np.uint8], int, float]:
-    """The sample rows of ``sampling``'s parts (the bracket's, the pairs', or both) in one set, with
-    :func:`_samples`'s code differences per row and smoothness."""
-    samples = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+def _combined(parts: list[tuple[NDArray[np.uint8], NDArray[np.float64]]], sampling: str, n_frames: int,
+              smoothness: float) -> tuple[NDArray[np.uint8], int, float, NDArray[np.float64]]:
+    """The sample rows and row weights of ``sampling``'s parts (the bracket's, the pairs', or both) in one
+    set, with :func:`_samples`'s code differences per row and smoothness."""
+    samples = np.concatenate([p[0] for p in parts], axis=1) if len(parts) > 1 else parts[0][0]
+    row_weights = np.concatenate([p[1] for p in parts], axis=1) if len(parts) > 1 else parts[0][1]
     if sampling == "bracket":
-        return samples, n_frames - 1, smoothness
+        return samples, n_frames - 1, smoothness, row_weights
     if sampling == "pairs":
-        return samples, 1, smoothness * np.sqrt(2.0 / n_frames)
-    n_b, n_p = parts[0].shape[1], parts[1].shape[1]
+        return samples, 1, smoothness * np.sqrt(2.0 / n_frames), row_weights
+    n_b, n_p = parts[0][0].shape[1], parts[1][0].shape[1]
     rows = (n_b * n_frames + 2 * n_p) / max(n_b + n_p, 1)  # data codes per row, on average
-    return samples, 1, smoothness * np.sqrt(rows / n_frames)
+    return samples, 1, smoothness * np.sqrt(rows / n_frames), row_weights
 
 
 def _fit_channel(
@@ -308,13 +318,14 @@ def _fit_channel(
     c: int,
     extrapolation_span: int,
     min_slope: float,
+    row_weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], float, float]:
     """One channel's ``g`` (extrapolated, monotone), its unconstrained codes and the weighted squared
     residual of the returned curve with ``ln E_i`` re-fitted to it, and the weights' sum."""
     uncensored = np.ones(N_CODES, dtype=bool)
     uncensored[[0, N_CODES - 1]] = False
     tied = overlap_rows(codes, uncensored, label, "1..254")
-    g, _ = solve_debevec_channel(codes, log_t, smoothness, weights)
+    g, _ = solve_debevec_channel(codes, log_t, smoothness, weights, row_weights)
     # Only rows unclipped in two frames constrain a code (module docstring, "Overlap").
     hits = np.bincount(codes[tied].ravel(), minlength=N_CODES).astype(np.float64)
     constrained = hits > 0
@@ -328,6 +339,8 @@ def _fit_channel(
     g = _monotone(g, 1.0 + hits)
     wz = weights[codes] ** 2
     wz[(codes == 0) | (codes == N_CODES - 1)] = 0.0
+    if row_weights is not None:
+        wz *= row_weights[:, None]
     target = g[codes] - log_t[None, :]
     ln_e = (wz * target).sum(axis=1) / np.maximum(wz.sum(axis=1), 1e-300)
     r = target - ln_e[:, None]
@@ -409,10 +422,10 @@ def calibrate_debevec(
     if smoothness is None:
         smoothness = SMOOTHNESS.get(sampling, SMOOTHNESS["bracket"])
     _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
-    samples, ties, solve_smoothness = _samples(flist, times, sampling, smoothness, n_samples, mask, cdfs,
-                                               offsets, clip_radius, pairs)
+    samples, ties, solve_smoothness, row_weights = _samples(flist, times, sampling, smoothness, n_samples, mask,
+                                                            cdfs, offsets, clip_radius, pairs)
     return _fit_samples(samples, times, ties, sampling, solve_smoothness, smoothness, n_samples, weight_floor,
-                        extrapolation_span, min_slope, flist[0].shape, clip_radius)
+                        extrapolation_span, min_slope, flist[0].shape, clip_radius, row_weights)
 
 
 def calibrate_debevec_histograms(
@@ -445,15 +458,16 @@ def calibrate_debevec_histograms(
     _check_params(smoothness, weight_floor, extrapolation_span, min_slope)
     parts = []
     if sampling in ("bracket", "both"):
-        parts.append(samples_from_cdfs(np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True), n_samples))
+        rows = samples_from_cdfs(np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True), n_samples)
+        parts.append((rows, np.ones(rows.shape[:2])))
     if sampling in ("pairs", "both"):
-        parts.append(pair_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0], n_samples))
+        parts.append(weighted_pair_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0], n_samples))
     elif sampling != "bracket":
         raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
-    samples, ties, solve_smoothness = _combined(parts, sampling, h.shape[1], smoothness)
+    samples, ties, solve_smoothness, row_weights = _combined(parts, sampling, h.shape[1], smoothness)
     shape = (int(image_size[0]), int(image_size[1])) + (() if h.shape[0] == 1 else (3,))
     return _fit_samples(samples, times, ties, sampling, solve_smoothness, smoothness, n_samples,
-                        weight_floor, extrapolation_span, min_slope, shape, clip_radius)
+                        weight_floor, extrapolation_span, min_slope, shape, clip_radius, row_weights)
 
 
 def _checked_histograms(histograms: NDArray[np.integer] | NDArray[np.floating]) -> NDArray[np.float64]:
@@ -495,9 +509,10 @@ def _check_params(smoothness: float, weight_floor: float, extrapolation_span: in
 def _fit_samples(
     samples: NDArray[np.uint8], times: NDArray[np.float64], ties: int, sampling: str, solve_smoothness: float,
     smoothness: float, n_samples: int, weight_floor: float, extrapolation_span: int, min_slope: float,
-    shape: tuple[int, ...], clip_radius: int = 8,
+    shape: tuple[int, ...], clip_radius: int = 8, row_weights: NDArray[np.float64] | None = None,
 ) -> ResponseCurve:
-    """The solve of :func:`calibrate_debevec` on its samples ``(C, N, P)`` (``ties`` code differences per row)."""
+    """The solve of :func:`calibrate_debevec` on its samples ``(C, N, P)`` (``ties`` code differences per row,
+    ``row_weights`` ``(C, N)`` or None: all 1)."""
     n_frames = len(times)
     n = samples.shape[1]
     if n * ties < N_CODES - 1:
@@ -517,7 +532,7 @@ def _fit_samples(
     for c in range(n_ch):
         g_all[c], unconstrained[c], res, wsum = _fit_channel(
             samples[c], log_t, solve_smoothness, weights, _channel_label(c, n_ch), c,
-            int(extrapolation_span), float(min_slope))
+            int(extrapolation_span), float(min_slope), None if row_weights is None else row_weights[c])
         sq_res += res
         sq_w += wsum
 

@@ -40,21 +40,21 @@ from merge_cl.noise import subsample
 
 __all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_counts",
            "pair_from_counts", "pair_histograms", "pair_quantile_tuples", "pair_rows", "pair_weighted_rows",
-           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs"]
+           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs",
+           "weighted_pair_rows"]
 
 def default_sampling(jpeg: bool) -> str:
-    """The samples Debevec's and Robertson's solvers take by default: ``"pairs"`` for JPEG frames,
-    ``"both"`` (the whole bracket's rows and the pairs' rows in one fit) for lossless ones, pairs always on
-    the frames as MTB registers them (:func:`sample_pairs`).
+    """The samples Debevec's and Robertson's solvers take by default: ``"pairs"``, for every bit depth, on
+    the frames as MTB registers them (:func:`sample_pairs`), each tuple weighted by the pixels it stands for
+    (:func:`weighted_pair_rows`).
 
     Chosen on the robustness family (bench/family.py, docs/accuracy.md) and checked on the real brackets:
     the whole bracket's histograms assume that every frame sees the same pixels, which a shift of a few
     pixels across a large dark or bright area breaks, and JPEG's ringing around clipped areas breaks at the
-    top of the curve; pairs read the brightness transfer over one pixel set. On lossless frames the
-    bracket's rows, which tie every frame at once, still help: a registered film scan of many frames one
-    stop apart agrees with itself between its halves far better with both sets than with either alone.
+    top of the curve; pairs read the brightness transfer over one pixel set. ``jpeg`` is kept for the
+    callers that tell the two apart; both get the same rule.
     """
-    return "pairs" if jpeg else "both"
+    return "pairs"
 
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.
@@ -435,7 +435,8 @@ def sample_pairs(
     offsets: Sequence[tuple[int, int]] | None = None,
     clip_radius: int = 8,
     pairs: list[PairTuples] | None = None,
-) -> NDArray[np.uint8]:
+    weighted: bool = False,
+) -> NDArray[np.uint8] | tuple[NDArray[np.uint8], NDArray[np.float64]]:
     """Histogram tuples per pair of neighbouring exposures, without the longer frame's clipped surroundings.
 
     Grossberg & Nayar 2003 read the brightness transfer between two
@@ -461,27 +462,49 @@ def sample_pairs(
     one tuple of a pair, the other frames' codes 0 (censored: no
     information), up to ``n_samples`` rows per pair and channel, spread evenly
     in tuple index, every channel the same ``N``. ``pairs``: :func:`pair_histograms` of these frames and
-    options, to reuse them.
+    options, to reuse them. ``weighted``: also each row's share of its pair's pixels (:func:`weighted_pair_rows`).
     """
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
     n_frames = len(as_frame_list(frames))
     n_ch = 1 if np.asarray(frames[0]).ndim == 2 else 3
-    return pair_rows(pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
-                     n_frames, n_ch, n_samples)
+    rows, weights = weighted_pair_rows(
+        pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
+        n_frames, n_ch, n_samples)
+    return (rows, weights) if weighted else rows
 
 
 def pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512) -> NDArray[np.uint8]:
     """:func:`sample_pairs` from the pairs' tuples (:func:`pair_histograms`, :func:`pair_from_counts`)."""
+    return weighted_pair_rows(pairs, n_frames, n_ch, n_samples)[0]
+
+
+def weighted_pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512,
+                       ) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+    """:func:`pair_rows` and each row's share of its pair's pixels ``(C, N)``, scaled to mean 1 per channel.
+
+    A histogram tuple stands for the pixels between two quantiles of its pair (its width), and a row picked
+    from ``T`` tuples of a pair for ``T / picked`` of them: a rare code (a film's toe, a few hundred pixels)
+    has as many tuples as a common one, so rows taken alike would weigh it as much as the rest of the frame.
+    Robertson's fit weighs its tuples by these widths (:func:`pair_quantile_tuples`); Debevec's takes the
+    same weights as row weights (:func:`calib.debevec.solve_debevec_channel`)."""
     rows: list[list[NDArray[np.uint8]]] = [[] for _ in range(n_ch)]
+    shares: list[list[NDArray[np.float64]]] = [[] for _ in range(n_ch)]
     for a, b, per_channel in pairs:
-        for c, (t, _) in enumerate(per_channel):
+        for c, (t, share) in enumerate(per_channel):
             if t.shape[0]:
                 pick = np.round(np.linspace(0, t.shape[0] - 1, min(int(n_samples), t.shape[0]))).astype(np.intp)
                 rows[c].append(_embed(t[pick], a, b, n_frames))
+                shares[c].append(np.asarray(share, np.float64)[pick] * (t.shape[0] / len(pick)))
     per_channel_rows = [np.concatenate(r) if r else np.zeros((0, n_frames), np.uint8) for r in rows]
+    per_channel_w = [np.concatenate(w) if w else np.zeros(0) for w in shares]
     n = min(r.shape[0] for r in per_channel_rows)
     out = np.empty((n_ch, n, n_frames), np.uint8)
-    for c, r in enumerate(per_channel_rows):
-        out[c] = r[np.round(np.linspace(0, r.shape[0] - 1, n)).astype(np.intp)] if n else r[:0]
-    return out
+    weights = np.ones((n_ch, n))
+    for c, (r, w) in enumerate(zip(per_channel_rows, per_channel_w)):
+        keep = np.round(np.linspace(0, r.shape[0] - 1, n)).astype(np.intp) if n else np.zeros(0, np.intp)
+        out[c] = r[keep]
+        wk = w[keep]
+        if wk.size and wk.sum() > 0:
+            weights[c] = wk / wk.mean()
+    return out, weights

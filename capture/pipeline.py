@@ -216,8 +216,7 @@ def recover_curve(
 ) -> ResponseCurve:
     """A bracket's own response curve (Debevec & Malik 1997) from the histograms of each exposure pair
     without the clipped areas' surroundings, on the frames as ``offsets`` register them
-    (:func:`calib.sampling.sample_pairs`), for lossless frames together with the whole bracket's histograms
-    (:func:`calib.sampling.default_sampling`). Lossless frames without ``offsets`` (not aligned: their
+    (:func:`calib.sampling.sample_pairs`, :func:`calib.sampling.default_sampling`). Lossless frames without ``offsets``  (not aligned: their
     registration is unknown) take the whole bracket's histograms alone, which need no correspondence;
     JPEG frames without ``offsets`` are taken as registered (a tripod).
 

@@ -8,8 +8,8 @@ of neighbouring exposures' histograms over the pixels the pair keeps (the longer
 surroundings left out, frames registered by MTB first: :func:`calib.sampling.pair_counts`). The driver
 sums them per exposure series (the sums are the counts of every scene side by side:
 :func:`calib.sampling.samples_from_cdfs`, :func:`calib.sampling.pair_from_counts`) and solves once, with
-``hdrcap calibrate``'s default sampling (:func:`calib.sampling.default_sampling`: pairs for JPEG, both
-sets for lossless frames). Counts only add up across brackets of one exposure series, so the largest
+``hdrcap calibrate``'s default sampling (:func:`calib.sampling.default_sampling`: the pairs, weighted by
+their pixels). Counts only add up across brackets of one exposure series, so the largest
 series is solved and brackets of other series are reported as skipped, with the series they have.
 """
 

@@ -366,8 +366,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
     c.add_argument("--sampling", choices=SAMPLINGS, default=None,
                    help="Debevec's and Robertson's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
-                        "surroundings, frames registered by MTB; the default for JPEG files), both (the pairs' and the "
-                        "whole bracket's samples in one fit; the default otherwise) or bracket (the whole bracket's "
+                        "surroundings, frames registered by MTB, each tuple weighted by its pixels; the default), "
+                        "both (the pairs' and the whole bracket's samples in one fit) or bracket (the whole bracket's "
                         "histograms, correspondence-free: hand-held frames MTB cannot register)")
     c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
     c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")

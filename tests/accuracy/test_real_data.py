@@ -343,5 +343,6 @@ def test_piccante_room_merge_without_a_curve_recovers_it_from_pairs(tmp_path):
 
     ref = process_bracket(px, times, preview=False, verify=True, jpeg=True).radiance
     np.testing.assert_allclose(rad, ref, rtol=1e-3)
-    whole = process_bracket(px, times, preview=False, verify=True).radiance  # whole-bracket histograms
+    whole = process_bracket(px, times, inverse_response=calibrate_debevec(px, times).inverse, preview=False,
+                            verify=True).radiance  # the whole bracket's histograms' curve
     assert np.quantile(np.abs(np.log2(rad / whole)), 0.99) > 0.05  # a different curve: the check can fail

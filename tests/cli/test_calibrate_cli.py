@@ -301,8 +301,8 @@ def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
 
 
 def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
-    """PNG frames: the pairs (with MTB registration) and the whole bracket's histograms in one fit; the same
-    frames as JPEG files: pairs, and a curve closer to the truth than the bracket histograms give there.
+    """PNG frames and the same frames as JPEG files: pairs (with MTB registration) by default, and for JPEG a
+    curve closer to the truth than the bracket histograms give there.
     Robertson takes the same choice; Mitsunaga–Nayar has no histogram samples, so `--sampling` with it is a
     one-line error and nothing is stored."""
     _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
@@ -319,7 +319,7 @@ def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_
             args = ["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", name]
             rc, out, _ = run_cli(args + ([] if sampling is None else ["--sampling", sampling]), capsys)
             assert rc == 0
-            used = sampling or ("pairs" if ext == "jpg" else "both")
+            used = sampling or "pairs"
             assert f"(method debevec, {used} sampling," in out
     rc, out, _ = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id",
                           "jpg-robertson", "--method", "robertson"], capsys)
