@@ -122,13 +122,26 @@ def _shifted(frame: np.ndarray, offset) -> tuple[np.ndarray, np.ndarray]:
     return frame[np.clip(ys, 0, h - 1), np.clip(xs, 0, w - 1)], inside
 
 
+class CurveDependentWeights(Exception):
+    """The bound does not apply: the merge's weights depend on the curve (its frames fit the sensor model)."""
+
+
+def _bound_row(label: str, frames, times, halves, inv, offsets, valid) -> tuple[str, dict]:
+    """The "best any curve could do" row, or the reason it does not apply."""
+    try:
+        now, best = best_curve_bound(frames, times, halves, inv, offsets, valid)
+    except CurveDependentWeights as exc:
+        return label, {"skip": str(exc)}
+    return label, {"rms": best, "check": now}
+
+
 def _sample_weights(frames, times, inv, offsets):
     """Per frame: the shifted codes and the weight the merge gives each sample (H×W×3), guard included."""
     plan = plan_merge(frames, times, inv, None if offsets is None else np.asarray(offsets), DEFAULT_WEIGHTING,
                       None, None)
     if plan.weighting == "noise" and len(frames) > 1:  # (one frame: its weight cancels)
-        raise SystemExit("split halves: the bound holds the merge's weights fixed, but this half is merged with "
-                         "the two-pass noise weights, which depend on the curve")
+        raise CurveDependentWeights("this half is merged with the two-pass noise weights, which depend on the "
+                                    "curve; the bound holds the weights fixed")
     ch = np.arange(3)
     codes, weights, prev = [None] * len(frames), [None] * len(frames), None
     for k in plan.order:
@@ -192,8 +205,8 @@ def run_set(name: str) -> list[tuple[str, dict]]:
             rows.append((f"debevec   hdrcap, {model} registration", stats(res[0].radiance, res[1].radiance, valid,
                                                                            frames)))
             if model == "homography":
-                now, best = best_curve_bound(warped, times, halves, inv, None, valid)
-                rows.append(("debevec   best any curve, homography", {"rms": best, "check": now}))
+                rows.append(_bound_row("debevec   best any curve, homography", warped, times, halves, inv, None,
+                                       valid))
     for kind, solver in (("debevec", calibrate_debevec), ("robertson", calibrate_robertson)):
         curves = {"hdrcap": solver(frames, times, mask=keep).inverse,
                   "opencv curve, hdrcap merge": opencv_curve(frames, times, kind)}
@@ -213,8 +226,8 @@ def run_set(name: str) -> list[tuple[str, dict]]:
                 rows.append((f"{kind:9s} hdrcap, pairs sampling", stats(res_p[0].radiance, res_p[1].radiance,
                                                                          valid_p, frames)))
             if label == "hdrcap":
-                now, best = best_curve_bound(frames, times, halves, inv, offsets, valid)
-                rows.append((f"{kind:9s} best any curve could do", {"rms": best, "check": now}))  # the same, over the pixels the whole bracket's ghost detection finds static
+                rows.append(_bound_row(f"{kind:9s} best any curve could do", frames, times, halves, inv, offsets,
+                                       valid))  # the same, over the pixels the whole bracket's ghost detection finds static
                 ghost = merge_debevec(frames, times, inv, offsets, deghost=True).ghost
                 rows.append((f"{kind:9s} hdrcap, static ({ghost.mean():.1%} ghost)",
                              stats(res[0].radiance, res[1].radiance, valid & ~ghost[..., None], frames)))
@@ -242,6 +255,9 @@ def main() -> int:
             print(f"{name:18s} not found, skipped")
             continue
         for label, s in run_set(name):
+            if "skip" in s:
+                print(f"{name:18s} {label:40s}      —   ({s['skip']})")
+                continue
             if "check" in s:
                 print(f"{name:18s} {label:40s} {s['rms']:6.3f}   (same weights, this curve: {s['check']:.3f})")
                 continue
