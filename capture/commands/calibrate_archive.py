@@ -1,6 +1,6 @@
 """``hdrcap calibrate --from-archive SOURCE… --camera-id ID``: one curve from an archive's brackets,
 reduced to histogram counts on the cluster (:mod:`capture.batch.fleet`), solved once with ``hdrcap calibrate``'s
-method and sampling options (Debevec or Robertson; pairs for JPEG, both sets for lossless frames by default),
+method and sampling options (Debevec or Robertson; pairs, weighted by their pixels, by default),
 stored with the archive's summary."""
 
 from __future__ import annotations
