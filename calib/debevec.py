@@ -72,8 +72,7 @@ from scipy.optimize import isotonic_regression
 from scipy.sparse.linalg import spsolve
 
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
-from .sampling import (as_frame_list, pair_from_counts, sample_grossberg, sample_pairs, samples_from_cdfs,
-                       weighted_pair_rows)
+from .sampling import as_frame_list, pair_from_counts, pair_rows, sample_grossberg, sample_pairs, samples_from_cdfs
 
 __all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "counted_pairs", "hat_weights", "overlap_rows", "solve_debevec_channel"]
 
@@ -125,9 +124,8 @@ def solve_debevec_channel(
     0, they are censored; the smoothness rows use ``weights`` as is).
     Returns ``(g, ln_E)`` with ``g`` of shape ``(256,)``, ``g[128] == 0``, and
     ``ln_E`` of shape ``(N,)``.  ``row_weights`` ``(N,)`` (mean about 1) scale each sample row's data terms:
-    the pixels a histogram tuple stands for (:func:`calib.sampling.weighted_pair_rows`).  The ``ln E``
-    unknowns are eliminated from the
-    normal equations in closed form (their block is diagonal), leaving a sparse
+    the pixels a histogram tuple stands for (:func:`calib.sampling.pair_rows`).  The ``ln E``
+    unknowns are eliminated from the normal equations in closed form (their block is diagonal), leaving a sparse
     255-unknown system for ``g`` whatever ``N`` is: the same solution as the
     ``(256 + N)``-unknown one, several times faster.  Every sample row needs a
     code in 1..254.
@@ -273,7 +271,7 @@ def _samples(
     """The ``(C, N, P)`` sample rows of ``sampling``, the code differences one row carries at least (the
     under-determination guard's unit), the smoothness the solve takes and the rows' weights ``(C, N)``
     (1 for the whole bracket's rows, which stand for equal shares of it; a pair's rows by the pixels they
-    stand for, :func:`calib.sampling.weighted_pair_rows`).
+    stand for, :func:`calib.sampling.pair_rows`).
 
     lambda is scaled by the mean number of data rows per code (module docstring), ``sqrt(N P / 256)`` for
     rows across the bracket; a pair's row has 2 data codes, not ``P``, so the pair rows count ``2 / P`` of a
@@ -290,7 +288,7 @@ def _samples(
         parts.append((rows, np.ones(rows.shape[:2])))
     if sampling in ("pairs", "both"):
         parts.append(sample_pairs(flist, times, n_samples=n_samples, mask=mask, offsets=offsets,
-                                  clip_radius=clip_radius, pairs=pairs, weighted=True))
+                                  clip_radius=clip_radius, pairs=pairs, return_weights=True))
     return _combined(parts, sampling, n_frames, smoothness)
 
 
@@ -461,7 +459,7 @@ def calibrate_debevec_histograms(
         rows = samples_from_cdfs(np.cumsum(h, axis=2) / h.sum(axis=2, keepdims=True), n_samples)
         parts.append((rows, np.ones(rows.shape[:2])))
     if sampling in ("pairs", "both"):
-        parts.append(weighted_pair_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0], n_samples))
+        parts.append(pair_rows(counted_pairs(pair_counts, h.shape), h.shape[1], h.shape[0], n_samples))
     elif sampling != "bracket":
         raise ValueError(f"sampling must be 'bracket', 'pairs' or 'both', got {sampling!r}")
     samples, ties, solve_smoothness, row_weights = _combined(parts, sampling, h.shape[1], smoothness)

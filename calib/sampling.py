@@ -40,13 +40,12 @@ from merge_cl.noise import subsample
 
 __all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_counts",
            "pair_from_counts", "pair_histograms", "pair_quantile_tuples", "pair_rows", "pair_weighted_rows",
-           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs",
-           "weighted_pair_rows"]
+           "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs"]
 
 def default_sampling(jpeg: bool) -> str:
     """The samples Debevec's and Robertson's solvers take by default: ``"pairs"``, for every bit depth, on
     the frames as MTB registers them (:func:`sample_pairs`), each tuple weighted by the pixels it stands for
-    (:func:`weighted_pair_rows`).
+    (:func:`pair_rows`).
 
     Chosen on the robustness family (bench/family.py, docs/accuracy.md) and checked on the real brackets:
     the whole bracket's histograms assume that every frame sees the same pixels, which a shift of a few
@@ -435,7 +434,7 @@ def sample_pairs(
     offsets: Sequence[tuple[int, int]] | None = None,
     clip_radius: int = 8,
     pairs: list[PairTuples] | None = None,
-    weighted: bool = False,
+    return_weights: bool = False,
 ) -> NDArray[np.uint8] | tuple[NDArray[np.uint8], NDArray[np.float64]]:
     """Histogram tuples per pair of neighbouring exposures, without the longer frame's clipped surroundings.
 
@@ -462,26 +461,21 @@ def sample_pairs(
     one tuple of a pair, the other frames' codes 0 (censored: no
     information), up to ``n_samples`` rows per pair and channel, spread evenly
     in tuple index, every channel the same ``N``. ``pairs``: :func:`pair_histograms` of these frames and
-    options, to reuse them. ``weighted``: also each row's share of its pair's pixels (:func:`weighted_pair_rows`).
+    options, to reuse them. ``return_weights``: also each row's share of its pair's pixels (:func:`pair_rows`).
     """
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
     n_frames = len(as_frame_list(frames))
     n_ch = 1 if np.asarray(frames[0]).ndim == 2 else 3
-    rows, weights = weighted_pair_rows(
-        pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
-        n_frames, n_ch, n_samples)
-    return (rows, weights) if weighted else rows
+    rows, weights = pair_rows(pairs if pairs is not None else _pair_tuples(frames, times_s, mask, offsets, clip_radius),
+                              n_frames, n_ch, n_samples)
+    return (rows, weights) if return_weights else rows
 
 
-def pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512) -> NDArray[np.uint8]:
-    """:func:`sample_pairs` from the pairs' tuples (:func:`pair_histograms`, :func:`pair_from_counts`)."""
-    return weighted_pair_rows(pairs, n_frames, n_ch, n_samples)[0]
-
-
-def weighted_pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512,
-                       ) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
-    """:func:`pair_rows` and each row's share of its pair's pixels ``(C, N)``, scaled to mean 1 per channel.
+def pair_rows(pairs, n_frames: int, n_ch: int, n_samples: int = 512,
+              ) -> tuple[NDArray[np.uint8], NDArray[np.float64]]:
+    """:func:`sample_pairs`'s rows from the pairs' tuples (:func:`pair_histograms`, :func:`pair_from_counts`),
+    and each row's share of its pair's pixels ``(C, N)``, scaled to mean 1 per channel.
 
     A histogram tuple stands for the pixels between two quantiles of its pair (its width), and a row picked
     from ``T`` tuples of a pair for ``T / picked`` of them: a rare code (a film's toe, a few hundred pixels)
