@@ -45,6 +45,8 @@ class ExposureCheck:
         few co-located well-exposed samples, e.g. the darkest frames of a long bracket): their
         ``times_pixels`` are the metadata's and their ``deviation_stops`` NaN.
     unverified_reasons : per unverified frame, why the chain of ratios stops before it.
+    white : the per-channel white levels the check cut the samples at (``merge_cl.noise.detect_white_levels``),
+        for the checks that read the same frames after it (:func:`merge_cl.processing.check_processing`).
     """
 
     times_metadata: np.ndarray
@@ -55,6 +57,7 @@ class ExposureCheck:
     pair_ratios: list[tuple[int, int, float, float, int]]
     unverified: list[int] = field(default_factory=list)
     unverified_reasons: dict[int, str] = field(default_factory=dict)
+    white: np.ndarray | None = None
 
     def messages(self, names: Sequence[str] | None = None) -> list[str]:
         """One line per flagged frame."""
@@ -155,4 +158,4 @@ def verify_exposures(
     unverified = sorted(set(range(n)) - set(main))
     lo, hi = order.index(main[0]), order.index(main[-1])
     reasons = {i: problems[main[0]] if order.index(i) < lo else problems[order[hi + 1]] for i in unverified}
-    return ExposureCheck(times, t_pix, dev, flagged, float(threshold_stops), pairs, unverified, reasons)
+    return ExposureCheck(times, t_pix, dev, flagged, float(threshold_stops), pairs, unverified, reasons, white)

@@ -144,7 +144,7 @@ def check_processing(
         dev = np.abs(np.nan_to_num(exposure.deviation_stops, nan=0.0))
         ex_frame = int(np.argmax(dev))
         ex_stops = float(dev[ex_frame])
-    white = detect_white_levels(frames)
+    white = exposure.white if exposure is not None and exposure.white is not None else detect_white_levels(frames)
     cutoff = white_cutoff(white, DEFAULT_NOISE, None if frames[0].dtype == np.uint16 else inv)
     best: tuple[float, tuple[int, int], tuple[int, int]] | None = None
     for j, k, a, b in colocated_pairs(frames, times, offsets):
