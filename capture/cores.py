@@ -10,9 +10,17 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["THREADS_VARIABLE", "thread_count"]
+__all__ = ["THREADS_VARIABLE", "thread_count", "usable_cores"]
 
 THREADS_VARIABLE = "HDRCAP_THREADS"
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: ``taskset``, a batch job's allocation)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no affinity API (macOS)
+        return os.cpu_count() or 1
 
 
 def thread_count() -> int:
@@ -20,7 +28,4 @@ def thread_count() -> int:
     value = os.environ.get(THREADS_VARIABLE, "").strip()
     if value.isdigit() and int(value) > 0:
         return int(value)
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except AttributeError:  # no affinity API (macOS)
-        return os.cpu_count() or 1
+    return usable_cores()

@@ -17,6 +17,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
+from ..cores import usable_cores
 from ..errors import UserError
 from .plugin import OpenCLWorker, core_environment
 from .run_catalog import RunCatalog
@@ -25,14 +26,6 @@ from .sources import BracketSpec
 __all__ = ["cluster_client", "map_brackets", "run_batch"]
 
 log = logging.getLogger("hdrcap.batch")
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity: ``taskset``, a batch job's allocation)."""
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except AttributeError:  # no affinity API (macOS)
-        return os.cpu_count() or 1
 
 
 def _dashboard_available() -> bool:
