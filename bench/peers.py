@@ -153,18 +153,15 @@ def pfstools_halves(paths, times, tmp: Path):
     return out
 
 
-def luminance_halves(paths, times, tmp: Path):
-    files = []
+def luminance_halves(paths, frames, times, tmp: Path):
     # it reads JPEG and TIFF only, and its Robertson fit on JPEG input stops on an assertion in Debian's 2.6
-    # build (weights.h: input <= 1.f): every frame that is not TIFF is handed over as a TIFF of its decoded
-    # pixels (lossless; the EVs come from -e)
-    for p in paths:
-        if p.suffix.lower() in (".tif", ".tiff"):
-            files.append(str(p))
-        else:
-            q = tmp / (p.stem + ".tif")
-            cv2.imwrite(str(q), cv2.imread(str(p), cv2.IMREAD_UNCHANGED))
-            files.append(str(q))
+    # build (weights.h: input <= 1.f): every frame is handed over as a TIFF of the pixels hdrcap decoded
+    # (lossless; the EVs come from -e)
+    files = []
+    for p, f in zip(paths, frames):
+        q = tmp / (p.stem + ".tif")
+        cv2.imwrite(str(q), cv2.cvtColor(f.pixels, cv2.COLOR_RGB2BGR) if f.pixels.ndim == 3 else f.pixels)
+        files.append(str(q))
     ev = lambda idx: ",".join(f"{np.log2(times[i] / times[0]):.6f}" for i in idx)  # noqa: E731 (longer: higher EV)
     curve = tmp / "lhdr_curve.csv"
     allidx = list(range(len(paths)))
@@ -205,7 +202,7 @@ def main(argv=None) -> int:
             runs = {
                 "hdrcap": lambda: hdrcap_halves(frames, times, args.weighting),
                 "pfstools": lambda: pfstools_halves(paths, times, Path(td)),
-                "luminance-hdr": lambda: luminance_halves(paths, times, Path(td)),
+                "luminance-hdr": lambda: luminance_halves(paths, frames, times, Path(td)),
                 "opencv debevec": lambda: opencv_halves(frames, times, "debevec"),
                 "opencv robertson": lambda: opencv_halves(frames, times, "robertson"),
             }
