@@ -13,7 +13,9 @@ OpenCV's Debevec pipeline (AlignMTB + CalibrateDebevec + MergeDebevec) on the sa
 cases (no single global response) are reported in their own rows and are not part of the targets.
 
 Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pairs on the MTB offsets),
-``default`` (what ``hdrcap merge`` recovers for the bracket, and ``hdrcap calibrate --from``'s Robertson),
+``default`` (what ``hdrcap merge`` recovers for the bracket, and ``hdrcap calibrate --from``'s Robertson;
+both with the MTB offsets checked through the curve, :func:`capture.pipeline.check_offsets`, the curve re-solved
+where frames moved), ``mtb-only/debevec`` (the default on the MTB offsets alone),
 ``before/...`` (the rule these defaults replaced: whole-bracket histograms for lossless frames, pairs with
 smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), ``code
 oracle`` (:func:`code_oracle`: from the ground truth, the median exposure behind each recorded code: how far the
@@ -39,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from bench.family_cases import FamilyCase, case_indices, curve_error, make_case  # noqa: E402
-from capture.pipeline import align_frames, cut_off_range  # noqa: E402
+from capture.pipeline import align_frames, check_offsets, cut_off_range, recover_curve  # noqa: E402
 from merge_cl.merge import merge_debevec  # noqa: E402
 from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 
@@ -48,7 +50,7 @@ from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 #: gamma 2.2 code 5 holds 0.3 e-), and those pixels would measure the noise, not the curve or the merge.
 MERGE_LO = 20
 
-PIPELINES = ("default/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
+PIPELINES = ("default/debevec", "mtb-only/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
              "robertson/pairs", "mitsunaga-nayar", "true curve", "code oracle", "opencv/debevec", "opencv/robertson")
 
 #: Code ranges of the curve error's parts in the worst-case list: toe, mid codes, shoulder.
@@ -98,7 +100,7 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets):
         return case.inverse_response
     if name == "code oracle":
         return code_oracle(case)
-    if name == "default/debevec":
+    if name in ("default/debevec", "mtb-only/debevec"):
         return recover_curve(frames, times, case.jpeg, mtb_offsets)
     if name == "default/robertson":  # as `hdrcap calibrate --from` solves it, with its fallback
         sampling = default_sampling(case.jpeg)
@@ -170,7 +172,15 @@ def run_case(case: FamilyCase, pipelines, merge: bool = True, weighting: str = "
             else:
                 got = hdrcap_curve(name, case, mtb)
                 inv, measured = (got.inverse, got.measured) if hasattr(got, "inverse") else (got, None)
-                rad = merge_debevec(case.frames, case.times_s, inv, offsets, weighting=weighting,
+                offs = offsets
+                if name == "default/debevec":  # as `hdrcap merge` self-calibrates: the check, the curve re-solved
+                    offs, again = check_offsets(case.frames, case.times_s, inv, offsets, ref,
+                                                lambda o: recover_curve(case.frames, case.times_s, case.jpeg, o))
+                    if again is not None:
+                        inv, measured = again.inverse, again.measured
+                elif not name.startswith(("mtb-only/", "before/", "opencv/")):  # a given curve: checked offsets
+                    offs, _ = check_offsets(case.frames, case.times_s, inv, offsets, ref)
+                rad = merge_debevec(case.frames, case.times_s, inv, offs, weighting=weighting,
                                     measured=cut_off_range(measured)).radiance if merge else None
                 r = ref
         except ValueError as exc:

@@ -1,4 +1,4 @@
-"""The one bracket path: align → verify exposures → (self-calibrate) → merge → corrections → preview.
+"""The one bracket path: align → (self-calibrate) → align check → verify exposures → merge → corrections → preview.
 
 :func:`process_bracket` is the sequence ``hdrcap merge`` and the daemon share (docs/design.md);
 :class:`RunState` is what a run keeps between brackets. Pure in the sense that it takes arrays and
@@ -26,6 +26,7 @@ from merge_cl.noise import NoiseModel
 from merge_cl.registration import Registration, refine_registration, warp_coverage, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
+from merge_cl.translation import check_translations
 
 from .cores import thread_count
 from .file_schema import bracket_attributes
@@ -60,7 +61,7 @@ class BracketResult:
     noise_misfit: float | None = None  # median misfit of the bracket's fitted noise model, if one was fitted
     exposure_times_metadata_s: np.ndarray | None = None  # the times the frames' metadata gave
     exposure_source: str = "metadata"
-    offsets: list[tuple[int, int]] | None = None  # MTB offsets relative to the reference (None: not aligned)
+    offsets: list[tuple[int, int]] | None = None  # offsets relative to the reference, MTB's as the radiance check left them (None: not aligned)
     reference: int = 0
     weighting_requested: str | None = None
     registration_fallback: str | None = None  # why a requested registration was not done (linear frames)
@@ -196,6 +197,31 @@ def align_frames(
     rx, ry = alignment.offsets[ref]
     offsets = [(int(dx - rx), int(dy - ry)) for dx, dy in alignment.offsets]
     return alignment, offsets, ref
+
+
+def check_offsets(
+    frames: Sequence[np.ndarray],
+    times: np.ndarray,
+    inv: np.ndarray,
+    offsets: Sequence[tuple[int, int]] | None,
+    reference: int,
+    resolve: Callable[[list[tuple[int, int]]], ResponseCurve] | None = None,
+) -> tuple[list[tuple[int, int]] | None, ResponseCurve | None]:
+    """Stage 1, second half: the MTB offsets checked through the curve (:mod:`merge_cl.translation`).
+
+    Returns ``(offsets relative to the reference, re-solved curve or None)``. ``resolve``: for a curve
+    recovered from this very bracket on the MTB offsets, the solve to repeat on the moved offsets (pair
+    samples of misregistered frames bend the curve, and a bent curve misjudges the shifts): then the
+    offsets are checked once more through the new curve. ``offsets`` None (not aligned): unchanged."""
+    if offsets is None:
+        return None, None
+    chk = check_translations(frames, times, inv, offsets, reference)
+    if not chk.any_moved or resolve is None:
+        return chk.offsets, None
+    log.info("alignment: %d frame(s) moved from their MTB offsets by the radiance check; curve re-solved",
+             sum(chk.moved))
+    curve = resolve(chk.offsets)
+    return check_translations(frames, times, curve.inverse, chk.offsets, reference).offsets, curve
 
 
 def recover_response(
@@ -417,7 +443,7 @@ def process_bracket(
     measured: np.ndarray | None = None,
     names: Sequence[str] | None = None,
 ) -> BracketResult:
-    """The one bracket path: align → curve → verify exposures → registration → merge → corrections → preview.
+    """The one bracket path: align → curve → align check → verify exposures → registration → merge → corrections → preview.
 
     ``hdrcap merge`` and the daemon both call it (docs/design.md). ``aligned``: an :func:`align_frames`
     result computed beforehand (the daemon's align stage), else MTB alignment unless ``align=False``.
@@ -443,6 +469,12 @@ def process_bracket(
     mark("align")
     inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
                                           offsets)
+    offsets, again = check_offsets(frames, times, inv, offsets, ref,
+                                   (lambda o: recover_curve(frames, times, jpeg, o)) if fresh else None)
+    if again is not None:
+        inv, measured = again.inverse, again.measured
+        if state is not None:
+            state.inverse_response, state.measured = inv, measured
     check, times_used, inv, processing = resolve_exposures(
         frames, times, inv, offsets, exposure_source, verify, recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
     if fresh and state is not None:

@@ -40,8 +40,8 @@ def default_sampling(jpeg: bool) -> str:
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", names=None):
     """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
-    clipped surroundings left out, frames registered by MTB first: JPEG frames); see
-    :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
+    clipped surroundings left out, frames registered by MTB first and the offsets checked through the
+    curve, :func:`capture.pipeline.check_offsets`); see :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
@@ -53,12 +53,20 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", name
         return fn(pixels, times, mask=mask)
     # "pairs" and "both": a mask marks pixels in the frames' own coordinates, which only means something for registered
     # frames (memorial's scans); without one the frames are registered by MTB first
-    offsets = None
-    if mask is None:
-        from merge_cl.align import align_mtb
+    if mask is not None:
+        return fn(pixels, times, mask=mask, sampling=sampling)
+    import numpy as np
 
-        offsets = align_mtb(pixels, times=times, names=names).offsets
-    return fn(pixels, times, mask=mask, sampling=sampling, offsets=offsets)
+    from merge_cl.align import align_mtb
+
+    from ..pipeline import check_offsets
+
+    alignment = align_mtb(pixels, times=times, names=names)
+    curve = fn(pixels, times, sampling=sampling, offsets=alignment.offsets)
+    # the offsets checked through that curve (merge_cl.translation), the curve re-solved where frames moved
+    _, again = check_offsets(pixels, np.asarray(times, np.float64), curve.inverse, alignment.offsets,
+                             alignment.reference, lambda o: fn(pixels, times, sampling=sampling, offsets=o))
+    return again if again is not None else curve
 
 
 def parse_colour(text: str) -> tuple[int, int, int]:

@@ -102,9 +102,12 @@ def _print_report(args: argparse.Namespace, out: Path, frames, result, curve: st
         print(f"  warning: {result.registration_fallback}")
     if result.ghost is not None:
         print(f"  ghost removal: {int(np.count_nonzero(result.ghost))} pixel(s) filled from single frames")
-    if result.alignment is not None:
-        for f, (dx, dy), c in zip(frames, result.alignment.offsets, result.alignment.confidence):
-            print(f"  {f.path.name}: dx={dx:+d} dy={dy:+d} confidence={c:.3f}")
+    if result.alignment is not None and result.offsets is not None:
+        ref = result.alignment.offsets[result.reference]
+        for f, (dx, dy), mtb, c in zip(frames, result.offsets, result.alignment.offsets, result.alignment.confidence):
+            moved = (dx, dy) != (mtb[0] - ref[0], mtb[1] - ref[1])
+            print(f"  {f.path.name}: dx={dx:+d} dy={dy:+d} confidence={c:.3f}"
+                  + (f" (moved by the radiance check from MTB's {mtb[0] - ref[0]:+d},{mtb[1] - ref[1]:+d})" if moved else ""))
 
 
 def _log_result(frames, result, curve: str) -> None:

@@ -135,6 +135,7 @@ class ProcessingStages:
             keep_relative=SUBSAMPLE_PIXELS, names=self._frame_names(job))
         self._note_run_state(res, had_curve, had_noise)
         job.result = res
+        job.offsets = res.offsets  # as the radiance check left them
         if res.exposure_check is not None and res.exposure_check.flagged:
             job.exposure_flagged = list(res.exposure_check.flagged)
             self.metrics.inc("hdrcap_exposure_mismatch_total", len(res.exposure_check.flagged))

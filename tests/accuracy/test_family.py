@@ -145,7 +145,7 @@ def test_phone_bracket_is_reported_in_the_merged_file(tmp_path, capsys):
     from capture.cli import EXIT_OK, main
     from capture.radiance_io import read_radiance
 
-    case = make_case(37)
+    case = make_case(5)
     assert case.phone
     paths = []
     for k, f in enumerate(case.frames):

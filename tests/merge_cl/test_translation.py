@@ -1,0 +1,91 @@
+"""The MTB offsets checked in the log-radiance domain (merge_cl.translation): exact shifts on the robustness
+family's brackets that MTB misregisters, MTB's offsets kept where they are right, and the pipeline's merge
+on the checked offsets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.family_cases import make_case
+from capture.pipeline import align_frames, process_bracket
+from merge_cl.translation import check_translations
+
+
+def _truth(case, ref):
+    rx, ry = case.shifts[ref]
+    return [(dx - rx, dy - ry) for dx, dy in case.shifts]
+
+
+@pytest.mark.parametrize("index", (33, 36, 38))
+def test_exact_shifts_where_mtb_misses(index):
+    """Gradient, memorial and textured-block scenes whose extreme or gradient-lit frames MTB puts 20-65 px
+    off: through the true curve every frame lands on its true shift, and only the missed frames move."""
+    case = make_case(index)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    truth = _truth(case, ref)
+    assert mtb != truth  # the premise: MTB misses at least one frame here
+    got = check_translations(case.frames, case.times_s, case.inverse_response, mtb, ref)
+    assert got.offsets == truth
+    assert got.moved == tuple(m != t for m, t in zip(mtb, truth))
+
+
+def test_reduced_search_then_full_resolution():
+    """With a search side below the frame's the reduced search finds the shift and the full-resolution
+    refinement makes it exact; frames whose reduced search agrees with MTB keep MTB's offset."""
+    case = make_case(38)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    got = check_translations(case.frames, case.times_s, case.inverse_response, mtb, ref, max_side=160)
+    assert got.offsets == _truth(case, ref)
+
+
+def test_right_offsets_are_kept():
+    """A bracket MTB registers exactly (8 frames, shifts up to 12 px): nothing moves."""
+    case = make_case(2)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    assert mtb == _truth(case, ref)
+    got = check_translations(case.frames, case.times_s, case.inverse_response, mtb, ref)
+    assert got.offsets == mtb and not got.any_moved
+
+
+def test_links_without_a_common_range_keep_mtb():
+    """Exposure times 2**12 apart per frame: no two frames share a stop of trusted radiance, so no link is
+    judged and every offset stays MTB's (relative to the reference)."""
+    case = make_case(38)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    times = 4096.0 ** np.arange(len(case.frames))
+    got = check_translations(case.frames, times, case.inverse_response, mtb, ref)
+    assert got.offsets == mtb and not got.any_moved
+
+
+def test_offsets_made_relative_to_the_reference():
+    case = make_case(2)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    absolute = [(dx + 5, dy - 3) for dx, dy in mtb]
+    got = check_translations(case.frames, case.times_s, case.inverse_response, absolute, ref)
+    assert got.offsets == mtb and got.offsets[ref] == (0, 0)
+
+
+def test_sixteen_bit_frames():
+    """Linear 16-bit frames (codes × 257 through a linear curve): the same exact shifts."""
+    case = make_case(38)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    wide = [f.astype(np.uint16) * 257 for f in case.frames]
+    got = check_translations(wide, case.times_s, case.inverse_response, mtb, ref)
+    assert got.offsets == _truth(case, ref)
+
+
+def test_self_calibrated_merge_uses_the_checked_offsets():
+    """`hdrcap merge`'s path recovers the curve on MTB's offsets, checks them, re-solves and merges on the
+    true shifts: the map in the reference's coordinates matches the truth far better than the MTB-only
+    merge (whose missed frame smears a quarter of the frame's structure)."""
+    from bench.family import merge_errors
+
+    case = make_case(38)
+    res = process_bracket(case.frames, case.times_s, preview=False)
+    assert res.offsets == _truth(case, res.reference)
+    rms, _, bad = merge_errors(res.radiance, case, res.reference)
+    assert not bad and rms < 0.05
+    mtb = process_bracket(case.frames, case.times_s, case.inverse_response, preview=False,
+                          aligned=align_frames(case.frames, case.times_s))
+    assert mtb.offsets == _truth(case, mtb.reference)  # a given curve: the check runs as well
