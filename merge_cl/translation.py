@@ -169,7 +169,10 @@ def check_translations(
         return TranslationCheck(mtb, reference, (False,) * n)
     h, w = frames[0].shape[:2]
     factor = 1 << max(0, int(np.ceil(np.log2(max(h, w) / float(max_side)))))  # a power of two
-    small = [_log_radiance(f, inv, float(t), factor) for f, t in zip(frames, times)]
+
+    def small(k: int) -> np.ndarray:  # on demand: two frames' worth at a time, not one per frame
+        return _log_radiance(frames[k], inv, float(times[k]), factor)
+
     ranges = [_trusted(inv, float(t)) for t in times]
     order = sorted(range(n), key=lambda k: (times[k], k))
     pos = order.index(reference)
@@ -177,22 +180,26 @@ def check_translations(
     reach = -(-int(max_shift) // factor)
     for step in (-1, 1):
         j = pos + step
+        prev = small(reference)
         while 0 <= j < n:
             nb, k = order[j - step], order[j]
+            cur = small(k)
             lo, hi = max(ranges[nb][0], ranges[k][0]), min(ranges[nb][1], ranges[k][1])
             if hi - lo < np.log(2.0):  # less than a stop in common: the link cannot be judged
                 out[k] = mtb[k]
+                prev = cur
                 j += step
                 continue
             rel = (mtb[k][0] - out[nb][0], mtb[k][1] - out[nb][1])
             start = (round(rel[0] / factor), round(rel[1] / factor))
-            dx, dy = _search(np.clip(small[nb], lo, hi), np.clip(small[k], lo, hi), reach, start)
+            dx, dy = _search(np.clip(prev, lo, hi), np.clip(cur, lo, hi), reach, start)
             if factor > 1:
                 if abs(dx - start[0]) <= 1 and abs(dy - start[1]) <= 1:
                     dx, dy = rel  # agrees with MTB, which is exact at full resolution
                 else:
                     dx, dy = _refine(frames[nb], frames[k], inv, (times[nb], times[k]), (lo, hi), factor, (dx, dy), rel)
             out[k] = (out[nb][0] + dx, out[nb][1] + dy)
+            prev = cur
             j += step
     final = [out[k] for k in range(n)]
     return TranslationCheck(final, reference, tuple(final[k] != mtb[k] for k in range(n)))
