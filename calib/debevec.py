@@ -6,11 +6,18 @@ codes ``Z_ij`` and exposure times ``dt_j``, find ``g = ln f^{-1}`` (256 values)
 and the log irradiances ``ln E_i`` minimising
 
     sum_ij [w(Z_ij) (g(Z_ij) - ln E_i - ln dt_j)]^2
-      + lambda^2 sum_{z=1}^{254} [w(z) (g(z-1) - 2 g(z) + g(z+1))]^2
+      + lambda^2 sum_{z=1}^{254} [w(z) ((1 - h_z) g(z-1) - 2 g(z) + (1 + h_z) g(z+1))]^2
+
+(``h_z = 1/2z`` below code 128, 0 from there: the prior in log code, below)
 
 with ``g(128) = 0``.  Differences from the paper's Matlab listing, all
 deliberate:
 
+* **Prior in log code**: below the middle code the smoothness rows are the
+  second derivative of ``g`` against ``ln z`` (over ``z²``), not against ``z``
+  (:func:`loglog_stencil`): near black a response is close to a power law,
+  which is straight in ``ln z`` and which the paper's second difference
+  flattens.
 * **Samples** come from histogram inversion (Grossberg & Nayar 2003, see
   :mod:`calib.sampling`) instead of hand-picked pixels, so the fit needs no
   pixel correspondence and does not change with image size.
@@ -74,11 +81,16 @@ from scipy.sparse.linalg import spsolve
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .sampling import as_frame_list, pair_from_counts, pair_rows, sample_grossberg, sample_pairs, samples_from_cdfs
 
-__all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "counted_pairs", "hat_weights", "overlap_rows", "solve_debevec_channel"]
+__all__ = ["SMOOTHNESS", "calibrate_debevec", "calibrate_debevec_histograms", "counted_pairs", "hat_weights", "loglog_stencil", "overlap_rows",
+           "solve_debevec_channel", "TOE_PRIOR"]
 
 METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
 #: Default ``smoothness`` per sampling (:func:`calibrate_debevec`).
 SMOOTHNESS = {"bracket": 4.0, "pairs": 16.0, "both": 16.0}
+#: Weight of the smoothness rows below the middle code, in log code (:func:`loglog_stencil`), relative to the
+#: rows above: chosen on half A of the robustness family among 1 and 2, with smoothness 16 (a smoothness of
+#: 32 everywhere biased the simulated camera's shoulders; bench/NOTES.md item 63).
+TOE_PRIOR = 2.0
 _STRICT_EPS = 1e-9
 
 
@@ -86,6 +98,27 @@ def hat_weights(floor: float = 1.0) -> NDArray[np.float64]:
     """Debevec & Malik hat ``w(z) = min(z, 255 - z) + floor`` for ``z = 0..255``."""
     z = np.arange(N_CODES, dtype=np.float64)
     return np.minimum(z, 255.0 - z) + float(floor)
+
+
+def loglog_stencil() -> NDArray[np.float64]:
+    """The smoothness rows' coefficients at ``(z-1, z, z+1)`` for ``z = 1..254``: below the middle code
+    ``g'' + g'/z``, the second derivative of ``g = ln f^-1`` against ``ln z`` divided by ``z²``
+    (``d²g/d(ln z)² = z² g'' + z g'``); from the middle up the paper's ``g''``.
+
+    A response is close to a power law near black (gamma, sRGB above its linear segment, a BT.709 toe), so
+    ``g`` is close to linear in ``ln z`` there but bends as ``-γ/z²`` in ``z``: the plain second difference
+    penalises that bend and lifts the toe (0.34 stop RMS over codes 10..40 on a gamma-2.47 JPEG bracket
+    of the robustness family), while the log-code rows leave a power law free. Near white a response is
+    no power law in ``z`` (a shoulder or knee), and there the ``g'/z`` term, which asks a steep ``g`` to
+    bend down, biased a filmic shoulder by up to 0.16 stop: above the middle code the rows stay ``g''``
+    (at code 128 ``1/2z`` is 0.004, so the switch is no step). The toe's rows weigh :data:`TOE_PRIOR`
+    times the rest: a power law costs them nothing, and the toe's data are the noisiest (read noise, a
+    black offset, JPEG's coarse shadows).
+    """
+    z = np.arange(1, N_CODES - 1, dtype=np.float64)
+    h = np.where(z < NORM_CODE, 0.5 / z, 0.0)
+    f = np.where(z < NORM_CODE, TOE_PRIOR, 1.0)[:, None]
+    return f * np.stack([1.0 - h, np.full_like(h, -2.0), 1.0 + h], axis=1)
 
 
 def _validate_times(times_s: Sequence[float] | NDArray[np.floating], n_frames: int) -> NDArray[np.float64]:
@@ -155,15 +188,15 @@ def solve_debevec_channel(
     rhs = r_g + np.bincount(flat, weights=(w2 * (r_e / d)[:, None]).ravel(), minlength=N_CODES)
     # The matrix as one weighted count over (row code, column code) pairs: G's data diagonal,
     # minus B D^-1 B^T (per row the outer product of w_ij^2 at z_ij, over D_ii), plus the
-    # smoothness rows' L^T L (row z: lam w(z) (1, -2, 1) at z-1, z, z+1).
+    # smoothness rows' L^T L (row z: lam w(z) (1 - h_z, -2, 1 + h_z) at z-1, z, z+1: loglog_stencil).
     lam = float(smoothness) * np.sqrt(n * p / N_CODES)
     zc = np.arange(1, N_CODES - 1)
     band = zc[:, None] + np.array([-1, 0, 1])[None, :]
-    stencil = np.array([1.0, -2.0, 1.0])
+    stencil = loglog_stencil()
     pair = np.concatenate((flat * (N_CODES + 1), (band[:, :, None] * N_CODES + band[:, None, :]).ravel()))
     value = np.concatenate((
         w2.ravel(),
-        ((lam * weights[zc])[:, None, None] ** 2 * (stencil[:, None] * stencil[None, :])[None]).ravel(),
+        ((lam * weights[zc])[:, None, None] ** 2 * (stencil[:, :, None] * stencil[:, None, :])).ravel(),
     ))
     schur = np.bincount(pair, weights=value, minlength=N_CODES * N_CODES)
     # The outer products, a P x P block per row, in chunks of rows: all at once they would take

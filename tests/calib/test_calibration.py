@@ -297,7 +297,9 @@ def test_simulated_bracket_too_wide_is_refused(sim_bracket, step, match):
 
 
 def test_codes_seen_only_without_overlap_are_unconstrained(sim_bracket):
-    """A code counts as constrained only where it occurs in a row unclipped in two frames."""
+    """A code counts as constrained only where it occurs in a row unclipped in two frames (and inside the
+    measured range: a code whose ``ln g`` steps by more than a stop from its neighbour's measures no exposure,
+    :func:`calib.curve.measured_codes`)."""
     from calib.debevec import overlap_rows
     from calib.sampling import sample_grossberg
 
@@ -311,7 +313,10 @@ def test_codes_seen_only_without_overlap_are_unconstrained(sim_bracket):
         seen = np.zeros(256, bool)
         seen[s[c][rows].ravel()] = True
         seen[[0, 255]] = False
+        lo, hi = curve.measured[c]
+        seen[:lo] = seen[hi + 1 :] = False
         np.testing.assert_array_equal(~curve.unconstrained[c], seen)
+        assert lo <= 3 and hi >= 250  # the range cut only the extreme codes
 
 
 @pytest.mark.parametrize("bad", [0, -5, 2.5, True])

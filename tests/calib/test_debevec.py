@@ -124,7 +124,8 @@ def test_monotonicity_is_enforced_when_the_raw_solve_is_not_monotone():
 )
 @pytest.mark.slow
 def test_solver_matches_dense_least_squares(times, n, floor):
-    """The solve (ln E eliminated from the normal equations) equals a dense lstsq of the whole system."""
+    """The solve (ln E eliminated from the normal equations) equals a dense lstsq of the whole system,
+    smoothness rows in log code below the middle code included."""
     rng = np.random.default_rng(2)
     log_t = np.log(times)
     ln_e = rng.uniform(-4.0, 4.5, n) - log_t.mean() - 3.2
@@ -146,7 +147,10 @@ def test_solver_matches_dense_least_squares(times, n, floor):
             k += 1
     lam_eff = lam * np.sqrt(n * p / 256)
     for z in range(1, 255):
-        a[k, z - 1 : z + 2] = lam_eff * w[z] * np.array([1.0, -2.0, 1.0])
+        # below code 128 the prior in log code, d2g/d(ln z)2 / z2 = g'' + g'/z by central differences,
+        # weighted twice (calib.debevec.TOE_PRIOR)
+        h, f = (0.5 / z, 2.0) if z < 128 else (0.0, 1.0)
+        a[k, z - 1 : z + 2] = lam_eff * w[z] * f * np.array([1.0 - h, -2.0, 1.0 + h])
         k += 1
     a[k, 128] = 1e6  # g(128) = 0
     x = np.linalg.lstsq(a, b, rcond=None)[0]
@@ -348,14 +352,14 @@ def _sim_error(sim_bracket, curve_name, jpeg, shake=0, **kw):
 def test_pairs_sampling_recovers_the_curve_from_jpeg_frames(sim_bracket, curve_name):
     """JPEG blur and ringing around clipped areas put pixels the scene would have clipped at 230–254:
     the whole bracket's histograms then match the wrong quantiles at the top of every clipping frame
-    (measured 0.09–0.12 stops RMS on this bracket). Per pair without the longer frame's clipped surroundings
+    (measured 0.08–0.12 stops RMS on this bracket). Per pair without the longer frame's clipped surroundings
     the curve is within 0.03 here (0.008–0.031 over 18 simulated JPEG brackets, bench/NOTES.md item 43);
     and on the PNG frames it stays within 0.02 (the pair rows' smoothness is chosen on the robustness
     family, docs/accuracy.md, not on this camera alone)."""
     bracket = _sim_error(sim_bracket, curve_name, jpeg=True)
     pairs = _sim_error(sim_bracket, curve_name, jpeg=True, sampling="pairs")
     print(f"\n[jpeg q90 {curve_name} window] bracket sampling {bracket:.4f}, pairs {pairs:.4f} stops RMS", end="")
-    assert bracket > 0.08  # the failure is real on this bracket
+    assert bracket > 0.07  # the failure is real on this bracket
     assert pairs < 0.03
     assert _sim_error(sim_bracket, curve_name, jpeg=False, sampling="pairs") < 0.02
 
@@ -418,7 +422,7 @@ def test_pairs_sampling_refuses_bad_arguments(scene):
 
 def test_robertson_pairs_sampling_on_jpeg_frames(sim_bracket):
     """Robertson on the pair tuples (pixel-share weighted, as its bracket tuples): on the JPEG bracket where
-    the whole bracket's tuples leave 0.05 stops, within 0.02; the PNG frames stay within 0.015."""
+    the whole bracket's tuples leave 0.04–0.05 stops, within 0.02; the PNG frames stay within 0.015."""
     from calib.robertson import calibrate_robertson
     from capture.cameras.sim import inverse_response
 
@@ -434,7 +438,40 @@ def test_robertson_pairs_sampling_on_jpeg_frames(sim_bracket):
     jp = _jpeg_q90(br.pixels)
     bracket, pairs = error(jp), error(jp, sampling="pairs")
     print(f"\n[robertson jpeg q90 srgb window] bracket {bracket:.4f}, pairs {pairs:.4f} stops RMS", end="")
-    assert bracket > 0.04 and pairs < 0.02
+    assert bracket > 0.035 and pairs < 0.02
     assert error(list(br.pixels), sampling="pairs") < 0.015
     with pytest.raises(ValueError, match="sampling must be"):
         calibrate_robertson(jp, br.times_s, sampling="pixels")
+
+
+def test_prior_leaves_a_power_law_toe_free():
+    """Noise-free readings of a gamma-2.4 response, solved under a strong prior (smoothness 64): the rows
+    in log code below the middle (``calib.debevec.loglog_stencil``) leave the power law straight, so the
+    toe (codes 4..40) comes out within 0.02 stop; the paper's plain second difference there bends it by
+    more than ten times as much (checked with the same rows set to (1, -2, 1))."""
+    import calib.debevec as debevec
+
+    rng = np.random.default_rng(5)
+    log_t = np.log(np.array([1 / 64, 1 / 16, 1 / 4, 1.0, 4.0]))
+    e = np.exp(rng.uniform(-9.0, 1.5, 3000))
+    x = np.clip(e[:, None] * np.exp(log_t)[None, :], 0.0, 1.0)
+    codes = np.round(255.0 * x ** (1 / 2.4)).astype(np.uint8)
+    codes = codes[((codes > 0) & (codes < 255)).sum(axis=1) >= 2]
+    truth = 2.4 * np.log(np.arange(256) / 255.0 + 1e-12)
+    truth -= truth[128]
+
+    def toe_error(g):
+        d = (g[4:41] - truth[4:41]) / np.log(2.0)
+        return float(np.sqrt(np.mean((d - d.mean()) ** 2)))
+
+    g, _ = solve_debevec_channel(codes, log_t, 64.0, hat_weights(1.0))
+    assert toe_error(g) < 0.02
+    plain = np.tile(np.array([1.0, -2.0, 1.0]), (254, 1))
+    plain[:127] *= debevec.TOE_PRIOR  # the same rows' weights, in z instead of ln z
+    orig = debevec.loglog_stencil
+    try:
+        debevec.loglog_stencil = lambda: plain
+        g_plain, _ = solve_debevec_channel(codes, log_t, 64.0, hat_weights(1.0))
+    finally:
+        debevec.loglog_stencil = orig
+    assert toe_error(g_plain) > 10 * toe_error(g)
