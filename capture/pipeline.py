@@ -436,6 +436,7 @@ def process_bracket(
     jpeg: bool = False,
     *,
     aligned: Aligned | None = None,
+    offsets_checked: bool = False,
     calibration: CameraCalibration | None = None,
     state: RunState | None = None,
     out: np.ndarray | None = None,
@@ -446,8 +447,9 @@ def process_bracket(
     """The one bracket path: align → curve → align check → verify exposures → registration → merge → corrections → preview.
 
     ``hdrcap merge`` and the daemon both call it (docs/design.md). ``aligned``: an :func:`align_frames`
-    result computed beforehand (the daemon's align stage), else MTB alignment unless ``align=False``.
-    Curve: ``inverse_response``, else for 8-bit frames the ``calibration``'s stored curve, the run's
+    result computed beforehand (the daemon's align stage), else MTB alignment unless ``align=False``;
+    ``offsets_checked``: its offsets were already checked (:func:`check_offsets`) through the curve this
+    call merges with (a curve recovered here checks them again). Curve: ``inverse_response``, else for 8-bit frames the ``calibration``'s stored curve, the run's
     (``state``) or one recovered here (:func:`recover_response`; ``jpeg``: sampled per exposure pair);
     16-bit frames are linear. ``verify``/``exposure_source``: :func:`resolve_exposures` (``warn``
     receives its warning lines). ``registration`` other than ``"mtb"`` refines the offsets
@@ -469,8 +471,10 @@ def process_bracket(
     mark("align")
     inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
                                           offsets)
-    offsets, again = check_offsets(frames, times, inv, offsets, ref,
-                                   (lambda o: recover_curve(frames, times, jpeg, o)) if fresh else None)
+    again = None
+    if not offsets_checked or fresh:
+        offsets, again = check_offsets(frames, times, inv, offsets, ref,
+                                       (lambda o: recover_curve(frames, times, jpeg, o)) if fresh else None)
     if again is not None:
         inv, measured = again.inverse, again.measured
         if state is not None:

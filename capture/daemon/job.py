@@ -37,6 +37,7 @@ class Job:
     taken: Taken | None = None
     buffer: np.ndarray | None = None  # from the pipeline's BufferPool (radiance is a view of it)
     aligned: Aligned | None = None  # the align stage's result, for the merge stage
+    offsets_checked: bool = False  # the align stage checked them through the run's curve (check_offsets)
     result: BracketResult | None = None  # the merge stage's result (its radiance is the buffer)
     exposure_flagged: list[int] | None = None
 

@@ -1,6 +1,9 @@
 """The daemon's align and merge stages, and the loop every processing stage runs.
 
-Stages. The align stage runs :func:`capture.pipeline.align_frames`; the merge stage runs the rest
+Stages. The align stage runs :func:`capture.pipeline.align_frames` and, once the run has a curve (the
+stored one, or the one recovered from its first bracket), the offsets' check through it
+(:func:`capture.pipeline.check_offsets`), so the merge stage, which sets the daemon's pace, does not pay
+for it; the merge stage runs the rest
 of the one bracket path, :func:`capture.pipeline.process_bracket` — the same code as ``hdrcap
 merge`` — on its offsets, with the camera's stored calibration (looked up once at start,
 :func:`.calibration.choose_calibration`) and the run's :class:`~capture.pipeline.RunState`: a curve
@@ -27,7 +30,7 @@ import numpy as np
 from merge_cl.merge import radiance_stats
 
 from ..outputs import encode_preview
-from ..pipeline import BracketResult, align_frames, process_bracket
+from ..pipeline import BracketResult, align_frames, check_offsets, process_bracket
 from ..pipeline import subsample as _subsample
 from .job import Job
 from .logs import event
@@ -99,7 +102,20 @@ class ProcessingStages:
         alignment, job.offsets, job.reference = job.aligned
         if alignment is not None:
             job.confidence = [float(c) for c in alignment.confidence]
+        inv = self._known_curve()
+        if job.offsets is not None and inv is not None and job.frames[0].pixels.dtype == np.uint8:
+            job.offsets, _ = check_offsets([f.pixels for f in job.frames], job.times_s, inv, job.offsets,
+                                           job.reference)
+            job.aligned = (alignment, job.offsets, job.reference)
+            job.offsets_checked = True
         return True
+
+    def _known_curve(self) -> np.ndarray | None:
+        """The curve the merge stage will merge with, when it is known before the merge: the stored one, else
+        the one the run recovered from its first bracket (None until then)."""
+        if self.calibration is not None and self.calibration.curve is not None:
+            return self.calibration.inverse_response
+        return self.run.inverse_response
 
     @staticmethod
     def _frame_names(job: Job) -> list[str]:
@@ -131,7 +147,8 @@ class ProcessingStages:
             exposure_source=cfg.exposure_source, verify=cfg.verify_exposures,
             registration=cfg.registration if job.offsets is not None else "mtb",
             warn=lambda m: event(log, logging.WARNING, "exposure_check", m), jpeg=self._jpeg(job),
-            aligned=job.aligned, calibration=self.calibration, state=self.run, out=job.buffer,
+            aligned=job.aligned, offsets_checked=job.offsets_checked, calibration=self.calibration, state=self.run,
+            out=job.buffer,
             keep_relative=SUBSAMPLE_PIXELS, names=self._frame_names(job))
         self._note_run_state(res, had_curve, had_noise)
         job.result = res

@@ -89,3 +89,17 @@ def test_self_calibrated_merge_uses_the_checked_offsets():
     mtb = process_bracket(case.frames, case.times_s, case.inverse_response, preview=False,
                           aligned=align_frames(case.frames, case.times_s))
     assert mtb.offsets == _truth(case, mtb.reference)  # a given curve: the check runs as well
+
+
+def test_offsets_checked_beforehand_are_not_checked_again():
+    """The daemon's align stage checks the offsets through the run's curve (`offsets_checked=True`): the merge
+    then takes them as they are for that curve, but checks again when it recovers a curve of its own."""
+    case = make_case(38)
+    aligned = align_frames(case.frames, case.times_s)
+    truth = _truth(case, aligned[2])
+    assert aligned[1] != truth
+    given = process_bracket(case.frames, case.times_s, case.inverse_response, preview=False, aligned=aligned,
+                            offsets_checked=True)
+    assert given.offsets == aligned[1]  # taken as checked
+    fresh = process_bracket(case.frames, case.times_s, preview=False, aligned=aligned, offsets_checked=True)
+    assert fresh.offsets == truth  # a curve recovered here: checked through it
