@@ -224,6 +224,20 @@ def check_offsets(
     return check_translations(frames, times, curve.inverse, chk.offsets, reference).offsets, curve
 
 
+def _checked_offsets(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray, measured: np.ndarray | None,
+                     offsets: list[tuple[int, int]] | None, ref: int, fresh: bool, jpeg: bool, state: RunState | None,
+                     ) -> tuple[list[tuple[int, int]] | None, np.ndarray, np.ndarray | None]:
+    """:func:`check_offsets` inside :func:`process_bracket`: ``(offsets, curve, measured range)``, the curve
+    re-solved when it was recovered from this bracket (``fresh``) and frames moved (kept in ``state``)."""
+    offsets, again = check_offsets(frames, times, inv, offsets, ref,
+                                   (lambda o: recover_curve(frames, times, jpeg, o)) if fresh else None)
+    if again is None:
+        return offsets, inv, measured
+    if state is not None:
+        state.inverse_response, state.measured = again.inverse, again.measured
+    return offsets, again.inverse, again.measured
+
+
 def recover_response(
     frames: Sequence[np.ndarray],
     times: np.ndarray,
@@ -471,14 +485,8 @@ def process_bracket(
     mark("align")
     inv, source, fresh, measured = _curve(frames, times, inverse_response, measured, calibration, state, jpeg,
                                           offsets)
-    again = None
-    if not offsets_checked or fresh:
-        offsets, again = check_offsets(frames, times, inv, offsets, ref,
-                                       (lambda o: recover_curve(frames, times, jpeg, o)) if fresh else None)
-    if again is not None:
-        inv, measured = again.inverse, again.measured
-        if state is not None:
-            state.inverse_response, state.measured = inv, measured
+    if fresh or not offsets_checked:
+        offsets, inv, measured = _checked_offsets(frames, times, inv, measured, offsets, ref, fresh, jpeg, state)
     check, times_used, inv, processing = resolve_exposures(
         frames, times, inv, offsets, exposure_source, verify, recalibrate=fresh, warn=warn, jpeg=jpeg, names=names)
     if fresh and state is not None:
