@@ -88,8 +88,8 @@ METHOD = "debevec-malik-1997/grossberg-nayar-2003-sampling"
 #: Default ``smoothness`` per sampling (:func:`calibrate_debevec`).
 SMOOTHNESS = {"bracket": 4.0, "pairs": 16.0, "both": 16.0}
 #: Weight of the smoothness rows below the middle code, in log code (:func:`loglog_stencil`), relative to the
-#: rows above: chosen on half A of the robustness family among 1 and 2, with smoothness 16 (a smoothness of
-#: 32 everywhere biased the simulated camera's shoulders; bench/NOTES.md item 63).
+#: rows above: chosen on half A of the robustness family (docs/accuracy.md); a stronger prior everywhere
+#: would bias shoulders, which are no power law.
 TOE_PRIOR = 2.0
 _STRICT_EPS = 1e-9
 
@@ -107,11 +107,10 @@ def loglog_stencil() -> NDArray[np.float64]:
 
     A response is close to a power law near black (gamma, sRGB above its linear segment, a BT.709 toe), so
     ``g`` is close to linear in ``ln z`` there but bends as ``-γ/z²`` in ``z``: the plain second difference
-    penalises that bend and lifts the toe (0.34 stop RMS over codes 10..40 on a gamma-2.47 JPEG bracket
-    of the robustness family), while the log-code rows leave a power law free. Near white a response is
-    no power law in ``z`` (a shoulder or knee), and there the ``g'/z`` term, which asks a steep ``g`` to
-    bend down, biased a filmic shoulder by up to 0.16 stop: above the middle code the rows stay ``g''``
-    (at code 128 ``1/2z`` is 0.004, so the switch is no step). The toe's rows weigh :data:`TOE_PRIOR`
+    penalises that bend and lifts the toe, while the log-code rows leave a power law free. Near white a
+    response is no power law in ``z`` (a shoulder or knee), and there the ``g'/z`` term, which asks a
+    steep ``g`` to bend down, biases the shoulder: above the middle code the rows stay ``g''`` (``1/2z``
+    is small at code 128, so the switch is no step). The toe's rows weigh :data:`TOE_PRIOR`
     times the rest: a power law costs them nothing, and the toe's data are the noisiest (read noise, a
     black offset, JPEG's coarse shadows).
     """
