@@ -36,6 +36,8 @@ log = logging.getLogger("hdrcap.pipeline")
 
 #: Where the merge takes exposure times from (``exposure_source``).
 EXPOSURE_SOURCES = ("metadata", "pixels")
+#: Most curve solves :func:`check_offsets` repeats on moved offsets before it keeps what it has.
+CHECK_ROUNDS = 4
 
 
 #: What :func:`align_frames` returns: ``(alignment, offsets relative to the reference, reference)``.
@@ -211,8 +213,10 @@ def check_offsets(
 
     Returns ``(offsets relative to the reference, re-solved curve or None)``. ``resolve``: for a curve
     recovered from this very bracket on the MTB offsets, the solve to repeat on the moved offsets (pair
-    samples of misregistered frames bend the curve, and a bent curve misjudges the shifts): then the
-    offsets are checked once more through the new curve. ``offsets`` None (not aligned): unchanged."""
+    samples of misregistered frames bend the curve, and a bent curve misjudges the shifts): the curve is
+    re-solved on the moved offsets and they are checked through it again, until no frame moves (at most
+    :data:`CHECK_ROUNDS` solves: each round straightens the curve, which moves the shifts closer). ``offsets``
+    None (not aligned): unchanged."""
     if offsets is None:
         return None, None
     chk = check_translations(frames, times, inv, offsets, reference)
@@ -220,8 +224,14 @@ def check_offsets(
         return chk.offsets, None
     log.info("alignment: %d frame(s) moved from their MTB offsets by the radiance check; curve re-solved",
              sum(chk.moved))
-    curve = resolve(chk.offsets)
-    return check_translations(frames, times, curve.inverse, chk.offsets, reference).offsets, curve
+    moved = chk.offsets
+    for _ in range(CHECK_ROUNDS):
+        curve = resolve(moved)
+        chk = check_translations(frames, times, curve.inverse, moved, reference)
+        if not chk.any_moved:
+            break
+        moved = chk.offsets
+    return moved, curve
 
 
 def _checked_offsets(frames: Sequence[np.ndarray], times: np.ndarray, inv: np.ndarray, measured: np.ndarray | None,

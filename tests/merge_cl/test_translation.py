@@ -103,3 +103,13 @@ def test_offsets_checked_beforehand_are_not_checked_again():
     assert given.offsets == aligned[1]  # taken as checked
     fresh = process_bracket(case.frames, case.times_s, preview=False, aligned=aligned, offsets_checked=True)
     assert fresh.offsets == truth  # a curve recovered here: checked through it
+
+
+def test_curve_and_offsets_settle_together():
+    """A wide gradient bracket whose extreme frames MTB puts 40-62 px off (case 18): the curve solved on those
+    offsets is bent, so one check through it leaves frames several px off; re-solving and checking until
+    nothing moves (capture.pipeline.CHECK_ROUNDS) puts every frame within 1 px."""
+    case = make_case(18)
+    res = process_bracket(case.frames, case.times_s, preview=False, jpeg=case.jpeg)
+    truth = _truth(case, res.reference)
+    assert max(max(abs(a - b) for a, b in zip(o, t)) for o, t in zip(res.offsets, truth)) <= 1
