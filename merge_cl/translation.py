@@ -178,9 +178,10 @@ def check_translations(
     pos = order.index(reference)
     out: dict[int, tuple[int, int]] = {reference: (0, 0)}
     reach = -(-int(max_shift) // factor)
+    at_reference = small(reference)
     for step in (-1, 1):
         j = pos + step
-        prev = small(reference)
+        prev = at_reference
         while 0 <= j < n:
             nb, k = order[j - step], order[j]
             cur = small(k)

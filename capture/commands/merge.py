@@ -10,8 +10,8 @@ import numpy as np
 
 from ..errors import EXIT_OK, UserError
 from ..phases import mark
-from .options import (camera_key, frame_times, frames_camera_key, parse_times, read_curve_option, settings_from,
-                      store_path)
+from .options import (add_merge_options, camera_key, frame_times, frames_camera_key, parse_times, read_curve_option,
+                      settings_from, store_path)
 
 log = logging.getLogger("hdrcap.merge")
 
@@ -213,24 +213,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                    "or .npy); default: stored, else recovered from the frames")
     m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve (MAKE/MODEL/SERIAL or a name)")
     m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
-    m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
-    m.add_argument("--registration", choices=("mtb", "translation", "euclidean", "affine", "homography"),
-                   default="mtb", help="refine the MTB offsets into this motion model (hand-held brackets; "
-                                       "8-bit frames; default mtb: integer shifts only)")
-    m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame (default: the middle exposure)")
-    m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise",
-                   help="merge weights: noise-optimal inverse variance (default), hat×Δt, or the paper's hat")
-    m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
-    m.add_argument("--trust-pixels", action="store_true",
-                   help="merge with the exposure ratios measured from the pixels instead of the metadata")
-    m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
-    m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
-                   help="cd/m2: scale by the camera's stored absolute calibration (hdrcap calibrate-absolute)")
-    m.add_argument("--flat-field", action="store_true",
-                   help="divide by the camera's stored vignetting model (hdrcap calibrate-flat)")
-    m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
-    m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
-    m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")
+    add_merge_options(m, "the camera's")
     m.add_argument("--preview", metavar="JPG", help="also write a tone-mapped preview (.jpg, .jpeg or .png)")
     m.add_argument("-o", "--output", required=True, metavar="OUT", help="output .exr, .hdr or .pfm")
     m.set_defaults(func=run)

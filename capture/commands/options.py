@@ -1,6 +1,6 @@
 """Options several subcommands share: exposure times, the calibration store, the camera's identity
-and settings, a ``--curve FILE``; each failure is a one-line :class:`~capture.errors.UserError`
-naming the option."""
+and settings, a ``--curve FILE``, the merge's options; each failure is a one-line
+:class:`~capture.errors.UserError` naming the option."""
 
 from __future__ import annotations
 
@@ -127,3 +127,26 @@ def read_curve_option(path: str, option: str = "--curve"):
             msg = f"{p}: cannot use it as a response curve: {msg}"
         raise UserError(f"{option} {msg}") from None
     return curve
+
+
+def add_merge_options(m: argparse.ArgumentParser, whose: str) -> None:
+    """The merge's options that ``hdrcap merge`` and ``hdrcap reprocess`` share (alignment, weights, ghosts,
+    exposure source, precision, corrections); ``whose`` says whose stored records the corrections use."""
+    m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
+    m.add_argument("--registration", choices=("mtb", "translation", "euclidean", "affine", "homography"),
+                   default="mtb", help="refine the MTB offsets into this motion model (hand-held brackets; "
+                                       "8-bit frames; default mtb: integer shifts only)")
+    m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame (default: the middle exposure)")
+    m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise",
+                   help="merge weights: noise-optimal inverse variance (default), hat×Δt, or the paper's hat")
+    m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
+    m.add_argument("--trust-pixels", action="store_true",
+                   help="merge with the exposure ratios measured from the pixels instead of the metadata")
+    m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
+    m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
+                   help=f"cd/m2: scale by {whose} stored absolute calibration (hdrcap calibrate-absolute; exr output)")
+    m.add_argument("--flat-field", action="store_true",
+                   help=f"divide by {whose} stored vignetting model (hdrcap calibrate-flat)")
+    m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
+    m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
+    m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..errors import EXIT_OK, EXIT_USAGE, UserError
 from .merge import read_curve_option, store_path
+from .options import add_merge_options
 
 PREVIEW_SUFFIXES = {"jpg": ".jpg", "png": ".png", "none": None}
 
@@ -153,21 +154,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--curve", metavar="FILE", help="inverse response for every bracket (JSON, CSV or .npy)")
     m.add_argument("--camera-id", metavar="NAME", help="use this camera's current stored curve and noise model")
     m.add_argument("--store", metavar="PATH", help="calibration store (default $HDRCAP_STORE, else the user data dir)")
-    m.add_argument("--no-align", action="store_true", help="skip MTB alignment")
-    m.add_argument("--registration", choices=("mtb", "translation", "euclidean", "affine", "homography"),
-                   default="mtb", help="refine the MTB offsets into this motion model (8-bit frames)")
-    m.add_argument("--reference", type=int, metavar="K", help="index of the reference frame")
-    m.add_argument("--weighting", choices=("noise", "hat_dt", "hat"), default="noise", help="merge weights")
-    m.add_argument("--deghost", action="store_true", help="detect moving objects and fill them from one frame")
-    m.add_argument("--trust-pixels", action="store_true", help="merge with the exposure ratios the pixels give")
-    m.add_argument("--float32", action="store_true", help="full-float EXR instead of half")
-    m.add_argument("--units", choices=("relative", "cd/m2"), default="relative",
-                   help="cd/m2: scale by the --camera-id's stored absolute calibration (exr output)")
-    m.add_argument("--flat-field", action="store_true",
-                   help="divide by the --camera-id's stored vignetting model (hdrcap calibrate-flat)")
-    m.add_argument("--lens", metavar="L", help="--flat-field/--units: stored record for this lens")
-    m.add_argument("--aperture", type=float, metavar="F", help="--flat-field/--units: stored record for this f-number")
-    m.add_argument("--iso", type=float, metavar="ISO", help="--units: stored absolute scale for this ISO")
+    add_merge_options(m, "the --camera-id's")
     m.add_argument("--format", choices=("exr", "hdr", "pfm"), default="exr", help="output format (default exr)")
     m.add_argument("--preview", choices=tuple(PREVIEW_SUFFIXES), default="none",
                    help="also write a tone-mapped preview beside each map (default none)")
