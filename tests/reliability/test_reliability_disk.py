@@ -136,24 +136,34 @@ def _summary(d: Daemon) -> dict:
 
 @pytest.mark.daemon
 def test_a_really_full_disk_pauses_prunes_resumes_and_loses_no_catalog_row(tmpfs):
+    """The pause itself may last less than one poll, so no answer is required to have caught it (that
+    ``/healthz`` is 503 while paused is tested where the pause lasts until the test ends it,
+    ``tests/daemon/test_daemon.py``); every answer sampled must name the disk if it is not 200, and once the
+    filler is gone and a bracket more is written the answer is 200."""
     out = tmpfs / "out"
     d = Daemon(tmpfs, "--camera", CAM, "--frames", "3", config=CONFIG)
     d.wait_for(lambda d: d.written() >= 3, timeout=60, what="three brackets")
     poll = _HealthPoller(d)
-    _fill(tmpfs, 900_000)  # room for a few more brackets and the catalog's journal, then really full
+    filler = _fill(tmpfs, 900_000)  # room for a few more brackets and the catalog's journal, then really full
     d.wait_for(lambda d: any(e.get("event") == "capture_resumed" for e in d.events), timeout=60,
                what="pause and resume")
     n = d.written()
     d.wait_for(lambda d: d.written() >= n + 5, timeout=60, what="brackets after resuming")
     poll.stop()
+    filler.unlink()  # the operator makes room: no later pause can come
+    n = d.written()
+    d.wait_for(lambda d: d.written() >= n + 1 and d.count("capture_paused") == d.count("capture_resumed"),
+               timeout=60, what="a bracket after the filler went")
+    code, body, _ = d.healthz()
     rc, _ = d.stop()
     assert rc == 0
     names = [e.get("event") for e in d.events]
     assert "capture_paused" in names and "pruned_for_space" in names
     full = [e for e in d.events if e.get("event") == "bracket_discarded" and e["reason"] != "shutdown"]
     assert full and all(e["reason"] == "disk_full" for e in full), [(e["reason"], e["error"]) for e in full]
-    assert 503 in poll.codes and poll.codes[-1] == 200
-    assert any(b.startswith(("writes failing", "paused")) for b in poll.bodies)
+    assert all(c == 200 or b.startswith(("writes failing", "paused")) for c, b in zip(poll.codes, poll.bodies)), \
+        sorted(set(zip(poll.codes, poll.bodies)))
+    assert (code, body) == (200, "ok\n"), (code, body)
     s = _summary(d)
     rows = catalog_rows(out)
     assert len(rows) == s["written"] + s["discarded"] + s["dropped"]  # every bracket has its row
