@@ -45,6 +45,8 @@ pytestmark = [pytest.mark.browser,
 if _missing is None:
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
+    from selenium.common.exceptions import (JavascriptException, NoSuchElementException,
+                                            StaleElementReferenceException)
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -157,7 +159,11 @@ def daemon(tmp_path_factory):
 
 
 def _wait(driver, cond, what: str):
-    return WebDriverWait(driver, WAIT_S, poll_frequency=0.1).until(lambda drv: cond(), message=what)
+    """Until ``cond()`` holds. A form's POST navigates while the condition looks: an element found on the
+    page being left goes stale, a script runs in a document being unloaded; the next poll sees the new page."""
+    return WebDriverWait(driver, WAIT_S, poll_frequency=0.1,
+                         ignored_exceptions=(NoSuchElementException, StaleElementReferenceException,
+                                             JavascriptException)).until(lambda drv: cond(), message=what)
 
 
 def _text(driver, element_id: str) -> str:
