@@ -284,13 +284,20 @@ def _recover(args: argparse.Namespace, pixels: list[np.ndarray], times: np.ndarr
 
 def _processing_note(pixels, times, inv: np.ndarray, names, registered: bool) -> str | None:
     """The ``note:`` line when the bracket does not follow one global response and fixed exposure ratios
-    (:func:`merge_cl.processing.check_processing`, frames MTB-registered unless ``registered``), else None."""
+    (:func:`merge_cl.processing.check_processing`), else None. Unless ``registered``, the frames are
+    registered as ``hdrcap merge`` registers them with this curve: MTB, the offsets checked through it
+    (:func:`capture.pipeline.check_offsets`) — raw MTB offsets would report a misregistered frame as processed."""
+    import numpy as np
+
     from merge_cl.exposure import verify_exposures
     from merge_cl.processing import check_processing
 
-    from ..pipeline import align_frames
+    from ..pipeline import align_frames, check_offsets
 
-    offsets = None if registered else align_frames(pixels, times, names=names)[1]
+    offsets = None
+    if not registered:
+        _, mtb, ref = align_frames(pixels, times, names=names)
+        offsets, _ = check_offsets(pixels, np.asarray(times, np.float64), inv, mtb, ref)
     try:
         check = check_processing(pixels, times, inv, offsets, verify_exposures(pixels, times, inv, offsets))
     except ValueError:  # too flat or too short a bracket to measure its exposures: nothing to say

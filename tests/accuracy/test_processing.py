@@ -52,3 +52,25 @@ def test_both_halves_hold_phone_cases():
         assert len(phones) == 4
     assert make_case(13).phone and make_case(13).half == "A" and make_case(5).half == "B"
     assert np.isclose(len(case_indices("A")), len(case_indices("B")))
+
+
+@pytest.mark.parametrize("index, expect", ((14, False), (5, True)))
+def test_calibrate_notes_processing_on_the_offsets_merge_would_use(tmp_path, capsys, index, expect):
+    """``hdrcap calibrate --from`` judges the bracket on the offsets checked through its curve, as ``hdrcap
+    merge`` does: case 14 (one global response) has frames MTB puts pixels off, which on raw MTB offsets
+    read as per-frame processing; case 5 is phone-processed."""
+    import cv2
+
+    from capture.cli import main
+
+    case = make_case(index)
+    assert case.phone == expect and not case.jpeg
+    paths = []
+    for k, f in enumerate(case.frames):
+        paths.append(tmp_path / f"f{k}.png")
+        assert cv2.imwrite(str(paths[-1]), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    rc = main(["calibrate", "--from", *map(str, paths), "--times", *(repr(float(t)) for t in case.times_s),
+               "--camera-id", "fam/case/1", "--store", str(tmp_path / "s.sqlite")])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert ("note: the frames do not follow one global response" in out) == expect, out
