@@ -29,7 +29,8 @@ the samples).  Deterministic: no randomness anywhere.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import cv2
 import numpy as np
@@ -38,7 +39,7 @@ from numpy.typing import NDArray
 from merge_cl.histogram import code_histograms
 from merge_cl.noise import subsample
 
-__all__ = ["as_frame_list", "default_sampling", "bracket_cdfs", "channel_histograms", "pair_counts",
+__all__ = ["as_frame_list", "default_sampling", "CLIP_RADII", "narrowing_clip_radius", "bracket_cdfs", "channel_histograms", "pair_counts",
            "pair_from_counts", "pair_histograms", "pair_quantile_tuples", "pair_rows", "pair_weighted_rows",
            "quantile_tuples", "sample_grossberg", "sample_pairs", "samples_from_cdfs", "tuples_from_cdfs"]
 
@@ -54,6 +55,31 @@ def default_sampling(jpeg: bool) -> str:
     callers that tell the two apart; both get the same rule.
     """
     return "pairs"
+
+
+#: Radii (px) of the clipped areas' surroundings that pair sampling leaves out (:func:`sample_pairs`), in the
+#: order :func:`narrowing_clip_radius` tries them: the first keeps JPEG's ringing out of the samples; the
+#: narrower ones serve brackets whose clipped areas' surroundings leave too few samples to determine the curve.
+CLIP_RADII: tuple[int, ...] = (8, 4, 2)
+
+_T = TypeVar("_T")
+
+
+def narrowing_clip_radius(solve: Callable[[int], _T]) -> _T:
+    """``solve(radius)`` for each of :data:`CLIP_RADII` in turn, the first that is not refused (``ValueError``).
+
+    A bracket of few or small frames with large clipped areas (three frames of a sunlit scene of flat
+    blocks) can keep too few pair tuples outside an 8 px band around every clipped pixel to determine the
+    curve (Debevec & Malik's ``N (P - 1) >= 255``, or too few codes unclipped in two frames). A narrower band
+    leaves less of a JPEG's ringing out, but keeps the pairs' one pixel set; the whole bracket's histograms,
+    the callers' last resort, have neither.
+    The last radius's refusal is raised. The curve records the radius it was sampled with (its method)."""
+    for radius in CLIP_RADII[:-1]:
+        try:
+            return solve(radius)
+        except ValueError:
+            continue
+    return solve(CLIP_RADII[-1])
 
 
 #: Pixels per frame above which :func:`sample_pairs` counts a regular row and column subsample.

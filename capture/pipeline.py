@@ -271,16 +271,18 @@ def recover_curve(
     JPEG frames without ``offsets`` are taken as registered (a tripod).
 
     Where the pairs leave too few samples (a small frame whose clipped surroundings cover most of it:
-    a 96×72 two-frame JPEG bracket kept 201 tuples for 255 unknowns) the whole bracket's histograms are
-    used instead, logged once per call; their own refusal, if any, is what is raised."""
+    a 96×72 two-frame JPEG bracket kept 201 tuples for 255 unknowns) they are taken again with narrower
+    surroundings (:func:`calib.sampling.narrowing_clip_radius`), and where those too leave too few, the whole
+    bracket's histograms are used instead, logged once per call; their own refusal, if any, is what is raised."""
     from calib.debevec import calibrate_debevec  # on use: scipy's solvers take ~0.5 s to import
-    from calib.sampling import default_sampling
+    from calib.sampling import default_sampling, narrowing_clip_radius
 
     sampling = default_sampling(jpeg) if jpeg or offsets is not None else "bracket"
     if sampling == "bracket":
         return calibrate_debevec(list(frames), times)
     try:
-        return calibrate_debevec(list(frames), times, sampling=sampling, offsets=offsets)
+        return narrowing_clip_radius(lambda r: calibrate_debevec(list(frames), times, sampling=sampling,
+                                                                 offsets=offsets, clip_radius=r))
     except ValueError as exc:
         log.info("%s frames: the per-pair samples do not determine the curve (%s); using the whole bracket's "
                  "histograms", "JPEG" if jpeg else "the", " ".join(str(exc).split()))

@@ -41,7 +41,8 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", name
     """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
     clipped surroundings left out, frames registered by MTB first and the offsets checked through the
-    curve, :func:`capture.pipeline.check_offsets`); see :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
+    curve, :func:`capture.pipeline.check_offsets`; the surroundings narrowed where they leave too few samples,
+    :func:`calib.sampling.narrowing_clip_radius`); see :func:`calib.sampling.sample_pairs`. ``names`` name the frames in the alignment's warnings."""
     from calib.debevec import calibrate_debevec
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
@@ -53,19 +54,24 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", name
         return fn(pixels, times, mask=mask)
     # "pairs" and "both": a mask marks pixels in the frames' own coordinates, which only means something for registered
     # frames (memorial's scans); without one the frames are registered by MTB first
+    from calib.sampling import narrowing_clip_radius
+
     if mask is not None:
-        return fn(pixels, times, mask=mask, sampling=sampling)
+        return narrowing_clip_radius(lambda r: fn(pixels, times, mask=mask, sampling=sampling, clip_radius=r))
     import numpy as np
 
     from merge_cl.align import align_mtb
 
     from ..pipeline import check_offsets
 
+    def on(offsets):  # the pairs on these offsets, their clipped surroundings narrowed where they leave too few
+        return narrowing_clip_radius(lambda r: fn(pixels, times, sampling=sampling, offsets=offsets, clip_radius=r))
+
     alignment = align_mtb(pixels, times=times, names=names)
-    curve = fn(pixels, times, sampling=sampling, offsets=alignment.offsets)
+    curve = on(alignment.offsets)
     # the offsets checked through that curve (merge_cl.translation), the curve re-solved where frames moved
     _, again = check_offsets(pixels, np.asarray(times, np.float64), curve.inverse, alignment.offsets,
-                             alignment.reference, lambda o: fn(pixels, times, sampling=sampling, offsets=o))
+                             alignment.reference, on)
     return again if again is not None else curve
 
 

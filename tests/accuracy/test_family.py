@@ -159,3 +159,20 @@ def test_phone_bracket_is_reported_in_the_merged_file(tmp_path, capsys):
     assert "exposure_check" in meta
     named = [p.split(":")[0] for p in meta["exposure_check"].split("; ")]
     assert named and all(n in printed for n in named)
+
+
+def test_clipped_surroundings_narrow_where_they_leave_too_few_samples():
+    """Case 57 (three frames of sunlit flat blocks, PNG): outside 8 px of every clipped pixel the pairs keep
+    too few tuples for the solve; the default takes them again 4 px out, not the whole bracket's
+    histograms, whose curve is 0.35 stops off here."""
+    from calib.debevec import calibrate_debevec
+    from capture.pipeline import align_frames, recover_curve
+
+    case = make_case(57)
+    _, offsets, _ = align_frames(case.frames, case.times_s)
+    with pytest.raises(ValueError, match="under-determined"):
+        calibrate_debevec(list(case.frames), case.times_s, sampling="pairs", offsets=offsets, clip_radius=8)
+    curve = recover_curve(case.frames, case.times_s, False, offsets)
+    assert curve.params["sampling"].endswith("clip-radius-4"), curve.params
+    assert curve_error(curve.inverse, case.inverse_response) <= 0.05
+    assert curve_error(calibrate_debevec(list(case.frames), case.times_s).inverse, case.inverse_response) > 0.2

@@ -420,6 +420,29 @@ def test_pairs_sampling_refuses_bad_arguments(scene):
         calibrate_debevec(frames, TIMES, sampling="pairs", cdfs=bracket_cdfs(frames))
 
 
+def test_narrowing_clip_radius_takes_the_first_radius_not_refused():
+    from calib.sampling import CLIP_RADII, narrowing_clip_radius
+
+    tried = []
+
+    def solve(radius):
+        tried.append(radius)
+        if radius > CLIP_RADII[1]:
+            raise ValueError("too few")
+        return radius
+
+    assert narrowing_clip_radius(solve) == CLIP_RADII[1] and tried == list(CLIP_RADII[:2])
+    tried.clear()
+
+    def refuse(radius):
+        tried.append(radius)
+        raise ValueError(f"too few at {radius}")
+
+    with pytest.raises(ValueError, match=f"too few at {CLIP_RADII[-1]}$"):
+        narrowing_clip_radius(refuse)
+    assert tried == list(CLIP_RADII) and CLIP_RADII[0] == 8 and list(CLIP_RADII) == sorted(CLIP_RADII, reverse=True)
+
+
 def test_robertson_pairs_sampling_on_jpeg_frames(sim_bracket):
     """Robertson on the pair tuples (pixel-share weighted, as its bracket tuples): on the JPEG bracket where
     the whole bracket's tuples leave 0.04–0.05 stops, within 0.02; the PNG frames stay within 0.015."""
