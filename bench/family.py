@@ -17,7 +17,9 @@ Pipelines: ``debevec``/``robertson`` with ``bracket`` or ``pairs`` sampling (pai
 both with the MTB offsets checked through the curve, :func:`capture.pipeline.check_offsets`, the curve re-solved
 where frames moved), ``mtb-only/debevec`` (the default on the MTB offsets alone),
 ``before/...`` (the rule these defaults replaced: whole-bracket histograms for lossless frames, pairs with
-smoothness 4 for JPEG), ``mitsunaga-nayar``, ``true curve`` (the merge's floor with the curve known), ``code
+smoothness 4 for JPEG), ``mitsunaga-nayar`` (as ``hdrcap calibrate --method mitsunaga-nayar`` solves it: pairs
+on the checked offsets, the whole bracket where they are refused), ``mitsunaga-nayar/bracket`` (the whole
+bracket's histograms), ``true curve`` (the merge's floor with the curve known), ``code
 oracle`` (:func:`code_oracle`: from the ground truth, the median exposure behind each recorded code: how far the
 bracket's codes themselves stand from the true curve), OpenCV's Debevec and Robertson. The worst-case list
 splits each curve error into its toe (codes 10..40), mid codes and shoulder (215..245).
@@ -51,7 +53,7 @@ from metrics import log2_errors_after_scale, rms, seen_mask  # noqa: E402
 MERGE_LO = 20
 
 PIPELINES = ("default/debevec", "mtb-only/debevec", "before/debevec", "default/robertson", "before/robertson", "debevec/bracket", "debevec/pairs", "robertson/bracket",
-             "robertson/pairs", "mitsunaga-nayar", "true curve", "code oracle", "opencv/debevec", "opencv/robertson")
+             "robertson/pairs", "mitsunaga-nayar", "mitsunaga-nayar/bracket", "true curve", "code oracle", "opencv/debevec", "opencv/robertson")
 
 #: Code ranges of the curve error's parts in the worst-case list: toe, mid codes, shoulder.
 REGIONS = {"toe": (10, 40), "mid": (41, 214), "shoulder": (215, 245)}
@@ -120,7 +122,12 @@ def hdrcap_curve(name: str, case: FamilyCase, mtb_offsets):
             except ValueError:
                 pass
         return fn(frames, times, **({"smoothness": 4.0} if fn is calibrate_debevec else {}))
-    if name == "mitsunaga-nayar":
+    if name == "mitsunaga-nayar":  # as `hdrcap calibrate --method mitsunaga-nayar` solves it, with its fallback
+        try:
+            return solve("mitsunaga-nayar", frames, times, None, default_sampling(case.jpeg))
+        except ValueError:
+            return calibrate_mitsunaga_nayar(frames, times)
+    if name == "mitsunaga-nayar/bracket":
         return calibrate_mitsunaga_nayar(frames, times)
     solver, sampling = name.split("/")
     fn = calibrate_debevec if solver == "debevec" else calibrate_robertson

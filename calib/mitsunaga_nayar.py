@@ -19,10 +19,15 @@ when the marked shutter speeds (1/15, 1/60 …) are not the real ones (1/16,
 
 Choices where the paper is silent:
 
-* **Samples**: every informative histogram tuple (Grossberg & Nayar 2003,
-  :func:`calib.sampling.quantile_tuples`) weighted by its pixel share; a pair
-  enters only when both codes lie in ``[lo, hi]`` (default 5..250: away from
-  clipping).  No pixel correspondence needed.
+* **Samples**: ``sampling="bracket"`` (the default here) every informative histogram tuple of the whole
+  bracket (Grossberg & Nayar 2003, :func:`calib.sampling.quantile_tuples`), no pixel correspondence
+  needed; ``"pairs"`` the tuples of each pair of neighbouring exposures over the pixels both frames see
+  away from the longer frame's clipped surroundings, on the frames as ``offsets`` register them
+  (:func:`calib.sampling.pair_quantile_tuples`, what Debevec's and Robertson's solvers take by default in
+  ``hdrcap calibrate``; docs/accuracy.md). Each tuple is weighted by its pixel share; a pair enters only
+  when both codes lie in ``[lo, hi]`` (default 5..250: away from clipping). With pairs, a neighbouring pair
+  that keeps no tuple (the longest frames of a long bracket, nearly all clipped) keeps its nominal ratio
+  (``params["ratios_nominal_kept"]``) instead of refusing the bracket.
 * **Channels**: one polynomial per channel, **one set of ratios** for all
   channels (the exposure is physical), **one order** for all channels.
 * **Order**: for ``N = 1 .. max_order`` (default 10) the full iteration is
@@ -38,9 +43,12 @@ Choices where the paper is silent:
   (default ``1e-7``) or after ``max_iter`` rounds (default 100).
 * **Exponential ambiguity** (Grossberg & Nayar 2003): the data determine
   curve and ratios only up to ``I -> I^gamma, R -> R^gamma``; left free, the
-  iteration drifts along it, far from the true ratios.  After every update the ratios are rescaled so that
-  their geometric mean equals the nominal ratios' one: the *relative* ratios
-  are estimated, the total span of the bracket is taken from the nominal
+  iteration drifts along it, far from the true ratios.  After every update the estimated ratios are
+  rescaled so that their geometric mean equals the nominal ratios' one (ratios no tuple measures stay nominal),
+  and each is then held within :data:`RATIO_SPAN_STOPS` of its nominal ratio: marks are off by
+  fractions of a stop, and an unstable fit (few or noisy tuples) otherwise runs away along the ambiguity,
+  one ratio to a fraction of its mark and its neighbour far above. So the *relative* ratios
+  are estimated, and the total span of the bracket is taken from the nominal
   times (a camera's rounded marks are off by a fraction of a per cent per ratio).
 * **Times**: ``summary["times_s_estimated"]`` are the estimated ratios chained
   from the shortest frame, scaled so that their geometric mean equals the
@@ -82,7 +90,7 @@ from scipy.special import comb
 from .curve import N_CODES, NORM_CODE, ResponseCurve, bound_extrapolation
 from .debevec import _channel_label, _extrapolate_ends, _monotone, _validate_times
 from .robertson import _fill_log
-from .sampling import as_frame_list, quantile_tuples
+from .sampling import as_frame_list, pair_quantile_tuples, quantile_tuples
 
 __all__ = ["calibrate_mitsunaga_nayar"]
 
@@ -101,6 +109,8 @@ _POWERS = _M[:, None] ** np.arange(11)[None, :]
 #: Smallest inverse response a pair's row is divided by (relative errors, :func:`_fit_table`): a code whose
 #: current estimate is below it counts as if it stood for this share of code 255's exposure.
 REL_FLOOR = 1e-2
+#: Farthest (stops) an estimated exposure ratio may lie from its nominal one (:func:`_solve`).
+RATIO_SPAN_STOPS = 1.0
 _SUM_ROW = 1e3  # weight of the row sum(d) = 1 in the monotone NNLS fit (I(1) = 1)
 
 
@@ -178,6 +188,7 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter, monotone=False
     round divides by the previous round's curve); otherwise the paper's fit in absolute errors."""
     ratios = ratios0.copy()
     n_ch = len(all_pairs)
+    measured = np.array([any(ratio_pairs[c][q][0].size for c in range(n_ch)) for q in range(ratios.size)])
     it = 0
     tables: list = [None] * n_ch
     for it in range(1, max_iter + 1):
@@ -192,8 +203,12 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter, monotone=False
                 num += float((w[ok] * ia[ok] / ib[ok]).sum())
                 den += float(w[ok].sum())
             new[q] = num / den if den > 0 else ratios[q]
-        if (new > 0).all():  # exponential ambiguity: hold the geometric mean at the nominal one
-            new *= np.exp(np.mean(np.log(ratios0)) - np.mean(np.log(new)))
+        if (new > 0).all() and measured.any():  # exponential ambiguity: the measured ratios' geometric mean
+            # held at their nominal one; a ratio no tuple measures stays nominal
+            new[measured] *= np.exp(np.mean(np.log(ratios0[measured])) - np.mean(np.log(new[measured])))
+        # the marks are off by fractions of a stop, not stops: a ratio is held within RATIO_SPAN_STOPS of its
+        # nominal one, where an unstable fit would run away along the exponential ambiguity
+        new = np.clip(new, ratios0 * 2.0 ** -RATIO_SPAN_STOPS, ratios0 * 2.0 ** RATIO_SPAN_STOPS)
         step = float(np.max(np.abs(np.log(new) - np.log(ratios)))) if (new > 0).all() else np.inf
         if not np.isfinite(step):
             break
@@ -211,18 +226,21 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter, monotone=False
     return tables, ratios, it, float(np.sqrt(sq / sw))
 
 
-def _check_pairs(all_pairs: list, order_idx: NDArray[np.intp], ts: NDArray[np.float64], lo: int, hi: int) -> None:
-    """Refuse a bracket whose neighbouring frames, or one of whose channels, share no codes in ``lo..hi``.
+def _check_pairs(all_pairs: list, order_idx: NDArray[np.intp], ts: NDArray[np.float64], lo: int, hi: int,
+                 every_pair: bool = True) -> None:
+    """Refuse a bracket whose neighbouring frames (``every_pair``; else all of them), or one of whose channels,
+    share no codes in ``lo..hi``.
 
     The message names the two frames (by index and time) or the channel: their ratio, or the channel's
     polynomial, has nothing to be estimated from."""
     n_pairs = len(order_idx) - 1
-    for q in range(n_pairs):
-        if sum(p[q][0].size for p in all_pairs) == 0:
-            raise ValueError(
-                f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
-                f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
-            )
+    empty = [q for q in range(n_pairs) if sum(p[q][0].size for p in all_pairs) == 0]
+    if empty and (every_pair or len(empty) == n_pairs):
+        q = empty[0]
+        raise ValueError(
+            f"frames {order_idx[q]} and {order_idx[q + 1]} (t={ts[q]:g} s, {ts[q + 1]:g} s) share no "
+            f"pixels with codes in {lo}..{hi} in any channel; their ratio cannot be estimated"
+        )
     for c, pairs in enumerate(all_pairs):
         if sum(a.size for a, _, _ in pairs) == 0:
             raise ValueError(
@@ -308,6 +326,9 @@ def calibrate_mitsunaga_nayar(
     hi: int = 250,
     ratio_lo: int = 20,
     mask: NDArray[np.bool_] | None = None,
+    sampling: str = "bracket",
+    offsets: Sequence[tuple[int, int]] | None = None,
+    clip_radius: int = 8,
 ) -> ResponseCurve:
     """Recover a polynomial inverse response and the true exposure ratios (Mitsunaga & Nayar 1999).
 
@@ -316,7 +337,9 @@ def calibrate_mitsunaga_nayar(
     whose ``summary`` adds ``ratios_nominal``, ``ratios_estimated`` and
     ``times_s_estimated`` (in the frames' given order) and whose ``params``
     hold the chosen ``order``, the coefficients per channel and the error of
-    every order tried.  Raises ``ValueError`` for bad input, a bracket with
+    every order tried.  ``sampling``, ``offsets``, ``clip_radius``: the samples (module docstring;
+    ``offsets`` and ``clip_radius`` as :func:`calib.sampling.sample_pairs` takes them, for ``"pairs"``).
+    Raises ``ValueError`` for bad input, a bracket with
     no usable pair of frames, or a channel with no pair of codes in ``lo..hi``
     in any two consecutive frames (naming the channel).
     """
@@ -328,15 +351,19 @@ def calibrate_mitsunaga_nayar(
         raise ValueError(f"need 0 < lo < ratio_lo < hi < 255, got lo={lo} ratio_lo={ratio_lo} hi={hi}")
     order_idx = np.argsort(times)
     ts = times[order_idx]
-    tuples = quantile_tuples(flist, mask)
+    if sampling not in ("bracket", "pairs"):
+        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
+    tuples = quantile_tuples(flist, mask) if sampling == "bracket" else \
+        pair_quantile_tuples(flist, times, mask, offsets, clip_radius)
     n_pairs = len(flist) - 1
     all_pairs, ratio_pairs = [], []
     for codes, widths in tuples:
         cs = codes[:, order_idx]
         all_pairs.append([_pairs(cs, widths, q, lo, hi) for q in range(n_pairs)])
         ratio_pairs.append([_pairs(cs, widths, q, ratio_lo, hi) for q in range(n_pairs)])
-    _check_pairs(all_pairs, order_idx, ts, lo, hi)
+    _check_pairs(all_pairs, order_idx, ts, lo, hi, every_pair=sampling == "bracket")
     ratios0 = ts[:-1] / ts[1:]
+    kept = [q for q in range(n_pairs) if not any(ratio_pairs[c][q][0].size for c in range(len(tuples)))]
 
     constrained = np.zeros((len(tuples), N_CODES), dtype=bool)
     for c, pairs in enumerate(all_pairs):
@@ -374,5 +401,8 @@ def calibrate_mitsunaga_nayar(
             "lo": int(lo),
             "hi": int(hi),
             "ratio_lo": int(ratio_lo),
+            "sampling": "grossberg-nayar-2003-histogram" if sampling == "bracket" else
+                        f"grossberg-nayar-2003-histogram-pairs/clip-radius-{int(clip_radius)}",
+            "ratios_nominal_kept": kept,
         },
     ))

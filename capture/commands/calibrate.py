@@ -38,7 +38,7 @@ def default_sampling(jpeg: bool) -> str:
 
 
 def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", names=None):
-    """The curve of ``method``. Debevec's and Robertson's samples: ``"bracket"`` (the whole bracket's
+    """The curve of ``method``. Its samples (Mitsunaga-Nayar's too, but not ``"both"``): ``"bracket"`` (the whole bracket's
     histograms, correspondence-free) or ``"pairs"`` (per pair of neighbouring exposures, the longer frame's
     clipped surroundings left out, frames registered by MTB first and the offsets checked through the
     curve, :func:`capture.pipeline.check_offsets`; the surroundings narrowed where they leave too few samples,
@@ -47,9 +47,10 @@ def solve(method: str, pixels, times, mask=None, sampling: str = "bracket", name
     from calib.mitsunaga_nayar import calibrate_mitsunaga_nayar
     from calib.robertson import calibrate_robertson
 
-    if method == "mitsunaga-nayar":
-        return calibrate_mitsunaga_nayar(pixels, times, mask=mask)
-    fn = calibrate_debevec if method == "debevec" else calibrate_robertson
+    fn = {"debevec": calibrate_debevec, "robertson": calibrate_robertson,
+          "mitsunaga-nayar": calibrate_mitsunaga_nayar}[method]
+    if method == "mitsunaga-nayar" and sampling == "both":
+        raise ValueError("sampling 'both' is Debevec's and Robertson's; Mitsunaga-Nayar takes 'pairs' or 'bracket'")
     if sampling == "bracket":
         return fn(pixels, times, mask=mask)
     # "pairs" and "both": a mask marks pixels in the frames' own coordinates, which only means something for registered
@@ -269,8 +270,9 @@ def _recover(args: argparse.Namespace, pixels: list[np.ndarray], times: np.ndarr
     """The curve by ``--method`` and the sampling it used: ``--sampling``, else the default for the frames
     (:func:`default_sampling`), else the whole bracket's histograms when the default's pairs leave too few
     samples. A solver's refusal becomes a ``UserError``."""
-    if args.sampling is not None and args.method == "mitsunaga-nayar":
-        raise UserError("--sampling chooses Debevec's and Robertson's samples; --method mitsunaga-nayar has its own")
+    if args.sampling == "both" and args.method == "mitsunaga-nayar":
+        raise UserError("--sampling both fits Debevec's and Robertson's two sample sets together; "
+                        "--method mitsunaga-nayar takes --sampling pairs or bracket")
     # pairs on MTB-registered frames (the whole bracket's histograms are wrong at the top of the curve for
     # JPEG frames, and wherever a shift moves a large dark or bright area: docs/accuracy.md)
     sampling = args.sampling or default_sampling(jpeg)
@@ -321,7 +323,7 @@ def _report(args: argparse.Namespace, curve: ResponseCurve, sampling: str, key: 
     from merge_cl.noise import MAX_NOISE_MISFIT
 
     noise = fit.model
-    how = args.method if args.method == "mitsunaga-nayar" else f"{args.method}, {sampling} sampling"
+    how = f"{args.method}, {sampling} sampling"
     print(f"stored curve {cid} for {key} in {where} (method {how}, residual {curve.residual:.4g})")
     if nid is not None:
         print(f"stored noise model {nid}: gain {noise.gain:.4g} (≈ {1 / noise.gain:.0f} e⁻ at white), "
@@ -386,10 +388,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--camera-id", metavar="NAME", help="identity for --from: MAKE/MODEL/SERIAL or a free name")
     c.add_argument("--method", choices=METHODS, default="debevec", help="solver (default debevec)")
     c.add_argument("--sampling", choices=SAMPLINGS, default=None,
-                   help="Debevec's and Robertson's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
+                   help="the solver's samples: pairs (per pair of neighbouring exposures without the clipped areas' "
                         "surroundings, frames registered by MTB, each tuple weighted by its pixels; the default), "
-                        "both (the pairs' and the whole bracket's samples in one fit) or bracket (the whole bracket's "
-                        "histograms, correspondence-free: hand-held frames MTB cannot register)")
+                        "both (the pairs' and the whole bracket's samples in one fit; not mitsunaga-nayar) or bracket "
+                        "(the whole bracket's histograms, correspondence-free: hand-held frames MTB cannot register)")
     c.add_argument("--ev-step", type=float, default=2.0, metavar="S", help="stops between frames (default 2)")
     c.add_argument("--frames", type=int, default=7, metavar="N", help="frames in the bracket (default 7)")
     c.add_argument("--center", default="1/60", metavar="T", help="centre exposure (default 1/60)")

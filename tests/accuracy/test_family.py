@@ -176,3 +176,32 @@ def test_clipped_surroundings_narrow_where_they_leave_too_few_samples():
     assert curve.params["sampling"].endswith("clip-radius-4"), curve.params
     assert curve_error(curve.inverse, case.inverse_response) <= 0.05
     assert curve_error(calibrate_debevec(list(case.frames), case.times_s).inverse, case.inverse_response) > 0.2
+
+
+def test_mitsunaga_nayar_pairs_on_registered_frames():
+    """Mitsunaga-Nayar on the pairs of registered frames (``hdrcap calibrate``'s default): case 43 (blocks
+    shifted up to 40 px, JPEG) has whole-bracket histograms that no shift-free correspondence explains; case
+    38's two longest frames keep no tuple away from their clipping, so that ratio stays nominal instead of
+    the bracket being refused; on case 33 (raw MTB offsets, some frames misregistered) the fit, left free, ran
+    one ratio to a seventh of its mark: the ratios stay within their span of the nominal ones."""
+    from calib.mitsunaga_nayar import RATIO_SPAN_STOPS, calibrate_mitsunaga_nayar
+    from capture.pipeline import align_frames
+
+    def both(index):
+        case = make_case(index)
+        _, offsets, _ = align_frames(case.frames, case.times_s)
+        return case, calibrate_mitsunaga_nayar(case.frames, case.times_s), \
+            calibrate_mitsunaga_nayar(case.frames, case.times_s, sampling="pairs", offsets=offsets)
+
+    case, bracket, pairs = both(43)
+    assert curve_error(pairs.inverse, case.inverse_response) <= 0.03 < 0.2 < curve_error(bracket.inverse,
+                                                                                          case.inverse_response)
+    assert np.allclose(pairs.summary["ratios_estimated"], pairs.summary["ratios_nominal"], rtol=0.05)
+    assert pairs.params["sampling"].endswith("pairs/clip-radius-8") and pairs.params["ratios_nominal_kept"] == []
+    case, _, pairs = both(38)
+    assert pairs.params["ratios_nominal_kept"] == [len(case.frames) - 2]
+    assert pairs.summary["ratios_estimated"][-1] == pytest.approx(pairs.summary["ratios_nominal"][-1], rel=1e-12)
+    assert curve_error(pairs.inverse, case.inverse_response) <= 0.02
+    case, _, pairs = both(33)
+    stops = np.log2(np.divide(pairs.summary["ratios_estimated"], pairs.summary["ratios_nominal"]))
+    assert np.abs(stops).max() <= RATIO_SPAN_STOPS + 1e-9 and np.abs(stops).max() > 0.9 * RATIO_SPAN_STOPS

@@ -303,8 +303,8 @@ def test_calibrate_mask_errors(sim_bracket, tmp_path, capsys):
 def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_bracket, tmp_path, capsys):
     """PNG frames and the same frames as JPEG files: pairs (with MTB registration) by default, and for JPEG a
     curve closer to the truth than the bracket histograms give there.
-    Robertson takes the same choice; Mitsunaga–Nayar has no histogram samples, so `--sampling` with it is a
-    one-line error and nothing is stored."""
+    Robertson and Mitsunaga–Nayar take the same choice; `--sampling both` (two sample sets in one fit) is
+    Debevec's and Robertson's only, so with Mitsunaga–Nayar it is a one-line error and nothing is stored."""
     _, br = sim_bracket(curve="srgb", scene="window", seed=5, width=640, height=480)
     times = [f"{t:.10g}" for t in br.times_s]
     store = tmp_path / "s.sqlite"
@@ -327,10 +327,14 @@ def test_calibrate_sampling_defaults_by_file_kind_and_refuses_other_methods(sim_
     err = {n: _stored_error(store, n, "srgb") for n in ("png-default", "jpg-default", "jpg-bracket", "jpg-robertson")}
     assert err["jpg-robertson"] < 0.03
     assert err["png-default"] < 0.01 and err["jpg-default"] < 0.03 and err["jpg-bracket"] > 3 * err["jpg-default"]
+    rc, out, _ = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id",
+                          "jpg-mn", "--method", "mitsunaga-nayar"], capsys)
+    assert rc == 0 and "(method mitsunaga-nayar, pairs sampling," in out
+    assert _stored_error(store, "jpg-mn", "srgb") < 0.015  # the whole bracket's histograms: 0.022
     before = store_dump(store)
     rc, out, e = run_cli(["calibrate", "--from", *paths, "--times", *times, "--store", store, "--camera-id", "x",
-                          "--method", "mitsunaga-nayar", "--sampling", "pairs"], capsys)
-    assert rc == 2 and "--sampling" in e and "mitsunaga-nayar" in e and len(e.strip().splitlines()) == 1
+                          "--method", "mitsunaga-nayar", "--sampling", "both"], capsys)
+    assert rc == 2 and "--sampling both" in e and "mitsunaga-nayar" in e and len(e.strip().splitlines()) == 1
     assert store_dump(store) == before
 
 
