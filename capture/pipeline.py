@@ -26,7 +26,7 @@ from merge_cl.noise import NoiseModel
 from merge_cl.registration import Registration, refine_registration, warp_coverage, warp_frames
 from merge_cl.tonemap import OPERATORS as TONEMAP_OPERATORS
 from merge_cl.tonemap import tonemap
-from merge_cl.translation import check_translations
+from merge_cl.translation import TranslationCheck, check_translations, link_msd
 
 from .cores import thread_count
 from .file_schema import bracket_attributes
@@ -38,6 +38,9 @@ log = logging.getLogger("hdrcap.pipeline")
 EXPOSURE_SOURCES = ("metadata", "pixels")
 #: Most curve solves :func:`check_offsets` repeats on moved offsets before it keeps what it has.
 CHECK_ROUNDS = 4
+#: Share of the first start's link disagreement under which :func:`check_offsets` takes the second start's
+#: result (the offsets checked through the whole bracket's curve).
+CHECK_START_MARGIN = 0.5
 
 
 #: What :func:`align_frames` returns: ``(alignment, offsets relative to the reference, reference)``.
@@ -215,13 +218,49 @@ def check_offsets(
     recovered from this very bracket on the MTB offsets, the solve to repeat on the moved offsets (pair
     samples of misregistered frames bend the curve, and a bent curve misjudges the shifts): the curve is
     re-solved on the moved offsets and they are checked through it again, until no frame moves (at most
-    :data:`CHECK_ROUNDS` solves: each round straightens the curve, which moves the shifts closer). ``offsets``
-    None (not aligned): unchanged."""
+    :data:`CHECK_ROUNDS` solves: each round straightens the curve, which moves the shifts closer).
+
+    A curve bent by frames MTB put far off can hold the rounds near those offsets (a gradient shifted
+    along itself: a bend in the curve explains most of the shift). So with ``resolve`` the MTB offsets are
+    also checked through a curve that needs no correspondence (Debevec's on the whole bracket's histograms,
+    Grossberg & Nayar 2003), and where that moves frames the rounds run again from there; that result
+    replaces the first only where its frames agree clearly better through its own curve
+    (:func:`merge_cl.translation.link_msd`, under :data:`CHECK_START_MARGIN` of the first's): where no
+    curve explains every frame (a phone's per-frame processing) the two differ by little, and the first
+    start, MTB's, stays. ``offsets`` None (not aligned): unchanged."""
     if offsets is None:
         return None, None
     chk = check_translations(frames, times, inv, offsets, reference)
-    if not chk.any_moved or resolve is None:
+    if resolve is None:
         return chk.offsets, None
+    first = _check_rounds(frames, times, chk, reference, resolve) if chk.any_moved else (chk.offsets, None)
+    from calib.debevec import calibrate_debevec
+
+    try:
+        free = calibrate_debevec(list(frames), times).inverse
+    except ValueError:  # too few samples for the whole bracket's histograms: the first start alone
+        return first
+    alt = check_translations(frames, times, free, offsets, reference)
+    if not alt.any_moved or alt.offsets == first[0]:
+        return first
+    curve = resolve(alt.offsets)
+    second = _check_rounds(frames, times, check_translations(frames, times, curve.inverse, alt.offsets, reference),
+                           reference, resolve, curve)
+    own = [link_msd(frames, times, inv if c is None else c.inverse, o) for o, c in (first, second)]
+    if own[1] < CHECK_START_MARGIN * own[0]:
+        log.info("alignment: the offsets checked through the whole bracket's curve explain the frames better "
+                 "(%d frame(s) moved); curve re-solved", sum(alt.moved))
+        return second
+    return first
+
+
+def _check_rounds(frames: Sequence[np.ndarray], times: np.ndarray, chk: TranslationCheck, reference: int,
+                  resolve: Callable[[list[tuple[int, int]]], ResponseCurve], curve: ResponseCurve | None = None,
+                  ) -> tuple[list[tuple[int, int]], ResponseCurve | None]:
+    """:func:`check_offsets`'s rounds from one check ``chk`` (through ``curve``, or the caller's curve when
+    None): while frames move, the curve re-solved on the moved offsets and they checked through it again."""
+    if not chk.any_moved:
+        return chk.offsets, curve
     log.info("alignment: %d frame(s) moved from their MTB offsets by the radiance check; curve re-solved",
              sum(chk.moved))
     moved = chk.offsets

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["TranslationCheck", "check_translations", "TOP_SIDE", "MAX_SHIFT"]
+__all__ = ["TranslationCheck", "check_translations", "link_msd", "TOP_SIDE", "MAX_SHIFT"]
 
 #: Shortest side (px) of the coarsest pyramid level searched exhaustively.
 TOP_SIDE = 32
@@ -204,3 +204,38 @@ def check_translations(
             j += step
     final = [out[k] for k in range(n)]
     return TranslationCheck(final, reference, tuple(final[k] != mtb[k] for k in range(n)))
+
+
+def link_msd(
+    frames: Sequence[np.ndarray],
+    times_s: Sequence[float] | np.ndarray,
+    inverse_response: np.ndarray,
+    offsets: Sequence[tuple[int, int]],
+    max_side: int = 1024,
+) -> float:
+    """How far a curve and offsets leave the bracket from agreeing with itself: the mean over the links of
+    neighbouring exposures of the mean squared difference of their log radiance (``(ln E)²``), clamped to
+    the range both measure and shifted by the offsets' difference, as :func:`check_translations` scores a
+    candidate (frames larger than ``max_side`` box-reduced by a power of two, the shifts rounded with them).
+
+    A curve bent to make misregistered frames agree can only do so in part: a pair of curve and offsets
+    found from a different start that scores lower explains the frames better (``inf`` where no link can
+    be judged)."""
+    n = len(frames)
+    times = np.asarray(times_s, dtype=np.float64)
+    inv = np.asarray(inverse_response, dtype=np.float64)
+    h, w = frames[0].shape[:2]
+    factor = 1 << max(0, int(np.ceil(np.log2(max(h, w) / float(max_side)))))
+    order = sorted(range(n), key=lambda k: (times[k], k))
+    scores = []
+    for a, b in zip(order[:-1], order[1:]):
+        ra, rb = _trusted(inv, float(times[a])), _trusted(inv, float(times[b]))
+        lo, hi = max(ra[0], rb[0]), min(ra[1], rb[1])
+        if hi - lo < np.log(2.0):
+            continue
+        la = np.clip(_log_radiance(frames[a], inv, float(times[a]), factor), lo, hi)
+        lb = np.clip(_log_radiance(frames[b], inv, float(times[b]), factor), lo, hi)
+        dx = round((int(offsets[b][0]) - int(offsets[a][0])) / factor)
+        dy = round((int(offsets[b][1]) - int(offsets[a][1])) / factor)
+        scores.append(_score(la, lb, dx, dy))
+    return float(np.mean(scores)) if scores else float("inf")

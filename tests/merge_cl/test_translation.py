@@ -113,3 +113,47 @@ def test_curve_and_offsets_settle_together():
     res = process_bracket(case.frames, case.times_s, preview=False, jpeg=case.jpeg)
     truth = _truth(case, res.reference)
     assert max(max(abs(a - b) for a, b in zip(o, t)) for o, t in zip(res.offsets, truth)) <= 1
+
+
+def test_a_second_start_through_the_whole_brackets_curve():
+    """Case 19 (three frames of a gradient, S-curve, shifts to 40 px): MTB puts two frames 16-35 px off
+    along the gradient, the pairs' curve bends to match, and the rounds from there settle 25 px off. The MTB
+    offsets checked through the whole bracket's curve (no correspondence needed) start the rounds closer;
+    their result agrees far better through its own curve (link_msd), so it is kept: every frame within 1 px,
+    the curve within 0.05 stops."""
+    from bench.family_cases import curve_error
+    from capture.pipeline import _check_rounds, check_offsets, recover_curve
+    from merge_cl.translation import link_msd
+
+    case = make_case(19)
+    _, mtb, ref = align_frames(case.frames, case.times_s)
+    truth = _truth(case, ref)
+
+    def resolve(offsets):
+        return recover_curve(case.frames, case.times_s, case.jpeg, offsets)
+
+    first = resolve(mtb)
+    alone = _check_rounds(case.frames, case.times_s, check_translations(case.frames, case.times_s, first.inverse,
+                                                                        mtb, ref), ref, resolve)
+    assert max(max(abs(a - b) for a, b in zip(o, t)) for o, t in zip(alone[0], truth)) > 10  # the premise
+    offsets, curve = check_offsets(case.frames, case.times_s, first.inverse, mtb, ref, resolve)
+    assert max(max(abs(a - b) for a, b in zip(o, t)) for o, t in zip(offsets, truth)) <= 1
+    assert curve_error(curve.inverse, case.inverse_response) <= 0.05
+    assert link_msd(case.frames, case.times_s, curve.inverse, offsets) < \
+        0.5 * link_msd(case.frames, case.times_s, alone[1].inverse, alone[0])
+
+
+def test_link_msd_is_least_at_the_true_offsets():
+    """Through the true curve, a frame moved 3 px off its true shift makes its link disagree clearly more."""
+    case = make_case(33)
+    _, _, ref = align_frames(case.frames, case.times_s)
+    truth = _truth(case, ref)
+    from merge_cl.translation import link_msd
+
+    at = link_msd(case.frames, case.times_s, case.inverse_response, truth)
+    for k in (0, len(truth) - 1):
+        off = [(x + (3 if j == k else 0), y) for j, (x, y) in enumerate(truth)]
+        assert link_msd(case.frames, case.times_s, case.inverse_response, off) > 1.5 * at
+    ends = [0, len(truth) - 1]  # 21 stops apart: no range in common, no link to judge
+    assert link_msd([case.frames[k] for k in ends], case.times_s[ends], case.inverse_response,
+                    [truth[k] for k in ends]) == float("inf")
