@@ -226,6 +226,33 @@ def _solve(all_pairs, ratio_pairs, ratios0, order, tol, max_iter, monotone=False
     return tables, ratios, it, float(np.sqrt(sq / sw))
 
 
+def _check_options(max_order: int, lo: int, ratio_lo: int, hi: int, sampling: str) -> None:
+    if isinstance(max_order, bool) or not 1 <= int(max_order) <= 10:
+        raise ValueError(f"max_order must be between 1 and 10, got {max_order}")
+    if not 0 < lo < ratio_lo < hi < N_CODES - 1:
+        raise ValueError(f"need 0 < lo < ratio_lo < hi < 255, got lo={lo} ratio_lo={ratio_lo} hi={hi}")
+    if sampling not in ("bracket", "pairs"):
+        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
+
+
+def _frame_pairs(tuples: list, order_idx: NDArray[np.intp], lo: int, hi: int, ratio_lo: int
+                 ) -> tuple[list, list, NDArray[np.bool_]]:
+    """Per channel and pair of consecutive frames (in exposure order) the tuples' code pairs within
+    ``lo..hi`` (the fit's) and ``ratio_lo..hi`` (the ratio update's), and the codes the fit's pairs constrain
+    (C × 256)."""
+    n_pairs = len(order_idx) - 1
+    all_pairs, ratio_pairs = [], []
+    for codes, widths in tuples:
+        cs = codes[:, order_idx]
+        all_pairs.append([_pairs(cs, widths, q, lo, hi) for q in range(n_pairs)])
+        ratio_pairs.append([_pairs(cs, widths, q, ratio_lo, hi) for q in range(n_pairs)])
+    constrained = np.zeros((len(tuples), N_CODES), dtype=bool)
+    for c, pairs in enumerate(all_pairs):
+        for a, b, _ in pairs:
+            constrained[c, a] = constrained[c, b] = True
+    return all_pairs, ratio_pairs, constrained
+
+
 def _check_pairs(all_pairs: list, order_idx: NDArray[np.intp], ts: NDArray[np.float64], lo: int, hi: int,
                  every_pair: bool = True) -> None:
     """Refuse a bracket whose neighbouring frames (``every_pair``; else all of them), or one of whose channels,
@@ -345,30 +372,15 @@ def calibrate_mitsunaga_nayar(
     """
     flist = as_frame_list(frames)
     times = _validate_times(times_s, len(flist))
-    if isinstance(max_order, bool) or not 1 <= int(max_order) <= 10:
-        raise ValueError(f"max_order must be between 1 and 10, got {max_order}")
-    if not 0 < lo < ratio_lo < hi < N_CODES - 1:
-        raise ValueError(f"need 0 < lo < ratio_lo < hi < 255, got lo={lo} ratio_lo={ratio_lo} hi={hi}")
+    _check_options(max_order, lo, ratio_lo, hi, sampling)
     order_idx = np.argsort(times)
     ts = times[order_idx]
-    if sampling not in ("bracket", "pairs"):
-        raise ValueError(f"sampling must be 'bracket' or 'pairs', got {sampling!r}")
     tuples = quantile_tuples(flist, mask) if sampling == "bracket" else \
         pair_quantile_tuples(flist, times, mask, offsets, clip_radius)
-    n_pairs = len(flist) - 1
-    all_pairs, ratio_pairs = [], []
-    for codes, widths in tuples:
-        cs = codes[:, order_idx]
-        all_pairs.append([_pairs(cs, widths, q, lo, hi) for q in range(n_pairs)])
-        ratio_pairs.append([_pairs(cs, widths, q, ratio_lo, hi) for q in range(n_pairs)])
+    all_pairs, ratio_pairs, constrained = _frame_pairs(tuples, order_idx, lo, hi, ratio_lo)
     _check_pairs(all_pairs, order_idx, ts, lo, hi, every_pair=sampling == "bracket")
     ratios0 = ts[:-1] / ts[1:]
-    kept = [q for q in range(n_pairs) if not any(ratio_pairs[c][q][0].size for c in range(len(tuples)))]
-
-    constrained = np.zeros((len(tuples), N_CODES), dtype=bool)
-    for c, pairs in enumerate(all_pairs):
-        for a, b, _ in pairs:
-            constrained[c, a] = constrained[c, b] = True
+    kept = [q for q in range(len(ratios0)) if not any(rp[q][0].size for rp in ratio_pairs)]
 
     order, errors, (tables, ratios, iterations, monotone) = _choose_order(
         all_pairs, ratio_pairs, ratios0, constrained, max_order, order_tolerance, tol, max_iter)

@@ -178,6 +178,7 @@ def test_clipped_surroundings_narrow_where_they_leave_too_few_samples():
     assert curve_error(calibrate_debevec(list(case.frames), case.times_s).inverse, case.inverse_response) > 0.2
 
 
+@pytest.mark.slow
 def test_mitsunaga_nayar_pairs_on_registered_frames():
     """Mitsunaga-Nayar on the pairs of registered frames (``hdrcap calibrate``'s default): case 43 (blocks
     shifted up to 40 px, JPEG) has whole-bracket histograms that no shift-free correspondence explains; case
