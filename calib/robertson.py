@@ -140,9 +140,10 @@ def solve_robertson_channel(
     zu, nu = z[use], n[use]
     mass = np.bincount(zu, weights=nu, minlength=N_CODES)
     constrained = mass > 0
-    if not constrained[NORM_CODE]:
+    if not constrained[NORM_CODE] and smoothness <= 0:  # with smoothness the curve spans the gap to it
         raise ValueError(
-            f"code {NORM_CODE} never occurs unclipped in the bracket; the curve cannot be normalised there"
+            f"code {NORM_CODE} never occurs unclipped in the bracket; the curve cannot be normalised there "
+            "without smoothness"
         )
     conf = mass * weights
     conf = conf / conf[constrained].mean()

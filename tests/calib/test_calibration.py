@@ -330,3 +330,27 @@ def test_consistency_default_lo_not_below_hi_is_a_clear_error():
     f = [np.full((8, 8, 3), 3, np.uint8), np.full((8, 8, 3), 4, np.uint8)]
     with pytest.raises(ValueError, match="need 0 < lo < hi < 255: the default lo"):
         bracket_consistency(f, [1, 2], np.tile(np.linspace(0.1, 2, 256), (3, 1)), hi=5)
+
+
+def test_robertson_spans_a_gap_at_the_normalising_code():
+    """Scene points whose codes never reach 120..136 (a bracket of flat blocks): with smoothness the curve
+    spans the gap, so it is still normalised at code 128 and follows the truth elsewhere; without smoothness
+    nothing defines code 128 and the fit says so."""
+    from calib.curve import NORM_CODE
+    from calib.robertson import robertson_weights, solve_robertson_channel
+
+    rng = np.random.default_rng(4)
+    truth = (np.arange(256) / 255.0) ** 2.2
+    times = np.array([1.0, 2.0, 4.0])
+    e = rng.uniform(0.002, 1.0, 4000)
+    codes = np.clip(np.round(255.0 * np.minimum(e[:, None] * times[None, :] / 4.0, 1.0) ** (1 / 2.2)), 0, 255)
+    keep = ~((codes >= 120) & (codes <= 136)).any(axis=1)
+    codes = codes[keep].astype(np.uint8)
+    assert not (codes == NORM_CODE).any()
+    inv, constrained, _, _ = solve_robertson_channel(codes, np.ones(len(codes)), times, robertson_weights(),
+                                                     smoothness=1.0)
+    assert inv[NORM_CODE] == pytest.approx(1.0) and not constrained[NORM_CODE]
+    d = np.log2(inv[constrained & (np.arange(256) >= 20)]) - np.log2(truth[constrained & (np.arange(256) >= 20)])
+    assert np.sqrt(np.mean((d - d.mean()) ** 2)) < 0.05  # 0.030 with the gap's points kept
+    with pytest.raises(ValueError, match=f"code {NORM_CODE} never occurs"):
+        solve_robertson_channel(codes, np.ones(len(codes)), times, robertson_weights(), smoothness=0.0)
