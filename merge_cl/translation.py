@@ -91,6 +91,18 @@ def _trusted(inv: np.ndarray, dt: float) -> tuple[float, float]:
     return float(np.log(max(g[TRUSTED_CODES[0]], 1e-30) / dt)), float(np.log(max(g[TRUSTED_CODES[1]], 1e-30) / dt))
 
 
+def _reduction(shape: tuple[int, ...], max_side: int) -> int:
+    """The power-of-two box reduction that brings the longer side to at most ``max_side``."""
+    return 1 << max(0, int(np.ceil(np.log2(max(shape[0], shape[1]) / float(max_side)))))
+
+
+def _common_range(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float] | None:
+    """The log-radiance range two frames both measure (:func:`_trusted`), or None where it spans less
+    than a stop: such a link cannot be judged."""
+    lo, hi = max(a[0], b[0]), min(a[1], b[1])
+    return (lo, hi) if hi - lo >= np.log(2.0) else None
+
+
 def _score(a: np.ndarray, b: np.ndarray, dx: int, dy: int, step: int = 1) -> float:
     """Mean squared difference of ``a(x, y)`` and ``b(x - dx, y - dy)`` over their overlap (every
     ``step``-th row); inf where the overlap is under :data:`MIN_OVERLAP` of a side."""
@@ -167,8 +179,7 @@ def check_translations(
     mtb = [(int(o[0]) - int(offsets[reference][0]), int(o[1]) - int(offsets[reference][1])) for o in offsets]
     if n < 2:
         return TranslationCheck(mtb, reference, (False,) * n)
-    h, w = frames[0].shape[:2]
-    factor = 1 << max(0, int(np.ceil(np.log2(max(h, w) / float(max_side)))))  # a power of two
+    factor = _reduction(frames[0].shape, max_side)
 
     def small(k: int) -> np.ndarray:  # on demand: two frames' worth at a time, not one per frame
         return _log_radiance(frames[k], inv, float(times[k]), factor)
@@ -185,12 +196,13 @@ def check_translations(
         while 0 <= j < n:
             nb, k = order[j - step], order[j]
             cur = small(k)
-            lo, hi = max(ranges[nb][0], ranges[k][0]), min(ranges[nb][1], ranges[k][1])
-            if hi - lo < np.log(2.0):  # less than a stop in common: the link cannot be judged
+            common = _common_range(ranges[nb], ranges[k])
+            if common is None:
                 out[k] = mtb[k]
                 prev = cur
                 j += step
                 continue
+            lo, hi = common
             rel = (mtb[k][0] - out[nb][0], mtb[k][1] - out[nb][1])
             start = (round(rel[0] / factor), round(rel[1] / factor))
             dx, dy = _search(np.clip(prev, lo, hi), np.clip(cur, lo, hi), reach, start)
@@ -224,18 +236,17 @@ def link_msd(
     n = len(frames)
     times = np.asarray(times_s, dtype=np.float64)
     inv = np.asarray(inverse_response, dtype=np.float64)
-    h, w = frames[0].shape[:2]
-    factor = 1 << max(0, int(np.ceil(np.log2(max(h, w) / float(max_side)))))
+    factor = _reduction(frames[0].shape, max_side)
     order = sorted(range(n), key=lambda k: (times[k], k))
+    ranges = [_trusted(inv, float(t)) for t in times]
     scores = []
-    for a, b in zip(order[:-1], order[1:]):
-        ra, rb = _trusted(inv, float(times[a])), _trusted(inv, float(times[b]))
-        lo, hi = max(ra[0], rb[0]), min(ra[1], rb[1])
-        if hi - lo < np.log(2.0):
-            continue
-        la = np.clip(_log_radiance(frames[a], inv, float(times[a]), factor), lo, hi)
-        lb = np.clip(_log_radiance(frames[b], inv, float(times[b]), factor), lo, hi)
-        dx = round((int(offsets[b][0]) - int(offsets[a][0])) / factor)
-        dy = round((int(offsets[b][1]) - int(offsets[a][1])) / factor)
-        scores.append(_score(la, lb, dx, dy))
+    prev = _log_radiance(frames[order[0]], inv, float(times[order[0]]), factor)
+    for a, b in zip(order[:-1], order[1:]):  # each frame's log radiance once, two frames' worth at a time
+        cur = _log_radiance(frames[b], inv, float(times[b]), factor)
+        common = _common_range(ranges[a], ranges[b])
+        if common is not None:
+            dx = round((int(offsets[b][0]) - int(offsets[a][0])) / factor)
+            dy = round((int(offsets[b][1]) - int(offsets[a][1])) / factor)
+            scores.append(_score(np.clip(prev, *common), np.clip(cur, *common), dx, dy))
+        prev = cur
     return float(np.mean(scores)) if scores else float("inf")
